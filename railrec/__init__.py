@@ -2,12 +2,7 @@
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version as _version
-
-try:
-    __version__ = _version("railrec")
-except PackageNotFoundError:  # running from a source tree without install
-    __version__ = "0.0.0+unknown"
+from railrec._version import __version__  # static: importlib.metadata costs ~20 ms of start-up
 
 from railrec.errors import (  # noqa: E402
     AnalyzerError,

@@ -17,13 +17,14 @@ import time
 import types
 import typing
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any, ClassVar, Literal, Mapping, get_args, get_origin
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, Mapping, get_args, get_origin
 
 from railrec.errors import AnalyzerError, ConfigError, RailrecError
 from railrec.log import logger
-from railrec.passage import Passage
+
+if TYPE_CHECKING:  # numpy-backed; imported lazily so that light commands start fast
+    from railrec.passage import Passage
 
 ENTRY_POINT_GROUP = "railrec.analyzers"
 KINDS_ALL = ("load_cell", "strain_gauge", "fbg")
@@ -213,6 +214,8 @@ def parse_settings(items: list[str] | None) -> dict[str, dict[str, Any]]:
 # =================================================================== registry
 def available() -> dict[str, Any]:
     """Installed analyzers: {name: entry point} (not loaded)."""
+    from importlib.metadata import entry_points
+
     eps = entry_points(group=ENTRY_POINT_GROUP)
     return {ep.name: ep for ep in sorted(eps, key=lambda e: e.name)}
 
@@ -426,7 +429,8 @@ class Pipeline:
         run, fresh = self.plan(meta, raw, force=force)
         if not run:
             return AnalyzeOutcome(str(path), "skipped", [], fresh)
-        passage = mcapio._passage_from_scan(path, scan, signals=True, estimates=True)
+        passage = mcapio._passage_from_scan(path, scan, signals=True, estimates=False)
+        passage.estimates, passage.provenance = meta.estimates, meta.provenance  # decoded once
         errors: dict[str, str] = {}
         results = self.run_passage(passage, run, raw_digest=raw, errors=errors)
         ran = [n for n in run if n in results]

@@ -20,6 +20,15 @@ def to_jsonable(obj: Any, *, nonfinite_to_none: bool = False, fallback_repr: boo
     fallback_repr : bool — represent unknown objects by ``repr`` instead of passing them through
     """
     def conv(v: Any) -> Any:
+        tv = type(v)  # exact built-in types first: the ABC checks below are slow
+        if tv is str or tv is int or tv is bool or v is None:
+            return v
+        if tv is float:
+            return None if nonfinite_to_none and not math.isfinite(v) else v
+        if tv is list or tv is tuple:
+            return [conv(x) for x in v]
+        if tv is dict:
+            return {str(k): conv(x) for k, x in v.items()}
         if isinstance(v, Mapping):
             return {str(k): conv(x) for k, x in v.items()}
         if isinstance(v, (list, tuple)):

@@ -480,8 +480,24 @@ def _read_record(cls, content) -> Any:
     return cls.read(ReadDataStream(io.BytesIO(content)))
 
 
+_CHANNEL_BYTES: dict[tuple, bytes] = {}
+
+
 def _channel_record_bytes(ch: Channel) -> bytes:
-    """Serialized Channel record (opcode, length, content), as ``Channel.write`` produces."""
+    """Serialized Channel record (opcode, length, content), as ``Channel.write`` produces.
+
+    Memoised: a batch writes the same estimate channels into every file.
+    """
+    key = (ch.id, ch.schema_id, ch.topic, ch.message_encoding, tuple(ch.metadata.items()))
+    out = _CHANNEL_BYTES.get(key)
+    if out is None:
+        if len(_CHANNEL_BYTES) > 65536:
+            _CHANNEL_BYTES.clear()
+        out = _CHANNEL_BYTES[key] = _channel_record_bytes_uncached(ch)
+    return out
+
+
+def _channel_record_bytes_uncached(ch: Channel) -> bytes:
     def s(v: str) -> bytes:
         b = v.encode()
         return _U32.pack(len(b)) + b

@@ -228,8 +228,32 @@ def _decode_block_fast(buf: memoryview):
     return t0, fs, first, unit, samples
 
 
+def _len_field(tag: bytes, payload: bytes) -> bytes:
+    return tag + _varint(len(payload)) + payload if payload else b""
+
+
 def encode_estimate(name: str, value: Any, unit: str = "") -> bytes:
-    """Encode one estimate: numpy arrays as numeric values + shape, the rest as JSON."""
+    """Encode one estimate: numpy arrays as numeric values + shape, the rest as JSON.
+
+    Written on the protobuf wire directly (proto3: default fields omitted, repeated
+    scalars packed, fields in number order), byte-identical to ``SerializeToString`` of
+    the generated class (tested).
+    """
+    if isinstance(value, np.ndarray) and value.dtype.kind in "fiub":
+        kind = {"f": "float64", "i": "int64", "u": "int64", "b": "bool"}[value.dtype.kind]
+        shape = b"".join(_varint(int(d)) for d in value.shape)
+        values = np.ascontiguousarray(value, dtype="<f8").tobytes()
+        tail = _len_field(b"\x22", shape) + _len_field(b"\x2a", values)
+    else:
+        kind = "json"
+        tail = _len_field(b"\x32", json.dumps(_jsonable(value), allow_nan=True,
+                                               separators=(",", ":")).encode())
+    return b"".join((_len_field(b"\x0a", name.encode()), _len_field(b"\x12", unit.encode()),
+                     _len_field(b"\x1a", kind.encode()), tail))
+
+
+def encode_estimate_reference(name: str, value: Any, unit: str = "") -> bytes:
+    """:func:`encode_estimate` through the protobuf runtime (reference for tests)."""
     cls = message_class(ESTIMATE)
     msg = cls(name=name, unit=unit)
     if isinstance(value, np.ndarray) and value.dtype.kind in "fiub":

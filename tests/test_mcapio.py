@@ -57,6 +57,27 @@ def test_fast_codec_matches_protobuf_runtime():
         np.testing.assert_array_equal(y, x.astype(np.float32))
 
 
+def test_fast_estimate_encoder_matches_protobuf_runtime():
+    from railrec.schema import decode_estimate, encode_estimate, encode_estimate_reference
+
+    rng = np.random.default_rng(2)
+    values = [rng.normal(size=(3, 4)), np.arange(5), np.array([True, False]), np.zeros((0,)),
+              np.zeros((2, 0)), np.float64(2.5) * np.ones(()), np.array([1e300, -0.0, 2 ** 60]),
+              {"a": [1, 2.5, None], "b": "x"}, [1, 2, 3], "text", 3, 2.5, None, True]
+    for v in values:
+        for name, unit in (("speed_mps", ""), ("axle_times_s/s64l", "s"), ("", "")):
+            fast = encode_estimate(name, v, unit)
+            assert fast == encode_estimate_reference(name, v, unit), (name, v)
+            n2, back, u2 = decode_estimate(fast)
+            assert (n2, u2) == (name, unit)
+            if isinstance(v, np.ndarray):
+                np.testing.assert_array_equal(back, v)
+                assert back.shape == v.shape
+    # a long varint (array with > 127 elements) and a long name
+    v = rng.normal(size=300)
+    assert encode_estimate("n" * 200, v) == encode_estimate_reference("n" * 200, v)
+
+
 def test_standard_mcap_reader_decodes_file(tmp_path, passage):
     """Any MCAP reader with the protobuf decoder can read our files."""
     from mcap_protobuf.decoder import DecoderFactory
