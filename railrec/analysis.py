@@ -120,6 +120,20 @@ def parse_value(text: str) -> Any:
         return text
 
 
+def _literal_text(tp: Any, text: str) -> bool:
+    """True if ``text`` is, verbatim, one of the string literals ``tp`` allows.
+
+    Such a ``--set`` value stays a string (an option value called "none" or "true" is not
+    turned into None or a bool).
+    """
+    origin = get_origin(tp)
+    if origin is Literal:
+        return text in get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return any(_literal_text(a, text) for a in get_args(tp))
+    return False
+
+
 def _coerce(value: Any, tp: Any, where: str) -> Any:
     origin = get_origin(tp)
     if tp is Any:
@@ -190,7 +204,7 @@ def make_config(cls: type[Analyzer], settings: Mapping[str, Any]) -> Any:
     for key, value in settings.items():
         if key not in names:
             raise ConfigError(f"{cls.name}.{key}: unknown parameter (known: {', '.join(names) or 'none'})")
-        if isinstance(value, str):
+        if isinstance(value, str) and not _literal_text(hints.get(key, Any), value):
             value = parse_value(value)
         kwargs[key] = _coerce(value, hints.get(key, Any), f"{cls.name}.{key}")
     try:

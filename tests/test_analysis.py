@@ -82,6 +82,32 @@ def test_parse_settings():
         parse_settings(["fda=3"])
 
 
+def test_set_value_that_is_a_literal_option_stays_text():
+    import dataclasses
+    from typing import Literal, Optional
+
+    from railrec.analysis import Analyzer, make_config
+
+    @dataclasses.dataclass(frozen=True)
+    class Cfg:
+        mode: Literal["none", "auto", "true"] = "auto"
+        maybe: Optional[Literal["none", "x"]] = None
+        limit: Optional[float] = 1.0
+
+    class A(Analyzer):
+        name = "lit"
+        Config = Cfg
+
+    assert make_config(A, {"mode": "none"}).mode == "none"
+    assert make_config(A, {"mode": "true"}).mode == "true"
+    assert make_config(A, {"maybe": "none"}).maybe == "none"
+    assert make_config(A, {"maybe": "null"}).maybe is None
+    assert make_config(A, {"limit": "none"}).limit is None
+    assert make_config(A, {"limit": "2.5"}).limit == 2.5
+    with pytest.raises(ConfigError, match="lit.mode"):
+        make_config(A, {"mode": "nope"})
+
+
 def test_third_party_plugin_runs_and_replaces(with_plugin, synthetic, tmp_path):
     p = tmp_path / "p.mcap"
     railrec.write(synthetic(), p)
