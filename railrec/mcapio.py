@@ -55,6 +55,7 @@ from mcap.records import (
 from mcap.data_stream import ReadDataStream
 
 from railrec.errors import LockedError, PassageFormatError, RailrecError, SchemaVersionError
+from railrec.log import logger
 from railrec.passage import Passage, Signal
 from railrec.schema import (
     ESTIMATE,
@@ -307,6 +308,7 @@ def atomic_output(path: str | Path, *, defer: list | None = None) -> Iterator[io
         os.fsync(f.fileno())
         f.close()
         os.replace(tmp, path)
+        _remove_dead_temps(directory, path.name)
     except OSError as err:
         f.close()
         with contextlib.suppress(FileNotFoundError):
@@ -318,6 +320,34 @@ def atomic_output(path: str | Path, *, defer: list | None = None) -> Iterator[io
             os.unlink(tmp)
         raise
     _fsync_dir(directory)
+
+
+def _remove_dead_temps(directory: Path, name: str) -> None:
+    """Remove temp files of earlier writes of ``name`` whose writer process is gone.
+
+    A killed writer (SIGKILL, power loss) leaves ``.railrec-tmp-<name>.<pid>.<ns>``; the
+    next successful write of the same file removes it. A live pid (or a reused one) keeps
+    its file: this never touches a write in progress. Batch runs clean whole archives.
+    """
+    prefix = f"{TMP_PREFIX}{name}."
+    try:
+        entries = [e.name for e in os.scandir(directory) if e.name.startswith(prefix)]
+    except OSError:
+        return
+    for entry in entries:
+        pid_text, _, ns = entry[len(prefix):].partition(".")
+        if not (pid_text.isdigit() and ns.isdigit()) or int(pid_text) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid_text), 0)
+            continue  # alive (or not ours to judge)
+        except ProcessLookupError:
+            pass
+        except (PermissionError, OverflowError, ValueError):
+            continue
+        with contextlib.suppress(OSError):
+            os.unlink(directory / entry)
+            logger.info("removed the temporary file %s of an interrupted write", directory / entry)
 
 
 def _syncfs(path: Path) -> bool:

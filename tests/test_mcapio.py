@@ -246,3 +246,20 @@ def test_read_without_signals(tmp_path, passage):
     railrec.write(passage, p)
     q = railrec.mcapio.read_passage(p, signals=False)
     assert q.signals == [] and q.duration_s == pytest.approx(passage.duration_s)
+
+
+def test_next_write_removes_temp_files_of_killed_writers(tmp_path, passage):
+    import subprocess
+    import sys
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    target = tmp_path / "p.mcap"
+    stale = tmp_path / f".railrec-tmp-p.mcap.{dead.pid}.123"
+    live = tmp_path / f".railrec-tmp-p.mcap.{os.getppid()}.456"  # a live writer: kept
+    other = tmp_path / f".railrec-tmp-q.mcap.{dead.pid}.789"  # another file's: not ours
+    for f in (stale, live, other):
+        f.write_bytes(b"partial")
+    railrec.write(passage, target)
+    assert not stale.exists() and live.exists() and other.exists()
+    assert railrec.read(target).signals
