@@ -46,6 +46,23 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    counted as an axle. A candidate is kept only if the triangle-smoothed signal (polarity made
    positive) at its detection peak, averaged over positions, is at least
    ``10^((threshold - margin) / 20)`` of the strongest axle's; uplift lobes are negative there.
+5b. **Model-based crossing times** (``crossing_model``, v1.3, beyond the thesis). The peak of a
+   sleeper's signal lags the instant the axle is over the sleeper (track damping: ~1.2–1.4 ms
+   with the simulator's default track) and is pulled by the neighbouring wheel of the bogie
+   (superposition: ±1.3 cm), so step 5 is biased by 1–8 ms. Starting from step 5, each position's
+   raw mean signal (block-averaged to ~``model_step_m`` of travel) is fitted near each cluster of
+   axles as ``c_j + sum_i a_ij G_j(v_i (t - T_ij))``: ``G_j`` is the station's single-load
+   response (the WIM basis of :mod:`railrec.analyzers.wim_basis`: simulator track model from the
+   station's ``track`` table, dynamic at the passage speed, blended speed buckets, cached), own
+   rail + cross rail, averaged over the position's sensors (exact for the L/R mean under equal
+   wheel loads); the times by Gauss–Newton with variable projection
+   (:func:`~railrec.analyzers.fda_kernels.fit_crossing_times`). Without the simulator, a probe
+   model or a buildable basis, the step-5 times are kept; ``crossing_time_method`` /
+   ``crossing_time_model`` state what was used. A known chain low-pass (passage info) filters
+   the template. Not applied to step 4b (resolved axles).
+   **Motion-fitted times** (``crossing_times="fit"``, v1.3): the reported time of axle i at
+   position j is the fitted motion's (``tau_i + p x_j``, or constant acceleration), which pools
+   the independent noise of all positions; axle speeds use the measured times.
 6. **Speed, acceleration, spacing.** ``speed_method="lsq"`` (default): one slowness fitted to all
    crossing times, ``T[i, j] = tau_i + p x_j``; ``"pairs"``: eq. 2.5, mean over axles and sensor
    pairs of ``dS_jk / dT_ijk``. Constant acceleration is fitted (``dir x_j = c + v0 t + a t²/2 −
@@ -74,6 +91,11 @@ Estimates (``AnalyzerResult.estimates``; names are channel suffixes under ``/est
 ``combined_psd_db``, ``combined_psd_t_s`` — the curve on which axles are counted (aligned to the
                         first position), same units
 ``threshold_db``        float — threshold applied to the curves above, dB
+``crossing_time_method`` str — how the crossing times were obtained: ``model:dynamic`` /
+                        ``model:quasi_static`` / ``signal`` / ``parabola`` / ``none`` /
+                        ``resolve``, with ``+fit`` when motion-fitted (v1.3)
+``crossing_time_model`` JSON — details: method, fallback reason (or null), basis digest,
+                        decimation, iterations, worst residual ratio, lowpass_hz
 ``summary``             the ``fda`` section of the JSON report (SPEC.md): speed_mps, direction,
                         axle_count, axle_times_s {id: [...]}, axle_speeds_mps, axle_spacing_m,
                         vehicles, plus acceleration_mps2
@@ -129,6 +151,9 @@ PositivePart = Literal["auto", "always", "never"]
 Polarity = Literal["auto", "positive", "negative"]
 Resolve = Literal["auto", "always", "never"]
 Decimate = Literal["auto", "never"]
+CrossingModel = Literal["auto", "never"]
+ModelBasis = Literal["dynamic", "quasi_static"]
+CrossingTimes = Literal["fit", "measured"]
 
 
 def _check_choice(name: str, value: Any, lit: Any) -> None:
@@ -190,6 +215,27 @@ class FDAConfig:
     amplitude_margin_db : float or None — sign check of axle candidates: the smoothed signed
         signal at a candidate must reach (threshold − margin) dB, as an amplitude ratio, of the
         strongest axle's; None disables it (thesis)
+    crossing_model : str — model-based crossing times (v1.3, beyond the thesis): "auto" fits
+        each position's signal as a superposition of single-load responses of the station's track
+        model (simulator basis, as WIM) with the crossing times as nonlinear parameters, when the
+        simulator and a probe model for every sensor kind are available (else, and with "never",
+        the ``refine`` estimate is kept; the method used is stored in ``crossing_time_method``)
+    model_basis : str — "dynamic" (moving-load response at the passage speed: track inertia and
+        damping, i.e. the lag of the peak, are modelled) or "quasi_static" (influence lines)
+    model_halfwidth_m : float — template support either side of the sensor, m (covers the
+        neighbouring axle of a bogie, whose response shifts the peak)
+    model_step_m : float — signals are block-averaged to about this travel per sample, m
+    model_iterations : int — maximum Gauss–Newton iterations
+    model_max_shift_m : float — a fitted time that moves its axle more than this (m) from the
+        ``refine`` estimate, or whose amplitude is not positive, is not used (that estimate kept)
+    model_bucket_ratio : float — ratio of neighbouring speeds of dynamic bases (blended)
+    model_cache_dir : str or None — basis cache directory (None: WIM's default disk cache,
+        ``""``: memory only)
+    crossing_times : str — reported crossing times: "fit" (v1.3: the times predicted by the
+        fitted motion, constant speed ``T_ij = tau_i + p x_j`` or constant acceleration, which
+        pools the independent noise of all positions; needs two distinct positions) or
+        "measured" (each position's own estimate, thesis). Axle speeds always come from the
+        measured times.
     """
 
     threshold_db: float = -24.0
@@ -226,6 +272,15 @@ class FDAConfig:
     decimate_oversample: float = 20.0
     decimate_min_window: int = 10
     amplitude_margin_db: float | None = 6.0
+    crossing_model: CrossingModel = "auto"
+    model_basis: ModelBasis = "dynamic"
+    model_halfwidth_m: float = 4.0
+    model_step_m: float = 0.05
+    model_iterations: int = 6
+    model_max_shift_m: float = 0.3
+    model_bucket_ratio: float = 1.05
+    model_cache_dir: str | None = None
+    crossing_times: CrossingTimes = "fit"
 
     def __post_init__(self) -> None:
         _check_choice("refine", self.refine, Refine)
@@ -235,6 +290,14 @@ class FDAConfig:
         _check_choice("polarity", self.polarity, Polarity)
         _check_choice("resolve", self.resolve, Resolve)
         _check_choice("decimate", self.decimate, Decimate)
+        _check_choice("crossing_model", self.crossing_model, CrossingModel)
+        _check_choice("model_basis", self.model_basis, ModelBasis)
+        _check_choice("crossing_times", self.crossing_times, CrossingTimes)
+        if not (isinstance(self.model_iterations, int) and self.model_iterations >= 1):
+            raise AnalyzerError(f"fda: model_iterations={self.model_iterations!r} must be an "
+                                "integer >= 1")
+        if not self.model_bucket_ratio > 1:
+            raise AnalyzerError(f"fda: model_bucket_ratio={self.model_bucket_ratio!r} must be > 1")
         if not (isinstance(self.decimate_min_window, int) and self.decimate_min_window >= 5):
             raise AnalyzerError(f"fda: decimate_min_window={self.decimate_min_window!r} must be "
                                 "an integer >= 5")
@@ -256,7 +319,8 @@ class FDAConfig:
         for name in ("taylor_sll_db", "detect_window_scale", "min_speed_mps", "max_speed_mps",
                      "default_speed_mps", "accel_sigma", "bogie_max_m", "position_tol_m",
                      "refine_halfwidth", "resolve_below_per_m", "resolve_min_spacing_m",
-                     "resolve_beta_per_m", "decimate_oversample"):
+                     "resolve_beta_per_m", "decimate_oversample", "model_halfwidth_m",
+                     "model_step_m", "model_max_shift_m"):
             if not getattr(self, name) > 0:
                 raise AnalyzerError(f"fda: {name}={getattr(self, name)!r} must be > 0")
         if not self.min_speed_mps < self.max_speed_mps:
@@ -285,7 +349,8 @@ class FDAConfig:
         """The thesis variant: window-centre times, eq. 2.5 speeds, per-position axle detection."""
         base = dict(refine="none", speed_method="pairs", combine="none", accel_sigma=1e9,
                     peak_prominence_db=None, detect_window_m=None, refine_window_m=None,
-                    detect_overlap=0.4, resolve="never", amplitude_margin_db=None)
+                    detect_overlap=0.4, resolve="never", amplitude_margin_db=None,
+                    crossing_model="never", crossing_times="measured")
         base.update(overrides)
         return cls(**base)
 
@@ -309,7 +374,7 @@ class FDA(Analyzer):
     """
 
     name: ClassVar[str] = "fda"
-    version: ClassVar[str] = "1.2.0"
+    version: ClassVar[str] = "1.3.0"
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
@@ -319,6 +384,7 @@ class FDA(Analyzer):
         if not hasattr(self, "config"):  # framework base may store it under another name
             self.config = config or FDAConfig(**overrides)
         self._plans: dict[tuple, Any] = {}
+        self._templates: dict[tuple, Any] = {}
 
     # ------------------------------------------------------------------ plans
     def _plan(self, kind: str, n_win: int, overlap: float, fs: float):
@@ -382,6 +448,8 @@ class FDA(Analyzer):
             g.ids.append(s.sensor.id)
         X = np.vstack([r / len(g.ids) for r, g in zip(rows, groups)])
         xs = np.array([g.x for g in groups])
+        X_raw = X
+        self._time_info = {"method": cfg.refine}
 
         # 2. normalisation
         X = self._condition(X, [g.kind for g in groups])
@@ -450,6 +518,7 @@ class FDA(Analyzer):
             T = self._resolve(Xd, delays, fsd, v0)
             if T is not None:
                 T = T[np.argsort(np.nanmean(T, axis=1))] + t_dec
+                self._time_info = {"method": "resolve"}
                 kin = self._kinematics(T, xs, distinct)
                 return self._result(T + t_off, kin, groups, curves)
 
@@ -470,10 +539,162 @@ class FDA(Analyzer):
 
         # 6. kinematics
         kin = self._kinematics(T, xs, distinct)
+        # 5b. model-based crossing times (v1.3)
+        if cfg.crossing_model != "never" and kin["direction"] is not None:
+            T2 = self._model_times(passage, sigs, groups, X_raw, fs, T, kin, t_start - t_pass0)
+            if T2 is not None:
+                T = T2
+                kin = self._kinematics(T, xs, distinct)
+        if cfg.crossing_times == "fit" and kin.get("T_fit") is not None:
+            ok = np.isfinite(kin["T_fit"])
+            T = np.where(ok, kin["T_fit"], T)
+            self._time_info["method"] = str(self._time_info["method"]) + "+fit"
         T = T + t_off
         return self._result(T, kin, groups, curves)
 
     # ------------------------------------------------------------------ steps
+    def _provider(self):
+        prov = getattr(self, "_basis_provider", None)
+        if prov is None:
+            from railrec.analyzers.wim_basis import (BasisProvider, default_cache_dir,
+                                                     shared_cache)
+            cfg = self.config
+            if cfg.model_cache_dir is None:
+                cache = shared_cache(default_cache_dir())
+            elif cfg.model_cache_dir == "":
+                cache = shared_cache(None)
+            else:
+                cache = shared_cache(cfg.model_cache_dir)
+            prov = BasisProvider(method=cfg.model_basis, quasi_static_max_speed_mps=0.0,
+                                 bucket_ratio=cfg.model_bucket_ratio,
+                                 half_width_m=cfg.model_halfwidth_m, dxi=0.005, cache=cache)
+            self._basis_provider = prov
+        return prov
+
+    def _position_templates(self, passage: Any, sigs: list, groups: list[_Group], direction: int,
+                            speed: float, lowpass_hz: float | None
+                            ) -> tuple[float, float, np.ndarray, str]:
+        """Single-load template of every position (mean of its sensors, equal wheel loads).
+
+        For a sensor on one rail the response to equal loads on both rails is own-rail plus
+        cross-rail basis; the mean over the left and right sensors of a sleeper is then exactly
+        ``(W_left + W_right) / 2`` times the mean template. Returns ``(xi0, dxi, G, digest)``,
+        G of shape (n_positions, m), each row scaled to a peak of 1.
+        """
+        from railrec.analyzers.wim_basis import SensorGeometry, model_shift
+
+        st = passage.station
+        track = dict(st.track or {})
+        if abs(st.sleeper_pitch_m - 0.6) > 1e-12 and "pitch" not in track:
+            track["pitch"] = st.sleeper_pitch_m
+        shift = model_shift(st.sleeper_origin_m, st.sleeper_pitch_m)
+        by_id = {s.sensor.id: s.sensor for s in sigs}
+        ids = [sid for g in groups for sid in g.ids]
+        geoms = [SensorGeometry.from_sensor(by_id[sid]) for sid in ids]
+        basis = self._provider().basis(geoms, track, direction, max(speed, 0.5), shift)
+        vals = basis.values.sum(axis=1)                               # (n_sensors, m)
+        G = np.zeros((len(groups), vals.shape[-1]))
+        k = 0
+        for j, g in enumerate(groups):
+            G[j] = vals[k: k + len(g.ids)].mean(axis=0)
+            k += len(g.ids)
+        if lowpass_hz:
+            from scipy.signal import butter, sosfiltfilt
+
+            fs_grid = speed / basis.dxi        # the grid in time at the passage speed, Hz
+            if lowpass_hz < 0.45 * fs_grid:
+                sos = butter(4, lowpass_hz, fs=fs_grid, output="sos")
+                G = sosfiltfilt(sos, G, axis=-1)
+        peak = np.abs(G).max(axis=1, keepdims=True)
+        peak[peak == 0] = 1.0
+        return basis.xi0, basis.dxi, G / peak, basis.digest
+
+    def _model_times(self, passage: Any, sigs: list, groups: list[_Group], X_raw: np.ndarray,
+                     fs: float, T: np.ndarray, kin: dict[str, Any], t_a0: float
+                     ) -> np.ndarray | None:
+        """Crossing times from superposition fits of single-load responses, or None (fallback).
+
+        ``T`` (n_axles, n_positions) are the ``refine`` estimates in s from the analysed start;
+        the returned times use the same origin. Falls back (None, reason in
+        ``crossing_time_model``) when the simulator or a probe model for a sensor kind is missing
+        or the basis cannot be built.
+        """
+        cfg = self.config
+        info = {"method": cfg.refine, "fallback": None}
+        self._time_info = info
+        from railrec.analyzers import wim_basis as WB
+
+        if not WB.simulator_available():
+            info["fallback"] = "simulator not available"
+            return None
+        kinds = sorted({g.kind for g in groups} - set(WB.PROBE_KIND))
+        if kinds:
+            info["fallback"] = f"no probe model for sensor kind(s) {kinds}"
+            return None
+        if not np.isfinite(T).all():
+            info["fallback"] = "missing crossing times"
+            return None
+        speed = float(kin["speed"])
+        v_ax = np.asarray(kin["axle_speeds"], float)
+        v_ax = np.where(np.isfinite(v_ax) & (v_ax > 0), v_ax, speed)
+        from railrec.analyzers.wim import _lowpass_from_info
+
+        lowpass = _lowpass_from_info(passage)
+        # templates change by far less than the noise over 0.1 % of speed: cached per step
+        st = passage.station
+        key = (st.name, tuple((g.kind, g.x, tuple(g.ids)) for g in groups),
+               tuple(sorted((st.track or {}).items())), st.sleeper_pitch_m, st.sleeper_origin_m,
+               int(kin["direction"]), lowpass, int(round(math.log(speed) / math.log(1.001))))
+        tpl = self._templates.get(key)
+        if tpl is None:
+            sp_key = 1.001 ** key[-1]
+            try:
+                xi0, dxi, G, digest = self._position_templates(passage, sigs, groups,
+                                                               int(kin["direction"]), sp_key,
+                                                               lowpass)
+            except Exception as err:  # a station the track model cannot describe: keep estimate
+                info["fallback"] = f"no station model ({type(err).__name__}: {err})"[:200]
+                logger.debug("fda: %s", info["fallback"])
+                return None
+            tpl = (xi0, dxi, G, np.gradient(G, dxi, axis=-1), digest)
+            if len(self._templates) > 256:
+                self._templates.clear()
+            self._templates[key] = tpl
+        xi0, dxi, G, dG, digest = tpl
+        q = max(1, int(fs * cfg.model_step_m / speed))
+        Y = K.block_mean(X_raw, q)
+        scale = np.abs(Y - np.median(Y, axis=1, keepdims=True)).max(axis=1, keepdims=True)
+        scale[scale == 0] = 1.0
+        Y = Y / scale
+        t0 = (q - 1) / (2.0 * fs)
+        out = T.copy()
+        its, rss_ratio = 0, []
+        npos = T.shape[1]
+        clusters = K.axle_clusters(T, v_ax, cfg.model_halfwidth_m)
+        # independent clusters of equal size are batched: rows = (cluster, position)
+        for size in sorted({len(c) for c in clusters}):
+            cls = [c for c in clusters if len(c) == size]
+            idx = np.stack(cls)                                        # (n_cl, size)
+            T0 = np.concatenate([T[c] for c in cls], axis=1)           # (size, n_cl * npos)
+            V = np.repeat(v_ax[idx].T, npos, axis=1)                   # (size, n_cl * npos)
+            Yb, Gb, dGb = (np.tile(a, (len(cls), 1)) for a in (Y, G, dG))
+            Tc, fi = K.fit_crossing_times(Yb, t0, q / fs, T0, V, xi0, dxi, Gb, dGb,
+                                          cfg.model_halfwidth_m, iterations=cfg.model_iterations,
+                                          tol_s=1e-3 / float(np.max(V)))
+            ok = (np.abs(Tc - T0) * V <= cfg.model_max_shift_m) & (fi["amplitudes"] > 0) \
+                & np.isfinite(Tc)
+            Tn = np.where(ok, Tc, T0)
+            for k, c in enumerate(cls):
+                out[c] = Tn[:, k * npos:(k + 1) * npos]
+            its = max(its, fi["iterations"])
+            rss_ratio.extend((fi["rss"] / np.where(fi["rss0"] > 0, fi["rss0"], 1.0)).tolist())
+            if not ok.all():
+                logger.debug("fda: %d model crossing time(s) rejected", int((~ok).sum()))
+        info.update(method=f"model:{cfg.model_basis}", basis=digest, decimation=q,
+                    iterations=its, residual_ratio=float(np.max(rss_ratio)) if rss_ratio else 1.0,
+                    lowpass_hz=lowpass)
+        return out
+
     def _resolve(self, X: np.ndarray, delays: np.ndarray, fs: float, v0: float) -> np.ndarray | None:
         """Crossing times (s, from the analysed start) by superposition fits, or None if not triggered.
 
@@ -694,6 +915,11 @@ class FDA(Analyzer):
                 spacing = np.diff(dpos)
         out.update(speed=float(speed), direction=direction, accel=float(accel),
                    spacing=np.asarray(spacing, float))
+        # crossing times predicted by the fitted motion (pools the positions; v1.3)
+        if accel != 0.0:
+            out["T_fit"] = K.accelerating_times(T, xs, direction, v0, accel)
+        else:
+            out["T_fit"] = tau[:, None] + p * np.asarray(xs, float)[None, :]
         return out
 
     # ------------------------------------------------------------------ results
@@ -740,6 +966,9 @@ class FDA(Analyzer):
                    for f, c in K.group_vehicles(kin["spacing"], self.config.bogie_max_m)]
         else:
             veh = []
+        ti = dict(getattr(self, "_time_info", {"method": self.config.refine}))
+        est["crossing_time_method"] = str(ti.get("method"))
+        est["crossing_time_model"] = ti
         est.update({"speed_mps": kin["speed"], "direction": kin["direction"], "axle_count": na,
                     "acceleration_mps2": kin["accel"],
                     "axle_speeds_mps": np.asarray(kin["axle_speeds"], float),

@@ -750,3 +750,214 @@ def resolve_pulses(y: np.ndarray, tt: np.ndarray, w0: float, fc0: float | None, 
     tau, a, w, fc, rss = fit_pulse_train(y, tt, tau, w0, fc0, fs, fit_shape=True)
     o = np.argsort(tau)
     return tau[o], w, fc
+
+
+# ----------------------------------------------------------------------------- model-based crossing times
+def interp_table(xi0: float, dxi: float, G: np.ndarray, xi: np.ndarray, *more: np.ndarray
+                 ) -> np.ndarray | tuple[np.ndarray, ...]:
+    """Linear interpolation of row-wise tabulated functions, zero outside the grid.
+
+    Parameters
+    ----------
+    xi0, dxi : float — first grid point and grid step (m)
+    G : ndarray (n_rows, m) — tabulated values of each row
+    xi : ndarray (n_rows, ...) — evaluation points of each row (m)
+    *more : ndarray (n_rows, m) — further tables on the same grid, interpolated at the same points
+        (the indices are computed once)
+
+    Returns
+    -------
+    ndarray like xi — ``G[r](xi[r, ...])``, 0 where xi lies outside ``[xi0, xi0 + (m-1) dxi]``;
+    a tuple (one array per table) when ``more`` is given
+    """
+    G = np.asarray(G, float)
+    m = G.shape[-1]
+    p = (np.asarray(xi, float) - xi0) / dxi
+    i0 = np.floor(p)
+    inside = (i0 >= 0) & (i0 < m - 1)
+    i0 = np.clip(i0, 0, m - 2).astype(np.intp)
+    w = np.where(inside, p - i0, 0.0)
+    w1 = np.where(inside, 1.0 - w, 0.0)
+    shp = xi.shape
+    rows = np.arange(G.shape[0]).reshape((-1,) + (1,) * (len(shp) - 1))
+    flat = (rows * m + i0).ravel()
+    out = []
+    for H in (G,) + more:
+        Hf = np.asarray(H, float).ravel()
+        out.append(Hf[flat].reshape(shp) * w1 + Hf[flat + 1].reshape(shp) * w)
+    return out[0] if not more else tuple(out)
+
+
+def axle_clusters(T: np.ndarray, speeds: np.ndarray, halfwidth_m: float) -> list[np.ndarray]:
+    """Groups of consecutive axles whose model windows overlap.
+
+    Axles ``i`` and ``i + 1`` belong to one cluster when their distance (time difference at the
+    first finite position times the slower speed) is below ``2 halfwidth_m``; clusters further
+    apart than that are independent least-squares problems (templates are zero beyond
+    ``halfwidth_m``).
+
+    Parameters
+    ----------
+    T : ndarray (n_axles, n_rows) — crossing times in s, axles in passage order
+    speeds : ndarray (n_axles,) — axle speeds in m/s
+    halfwidth_m : float — template half width in m
+
+    Returns
+    -------
+    list of int arrays — axle indices of each cluster, in order
+    """
+    na = T.shape[0]
+    if na == 0:
+        return []
+    t = np.nanmean(T, axis=1)
+    gap = np.abs(np.diff(t)) * np.minimum(speeds[1:], speeds[:-1])
+    cuts = np.flatnonzero(gap >= 2.0 * halfwidth_m) + 1
+    return np.split(np.arange(na), cuts)
+
+
+def fit_crossing_times(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray, speeds: np.ndarray,
+                       xi0: float, dxi: float, G: np.ndarray, dG: np.ndarray, halfwidth_m: float,
+                       iterations: int = 8, tol_s: float = 1e-5, max_step_s: float | None = None
+                       ) -> tuple[np.ndarray, dict]:
+    """Gauss–Newton fit of the crossing times of a superposition of single-load responses.
+
+    Row ``j`` (one sensor position) is modelled, near the axles of one cluster, as
+    ``y_j(t) = c_j + sum_i a_ij G_j(v_i (t - T_ij))`` with the template ``G_j`` (the response of
+    that position to one load, against the load's position past the sensor, m), a free offset
+    ``c_j`` and free amplitudes ``a_ij`` (linear, eliminated by variable projection) and the
+    crossing times ``T_ij`` as nonlinear parameters. All rows are solved together (batched
+    normal equations with column scaling); a step that does not lower a row's residual is halved
+    (up to 3 times) and otherwise not taken.
+
+    Parameters
+    ----------
+    Y : ndarray (n_rows, n) — uniformly sampled signals (any unit, one row per position)
+    t0, dt : float — time of sample 0 and sample interval, s
+    T0 : ndarray (n_axles, n_rows) — initial crossing times in s (finite)
+    speeds : ndarray (n_axles,) or (n_axles, n_rows) — axle speeds in m/s (> 0); per row when
+        independent clusters of axles are batched as rows
+    xi0, dxi : float — template grid (m)
+    G, dG : ndarray (n_rows, m) — templates and their derivatives along xi (per m); zero beyond
+        ``halfwidth_m``
+    halfwidth_m : float — template support half width, m (sets the fitted sample windows)
+    iterations : int — maximum Gauss–Newton iterations
+    tol_s : float — stop when every step is below this, s
+    max_step_s : float or None — bound of one step per time, s (None: a quarter of the window)
+
+    Returns
+    -------
+    (T, info) — fitted times (n_axles, n_rows) in s; info with ``iterations``, ``rss0``, ``rss``
+    (per row residual sums of squares before and after) and ``amplitudes`` (n_axles, n_rows)
+    """
+    Y = np.atleast_2d(np.asarray(Y, float))
+    T = np.array(T0, float, copy=True)
+    nr, n = Y.shape
+    na = T.shape[0]
+    v = np.broadcast_to(np.asarray(speeds, float).reshape(na, -1), (na, nr))
+    info: dict = {"iterations": 0, "rss0": np.zeros(nr), "rss": np.zeros(nr),
+                  "amplitudes": np.zeros((na, nr))}
+    if na == 0 or n == 0:
+        return T, info
+    hw_s = halfwidth_m / v
+    lo = np.min(T - hw_s, axis=0)
+    hi = np.max(T + hw_s, axis=0)
+    s0 = np.clip(np.floor((lo - t0) / dt).astype(int), 0, n - 1)
+    s1 = np.clip(np.ceil((hi - t0) / dt).astype(int) + 1, 1, n)
+    nw = int(np.max(s1 - s0))
+    s0 = np.clip(np.minimum(s0, n - nw), 0, None)
+    nw = min(nw, n)
+    k = s0[:, None] + np.arange(nw)[None, :]                       # (nr, nw)
+    y = Y[np.arange(nr)[:, None], k]
+    tt = t0 + k * dt
+    if max_step_s is None:
+        max_step_s = 0.25 * float(np.min(hw_s))
+    p_lin = 1 + na
+    vT = v.T[:, None, :]
+    eye = np.eye(p_lin + na)
+
+    def design(Tc):
+        xi = vT * (tt[:, :, None] - Tc.T[:, None, :])   # (nr, nw, na)
+        A, D = interp_table(xi0, dxi, G, xi, dG)
+        return A, -vT * D
+
+    def solve_lin(A):
+        M = np.concatenate([np.ones((nr, nw, 1)), A], axis=2)        # (nr, nw, p)
+        nrm = np.sqrt((M * M).sum(1))
+        nrm[nrm == 0] = 1.0
+        Ms = M / nrm[:, None, :]
+        N = np.einsum("rnp,rnq->rpq", Ms, Ms) + 1e-12 * np.eye(p_lin)
+        b = np.einsum("rnp,rn->rp", Ms, y)
+        c = np.linalg.solve(N, b[..., None])[..., 0] / nrm
+        r = y - np.einsum("rnp,rp->rn", M, c)
+        return c, r, (r * r).sum(1)
+
+    A, D = design(T)
+    c, r, rss = solve_lin(A)
+    info["rss0"] = rss.copy()
+    it = 0
+    for it in range(1, iterations + 1):
+        J = D * c[:, None, 1:]
+        M = np.concatenate([np.ones((nr, nw, 1)), A, J], axis=2)
+        nrm = np.sqrt((M * M).sum(1))
+        nrm[nrm == 0] = 1.0
+        Ms = M / nrm[:, None, :]
+        N = np.einsum("rnp,rnq->rpq", Ms, Ms) + 1e-12 * eye
+        b = np.einsum("rnp,rn->rp", Ms, r)
+        step = (np.linalg.solve(N, b[..., None])[..., 0] / nrm)[:, p_lin:].T   # (na, nr)
+        step = np.clip(step, -max_step_s, max_step_s)
+        if np.max(np.abs(step)) < tol_s:
+            break
+        active = np.ones(nr, bool)
+        taken = np.zeros_like(step)
+        for _ in range(4):
+            Tt = T + step * active[None, :]
+            At, Dt = design(Tt)
+            ct, rt, rsst = solve_lin(At)
+            better = rsst < rss
+            acc = active & better
+            if acc.any():
+                T[:, acc] = Tt[:, acc]
+                A[acc], D[acc], c[acc], r[acc], rss[acc] = At[acc], Dt[acc], ct[acc], rt[acc], rsst[acc]
+                taken[:, acc] = step[:, acc]
+            active = active & ~better
+            if not active.any():
+                break
+            step = 0.5 * step
+        if np.max(np.abs(taken)) < tol_s or active.all():
+            break
+    info.update(iterations=it, rss=rss, amplitudes=c[:, 1:].T.copy())
+    return T, info
+
+
+def accelerating_times(T: np.ndarray, x: np.ndarray, direction: int, v0: float, a: float
+                       ) -> np.ndarray:
+    """Crossing times predicted by a constant-acceleration motion fitted to measured times.
+
+    With ``v0`` and ``a`` from :func:`fit_accelerating`, each axle's intercept ``b_i`` (in
+    ``dir x_j = b_i + v0 t + a t²/2``) is the mean over its finite measurements; the predicted
+    time solves that quadratic at every position.
+
+    Parameters
+    ----------
+    T : ndarray (n_axles, n_positions) — measured times in s (NaN = missing)
+    x : ndarray (n_positions,) — positions in m
+    direction : int — +1 or -1
+    v0 : float — speed at t = 0 in m/s; a : float — acceleration in m/s²
+
+    Returns
+    -------
+    ndarray (n_axles, n_positions) — predicted times in s (NaN for an axle without measurements
+    or where the motion never reaches the position)
+    """
+    T = np.asarray(T, float)
+    y = direction * np.broadcast_to(np.asarray(x, float), T.shape)
+    ok = np.isfinite(T)
+    resid = np.where(ok, y - v0 * T - 0.5 * a * T * T, 0.0)
+    cnt = ok.sum(1)
+    b = np.where(cnt > 0, resid.sum(1) / np.maximum(cnt, 1), np.nan)
+    # 0.5 a t² + v0 t + (b - y) = 0, root nearest the measured time: the increasing-motion root
+    disc = v0 * v0 - 2.0 * a * (b[:, None] - y)
+    with np.errstate(invalid="ignore"):
+        if abs(a) < 1e-12:
+            return (y - b[:, None]) / v0
+        return (-v0 + np.sign(v0) * np.sqrt(np.where(disc >= 0, disc, np.nan))) / a

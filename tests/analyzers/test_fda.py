@@ -224,8 +224,11 @@ def _err_pct(est, true):
 
 @pytest.mark.parametrize("speed", [2.0, 20.0, 80.0])
 def test_clean_manchester_all_estimates(speed):
+    # synthetic quasi-static BOEF signals are not the station's track model (the simulator's
+    # dynamic response lags by ~1.2 ms): test the peak-based times here, the model-based ones
+    # on simulator passages below
     p = synthetic_passage(speed=speed, sleepers=(62, 65, 68))
-    r = FDA().run(p, {})
+    r = FDA(crossing_model="never").run(p, {})
     s = r.summary
     assert s["axle_count"] == 4 and s["direction"] == 1
     assert _err_pct(s["speed_mps"], speed) < 0.05
@@ -487,3 +490,140 @@ def test_lowpass_10hz_40mps_four_axles():
         assert s["axle_count"] == 4
         for sid, tr in p.truth["axle_times_s"].items():
             np.testing.assert_allclose(s["axle_times_s"][sid], tr, atol=2e-3)
+
+
+# ----------------------------------------------------------------------------- model-based crossing times (v1.3)
+def _bump_table(xi: np.ndarray) -> np.ndarray:
+    """A pad-force-like single-load template with an uplift tail (m -> 1)."""
+    return np.exp(-np.abs(xi) / 0.8) * (np.cos(xi / 0.8) + np.sin(np.abs(xi) / 0.8)) \
+        * (np.abs(xi) <= 4.0)
+
+
+def test_interp_table_matches_np_interp():
+    rng = np.random.default_rng(5)
+    xi0, dxi = -4.0, 0.005
+    grid = xi0 + dxi * np.arange(1601)
+    G = np.stack([_bump_table(grid), rng.normal(size=1601)])
+    dG = np.gradient(G, dxi, axis=-1)
+    xi = rng.uniform(-5.0, 5.0, size=(2, 40, 3))
+    A, D = K.interp_table(xi0, dxi, G, xi, dG)
+    for r in range(2):
+        ref = np.interp(xi[r], grid, G[r], left=0.0, right=0.0)
+        ref_d = np.interp(xi[r], grid, dG[r], left=0.0, right=0.0)
+        inside = (xi[r] >= grid[0]) & (xi[r] < grid[-1])
+        np.testing.assert_allclose(A[r][inside], ref[inside], atol=1e-12)
+        np.testing.assert_allclose(D[r][inside], ref_d[inside], atol=1e-9)
+        assert np.all(A[r][~inside] == 0)
+    np.testing.assert_allclose(K.interp_table(xi0, dxi, G, xi), A)
+
+
+def _pulse_train(T, a, v, tt, c):
+    return c + sum(ai * _bump_table(v * (tt - ti)) for ti, ai in zip(T, a))
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.05])
+def test_fit_crossing_times_recovers_overlapping_pulses(noise):
+    from scipy.optimize import least_squares
+
+    fs, v = 500.0, 20.0
+    tt = np.arange(600) / fs
+    true = np.array([[0.40, 0.45], [0.528, 0.578]])       # 2 axles 2.56 m apart, 2 positions
+    amps = np.array([[1.0, 0.9], [1.1, 1.0]])
+    rng = np.random.default_rng(7)
+    Y = np.stack([_pulse_train(true[:, j], amps[:, j], v, tt, 0.1 * j) for j in range(2)])
+    Y = Y + noise * rng.normal(size=Y.shape)
+    xi0, dxi = -4.0, 0.005
+    grid = xi0 + dxi * np.arange(1601)
+    G = np.tile(_bump_table(grid), (2, 1))
+    dG = np.gradient(G, dxi, axis=-1)
+    T0 = true + 0.0015                                    # the damping lag the peak shows
+    T, info = K.fit_crossing_times(Y, 0.0, 1 / fs, T0, np.full(2, v), xi0, dxi, G, dG, 4.0,
+                                   iterations=20, tol_s=1e-9)
+    assert np.all(info["rss"] <= info["rss0"])
+    if noise == 0.0:
+        np.testing.assert_allclose(T, true, atol=2e-6)
+        np.testing.assert_allclose(info["amplitudes"], amps, rtol=1e-3)
+    # reference: scipy least squares of the full model (times, amplitudes, offset) per position,
+    # on the samples the kernel fits (the axles' windows ± the template half width)
+    hw = 4.0 / v
+    s0 = np.floor((T0.min(0) - hw) * fs).astype(int)
+    nw = int(np.max(np.ceil((T0.max(0) + hw) * fs).astype(int) + 1 - s0))
+    for j in range(2):
+        sl = slice(s0[j], s0[j] + nw)
+
+        def res(p):  # same tabulated template as the kernel: the identical objective
+            xi = v * (tt[sl][None, :, None] - p[None, None, :2])
+            return p[4] + K.interp_table(xi0, dxi, G[:1], xi)[0] @ p[2:4] - Y[j, sl]
+        sol = least_squares(res, np.r_[T0[:, j], 1.0, 1.0, 0.0], xtol=1e-12, ftol=1e-12)
+        # linear interpolation of the table makes the objective piecewise smooth (kinks where
+        # samples sit on grid points) and the kernel stops at a step that no longer lowers it:
+        # require a minimum within 0.5 % of scipy's and times within half a sample of it
+        assert info["rss"][j] <= 2.0 * sol.cost * 1.005
+        np.testing.assert_allclose(T[:, j], sol.x[:2], atol=0.5 / fs)
+
+
+def test_accelerating_times_exact():
+    x = np.array([0.0, 1.2, 2.4, 3.6])
+    v0, a, d = 10.0, -1.5, np.array([0.0, 2.56])
+    # dir x = b_i + v0 t + a t^2 / 2, b_i = -d_i - 5 m
+    b = -d - 5.0
+    T = np.array([[(-v0 + np.sqrt(v0 * v0 - 2 * a * (bi - xj))) / a for xj in x] for bi in b])
+    np.testing.assert_allclose(K.accelerating_times(T, x, 1, v0, a), T, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def sim_l3():
+    sim = pytest.importorskip("railrec.simulate")
+    return sim, sim.simulate("manchester", carbody_mass_t=30.0, speed_mps=40.0, layout="L3")
+
+
+def _max_dt(summary, truth):
+    return max(np.max(np.abs(np.array(summary["axle_times_s"][k]) - np.array(t)))
+               for k, t in truth["axle_times_s"].items())
+
+
+def test_model_crossing_times_unbiased_on_simulated_passage(sim_l3):
+    _, p = sim_l3
+    new = FDA(model_cache_dir="").run(p, {})
+    old = FDA(crossing_model="never", crossing_times="measured").run(p, {})
+    assert new.estimates["crossing_time_method"] == "model:dynamic+fit"
+    assert new.estimates["crossing_time_model"]["fallback"] is None
+    assert old.estimates["crossing_time_method"] == "signal"
+    # the peak lags (track damping, neighbouring wheel) by ~1-2 ms; the model removes it
+    assert _max_dt(old.summary, p.truth) > 0.8e-3
+    assert _max_dt(new.summary, p.truth) < 0.05e-3
+    assert abs(new.summary["speed_mps"] - 40.0) / 40.0 < 1e-4
+    assert new.summary["axle_count"] == 4
+
+
+def test_model_crossing_times_noisy_better_than_peak(sim_l3):
+    sim, p = sim_l3
+    new, old = FDA(model_cache_dir=""), FDA(crossing_model="never", crossing_times="measured")
+    e_new, e_old = [], []
+    for seed in range(6):
+        q = sim.add_noise(p, 8.0, seed)
+        e_new.append(_max_dt(new.run(q, {}).summary, p.truth))
+        e_old.append(_max_dt(old.run(q, {}).summary, p.truth))
+    assert np.mean(e_new) < 0.5 * np.mean(e_old)
+
+
+def test_model_falls_back_without_simulator(sim_l3, monkeypatch):
+    from railrec.analyzers import wim_basis
+
+    _, p = sim_l3
+    monkeypatch.setattr(wim_basis, "simulator_available", lambda: False)
+    r = FDA(model_cache_dir="").run(p, {})
+    ref = FDA(crossing_model="never").run(p, {})
+    assert r.estimates["crossing_time_method"] == "signal+fit"
+    assert "simulator" in r.estimates["crossing_time_model"]["fallback"]
+    for k in p.truth["axle_times_s"]:
+        np.testing.assert_array_equal(r.estimates[f"axle_times_s/{k}"],
+                                      ref.estimates[f"axle_times_s/{k}"])
+
+
+@pytest.mark.parametrize("bad", [dict(crossing_model="maybe"), dict(model_basis="x"),
+                                 dict(crossing_times="x"), dict(model_iterations=0),
+                                 dict(model_halfwidth_m=0.0), dict(model_bucket_ratio=1.0)])
+def test_model_config_validation(bad):
+    with pytest.raises(AnalyzerError):
+        FDAConfig(**bad)
