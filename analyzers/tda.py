@@ -59,6 +59,7 @@ Rectify = Literal["as_is", "positive"]
 Polarity = Literal["auto", "positive", "negative"]
 KindChoice = Literal["auto", "load_cell", "strain_gauge", "fbg"]
 CutoffMode = Literal["tab2.1", "adaptive"]
+AxlePeakTest = Literal["prominence", "height"]
 
 _KIND_PRIORITY = ("load_cell", "strain_gauge", "fbg")
 
@@ -90,6 +91,9 @@ class TDAConfig:
     autocorr_threshold : threshold of the normalised autocorrelation peaks (thesis 0.12)
     axle_sigma : axle peaks must exceed this many noise σ of the stack
     axle_rel_threshold : ... and this fraction of the largest peak within ``section_m``
+    axle_peak_test : ``prominence`` = the peak must also rise by that threshold above the
+        valley separating it from any higher part of the stack (rejects noise bumps on the
+        flank of a strong pulse); ``height`` = height only (version 1.1.0)
     presence_sigma : a train is present only if the stack peak exceeds this many σ ...
     min_coherence : ... and the best normalised pair cross-correlation exceeds this
     min_axle_spacing_m : peaks closer than this (m, at the estimated speed) are one axle
@@ -116,6 +120,7 @@ class TDAConfig:
     autocorr_threshold: float = 0.12
     axle_sigma: float = 6.0
     axle_rel_threshold: float = 0.12
+    axle_peak_test: AxlePeakTest = "prominence"
     presence_sigma: float = 8.0
     min_coherence: float = 0.5
     min_axle_spacing_m: float = 1.2
@@ -127,7 +132,7 @@ class TDAConfig:
         for name, tp in (("kind", KindChoice), ("interpolation", Interpolation),
                          ("combine", Combine), ("count_method", CountMethod),
                          ("rectify", Rectify), ("polarity", Polarity),
-                         ("cutoff_mode", CutoffMode)):
+                         ("cutoff_mode", CutoffMode), ("axle_peak_test", AxlePeakTest)):
             value = getattr(self, name)
             if value not in get_args(tp):
                 raise ValueError(f"{name}={value!r} must be one of {get_args(tp)}")
@@ -228,7 +233,7 @@ class TDA(Analyzer):
     """Time-domain approach: speed, direction, axle count from auto/cross-correlations."""
 
     name = "tda"
-    version = "1.1.0"
+    version = "1.2.0"
     requires: tuple[str, ...] = ()
     kinds: tuple[str, ...] = ("load_cell", "strain_gauge", "fbg")
     Config = TDAConfig

@@ -34,8 +34,10 @@ Pipeline of :func:`tda_core` (one call per passage)
    the noise level must both be high; otherwise nothing is reported.
 8. Axle count: ``stack`` = peaks of the delay-and-sum stack (all positions
    aligned by the estimated delays, sub-sample exact Fourier shifts) above
-   ``max(axle_sigma·σ, axle_rel_threshold·local max)`` with a minimum axle
-   spacing; ``thesis`` = number of positive-lag peaks of the normalised
+   ``max(axle_sigma·σ, axle_rel_threshold·local max)`` whose prominence (rise above
+   the valley separating the peak from any higher part of the stack) also exceeds that
+   threshold (``axle_peak_test="prominence"``; ``"height"`` = height only, version 1.1.0),
+   with a minimum axle spacing; ``thesis`` = number of positive-lag peaks of the normalised
    autocorrelation above 0.12 (exact only for vehicles whose number of
    distinct axle distances equals their number of axles, e.g. the 4-axle
    Manchester wagon).
@@ -415,11 +417,102 @@ def window_argmax(c: np.ndarray, lo: int, hi: int) -> tuple[int, float]:
     return -hi + ineg, float(neg[ineg])
 
 
-def peaks_min_distance(x: np.ndarray, threshold: np.ndarray | float, distance: float) -> np.ndarray:
+def peak_prominences(x: np.ndarray, peaks: np.ndarray) -> np.ndarray:
+    """Topographic prominence of local maxima (``scipy.signal.peak_prominences`` without ``wlen``).
+
+    From each peak, scan left (right) until a sample strictly higher than the peak or the end
+    of the signal; the lowest sample on the way is the left (right) base. The prominence is the
+    peak height minus the higher of the two bases: how far the peak rises above the valley that
+    separates it from any higher part of the signal.
+
+    Only local maxima can stop a scan before the edge (the first higher sample lies on the flank
+    of a higher local maximum), so the scans run on the sequence of local maxima at least as high
+    as the lowest requested peak and the minima of ``x`` between them (one
+    ``np.minimum.reduceat``), with a monotonic stack: O(n) numpy plus O(number of those maxima)
+    Python steps, instead of one scan per peak.
+
+    Parameters
+    ----------
+    x : numpy.ndarray — (n,) signal
+    peaks : numpy.ndarray — int indices of local maxima of ``x`` (``x[i-1] < x[i] >= x[i+1]``)
+
+    Returns
+    -------
+    numpy.ndarray — (len(peaks),) prominences in the unit of ``x`` (>= 0)
+    """
+    x = np.asarray(x, float)
+    peaks = np.asarray(peaks, dtype=np.int64)
+    if peaks.size == 0:
+        return np.zeros(0)
+    mid = x[1:-1]
+    return _prominences(x, (mid > x[:-2]) & (mid >= x[2:]), peaks)
+
+
+def _prominences(x: np.ndarray, is_max: np.ndarray, peaks: np.ndarray,
+                 checked: bool = False) -> np.ndarray:
+    """:func:`peak_prominences` given the local-maximum mask ``is_max`` of ``x[1:-1]``.
+
+    ``checked`` = the caller guarantees that ``peaks`` are sorted local maxima of ``x``.
+    """
+    floor = float(np.min(x[peaks]))
+    seq = np.flatnonzero(is_max & (x[1:-1] >= floor)) + 1
+    at = np.searchsorted(seq, peaks)
+    if not checked and (np.any(at >= seq.size)
+                        or np.any(seq[np.minimum(at, seq.size - 1)] != peaks)):
+        seq = np.union1d(seq, peaks)              # a requested peak is not a local maximum
+        at = np.searchsorted(seq, peaks)
+    h = x[seq].tolist()
+    seg = np.minimum.reduceat(x, seq)             # min over [seq[k], seq[k+1]) and the tail
+    valley = seg[:-1].tolist()                    # valley[k]: between maxima k and k+1
+    left_edge = float(np.min(x[:seq[0] + 1]))
+    right_edge = float(seg[-1])
+
+    def bases(heights: list, gaps: list, edge: float) -> list:
+        # gaps[k-1] = lowest sample between maxima k-1 and k; stack entries (height, lowest
+        # sample between the entry below and this one); the bottom entry is the signal edge
+        out = []
+        stack = [(np.inf, edge)]
+        for k, hk in enumerate(heights):
+            cur = edge if k == 0 else gaps[k - 1]
+            while len(stack) > 1 and stack[-1][0] <= hk:
+                cur = min(cur, stack.pop()[1])
+            if len(stack) == 1:
+                cur = min(cur, edge)
+            out.append(cur)
+            stack.append((hk, cur))
+        return out
+
+    lb = bases(h, valley, left_edge)
+    rb = bases(h[::-1], valley[::-1], right_edge)[::-1]
+    prom = np.asarray(h) - np.maximum(lb, rb)
+    return prom[at]
+
+
+def peak_prominences_reference(x: np.ndarray, peaks: np.ndarray) -> np.ndarray:
+    """Slow reference of :func:`peak_prominences` (one scan per peak, pure Python)."""
+    x = [float(v) for v in x]
+    out = []
+    for i in peaks:
+        lo = hi = x[i]
+        j = i
+        while j >= 0 and x[j] <= x[i]:
+            lo = min(lo, x[j])
+            j -= 1
+        j = i
+        while j < len(x) and x[j] <= x[i]:
+            hi = min(hi, x[j])
+            j += 1
+        out.append(x[i] - max(lo, hi))
+    return np.array(out)
+
+
+def peaks_min_distance(x: np.ndarray, threshold: np.ndarray | float, distance: float,
+                       prominence: np.ndarray | float | None = None) -> np.ndarray:
     """Local maxima of ``x`` above ``threshold``, thinned to a minimal spacing.
 
     Candidates are strict local maxima (``x[i-1] < x[i] >= x[i+1]``) above the
-    threshold; going from the highest down, a candidate is kept unless a kept
+    threshold (and, if ``prominence`` is given, whose :func:`peak_prominences` exceeds it);
+    going from the highest down, a candidate is kept unless a kept
     peak lies closer than ``distance`` samples (scipy ``find_peaks`` semantics).
 
     Parameters
@@ -427,6 +520,8 @@ def peaks_min_distance(x: np.ndarray, threshold: np.ndarray | float, distance: f
     x : numpy.ndarray — (n,) signal
     threshold : float or numpy.ndarray — (n,) minimal height
     distance : float — minimal spacing in samples (>= 1)
+    prominence : float or numpy.ndarray or None — (n,) minimal prominence at each sample;
+        None = no prominence test
 
     Returns
     -------
@@ -437,7 +532,11 @@ def peaks_min_distance(x: np.ndarray, threshold: np.ndarray | float, distance: f
         return np.zeros(0, dtype=np.int64)
     thr = np.broadcast_to(np.asarray(threshold, float), x.shape)
     mid = x[1:-1]
-    cand = np.nonzero((mid > x[:-2]) & (mid >= x[2:]) & (mid > thr[1:-1]))[0] + 1
+    is_max = (mid > x[:-2]) & (mid >= x[2:])
+    cand = np.flatnonzero(is_max & (mid > thr[1:-1])) + 1
+    if prominence is not None and cand.size:
+        pthr = np.broadcast_to(np.asarray(prominence, float), x.shape)
+        cand = cand[_prominences(x, is_max, cand, checked=True) > pthr[cand]]
     if cand.size <= 1 or distance <= 1:
         return cand.astype(np.int64)
     order = cand[np.argsort(-x[cand], kind="stable")]
@@ -454,12 +553,17 @@ def peaks_min_distance(x: np.ndarray, threshold: np.ndarray | float, distance: f
     return np.nonzero(keep)[0].astype(np.int64)
 
 
-def peaks_min_distance_reference(x: np.ndarray, threshold, distance: float) -> np.ndarray:
+def peaks_min_distance_reference(x: np.ndarray, threshold, distance: float,
+                                 prominence=None) -> np.ndarray:
     """Slow reference of :func:`peaks_min_distance` (pure Python loops)."""
     x = [float(v) for v in x]
     n = len(x)
     thr = np.broadcast_to(np.asarray(threshold, float), (n,))
     cand = [i for i in range(1, n - 1) if x[i - 1] < x[i] >= x[i + 1] and x[i] > thr[i]]
+    if prominence is not None and cand:
+        pthr = np.broadcast_to(np.asarray(prominence, float), (n,))
+        prom = peak_prominences_reference(x, cand)
+        cand = [i for i, pr in zip(cand, prom) if pr > pthr[i]]
     cand.sort(key=lambda i: -x[i])
     kept: list[int] = []
     for i in cand:
@@ -506,6 +610,7 @@ class TDAParams:
     autocorr_threshold: float = 0.12
     axle_sigma: float = 6.0
     axle_rel_threshold: float = 0.12
+    axle_peak_test: str = "prominence"    # prominence | height (1.1.0)
     presence_sigma: float = 8.0
     min_coherence: float = 0.5
     min_axle_spacing_m: float = 1.2
@@ -752,7 +857,11 @@ def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
     half = max(1, int(round(p.section_m / v_ref * fs / r / 2)))
     local = sliding_max(stack, half)
     thr = np.maximum(p.axle_sigma * sig_stack, p.axle_rel_threshold * local)
-    idx = peaks_min_distance(stack, thr, min_sep)
+    # an axle must rise above the valley separating it from any higher part of the stack by the
+    # same threshold (prominence): a noise bump on the flank of a strong pulse reaches the height
+    # threshold thanks to the pulse, not to an axle of its own
+    idx = peaks_min_distance(stack, thr, min_sep,
+                             prominence=thr if p.axle_peak_test == "prominence" else None)
     if idx.size:
         ym1 = stack[np.maximum(idx - 1, 0)]
         yp1 = stack[np.minimum(idx + 1, n_r - 1)]

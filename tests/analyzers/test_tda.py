@@ -54,6 +54,77 @@ def test_peaks_min_distance_matches_scipy_find_peaks():
     np.testing.assert_array_equal(got, ref)
 
 
+def _local_maxima(x):
+    mid = x[1:-1]
+    return np.nonzero((mid > x[:-2]) & (mid >= x[2:]))[0] + 1
+
+
+@pytest.mark.filterwarnings("ignore:some peaks have a prominence of 0")
+@pytest.mark.parametrize("shape", ["noise", "ties", "walk"])
+def test_peak_prominences_matches_reference_and_scipy(shape):
+    from scipy.signal import peak_prominences
+    for _ in range(30):
+        x = RNG.normal(size=int(RNG.integers(3, 400)))
+        if shape == "ties":
+            x = np.round(x, 1)  # plateaus and equal peaks
+        elif shape == "walk":
+            x = np.cumsum(x)
+        pk = _local_maxima(x)
+        sub = pk[RNG.random(pk.size) < 0.5]  # any subset of the local maxima
+        got = K.peak_prominences(x, sub)
+        np.testing.assert_allclose(got, K.peak_prominences_reference(x, sub), atol=1e-12)
+        if sub.size:
+            np.testing.assert_allclose(got, peak_prominences(x, sub)[0], atol=1e-12)
+
+
+@pytest.mark.parametrize("distance", [1, 2.5, 7, 40])
+def test_peaks_min_distance_with_prominence_matches_reference(distance):
+    for _ in range(20):
+        x = np.round(np.cumsum(RNG.normal(size=300)), 1)
+        thr = RNG.uniform(-5, 5, size=300)
+        prom = RNG.uniform(0, 3, size=300)
+        np.testing.assert_array_equal(K.peaks_min_distance(x, thr, distance, prom),
+                                      K.peaks_min_distance_reference(x, thr, distance, prom))
+
+
+def test_prominence_rejects_a_bump_on_a_pulse_flank_and_keeps_close_axles():
+    t = np.arange(400.0)
+    pulse = lambda c, w=6.0: np.exp(-0.5 * ((t - c) / w) ** 2)  # noqa: E731
+    # strong pulse, and a small bump 22 samples before it, on its rising flank: a local maximum
+    # 0.73 high (above a threshold of 0.3), but only 0.08 above the valley before the pulse
+    x = 10.0 * pulse(150.0, 8.0) + 0.5 * pulse(128.0, 1.5)
+    np.testing.assert_array_equal(K.peaks_min_distance(x, 0.3, 5), [128, 150])
+    assert x[128] > 0.3 and K.peak_prominences(x, [128])[0] < 0.1
+    np.testing.assert_array_equal(K.peaks_min_distance(x, 0.3, 5, prominence=0.3), [150])
+    # two equal axles 30 samples apart (valley ~0.04 of the peak): both kept
+    y = pulse(100.0) + pulse(130.0) + 0.2 * pulse(300.0)
+    np.testing.assert_array_equal(K.peaks_min_distance(y, 0.12, 5, prominence=0.12),
+                                  [100, 130, 300])
+
+
+#: one of the 15 wrong counts of TDA 1.1.0 in the thesis-ch3 campaign (5 axles instead of 4):
+#: layout, speed m/s, car-body mass t, SNR dB, iteration, noise seed (bench/bench_tda_count.py)
+CH3_FAILURES = [("L1", 30.0, 20.0, 4.0, 128, 322131673), ("L8", 50.0, 40.0, 4.0, 998, 2122277808),
+                ("L4", 80.0, 10.0, 8.0, 747, 826067031)]
+
+
+@pytest.mark.parametrize("case", CH3_FAILURES, ids=lambda c: f"{c[0]}-{c[1]:g}")
+def test_campaign_flank_bump_is_not_an_axle(case):
+    campaign = pytest.importorskip("railrec.campaign")
+    sim = pytest.importorskip("railrec.simulate")
+    lay, v, m, snr, _, seed = case
+    plan = campaign.plan_campaign(campaign.get_campaign("thesis-ch3"), {})
+    task = next(s for s in plan.sims.values()
+                if s.layout.name == lay and s.speed_mps == v and s.mass_t == m)
+    p = sim.add_noise(_simulate(**task.kwargs()), snr, seed)
+    new = TDA().run(p, {}).summary
+    assert new["axle_count"] == 4 and new["direction"] == 1
+    old = TDA(axle_peak_test="height").run(p, {}).summary
+    assert old["speed_mps"] == new["speed_mps"]  # the count test does not touch the speed
+    if old["axle_count"] != 5:
+        pytest.skip("the simulator changed: this passage no longer shows the 1.1.0 failure")
+
+
 @pytest.mark.parametrize("half", [0, 1, 5, 200])
 def test_sliding_max_matches_reference(half):
     x = RNG.normal(size=257)
@@ -318,6 +389,8 @@ def test_config_validation_messages():
         TDAConfig(interpolation="cubic")
     with pytest.raises(ValueError, match="v_max_mps=0.4 must exceed"):
         TDAConfig(v_max_mps=0.4)
+    with pytest.raises(ValueError, match="axle_peak_test='area' must be one of"):
+        TDAConfig(axle_peak_test="area")
 
 
 def test_framework_registry_and_settings():
