@@ -55,6 +55,7 @@ logger = logging.getLogger("railrec")
 
 Method = Literal["auto", "dynamic", "quasi_static"]
 Solver = Literal["qr", "lstsq"]
+AccSelection = Literal["bic", "always"]
 USABLE_KINDS = ("load_cell", "strain_gauge", "fbg")
 
 
@@ -77,6 +78,17 @@ class WIMConfig:
     refine_timing : bool — refine the axle positions (and speed) jointly with the loads by
         Gauss–Newton on the WIM residual (FDA crossing times can be biased by centimetres);
         False = the thesis (positions from the crossing times only)
+    refine_passes : int — refinement passes at most; after each pass the per-axle bases are
+        rebuilt at the refined axle speeds (the filtered and the dynamic basis depend on speed)
+    acceleration_selection : str — with ``fit_acceleration``: ``bic`` (default) keeps the fitted
+        acceleration only if it lowers the WIM residual by more than the Bayesian information
+        criterion asks for one parameter (else the constant-speed trajectory; a short layout
+        hardly sees an acceleration, and fitting an insignificant one costs CoG-x accuracy
+        in noise); ``always`` keeps it
+    basis_speed_rtol : float — stop the passes when the axle speeds the bases were built for
+        agree with the refined ones to this relative tolerance (within a pass the speed
+        dependence of the filtered basis is modelled to first order, so the model error of a
+        relative speed change δ is O(δ²): 2e-3 leaves ~1e-5)
     refine_step_m : float — the refinement runs on samples decimated to about this spacing of
         travel (m); the final solve always uses every sample
     decimate : bool — solve on anti-alias filtered, decimated samples: signal and design matrix
@@ -112,6 +124,9 @@ class WIMConfig:
     fit_acceleration: bool = True
     refine_timing: bool = True
     refine_step_m: float = 0.05
+    refine_passes: int = 4
+    acceleration_selection: AccSelection = "bic"
+    basis_speed_rtol: float = 2e-3
     decimate: bool = True
     prefilter_basis: bool = True
     min_wavelength_m: float = 0.15
@@ -141,6 +156,13 @@ class WIMConfig:
             raise ValueError(f"lowpass_hz={self.lowpass_hz!r} must be >= 0")
         if not (self.min_wavelength_m > 0):
             raise ValueError(f"min_wavelength_m={self.min_wavelength_m!r} must be > 0")
+        if self.acceleration_selection not in get_args(AccSelection):
+            raise ValueError(f"acceleration_selection={self.acceleration_selection!r} must be one "
+                             f"of {get_args(AccSelection)}")
+        if not (self.refine_passes >= 1):
+            raise ValueError(f"refine_passes={self.refine_passes!r} must be >= 1")
+        if not (self.basis_speed_rtol > 0):
+            raise ValueError(f"basis_speed_rtol={self.basis_speed_rtol!r} must be > 0")
         if not (self.refine_step_m > 0):
             raise ValueError(f"refine_step_m={self.refine_step_m!r} must be > 0")
         if not (self.contact_distance_m > 0):
@@ -160,7 +182,7 @@ class WIM(Analyzer):
     """Weigh-in-motion: wheel loads, axle loads, vehicle mass and CoG (thesis ch. 5)."""
 
     name = "wim"
-    version = "1.0.0"
+    version = "1.1.0"
     requires = ("fda",)
     kinds = USABLE_KINDS
     Config = WIMConfig
@@ -339,18 +361,13 @@ class WIM(Analyzer):
         w = 1.0 / peaks
         if c.prefilter_basis:
             u_mid = float(np.mean(prep["u"]))
-            speeds = np.maximum(np.asarray(kin.speed_at(kin.crossing_times(u_mid)), float), 0.5)
-            bases = K.axle_bases(basis.values, basis.xi0, basis.dxi, speeds, fs, sos, pad_s)
+            speeds = _axle_speeds(kin, u_mid)
+            bases = K.axle_bases(basis.values, basis.xi0, basis.dxi, speeds, fs, sos, pad_s,
+                                 c.basis_speed_rtol)
             if c.refine_timing:
-                try:
-                    kin, _, info = K.refine_kinematics_axles(
-                        kin, t, X.reshape(-1), prep["u"], bases, row_weights=w,
-                        offsets=c.offsets, fit_speed=n_pos >= 2,
-                        fit_acc=c.fit_acceleration and n_pos >= 2)
-                    self.last_refinement = info
-                except (ValueError, np.linalg.LinAlgError) as err:
-                    logger.warning("wim: timing refinement failed (%s); using FDA timing", err)
-            A, _ = K.design_matrix_axles(kin, t, prep["u"], bases)
+                kin, basis, bases = self._refine_prefiltered(
+                    prep, kin, basis, bases, t, X, w, sos, pad_s, n_pos)
+            A, _ = K.design_matrix_axles(kin, t, prep["u"], bases, u_ref=u_mid)
         else:
             # reference path: filter every design-matrix column at the full rate
             tf = prep["t"]
@@ -375,6 +392,93 @@ class WIM(Analyzer):
                 A = A.reshape(-1, A.shape[-1])
         return {"A": A, "X": X, "kin": kin, "basis": basis, "weights": 1.0 / peaks,
                 "n_sensors": n_s}
+
+    def _refine_prefiltered(self, prep: Mapping[str, Any], kin: K.Kinematics, basis: Basis,
+                            bases: list[K.AxleBasis], t: np.ndarray, X: np.ndarray,
+                            w: np.ndarray, sos: np.ndarray | None, pad_s: float,
+                            n_pos: int) -> tuple[K.Kinematics, Basis, list[K.AxleBasis]]:
+        """Timing refinement with the per-axle bases rebuilt at the refined speeds.
+
+        The filtered basis of an axle depends on its speed (the chain low-pass acts in time),
+        and so does the dynamic basis. With noisy FDA speeds (errors of 1–2 % at f_n 10 Hz,
+        40 m/s, SNR 20 dB) a basis built at the FDA speed is the wrong shape for the refined
+        trajectory. Within a pass the speed dependence is modelled to first order
+        (:func:`~railrec.analyzers.wim_kernels.design_matrix_axles` with ``u_ref``); between
+        passes the bases are rebuilt until the axle speeds they were built for agree with the
+        refined ones to ``basis_speed_rtol`` (at most ``refine_passes`` passes).
+
+        With ``acceleration_selection="bic"`` the constant-speed trajectory (``a = 0``) is
+        refined as well and kept unless the fitted acceleration lowers the residual by more
+        than the Bayesian information criterion asks for one more parameter,
+        ``N ln(RSS_0 / RSS_a) > ln N`` (N residual samples, RSS the residual sum of squares).
+        The refinement is rejected (``basis_mismatch``) if an axle moved by more than 0.5 m
+        from the FDA kinematics where it crosses the middle of the layout.
+        """
+        c = self.config
+        kin0, basis0, bases0 = kin, basis, bases
+        fit_acc = c.fit_acceleration and n_pos >= 2
+        try:
+            kin, basis, bases, info = self._refine_passes(prep, kin, basis, bases, t, X, w, sos,
+                                                          pad_s, n_pos >= 2, fit_acc)
+            if fit_acc and c.acceleration_selection == "bic":
+                u_mid = float(np.mean(prep["u"]))
+                tc = kin.crossing_times(u_mid)
+                vc = float(np.mean(_axle_speeds(kin, u_mid)))
+                kin_c = K.Kinematics(v0=vc, a=0.0, offsets=u_mid - vc * tc, rms_s=kin.rms_s)
+                kc, bc_, bsc, infc = self._refine_passes(prep, kin_c, basis, bases, t, X, w, sos,
+                                                         pad_s, True, False)
+                n_rows = X.size
+                ra, rc = info["residual"], infc["residual"]
+                keep_a = rc > 0 and ra > 0 and n_rows * 2.0 * np.log(rc / ra) > np.log(n_rows)
+                if not keep_a:
+                    kin, basis, bases = kc, bc_, bsc
+                    infc["iterations"] += info["iterations"]
+                    info = infc
+                info["acceleration_kept"] = bool(keep_a)
+        except (ValueError, np.linalg.LinAlgError) as err:
+            logger.warning("wim: timing refinement failed (%s); using FDA timing", err)
+            self.last_refinement = None
+            return kin0, basis0, bases0
+        u_mid = float(np.mean(prep["u"]))
+        t_c = kin0.crossing_times(u_mid)
+        moved = np.diagonal(kin.position(t_c)) - u_mid  # m, where each axle crosses u_mid
+        rejected = bool(np.any(np.abs(moved) > 0.5))
+        info = {**info, "offset_change_m": (kin.offsets - kin0.offsets).tolist(),
+                "position_change_m": moved.tolist(),
+                "v0_change_mps": kin.v0 - kin0.v0, "a_change_mps2": kin.a - kin0.a,
+                "rejected": rejected}
+        self.last_refinement = info
+        if rejected:
+            return kin0, basis0, bases0
+        return kin, basis, bases
+
+    def _refine_passes(self, prep: Mapping[str, Any], kin: K.Kinematics, basis: Basis,
+                       bases: list[K.AxleBasis], t: np.ndarray, X: np.ndarray, w: np.ndarray,
+                       sos: np.ndarray | None, pad_s: float, fit_speed: bool, fit_acc: bool
+                       ) -> tuple[K.Kinematics, Basis, list[K.AxleBasis], dict[str, Any]]:
+        """Refinement passes with bases rebuilt at the refined speeds (see above)."""
+        c = self.config
+        u_mid = float(np.mean(prep["u"]))
+        total_it = 0
+        info: dict[str, Any] = {}
+        passes = 0
+        for passes in range(1, c.refine_passes + 1):
+            kin, _, info = K.refine_kinematics_axles(
+                kin, t, X.reshape(-1), prep["u"], bases, row_weights=w, offsets=c.offsets,
+                fit_speed=fit_speed, fit_acc=fit_acc, max_total_m=np.inf, u_ref=u_mid)
+            total_it += int(info["iterations"])
+            speeds = _axle_speeds(kin, u_mid)
+            built = np.array([b.speed for b in bases[:kin.n_axles]])
+            if not np.all(np.isfinite(built)) \
+                    or np.max(np.abs(speeds / built - 1.0)) <= c.basis_speed_rtol \
+                    or passes == c.refine_passes:
+                break
+            v_mid = float(kin.speed_at(0.5 * (prep["t"][0] + prep["t"][-1])))
+            basis = self.get_basis(prep["geoms"], prep["track"], prep["direction"],
+                                   max(v_mid, 0.5), prep["gains"], prep.get("shift", 0.0))
+            bases = K.axle_bases(basis.values, basis.xi0, basis.dxi, speeds, fs=prep["fs"],
+                                 sos=sos, pad_s=pad_s, speed_rtol=c.basis_speed_rtol)
+        return kin, basis, bases, {**info, "iterations": total_it, "passes": passes}
 
     def solve(self, prep: Mapping[str, Any]) -> tuple[K.LoadSolution, K.Kinematics, Basis]:
         """Kinematics, basis, design matrix, chain filter and least squares."""
@@ -449,6 +553,11 @@ def _empty_result() -> AnalyzerResult:
     summary = {"wheel_loads_kN": {"left": [], "right": []}, "axle_loads_kN": [],
                "total_mass_t": None, "vehicles": [], "flags": [], "condition_number": None}
     return AnalyzerResult(estimates=est, summary=summary)
+
+
+def _axle_speeds(kin: K.Kinematics, u: float) -> np.ndarray:
+    """Speed of every axle when it passes the along-travel position ``u`` (m/s, >= 0.5)."""
+    return np.maximum(np.asarray(kin.speed_at(kin.crossing_times(u)), float), 0.5)
 
 
 def decimation_factor(fs: float, lowpass_hz: float | None, speed_mps: float,

@@ -31,6 +31,7 @@ layer that does.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -72,10 +73,10 @@ class Kinematics:
     def crossing_times(self, u: float) -> np.ndarray:
         """Time in s at which each axle reaches the along-travel position u (m)."""
         d = u - self.offsets
-        if abs(self.a) < 1e-12:
-            return d / self.v0
         disc = np.maximum(self.v0**2 + 2 * self.a * d, 0.0)
-        return (-self.v0 + np.sqrt(disc)) / self.a
+        # 2d / (v0 + sqrt(v0² + 2ad)): the root of v0 t + a t²/2 = d without the cancellation
+        # of (-v0 + sqrt(...)) / a at small a (mm errors at |a| ~ 1e-10 m/s²)
+        return 2.0 * d / (self.v0 + np.sqrt(disc))
 
     @property
     def axle_positions_m(self) -> np.ndarray:
@@ -586,16 +587,29 @@ class AxleBasis:
     dxi : float — grid step in m (``v_i / fs``)
     values : numpy.ndarray — (n_sensors, 2, n) filtered basis
     dvalues : numpy.ndarray — (n_sensors, 2, n) its derivative along xi (per m)
+    speed : float — the speed ``v_i`` it was built for (m/s); nan if unknown
+    dvalues_dv : numpy.ndarray or None — (n_sensors, 2, n) derivative of the filtered basis with
+        respect to the speed at fixed xi (per m/s); None without a chain filter (the unfiltered
+        basis does not depend on the sampling speed)
     """
 
     xi0: float
     dxi: float
     values: np.ndarray
     dvalues: np.ndarray
+    speed: float = float("nan")
+    dvalues_dv: np.ndarray | None = None
+
+    @cached_property
+    def stacked(self) -> np.ndarray:
+        """(n_sensors, 6, n): channels values (2 rails), dvalues_dv (zeros if None), dvalues."""
+        dv = np.zeros_like(self.values) if self.dvalues_dv is None else self.dvalues_dv
+        return np.ascontiguousarray(np.concatenate([self.values, dv, self.dvalues], axis=1))
 
 
 def axle_bases(basis: np.ndarray, xi0: float, dxi: float, speeds: np.ndarray, fs: float,
-               sos: np.ndarray | None, pad_s: float = 0.0) -> list[AxleBasis]:
+               sos: np.ndarray | None, pad_s: float = 0.0,
+               speed_rtol: float = 0.0) -> list[AxleBasis]:
     """Per-axle filtered bases (see :class:`AxleBasis`).
 
     Parameters
@@ -606,6 +620,10 @@ def axle_bases(basis: np.ndarray, xi0: float, dxi: float, speeds: np.ndarray, fs
     sos : numpy.ndarray or None — chain (and anti-alias) filter designed at ``fs``
     pad_s : float — the grid is extended by ``v_i * pad_s`` m on both sides, so the filtered
         basis keeps the tails the filter spreads beyond the unfiltered support (s)
+    speed_rtol : float — with a filter, axles whose speeds agree to this relative tolerance share
+        one basis, built at the centre of their logarithmic speed bin (``AxleBasis.speed``);
+        :func:`design_matrix_axles` with ``u_ref`` corrects it to each axle's speed to first
+        order (error O(speed_rtol²)). 0 = one basis per distinct speed
     """
     from scipy.signal import sosfiltfilt
 
@@ -613,6 +631,8 @@ def axle_bases(basis: np.ndarray, xi0: float, dxi: float, speeds: np.ndarray, fs
     half = max(abs(xi0), abs(xi0 + dxi * (basis.shape[-1] - 1)))
     cache: dict[float, AxleBasis] = {}
     for v in np.asarray(speeds, float):
+        if speed_rtol > 0 and sos is not None:
+            v = float(np.exp(np.round(np.log(v) / speed_rtol) * speed_rtol))
         key = round(float(v), 9)
         if key in cache:
             out.append(cache[key])
@@ -622,19 +642,41 @@ def axle_bases(basis: np.ndarray, xi0: float, dxi: float, speeds: np.ndarray, fs
         grid = h * np.arange(-m, m + 1)
         flat = basis.reshape(-1, basis.shape[-1])
         vals = np.stack([sample_basis(xi0, dxi, row, grid) for row in flat])
+        dv = None
         if sos is not None:
-            vals = sosfiltfilt(sos, vals, axis=-1)
+            # F(xi; v) = filt_n[B(n v / fs)] at xi = n v / fs, so at fixed xi
+            # dF/dv = (filt[xi B'] - xi F') / v  (exact: the filter is linear in the samples)
+            xb = grid * np.gradient(vals, h, axis=-1)
+            both = sosfiltfilt(sos, np.concatenate([vals, xb]), axis=-1)
+            vals, fxb = both[:len(flat)], both[len(flat):]
+            dv = (fxb - grid * np.gradient(vals, h, axis=-1)) / float(v)
+            dv = dv.reshape(basis.shape[:-1] + (len(grid),))
         vals = vals.reshape(basis.shape[:-1] + (len(grid),))
-        ab = AxleBasis(float(grid[0]), h, vals, np.gradient(vals, h, axis=-1))
+        ab = AxleBasis(float(grid[0]), h, vals, np.gradient(vals, h, axis=-1), float(v), dv)
         cache[key] = ab
         out.append(ab)
     return out
 
 
+def axle_speed_terms(kin: Kinematics, u_ref: float) -> tuple[np.ndarray, np.ndarray,
+                                                                 np.ndarray, np.ndarray]:
+    """Speed of every axle at the along-travel position ``u_ref`` and its derivatives.
+
+    ``v_i² = v0² + 2 a (u_ref - o_i)``.
+
+    Returns
+    -------
+    (v, dv/do_i, dv/dv0, dv/da) — each (n_axles,), m/s and m/s per unit parameter
+    """
+    d = u_ref - kin.offsets
+    v = np.sqrt(np.maximum(kin.v0**2 + 2.0 * kin.a * d, 0.25))
+    return v, -kin.a / v, kin.v0 / v, d / v
+
+
 def design_matrix_axles(kin: Kinematics, t: np.ndarray, sensor_u: np.ndarray,
                         bases: list[AxleBasis], loads: np.ndarray | None = None,
-                        fit_speed: bool = False, fit_acc: bool = False
-                        ) -> tuple[np.ndarray, np.ndarray | None]:
+                        fit_speed: bool = False, fit_acc: bool = False,
+                        u_ref: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Design matrix (and optionally the kinematic Jacobian) from per-axle filtered bases.
 
     Parameters
@@ -644,6 +686,11 @@ def design_matrix_axles(kin: Kinematics, t: np.ndarray, sensor_u: np.ndarray,
     loads : numpy.ndarray or None — (2, n_axles) current loads; when given, also return the
         Jacobian of ``A α`` w.r.t. the axle offsets (and ``v0``, ``a``), see
         :func:`design_and_jacobian`
+    u_ref : float or None — along-travel position (m) at which the axle speeds of the bases are
+        defined. When given (and the bases carry ``dvalues_dv``), each filtered basis is taken
+        at the axle's current speed to first order, ``F + (v_i - v_ref,i) ∂F/∂v``, and the
+        Jacobian includes this speed dependence (the chain filter acts in time, so a filtered
+        basis is narrower or wider in xi at another speed); None = bases at their own speed
 
     Returns
     -------
@@ -656,6 +703,10 @@ def design_matrix_axles(kin: Kinematics, t: np.ndarray, sensor_u: np.ndarray,
     n_j = n_ax + int(fit_speed) + int(fit_acc)
     J = np.zeros((n_s, n, n_j)) if loads is not None else None
     pos = kin.position(t)
+    use_v = u_ref is not None and all(b.dvalues_dv is not None and np.isfinite(b.speed)
+                                      for b in bases[:n_ax])
+    if use_v:
+        v_ax, dv_do, dv_dv0, dv_da = axle_speed_terms(kin, float(u_ref))
     for i in range(n_ax):
         ab = bases[i]
         m = ab.values.shape[-1]
@@ -666,32 +717,41 @@ def design_matrix_axles(kin: Kinematics, t: np.ndarray, sensor_u: np.ndarray,
         i0 = np.clip(i0, 0, m - 2)
         w = np.where(inside, w, 0.0)
         keep = inside.astype(float)
-        idx = np.broadcast_to(i0[:, None, :], (n_s, 2, n))
-        v0 = np.take_along_axis(ab.values, idx, axis=-1)
-        v1 = np.take_along_axis(ab.values, idx + 1, axis=-1)
-        val = (v0 * (1 - w[:, None, :]) + v1 * w[:, None, :]) * keep[:, None, :]  # (n_s, 2, n)
+        n_ch = 6 if J is not None else (4 if use_v else 2)
+        st = ab.stacked[:, :n_ch]
+        ks, cs = np.arange(n_s)[:, None, None], np.arange(n_ch)[None, :, None]
+        g0 = st[ks, cs, i0[:, None, :]]
+        g1 = st[ks, cs, i0[:, None, :] + 1]
+        g = (g0 * (1 - w[:, None, :]) + g1 * w[:, None, :]) * keep[:, None, :]  # (n_s, n_ch, n)
+        val = g[:, 0:2]
+        if use_v:
+            sv = g[:, 2:4]
+            val = val + (v_ax[i] - ab.speed) * sv
         A[:, :, i] = val[:, 0]
         A[:, :, n_ax + i] = val[:, 1]
         if J is not None:
-            d0 = np.take_along_axis(ab.dvalues, idx, axis=-1)
-            d1 = np.take_along_axis(ab.dvalues, idx + 1, axis=-1)
-            dv = (d0 * (1 - w[:, None, :]) + d1 * w[:, None, :]) * keep[:, None, :]
+            dv = g[:, 4:6]
             d = loads[0, i] * dv[:, 0] + loads[1, i] * dv[:, 1]  # (n_s, n)
-            J[:, :, i] = d
+            ds = loads[0, i] * sv[:, 0] + loads[1, i] * sv[:, 1] if use_v else None
+            J[:, :, i] = d if ds is None else d + ds * dv_do[i]
             j = n_ax
             if fit_speed:
                 J[:, :, j] += d * t[None, :]
+                if ds is not None:
+                    J[:, :, j] += ds * dv_dv0[i]
                 j += 1
             if fit_acc:
                 J[:, :, j] += d * (0.5 * t * t)[None, :]
+                if ds is not None:
+                    J[:, :, j] += ds * dv_da[i]
     A2 = A.reshape(n_s * n, 2 * n_ax)
     return A2, (J.reshape(n_s * n, n_j) if J is not None else None)
 
 
 def _axle_residual(kin: Kinematics, t: np.ndarray, bc: np.ndarray, sensor_u: np.ndarray,
                    bases: list["AxleBasis"], wr: np.ndarray, n_s: int,
-                   offsets: bool) -> tuple[np.ndarray, float]:
-    A, _ = design_matrix_axles(kin, t, sensor_u, bases)
+                   offsets: bool, u_ref: float | None = None) -> tuple[np.ndarray, float]:
+    A, _ = design_matrix_axles(kin, t, sensor_u, bases, u_ref=u_ref)
     A = A * wr[:, None]
     Ac = _center(A, n_s) if offsets else A
     nrm = np.linalg.norm(Ac, axis=0)
@@ -700,18 +760,36 @@ def _axle_residual(kin: Kinematics, t: np.ndarray, bc: np.ndarray, sensor_u: np.
     return alpha.reshape(2, kin.n_axles), float(np.linalg.norm(bc - Ac @ alpha))
 
 
+def _axle_displacement(kin: Kinematics, d_theta: np.ndarray, t_cross: np.ndarray,
+                       fit_speed: bool, fit_acc: bool) -> np.ndarray:
+    """Change in m of every axle's position at its crossing time ``t_cross`` for a step."""
+    n_ax = kin.n_axles
+    du = d_theta[:n_ax].copy()
+    j = n_ax
+    if fit_speed:
+        du += d_theta[j] * t_cross
+        j += 1
+    if fit_acc:
+        du += d_theta[j] * 0.5 * t_cross**2
+    return du
+
+
 def refine_kinematics_axles(kin: Kinematics, t: np.ndarray, b: np.ndarray, sensor_u: np.ndarray,
                             bases: list[AxleBasis], *, row_weights: np.ndarray | None = None,
                             offsets: bool = True, fit_speed: bool = True, fit_acc: bool = False,
                             iterations: int = 4, tol_m: float = 1e-4, max_step_m: float = 0.1,
-                            max_total_m: float = 0.5) -> tuple[Kinematics, np.ndarray, dict]:
+                            max_total_m: float = 0.5, u_ref: float | None = None
+                            ) -> tuple[Kinematics, np.ndarray, dict]:
     """Gauss–Newton refinement of the axle trajectories with pre-filtered per-axle bases.
 
     Same method as :func:`refine_kinematics` (the slow variant that filters every column).
-    Safeguards: steps are clipped to ``max_step_m``; a step that does not lower the residual is
-    halved (up to 3 times) or the iteration stops; the refinement is rejected (the starting
+    Safeguards: a step is scaled (as a whole, keeping its direction) so that no axle moves by
+    more than ``max_step_m`` where it crosses the sensors; a step that does not lower the
+    residual is halved (up to 7 times) or the iteration stops; the refinement is rejected (the starting
     kinematics are returned) if an axle moved by more than ``max_total_m`` in total — a sign
     that the basis does not describe the site (calibrate) rather than of a timing error.
+    ``u_ref`` (m): model the speed dependence of the filtered bases to first order, see
+    :func:`design_matrix_axles`.
 
     Returns
     -------
@@ -723,12 +801,13 @@ def refine_kinematics_axles(kin: Kinematics, t: np.ndarray, b: np.ndarray, senso
     bw = b * wr
     bc = _center(bw, n_s) if offsets else bw
     n_ax = kin.n_axles
-    alpha0, res0 = _axle_residual(kin, t, bc, sensor_u, bases, wr, n_s, offsets)
+    alpha0, res0 = _axle_residual(kin, t, bc, sensor_u, bases, wr, n_s, offsets, u_ref)
     alpha, res = alpha0, res0
     cur = kin
+    t_cross = kin.crossing_times(float(np.mean(sensor_u)))
     it = 0
     for it in range(1, iterations + 1):
-        A, J = design_matrix_axles(cur, t, sensor_u, bases, alpha, fit_speed, fit_acc)
+        A, J = design_matrix_axles(cur, t, sensor_u, bases, alpha, fit_speed, fit_acc, u_ref)
         M = np.hstack([A, J]) * wr[:, None]
         if offsets:
             M = _center(M, n_s)
@@ -737,9 +816,16 @@ def refine_kinematics_axles(kin: Kinematics, t: np.ndarray, b: np.ndarray, senso
         norms[~(norms > 0)] = 1.0
         step = qr_lstsq(M / norms, r) / norms
         d_theta = step[2 * n_ax:].copy()
-        d_theta[:n_ax] = np.clip(d_theta[:n_ax], -max_step_m, max_step_m)
+        # limit the step by the largest axle displacement where the axles cross the sensors,
+        # scaling the whole step (clipping single components would change its direction: v0
+        # and the offsets are strongly coupled, a v0 step moves every offset by -Δv0 t_i)
+        du = _axle_displacement(cur, d_theta, t_cross, fit_speed, fit_acc)
+        big = float(np.max(np.abs(du)))
+        if big > max_step_m:
+            d_theta *= max_step_m / big
+            du *= max_step_m / big
         accepted = False
-        for _ in range(4):
+        for _ in range(8):
             v0, a = cur.v0, cur.a
             j = n_ax
             if fit_speed:
@@ -751,18 +837,21 @@ def refine_kinematics_axles(kin: Kinematics, t: np.ndarray, b: np.ndarray, senso
             if not (trial.v0 > 0):
                 d_theta *= 0.5
                 continue
-            alpha_t, res_t = _axle_residual(trial, t, bc, sensor_u, bases, wr, n_s, offsets)
+            alpha_t, res_t = _axle_residual(trial, t, bc, sensor_u, bases, wr, n_s, offsets,
+                                            u_ref)
             if res_t < res:
                 cur, alpha, res, accepted = trial, alpha_t, res_t, True
                 break
             d_theta *= 0.5
-        if not accepted or np.max(np.abs(d_theta[:n_ax])) < tol_m:
+            du *= 0.5
+        if not accepted or np.max(np.abs(du)) < tol_m:
             break
     moved = np.abs(cur.offsets - kin.offsets)
     rejected = bool(np.any(moved > max_total_m))
     info = {"iterations": it, "offset_change_m": (cur.offsets - kin.offsets).tolist(),
             "v0_change_mps": cur.v0 - kin.v0, "a_change_mps2": cur.a - kin.a,
-            "residual_ratio": res / res0 if res0 > 0 else 1.0, "rejected": rejected}
+            "residual_ratio": res / res0 if res0 > 0 else 1.0, "residual": res,
+            "rejected": rejected}
     if rejected:
         return kin, alpha0, info
     return cur, alpha, info

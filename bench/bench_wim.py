@@ -9,7 +9,8 @@ Sections (``--sections grid,cog,noise,speed,timing,calibration``; default all):
   error per layout; axle timing from FDA and, separately, from the truth.
 * ``cog``    — Tab. 6.3 CoG offsets (xb 0–3 m, yb 0–0.5 m), V 10–40 m/s, M 10 t (thesis) and
   30 t, f_n 20 Hz: CoG errors and wheel-load errors.
-* ``noise``  — SNR 20 dB on the grid passages (several seeds) for L5, L7, L13.
+* ``noise``  — SNR 20 dB on the grid passages (``--seeds`` seeds) for L5, L7, L13;
+  the LS/Cramér–Rao bounds of these cells are in ``bench_wim_noise.py``.
 * ``speed``  — V 10–80 m/s, quasi-static vs dynamic basis, smooth and irregular track
   (``ore-low``): where the quasi-linearity hypothesis breaks down.
 * ``timing`` — WIM solve time with cached bases (Manchester wagon, L5 = 3 sleepers × 2 rails,
@@ -218,11 +219,12 @@ def section_noise(args, w: WIM) -> dict:
     speeds = [10, 20, 30, 40] if not args.quick else [10, 40]
     masses = [20, 50]
     fns = [10, 20, 40] if not args.quick else [20]
-    seeds = [1, 2, 3] if not args.quick else [1]
+    seeds = list(range(1, args.seeds + 1)) if not args.quick else [1]
     layouts = ["L5", "L7", "L13"]
     print(f"\n## noise SNR 20 dB: V {speeds}, M {masses}, f_n {fns}, seeds {seeds}, {layouts}")
     worst = {lay: [0.0, 0.0, 0.0, 0.0, 0] for lay in layouts}
     per_v = {(lay, V, fn): [0.0, 0.0, 0.0] for lay in layouts for V in speeds for fn in fns}
+    all_v = {(lay, V): [] for lay in layouts for V in speeds}  # every outcome, for means
     for V in speeds:
         for M in masses:
             full = sim(carbody_mass_t=M, speed_mps=V, layout=UNION, yb=0.2)
@@ -237,6 +239,8 @@ def section_noise(args, w: WIM) -> dict:
                             continue
                         worst[lay] = [max(rec[0], o.wheel_err), max(rec[1], abs(o.mass_err)),
                                       max(rec[2], abs(o.cog_dx)), max(rec[3], abs(o.cog_dy)), rec[4]]
+                        all_v[(lay, V)].append((o.wheel_err, abs(o.mass_err), abs(o.cog_dx),
+                                                abs(o.cog_dy)))
                         pv = per_v[(lay, V, fn)]
                         per_v[(lay, V, fn)] = [max(pv[0], o.wheel_err), max(pv[1], abs(o.mass_err)),
                                                max(pv[2], abs(o.cog_dx))]
@@ -250,6 +254,17 @@ def section_noise(args, w: WIM) -> dict:
             cells = "  ".join(f"f_n={fn}: {pct(per_v[(lay, V, fn)][0])} /{pct(per_v[(lay, V, fn)][1])} /"
                               f"{1e3 * per_v[(lay, V, fn)][2]:5.1f}" for fn in fns)
             print(f"  {lay:>4} V={V:>2}: {cells}")
+    print(f"\n  per layout and speed over M {masses}, f_n {fns}, {len(seeds)} seeds "
+          f"({len(masses) * len(fns) * len(seeds)} passages): max / mean of the max wheel err %,"
+          " of |mass err| %, of |dx| mm, of |dy| mm")
+    for lay in layouts:
+        for V in speeds:
+            a = np.array(all_v[(lay, V)]) * np.array([100, 100, 1e3, 1e3])
+            if not len(a):
+                continue
+            mx, mn = a.max(axis=0), a.mean(axis=0)
+            print(f"  {lay:>4} V={V:>2}: wheel {mx[0]:5.2f} / {mn[0]:5.2f}   mass {mx[1]:5.3f} / "
+                  f"{mn[1]:5.3f}   dx {mx[2]:5.1f} / {mn[2]:5.1f}   dy {mx[3]:4.2f} / {mn[3]:4.2f}")
     return worst
 
 
@@ -349,6 +364,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a small subset of every campaign")
     ap.add_argument("--sections", default="grid,cog,noise,speed,timing,calibration")
+    ap.add_argument("--seeds", type=int, default=3, help="noise seeds per passage (section noise)")
     ap.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "railrec-bench-wim-cache"),
                     help="basis cache directory")
     args = ap.parse_args(argv)

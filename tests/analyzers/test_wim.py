@@ -612,3 +612,84 @@ def test_prefiltered_axle_bases_agree_with_filtering_every_column():
     np.testing.assert_allclose(fast["wheel_loads_N/left"], ref["wheel_loads_N/left"], rtol=1e-3)
     np.testing.assert_allclose(fast["wheel_loads_N/right"], ref["wheel_loads_N/right"], rtol=1e-3)
     assert max_rel_err(fast["wheel_loads_N/left"], LOADS[0]) < 1e-3
+
+
+def test_filtered_basis_speed_derivative_matches_finite_difference():
+    from scipy.signal import butter
+
+    xi = np.arange(-4.0, 4.0, 0.002)
+    basis = np.stack([pad_influence(xi), cross_influence(xi)])[None]  # (1 sensor, 2 rails, n)
+    fs, v, dv = 20000.0, 30.0, 0.03
+    sos = butter(4, 10.0, fs=fs, output="sos")
+    a, b = K.axle_bases(basis, xi[0], 0.002, np.array([v, v + dv]), fs, sos, 0.5)
+    assert a.speed == v and b.speed == v + dv
+    q = np.linspace(-3.0, 3.0, 601)
+    for r in range(2):
+        fd = (K.sample_basis(b.xi0, b.dxi, b.values[0, r], q)
+              - K.sample_basis(a.xi0, a.dxi, a.values[0, r], q)) / dv
+        an = 0.5 * (K.sample_basis(a.xi0, a.dxi, a.dvalues_dv[0, r], q)
+                    + K.sample_basis(b.xi0, b.dxi, b.dvalues_dv[0, r], q))
+        assert np.linalg.norm(fd - an) < 2e-3 * np.linalg.norm(fd)
+        assert np.linalg.norm(fd) > 1e-3 * np.linalg.norm(a.values[0, r])  # not trivially 0
+    # without a filter the basis does not depend on the speed
+    (c,) = K.axle_bases(basis, xi[0], 0.002, np.array([v]), fs, None)
+    assert c.dvalues_dv is None
+
+
+def _compress_times(fda, factor):
+    """FDA-like times of a speed ``factor`` times too high (about the mean crossing time)."""
+    out = dict(fda)
+    keys = [k for k in fda if k.startswith("axle_times_s/")]
+    tm = np.mean([np.mean(fda[k]) for k in keys])
+    for k in keys:
+        out[k] = tm + (np.asarray(fda[k], float) - tm) / factor
+    out["speed_mps"] = fda["speed_mps"] * factor
+    return out
+
+
+def test_refinement_corrects_a_wrong_speed_under_a_strong_lowpass():
+    # 40 m/s through f_n = 10 Hz: the filtered basis depends on the speed; a 1.5 % speed
+    # error from FDA is corrected and the bases rebuilt at the refined speed
+    p, fda = make_passage(LOADS, speed=40.0, lowpass_hz=10.0)
+    for sel in ("bic", "always"):
+        w = wim(lowpass_hz=10.0, acceleration_selection=sel).use_basis(synthetic_basis(p))
+        est = w.run(p, {"fda": _compress_times(fda, 1.015)}).estimates
+        err = max(max_rel_err(est["wheel_loads_N/left"], LOADS[0]),
+                  max_rel_err(est["wheel_loads_N/right"], LOADS[1]))
+        assert err < 1e-3
+        kin = est["basis"]["kinematics"]
+        assert kin["v0_mps"] + 0.5 * kin["acceleration_mps2"] == pytest.approx(40.0, rel=1e-3)
+        if sel == "always":
+            assert w.last_refinement["passes"] >= 2  # bases rebuilt at the refined speed
+
+
+def test_insignificant_acceleration_is_dropped_significant_one_kept():
+    p, fda = make_passage(LOADS, speed=30.0, lowpass_hz=20.0, snr_db=20.0, seed=2)
+    w = wim(lowpass_hz=20.0).use_basis(synthetic_basis(p))
+    est = w.run(p, {"fda": fda}).estimates
+    assert w.last_refinement["acceleration_kept"] is False
+    assert est["basis"]["kinematics"]["acceleration_mps2"] == 0.0
+    p, fda = make_passage(LOADS, speed=15.0, accel=1.0, lowpass_hz=20.0, snr_db=20.0, seed=2)
+    w = wim(lowpass_hz=20.0).use_basis(synthetic_basis(p))
+    est = w.run(p, {"fda": fda}).estimates
+    assert w.last_refinement["acceleration_kept"] is True
+    assert est["basis"]["kinematics"]["acceleration_mps2"] == pytest.approx(1.0, abs=0.2)
+
+
+def test_refinement_reaches_the_same_optimum_from_true_and_biased_timing_in_noise():
+    p, fda = make_passage(LOADS, speed=40.0, lowpass_hz=10.0, snr_db=20.0, seed=3)
+    w = wim(lowpass_hz=10.0).use_basis(synthetic_basis(p))
+    a = w.run(p, {"fda": fda}).estimates
+    b = w.run(p, {"fda": _compress_times(fda, 1.01)}).estimates
+    for side in ("left", "right"):
+        np.testing.assert_allclose(a[f"wheel_loads_N/{side}"], b[f"wheel_loads_N/{side}"],
+                                   rtol=2e-4)
+    assert a["basis"]["kinematics"]["v0_mps"] == pytest.approx(
+        b["basis"]["kinematics"]["v0_mps"], rel=1e-4)
+
+
+def test_crossing_times_are_accurate_at_tiny_accelerations():
+    for a in (0.0, 1e-13, 1e-10, 1e-6, 0.5, -0.5):
+        kin = K.Kinematics(40.0, a, np.array([27.78, 6.22]))
+        t = kin.crossing_times(38.4)
+        np.testing.assert_allclose(kin.position(t).diagonal(), 38.4, atol=1e-9)
