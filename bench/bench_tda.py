@@ -227,10 +227,10 @@ def axle_counts(src: Source, layouts, speeds, masses, iters: int, an: TDA) -> No
     print(f"max wrong per cell: {worst}")
 
 
-def no_train(n_records: int) -> None:
-    rng = np.random.default_rng(2024)
+def noise_only_counts(n_records: int, rng: np.random.Generator) -> tuple[int, int]:
+    """(false axles, false speeds) of TDA on pure-noise records (1-5 positions, random fs/scale)."""
     false_axles = false_speed = 0
-    for i in range(n_records):
+    for _ in range(n_records):
         n_pos = int(rng.integers(1, 6))
         n = int(rng.integers(500, 25000))
         fs = float(rng.choice([500.0, 1000.0, 2500.0]))
@@ -239,6 +239,11 @@ def no_train(n_records: int) -> None:
         r = tda_core(x, fs, pos, TDAParams())
         false_axles += r.axle_count
         false_speed += r.speed_mps is not None
+    return false_axles, false_speed
+
+
+def no_train(n_records: int) -> None:
+    false_axles, false_speed = noise_only_counts(n_records, np.random.default_rng(2024))
     print(f"\n## no-train records: {n_records} pure-noise records (1-5 positions, 500-25000 "
           f"samples, fs 500/1000/2500 Hz): false axles {false_axles}, false speeds {false_speed}")
 

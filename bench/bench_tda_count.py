@@ -45,10 +45,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import railrec.analyzers.tda_kernels as K  # noqa: E402
 from railrec.analyzers.tda import TDA  # noqa: E402
-from railrec.analyzers.tda_kernels import TDAParams, tda_core  # noqa: E402
 from railrec.campaign import _stable_seed, get_campaign, plan_campaign  # noqa: E402
 
 #: the 15 wrong TDA 1.1.0 counts of the thesis-ch3 campaign (docs/validation/thesis-ch3):
@@ -265,17 +265,10 @@ def part_sweep(cells: Cells, iters: int, compare: bool) -> None:
 
 def part_notrain(cells: Cells, n_kernel: int, n_plugin: int) -> None:
     print("\n## notrain: noise-only records")
+    from bench_tda import noise_only_counts
+
     rng = np.random.default_rng(4242)
-    axles = speeds = 0
-    for _ in range(n_kernel):
-        n_pos = int(rng.integers(1, 6))
-        n = int(rng.integers(500, 25000))
-        fs = float(rng.choice([500.0, 1000.0, 2500.0]))
-        pos = np.sort(rng.choice(np.arange(60) * 0.6, n_pos, replace=False))
-        x = rng.normal(size=(n_pos, n)) * 10 ** rng.uniform(-6, 5)
-        r = tda_core(x, fs, pos, TDAParams())
-        axles += r.axle_count
-        speeds += r.speed_mps is not None
+    axles, speeds = noise_only_counts(n_kernel, rng)
     print(f"kernel: {n_kernel} records (1-5 positions, 500-25000 samples, 500/1000/2500 Hz): "
           f"false axles {axles}, false speeds {speeds}")
     from railrec.passage import Passage, Signal
