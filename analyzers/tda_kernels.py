@@ -46,6 +46,7 @@ Pipeline of :func:`tda_core` (one call per passage)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal, get_args
 
 import numpy as np
 from scipy import fft as sfft
@@ -590,33 +591,109 @@ def decimate_curve(lag: np.ndarray, value: np.ndarray,
     return lag[::step].copy(), value[::step].copy()
 
 
-@dataclass
-class TDAParams:
-    """Numerical parameters of :func:`tda_core` (the plugin's Config maps onto it)."""
+Interpolation = Literal["integer", "parabolic", "fourier"]
+Combine = Literal["mean", "lsq", "beam"]
+CountMethod = Literal["stack", "thesis"]
+Rectify = Literal["as_is", "positive"]
+Polarity = Literal["auto", "positive", "negative"]
+CutoffMode = Literal["tab2.1", "adaptive"]
+AxlePeakTest = Literal["prominence", "height"]
 
-    interpolation: str = "fourier"        # integer | parabolic | fourier
-    combine: str = "beam"                 # mean | lsq | beam
-    count_method: str = "stack"           # stack | thesis
-    cutoff_hz: float | None = None        # None: speed-dependent (cutoff_mode) from pass 1
-    cutoff_mode: str = "adaptive"         # tab2.1 | adaptive
-    cutoff_per_mps: float = 1.5           # adaptive: fc = min(Tab. 2.1, cutoff_per_mps * v)
+
+@dataclass(frozen=True)
+class TDAParams:
+    """Parameters of :func:`tda_core` (defaults = the measured best; thesis variants selectable).
+
+    The plugin configuration :class:`railrec.analyzers.tda.TDAConfig` extends it with the
+    sensor ``kind``; this is the one definition of every numerical parameter.
+
+    Parameters
+    ----------
+    interpolation : correlation-peak refinement: ``integer`` (thesis, integer lags),
+        ``parabolic`` (3-point vertex) or ``fourier`` (Newton on the exact band-limited
+        correlation; removes the 70 m/s quantisation error)
+    combine : pair delays -> speed: ``mean`` of pair speeds (thesis Tab. 2.2), ``lsq``
+        (slowness fitted through the origin) or ``beam`` (joint maximum of all pair
+        correlations, needs ``interpolation="fourier"``)
+    count_method : ``stack`` (pulses of the delay-and-sum stack) or ``thesis`` (number of
+        positive-lag peaks of the normalised autocorrelation above ``autocorr_threshold``)
+    cutoff_hz : fixed low-pass cut-off in Hz; None = speed dependent from a first-pass speed
+    cutoff_mode : ``tab2.1`` (thesis, ``v + 25`` Hz) or ``adaptive`` (``min(v + 25, k·v)``)
+    cutoff_per_mps : k of the adaptive cut-off in Hz per m/s
+    first_pass_cutoff_hz : cut-off of the first pass in Hz
+    filter_order : Butterworth order of the zero-phase low-pass
+    passes : number of passes (2 = first speed estimate, then Tab. 2.1 cut-off)
+    v_min_mps, v_max_mps : plausible speed range in m/s (limits the searched lags)
+    rectify : ``positive`` = use the positive part of the (polarity-corrected) signals
+    polarity : sign of the axle pulses; ``auto`` = from the skewness of the signals
+    autocorr_threshold : threshold of the normalised autocorrelation peaks (thesis 0.12)
+    axle_sigma : axle peaks must exceed this many noise σ of the stack
+    axle_rel_threshold : ... and this fraction of the largest peak within ``section_m``
+    axle_peak_test : ``prominence`` = the peak must also rise by that threshold above the
+        valley separating it from any higher part of the stack (rejects noise bumps on the
+        flank of a strong pulse); ``height`` = height only (version 1.1.0)
+    presence_sigma : a train is present only if the stack peak exceeds this many σ ...
+    min_coherence : ... and the best normalised pair cross-correlation exceeds this
+    min_axle_spacing_m : peaks closer than this (m, at the estimated speed) are one axle
+    section_m : length in m of the sections on which the relative threshold is computed
+    max_pair_span : pairs (i, j) of positions with j - i <= span (all pairs up to span + 1
+        positions; keeps the cost linear in the number of positions beyond that)
+    max_curve_points : maximal length of the curves stored for the viewer
+    """
+
+    interpolation: Interpolation = "fourier"
+    combine: Combine = "lsq"
+    count_method: CountMethod = "stack"
+    cutoff_hz: float | None = None
+    cutoff_mode: CutoffMode = "adaptive"
+    cutoff_per_mps: float = 1.5
     first_pass_cutoff_hz: float = 105.0
     filter_order: int = 4
     passes: int = 2
     v_min_mps: float = 0.5
     v_max_mps: float = 120.0
-    rectify: str = "as_is"                # as_is | positive
-    polarity: str = "auto"                # auto | positive | negative
+    rectify: Rectify = "as_is"
+    polarity: Polarity = "auto"
     autocorr_threshold: float = 0.12
     axle_sigma: float = 6.0
     axle_rel_threshold: float = 0.12
-    axle_peak_test: str = "prominence"    # prominence | height (1.1.0)
+    axle_peak_test: AxlePeakTest = "prominence"
     presence_sigma: float = 8.0
     min_coherence: float = 0.5
     min_axle_spacing_m: float = 1.2
     section_m: float = 30.0
     max_pair_span: int = 4
     max_curve_points: int = 2000
+
+    def __post_init__(self) -> None:
+        for name, tp in (("interpolation", Interpolation),
+                         ("combine", Combine), ("count_method", CountMethod),
+                         ("rectify", Rectify), ("polarity", Polarity),
+                         ("cutoff_mode", CutoffMode), ("axle_peak_test", AxlePeakTest)):
+            value = getattr(self, name)
+            if value not in get_args(tp):
+                raise ValueError(f"{name}={value!r} must be one of {get_args(tp)}")
+        positive = ("first_pass_cutoff_hz", "cutoff_per_mps", "v_min_mps", "v_max_mps",
+                    "min_axle_spacing_m", "section_m")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be > 0")
+        if self.cutoff_hz is not None and not self.cutoff_hz > 0:
+            raise ValueError(f"cutoff_hz={self.cutoff_hz!r} must be > 0 or None")
+        if not self.v_max_mps > self.v_min_mps:
+            raise ValueError(f"v_max_mps={self.v_max_mps!r} must exceed "
+                             f"v_min_mps={self.v_min_mps!r}")
+        for name in ("filter_order", "passes", "max_pair_span"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")
+        if self.max_curve_points < 2:
+            raise ValueError(f"max_curve_points={self.max_curve_points!r} must be >= 2")
+        for name in ("autocorr_threshold", "axle_rel_threshold", "min_coherence"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be in [0, 1)")
+        for name in ("axle_sigma", "presence_sigma"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 0")
 
 
 @dataclass
