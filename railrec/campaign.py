@@ -851,44 +851,91 @@ def _all_names(c: Campaign) -> list[str]:
     return names
 
 
+def _unit_size(u: "Unit") -> float:
+    """Per-iteration size of a unit (record samples × sensor factor), see :meth:`Unit.cost_proxy`."""
+    return u.sim.cost_proxy() * (1 + 0.5 * u.sim.layout.n_sleepers)
+
+
 def estimate(plan: Plan, jobs: int, cache: Path, backend: Any = None,
              pilot_iterations: int = 3) -> tuple[float, dict[str, float]]:
-    """Estimate the wall time (s) of the remaining work from a pilot cell run in this process.
+    """Estimate the wall time (s) of the remaining work from pilot runs in this process.
 
-    The pilot simulates the median-cost simulation (kept in the cache, not wasted) and times a
-    few iterations of the analyzers; the rest is scaled with :meth:`SimTask.cost_proxy` and
-    :meth:`Unit.cost_proxy`, divided by ``jobs``.
+    Two pilots, the smallest and the largest unit (their simulations are kept in the cache,
+    not wasted), time a few iterations of the analyzers each. The analysis time per iteration
+    is fitted as ``k · size^α`` between them (α in [0, 1.2]: the analyzers decimate long, slow
+    records, so the cost grows less than linearly with the record length); simulations scale
+    linearly with their time steps. The sum is divided by ``jobs``.
     """
     units = [u for u in plan.units if u.snr_db is not None] or plan.units
     if not units:
         return 0.0, {}
     pending_sims = [s for s in plan.sims.values() if not (cache / "sims" / f"{s.key}.pkl").exists()]
-    pilot_unit = sorted(units, key=lambda u: u.sim.cost_proxy())[len(units) // 2]
-    sim = pilot_unit.sim
-    # warm-up (JIT compilation, imports) on the cheapest pending simulation, kept in the cache
-    others = sorted((s for s in pending_sims if s.key != sim.key), key=lambda s: s.cost_proxy())
-    if others and sim in pending_sims:
-        _run_sim(others[0], str(cache / "sims"))
-        pending_sims = [s for s in pending_sims if s.key != others[0].key]
-    _, t_sim, err = _run_sim(sim, str(cache / "sims"))
-    if err:
-        raise CampaignError(f"pilot simulation failed: {err}")
-    if t_sim == 0.0:  # cached: time a fresh one is not worth it; use a nominal share
-        t_sim = 0.0
-    probe = dataclasses.replace(pilot_unit, it0=0, it1=pilot_iterations,
-                                speed_iterations=pilot_iterations)
-    _unit_rows(dataclasses.replace(probe, it1=1), plan.campaign.name, str(cache / "sims"))  # warm-up
-    t0 = time.perf_counter()
-    _unit_rows(probe, plan.campaign.name, str(cache / "sims"))
-    t_units = (time.perf_counter() - t0) / pilot_iterations
-    per_proxy_iter = t_units / (probe.cost_proxy() / pilot_iterations)
+    by_size = sorted(units, key=_unit_size)
+    pilots: list[Unit] = []  # the smallest, the median and the largest unit (distinct sizes)
+    for u in (by_size[0], by_size[len(by_size) // 2], by_size[-1]):
+        if not pilots or _unit_size(u) > 1.5 * _unit_size(pilots[-1]):
+            pilots.append(u)
+    # warm-up (JIT compilation, imports) on the cheapest other pending simulation (cached)
+    pilot_keys = {pu.sim.key for pu in pilots}
+    others = sorted((s for s in pending_sims if s.key not in pilot_keys), key=lambda s: s.cost_proxy())
+    _run_sim(others[0] if others else pilots[0].sim, str(cache / "sims"))
+    t_sim_rate: list[float] = []
+
+    def timed(u: "Unit") -> float:  # mean wall time of one _unit_rows call, >= 0.3 s of runs
+        runs, t0 = 0, time.perf_counter()
+        while runs < 1 or (time.perf_counter() - t0 < 0.3 and runs < 30):
+            _unit_rows(u, plan.campaign.name, str(cache / "sims"))
+            runs += 1
+        return (time.perf_counter() - t0) / runs
+
+    # per pilot: P1 = a one-iteration unit (fixed per-unit cost: loading the simulation, the
+    # table...) and C = the marginal cost of one weighted iteration (count-only iterations
+    # are cheaper than speed iterations; both weighted as in Unit.cost_proxy)
+    fits: list[tuple[float, float, float, float]] = []  # (size, P1, C, weight of P1)
+    for pu in pilots:
+        was_pending = pu.sim in pending_sims and not (cache / "sims" / f"{pu.sim.key}.pkl").exists()
+        _, t_sim, err = _run_sim(pu.sim, str(cache / "sims"))
+        if err:
+            raise CampaignError(f"pilot simulation failed: {err}")
+        if was_pending and t_sim > 0.0:
+            t_sim_rate.append(t_sim / pu.sim.cost_proxy())
+        one = dataclasses.replace(pu, it0=0, it1=1, speed_iterations=min(1, pu.speed_iterations))
+        more = dataclasses.replace(one, it1=1 + pilot_iterations)
+        _unit_rows(one, plan.campaign.name, str(cache / "sims"))  # warm-up
+        p1, pk = timed(one), timed(more)
+        size = _unit_size(pu)
+        w1, wk = one.cost_proxy() / size, more.cost_proxy() / size
+        fits.append((size, p1, max(pk - p1, 1e-6) / max(wk - w1, 1e-9), w1))
+
+    def interp(i: int, size: float) -> float:  # piecewise power law through the pilots
+        xs = [math.log(f[0]) for f in fits]
+        ys = [math.log(max(f[i], 1e-9)) for f in fits]
+        x = math.log(size)
+        if len(fits) == 1:
+            return fits[0][i] * size / fits[0][0]
+        j = 0 if x <= xs[1] else len(xs) - 2
+        for k in range(len(xs) - 1):
+            if xs[k] <= x <= xs[k + 1]:
+                j = k
+        slope = min(1.2, max(0.0, (ys[j + 1] - ys[j]) / (xs[j + 1] - xs[j])))
+        return math.exp(ys[j] + slope * (x - xs[j]))
+
+    w1 = fits[0][3]
     done = {p.stem for p in (cache / "units").glob("*.parquet")}
-    analysis = sum(u.cost_proxy() for u in plan.units if u.key not in done) * per_proxy_iter
-    sims = sum(s.cost_proxy() for s in pending_sims) * (t_sim / sim.cost_proxy()
-                                                        if sim in pending_sims else 0.0)
+    analysis = 0.0
+    for u in plan.units:
+        if u.key in done:
+            continue
+        s = _unit_size(u)
+        analysis += interp(1, s) + max(u.cost_proxy() / s - w1, 0.0) * interp(2, s)
+    t_iter = [fits[-1][2] * w1]
+    pending_sims = [s for s in pending_sims if not (cache / "sims" / f"{s.key}.pkl").exists()]
+    rate = max(t_sim_rate) if t_sim_rate else 0.0
+    sims = sum(s.cost_proxy() for s in pending_sims) * rate
     total = (analysis + sims) / max(1, jobs)
-    return total, {"pilot_sim_s": t_sim, "pilot_iteration_s": t_units, "analysis_s": analysis,
-                   "simulation_s": sims}
+    return total, {"pilot_sim_s": rate * pilots[-1].sim.cost_proxy(),
+                   "pilot_iteration_s": t_iter[-1],
+                   "analysis_s": analysis, "simulation_s": sims}
 
 
 def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: bool = True,
