@@ -56,7 +56,9 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    station's ``track`` table, dynamic at the passage speed, blended speed buckets, cached), own
    rail + cross rail, averaged over the position's sensors (exact for the L/R mean under equal
    wheel loads); the times by Gauss–Newton with variable projection
-   (:func:`~railrec.analyzers.fda_kernels.fit_crossing_times`). Without the simulator, a probe
+   (:func:`~railrec.analyzers.fda_kernels.fit_crossing_times`; a numba loop over rows, compiled
+   once and cached on disk, with the batched numpy version as reference and fallback — same
+   results to rounding). Without the simulator, a probe
    model or a buildable basis, the step-5 times are kept; ``crossing_time_method`` /
    ``crossing_time_model`` state what was used. A known chain low-pass (passage info) filters
    the template. Not applied to step 4b (resolved axles).
@@ -441,12 +443,13 @@ class FDA(Analyzer):
                 groups.append(g)
                 rows.append(np.zeros(n))
             gi = groups.index(g)
-            x = s.samples[offs[k]: offs[k] + n]
-            if not np.all(np.isfinite(x)):
-                raise AnalyzerError(f"fda: signal {s.sensor.id!r} contains NaN or inf")
-            rows[gi] = rows[gi] + x
+            rows[gi] = rows[gi] + s.samples[offs[k]: offs[k] + n]
             g.ids.append(s.sensor.id)
         X = np.vstack([r / len(g.ids) for r, g in zip(rows, groups)])
+        if not np.isfinite(X).all():   # NaN/inf propagate through the sums: name the first one
+            bad = next(sigs[k] for k in order
+                       if not np.all(np.isfinite(sigs[k].samples[offs[k]: offs[k] + n])))
+            raise AnalyzerError(f"fda: signal {bad.sensor.id!r} contains NaN or inf")
         xs = np.array([g.x for g in groups])
         X_raw = X
         self._time_info = {"method": cfg.refine}
@@ -524,9 +527,12 @@ class FDA(Analyzer):
 
         # 5. crossing times (Bartlett)
         pc = self._plan("bartlett", Lc, cfg.cross_overlap, fsd)
-        B = K.max_psd_db(pc, Xd)
-        if cfg.combine == "aligned" or npos == 1:
-            T = self._cross_aligned(comb, peak + thr_rel, hop_d, delays, B, pc.hop, Lc, Xd, fsd)
+        aligned = cfg.combine == "aligned" or npos == 1
+        # aligned detection with the "signal"/"none" refinement reads the Bartlett curve only
+        # near each axle: evaluated there (same values), not over the whole record
+        B = None if aligned and cfg.refine != "parabola" else K.max_psd_db(pc, Xd)
+        if aligned:
+            T = self._cross_aligned(comb, peak + thr_rel, hop_d, delays, B, pc, Lc, Xd, fsd)
         else:
             T = self._cross_per_position(C, cfg.threshold_db, hop_d, B, pc.hop, Lc, Xd, fsd)
         T = T + t_dec
@@ -663,7 +669,8 @@ class FDA(Analyzer):
         xi0, dxi, G, dG, digest = tpl
         q = max(1, int(fs * cfg.model_step_m / speed))
         Y = K.block_mean(X_raw, q)
-        scale = np.abs(Y - np.median(Y, axis=1, keepdims=True)).max(axis=1, keepdims=True)
+        # rows scaled to O(1) (the fitted times do not depend on it: free offset and amplitudes)
+        scale = (Y.max(axis=1) - Y.min(axis=1))[:, None]
         scale[scale == 0] = 1.0
         Y = Y / scale
         t0 = (q - 1) / (2.0 * fs)
@@ -677,10 +684,11 @@ class FDA(Analyzer):
             idx = np.stack(cls)                                        # (n_cl, size)
             T0 = np.concatenate([T[c] for c in cls], axis=1)           # (size, n_cl * npos)
             V = np.repeat(v_ax[idx].T, npos, axis=1)                   # (size, n_cl * npos)
-            Yb, Gb, dGb = (np.tile(a, (len(cls), 1)) for a in (Y, G, dG))
-            Tc, fi = K.fit_crossing_times(Yb, t0, q / fs, T0, V, xi0, dxi, Gb, dGb,
+            Yb = np.tile(Y, (len(cls), 1))
+            Tc, fi = K.fit_crossing_times(Yb, t0, q / fs, T0, V, xi0, dxi, G, dG,
                                           cfg.model_halfwidth_m, iterations=cfg.model_iterations,
-                                          tol_s=1e-3 / float(np.max(V)))
+                                          tol_s=1e-3 / float(np.max(V)),
+                                          template_rows=np.tile(np.arange(npos), len(cls)))
             ok = (np.abs(Tc - T0) * V <= cfg.model_max_shift_m) & (fi["amplitudes"] > 0) \
                 & np.isfinite(Tc)
             Tn = np.where(ok, Tc, T0)
@@ -808,8 +816,13 @@ class FDA(Analyzer):
                 self._Lr = max(Lc, int(round(cfg.refine_window_m / self._v0 * fs)))
             self._F = K.triangle_filter(X, max(1, (self._Lr + 1) // 2))
 
-    def _cross_aligned(self, comb, thr, hop_d, delays, B, hop_c, Lc, X, fs) -> np.ndarray:
-        """Axles from the combined curve; per position the best Bartlett window near its delay."""
+    def _cross_aligned(self, comb, thr, hop_d, delays, B, pc, Lc, X, fs) -> np.ndarray:
+        """Axles from the combined curve; per position the best Bartlett window near its delay.
+
+        ``B`` is the Bartlett max-PSD curve (n_positions, n_slices) of plan ``pc``, or None:
+        then it is evaluated only on the searched slices (:func:`K.max_psd_db_at`).
+        """
+        hop_c = pc.hop
         peaks, _, _ = K.detect_peaks(comb, thr, self.config.peak_prominence_db)
         if len(peaks) == 0:
             return np.zeros((0, X.shape[0]))
@@ -821,15 +834,20 @@ class FDA(Analyzer):
         right = np.concatenate([gaps / 2, [win_s]])
         left = np.minimum(left, np.maximum(win_s, hop_d * 1.5))
         right = np.minimum(right, np.maximum(win_s, hop_d * 1.5))
-        nB = B.shape[1]
-        pidx = np.empty(na * npos, int)
+        nB = -(-X.shape[1] // hop_c)            # number of Bartlett slices (max_psd_db)
         rows = np.repeat(np.arange(npos)[None, :], na, axis=0).ravel()
         c = (Tref[:, None] + delays[None, :])
-        lo = np.clip(np.floor((c - left[:, None]) * fs / hop_c).astype(int), 0, nB - 1)
-        hi = np.clip(np.ceil((c + right[:, None]) * fs / hop_c).astype(int) + 1, 1, nB)
+        lo = np.clip(np.floor((c - left[:, None]) * fs / hop_c).astype(int), 0, nB - 1).ravel()
+        hi = np.clip(np.ceil((c + right[:, None]) * fs / hop_c).astype(int) + 1, 1, nB).ravel()
         hi = np.maximum(hi, lo + 1)
-        for k, (j, a, b) in enumerate(zip(rows, lo.ravel(), hi.ravel())):
-            pidx[k] = a + int(np.argmax(B[j, a:b]))
+        # best window of each (axle, position) in [lo, hi): first maximum, as np.argmax
+        off = np.arange(int((hi - lo).max()))
+        sl = lo[:, None] + off[None, :]
+        valid = sl < hi[:, None]
+        sl = np.where(valid, sl, lo[:, None])
+        rr = np.broadcast_to(rows[:, None], sl.shape)
+        vals = K.max_psd_db_at(pc, X, rr, sl) if B is None else B[rr, sl]
+        pidx = lo + np.argmax(np.where(valid, vals, -np.inf), axis=1)
         self._prepare_F(X, Lc, fs, need=self.config.amplitude_margin_db is not None)
         T = self._refine(B, hop_c, Lc, X, rows, pidx, fs).reshape(na, npos)
         margin = self.config.amplitude_margin_db
@@ -889,15 +907,17 @@ class FDA(Analyzer):
             return out
         direction = 1 if p > 0 else -1
         # per-axle own speed
-        for i in range(na):
-            pi, _, _ = K.fit_constant_speed(T[i:i + 1], xs)
-            if cfg.speed_method == "pairs":
+        if cfg.speed_method == "pairs":
+            for i in range(na):
                 ok = np.flatnonzero(np.isfinite(T[i]))
                 v = [(xs[k] - xs[j]) / (T[i, k] - T[i, j]) for a, j in enumerate(ok) for k in ok[a + 1:]
                      if T[i, k] != T[i, j]]
                 out["axle_speeds"][i] = abs(np.mean(v)) if v else np.nan
-            else:
-                out["axle_speeds"][i] = 1.0 / abs(pi) if np.isfinite(pi) and pi != 0 else np.nan
+        else:
+            pa = K.axle_slownesses(T, xs)
+            good = np.isfinite(pa) & (pa != 0)
+            with np.errstate(divide="ignore"):
+                out["axle_speeds"] = np.where(good, 1.0 / np.abs(np.where(good, pa, 1.0)), np.nan)
         if cfg.speed_method == "pairs":
             ok = np.isfinite(out["axle_speeds"])
             speed = float(np.mean(out["axle_speeds"][ok])) if ok.any() else 1.0 / abs(p)

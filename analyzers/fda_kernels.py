@@ -113,6 +113,37 @@ def max_psd_db(stft: ShortTimeFFT, X: np.ndarray, fmax_hz: float | None = None) 
     return 10.0 * np.log10(S.max(axis=-1) + _TINY)
 
 
+def max_psd_db_at(stft: ShortTimeFFT, X: np.ndarray, rows: np.ndarray, slices: np.ndarray
+                  ) -> np.ndarray:
+    """:func:`max_psd_db` evaluated only at given (row, slice) pairs (same values).
+
+    For the crossing-time spectrogram only the slices near each axle are searched; at low speeds
+    (long records) the full curve is mostly wasted work.
+
+    Parameters
+    ----------
+    stft : ShortTimeFFT — the planned transform (window, hop, mfft)
+    X : ndarray (n_positions, n_samples) — conditioned signals (dimensionless)
+    rows, slices : int ndarrays of one shape — row and slice index of each value
+        (``0 <= slices < ceil(n_samples / hop)``)
+
+    Returns
+    -------
+    ndarray like rows — ``max_psd_db(stft, X)[rows, slices]``
+    """
+    X = np.atleast_2d(np.asarray(X, float))
+    rows = np.asarray(rows, np.intp)
+    slices = np.asarray(slices, np.intp)
+    n = X.shape[-1]
+    hop, L, mid = stft.hop, stft.m_num, stft.m_num_mid
+    # slice p covers padded samples [p hop, p hop + L), i.e. samples p hop - mid + [0, L)
+    k = (slices.ravel() * hop - mid)[:, None] + np.arange(L)[None, :]
+    inside = (k >= 0) & (k < n)
+    frames = np.where(inside, X[rows.ravel()[:, None], np.clip(k, 0, n - 1)], 0.0)
+    S = np.abs(scipy.fft.rfft(frames * stft.win, n=stft.mfft, axis=-1)) ** 2
+    return (10.0 * np.log10(S.max(axis=-1) + _TINY)).reshape(rows.shape)
+
+
 def moving_average(c: np.ndarray, k: int) -> np.ndarray:
     """Centred moving average of length k along the last axis; the edges average what exists.
 
@@ -442,6 +473,34 @@ def fit_constant_speed(T: np.ndarray, x: np.ndarray) -> tuple[float, np.ndarray,
     res = np.where(ok, T - tau[:, None] - p * X, 0)
     dof = max(int(ok.sum()) - len(tau) - 1, 1)
     return p, tau, float(np.sqrt((res**2).sum() / dof))
+
+
+def axle_slownesses(T: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Each axle's own slowness: :func:`fit_constant_speed` of every row alone, vectorised.
+
+    Parameters
+    ----------
+    T : ndarray (n_axles, n_positions) — crossing times in s (NaN = missing)
+    x : ndarray (n_positions,) — positions along the track in m
+
+    Returns
+    -------
+    ndarray (n_axles,) — slowness in s/m of the line through each row's finite times (NaN with
+    fewer than two of them or a single distinct position)
+    """
+    T = np.asarray(T, float)
+    ok = np.isfinite(T)
+    X = np.broadcast_to(np.asarray(x, float), T.shape)
+    cnt = ok.sum(1)
+    den = np.maximum(cnt, 1)
+    xm = np.where(ok, X, 0).sum(1) / den
+    tm = np.where(ok, T, 0).sum(1) / den
+    use = ok & (cnt >= 2)[:, None]
+    dx = np.where(use, X - xm[:, None], 0)
+    dt = np.where(use, T - tm[:, None], 0)
+    sxx = (dx * dx).sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(sxx > 0, (dx * dt).sum(1) / np.where(sxx > 0, sxx, 1.0), np.nan)
 
 
 def fit_accelerating(T: np.ndarray, x: np.ndarray, direction: int
@@ -809,17 +868,324 @@ def axle_clusters(T: np.ndarray, speeds: np.ndarray, halfwidth_m: float) -> list
     na = T.shape[0]
     if na == 0:
         return []
-    t = np.nanmean(T, axis=1)
+    ok = np.isfinite(T)
+    t = np.where(ok, T, 0.0).sum(1) / ok.sum(1)        # mean of the finite times (nanmean)
     gap = np.abs(np.diff(t)) * np.minimum(speeds[1:], speeds[:-1])
-    cuts = np.flatnonzero(gap >= 2.0 * halfwidth_m) + 1
-    return np.split(np.arange(na), cuts)
+    cuts = [0] + (np.flatnonzero(gap >= 2.0 * halfwidth_m) + 1).tolist() + [na]
+    return [np.arange(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
+
+
+def _fit_windows(Y: np.ndarray, t0: float, dt: float, T: np.ndarray, v: np.ndarray,
+                 halfwidth_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Samples and times of the fitted window of every row (shared by both fit implementations).
+
+    Parameters: Y (n_rows, n) signals; t0, dt (s) time of sample 0 and interval; T (n_axles,
+    n_rows) initial times in s; v (n_axles, n_rows) speeds in m/s; halfwidth_m (m) template half
+    width. Returns ``(y, tt)``, both (n_rows, nw): the samples from the first axle's time minus the
+    half width to the last axle's time plus it (one common length nw, shifted inside the record).
+    """
+    nr, n = Y.shape
+    hw_s = halfwidth_m / v
+    lo = np.min(T - hw_s, axis=0)
+    hi = np.max(T + hw_s, axis=0)
+    s0 = np.clip(np.floor((lo - t0) / dt).astype(int), 0, n - 1)
+    s1 = np.clip(np.ceil((hi - t0) / dt).astype(int) + 1, 1, n)
+    nw = int(np.max(s1 - s0))
+    s0 = np.clip(np.minimum(s0, n - nw), 0, None)
+    nw = min(nw, n)
+    k = s0[:, None] + np.arange(nw)[None, :]                       # (nr, nw)
+    return Y[np.arange(nr)[:, None], k], t0 + k * dt
 
 
 def fit_crossing_times(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray, speeds: np.ndarray,
                        xi0: float, dxi: float, G: np.ndarray, dG: np.ndarray, halfwidth_m: float,
-                       iterations: int = 8, tol_s: float = 1e-5, max_step_s: float | None = None
+                       iterations: int = 8, tol_s: float = 1e-5, max_step_s: float | None = None,
+                       template_rows: np.ndarray | None = None, backend: str = "auto"
                        ) -> tuple[np.ndarray, dict]:
     """Gauss–Newton fit of the crossing times of a superposition of single-load responses.
+
+    Row ``j`` (one sensor position) is modelled, near the axles of one cluster, as
+    ``y_j(t) = c_j + sum_i a_ij G_j(v_i (t - T_ij))`` with the template ``G_j`` (the response of
+    that position to one load, against the load's position past the sensor, m), a free offset
+    ``c_j`` and free amplitudes ``a_ij`` (linear, eliminated by variable projection) and the
+    crossing times ``T_ij`` as nonlinear parameters. Normal equations with column scaling per
+    row; a step that does not lower a row's residual is halved (up to 3 times) and otherwise not
+    taken. The iterations are common to all rows: they stop when every row's step is below
+    ``tol_s``, when every taken step is, or when no row improved.
+
+    Two implementations with the same results (to rounding): a numba loop over rows
+    (``backend="numba"``, compiled once and cached on disk; ~10-20x faster on FDA's problems of
+    a few axles and ~100-300 samples) and the batched numpy reference
+    :func:`fit_crossing_times_numpy` (``backend="numpy"``). ``"auto"``: numba whenever it is
+    importable. The choice must not depend on the history of the process (e.g. on how many
+    passages it analyzed before): the two agree only to rounding, and a batch must give the
+    same bytes in one process, in a pool and on Dask. Importing numba and loading the cached
+    machine code costs ~0.4 s once per process.
+
+    Parameters
+    ----------
+    Y : ndarray (n_rows, n) — uniformly sampled signals (any unit, one row per position)
+    t0, dt : float — time of sample 0 and sample interval, s
+    T0 : ndarray (n_axles, n_rows) — initial crossing times in s (finite)
+    speeds : ndarray (n_axles,) or (n_axles, n_rows) — axle speeds in m/s (> 0); per row when
+        independent clusters of axles are batched as rows
+    xi0, dxi : float — template grid (m)
+    G, dG : ndarray (n_templates, m) — templates and their derivatives along xi (per m); zero
+        beyond ``halfwidth_m``; one per row unless ``template_rows`` is given
+    halfwidth_m : float — template support half width, m (sets the fitted sample windows)
+    iterations : int — maximum Gauss–Newton iterations
+    tol_s : float — stop when every step is below this, s
+    max_step_s : float or None — bound of one step per time, s (None: a quarter of the window)
+    template_rows : int ndarray (n_rows,) or None — template of each row (None: row r uses G[r])
+    backend : str — "auto", "numba" or "numpy"
+
+    Returns
+    -------
+    (T, info) — fitted times (n_axles, n_rows) in s; info with ``iterations``, ``rss0``, ``rss``
+    (per row residual sums of squares before and after) and ``amplitudes`` (n_axles, n_rows)
+    """
+    if backend not in ("auto", "numba", "numpy"):
+        raise ValueError(f"{backend=} must be 'auto', 'numba' or 'numpy'")
+    kernel = None if backend == "numpy" else _gn_kernel(required=backend == "numba")
+    if kernel is None:
+        if template_rows is not None:
+            G, dG = np.asarray(G)[template_rows], np.asarray(dG)[template_rows]
+        return fit_crossing_times_numpy(Y, t0, dt, T0, speeds, xi0, dxi, G, dG, halfwidth_m,
+                                        iterations=iterations, tol_s=tol_s, max_step_s=max_step_s)
+    Y = np.atleast_2d(np.asarray(Y, float))
+    T = np.array(T0, float, copy=True)
+    nr, n = Y.shape
+    na = T.shape[0]
+    v = np.broadcast_to(np.asarray(speeds, float).reshape(na, -1), (na, nr))
+    info: dict = {"iterations": 0, "rss0": np.zeros(nr), "rss": np.zeros(nr),
+                  "amplitudes": np.zeros((na, nr))}
+    if na == 0 or n == 0:
+        return T, info
+    y, tt = _fit_windows(Y, t0, dt, T, v, halfwidth_m)
+    if max_step_s is None:
+        max_step_s = 0.25 * float(np.min(halfwidth_m / v))
+    rows = (np.arange(nr) if template_rows is None else np.asarray(template_rows)).astype(np.int64)
+    Tr = np.ascontiguousarray(T.T)
+    C = np.zeros((nr, 1 + na))
+    rss0, rss = np.zeros(nr), np.zeros(nr)
+    it = kernel(np.ascontiguousarray(y), np.ascontiguousarray(tt), Tr, np.ascontiguousarray(v.T),
+                np.ascontiguousarray(G, dtype=float), np.ascontiguousarray(dG, dtype=float), rows,
+                float(xi0), float(dxi), int(iterations), float(tol_s), float(max_step_s),
+                C, rss0, rss)
+    info.update(iterations=int(it), rss0=rss0, rss=rss, amplitudes=C[:, 1:].T.copy())
+    return Tr.T.copy(), info
+
+
+def _gn_eval_row(y, tt, Tr, vr, Gr, dGr, xi0, dxi, A, D, M, Nm, b, c, r):  # pragma: no cover
+    """One row of :func:`fit_crossing_times`: design at times Tr, linear fit; returns the rss.
+
+    Fills A, D (na, nw) (templates and d/dT per axle), c (1 + na) (offset, amplitudes) and r (nw)
+    (residual); M (>= 1 + na, nw), Nm (>= 1 + na, >= 1 + na), b (>= 1 + na) are work arrays
+    (design columns stored as rows: contiguous dot products). Plain loops, compiled by numba
+    (:func:`_gn_kernel`).
+    """
+    na, nw = A.shape
+    m = Gr.shape[0]
+    p = na + 1
+    for s in range(nw):
+        M[0, s] = 1.0
+    for i in range(na):
+        for s in range(nw):
+            xi = vr[i] * (tt[s] - Tr[i])
+            q = (xi - xi0) / dxi
+            f = np.floor(q)
+            if f >= 0 and f < m - 1:
+                k = int(f)
+                w = q - f
+                A[i, s] = Gr[k] * (1.0 - w) + Gr[k + 1] * w
+                D[i, s] = -vr[i] * (dGr[k] * (1.0 - w) + dGr[k + 1] * w)
+            else:
+                A[i, s] = 0.0
+                D[i, s] = 0.0
+            M[i + 1, s] = A[i, s]
+    _gn_solve(M, y, Nm, b, c, p)
+    rss = 0.0
+    for s in range(nw):
+        r[s] = y[s] - c[0]
+    for j in range(1, p):
+        cj = c[j]
+        for s in range(nw):
+            r[s] -= M[j, s] * cj
+    for s in range(nw):
+        rss += r[s] * r[s]
+    return rss
+
+
+def _gn_solve(M, y, Nm, b, c, p):  # pragma: no cover
+    """Least squares ``M[:p].T c = y`` by column-scaled normal equations (+1e-12 ridge); fills c.
+
+    Nm (>= p, >= p) and b (>= p) are work arrays; the p x p system is solved in place by Gaussian
+    elimination with partial pivoting (as LAPACK's gesv behind ``np.linalg.solve``).
+    """
+    nw = M.shape[1]
+    for j in range(p):
+        for k in range(j, p):
+            acc = 0.0
+            for s in range(nw):
+                acc += M[j, s] * M[k, s]
+            Nm[j, k] = acc
+            Nm[k, j] = acc
+        acc = 0.0
+        for s in range(nw):
+            acc += M[j, s] * y[s]
+        b[j] = acc
+    for j in range(p):             # column norms (diagonal before scaling) kept in c
+        c[j] = math.sqrt(Nm[j, j]) if Nm[j, j] > 0 else 1.0
+    for j in range(p):
+        for k in range(p):
+            Nm[j, k] = Nm[j, k] / (c[j] * c[k])
+        Nm[j, j] += 1e-12
+        b[j] = b[j] / c[j]
+    for j in range(p):             # forward elimination
+        piv = j
+        big = abs(Nm[j, j])
+        for k in range(j + 1, p):
+            if abs(Nm[k, j]) > big:
+                big = abs(Nm[k, j])
+                piv = k
+        if piv != j:
+            for k in range(p):
+                tmp = Nm[j, k]
+                Nm[j, k] = Nm[piv, k]
+                Nm[piv, k] = tmp
+            tmp = b[j]
+            b[j] = b[piv]
+            b[piv] = tmp
+        for k in range(j + 1, p):
+            f = Nm[k, j] / Nm[j, j]
+            if f != 0.0:
+                for l2 in range(j, p):
+                    Nm[k, l2] -= f * Nm[j, l2]
+                b[k] -= f * b[j]
+    for j in range(p - 1, -1, -1):  # back substitution, then undo the column scaling
+        acc = b[j]
+        for k in range(j + 1, p):
+            acc -= Nm[j, k] * b[k]
+        b[j] = acc / Nm[j, j]
+    for j in range(p):
+        c[j] = b[j] / c[j]
+
+
+def _gn_rows(y, tt, T, V, G, dG, rows, xi0, dxi, iterations, tol_s, max_step_s,
+             C, rss0, rss):  # pragma: no cover
+    """The Gauss–Newton iterations of :func:`fit_crossing_times` over all rows (numba-compiled).
+
+    y, tt (nr, nw) window samples and times; T (nr, na) times, updated in place; V (nr, na)
+    speeds; G, dG (n_templates, m) and rows (nr,) the template of each row; C (nr, 1 + na),
+    rss0, rss (nr,) outputs. Returns the number of iterations (as the numpy reference counts).
+    """
+    nr, nw = y.shape
+    na = T.shape[1]
+    p_lin = 1 + na
+    p = 1 + 2 * na
+    A = np.zeros((nr, na, nw))
+    D = np.zeros((nr, na, nw))
+    R = np.zeros((nr, nw))
+    M = np.zeros((p, nw))
+    Nm = np.zeros((p, p))
+    b = np.zeros(p)
+    At = np.zeros((na, nw))
+    Dt = np.zeros((na, nw))
+    ct = np.zeros(p_lin)
+    rt = np.zeros(nw)
+    Tt = np.zeros(na)
+    step = np.zeros((nr, na))
+    cs = np.zeros(p)
+    for j in range(nr):
+        rss[j] = _gn_eval_row(y[j], tt[j], T[j], V[j], G[rows[j]], dG[rows[j]], xi0, dxi,
+                              A[j], D[j], M, Nm, b, C[j], R[j])
+        rss0[j] = rss[j]
+    it = 0
+    for it in range(1, iterations + 1):
+        smax = 0.0
+        for j in range(nr):
+            for s in range(nw):
+                M[0, s] = 1.0
+            for i in range(na):
+                ai = C[j, 1 + i]
+                for s in range(nw):
+                    M[1 + i, s] = A[j, i, s]
+                    M[p_lin + i, s] = D[j, i, s] * ai
+            _gn_solve(M, R[j], Nm, b, cs, p)
+            for i in range(na):
+                st = min(max(cs[p_lin + i], -max_step_s), max_step_s)
+                step[j, i] = st
+                smax = max(smax, abs(st))
+        if smax < tol_s:
+            break
+        taken_max = 0.0
+        n_fail = 0
+        for j in range(nr):
+            h = 1.0
+            ok = False
+            for _ in range(4):
+                for i in range(na):
+                    Tt[i] = T[j, i] + step[j, i] * h
+                rst = _gn_eval_row(y[j], tt[j], Tt, V[j], G[rows[j]], dG[rows[j]], xi0, dxi,
+                                   At, Dt, M, Nm, b, ct, rt)
+                if rst < rss[j]:
+                    ok = True
+                    rss[j] = rst
+                    for i in range(na):
+                        T[j, i] = Tt[i]
+                        taken_max = max(taken_max, abs(step[j, i] * h))
+                    A[j] = At
+                    D[j] = Dt
+                    C[j] = ct
+                    R[j] = rt
+                    break
+                h *= 0.5
+            if not ok:
+                n_fail += 1
+        if taken_max < tol_s or n_fail == nr:
+            break
+    return it
+
+
+_GN_KERNEL: list = []
+
+
+def _gn_kernel(required: bool = False):
+    """The numba-compiled :func:`_gn_rows` (compiled on first use, cached on disk), or None.
+
+    None when numba cannot be imported (then ``required`` raises ImportError).
+    """
+    if _GN_KERNEL:
+        return _GN_KERNEL[0]
+    try:
+        import numba
+    except ImportError:
+        if required:
+            raise
+        return None
+    g = globals()
+    # reassociation only (vectorised dot products; no assumption about NaN or inf)
+    jit = numba.njit(cache=True, fastmath={"reassoc", "contract"})
+    # the helpers are looked up as globals when _gn_rows compiles: swap in their compiled forms
+    g["_gn_solve"] = jit(_gn_solve_py)
+    g["_gn_eval_row"] = jit(_gn_eval_row_py)
+    _GN_KERNEL.append(jit(_gn_rows))
+    return _GN_KERNEL[0]
+
+
+_gn_solve_py = _gn_solve
+_gn_eval_row_py = _gn_eval_row
+
+
+def fit_crossing_times_numpy(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray,
+                             speeds: np.ndarray, xi0: float, dxi: float, G: np.ndarray,
+                             dG: np.ndarray, halfwidth_m: float, iterations: int = 8,
+                             tol_s: float = 1e-5, max_step_s: float | None = None
+                             ) -> tuple[np.ndarray, dict]:
+    """Gauss–Newton fit of crossing times, batched numpy version (the reference of the fast path).
+
+    Same parameters and results as :func:`fit_crossing_times`; all rows advance together through
+    batched normal equations (einsum) and the step halving evaluates every row each time.
 
     Row ``j`` (one sensor position) is modelled, near the axles of one cluster, as
     ``y_j(t) = c_j + sum_i a_ij G_j(v_i (t - T_ij))`` with the template ``G_j`` (the response of
@@ -858,19 +1224,10 @@ def fit_crossing_times(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray, spee
                   "amplitudes": np.zeros((na, nr))}
     if na == 0 or n == 0:
         return T, info
-    hw_s = halfwidth_m / v
-    lo = np.min(T - hw_s, axis=0)
-    hi = np.max(T + hw_s, axis=0)
-    s0 = np.clip(np.floor((lo - t0) / dt).astype(int), 0, n - 1)
-    s1 = np.clip(np.ceil((hi - t0) / dt).astype(int) + 1, 1, n)
-    nw = int(np.max(s1 - s0))
-    s0 = np.clip(np.minimum(s0, n - nw), 0, None)
-    nw = min(nw, n)
-    k = s0[:, None] + np.arange(nw)[None, :]                       # (nr, nw)
-    y = Y[np.arange(nr)[:, None], k]
-    tt = t0 + k * dt
+    y, tt = _fit_windows(Y, t0, dt, T, v, halfwidth_m)
+    nw = y.shape[1]
     if max_step_s is None:
-        max_step_s = 0.25 * float(np.min(hw_s))
+        max_step_s = 0.25 * float(np.min(halfwidth_m / v))
     p_lin = 1 + na
     vT = v.T[:, None, :]
     eye = np.eye(p_lin + na)

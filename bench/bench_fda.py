@@ -241,6 +241,38 @@ def bench_timing(fda, src):
                   f"(found {s['axle_count']} axles)")
 
 
+def bench_timing_grid(src, n_runs: int = 40, layouts=(1, 5), speeds=(2, 10, 20, 40, 80)):
+    """Issue 4 speed target: min and median of ``n_runs`` FDA.run per passage, default vs 1.2 path.
+
+    One SNR-8 Manchester passage (30 t, 1 kHz, load cells) per (layout, speed); the two
+    configurations are timed interleaved (run by run) after one warm-up each, so machine load
+    affects both alike. ``1.2 path`` = ``crossing_model="never", crossing_times="measured"``
+    (the FDA 1.2.0 crossing times); ``default`` = model-based times + motion fit (1.3).
+    The load average is printed with each row (2-core machine shared with other jobs).
+    """
+    import os
+
+    variants = {"default": FDA(), "1.2 path": FDA(crossing_model="never",
+                                                   crossing_times="measured")}
+    print(f"\n## FDA.run time, min / median of {n_runs} runs [ms] (target: <= 5 ms, idle core)")
+    print("layout speed | " + " | ".join(f"{k:>16s}" for k in variants) + " | model step | load")
+    for L in layouts:
+        for v in speeds:
+            p = src(v, LAYOUTS[L], 8, 0)
+            ts = {k: [] for k in variants}
+            for f in variants.values():
+                f.run(p, {})
+            for _ in range(n_runs):
+                for k, f in variants.items():
+                    t = time.perf_counter()
+                    f.run(p, {})
+                    ts[k].append(time.perf_counter() - t)
+            meth = variants["default"].run(p, {}).estimates.get("crossing_time_method")
+            cells = " | ".join(f"{min(t) * 1e3:6.2f} / {np.median(t) * 1e3:6.2f}"
+                               for t in ts.values())
+            print(f"L{L:<5d} {v:5d} | {cells} | {meth} | {os.getloadavg()[0]:.2f}", flush=True)
+
+
 def bench_perf(fda, src, n, layouts=(1, 6, 16), speeds=(2, 10, 20, 40, 80)):
     """Issue 4 (campaign budget): time per passage and speed MAE per cell, plus counts at SNR 4/8.
 
@@ -281,7 +313,8 @@ def main() -> None:
     ap.add_argument("--count-n", type=int, default=200, help="passages per counting cell")
     ap.add_argument("--variant", choices=("improved", "thesis"), default="improved")
     ap.add_argument("--only", default="speed,crossing,counts,noise,ch4,timing",
-                    help="comma list of: speed,crossing,counts,noise,ch4,timing,perf")
+                    help="comma list of: speed,crossing,counts,noise,ch4,timing,perf,grid")
+    ap.add_argument("--runs", type=int, default=40, help="timed runs per passage (grid)")
     a = ap.parse_args()
     text = Path(a.thesis).read_text(encoding="utf-8")
     tabs = {8: parse_layout_table(text, "Table 3.8:"), 4: parse_layout_table(text, "Table 3.10:")}
@@ -292,6 +325,8 @@ def main() -> None:
     layouts = list(LAYOUTS) if a.full else [1, 2, 6, 7, 11, 16]
     count_n = 1000 if a.full else a.count_n
     only = set(a.only.split(","))
+    if "grid" in only:
+        bench_timing_grid(src, a.runs)
     if "perf" in only:
         bench_perf(fda, src, a.n)
     if "timing" in only:

@@ -32,6 +32,20 @@ def test_max_psd_matches_shorttimefft(kind, L, overlap, fmax):
     np.testing.assert_allclose(fast, 10 * np.log10(S.max(axis=1)), atol=1e-9)
 
 
+@pytest.mark.parametrize("kind,L,overlap", [("bartlett", 12, 0.9), ("bartlett", 43, 0.9),
+                                             ("taylor", 20, 0.7)])
+def test_max_psd_at_slices_matches_full_curve(kind, L, overlap):
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(3, 501))
+    st = K.make_stft(kind, L, overlap, 1000.0)
+    full = K.max_psd_db(st, X)
+    rows = rng.integers(0, 3, size=(7, 5))
+    sl = rng.integers(0, full.shape[1], size=(7, 5))
+    sl[0, :2] = [0, full.shape[1] - 1]                 # both ends (zero padding)
+    np.testing.assert_allclose(K.max_psd_db_at(st, X, rows, sl), full[rows, sl], rtol=0,
+                               atol=1e-9)
+
+
 def test_taylor_window_side_lobes():
     st = K.make_stft("taylor", 64, 0.4, 1000.0, taylor_sll_db=50.0)
     W = np.abs(np.fft.rfft(st.win, 64 * 64))
@@ -244,6 +258,18 @@ def test_clean_manchester_all_estimates(speed):
     for sid in p.station.ids:
         assert est[f"max_psd_db/{sid}"].shape == est[f"max_psd_t_s/{sid}"].shape
     assert est["threshold_db"] <= -1.0
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_sample_names_the_signal(bad):
+    p = synthetic_passage(speed=20.0, sleepers=(64, 65), snr_db=8, seed=0)
+    k = len(p.signals) - 1
+    x = p.signals[k].samples.copy()
+    x[len(x) // 2] = bad
+    sigs = list(p.signals)
+    sigs[k] = Signal(sigs[k].sensor, sigs[k].fs, sigs[k].t0_ns, x)
+    with pytest.raises(AnalyzerError, match=repr(sigs[k].sensor.id)):
+        FDA().run(Passage(p.station, sigs, truth=p.truth), {})
 
 
 def test_direction_minus_one():
@@ -521,8 +547,9 @@ def _pulse_train(T, a, v, tt, c):
     return c + sum(ai * _bump_table(v * (tt - ti)) for ti, ai in zip(T, a))
 
 
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
 @pytest.mark.parametrize("noise", [0.0, 0.05])
-def test_fit_crossing_times_recovers_overlapping_pulses(noise):
+def test_fit_crossing_times_recovers_overlapping_pulses(noise, backend):
     from scipy.optimize import least_squares
 
     fs, v = 500.0, 20.0
@@ -537,8 +564,10 @@ def test_fit_crossing_times_recovers_overlapping_pulses(noise):
     G = np.tile(_bump_table(grid), (2, 1))
     dG = np.gradient(G, dxi, axis=-1)
     T0 = true + 0.0015                                    # the damping lag the peak shows
+    if backend == "numba":
+        pytest.importorskip("numba")
     T, info = K.fit_crossing_times(Y, 0.0, 1 / fs, T0, np.full(2, v), xi0, dxi, G, dG, 4.0,
-                                   iterations=20, tol_s=1e-9)
+                                   iterations=20, tol_s=1e-9, backend=backend)
     assert np.all(info["rss"] <= info["rss0"])
     if noise == 0.0:
         np.testing.assert_allclose(T, true, atol=2e-6)
@@ -560,6 +589,78 @@ def test_fit_crossing_times_recovers_overlapping_pulses(noise):
         # require a minimum within 0.5 % of scipy's and times within half a sample of it
         assert info["rss"][j] <= 2.0 * sol.cost * 1.005
         np.testing.assert_allclose(T[:, j], sol.x[:2], atol=0.5 / fs)
+
+
+def _random_fit_problem(rng, n_rows, n_axles, noise):
+    """Rows = (cluster, position) batches as FDA builds them: random times, speeds, amplitudes."""
+    xi0, dxi = -4.0, 0.005
+    grid = xi0 + dxi * np.arange(1601)
+    n_tpl = 3
+    G = np.stack([_bump_table(grid * s) for s in rng.uniform(0.8, 1.25, n_tpl)])
+    dG = np.gradient(G, dxi, axis=-1)
+    rows = rng.integers(0, n_tpl, n_rows)
+    fs = float(rng.choice([250.0, 500.0, 1000.0]))
+    tt = np.arange(int(1.6 * fs)) / fs
+    v = rng.uniform(5.0, 40.0, n_axles)
+    gaps = rng.uniform(1.5, 3.0, n_axles - 1) / v[1:] if n_axles > 1 else np.zeros(0)
+    base = 0.6 + np.concatenate([[0.0], np.cumsum(gaps)])
+    true = base[:, None] + rng.uniform(0.0, 0.05, (1, n_rows))
+    amps = rng.uniform(0.5, 1.5, (n_axles, n_rows))
+    Y = np.stack([rng.normal() * 0.1 + sum(amps[i, j] * _bump_table(v[i] * (tt - true[i, j]))
+                                           for i in range(n_axles)) for j in range(n_rows)])
+    Y = Y + noise * rng.normal(size=Y.shape)
+    T0 = true + rng.uniform(-0.15, 0.15, true.shape) / v[:, None]
+    return Y, 1.0 / fs, T0, v, xi0, dxi, G, dG, rows
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fit_crossing_times_numba_matches_numpy_reference(seed):
+    """The numba row loop takes the same Gauss-Newton path as the batched numpy reference."""
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(100 + seed)
+    n_rows, n_axles = int(rng.integers(1, 7)), int(rng.integers(1, 4))
+    Y, dt, T0, v, xi0, dxi, G, dG, rows = _random_fit_problem(rng, n_rows, n_axles,
+                                                             noise=[0.0, 0.05, 0.3][seed % 3])
+    kw = dict(iterations=int(rng.integers(1, 9)), tol_s=1e-3 / v.max(), template_rows=rows)
+    Tn, fn = K.fit_crossing_times(Y, 0.0, dt, T0, v, xi0, dxi, G, dG, 4.0, backend="numba", **kw)
+    Tr, fr = K.fit_crossing_times(Y, 0.0, dt, T0, v, xi0, dxi, G, dG, 4.0, backend="numpy", **kw)
+    assert fn["iterations"] == fr["iterations"]
+    assert np.abs(Tn - T0).max() > 1e-6                       # the fit did move the times
+    np.testing.assert_allclose(Tn, Tr, rtol=0, atol=1e-9)    # s (1e-6 ms)
+    np.testing.assert_allclose(fn["rss0"], fr["rss0"], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fn["rss"], fr["rss"], rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(fn["amplitudes"], fr["amplitudes"], rtol=1e-6, atol=1e-9)
+    # per-row templates given explicitly are the same problem
+    Te, _ = K.fit_crossing_times(Y, 0.0, dt, T0, v, xi0, dxi, G[rows], dG[rows], 4.0,
+                                 backend="numba", iterations=kw["iterations"], tol_s=kw["tol_s"])
+    np.testing.assert_array_equal(Te, Tn)
+
+
+def test_fit_crossing_times_backend_checked():
+    with pytest.raises(ValueError):
+        K.fit_crossing_times(np.zeros((1, 10)), 0.0, 1e-3, np.zeros((1, 1)), np.ones(1), -4.0,
+                             0.005, np.zeros((1, 5)), np.zeros((1, 5)), 4.0, backend="gpu")
+
+
+def test_axle_slownesses_match_per_axle_fit():
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        na, npos = int(rng.integers(1, 8)), int(rng.integers(1, 6))
+        x = np.sort(rng.uniform(0.0, 5.0, npos))
+        if rng.random() < 0.2:
+            x[:] = x[0]                               # one position only: no slowness
+        T = rng.normal(size=(na, npos))
+        T[rng.random(T.shape) < 0.25] = np.nan
+        ref = np.array([K.fit_constant_speed(T[i:i + 1], x)[0] for i in range(na)])
+        np.testing.assert_array_equal(K.axle_slownesses(T, x), ref)
+
+
+def test_axle_clusters_split_at_wide_gaps():
+    T = np.array([[0.0, 0.1], [0.128, np.nan], [1.0, 1.1], [1.2, 1.3], [5.0, 5.1]])
+    v = np.full(5, 20.0)                               # gaps: 1.6, 18.4, 4.0, 76 m (2 hw = 8 m)
+    got = K.axle_clusters(T, v, 4.0)
+    assert [c.tolist() for c in got] == [[0, 1], [2, 3], [4]]
+    assert K.axle_clusters(np.zeros((0, 2)), np.zeros(0), 4.0) == []
 
 
 def test_accelerating_times_exact():
@@ -605,6 +706,22 @@ def test_model_crossing_times_noisy_better_than_peak(sim_l3):
         e_new.append(_max_dt(new.run(q, {}).summary, p.truth))
         e_old.append(_max_dt(old.run(q, {}).summary, p.truth))
     assert np.mean(e_new) < 0.5 * np.mean(e_old)
+
+
+def test_model_times_same_without_numba(sim_l3, monkeypatch):
+    """The numpy reference (used when numba is missing) gives the times of the numba kernel."""
+    pytest.importorskip("numba")
+    sim, p = sim_l3
+    q = sim.add_noise(p, 8.0, 1)
+    fast = FDA(model_cache_dir="").run(q, {})
+    assert K._GN_KERNEL                                  # the numba kernel was used
+    monkeypatch.setattr(K, "_gn_kernel", lambda required=False: None)
+    ref = FDA(model_cache_dir="").run(q, {})
+    assert ref.estimates["crossing_time_method"] == fast.estimates["crossing_time_method"] \
+        == "model:dynamic+fit"
+    for k in p.truth["axle_times_s"]:
+        np.testing.assert_allclose(fast.estimates[f"axle_times_s/{k}"],
+                                   ref.estimates[f"axle_times_s/{k}"], rtol=0, atol=1e-9)
 
 
 def test_model_falls_back_without_simulator(sim_l3, monkeypatch):
