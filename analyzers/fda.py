@@ -643,9 +643,9 @@ class FDA(Analyzer):
         speed = float(kin["speed"])
         v_ax = np.asarray(kin["axle_speeds"], float)
         v_ax = np.where(np.isfinite(v_ax) & (v_ax > 0), v_ax, speed)
-        from railrec.analyzers.wim import _lowpass_from_info
+        from railrec.analyzers.wim_basis import chain_lowpass_hz
 
-        lowpass = _lowpass_from_info(passage)
+        lowpass = chain_lowpass_hz(passage)
         # templates change by far less than the noise over 0.1 % of speed: cached per step
         st = passage.station
         key = (st.name, tuple((g.kind, g.x, tuple(g.ids)) for g in groups),

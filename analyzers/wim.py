@@ -44,6 +44,7 @@ from railrec.analyzers.wim_basis import (
     BasisCache,
     BasisProvider,
     SensorGeometry,
+    chain_lowpass_hz,
     default_cache_dir,
     model_shift,
     shared_cache,
@@ -293,7 +294,7 @@ class WIM(Analyzer):
             vehicles = _vehicles(fda, summary, n_ax)
         lowpass = c.lowpass_hz
         if lowpass is None:
-            lowpass = _lowpass_from_info(passage)
+            lowpass = chain_lowpass_hz(passage)
         track = dict(passage.station.track or {})
         if abs(passage.station.sleeper_pitch_m - 0.6) > 1e-12 and "pitch" not in track:
             track["pitch"] = passage.station.sleeper_pitch_m
@@ -658,18 +659,6 @@ def _vehicles(fda: Mapping[str, Any], summary: Mapping[str, Any], n_ax: int) -> 
         logger.warning("wim: fda vehicles exceed the axle count; using one vehicle")
         return [{"first_axle": 1, "axle_count": n_ax}]
     return out
-
-
-def _lowpass_from_info(passage: Passage) -> float | None:
-    """Cut frequency of a simulated passage's measurement chain, if recorded."""
-    places = [passage.info, passage.info.get("simulation") or {}, passage.info.get("params") or {},
-              (passage.truth or {}).get("simulation") or {}, passage.truth or {}]
-    for d in places:
-        if isinstance(d, Mapping):
-            for key in ("lowpass_hz", "f_n_hz", "cutoff_hz"):
-                if d.get(key) is not None:
-                    return float(d[key])
-    return None
 
 
 def _r(a: np.ndarray, nd: int) -> list[float]:

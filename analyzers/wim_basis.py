@@ -195,6 +195,25 @@ def _probes(sensors: Sequence[SensorGeometry], shift_m: float) -> list[Any]:
             for s in sensors]
 
 
+def chain_lowpass_hz(passage: Any) -> float | None:
+    """Cut frequency (Hz) of a passage's measurement-chain low-pass, if the passage records it.
+
+    Looked up in the passage info, its ``simulation``/``params`` tables and the ground truth
+    (keys ``lowpass_hz``, ``f_n_hz``, ``cutoff_hz``); None when absent (measured data: the
+    analyzers' own ``lowpass_hz`` option then decides). Shared by WIM and FDA's crossing model.
+    """
+    info = passage.info or {}
+    truth = passage.truth or {}
+    places = [info, info.get("simulation") or {}, info.get("params") or {},
+              truth.get("simulation") or {}, truth]
+    for d in places:
+        if isinstance(d, Mapping):
+            for key in ("lowpass_hz", "f_n_hz", "cutoff_hz"):
+                if d.get(key) is not None:
+                    return float(d[key])
+    return None
+
+
 def model_shift(sleeper_origin_m: float, pitch_m: float) -> float:
     """Shift ``x_model - x_station`` that puts the station's sleepers on the model's grid.
 
