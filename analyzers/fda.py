@@ -230,7 +230,9 @@ class FDAConfig:
     model_iterations : int — maximum Gauss–Newton iterations
     model_max_shift_m : float — a fitted time that moves its axle more than this (m) from the
         ``refine`` estimate, or whose amplitude is not positive, is not used (that estimate kept)
-    model_bucket_ratio : float — ratio of neighbouring speeds of dynamic bases (blended)
+    model_bucket_ratio : float — ratio of neighbouring speeds of dynamic bases (blended);
+        1.2 (v1.3.1; 1.05 in v1.3.0) builds 3.7x fewer bases on a new site at the same
+        noise-free timing error (<= 0.0063 ms on L6, 3.3-77.7 m/s, for 1.05 and 1.2 alike)
     model_cache_dir : str or None — basis cache directory (None: WIM's default disk cache,
         ``""``: memory only)
     crossing_times : str — reported crossing times: "fit" (v1.3: the times predicted by the
@@ -280,7 +282,7 @@ class FDAConfig:
     model_step_m: float = 0.05
     model_iterations: int = 6
     model_max_shift_m: float = 0.3
-    model_bucket_ratio: float = 1.05
+    model_bucket_ratio: float = 1.2
     model_cache_dir: str | None = None
     crossing_times: CrossingTimes = "fit"
 
@@ -376,7 +378,7 @@ class FDA(Analyzer):
     """
 
     name: ClassVar[str] = "fda"
-    version: ClassVar[str] = "1.3.0"
+    version: ClassVar[str] = "1.3.1"
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
