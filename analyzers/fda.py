@@ -230,6 +230,14 @@ class FDAConfig:
     model_iterations : int — maximum Gauss–Newton iterations
     model_max_shift_m : float — a fitted time that moves its axle more than this (m) from the
         ``refine`` estimate, or whose amplitude is not positive, is not used (that estimate kept)
+    model_max_residual : float — goodness-of-fit gate (v1.4): the model times are used only if
+        no fitted window leaves a residual that is both significant against the white noise of
+        its signal (chi² per sample above 1 + ``model_chi2_sigma`` · sqrt(2 / n)) and larger
+        than this fraction of the signal's range in rms beyond the noise. A station whose track
+        model does not describe the site (other track, other sensor response) then keeps the
+        signal estimate instead of model-biased times. Matched simulated passages leave
+        <= 0.7 % noise-free; the mismatches met in tests leave 2.7-27 %.
+    model_chi2_sigma : float — significance of that test in standard deviations of chi²
     model_bucket_ratio : float — ratio of neighbouring speeds of dynamic bases (blended);
         1.2 (v1.3.1; 1.05 in v1.3.0) builds 3.7x fewer bases on a new site at the same
         noise-free timing error (<= 0.0063 ms on L6, 3.3-77.7 m/s, for 1.05 and 1.2 alike)
@@ -282,6 +290,8 @@ class FDAConfig:
     model_step_m: float = 0.05
     model_iterations: int = 6
     model_max_shift_m: float = 0.3
+    model_max_residual: float = 0.015
+    model_chi2_sigma: float = 4.0
     model_bucket_ratio: float = 1.2
     model_cache_dir: str | None = None
     crossing_times: CrossingTimes = "fit"
@@ -324,7 +334,8 @@ class FDAConfig:
                      "default_speed_mps", "accel_sigma", "bogie_max_m", "position_tol_m",
                      "refine_halfwidth", "resolve_below_per_m", "resolve_min_spacing_m",
                      "resolve_beta_per_m", "decimate_oversample", "model_halfwidth_m",
-                     "model_step_m", "model_max_shift_m"):
+                     "model_step_m", "model_max_shift_m", "model_max_residual",
+                     "model_chi2_sigma"):
             if not getattr(self, name) > 0:
                 raise AnalyzerError(f"fda: {name}={getattr(self, name)!r} must be > 0")
         if not self.min_speed_mps < self.max_speed_mps:
@@ -378,7 +389,7 @@ class FDA(Analyzer):
     """
 
     name: ClassVar[str] = "fda"
-    version: ClassVar[str] = "1.3.1"
+    version: ClassVar[str] = "1.4.0"
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
@@ -676,8 +687,10 @@ class FDA(Analyzer):
         scale[scale == 0] = 1.0
         Y = Y / scale
         t0 = (q - 1) / (2.0 * fs)
+        # white-noise variance of each row (robust, from first differences)
+        noise_var = (1.4826 * np.median(np.abs(np.diff(Y, axis=1)), axis=1)) ** 2 / 2.0
         out = T.copy()
-        its, rss_ratio = 0, []
+        its, rss_ratio, rel_rms, chi2, misfit = 0, [], [], [], []
         npos = T.shape[1]
         clusters = K.axle_clusters(T, v_ax, cfg.model_halfwidth_m)
         # independent clusters of equal size are batched: rows = (cluster, position)
@@ -698,10 +711,29 @@ class FDA(Analyzer):
                 out[c] = Tn[:, k * npos:(k + 1) * npos]
             its = max(its, fi["iterations"])
             rss_ratio.extend((fi["rss"] / np.where(fi["rss0"] > 0, fi["rss0"], 1.0)).tolist())
+            nw = K._fit_windows(Yb, t0, q / fs, T0, V, cfg.model_halfwidth_m)[0].shape[1]
+            var_row = np.tile(noise_var, len(cls))
+            ms = fi["rss"] / nw                                   # residual mean square per row
+            c2 = ms / np.maximum(var_row, 1e-30)
+            excess = np.sqrt(np.maximum(ms - var_row, 0.0))        # beyond the noise, / range
+            bad = (c2 > 1.0 + cfg.model_chi2_sigma * math.sqrt(2.0 / nw)) \
+                & (excess > cfg.model_max_residual)
+            rel_rms.extend(np.sqrt(ms).tolist())
+            chi2.extend(c2.tolist())
+            misfit.extend(excess[bad].tolist())
             if not ok.all():
                 logger.debug("fda: %d model crossing time(s) rejected", int((~ok).sum()))
+        if misfit:
+            info.update(fallback=f"the station model does not fit the signals ({len(misfit)} "
+                                 f"window(s), residual up to {100 * max(misfit):.1f} % of the "
+                                 "signal range beyond the noise)",
+                        basis=digest, residual_chi2=float(np.max(chi2)))
+            logger.debug("fda: %s", info["fallback"])
+            return None
         info.update(method=f"model:{cfg.model_basis}", basis=digest, decimation=q,
                     iterations=its, residual_ratio=float(np.max(rss_ratio)) if rss_ratio else 1.0,
+                    residual_rms=float(np.max(rel_rms)) if rel_rms else 0.0,
+                    residual_chi2=float(np.max(chi2)) if chi2 else 0.0,
                     lowpass_hz=lowpass)
         return out
 

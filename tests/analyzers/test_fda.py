@@ -697,6 +697,33 @@ def test_model_crossing_times_unbiased_on_simulated_passage(sim_l3):
     assert new.summary["axle_count"] == 4
 
 
+def test_model_that_does_not_fit_the_site_falls_back(sim_l3):
+    """Signals the station model cannot describe (here: quasi-static synthetic pulses read as
+    rail strain) keep the signal estimate; matched noisy passages keep the model."""
+    from railrec.passage import Passage, Signal
+    from railrec.station import Sensor, Station
+
+    sim, clean = sim_l3
+    for snr in (None, 8):
+        p = synthetic_passage(speed=15.4 / 3.6, sleepers=(64, 72), fs=2500.0, snr_db=snr, seed=1)
+        sens = [Sensor(id=s.id, kind="strain_gauge", position_m=s.sensor.position_m,
+                       rail=s.sensor.rail, unit="ustrain") for s in p.signals]
+        q = Passage(Station("site", tuple(sens)),
+                    [Signal(se, s.fs, s.t0_ns, s.samples * 1e-9) for se, s in zip(sens, p.signals)],
+                    truth=p.truth)
+        r = FDA(model_cache_dir="").run(q, {})
+        ref = FDA(crossing_model="never").run(q, {})
+        assert "does not fit" in r.estimates["crossing_time_model"]["fallback"]
+        assert r.estimates["crossing_time_method"] == "signal+fit"
+        for k in q.truth["axle_times_s"]:
+            np.testing.assert_array_equal(r.estimates[f"axle_times_s/{k}"],
+                                          ref.estimates[f"axle_times_s/{k}"])
+    for seed in range(4):
+        r = FDA(model_cache_dir="").run(sim.add_noise(clean, 4.0, seed), {})
+        assert r.estimates["crossing_time_model"]["fallback"] is None
+        assert r.estimates["crossing_time_model"]["residual_chi2"] < 2.0
+
+
 def test_model_crossing_times_noisy_better_than_peak(sim_l3):
     sim, p = sim_l3
     new, old = FDA(model_cache_dir=""), FDA(crossing_model="never", crossing_times="measured")
