@@ -191,7 +191,8 @@ def bench_noise_only(fda, src, n):
 
 def bench_chapter4(fda, src):
     v = 15.4 / 3.6
-    print("\n## Chapter-4 composite train (loco 6 + wagon 2 + wagon 4), 2 gauges 4.8 m, 2.5 kHz")
+    print("\n## Chapter-4 composite train (loco 6 + wagon 2 + wagon 4), 2 gauges 4.8 m, 2.5 kHz "
+          "(synthetic quasi-static pulses: the station model does not fit, FDA falls back)")
     from tests.synthetic import synthetic_passage
     from railrec.passage import Passage, Signal
     from railrec.station import Sensor, Station
@@ -209,6 +210,33 @@ def bench_chapter4(fda, src):
         print(f"SNR {snr}: axles {s['axle_count']}/12, speed error {sp_err:+.3f} % (target 0.2), "
               f"max spacing error {spacing * 100:.1f} cm (target 5), vehicles "
               f"{[vh['axle_count'] for vh in s['vehicles']]}")
+
+
+def bench_chapter4_simulated(fda) -> None:
+    """The chapter-4 train simulated with rail strain gauges (the station model fits the site)."""
+    try:
+        from railrec.simulate import add_noise, simulate
+    except ImportError:
+        return
+    v = 15.4 / 3.6
+    print("\n## Chapter-4 train simulated (railrec.simulate, strain gauges s64/s72, 4.8 m, 2.5 kHz)")
+    c = simulate(train="chapter4", speed_mps=v, layout=[64, 72], kind="strain_gauge", fs=2500.0,
+                 seed=1)
+    ax = np.asarray(c.truth["axle_positions_m"])
+    for snr in (None, 20, 8):
+        q = c if snr is None else add_noise(c, snr, 3)
+        r = fda.run(q, {})
+        s = r.summary
+        if s["axle_count"] != len(ax):
+            print(f"SNR {snr}: axles {s['axle_count']}/{len(ax)}")
+            continue
+        sp = np.abs(np.abs(np.array(s["axle_spacing_m"])) - np.abs(np.diff(ax))).max()
+        dt = max(float(np.max(np.abs(np.asarray(s["axle_times_s"][k]) - np.asarray(tt))))
+                 for k, tt in c.truth["axle_times_s"].items())
+        print(f"SNR {snr}: axles {s['axle_count']}/{len(ax)}, speed error "
+              f"{100 * (s['speed_mps'] - v) / v:+.3f} % (target 0.2), max spacing error "
+              f"{100 * sp:.1f} cm (target 5), max crossing-time error {1e3 * dt:.2f} ms, vehicles "
+              f"{[vh['axle_count'] for vh in s['vehicles']]}, {r.estimates['crossing_time_method']}")
 
 
 def bench_timing(fda, src):
@@ -333,6 +361,7 @@ def main() -> None:
         bench_timing(fda, src)
     if "ch4" in only:
         bench_chapter4(fda, src)
+        bench_chapter4_simulated(fda)
     if "noise" in only:
         bench_noise_only(fda, src, 1000)
     if "crossing" in only:
