@@ -1417,6 +1417,10 @@ class _Report:
             if s.estimate_seconds is not None:
                 rows.append(["estimated wall time at start", f"{s.estimate_seconds / 60:.2f} min"])
         rows.append(["machine", _machine()])
+        versions = ", ".join(f"{n} {d.get('version', '?')}" for n, d in
+                             sorted(self.plan.fingerprint.items()) if isinstance(d, Mapping))
+        if versions:
+            rows.append(["analyzer versions", versions])
         for g in self.c.groups:
             rows.append([f"group `{g.name}`",
                          f"{len(g.layouts)} layouts × {len(g.speeds_mps)} speeds × "

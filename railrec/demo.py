@@ -87,8 +87,10 @@ def _print_validation_summary(echo: Callable[[str], None]) -> None:
     echo("")
     echo("validation campaigns (committed reports; rerun with `railrec campaign PRESET -o DIR`):")
     for rep in reports:
-        echo(f"  {rep}")
         lines = rep.read_text().splitlines()
+        versions = next((ln.strip("| ").split("|")[-1].strip() for ln in lines
+                         if ln.startswith("| analyzer versions |")), None)
+        echo(f"  {rep}" + (f" ({versions})" if versions else ""))
         try:
             i = next(k for k, ln in enumerate(lines) if ln.startswith("## Summary"))
         except StopIteration:
