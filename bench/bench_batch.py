@@ -96,9 +96,13 @@ def read_rate(archive: Path) -> tuple[float, int]:
     return len(files) / dt, samples // max(1, len(files))
 
 
-def run_cli(*args: str) -> tuple[float, dict]:
+def run_cli(*args: str, cache_home: Path | None = None) -> tuple[float, dict]:
+    """Run the CLI; ``cache_home`` = XDG_CACHE_HOME (FDA/WIM response bases on disk)."""
+    env = dict(os.environ)
+    if cache_home is not None:
+        env["XDG_CACHE_HOME"] = str(cache_home)
     t0 = time.perf_counter()
-    res = subprocess.run(_railrec() + list(args), capture_output=True, text=True)
+    res = subprocess.run(_railrec() + list(args), capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t0
     if res.returncode not in (0, 1):
         raise RuntimeError(f"railrec {' '.join(args)} failed: {res.stderr}")
@@ -120,22 +124,27 @@ def main() -> None:
     origin = build_archive(tmp, args.n, args.distinct)
     setup_s = time.perf_counter() - t0
     base = tmp / "archive"
-    a1, a2 = tmp / "jobs1", tmp / "jobs2"
-    shutil.copytree(base, a1)
-    shutil.copytree(base, a2)
+    a1, a2, a3 = tmp / "jobs1", tmp / "jobs2", tmp / "jobs2-warm"
+    for a in (a1, a2, a3):
+        shutil.copytree(base, a)
+    # FDA's crossing model builds a response basis per speed bucket on first use and keeps it
+    # on disk: the first runs start from an empty cache (a fresh machine), "warm" reuses it
+    c1, c2 = tmp / "cache-jobs1", tmp / "cache-jobs2"
 
     ceiling, n_samples = read_rate(base)
     ceiling_2, _ = read_rate(base)  # warm page cache: take the better of two
     ceiling = max(ceiling, ceiling_2)
 
     w1, r1 = run_cli("batch", str(a1), "--with", "tda,fda", "--jobs", "1", "--json",
-                     "--no-progress")
+                     "--no-progress", cache_home=c1)
     w2, r2 = run_cli("batch", str(a2), "--with", "tda,fda", "--jobs", "2", "--json",
-                     "--no-progress")
+                     "--no-progress", cache_home=c2)
+    w3, r3 = run_cli("batch", str(a3), "--with", "tda,fda", "--jobs", "2", "--json",
+                     "--no-progress", cache_home=c2)
     wr, rr = run_cli("batch", str(a2), "--with", "tda,fda", "--jobs", "2", "--json",
-                     "--no-progress")
+                     "--no-progress", cache_home=c2)
     wr1, rr1 = run_cli("batch", str(a1), "--with", "tda,fda", "--jobs", "1", "--json",
-                       "--no-progress")
+                       "--no-progress", cache_home=c1)
     cat = tmp / "catalog.sqlite"
     from railrec.catalog import build
 
@@ -154,7 +163,11 @@ def main() -> None:
         "batch_jobs2": {"wall_s": round(w2, 2), "internal_s": r2["seconds"],
                         "per_s_wall": round(args.n / w2, 1), "processed": r2["processed"],
                         "failed": r2["failed"]},
+        "batch_jobs2_warm": {"wall_s": round(w3, 2), "internal_s": r3["seconds"],
+                             "per_s_wall": round(args.n / w3, 1), "processed": r3["processed"],
+                             "failed": r3["failed"]},
         "jobs2_fraction_of_ceiling": round(args.n / w2 / ceiling, 3),
+        "jobs2_warm_fraction_of_ceiling": round(args.n / w3 / ceiling, 3),
         "rerun_jobs2": {"wall_s": round(wr, 2), "skipped": rr["skipped"],
                         "speedup_vs_first": round(w2 / wr, 1)},
         "rerun_jobs1": {"wall_s": round(wr1, 2), "skipped": rr1["skipped"],
@@ -169,12 +182,13 @@ def main() -> None:
         print(f"archive: {args.n} passages ({args.distinct} distinct, {origin}), "
               f"{n_samples} samples each; built in {setup_s:.1f} s; load avg {res['load_avg']}")
         print(f"read+decode ceiling (1 process): {ceiling:8.1f} passages/s")
-        for k in ("batch_jobs1", "batch_jobs2"):
+        for k in ("batch_jobs1", "batch_jobs2", "batch_jobs2_warm"):
             r = res[k]
             print(f"{k:>12}: {r['per_s_wall']:8.1f} passages/s (wall {r['wall_s']} s incl. "
                   f"start-up, internal {r['internal_s']:.2f} s, processed {r['processed']}, "
                   f"failed {r['failed']})")
-        print(f"jobs=2 / ceiling: {100 * res['jobs2_fraction_of_ceiling']:.0f} % (target >= 50 %)")
+        print(f"jobs=2 / ceiling: {100 * res['jobs2_fraction_of_ceiling']:.0f} % cold basis cache, "
+              f"{100 * res['jobs2_warm_fraction_of_ceiling']:.0f} % warm (target >= 50 %)")
         print(f"unchanged re-run: jobs=2 {wr:.2f} s ({res['rerun_jobs2']['speedup_vs_first']}x "
               f"faster), jobs=1 {wr1:.2f} s ({res['rerun_jobs1']['speedup_vs_first']}x faster) "
               f"(target >= 20x)")

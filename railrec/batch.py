@@ -625,6 +625,25 @@ def _run_inprocess(pipe: "Pipeline", paths: Sequence[str], force: bool,
     return out
 
 
+def _preload_modules(names: list[str] | None) -> list[str]:
+    """Modules the forkserver imports once, so that every worker starts with them loaded.
+
+    railrec's I/O and framework, numpy/scipy, numba (the simulator's and FDA's compiled
+    kernels), and the module of every requested (None: installed) analyzer. A module that
+    cannot be imported is skipped by the forkserver.
+    """
+    from railrec.analysis import available
+
+    mods = ["numpy", "scipy.fft", "scipy.signal", "scipy.linalg", "numba", "railrec.analysis",
+            "railrec.mcapio", "railrec.batch"]
+    eps = available()
+    for name in (names if names is not None else list(eps)):
+        ep = eps.get(name)
+        if ep is not None:
+            mods.append(ep.value.split(":")[0].strip())
+    return list(dict.fromkeys(mods))
+
+
 def _run_pool(paths: Sequence[str], jobs: int, names: list[str] | None,
               settings: dict[str, dict[str, Any]] | None, calibration: str | None,
               force: bool, on_outcome: Callable[[Any], None]) -> list[Any]:
@@ -636,7 +655,7 @@ def _run_pool(paths: Sequence[str], jobs: int, names: list[str] | None,
         os.environ.setdefault(var, "1")
     ctx = mp.get_context("forkserver" if sys.platform.startswith("linux") else "spawn")
     if ctx.get_start_method() == "forkserver":
-        ctx.set_forkserver_preload(["railrec.analysis", "railrec.mcapio", "railrec.batch"])
+        ctx.set_forkserver_preload(_preload_modules(names))
     results: dict[str, Any] = {}
     chunks = _chunks(paths, _chunk_size(len(paths), jobs))
     with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
