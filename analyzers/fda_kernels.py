@@ -875,6 +875,27 @@ def axle_clusters(T: np.ndarray, speeds: np.ndarray, halfwidth_m: float) -> list
     return [np.arange(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
 
 
+def _fit_setup(Y, t0: float, dt: float, T0, speeds, halfwidth_m: float,
+               max_step_s: float | None):
+    """Common start of both fit implementations: (T, v, info, y, tt, max_step_s).
+
+    ``y`` is None (nothing to fit: no axle or no sample) with ``T`` = a copy of ``T0``.
+    """
+    Y = np.atleast_2d(np.asarray(Y, float))
+    T = np.array(T0, float, copy=True)
+    nr, n = Y.shape
+    na = T.shape[0]
+    v = np.broadcast_to(np.asarray(speeds, float).reshape(na, -1), (na, nr))
+    info: dict = {"iterations": 0, "rss0": np.zeros(nr), "rss": np.zeros(nr),
+                  "amplitudes": np.zeros((na, nr))}
+    if na == 0 or n == 0:
+        return T, v, info, None, None, max_step_s
+    y, tt = _fit_windows(Y, t0, dt, T, v, halfwidth_m)
+    if max_step_s is None:
+        max_step_s = 0.25 * float(np.min(halfwidth_m / v))
+    return T, v, info, y, tt, max_step_s
+
+
 def _fit_windows(Y: np.ndarray, t0: float, dt: float, T: np.ndarray, v: np.ndarray,
                  halfwidth_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Samples and times of the fitted window of every row (shared by both fit implementations).
@@ -952,18 +973,10 @@ def fit_crossing_times(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray, spee
             G, dG = np.asarray(G)[template_rows], np.asarray(dG)[template_rows]
         return fit_crossing_times_numpy(Y, t0, dt, T0, speeds, xi0, dxi, G, dG, halfwidth_m,
                                         iterations=iterations, tol_s=tol_s, max_step_s=max_step_s)
-    Y = np.atleast_2d(np.asarray(Y, float))
-    T = np.array(T0, float, copy=True)
-    nr, n = Y.shape
-    na = T.shape[0]
-    v = np.broadcast_to(np.asarray(speeds, float).reshape(na, -1), (na, nr))
-    info: dict = {"iterations": 0, "rss0": np.zeros(nr), "rss": np.zeros(nr),
-                  "amplitudes": np.zeros((na, nr))}
-    if na == 0 or n == 0:
+    T, v, info, y, tt, max_step_s = _fit_setup(Y, t0, dt, T0, speeds, halfwidth_m, max_step_s)
+    if y is None:
         return T, info
-    y, tt = _fit_windows(Y, t0, dt, T, v, halfwidth_m)
-    if max_step_s is None:
-        max_step_s = 0.25 * float(np.min(halfwidth_m / v))
+    nr, na = y.shape[0], T.shape[0]
     rows = (np.arange(nr) if template_rows is None else np.asarray(template_rows)).astype(np.int64)
     Tr = np.ascontiguousarray(T.T)
     C = np.zeros((nr, 1 + na))
@@ -1215,19 +1228,10 @@ def fit_crossing_times_numpy(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray
     (T, info) — fitted times (n_axles, n_rows) in s; info with ``iterations``, ``rss0``, ``rss``
     (per row residual sums of squares before and after) and ``amplitudes`` (n_axles, n_rows)
     """
-    Y = np.atleast_2d(np.asarray(Y, float))
-    T = np.array(T0, float, copy=True)
-    nr, n = Y.shape
-    na = T.shape[0]
-    v = np.broadcast_to(np.asarray(speeds, float).reshape(na, -1), (na, nr))
-    info: dict = {"iterations": 0, "rss0": np.zeros(nr), "rss": np.zeros(nr),
-                  "amplitudes": np.zeros((na, nr))}
-    if na == 0 or n == 0:
+    T, v, info, y, tt, max_step_s = _fit_setup(Y, t0, dt, T0, speeds, halfwidth_m, max_step_s)
+    if y is None:
         return T, info
-    y, tt = _fit_windows(Y, t0, dt, T, v, halfwidth_m)
-    nw = y.shape[1]
-    if max_step_s is None:
-        max_step_s = 0.25 * float(np.min(halfwidth_m / v))
+    nr, na, nw = y.shape[0], T.shape[0], y.shape[1]
     p_lin = 1 + na
     vT = v.T[:, None, :]
     eye = np.eye(p_lin + na)
