@@ -64,12 +64,36 @@ def signed_errors_ms(summary: dict, truth: dict) -> np.ndarray:
     return np.array(out)
 
 
+def relative_errors_pct(summary: dict, truth: dict) -> dict[str, np.ndarray] | None:
+    """{sensor: |t̂ − t| / t per axle in %}, or None when the axle counts differ."""
+    est = summary.get("axle_times_s") or {}
+    out = {}
+    for sid, tt in (truth.get("axle_times_s") or {}).items():
+        te = est.get(sid)
+        if te is None or len(te) != len(tt):
+            return None
+        tt = np.asarray(tt, float)
+        out[sid] = 100.0 * np.abs(np.asarray(te, float) - tt) / tt
+    return out
+
+
+def thesis_e_timax(per_passage: list[dict[str, np.ndarray]], first: str) -> tuple[float, float]:
+    """Thesis eq. 3.2 + 3.6: the Monte Carlo mean of each axle's error, then the max over the
+    axles — on the first measurement sleeper (``first``, as Fig. 3.17) and over all sensors."""
+    if not per_passage:
+        return float("nan"), float("nan")
+    means = {sid: np.mean([pp[sid] for pp in per_passage], axis=0) for sid in per_passage[0]}
+    return float(np.max(means[first])), float(max(np.max(m) for m in means.values()))
+
+
 def run_cell(variants: dict[str, FDA], clean, snr: float, n: int) -> dict[str, dict[str, float]]:
     from railrec.simulate import add_noise
 
     truth = clean.truth
     v_true = float(truth["speed_mps"])
-    acc = {k: {"e": [], "ms": [], "signed": [], "wrong": 0, "sp": [], "t": []} for k in variants}
+    acc = {k: {"e": [], "ms": [], "signed": [], "wrong": 0, "sp": [], "t": [], "rel": []}
+           for k in variants}
+    first = min(truth["axle_times_s"], key=lambda sid: min(truth["axle_times_s"][sid]))
     for seed in range(n):
         noisy = add_noise(clean, snr, seed)
         for name, fda in variants.items():
@@ -84,11 +108,15 @@ def run_cell(variants: dict[str, FDA], clean, snr: float, n: int) -> dict[str, d
             a["e"].append(e)
             a["ms"].append(ms)
             a["signed"].extend(signed_errors_ms(s, truth).tolist())
+            rel = relative_errors_pct(s, truth)
+            if rel is not None:
+                a["rel"].append(rel)
             if s["speed_mps"] is not None:
                 a["sp"].append(abs(s["speed_mps"] - v_true) / v_true * 100)
     out = {}
     for name, a in acc.items():
-        out[name] = {"E": float(np.nanmean(a["e"])) if a["e"] else float("nan"),
+        th_first, th_all = thesis_e_timax(a["rel"], first)
+        out[name] = {"Eth": th_first, "Eth_all": th_all, "E": float(np.nanmean(a["e"])) if a["e"] else float("nan"),
                      "max_ms": float(np.nanmax(a["ms"])) if a["ms"] else float("nan"),
                      "bias_ms": float(np.mean(a["signed"])) if a["signed"] else float("nan"),
                      "wrong": a["wrong"], "speed_mae": float(np.mean(a["sp"])) if a["sp"] else float("nan"),
@@ -115,13 +143,14 @@ def main() -> None:
     print(f"# FDA crossing times vs thesis Tab. 3.7 — FDA {FDA.version}, n={a.n} passages per "
           f"cell, masses {masses} t, 1 kHz load cells")
     beaten = {k: {s: [0, 0] for s in snrs} for k in variants}
+    beaten_th = {k: {s: [0, 0] for s in snrs} for k in variants}
     t_all = time.perf_counter()
     for lay in layouts:
         for snr in snrs:
             print(f"\n## {lay}, SNR {snr:g} dB  (E in %, ours before -> after / thesis target)")
             print("speed |  E_mTimax before  after  target | max E_MTimax before  after  target"
                   " | max|dt| ms before  after | bias ms before  after | wrong b/a | speed MAE % b/a"
-                  " | ms/passage b/a")
+                  " | ms/passage b/a | thesis-definition E_mTimax after: first sleeper, all")
             for v in speeds:
                 cells = {}
                 for m in masses:
@@ -137,7 +166,9 @@ def main() -> None:
                         bias=float(np.mean([cells[m][name]["bias_ms"] for m in masses])),
                         wrong=sum(cells[m][name]["wrong"] for m in masses),
                         sp=float(np.mean([cells[m][name]["speed_mae"] for m in masses])),
-                        t=float(np.median([cells[m][name]["t_ms"] for m in masses])))
+                        t=float(np.median([cells[m][name]["t_ms"] for m in masses])),
+                        Eth=float(np.nanmean([cells[m][name]["Eth"] for m in masses])),
+                        Eth_all=float(np.nanmean([cells[m][name]["Eth_all"] for m in masses])))
                 ref_m = tab.get((snr, "E_mTimax", v))
                 ref_M = tab.get((snr, "E_MTimax_max", v))
                 tgt_m = max(abs(ref_m[0]), FLOOR_PCT) if (lay == "L6" and ref_m) else None
@@ -150,16 +181,23 @@ def main() -> None:
                     if tgt_m is not None:
                         beaten[name][snr][0] += row[name]["Em"] <= tgt_m
                         beaten[name][snr][1] += 1
+                        beaten_th[name][snr][0] += row[name]["Eth"] <= tgt_m
+                        beaten_th[name][snr][1] += 1
                 ts = lambda x: "  -  " if x is None else f"{x:5.2f}"  # noqa: E731
                 print(f"{v:5.0f} | {b['Em']:7.3f}{mark(b['Em'], tgt_m):3s} {f['Em']:7.3f}"
                       f"{mark(f['Em'], tgt_m):3s} {ts(tgt_m)} | {b['EM']:7.3f} {f['EM']:7.3f}"
                       f"{mark(f['EM'], tgt_M):3s} (M={f['M']:g}) {ts(tgt_M)} | {b['ms']:6.2f} "
                       f"{f['ms']:6.2f} | {b['bias']:+6.3f} {f['bias']:+6.3f} | {b['wrong']}/{f['wrong']}"
-                      f" | {b['sp']:.3f}/{f['sp']:.3f} | {b['t']:.1f}/{f['t']:.1f}", flush=True)
+                      f" | {b['sp']:.3f}/{f['sp']:.3f} | {b['t']:.1f}/{f['t']:.1f}"
+                      f" | {f['Eth']:.3f}{mark(f['Eth'], tgt_m):3s} {f['Eth_all']:.3f}", flush=True)
     if "L6" in layouts:
         print("\nTab. 3.7 E_mTimax cells beaten (L6): " + "; ".join(
             f"{name}: " + ", ".join(f"SNR {s:g}: {beaten[name][s][0]}/{beaten[name][s][1]}"
                                     for s in snrs) for name in variants))
+        print("Same with the thesis' definition (eq. 3.2 + 3.6: Monte Carlo mean per axle on the "
+              "first sleeper, then the max over axles): " + "; ".join(
+                  f"{name}: " + ", ".join(f"SNR {s:g}: {beaten_th[name][s][0]}/{beaten_th[name][s][1]}"
+                                          for s in snrs) for name in variants))
     print(f"total {time.perf_counter() - t_all:.0f} s")
 
 
