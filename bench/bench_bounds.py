@@ -1,0 +1,230 @@
+"""Information bounds of the thesis-ch3 grid: which thesis cells no unbiased estimator can beat.
+
+For every cell of the chapter-3 grid (16 layouts × 9 speeds × 5 car-body masses, the
+noise-free passages the campaign simulates) this computes the Cramér–Rao bound of
+
+* the **speed** (Tab. 3.4/3.6/3.8/3.10): every signal p is the same waveform delayed by the
+  slowness q = 1/V times its position x_p, in white noise of the SPEC variance
+  ``σ_p² = mean(s_p²)/10^(SNR/10)``; the waveform and a common time shift are nuisances.
+  Fisher information of q: ``Σ_p E_p (x_p − x̄)²`` with ``E_p = Σ_t ṡ_p(t)² / σ_p²`` and x̄ the
+  E-weighted mean position. Both rails count as separate signals.
+* the **crossing times** on L6 (Tab. 3.7): axle k crosses sleeper j at ``t_k + q·x_j``; each
+  axle's pulse on each signal carries ``E_pk = Σ_window ṡ_p² / σ_p²`` (window = halfway to the
+  neighbouring axles' crossings); unknowns t_1..t_K and q; bound of the crossing time at the
+  first sleeper, relative to the crossing time from the first sample (thesis eq. 3.2).
+
+An efficient unbiased estimator with Gaussian errors has a mean absolute error of
+``sqrt(2/π)·σ_CRB``; that is the number compared here (column ``bound``). The bound assumes
+the waveform is known exactly and ignores the information in the pulse width (which needs an
+exact track model); it is therefore optimistic for the model-free methods of the thesis.
+A thesis cell whose target ``max(|thesis|, 0.05 %)`` is below the bound can only be matched
+by an estimator biased towards that very speed (the thesis' integer lags at lag-lattice
+speeds), not by a better unbiased one.
+
+Ours = the committed campaign tables in ``docs/validation/thesis-ch3/tables``.
+
+Usage::
+
+    python bench/bench_bounds.py [--jobs 2] [--cache DIR] [--out FILE.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import pickle
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TABLES = ROOT / "docs" / "validation" / "thesis-ch3" / "tables"
+FLOOR = 0.05  # SPEC "Targets" floor, %
+MAE_GAUSS = float(np.sqrt(2.0 / np.pi))
+SPEED_TABS = (("tda", 8.0, "3.4"), ("tda", 4.0, "3.6"), ("fda", 8.0, "3.8"), ("fda", 4.0, "3.10"))
+
+
+def _derivative(x: np.ndarray, fs: float) -> np.ndarray:
+    """ds/dt by the spectral derivative (the signals are band-limited)."""
+    n = x.size
+    k = np.fft.rfftfreq(n, 1.0 / fs)
+    return np.fft.irfft(2j * np.pi * k * np.fft.rfft(x), n)
+
+
+def bounds_of(passage, snrs=(8.0, 4.0)) -> dict[str, float]:
+    """Speed and first-sleeper crossing-time bounds (MAE in %) of one noise-free passage."""
+    st = passage.station
+    truth = passage.truth
+    v = float(truth["speed_mps"])
+    sigs = [s for s in passage.signals]
+    pos = np.array([s.sensor.position_m for s in sigs])
+    sids = [s.sensor.id for s in sigs]
+    deriv = [_derivative(np.asarray(s.samples, float), s.fs) for s in sigs]
+    power = np.array([np.mean(np.asarray(s.samples, float) ** 2) for s in sigs])
+    out: dict[str, float] = {}
+    axle_times = truth.get("axle_times_s") or {}
+    first = min(axle_times, key=lambda sid: min(axle_times[sid])) if axle_times else None
+    for snr in snrs:
+        var = power / 10 ** (snr / 10)
+        e = np.array([np.sum(d ** 2) for d in deriv]) / var
+        xbar = np.sum(e * pos) / e.sum()
+        fisher_q = np.sum(e * (pos - xbar) ** 2)
+        out[f"speed_{snr:g}"] = MAE_GAUSS * v / np.sqrt(fisher_q) * 100.0
+        if first is None:
+            continue
+        # crossing times: unknowns (t_1..t_K, q); pulse energies per signal and axle
+        k_ax = len(axle_times[first])
+        n_par = k_ax + 1
+        fim = np.zeros((n_par, n_par))
+        for s, sid, d, vp, xp in zip(sigs, sids, deriv, var, pos):
+            tt = np.asarray(axle_times[sid], float)
+            order = np.argsort(tt)
+            t = np.arange(d.size) / s.fs
+            edges = np.concatenate(([-np.inf], 0.5 * (tt[order][1:] + tt[order][:-1]), [np.inf]))
+            for rank, k in enumerate(order):
+                m = (t >= edges[rank]) & (t < edges[rank + 1])
+                ek = np.sum(d[m] ** 2) / vp
+                g = np.zeros(n_par)
+                g[k] = 1.0
+                g[-1] = xp  # d(t_k + q x_p)
+                fim += ek * np.outer(g, g)
+        cov = np.linalg.inv(fim)
+        x1 = pos[sids.index(first)]
+        t1 = np.asarray(axle_times[first], float)
+        per_axle = []
+        for k in range(k_ax):
+            g = np.zeros(n_par)
+            g[k] = 1.0
+            g[-1] = x1
+            per_axle.append(MAE_GAUSS * np.sqrt(g @ cov @ g) / t1[k] * 100.0)
+        out[f"times_{snr:g}"] = float(np.max(per_axle))
+        sel = np.eye(n_par)[:k_ax] + x1 * np.eye(n_par)[-1]
+        out[f"times_ms_{snr:g}"] = float(np.sqrt(np.max(np.einsum("ki,ij,kj->k", sel, cov, sel))) * 1e3)
+    return out
+
+
+def _one(args):
+    key, kwargs, cache = args
+    path = Path(cache) / f"{key}.pkl"
+    if path.exists():
+        p = pickle.loads(path.read_bytes())
+    else:
+        from railrec.simulate import simulate
+
+        p = simulate(**kwargs)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_bytes(pickle.dumps(p, protocol=pickle.HIGHEST_PROTOCOL))
+        tmp.replace(path)
+    return key, bounds_of(p)
+
+
+def _read_table(name: str) -> dict[tuple[str, float], dict[str, str]]:
+    with open(TABLES / name, newline="", encoding="utf-8") as fh:
+        return {(r["layout"], float(r["speed_mps"])): r for r in csv.DictReader(fh)}
+
+
+def _thesis(tab: str) -> dict[tuple[str, float], float]:
+    from railrec.campaign import load_reference
+
+    return {(r["layout"], float(r["speed_mps"])): float(r["value_pct"])
+            for r in load_reference("tab" + tab.replace(".", "_"))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/railrec-bounds-cache"))
+    ap.add_argument("--out", type=Path, default=None, help="also write the report here (.md)")
+    a = ap.parse_args()
+    from railrec.campaign import get_campaign, plan_campaign
+
+    plan = plan_campaign(get_campaign("thesis-ch3"), {})
+    a.cache.mkdir(parents=True, exist_ok=True)
+    tasks = [(k, s.kwargs(), str(a.cache)) for k, s in plan.sims.items()]
+    t0 = time.perf_counter()
+    res: dict[str, dict[str, float]] = {}
+    with ProcessPoolExecutor(a.jobs) as ex:
+        for i, (k, b) in enumerate(ex.map(_one, tasks, chunksize=4)):
+            res[k] = b
+            if (i + 1) % 80 == 0:
+                print(f"... {i + 1}/{len(tasks)} passages, {time.perf_counter() - t0:.0f} s",
+                      file=sys.stderr)
+    # cell bound = mean over the masses (as E_mv is the mean of the per-mass errors)
+    cells: dict[tuple[str, float], dict[str, list[float]]] = {}
+    for k, s in plan.sims.items():
+        c = cells.setdefault((s.layout.name, float(s.speed_mps)), {})
+        for m, val in res[k].items():
+            c.setdefault(m, []).append(val)
+    bound = {cell: {m: float(np.mean(v)) for m, v in d.items()} for cell, d in cells.items()}
+
+    lines = [f"# Cramér–Rao bounds of the thesis-ch3 grid (`python bench/bench_bounds.py`, "
+             f"{time.perf_counter() - t0:.0f} s)", "",
+             "bound = MAE of an efficient unbiased estimator, mean over the 5 masses; target = "
+             f"max(|thesis|, {FLOOR} %).", ""]
+    lines += ["| table | analyzer, SNR | cells beaten | lost | lost with target < bound "
+              "(unattainable unbiased) | lost with target ≥ bound | ours / bound: median, "
+              "5–95 % |", "|---|---|---|---|---|---|---|"]
+    detail = []
+    for an, snr, tab in SPEED_TABS:
+        ours = _read_table(f"speed_{an}_snr{snr:g}.csv")
+        th = _thesis(tab)
+        beaten = lost = below = 0
+        ratios = []
+        attainable = []
+        for cell, r in ours.items():
+            o = float(r["E_mv_pct"])
+            tgt = max(abs(th[cell]), FLOOR)
+            b = bound[cell][f"speed_{snr:g}"]
+            ratios.append(o / b)
+            if o <= tgt + 1e-12:
+                beaten += 1
+                continue
+            lost += 1
+            if tgt < b:
+                below += 1
+            else:
+                attainable.append(f"{cell[0]} {cell[1]:g} m/s: ours {o:.3f}, thesis "
+                                  f"{th[cell]:.2f}, bound {b:.3f}")
+        q = np.percentile(ratios, [50, 5, 95])
+        lines.append(f"| {tab} | {an.upper()}, {snr:g} dB | {beaten}/{len(ours)} | {lost} | {below} | "
+                     f"{lost - below} | {q[0]:.2f}, {q[1]:.2f}–{q[2]:.2f} |")
+        if attainable:
+            detail.append(f"\n{an.upper()} {snr:g} dB, lost cells whose target is above the "
+                          f"bound:\n" + "\n".join(f"- {x}" for x in attainable))
+    lines += detail
+    # crossing times on L6 (Tab 3.7, thesis definition: first sleeper, mean per axle, max)
+    lines += ["", "## Crossing times, L6 (Tab. 3.7 E_mTimax; bound at the first sleeper, "
+              "worst axle)", "",
+              "| SNR | V m/s | thesis | target | bound % | bound σ ms | target < bound |",
+              "|---|---|---|---|---|---|---|"]
+    from railrec.campaign import load_reference
+
+    tab37 = {(float(r["snr_db"]), float(r["speed_mps"])): float(r["value_pct"])
+             for r in load_reference("tab3_7") if r["metric"] == "E_mTimax"}
+    n_below = n_all = 0
+    for (snr, v), thv in sorted(tab37.items()):
+        b = bound[("L6", v)][f"times_{snr:g}"]
+        sig = bound[("L6", v)][f"times_ms_{snr:g}"]
+        tgt = max(abs(thv), FLOOR)
+        n_all += 1
+        n_below += tgt < b
+        lines.append(f"| {snr:g} | {v:g} | {thv:.2f} | {tgt:.2f} | {b:.3f} | {sig:.3f} | "
+                     f"{'yes' if tgt < b else 'no'} |")
+    lines.append(f"\nTab. 3.7 cells whose target is below the bound: {n_below}/{n_all}")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if a.out:
+        from railrec.mcapio import atomic_output
+
+        with atomic_output(a.out) as fh:
+            fh.write(text.encode())
+
+
+if __name__ == "__main__":
+    main()
