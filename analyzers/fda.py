@@ -113,6 +113,7 @@ import numpy as np
 import scipy.fft
 
 from railrec.analyzers import fda_kernels as K
+from railrec.analyzers.tda_kernels import _clip, median_last
 from railrec.errors import AnalyzerError
 from railrec.log import logger
 
@@ -377,8 +378,22 @@ class _Group:
     ids: list[str] = field(default_factory=list)
 
 
+def _nanmean(T: np.ndarray, axis: int | None = None) -> Any:
+    """``np.nanmean(T, axis)``, the same values; without NaNs nanmean's copy and masks are skipped.
+
+    nanmean sums a copy (``np.array(T, copy=True)``, NaNs replaced by 0) and divides by the
+    count: without NaNs that is the sum of the same copy divided by the length.
+    """
+    T = np.asarray(T)
+    if T.dtype != np.float64 or T.size == 0 or np.isnan(T).any():
+        return np.nanmean(T, axis=axis)
+    T = np.array(T, copy=True)
+    return T.sum(axis=axis) / (T.size if axis is None else T.shape[axis])
+
+
 def _nan_list(a: np.ndarray) -> list[float | None]:
-    return [None if not np.isfinite(v) else float(v) for v in np.asarray(a, float)]
+    a = np.asarray(a, float)
+    return [v if ok else None for v, ok in zip(a.tolist(), np.isfinite(a).tolist())]
 
 
 class FDA(Analyzer):
@@ -520,7 +535,7 @@ class FDA(Analyzer):
             comb = K.align_mean_db(C, hop_d, delays)
         else:
             comb = C[0]
-        floor = float(np.median(comb))
+        floor = float(median_last(comb))
         peak = float(comb.max())
         thr_rel = max(cfg.threshold_db, floor + cfg.floor_margin_db - peak)
         t_curve = np.arange(C.shape[1]) * hop_d + t_dec
@@ -533,7 +548,7 @@ class FDA(Analyzer):
         if cfg.resolve != "never" and distinct:
             T = self._resolve(Xd, delays, fsd, v0)
             if T is not None:
-                T = T[np.argsort(np.nanmean(T, axis=1))] + t_dec
+                T = T[np.argsort(_nanmean(T, axis=1))] + t_dec
                 self._time_info = {"method": "resolve"}
                 kin = self._kinematics(T, xs, distinct)
                 return self._result(T + t_off, kin, groups, curves)
@@ -554,7 +569,7 @@ class FDA(Analyzer):
         if T.shape[0] == 0:
             return self._empty(ids_all, "no axle above threshold", curves, groups)
         # order axles by passage (mean time over positions)
-        T = T[np.argsort(np.nanmean(T, axis=1))]
+        T = T[np.argsort(_nanmean(T, axis=1))]
 
         # 6. kinematics
         kin = self._kinematics(T, xs, distinct)
@@ -688,7 +703,7 @@ class FDA(Analyzer):
         Y = Y / scale
         t0 = (q - 1) / (2.0 * fs)
         # white-noise variance of each row (robust, from first differences)
-        noise_var = (1.4826 * np.median(np.abs(np.diff(Y, axis=1)), axis=1)) ** 2 / 2.0
+        noise_var = (1.4826 * median_last(np.abs(np.diff(Y, axis=1)))) ** 2 / 2.0
         out = T.copy()
         its, rss_ratio, rel_rms, chi2, misfit = 0, [], [], [], []
         npos = T.shape[1]
@@ -711,7 +726,9 @@ class FDA(Analyzer):
                 out[c] = Tn[:, k * npos:(k + 1) * npos]
             its = max(its, fi["iterations"])
             rss_ratio.extend((fi["rss"] / np.where(fi["rss0"] > 0, fi["rss0"], 1.0)).tolist())
-            nw = K._fit_windows(Yb, t0, q / fs, T0, V, cfg.model_halfwidth_m)[0].shape[1]
+            nw = fi.get("window_samples")
+            if nw is None:
+                nw = K._fit_windows(Yb, t0, q / fs, T0, V, cfg.model_halfwidth_m)[0].shape[1]
             var_row = np.tile(noise_var, len(cls))
             ms = fi["rss"] / nw                                   # residual mean square per row
             c2 = ms / np.maximum(var_row, 1e-30)
@@ -757,7 +774,7 @@ class FDA(Analyzer):
             return None
         fc0 = bw if bw < 0.4 * fs else None
         w0 = 1.0 / (cfg.resolve_beta_per_m * v0)
-        noise_var = (1.4826 * float(np.median(np.abs(np.diff(Y))))) ** 2 / 2.0
+        noise_var = (1.4826 * float(median_last(np.abs(np.diff(Y))))) ** 2 / 2.0
         big = np.flatnonzero(Y > 0.1 * Y.max())
         margin = int(round((3.0 / bw + 6.0 * w0) * fs))
         a, b = max(big[0] - margin, 0), min(big[-1] + margin + 1, n)
@@ -810,16 +827,27 @@ class FDA(Analyzer):
         # low-speed records is the costliest step left; the standard error of the subsampled
         # median is ~1 % of the noise standard deviation)
         step = max(1, X.shape[1] // 8192)
-        X = X - np.median(X[:, ::step], axis=1, keepdims=True)
-        for j, kind in enumerate(kinds):
-            if cfg.polarity == "negative" or (cfg.polarity == "auto" and -X[j].min() > X[j].max()):
-                X[j] = -X[j]
-            if cfg.positive_part == "always" or (cfg.positive_part == "auto"
-                                                 and kind in ("strain_gauge", "fbg")):
-                np.maximum(X[j], 0.0, out=X[j])
-            m = np.abs(X[j]).max()
-            if m > 0:
-                X[j] /= m
+        X = X - median_last(X[:, ::step], keepdims=True)
+        # row-wise operations on all rows at once (each row independent: the same values)
+        if cfg.polarity == "negative":
+            np.negative(X, out=X)
+        elif cfg.polarity == "auto":
+            flip = -X.min(axis=1) > X.max(axis=1)
+            if flip.any():
+                X[flip] = -X[flip]
+        pos = [cfg.positive_part == "always" or (cfg.positive_part == "auto"
+                                                 and kind in ("strain_gauge", "fbg"))
+               for kind in kinds]
+        if all(pos):
+            np.maximum(X, 0.0, out=X)
+        elif any(pos):
+            X[pos] = np.maximum(X[pos], 0.0)
+        m = np.abs(X).max(axis=1)
+        if (m > 0).all():
+            X /= m[:, None]
+        else:
+            for j in np.flatnonzero(m > 0):
+                X[j] /= m[j]
         return X
 
     def _refine(self, B: np.ndarray, hop: int, Lc: int, X: np.ndarray, rows: np.ndarray,
@@ -834,13 +862,13 @@ class FDA(Analyzer):
         # "signal": triangular smoothing (same length as the Bartlett window), top-of-peak fit
         F = self._F
         n = F.shape[1]
-        s0 = np.clip(pidx * hop, 0, n - 1)
+        s0 = _clip(pidx * hop, 0, n - 1)
         w = np.arange(-hop, hop + 1)
-        idx = np.clip(s0[:, None] + w[None, :], 0, n - 1)
+        idx = _clip(s0[:, None] + w[None, :], 0, n - 1)
         seg = F[rows[:, None], idx]
         i0 = idx[np.arange(len(s0)), np.argmax(seg, axis=1)]
         h = max(1, int(round(cfg.refine_halfwidth * self._Lr)))
-        return K.parabola_vertex(F[rows], i0, h) / fs
+        return K.parabola_vertex_rows(F, rows, i0, h) / fs
 
     def _prepare_F(self, X: np.ndarray, Lc: int, fs: float, need: bool = False) -> None:
         cfg = self.config
@@ -871,8 +899,8 @@ class FDA(Analyzer):
         nB = -(-X.shape[1] // hop_c)            # number of Bartlett slices (max_psd_db)
         rows = np.repeat(np.arange(npos)[None, :], na, axis=0).ravel()
         c = (Tref[:, None] + delays[None, :])
-        lo = np.clip(np.floor((c - left[:, None]) * fs / hop_c).astype(int), 0, nB - 1).ravel()
-        hi = np.clip(np.ceil((c + right[:, None]) * fs / hop_c).astype(int) + 1, 1, nB).ravel()
+        lo = _clip(np.floor((c - left[:, None]) * fs / hop_c).astype(int), 0, nB - 1).ravel()
+        hi = _clip(np.ceil((c + right[:, None]) * fs / hop_c).astype(int) + 1, 1, nB).ravel()
         hi = np.maximum(hi, lo + 1)
         # best window of each (axle, position) in [lo, hi): first maximum, as np.argmax
         off = np.arange(int((hi - lo).max()))
@@ -894,7 +922,7 @@ class FDA(Analyzer):
             # peaks of the wrong sign. (Not at the refined times: a lobe's best Bartlett window
             # slides onto the flank of the neighbouring axle.)
             F = self._F
-            idx = np.clip(np.rint(c * fs).astype(int), 0, F.shape[1] - 1)
+            idx = _clip(np.rint(c * fs).astype(int), 0, F.shape[1] - 1)
             amp = F[np.arange(npos)[None, :], idx].mean(axis=1)
             thr_rel = thr - float(comb.max())
             keep = amp > 10.0 ** ((thr_rel - margin) / 20.0) * amp.max()
@@ -922,8 +950,8 @@ class FDA(Analyzer):
         for j, (starts, stops) in enumerate(found):
             if len(starts) != na:
                 continue
-            lo = np.clip(np.floor(starts * hop_d * fs / hop_c).astype(int), 0, nB - 1)
-            hi = np.clip(np.ceil(stops * hop_d * fs / hop_c).astype(int), 1, nB)
+            lo = _clip(np.floor(starts * hop_d * fs / hop_c).astype(int), 0, nB - 1)
+            hi = _clip(np.ceil(stops * hop_d * fs / hop_c).astype(int), 1, nB)
             hi = np.maximum(hi, lo + 1)
             pidx = np.array([a + int(np.argmax(B[j, a:b])) for a, b in zip(lo, hi)])
             T[:, j] = self._refine(B, hop_c, Lc, X, np.full(na, j), pidx, fs)
@@ -964,7 +992,7 @@ class FDA(Analyzer):
             v0, a, a_se, dpos, _ = K.fit_accelerating(T, xs, direction)
             if np.isfinite(a_se) and abs(a) > cfg.accel_sigma * a_se:
                 accel = a
-                t_mid = float(np.nanmean(T))
+                t_mid = float(_nanmean(T))
                 speed = v0 + a * t_mid
                 spacing = np.diff(dpos)
         out.update(speed=float(speed), direction=direction, accel=float(accel),

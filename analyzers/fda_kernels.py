@@ -19,6 +19,8 @@ import scipy.fft
 from scipy.signal import ShortTimeFFT
 from scipy.signal.windows import bartlett, taylor
 
+from railrec.analyzers.tda_kernels import _clip, median_last
+
 #: Thesis Tab. 2.4: spectrogram window size in samples at 1 kHz vs speed in m/s.
 TAB_2_4: tuple[tuple[float, int], ...] = (
     (2.0, 120), (10.0, 83), (20.0, 43), (30.0, 30), (40.0, 23),
@@ -105,8 +107,12 @@ def max_psd_db(stft: ShortTimeFFT, X: np.ndarray, fmax_hz: float | None = None) 
     total = (p1 - 1) * hop + L
     Xp = np.zeros(X.shape[:-1] + (total,))
     Xp[..., mid: mid + n] = X[..., : total - mid]
-    frames = np.lib.stride_tricks.sliding_window_view(Xp, L, axis=-1)[..., ::hop, :][..., :p1, :]
-    S = np.abs(scipy.fft.rfft(frames * stft.win, n=stft.mfft, axis=-1)) ** 2
+    # frame p = Xp[..., p hop : p hop + L] (the view of sliding_window_view(...)[..., ::hop, :])
+    st = Xp.strides
+    frames = np.lib.stride_tricks.as_strided(Xp, X.shape[:-1] + (p1, L),
+                                             st[:-1] + (st[-1] * hop, st[-1]), writeable=False)
+    S = np.abs(scipy.fft.rfft(frames * stft.win, n=stft.mfft, axis=-1))
+    np.square(S, out=S)                                   # = ** 2
     if fmax_hz is not None:
         k = int(np.searchsorted(stft.f, fmax_hz, side="right"))
         S = S[..., : max(k, 1)]
@@ -139,7 +145,10 @@ def max_psd_db_at(stft: ShortTimeFFT, X: np.ndarray, rows: np.ndarray, slices: n
     # slice p covers padded samples [p hop, p hop + L), i.e. samples p hop - mid + [0, L)
     k = (slices.ravel() * hop - mid)[:, None] + np.arange(L)[None, :]
     inside = (k >= 0) & (k < n)
-    frames = np.where(inside, X[rows.ravel()[:, None], np.clip(k, 0, n - 1)], 0.0)
+    if inside.all():  # no frame reaches an end of the record
+        frames = X[rows.ravel()[:, None], k]
+    else:
+        frames = np.where(inside, X[rows.ravel()[:, None], _clip(k, 0, n - 1)], 0.0)
     S = np.abs(scipy.fft.rfft(frames * stft.win, n=stft.mfft, axis=-1)) ** 2
     return (10.0 * np.log10(S.max(axis=-1) + _TINY)).reshape(rows.shape)
 
@@ -275,7 +284,17 @@ def block_mean(X: np.ndarray, q: int) -> np.ndarray:
     if q <= 1:
         return X
     n = X.shape[-1] // q
-    return X[..., : n * q].reshape(X.shape[:-1] + (n, q)).mean(axis=-1)
+    B = X[..., : n * q].reshape(X.shape[:-1] + (n, q))
+    if q >= 8 or not X.flags.c_contiguous:
+        return B.mean(axis=-1)
+    # the mean over a short last axis, as numpy computes it (reduction axis outermost: from
+    # the identity 0.0, one block column after the other, then / q), without its slow
+    # short-axis loop; bit-identical (tests: q = 2..7, with signed zeros and subnormals)
+    out = 0.0 + B[..., 0]
+    for j in range(1, q):
+        out += B[..., j]
+    out /= q
+    return out
 
 
 def local_triangle_peak(X: np.ndarray, rows: np.ndarray, i_c: np.ndarray, m: int, h: int,
@@ -306,18 +325,22 @@ def local_triangle_peak(X: np.ndarray, rows: np.ndarray, i_c: np.ndarray, m: int
     if len(i_c) == 0:
         return np.zeros(0)
     n = X.shape[1]
-    i_c = np.clip(i_c, 0, n - 1)
+    i_c = _clip(i_c, 0, n - 1)
     half = search + h + m
     u = np.arange(-half, half + 1)
     idx = i_c[:, None] + u[None, :]
     inside = (idx >= 0) & (idx < n)
-    seg = np.where(inside, X[rows[:, None], np.clip(idx, 0, n - 1)], 0.0)
-    F = triangle_filter(seg, m)
-    # beyond the record's ends the whole-row version sees the edge value (clipped indices) and
-    # searches the maximum inside the record only
-    F = np.take_along_axis(F, np.clip(idx, 0, n - 1) - (i_c[:, None] - half), axis=1)
+    if inside.all():  # no segment reaches an end of the record: the masks below are no-ops
+        F = Fs = triangle_filter(X[rows[:, None], idx], m)
+    else:
+        idx_c = _clip(idx, 0, n - 1)
+        seg = np.where(inside, X[rows[:, None], idx_c], 0.0)
+        F = triangle_filter(seg, m)
+        # beyond the record's ends the whole-row version sees the edge value (clipped indices)
+        # and searches the maximum inside the record only
+        F = np.take_along_axis(F, idx_c - (i_c[:, None] - half), axis=1)
+        Fs = np.where(inside, F, -np.inf)
     c = half
-    Fs = np.where(inside, F, -np.inf)
     win = Fs[:, c - search: c + search + 1]
     i0 = c - search + np.argmax(win, axis=1)
     return i_c - half + parabola_vertex(F, i0, h)
@@ -341,8 +364,20 @@ def parabola_vertex(Y: np.ndarray, i0: np.ndarray, h: int) -> np.ndarray:
     Y = np.atleast_2d(Y)
     i0 = np.asarray(i0, int)
     u = np.arange(-h, h + 1)
-    idx = np.clip(i0[:, None] + u[None, :], 0, Y.shape[-1] - 1)
-    y = np.take_along_axis(Y, idx, axis=-1)
+    idx = _clip(i0[:, None] + u[None, :], 0, Y.shape[-1] - 1)
+    return _parabola_vertex_points(np.take_along_axis(Y, idx, axis=-1), i0, u, h)
+
+
+def parabola_vertex_rows(Y: np.ndarray, rows: np.ndarray, i0: np.ndarray, h: int) -> np.ndarray:
+    """``parabola_vertex(Y[rows], i0, h)`` (same values) without copying the rows ``Y[rows]``."""
+    Y = np.atleast_2d(Y)
+    i0 = np.asarray(i0, int)
+    u = np.arange(-h, h + 1)
+    idx = _clip(i0[:, None] + u[None, :], 0, Y.shape[-1] - 1)
+    return _parabola_vertex_points(Y[np.asarray(rows, np.intp)[:, None], idx], i0, u, h)
+
+
+def _parabola_vertex_points(y: np.ndarray, i0: np.ndarray, u: np.ndarray, h: int) -> np.ndarray:
     N = 2 * h + 1
     s2 = float((u**2).sum())
     s4 = float((u**4).sum())
@@ -350,7 +385,7 @@ def parabola_vertex(Y: np.ndarray, i0: np.ndarray, h: int) -> np.ndarray:
     c = ((y * u**2).sum(-1) - s2 / N * y.sum(-1)) / (s4 - s2 * s2 / N)
     with np.errstate(divide="ignore", invalid="ignore"):
         off = np.where(c < 0, -b / (2 * c), 0.0)
-    return i0 + np.clip(off, -h, h)
+    return i0 + _clip(off, -h, h)
 
 
 def decimation_factor(bandwidth_hz: float, fs: float, window_samples: int,
@@ -411,12 +446,17 @@ def xcorr_lag_spectra(A: np.ndarray, B: np.ndarray, L: int, n: int, lag_lo: int,
     lag_hi = int(min(lag_hi, n - 1))
     lag_lo = int(min(lag_lo, lag_hi))
     r = scipy.fft.irfft(np.conj(A) * B, L)
-    k = np.arange(-lag_hi, lag_hi + 1)
-    rk = r[k % L]
-    rk = np.where(np.abs(k) >= lag_lo, rk, -np.inf)
+    # rk[i] = r[k % L] at lag k = i - lag_hi (k = -lag_hi..lag_hi), -inf where |k| < lag_lo
+    if lag_hi < L:
+        rk = np.concatenate([r[L - lag_hi:], r[:lag_hi + 1]])
+        if lag_lo > 0:
+            rk[lag_hi - lag_lo + 1: lag_hi + lag_lo] = -np.inf
+    else:  # pragma: no cover - not with xcorr_fft_len
+        k = np.arange(-lag_hi, lag_hi + 1)
+        rk = np.where(np.abs(k) >= lag_lo, r[k % L], -np.inf)
     j = int(np.argmax(rk))
-    lag = float(k[j])
-    if 0 < j < len(k) - 1 and np.isfinite(rk[j - 1]) and np.isfinite(rk[j + 1]):
+    lag = float(j - lag_hi)
+    if 0 < j < len(rk) - 1 and np.isfinite(rk[j - 1]) and np.isfinite(rk[j + 1]):
         den = rk[j - 1] - 2 * rk[j] + rk[j + 1]
         if den < 0:
             lag += 0.5 * (rk[j - 1] - rk[j + 1]) / den
@@ -460,7 +500,7 @@ def fit_constant_speed(T: np.ndarray, x: np.ndarray) -> tuple[float, np.ndarray,
     """
     T = np.asarray(T, float)
     ok = np.isfinite(T)
-    X = np.broadcast_to(x, T.shape)
+    X = np.asarray(x)[None, :]       # broadcast against T (same values as np.broadcast_to)
     cnt = ok.sum(1)
     use = cnt >= 2
     xm = np.where(ok, X, 0).sum(1) / np.maximum(cnt, 1)
@@ -490,7 +530,7 @@ def axle_slownesses(T: np.ndarray, x: np.ndarray) -> np.ndarray:
     """
     T = np.asarray(T, float)
     ok = np.isfinite(T)
-    X = np.broadcast_to(np.asarray(x, float), T.shape)
+    X = np.asarray(x, float)[None, :]   # broadcast against T (same values as np.broadcast_to)
     cnt = ok.sum(1)
     den = np.maximum(cnt, 1)
     xm = np.where(ok, X, 0).sum(1) / den
@@ -528,7 +568,7 @@ def fit_accelerating(T: np.ndarray, x: np.ndarray, direction: int
     na, npos = T.shape
     ok = np.isfinite(T)
     cnt = ok.sum(1)
-    y = np.where(ok, direction * np.broadcast_to(np.asarray(x, float), T.shape), 0.0)
+    y = np.where(ok, direction * np.asarray(x, float)[None, :], 0.0)
     t = np.where(ok, T, 0.0)
     t2 = 0.5 * t * t
     den = np.maximum(cnt, 1)
@@ -536,7 +576,8 @@ def fit_accelerating(T: np.ndarray, x: np.ndarray, direction: int
     Y = np.where(ok, y - my[:, None], 0.0)
     Z1 = np.where(ok, t - mt[:, None], 0.0)
     Z2 = np.where(ok, t2 - mt2[:, None], 0.0)
-    G = np.array([[(Z1 * Z1).sum(), (Z1 * Z2).sum()], [(Z1 * Z2).sum(), (Z2 * Z2).sum()]])
+    g12 = (Z1 * Z2).sum()
+    G = np.array([[(Z1 * Z1).sum(), g12], [g12, (Z2 * Z2).sum()]])
     r = np.array([(Z1 * Y).sum(), (Z2 * Y).sum()])
     try:
         Ginv = np.linalg.inv(G)
@@ -631,7 +672,8 @@ def signal_bandwidth_hz(x: np.ndarray, fs: float, q: float = 0.99) -> float:
     -------
     float — bandwidth in Hz (0 for a flat signal)
     """
-    x = np.asarray(x, float) - np.median(x)
+    x = np.asarray(x, float)
+    x = x - median_last(x.reshape(-1))
     S = np.abs(scipy.fft.rfft(x)) ** 2
     return power_bandwidth_hz(S, scipy.fft.rfftfreq(len(x), 1.0 / fs), q)
 
@@ -834,7 +876,7 @@ def interp_table(xi0: float, dxi: float, G: np.ndarray, xi: np.ndarray, *more: n
     p = (np.asarray(xi, float) - xi0) / dxi
     i0 = np.floor(p)
     inside = (i0 >= 0) & (i0 < m - 1)
-    i0 = np.clip(i0, 0, m - 2).astype(np.intp)
+    i0 = _clip(i0, 0, m - 2).astype(np.intp)
     w = np.where(inside, p - i0, 0.0)
     w1 = np.where(inside, 1.0 - w, 0.0)
     shp = xi.shape
@@ -885,12 +927,15 @@ def _fit_setup(Y, t0: float, dt: float, T0, speeds, halfwidth_m: float,
     T = np.array(T0, float, copy=True)
     nr, n = Y.shape
     na = T.shape[0]
-    v = np.broadcast_to(np.asarray(speeds, float).reshape(na, -1), (na, nr))
+    v = np.asarray(speeds, float).reshape(na, -1)
+    if v.shape != (na, nr):
+        v = np.broadcast_to(v, (na, nr))
     info: dict = {"iterations": 0, "rss0": np.zeros(nr), "rss": np.zeros(nr),
                   "amplitudes": np.zeros((na, nr))}
     if na == 0 or n == 0:
         return T, v, info, None, None, max_step_s
     y, tt = _fit_windows(Y, t0, dt, T, v, halfwidth_m)
+    info["window_samples"] = y.shape[1]
     if max_step_s is None:
         max_step_s = 0.25 * float(np.min(halfwidth_m / v))
     return T, v, info, y, tt, max_step_s
@@ -909,8 +954,8 @@ def _fit_windows(Y: np.ndarray, t0: float, dt: float, T: np.ndarray, v: np.ndarr
     hw_s = halfwidth_m / v
     lo = np.min(T - hw_s, axis=0)
     hi = np.max(T + hw_s, axis=0)
-    s0 = np.clip(np.floor((lo - t0) / dt).astype(int), 0, n - 1)
-    s1 = np.clip(np.ceil((hi - t0) / dt).astype(int) + 1, 1, n)
+    s0 = _clip(np.floor((lo - t0) / dt).astype(int), 0, n - 1)
+    s1 = _clip(np.ceil((hi - t0) / dt).astype(int) + 1, 1, n)
     nw = int(np.max(s1 - s0))
     s0 = np.clip(np.minimum(s0, n - nw), 0, None)
     nw = min(nw, n)
@@ -1265,7 +1310,7 @@ def fit_crossing_times_numpy(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray
         N = np.einsum("rnp,rnq->rpq", Ms, Ms) + 1e-12 * eye
         b = np.einsum("rnp,rn->rp", Ms, r)
         step = (np.linalg.solve(N, b[..., None])[..., 0] / nrm)[:, p_lin:].T   # (na, nr)
-        step = np.clip(step, -max_step_s, max_step_s)
+        step = _clip(step, -max_step_s, max_step_s)
         if np.max(np.abs(step)) < tol_s:
             break
         active = np.ones(nr, bool)

@@ -97,7 +97,8 @@ def choose_kind(passage: Passage, kind: str) -> str:
     """Sensor kind to analyse: the configured one or the most numerous (load cells on ties)."""
     if kind != "auto":
         return kind
-    counts = {k: len(passage.select(kind=k)) for k in _KIND_PRIORITY}
+    kinds = [s.sensor.kind for s in passage.signals]
+    counts = {k: kinds.count(k) for k in _KIND_PRIORITY}   # = len(passage.select(kind=k))
     best = max(counts.values())
     return next(k for k in _KIND_PRIORITY if counts[k] == best)
 
@@ -114,7 +115,7 @@ def extract(passage: Passage, kind: str = "auto", tol_m: float = 1e-3) -> TDAInp
     if not sigs:
         raise AnalyzerError(f"tda: passage has no {k} signal")
     for s in sigs:
-        if not np.all(np.isfinite(s.samples)):
+        if not np.isfinite(s.samples).all():
             raise AnalyzerError(f"tda: signal {s.sensor.id!r} contains NaN or inf samples")
     rates = {s.fs for s in sigs}
     if len(rates) != 1:
@@ -138,7 +139,18 @@ def extract(passage: Passage, kind: str = "auto", tol_m: float = 1e-3) -> TDAInp
     groups.sort(key=lambda g: g[0])
     x = np.empty((len(groups), n))
     for row, (_, idx) in enumerate(groups):
-        x[row] = np.mean([sigs[i].samples[starts[i]:starts[i] + n] for i in idx], axis=0)
+        segs = [sigs[i].samples[starts[i]:starts[i] + n] for i in idx]
+        if all(seg.dtype == np.float64 for seg in segs):
+            # np.mean(segs, axis=0) without stacking them: numpy reduces along axis 0 from the
+            # identity, row after row, ((0.0 + s0) + s1) + ..., then / k: exactly these
+            # operations (bit-identical, also for signed zeros)
+            out = x[row]
+            np.add(0.0, segs[0], out=out)
+            for seg in segs[1:]:
+                out += seg
+            out /= len(segs)
+        else:
+            x[row] = np.mean(segs, axis=0)
     return TDAInput(x=x, fs=float(fs), positions_m=np.array([g[0] for g in groups]),
                     labels=[sigs[g[1][0]].sensor.id for g in groups],
                     sensors=[[sigs[i].sensor.id for i in g[1]] for g in groups],

@@ -52,6 +52,11 @@ import numpy as np
 from scipy import fft as sfft
 from scipy.ndimage import maximum_filter1d
 
+try:  # the ufunc behind np.clip, without np.clip's Python wrapper (same computation)
+    from numpy._core.umath import clip as _clip
+except ImportError:  # pragma: no cover - numpy < 2
+    from numpy.core.umath import clip as _clip
+
 #: thesis Tab. 2.1: speed (m/s) -> low-pass cut-off (Hz)
 TAB21_SPEED_MPS = np.array([2.0, 10, 20, 30, 40, 50, 60, 70, 80])
 TAB21_CUTOFF_HZ = np.array([27.0, 35, 45, 55, 65, 75, 85, 95, 105])
@@ -122,6 +127,26 @@ def lowpass_weight(nfft: int, fs: float, cutoff_hz: float, order: int = 4,
     return 1.0 / np.sqrt(1.0 + (f / cutoff_hz) ** (2 * order))
 
 
+_LOWPASS_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _lowpass_weight_cached(nfft: int, fs: float, cutoff_hz: float, order: int,
+                           n_bins: int) -> np.ndarray:
+    """:func:`lowpass_weight` memoised by its arguments (read-only array; the same values).
+
+    Pass 1 and the polarity vote use the same weights, and records of equal length share them.
+    """
+    key = (int(nfft), float(fs), float(cutoff_hz), int(order), int(n_bins))
+    w = _LOWPASS_CACHE.get(key)
+    if w is None:
+        w = lowpass_weight(nfft, fs, cutoff_hz, order, n_bins=n_bins)
+        w.flags.writeable = False
+        if len(_LOWPASS_CACHE) >= 64:
+            _LOWPASS_CACHE.clear()
+        _LOWPASS_CACHE[key] = w
+    return w
+
+
 def noise_power_gain(weight: np.ndarray, nfft: int) -> float:
     """Variance gain of white noise filtered with the zero-phase magnitude ``weight``.
 
@@ -137,6 +162,39 @@ def noise_power_gain(weight: np.ndarray, nfft: int) -> float:
     w2 = weight**2
     full = 2.0 * w2.sum() - w2[0] - (w2[-1] if nfft % 2 == 0 else 0.0)
     return float(full / nfft)
+
+
+def median_last(a: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """``np.median(a, axis=-1, keepdims=keepdims)``, bit for bit, about 3-7x faster.
+
+    numpy's median partitions at the middle element(s) *and* at the last element (its NaN
+    check), which costs more than the selection itself. Here: one ``np.partition`` at the
+    upper middle element, the lower middle one as the maximum of the lower part, their mean
+    as numpy computes it (``(lo + hi) / 2``). Order statistics are unique values except for
+    the sign of a zero, so the result is numpy's wherever it is finite and nonzero; any other
+    result (a NaN or inf in the data, a zero median) is recomputed with ``np.median``.
+
+    Parameters
+    ----------
+    a : numpy.ndarray — (..., n) float64 values
+    keepdims : bool — keep the reduced axis (length 1)
+
+    Returns
+    -------
+    numpy.ndarray — (...,) or (..., 1) medians
+    """
+    a = np.asarray(a)
+    if a.dtype != np.float64 or a.ndim == 0 or a.shape[-1] == 0:
+        return np.median(a, axis=-1, keepdims=keepdims)
+    n = a.shape[-1]
+    h = n // 2
+    part = np.partition(a, h, axis=-1)
+    hi = part[..., h]
+    med = hi.copy() if n % 2 else (part[..., :h].max(axis=-1) + hi) / 2.0
+    # NaNs sort last: any NaN (or inf) lies in part[..., h:]
+    if not (np.all(med != 0.0) and np.isfinite(part[..., h:].max(axis=-1)).all()):
+        return np.median(a, axis=-1, keepdims=keepdims)
+    return med[..., None] if keepdims else med
 
 
 def remove_baseline(x: np.ndarray, edge_fraction: float = 0.05) -> np.ndarray:
@@ -157,7 +215,7 @@ def remove_baseline(x: np.ndarray, edge_fraction: float = 0.05) -> np.ndarray:
     n = x.shape[-1]
     m = max(1, int(round(edge_fraction * n)))
     edges = np.concatenate([x[..., :m], x[..., n - m:]], axis=-1)
-    return x - np.median(edges, axis=-1, keepdims=True)
+    return x - median_last(edges, keepdims=True)
 
 
 def robust_noise_sigma(x: np.ndarray, max_samples: int | None = 8192) -> np.ndarray:
@@ -181,8 +239,8 @@ def robust_noise_sigma(x: np.ndarray, max_samples: int | None = 8192) -> np.ndar
     d = np.diff(x, axis=-1)
     if max_samples is not None and d.shape[-1] > max_samples:
         d = d[..., ::int(np.ceil(d.shape[-1] / max_samples))]
-    med = np.median(d, axis=-1, keepdims=True)
-    mad = np.median(np.abs(d - med), axis=-1)
+    med = median_last(d, keepdims=True)
+    mad = median_last(np.abs(d - med))
     return 1.482602218505602 * mad / np.sqrt(2.0)
 
 
@@ -208,7 +266,7 @@ def parabolic_offset(ym1: np.ndarray, y0: np.ndarray, yp1: np.ndarray) -> np.nda
     den = ym1 - 2.0 * y0 + yp1
     with np.errstate(divide="ignore", invalid="ignore"):
         off = np.where(den < 0, 0.5 * (ym1 - yp1) / den, 0.0)
-    return np.clip(off, -0.5, 0.5)
+    return _clip(off, -0.5, 0.5)
 
 
 def fourier_refine(spectrum: np.ndarray, tau0: float, nfft: int, iters: int = 4,
@@ -283,6 +341,7 @@ def fourier_refine_many(spectra: np.ndarray, tau0: np.ndarray, nfft: int, iters:
     c = C * a
     w = (2.0 * np.pi / nfft) * k
     ca, cb = np.ascontiguousarray(c.real), np.ascontiguousarray(c.imag)
+    ww = w * w
     tau = t0.copy()
     active = np.ones(t0.size, dtype=bool)
     for _ in range(iters):
@@ -291,9 +350,9 @@ def fourier_refine_many(spectra: np.ndarray, tau0: np.ndarray, nfft: int, iters:
         idx = np.nonzero(active)[0]
         th = np.outer(tau[idx], w)
         cs, sn = np.cos(th), np.sin(th)
-        A, B = ca[idx], cb[idx]
+        A, B = (ca, cb) if idx.size == t0.size else (ca[idx], cb[idx])
         d1 = -((A * sn + B * cs) @ w)           # R'
-        d2 = -((A * cs - B * sn) @ (w * w))     # R''
+        d2 = -((A * cs - B * sn) @ ww)          # R''
         bad = ~(d2 < 0)
         step = np.where(bad, 0.0, -d1 / np.where(bad, -1.0, d2))
         new = tau[idx] + step
@@ -531,13 +590,19 @@ def peaks_min_distance(x: np.ndarray, threshold: np.ndarray | float, distance: f
     x = np.asarray(x, float)
     if x.size < 3:
         return np.zeros(0, dtype=np.int64)
-    thr = np.broadcast_to(np.asarray(threshold, float), x.shape)
+    thr = np.asarray(threshold, float)
+    if thr.ndim:  # a scalar threshold compares as its broadcast array would
+        thr = thr if thr.shape == x.shape else np.broadcast_to(thr, x.shape)
+        thr = thr[1:-1]
     mid = x[1:-1]
     is_max = (mid > x[:-2]) & (mid >= x[2:])
-    cand = np.flatnonzero(is_max & (mid > thr[1:-1])) + 1
+    cand = np.flatnonzero(is_max & (mid > thr)) + 1
     if prominence is not None and cand.size:
-        pthr = np.broadcast_to(np.asarray(prominence, float), x.shape)
-        cand = cand[_prominences(x, is_max, cand, checked=True) > pthr[cand]]
+        pthr = np.asarray(prominence, float)
+        if pthr.ndim:
+            pthr = pthr if pthr.shape == x.shape else np.broadcast_to(pthr, x.shape)
+            pthr = pthr[cand]
+        cand = cand[_prominences(x, is_max, cand, checked=True) > pthr]
     if cand.size <= 1 or distance <= 1:
         return cand.astype(np.int64)
     order = cand[np.argsort(-x[cand], kind="stable")]
@@ -791,7 +856,7 @@ def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
     # the extremes of the low-passed signal (in-band SNR is high even at 4 dB record SNR).
     pol = 1 if p.polarity != "negative" else -1
     if p.polarity == "auto":
-        w0 = lowpass_weight(nfft, fs, cut1, p.filter_order, n_bins=kb1)
+        w0 = _lowpass_weight_cached(nfft, fs, cut1, p.filter_order, kb1)
         m0 = reduced_length(nfft, kb1, fs)
         n0 = min(m0, int(np.ceil(n * m0 / nfft)))
         g = sfft.irfft(X[:4, :kb1] * w0, m0, axis=-1)[:, :n0]  # up to 4 positions vote
@@ -812,7 +877,7 @@ def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
             m = reduced_length(nfft, kb, fs, MIN_REDUCED_RATE_HZ)
         else:
             m = max(reduced_length(nfft, kb, fs), min(nfft, FIRST_PASS_MIN_LENGTH))
-        w = lowpass_weight(nfft, fs, cut, p.filter_order, n_bins=kb)
+        w = _lowpass_weight_cached(nfft, fs, cut, p.filter_order, kb)
         w2 = w * w
         Xb = X[:, :kb]
         # zero-lag energies of the filtered signals (Parseval on the kept rfft bins)

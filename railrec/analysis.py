@@ -269,12 +269,17 @@ def dependency_order(names: list[str]) -> list[str]:
 
 
 # ================================================================== pipeline
+_DIGEST_JSON = json.JSONEncoder(sort_keys=True, separators=(",", ":"), default=str)
+
+
 def _digest(*parts: Any) -> str:
-    h = hashlib.sha256()
-    for p in parts:
-        h.update(json.dumps(p, sort_keys=True, separators=(",", ":"), default=str).encode())
-        h.update(b"\0")
-    return h.hexdigest()[:32]
+    """sha256 over ``json.dumps(part, sort_keys=True, separators=(",", ":"), default=str)``
+    of each part, NUL-separated (one reused encoder, one update)."""
+    from json.encoder import encode_basestring_ascii
+
+    text = "\0".join(encode_basestring_ascii(p) if type(p) is str else _DIGEST_JSON.encode(p)
+                     for p in parts)
+    return hashlib.sha256(text.encode() + b"\0").hexdigest()[:32]
 
 
 @dataclass
@@ -338,9 +343,19 @@ class Pipeline:
         return {n: {"version": a.version, "config": a.config_dict()} for n, a in self.analyzers.items()}
 
     def _config_digest(self, name: str) -> str:
+        """Digest of an analyzer's version, configuration and calibration (cached per
+        configuration object: configs are validated once and applied to many passages)."""
         a = self.analyzers[name]
-        extra = self.calibration_digest if "calibration" in a.config_dict() else None
-        return _digest(a.version, a.config_dict(), extra)
+        cache = self.__dict__.setdefault("_config_digests", {})
+        hit = cache.get(name)
+        if hit is not None and hit[0] is a.config and hit[1] == a.version and \
+                hit[2] == self.calibration_digest:
+            return hit[3]
+        config = a.config_dict()
+        extra = self.calibration_digest if "calibration" in config else None
+        digest = _digest(a.version, config, extra)
+        cache[name] = (a.config, a.version, self.calibration_digest, digest)
+        return digest
 
     def _expected_digest(self, name: str, raw_digest: str,
                          provenance: Mapping[str, Mapping[str, Any]]) -> str:
@@ -523,22 +538,34 @@ def _group_process(pipe: "Pipeline", paths, force: bool) -> list[AnalyzeOutcome]
     return sorted(outcomes + pending, key=lambda o: order.get(o.path, 0))
 
 
+_SHAPE_TEXT: dict[tuple, bytes] = {}
+
+
 def _output_digest(input_digest: str, stored: Mapping[str, Any]) -> str:
     """Digest of an analyzer's stored estimates (arrays by bytes, the rest as canonical JSON)."""
     import numpy as np
 
-    from railrec.jsonutil import to_jsonable
+    from railrec.jsonutil import compact_json
 
     h = hashlib.sha256(input_digest.encode())
+    update = h.update
+    f8 = np.dtype(np.float64)
     for k in sorted(stored):
         v = stored[k]
-        h.update(k.encode() + b"\0")
+        update(k.encode() + b"\0")
         if isinstance(v, np.ndarray) and v.dtype.kind in "fiub":
-            h.update(repr((v.dtype.kind, v.shape)).encode())
-            h.update(np.ascontiguousarray(v, dtype=np.float64).tobytes())
+            key = (v.dtype.kind, v.shape)
+            text = _SHAPE_TEXT.get(key)
+            if text is None:
+                if len(_SHAPE_TEXT) > 65536:
+                    _SHAPE_TEXT.clear()
+                text = _SHAPE_TEXT[key] = repr(key).encode()
+            update(text)
+            if not (type(v) is np.ndarray and v.dtype == f8 and v.flags.c_contiguous):
+                v = np.ascontiguousarray(v, dtype=np.float64)
+            update(v)  # the buffer: the bytes of tobytes() without the copy
         else:
-            h.update(json.dumps(to_jsonable(v), sort_keys=True, separators=(",", ":"),
-                                default=repr).encode())
+            update(compact_json(v, sort_keys=True, default=repr).encode())
     return h.hexdigest()[:32]
 
 

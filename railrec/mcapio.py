@@ -26,6 +26,7 @@ import io
 import json
 import os
 import struct
+import threading
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -34,23 +35,18 @@ from typing import Any, Iterator, Mapping
 
 import numpy as np
 import zstandard
-from mcap.data_stream import RecordBuilder
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.records import (
     Channel,
     Chunk,
-    ChunkIndex,
     DataEnd,
     Footer,
     Header,
     Message,
     MessageIndex,
     Metadata,
-    MetadataIndex,
     Schema,
-    Statistics,
-    SummaryOffset,
 )
 from mcap.data_stream import ReadDataStream
 
@@ -65,6 +61,7 @@ from railrec.schema import (
     decode_sample_block,
     descriptor_set_bytes,
     encode_estimate,
+    encode_estimate_parts as estimate_parts,
     encode_sample_block,
 )
 from railrec.station import Station
@@ -91,11 +88,89 @@ def _railrec_version() -> str:
 
 
 # =========================================================== low-level writer
+_REC_HEAD = struct.Struct("<BQ")
+_CHUNK_FIELDS = struct.Struct("<QQQI")
+_CHUNK_INDEX_FIELDS = struct.Struct("<QQQQ")
+_STATS_FIELDS = struct.Struct("<QHIIIIQQ")
+_HQ = struct.Struct("<HQ")
+_QQ = struct.Struct("<QQ")
+_BQQ = struct.Struct("<BQQ")
+_MI_HEAD = struct.Struct("<BQHI")  # MessageIndex record header + channel id + records length
+_MI_ONE = struct.Struct("<BQHIQQ")  # ... with one (log_time, offset) entry
+_FOOTER = struct.Struct("<BQQQI")
+_DATA_END = struct.Struct("<BQI")
+
+
+def _pstr(s: str) -> bytes:
+    b = s.encode()
+    return _U32.pack(len(b)) + b
+
+
+def _record(opcode: int, content: bytes) -> bytes:
+    return _REC_HEAD.pack(opcode, len(content)) + content
+
+
+def _string_map(d: Mapping[str, str]) -> bytes:
+    body = b"".join([_pstr(k) + _pstr(v) for k, v in d.items()])
+    return _U32.pack(len(body)) + body
+
+
+_SCHEMA_BYTES: dict[tuple, bytes] = {}
+
+
+def _schema_record_bytes(s: Schema) -> bytes:
+    """Serialized Schema record, as ``Schema.write`` produces (memoised)."""
+    key = (s.id, s.name, s.encoding, bytes(s.data))
+    out = _SCHEMA_BYTES.get(key)
+    if out is None:
+        if len(_SCHEMA_BYTES) > 1024:
+            _SCHEMA_BYTES.clear()
+        out = _SCHEMA_BYTES[key] = _record(Opcode.SCHEMA, b"".join((
+            struct.pack("<H", s.id), _pstr(s.name), _pstr(s.encoding),
+            _U32.pack(len(key[3])), key[3])))
+    return out
+
+
+def _message_index_bytes(channel_id: int, records: list) -> bytes:
+    """Serialized MessageIndex record, as ``MessageIndex.write`` produces."""
+    n = len(records)
+    if n == 1:
+        t, o = records[0]
+        return _MI_ONE.pack(Opcode.MESSAGE_INDEX, 22, channel_id, 16, t, o)
+    flat = [v for r in records for v in r]
+    return _MI_HEAD.pack(Opcode.MESSAGE_INDEX, 6 + 16 * n, channel_id, 16 * n) + \
+        struct.pack(f"<{2 * n}Q", *flat)
+
+
+def _chunk_record_head(chunk: Chunk) -> bytes:
+    """Chunk record up to (excluding) its compressed data, as ``Chunk.write`` produces."""
+    comp = chunk.compression.encode()
+    n = len(chunk.data)
+    return b"".join((_REC_HEAD.pack(Opcode.CHUNK, 40 + len(comp) + n),
+                     _CHUNK_FIELDS.pack(chunk.message_start_time, chunk.message_end_time,
+                                        chunk.uncompressed_size, chunk.uncompressed_crc),
+                     _U32.pack(len(comp)), comp, _Q.pack(n)))
+
+
+_Q = struct.Struct("<Q")
+_ZSTD = threading.local()
+
+
+def _zstd_compress(raw: bytes) -> bytes:
+    """zstd level 3 with one compressor per thread (compressor objects are not thread-safe)."""
+    c = getattr(_ZSTD, "c", None)
+    if c is None:
+        c = _ZSTD.c = zstandard.ZstdCompressor(level=3)
+    return c.compress(raw)
+
+
 class _Writer:
     """Minimal MCAP writer that can also copy compressed chunks verbatim.
 
     Writes data-section and summary CRCs, chunk/message/metadata indexes,
-    statistics and summary offsets, like the reference writer.
+    statistics and summary offsets, like the reference writer (records are
+    serialized here with precompiled struct formats; the bytes are those of the
+    ``mcap`` records' ``write``).
     """
 
     def __init__(self, stream: io.BufferedIOBase, compression: str = "zstd",
@@ -107,13 +182,12 @@ class _Writer:
         self.stream = stream
         self.compression = compression
         self.chunk_size = chunk_size
-        self.rb = RecordBuilder()
         self.crc = 0
         self.pos = 0
-        self.schemas: dict[int, Schema] = {}
-        self.channels: dict[int, Channel] = {}
-        self.chunk_indexes: list[ChunkIndex] = []
-        self.metadata_indexes: list[MetadataIndex] = []
+        self.schemas: dict[int, bytes] = {}   # id -> serialized Schema record
+        self.channels: dict[int, bytes] = {}  # id -> serialized Channel record
+        self.chunk_indexes: list[bytes] = []
+        self.metadata_indexes: list[bytes] = []
         self.counts: dict[int, int] = {}
         self.n_messages = 0
         self.t_start: int | None = None
@@ -122,63 +196,89 @@ class _Writer:
         self._reset_chunk()
 
     # -- plumbing
-    def _emit(self, data: bytes) -> None:
+    def _emit(self, data) -> None:
         self.stream.write(data)
         self.crc = zlib.crc32(data, self.crc)
         self.pos += len(data)
 
-    def _flush_records(self) -> None:
-        self._emit(self.rb.end())
-
     def _reset_chunk(self) -> None:
-        self.cb = RecordBuilder()
-        self.cb_index: dict[int, MessageIndex] = {}
+        self.cb: list = []
+        self.cb_len = 0
+        self.cb_index: dict[int, list] = {}
         self.cb_start: int | None = None
         self.cb_end = 0
         self.cb_messages = 0
 
     def start(self, library: str) -> None:
-        self._emit(MAGIC)
-        Header(profile=PROFILE, library=library).write(self.rb)
-        self._flush_records()
+        self._emit(MAGIC + _record(Opcode.HEADER, _pstr(PROFILE) + _pstr(library)))
 
     # -- chunk content
+    def _add_to_chunk(self, data: bytes) -> None:
+        self.cb.append(data)
+        self.cb_len += len(data)
+
     def add_schema(self, schema: Schema) -> None:
-        self.schemas[schema.id] = schema
-        schema.write(self.cb)
+        rec = _schema_record_bytes(schema)
+        self.schemas[schema.id] = rec
+        self._add_to_chunk(rec)
 
     def add_channel(self, channel: Channel) -> None:
-        self.channels[channel.id] = channel
-        self.cb.write(_channel_record_bytes(channel))
+        self.add_channel_record(channel.id, _channel_record_bytes(channel))
+
+    def add_channel_record(self, channel_id: int, record: bytes) -> None:
+        self.channels[channel_id] = record
+        self._add_to_chunk(record)
 
     def add_message(self, channel_id: int, log_time: int, data: bytes) -> None:
         idx = self.cb_index.get(channel_id)
         if idx is None:
-            idx = self.cb_index[channel_id] = MessageIndex(channel_id=channel_id, records=[])
-        idx.records.append((log_time, self.cb.count))
-        self.cb.write(_MSG_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, 0, log_time,
-                                     log_time))
-        self.cb.write(data)
+            idx = self.cb_index[channel_id] = []
+        idx.append((log_time, self.cb_len))
+        self.cb.append(_MSG_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, 0, log_time,
+                                      log_time))
+        self.cb.append(data)
+        self.cb_len += 31 + len(data)
         self.cb_messages += 1
         self.cb_start = log_time if self.cb_start is None else min(self.cb_start, log_time)
-        self.cb_end = max(self.cb_end, log_time)
+        if log_time > self.cb_end:
+            self.cb_end = log_time
         self._count(channel_id, 1, log_time, log_time)
-        if self.cb.count >= self.chunk_size:
+        if self.cb_len >= self.chunk_size:
             self.end_chunk()
+
+    def add_estimate_chunk(self, parts: list, length: int, index: list[tuple[int, int]],
+                           log_time: int) -> None:
+        """Write a prepared chunk: ``parts`` (record bytes, ``length`` in total) holding one
+        message per channel of ``index`` [(channel_id, offset)], all at ``log_time``."""
+        self.end_chunk()
+        self.cb = parts
+        self.cb_len = length
+        self.cb_index = {cid: [(log_time, off)] for cid, off in index}
+        self.cb_messages = len(index)
+        if index:
+            self.cb_start, self.cb_end = log_time, max(self.cb_end, log_time)
+            for cid, _ in index:
+                self.counts[cid] = self.counts.get(cid, 0) + 1
+            self._count_span(len(index), log_time, log_time)
+        self.end_chunk()
 
     def _count(self, channel_id: int, n: int, t0: int, t1: int) -> None:
         self.counts[channel_id] = self.counts.get(channel_id, 0) + n
+        self._count_span(n, t0, t1)
+
+    def _count_span(self, n: int, t0: int, t1: int) -> None:
         self.n_messages += n
         self.t_start = t0 if self.t_start is None else min(self.t_start, t0)
-        self.t_end = max(self.t_end, t1)
+        if t1 > self.t_end:
+            self.t_end = t1
 
     def end_chunk(self) -> None:
         """Finish the chunk in progress (if it holds any record)."""
-        if self.cb.count == 0:
+        if self.cb_len == 0:
             return
-        raw = self.cb.end()
+        raw = b"".join(self.cb)
         if self.compression == "zstd":
-            data = zstandard.ZstdCompressor(level=3).compress(raw)
+            data = _zstd_compress(raw)
         elif self.compression == "lz4":
             import lz4.frame
 
@@ -188,93 +288,95 @@ class _Writer:
         chunk = Chunk(compression=self.compression, data=data,
                       message_start_time=self.cb_start or 0, message_end_time=self.cb_end,
                       uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw))
-        self._write_chunk(chunk, list(self.cb_index.values()))
+        self._write_chunk(chunk, [_message_index_bytes(cid, recs)
+                                  for cid, recs in self.cb_index.items()],
+                          list(self.cb_index))
         self._reset_chunk()
 
-    def _write_chunk(self, chunk: Chunk, indexes: list[MessageIndex]) -> None:
+    def _write_chunk(self, chunk: Chunk, index_records: list[bytes], index_ids: list[int]) -> None:
         start = self.pos
-        chunk.write(self.rb)
-        length = self.rb.count
-        self._flush_records()
+        head = _chunk_record_head(chunk)
+        length = len(head) + len(chunk.data)
+        self._emit(head)
+        self._emit(chunk.data)
         mi_start = self.pos
         offsets: dict[int, int] = {}
-        for idx in indexes:
-            offsets[idx.channel_id] = mi_start + self.rb.count
-            idx.write(self.rb)
-        mi_len = self.rb.count
-        self._flush_records()
-        self.chunk_indexes.append(ChunkIndex(
-            message_start_time=chunk.message_start_time, message_end_time=chunk.message_end_time,
-            chunk_start_offset=start, chunk_length=length, message_index_offsets=offsets,
-            message_index_length=mi_len, compression=chunk.compression,
-            compressed_size=len(chunk.data), uncompressed_size=chunk.uncompressed_size))
+        mi_len = 0
+        for cid, rec in zip(index_ids, index_records):
+            offsets[cid] = mi_start + mi_len
+            mi_len += len(rec)
+        if index_records:
+            self._emit(b"".join(index_records))
+        comp = chunk.compression.encode()
+        content = b"".join((
+            _CHUNK_INDEX_FIELDS.pack(chunk.message_start_time, chunk.message_end_time, start,
+                                     length),
+            _U32.pack(10 * len(offsets)), *[_HQ.pack(c, o) for c, o in offsets.items()],
+            _Q.pack(mi_len),
+            _U32.pack(len(comp)), comp, _QQ.pack(len(chunk.data), chunk.uncompressed_size)))
+        self.chunk_indexes.append(_record(Opcode.CHUNK_INDEX, content))
 
     def copy_chunk(self, chunk: Chunk, indexes: list[MessageIndex],
-                   schemas: Mapping[int, Schema], channels: Mapping[int, Channel]) -> None:
+                   schemas: Mapping[int, Schema], channels: Mapping[int, Channel],
+                   channel_records: Mapping[int, bytes] | None = None) -> None:
         """Copy a compressed chunk and its message indexes verbatim."""
         self.end_chunk()
         for sid, sch in schemas.items():
-            self.schemas.setdefault(sid, sch)
+            if sid not in self.schemas:
+                self.schemas[sid] = _schema_record_bytes(sch)
         for cid, ch in channels.items():
-            self.channels.setdefault(cid, ch)
+            if cid not in self.channels:
+                rec = channel_records.get(cid) if channel_records else None
+                self.channels[cid] = rec if rec is not None else _channel_record_bytes(ch)
         for idx in indexes:
             if idx.records:
                 times = [t for t, _ in idx.records]
                 self._count(idx.channel_id, len(idx.records), min(times), max(times))
-        self._write_chunk(chunk, indexes)
+        self._write_chunk(chunk, [_message_index_bytes(i.channel_id, i.records) for i in indexes],
+                          [i.channel_id for i in indexes])
 
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         self.end_chunk()
         offset = self.pos
-        Metadata(name=name, metadata=dict(data)).write(self.rb)
-        length = self.rb.count
-        self._flush_records()
-        self.metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+        rec = _record(Opcode.METADATA, _pstr(name) + _string_map(data))
+        self._emit(rec)
+        self.metadata_indexes.append(_record(Opcode.METADATA_INDEX,
+                                             _QQ.pack(offset, len(rec)) + _pstr(name)))
         self.n_metadata += 1
 
     def finish(self) -> None:
         self.end_chunk()
-        DataEnd(data_section_crc=self.crc).write(self.rb)
-        self._emit(self.rb.end())
+        self._emit(_DATA_END.pack(Opcode.DATA_END, 4, self.crc))
         summary_start = self.pos
-        sb = RecordBuilder()
-        offsets: list[SummaryOffset] = []
+        parts: list[bytes] = []
+        offsets: list[bytes] = []
+        size = 0
 
-        def group(opcode: int, records: list) -> None:
+        def group(opcode: int, records: list[bytes]) -> None:
+            nonlocal size
             if not records:
                 return
-            g0 = sb.count
-            for r in records:
-                if isinstance(r, Channel):
-                    sb.write(_channel_record_bytes(r))
-                else:
-                    r.write(sb)
-            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + g0,
-                                         group_length=sb.count - g0))
+            blob = b"".join(records)
+            parts.append(blob)
+            offsets.append(_record(Opcode.SUMMARY_OFFSET,
+                                   _BQQ.pack(opcode, summary_start + size, len(blob))))
+            size += len(blob)
 
         group(Opcode.SCHEMA, [self.schemas[k] for k in sorted(self.schemas)])
         group(Opcode.CHANNEL, [self.channels[k] for k in sorted(self.channels)])
-        group(Opcode.STATISTICS, [Statistics(
-            message_count=self.n_messages, schema_count=len(self.schemas),
-            channel_count=len(self.channels), attachment_count=0,
-            metadata_count=self.n_metadata, chunk_count=len(self.chunk_indexes),
-            message_start_time=self.t_start or 0, message_end_time=self.t_end,
-            channel_message_counts=dict(sorted(self.counts.items())))])
+        counts = sorted(self.counts.items())
+        group(Opcode.STATISTICS, [_record(Opcode.STATISTICS, b"".join((
+            _STATS_FIELDS.pack(self.n_messages, len(self.schemas), len(self.channels), 0,
+                               self.n_metadata, len(self.chunk_indexes), self.t_start or 0,
+                               self.t_end),
+            _U32.pack(10 * len(counts)), *[_HQ.pack(c, n) for c, n in counts])))])
         group(Opcode.CHUNK_INDEX, self.chunk_indexes)
         group(Opcode.METADATA_INDEX, self.metadata_indexes)
-        summary_offset_start = summary_start + sb.count
-        for o in offsets:
-            o.write(sb)
-        summary = sb.end()
-        crc = zlib.crc32(summary)
-        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start,
-                                     summary_offset_start), crc)
-        self.stream.write(summary)
-        rb = RecordBuilder()
-        Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
-               summary_crc=crc).write(rb)
-        self.stream.write(rb.end())
-        self.stream.write(MAGIC)
+        summary_offset_start = summary_start + size
+        summary = b"".join(parts + offsets)
+        footer_head = _FOOTER.pack(Opcode.FOOTER, 20, summary_start, summary_offset_start, 0)[:-4]
+        crc = zlib.crc32(footer_head, zlib.crc32(summary))
+        self.stream.write(summary + footer_head + _U32.pack(crc) + MAGIC)
 
 
 # ================================================================ atomic files
@@ -462,6 +564,7 @@ class _Scan:
     channels: dict[int, Channel] = field(default_factory=dict)
     loose_messages: list[Message] = field(default_factory=list)
     complete: bool = False
+    parsed: tuple | None = field(default=None, repr=False)  # _scan_meta's result
 
 
 _U32 = struct.Struct("<I")
@@ -478,19 +581,34 @@ def _parse_str(buf, pos: int) -> tuple[str, int]:
     return bytes(buf[pos:pos + n]).decode(), pos + n
 
 
+_CHANNEL_FIELDS: dict[bytes, tuple] = {}
+
+
 def _parse_channel(buf) -> Channel:
-    """Channel record content (same result as ``Channel.read``, without per-field calls)."""
-    cid, sid = _HH.unpack_from(buf, 0)
-    topic, pos = _parse_str(buf, 4)
-    enc, pos = _parse_str(buf, pos)
-    (mlen,) = _U32.unpack_from(buf, pos)
-    pos += 4
-    end = pos + mlen
-    md: dict[str, str] = {}
-    while pos < end:
-        k, pos = _parse_str(buf, pos)
-        md[k], pos = _parse_str(buf, pos)
-    return Channel(id=cid, topic=topic, message_encoding=enc, metadata=md, schema_id=sid)
+    """Channel record content (same result as ``Channel.read``, without per-field calls).
+
+    Memoised on the record bytes (an archive repeats the same channels in every file);
+    every call returns a new Channel with its own metadata dict.
+    """
+    key = bytes(buf)
+    hit = _CHANNEL_FIELDS.get(key)
+    if hit is None:
+        cid, sid = _HH.unpack_from(buf, 0)
+        topic, pos = _parse_str(buf, 4)
+        enc, pos = _parse_str(buf, pos)
+        (mlen,) = _U32.unpack_from(buf, pos)
+        pos += 4
+        end = pos + mlen
+        md: dict[str, str] = {}
+        while pos < end:
+            k, pos = _parse_str(buf, pos)
+            md[k], pos = _parse_str(buf, pos)
+        hit = (cid, sid, topic, enc, md)
+        if len(_CHANNEL_FIELDS) > 65536:
+            _CHANNEL_FIELDS.clear()
+        _CHANNEL_FIELDS[key] = hit
+    cid, sid, topic, enc, md = hit
+    return Channel(id=cid, topic=topic, message_encoding=enc, metadata=dict(md), schema_id=sid)
 
 
 def _parse_message_index(buf) -> MessageIndex:
@@ -500,13 +618,55 @@ def _parse_message_index(buf) -> MessageIndex:
     return MessageIndex(channel_id=cid, records=list(struct.iter_unpack("<QQ", buf[6:6 + n])))
 
 
+def _parse_chunk(buf) -> Chunk:
+    start, end, usize, crc = _CHUNK_FIELDS.unpack_from(buf, 0)
+    comp, pos = _parse_str(buf, 28)
+    (n,) = _Q.unpack_from(buf, pos)
+    pos += 8
+    if pos + n > len(buf):
+        raise EndOfFile()
+    return Chunk(compression=comp, data=bytes(buf[pos:pos + n]), message_start_time=start,
+                 message_end_time=end, uncompressed_crc=crc, uncompressed_size=usize)
+
+
+def _parse_metadata(buf) -> Metadata:
+    name, pos = _parse_str(buf, 0)
+    (mlen,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    end = pos + mlen
+    md: dict[str, str] = {}
+    while pos < end:
+        k, pos = _parse_str(buf, pos)
+        md[k], pos = _parse_str(buf, pos)
+    return Metadata(name=name, metadata=md)
+
+
+def _parse_schema(buf) -> Schema:
+    (sid,) = struct.unpack_from("<H", buf, 0)
+    name, pos = _parse_str(buf, 2)
+    enc, pos = _parse_str(buf, pos)
+    (n,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    if pos + n > len(buf):
+        raise EndOfFile()
+    return Schema(id=sid, name=name, encoding=enc, data=bytes(buf[pos:pos + n]))
+
+
 _FAST_READERS = {Channel: _parse_channel, MessageIndex: _parse_message_index}
+# parsers that hand anything malformed to the ``mcap`` reader (and its exact result/errors)
+_FAST_READERS_CHECKED = {Chunk: _parse_chunk, Metadata: _parse_metadata, Schema: _parse_schema}
 
 
 def _read_record(cls, content) -> Any:
     fast = _FAST_READERS.get(cls)
     if fast is not None:
         return fast(content)
+    fast = _FAST_READERS_CHECKED.get(cls)
+    if fast is not None:
+        try:
+            return fast(content)
+        except Exception:  # malformed: let the reference reader decide
+            pass
     return cls.read(ReadDataStream(io.BytesIO(content)))
 
 
@@ -716,7 +876,30 @@ def read_passage(path: str | Path, *, signals: bool = True, estimates: bool = Tr
     return _passage_from_scan(path, scan, signals=signals, estimates=estimates)
 
 
-def _passage_from_scan(path: Path, scan: _Scan, *, signals: bool, estimates: bool) -> Passage:
+_STATIONS: dict[str, Station] = {}
+
+
+def _station_from_json(path: Path, md: Metadata) -> Station:
+    """The station of a ``railrec.station`` record, memoised on its JSON text (an archive
+    repeats one station in every file; Station and Sensor are frozen)."""
+    text = md.metadata.get("json")
+    station = _STATIONS.get(text) if isinstance(text, str) else None
+    if station is None:
+        try:
+            station = Station.from_dict(_meta_json(path, md))
+        except RailrecError as err:
+            raise PassageFormatError(f"invalid station metadata: {err.message}", path) from None
+        if isinstance(text, str):
+            if len(_STATIONS) > 256:
+                _STATIONS.clear()
+            _STATIONS[text] = station
+    return station
+
+
+def _scan_meta(path: Path, scan: _Scan) -> tuple:
+    """Station, info, truth, provenance and channel kinds of a scan (parsed once per scan)."""
+    if scan.parsed is not None:
+        return scan.parsed
     meta = {md.name: md for md in scan.metadata}
     if META_STATION not in meta:
         raise PassageFormatError("not a railrec passage: no 'railrec.station' metadata", path)
@@ -724,10 +907,7 @@ def _passage_from_scan(path: Path, scan: _Scan, *, signals: bool, estimates: boo
         raise PassageFormatError("not a railrec passage: no 'railrec.passage' metadata", path)
     _check_version(path, meta[META_PASSAGE], "format_version")
     _check_version(path, meta[META_STATION], "schema_version")
-    try:
-        station = Station.from_dict(_meta_json(path, meta[META_STATION]))
-    except RailrecError as err:
-        raise PassageFormatError(f"invalid station metadata: {err.message}", path) from None
+    station = _station_from_json(path, meta[META_STATION])
     pmd = meta[META_PASSAGE].metadata
     info: dict[str, Any] = _meta_json(path, meta[META_PASSAGE], "info_json") \
         if "info_json" in pmd else {}
@@ -762,6 +942,16 @@ def _passage_from_scan(path: Path, scan: _Scan, *, signals: bool, estimates: boo
             kinds[cid] = "sensor"
         elif ch.topic.startswith(ESTIMATE_TOPIC) and sch is not None and sch.name == ESTIMATE:
             kinds[cid] = "estimate"
+    scan.parsed = (station, info, truth, provenance, kinds)
+    return scan.parsed
+
+
+def _passage_from_scan(path: Path, scan: _Scan, *, signals: bool, estimates: bool) -> Passage:
+    """Build a Passage from a scan. The metadata are parsed once per scan: passages built
+    from the same scan share ``truth`` and the provenance records (``info`` is copied)."""
+    station, info, truth, provenance, kinds = _scan_meta(path, scan)
+    info = dict(info)
+    provenance = dict(provenance)
 
     blocks: dict[int, list[tuple[int, int, float, np.ndarray]]] = {}
     est: dict[str, dict[str, Any]] = {}
@@ -848,31 +1038,82 @@ def _jsonable(v: Any) -> Any:
     return to_jsonable(v)
 
 
+_EST_CHANNELS: dict[tuple, list[tuple[int, bytes]]] = {}
+
+
+def _estimate_channel_records(analyzer: str, names: tuple[str, ...], schema_id: int,
+                              first_channel: int, version: str) -> list[tuple[int, bytes]]:
+    """[(channel id, serialized Channel record)] of an analyzer's estimate channels, memoised:
+    a batch writes the same estimate names with the same ids into every file."""
+    key = (analyzer, names, schema_id, first_channel, version)
+    out = _EST_CHANNELS.get(key)
+    if out is None:
+        out = []
+        for i, name in enumerate(names):
+            if not name or name.startswith("/") or "//" in name:
+                raise ValueError(f"invalid estimate name {name!r} of analyzer {analyzer!r}")
+            ch = Channel(id=first_channel + i, topic=f"{ESTIMATE_TOPIC}{analyzer}/{name}",
+                         message_encoding="protobuf", schema_id=schema_id,
+                         metadata={"analyzer": analyzer, "version": version})
+            out.append((ch.id, _channel_record_bytes_uncached(ch)))
+        if len(_EST_CHANNELS) > 4096:
+            _EST_CHANNELS.clear()
+        _EST_CHANNELS[key] = out
+    return out
+
+
 def _write_estimate_chunk(w: _Writer, analyzer: str, values: Mapping[str, Any],
                           schema_id: int, next_channel: int, log_time: int,
                           version: str = "") -> int:
-    """Write one analyzer's estimates as a self-contained chunk; return the next free channel id."""
+    """Write one analyzer's estimates as a self-contained chunk; return the next free channel id.
+
+    The chunk content (schema, then channel + message per estimate) is assembled in one list
+    of parts; array values enter it without an intermediate copy.
+    """
+    names = tuple(values)
+    records = _estimate_channel_records(analyzer, names, schema_id, next_channel, version)
+    schema = Schema(id=schema_id, name=ESTIMATE, encoding="protobuf", data=descriptor_set_bytes())
+    schema_rec = _schema_record_bytes(schema)
+    parts: list = [schema_rec]
+    length = len(schema_rec)
+    index: list[tuple[int, int]] = []
+    pack = _MSG_HEAD.pack
+    for (cid, ch_rec), value in zip(records, values.values()):
+        parts.append(ch_rec)
+        length += len(ch_rec)
+        mparts, mlen = estimate_parts(names[len(index)], value)
+        index.append((cid, length))
+        parts.append(pack(Opcode.MESSAGE, 22 + mlen, cid, 0, log_time, log_time))
+        parts.extend(mparts)
+        length += 31 + mlen
+        if length >= w.chunk_size and len(index) < len(names):
+            # the writer would split this chunk: take the record-by-record path
+            _write_estimate_chunk_records(w, values, schema, records, log_time)
+            return next_channel + len(names)
     w.end_chunk()
-    w.add_schema(Schema(id=schema_id, name=ESTIMATE, encoding="protobuf",
-                        data=descriptor_set_bytes()))
-    for name, value in values.items():
-        if not name or name.startswith("/") or "//" in name:
-            raise ValueError(f"invalid estimate name {name!r} of analyzer {analyzer!r}")
-        ch = Channel(id=next_channel, topic=f"{ESTIMATE_TOPIC}{analyzer}/{name}",
-                     message_encoding="protobuf", schema_id=schema_id,
-                     metadata={"analyzer": analyzer, "version": version})
-        w.add_channel(ch)
-        w.add_message(ch.id, log_time, encode_estimate(name, value))
-        next_channel += 1
+    w.schemas[schema_id] = schema_rec
+    w.channels.update(records)
+    w.add_estimate_chunk(parts, length, index, log_time)
+    return next_channel + len(names)
+
+
+def _write_estimate_chunk_records(w: _Writer, values: Mapping[str, Any], schema: Schema,
+                                  records: list[tuple[int, bytes]], log_time: int) -> None:
+    """Record-by-record variant (a chunk that outgrows ``chunk_size`` is split like that)."""
     w.end_chunk()
-    return next_channel
+    w.add_schema(schema)
+    for (cid, ch_rec), (name, value) in zip(records, values.items()):
+        w.add_channel_record(cid, ch_rec)
+        w.add_message(cid, log_time, encode_estimate(name, value))
+    w.end_chunk()
 
 
 def _provenance_metadata(analyzer: str, prov: Mapping[str, Any]) -> dict[str, str]:
+    from railrec.jsonutil import compact_json
+
     out = {"schema_version": FORMAT_VERSION, "analyzer": analyzer}
     for k, v in prov.items():
-        out[k] = v if isinstance(v, str) else json.dumps(_jsonable(v), sort_keys=True,
-                                                         separators=(",", ":"))
+        out[k] = v if isinstance(v, str) else compact_json(v, sort_keys=True)
     out.setdefault("railrec_version", _railrec_version())
     return out
 

@@ -232,6 +232,70 @@ def _len_field(tag: bytes, payload: bytes) -> bytes:
     return tag + _varint(len(payload)) + payload if payload else b""
 
 
+_VARINT_SMALL = [bytes((i,)) for i in range(128)]
+
+
+def _varint_fast(v: int) -> bytes:
+    return _VARINT_SMALL[v] if 0 <= v < 128 else _varint(v)
+
+
+_DTYPE_KINDS = {"f": "float64", "i": "int64", "u": "int64", "b": "bool"}
+_KIND_FIELDS = {k: _len_field(b"\x1a", k.encode()) for k in ("float64", "int64", "bool", "json")}
+_LE_F8 = np.dtype("<f8")
+_HEADS: dict[tuple[str, str], bytes] = {}
+_SHAPES: dict[tuple, bytes] = {}
+
+
+def _estimate_head(name: str, unit: str) -> bytes:
+    """Fields 1 (name) and 2 (unit) of an Estimate, memoised (a batch repeats the names)."""
+    key = (name, unit)
+    head = _HEADS.get(key)
+    if head is None:
+        if len(_HEADS) > 65536:
+            _HEADS.clear()
+        head = _HEADS[key] = _len_field(b"\x0a", name.encode()) + _len_field(b"\x12", unit.encode())
+    return head
+
+
+def _shape_field(shape: tuple) -> bytes:
+    out = _SHAPES.get(shape)
+    if out is None:
+        if len(_SHAPES) > 65536:
+            _SHAPES.clear()
+        out = _SHAPES[shape] = _len_field(b"\x22", b"".join(_varint(int(d)) for d in shape))
+    return out
+
+
+def json_text(value: Any) -> str:
+    """Compact JSON of a value as :func:`encode_estimate` stores it (NaN allowed)."""
+    from railrec.jsonutil import compact_json
+
+    return compact_json(value)
+
+
+def encode_estimate_parts(name: str, value: Any, unit: str = "") -> tuple[list, int]:
+    """:func:`encode_estimate` as a list of bytes-like parts (no copy of array values) and
+    the total length. Arrays appear as C-contiguous float64 arrays (buffer protocol)."""
+    head = _estimate_head(name, unit)
+    if isinstance(value, np.ndarray):
+        kind = _DTYPE_KINDS.get(value.dtype.kind)
+        if kind is not None:
+            if value.dtype == _LE_F8 and value.flags.c_contiguous and type(value) is np.ndarray:
+                arr = value
+            else:
+                arr = np.ascontiguousarray(value, dtype="<f8")
+            fixed = head + _KIND_FIELDS[kind] + _shape_field(value.shape)
+            nbytes = arr.size * 8
+            if not nbytes:
+                return [fixed], len(fixed)
+            fixed += b"\x2a" + _varint_fast(nbytes)
+            return [fixed, arr], len(fixed) + nbytes
+    text = json_text(value).encode()
+    out = b"".join((head, _KIND_FIELDS["json"], b"\x32", _varint_fast(len(text)), text)) \
+        if text else head + _KIND_FIELDS["json"]
+    return [out], len(out)
+
+
 def encode_estimate(name: str, value: Any, unit: str = "") -> bytes:
     """Encode one estimate: numpy arrays as numeric values + shape, the rest as JSON.
 
@@ -239,17 +303,8 @@ def encode_estimate(name: str, value: Any, unit: str = "") -> bytes:
     scalars packed, fields in number order), byte-identical to ``SerializeToString`` of
     the generated class (tested).
     """
-    if isinstance(value, np.ndarray) and value.dtype.kind in "fiub":
-        kind = {"f": "float64", "i": "int64", "u": "int64", "b": "bool"}[value.dtype.kind]
-        shape = b"".join(_varint(int(d)) for d in value.shape)
-        values = np.ascontiguousarray(value, dtype="<f8").tobytes()
-        tail = _len_field(b"\x22", shape) + _len_field(b"\x2a", values)
-    else:
-        kind = "json"
-        tail = _len_field(b"\x32", json.dumps(_jsonable(value), allow_nan=True,
-                                               separators=(",", ":")).encode())
-    return b"".join((_len_field(b"\x0a", name.encode()), _len_field(b"\x12", unit.encode()),
-                     _len_field(b"\x1a", kind.encode()), tail))
+    parts, _ = encode_estimate_parts(name, value, unit)
+    return parts[0] if len(parts) == 1 else b"".join(parts)
 
 
 def encode_estimate_reference(name: str, value: Any, unit: str = "") -> bytes:
@@ -269,6 +324,13 @@ def encode_estimate_reference(name: str, value: Any, unit: str = "") -> bytes:
 
 def decode_estimate(data: bytes) -> tuple[str, Any, str]:
     """Decode an estimate message: (name, value, unit)."""
+    fast = _decode_estimate_fast(data)
+    if fast is not None:
+        return fast
+    return _decode_estimate_reference(data)
+
+
+def _decode_estimate_reference(data: bytes) -> tuple[str, Any, str]:
     msg = message_class(ESTIMATE)()
     msg.ParseFromString(data)
     if msg.dtype == "json":
@@ -279,6 +341,71 @@ def decode_estimate(data: bytes) -> tuple[str, Any, str]:
     elif msg.dtype == "bool":
         arr = arr.astype(bool)
     return msg.name, arr, msg.unit
+
+
+def _decode_estimate_fast(data: bytes):
+    """Hand-written decoder for what :func:`encode_estimate` writes: each field at most once,
+    length-delimited, fields in number order. Anything else (or anything odd) returns None
+    and goes through the protobuf runtime."""
+    buf = memoryview(data)
+    n = len(buf)
+    pos = 0
+    last = 0
+    fields: dict[int, tuple[int, int]] = {}
+    while pos < n:
+        key = buf[pos]
+        field, wt = key >> 3, key & 7
+        if key >= 0x80 or wt != 2 or not 1 <= field <= 6 or field <= last:
+            return None
+        last = field
+        ln = buf[pos + 1] if pos + 1 < n else 0x80
+        if ln < 0x80:
+            pos += 2
+        else:
+            try:
+                ln, pos = _read_varint(buf, pos + 1)
+            except ValueError:
+                return None
+        if pos + ln > n:
+            return None
+        fields[field] = (pos, ln)
+        pos += ln
+    try:
+        def text(f: int) -> str:
+            if f not in fields:
+                return ""
+            p, ln = fields[f]
+            return str(buf[p:p + ln], "utf-8")
+
+        name, unit, dtype, jtext = text(1), text(2), text(3), text(6)  # all UTF-8 checked
+        if dtype == "json":
+            return name, json.loads(jtext), unit
+        shape: list[int] = []
+        if 4 in fields:
+            p, ln = fields[4]
+            end = p + ln
+            while p < end:
+                v, p = _read_varint(buf, p)
+                if v >= 1 << 32:
+                    return None
+                shape.append(v)
+            if p != end:
+                return None
+        if 5 in fields:
+            p, ln = fields[5]
+            if ln % 8:
+                return None
+            values = np.frombuffer(buf, "<f8", ln // 8, p).astype(np.float64)
+        else:
+            values = np.empty(0, dtype=np.float64)
+    except (UnicodeDecodeError, ValueError):
+        return None
+    arr = values.reshape(tuple(shape))
+    if dtype == "int64":
+        arr = arr.astype(np.int64)
+    elif dtype == "bool":
+        arr = arr.astype(bool)
+    return name, arr, unit
 
 
 def _jsonable(v: Any) -> Any:
