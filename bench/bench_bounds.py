@@ -10,8 +10,9 @@ noise-free passages the campaign simulates) this computes the Cramér–Rao boun
   E-weighted mean position. Both rails count as separate signals.
 * the **crossing times** on L6 (Tab. 3.7): axle k crosses sleeper j at ``t_k + q·x_j``; each
   axle's pulse on each signal carries ``E_pk = Σ_window ṡ_p² / σ_p²`` (window = halfway to the
-  neighbouring axles' crossings); unknowns t_1..t_K and q; bound of the crossing time at the
-  first sleeper, relative to the crossing time from the first sample (thesis eq. 3.2).
+  neighbouring axles' crossings; overlaps of neighbouring pulses are ignored, which makes the
+  bound optimistic); unknowns t_1..t_K and q; bound of the crossing time at the first sleeper,
+  relative to the crossing time from the first sample (thesis eq. 3.2), worst axle.
 
 An efficient unbiased estimator with Gaussian errors has a mean absolute error of
 ``sqrt(2/π)·σ_CRB``; that is the number compared here (column ``bound``). The bound assumes
@@ -21,7 +22,8 @@ A thesis cell whose target ``max(|thesis|, 0.05 %)`` is below the bound can only
 by an estimator biased towards that very speed (the thesis' integer lags at lag-lattice
 speeds), not by a better unbiased one.
 
-Ours = the committed campaign tables in ``docs/validation/thesis-ch3/tables``.
+Ours = the committed campaign tables in ``docs/validation/thesis-ch3/tables`` (crossing
+times: the thesis-definition columns).
 
 Usage::
 
@@ -162,6 +164,7 @@ def main() -> None:
         for m, val in res[k].items():
             c.setdefault(m, []).append(val)
     bound = {cell: {m: float(np.mean(v)) for m, v in d.items()} for cell, d in cells.items()}
+    bound_max = {cell: {m: float(np.max(v)) for m, v in d.items()} for cell, d in cells.items()}
 
     lines = [f"# Cramér–Rao bounds of the thesis-ch3 grid (`python bench/bench_bounds.py`, "
              f"{time.perf_counter() - t0:.0f} s)", "",
@@ -198,25 +201,33 @@ def main() -> None:
             detail.append(f"\n{an.upper()} {snr:g} dB, lost cells whose target is above the "
                           f"bound:\n" + "\n".join(f"- {x}" for x in attainable))
     lines += detail
-    # crossing times on L6 (Tab 3.7, thesis definition: first sleeper, mean per axle, max)
-    lines += ["", "## Crossing times, L6 (Tab. 3.7 E_mTimax; bound at the first sleeper, "
-              "worst axle)", "",
-              "| SNR | V m/s | thesis | target | bound % | bound σ ms | target < bound |",
-              "|---|---|---|---|---|---|---|"]
+    # crossing times on L6 (Tab. 3.7), thesis definition, from the campaign tables
+    lines += ["", "## Crossing times, L6 (Tab. 3.7, thesis definition eq. 3.2 + 3.6 on the first "
+              "sleeper; campaign tables)", "",
+              "bound: first sleeper, worst axle; for max E_MTimax the largest bound over the masses.",
+              "", "| SNR | metric | V m/s | ours | thesis | target | bound % | bound σ ms | result |",
+              "|---|---|---|---|---|---|---|---|---|"]
     from railrec.campaign import load_reference
 
-    tab37 = {(float(r["snr_db"]), float(r["speed_mps"])): float(r["value_pct"])
-             for r in load_reference("tab3_7") if r["metric"] == "E_mTimax"}
-    n_below = n_all = 0
-    for (snr, v), thv in sorted(tab37.items()):
-        b = bound[("L6", v)][f"times_{snr:g}"]
-        sig = bound[("L6", v)][f"times_ms_{snr:g}"]
-        tgt = max(abs(thv), FLOOR)
-        n_all += 1
-        n_below += tgt < b
-        lines.append(f"| {snr:g} | {v:g} | {thv:.2f} | {tgt:.2f} | {b:.3f} | {sig:.3f} | "
-                     f"{'yes' if tgt < b else 'no'} |")
-    lines.append(f"\nTab. 3.7 cells whose target is below the bound: {n_below}/{n_all}")
+    tab37 = {(float(r["snr_db"]), r["metric"], float(r["speed_mps"])): float(r["value_pct"])
+             for r in load_reference("tab3_7")}
+    counts = {"beaten": 0, "lost, target < bound": 0, "lost, target ≥ bound": 0}
+    for snr in (8.0, 4.0):
+        ours_t = _read_table(f"crossing_times_fda_snr{snr:g}.csv")
+        for metric, col, agg in (("E_mTimax", "E_mTimax_thesis_pct", bound),
+                                 ("E_MTimax_max", "E_MTimax_thesis_max_pct", bound_max)):
+            for v in sorted({k[2] for k in tab37 if k[0] == snr and k[1] == metric}):
+                thv = tab37[(snr, metric, v)]
+                o = float(ours_t[("L6", v)][col])
+                b = agg[("L6", v)][f"times_{snr:g}"]
+                sig = agg[("L6", v)][f"times_ms_{snr:g}"]
+                tgt = max(abs(thv), FLOOR)
+                res = ("beaten" if o <= tgt + 1e-12 else
+                       "lost, target < bound" if tgt < b else "lost, target ≥ bound")
+                counts[res] += 1
+                lines.append(f"| {snr:g} | {metric} | {v:g} | {o:.3f} | {thv:.2f} | {tgt:.2f} | "
+                             f"{b:.3f} | {sig:.3f} | {res} |")
+    lines.append("\nTab. 3.7 cells: " + ", ".join(f"{k} {n}" for k, n in counts.items()))
     text = "\n".join(lines) + "\n"
     print(text)
     if a.out:

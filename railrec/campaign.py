@@ -29,10 +29,11 @@ Error definitions (thesis eq. 3.1–3.7, 6.1; all in %):
 - ``E_v = |V̂ − V| / V`` per passage; ``E_Mv`` = its Monte Carlo mean for one mass;
   ``E_mv`` = the mean of ``E_Mv`` over the masses (eq. 3.3/3.4); "max E_Mv" = the largest
   ``E_Mv`` over the masses, reported with that mass (Tab. 3.5, 3.9, 3.11).
-- ``E_Ti = |t̂_i − t_i| / t_i`` (crossing time of axle i over a sleeper, t from the first sample);
-  railrec takes per passage the maximum over axles *and* sensors (``E_Timax``), then the Monte
-  Carlo mean (E_MTimax) and the mean over masses (E_mTimax) — at least as large as the
-  thesis' value (maximum of the means, eq. 3.6), so a "beat" is conservative.
+- ``E_Ti = |t̂_i − t_i| / t_i`` (crossing time of axle i over a sleeper, t from the first sample).
+  Thesis definition (eq. 3.2 + 3.6, scored against Tab. 3.7): on the first sleeper, the Monte
+  Carlo mean of each axle's error, then the maximum over the axles (E_MTimax), then the mean
+  over masses (E_mTimax). Conservative variant, also reported: per passage the maximum over
+  axles *and* sensors, then the Monte Carlo mean — at least as large.
 - ``E_N = N_wrong / N_iter`` — share of passages whose axle count differs from the truth (eq. 3.5).
 - ``e_max = max_i max(|e_Ri|, |e_Li|)`` with ``e = (N̂ − N) / N`` against the static wheel
   loads (eq. 6.1); the vehicle-mass error and the CoG errors (m) come from the WIM summary.
@@ -50,7 +51,7 @@ import os
 import pickle
 import time
 import tomllib
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -61,8 +62,12 @@ import numpy as np
 from railrec.errors import ConfigError, RailrecError
 from railrec.log import logger
 
-#: version of the per-iteration metrics; part of every unit key (bump when rows change)
-METRICS_VERSION = 2
+#: version of the per-iteration metrics of speed/crossing-time iterations; part of their unit
+#: keys (bump when those rows change). 3: per-axle crossing-time errors on the first sleeper.
+METRICS_VERSION = 3
+#: the same for units of count-only iterations (their rows did not change in version 3, so
+#: their finished units stay valid)
+COUNT_METRICS_VERSION = 2
 #: analyzers that count axles (they run for every count iteration)
 COUNTERS = ("tda", "fda")
 #: default sleeper pitch of the thesis layouts, m
@@ -477,7 +482,9 @@ def plan_campaign(c: Campaign, fingerprint: Mapping[str, Any]) -> Plan:
                                     it1 = min(n, it0 + c.chunk)
                                     uk = _digest({"sim": key, "group": g.name, "snr": snr, "it": [it0, it1],
                                                   "speed_it": speed_it, "an": g.analyzers,
-                                                  "fp": fingerprint, "seed": c.seed, "metrics": METRICS_VERSION,
+                                                  "fp": fingerprint, "seed": c.seed,
+                                                  "metrics": (METRICS_VERSION if it0 < speed_it
+                                                              else COUNT_METRICS_VERSION),
                                                   "campaign": c.name}, 20)
                                     units.append(Unit(uk, g.name, sim, snr, it0, it1, speed_it,
                                                       tuple(g.analyzers)))
@@ -579,6 +586,30 @@ def _fda_time_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> tu
     return (worst_pct, worst_ms) if n else (float("nan"), float("nan"))
 
 
+def first_sleeper(truth: Mapping[str, Any]) -> str | None:
+    """The sensor the train reaches first (smallest true crossing time; ties: truth order)."""
+    times = truth.get("axle_times_s") or {}
+    return min(times, key=lambda sid: min(times[sid])) if times else None
+
+
+def _fda_first_sleeper_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> str:
+    """Per-axle |t̂−t|/t in % on the first sleeper (thesis eq. 3.2, Fig. 3.17), as a JSON list;
+    "" when the axle counts differ (no axle-to-axle match)."""
+    sid = first_sleeper(truth)
+    if sid is None:
+        return ""
+    tt = (truth.get("axle_times_s") or {})[sid]
+    te = (summary.get("axle_times_s") or {}).get(sid)
+    if te is None or len(te) != len(tt):
+        return ""
+    out = []
+    for a, b in zip(te, tt):
+        if a is None or not np.isfinite(a) or not b:
+            return ""
+        out.append(round(100.0 * abs(float(a) - float(b)) / float(b), 9))
+    return json.dumps(out)
+
+
 def _wim_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {"e_max_pct": float("nan"), "mass_err_pct": float("nan"),
                            "cog_x_err_m": float("nan"), "cog_y_err_m": float("nan"),
@@ -620,7 +651,8 @@ ROW_COLUMNS = ("campaign", "group", "layout", "n_sleepers", "spacing", "length_m
                "speed_mps", "mass_t", "lowpass_hz", "xb_m", "yb_m", "snr_db", "it", "noise_seed",
                "phase", "analyzer", "status", "error", "time_ms", "speed_est_mps", "speed_err_pct",
                "axle_count", "true_axle_count", "count_ok", "t_err_max_pct", "t_err_max_ms",
-               "e_max_pct", "mass_err_pct", "cog_x_err_m", "cog_y_err_m", "wheel_err_pct")
+               "e_max_pct", "mass_err_pct", "cog_x_err_m", "cog_y_err_m", "wheel_err_pct",
+               "t_err_first_pct")
 
 
 def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy: Any,
@@ -663,6 +695,7 @@ def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy:
                 row["status"] = "no_train"
         if name == "fda" and not count_only:
             row["t_err_max_pct"], row["t_err_max_ms"] = _fda_time_errors(s, truth)
+            row["t_err_first_pct"] = _fda_first_sleeper_errors(s, truth)
         if name == "wim":
             row.update(_wim_metrics(s, truth))  # may set status "axle_mismatch"
         rows.append(row)
@@ -716,6 +749,7 @@ def _arrow_table(rows: list[dict[str, Any]]):
     types = {"campaign": pa.string(), "group": pa.string(), "layout": pa.string(),
              "vehicle": pa.string(), "phase": pa.string(), "analyzer": pa.string(),
              "status": pa.string(), "error": pa.string(), "wheel_err_pct": pa.string(),
+             "t_err_first_pct": pa.string(),
              "n_sleepers": pa.int32(), "spacing": pa.int32(), "it": pa.int32(),
              "noise_seed": pa.int64(), "axle_count": pa.int32(), "true_axle_count": pa.int32(),
              "count_ok": pa.bool_()}
@@ -1073,7 +1107,9 @@ def collect(plan: Plan, out: Path):
         p = out / "cache" / "units" / f"{u.key}.parquet"
         if p.exists():
             tables.append(pq.read_table(p))
-    table = pa.concat_tables(tables) if tables else _arrow_table([])
+    # units finished by an older metrics version lack newer columns: filled with nulls
+    table = (pa.concat_tables(tables, promote_options="default") if tables
+             else _arrow_table([]))
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="zstd")
     _atomic_bytes(out / "results.parquet", buf.getvalue())
@@ -1159,15 +1195,44 @@ def speed_tables(f: Frame, analyzer: str, snr: float) -> dict[str, Any]:
     return out
 
 
+def thesis_time_error(per_axle: Sequence[Sequence[float]]) -> float:
+    """Thesis eq. 3.2 + 3.6 for one mass: the Monte Carlo mean of each axle's error, then the
+    maximum over the axles (NaN without iterations)."""
+    if not per_axle:
+        return float("nan")
+    return float(np.max(np.mean(np.asarray(per_axle, float), axis=0)))
+
+
 def time_tables(f: Frame, snr: float) -> dict[str, Any]:
-    """FDA crossing times: E_mTimax and max E_MTimax (%, with mass) and worst error in ms."""
+    """FDA crossing times per layout × speed, in %.
+
+    ``E_mTimax`` / ``E_MTimax_max`` (with its mass): conservative, the per-passage maximum over
+    axles and sensors, then Monte Carlo and mass means. ``E_mTimax_th`` / ``E_MTimax_th_max``:
+    the thesis definition on the first sleeper (eq. 3.2 + 3.6, NaN for rows written before
+    metrics version 3). Also the worst error in ms and the passages left out (wrong count).
+    """
     m = f.mask(analyzer="fda", snr_db=snr, phase="speed")
-    out: dict[str, Any] = {"E_mTimax": {}, "E_MTimax_max": {}, "ms_max": {}, "excluded": {}}
+    out: dict[str, Any] = {"E_mTimax": {}, "E_MTimax_max": {}, "ms_max": {}, "excluded": {},
+                           "E_mTimax_th": {}, "E_MTimax_th_max": {}}
     cells: dict[tuple[str, float], dict[float, list[tuple[float, float]]]] = defaultdict(
         lambda: defaultdict(list))
-    for L_, v, M, e, ms in zip(f["layout"][m], f["speed_mps"][m], f["mass_t"][m],
-                               f["t_err_max_pct"][m], f["t_err_max_ms"][m]):
+    firsts: dict[tuple[str, float], dict[float, list[list[float]]]] = defaultdict(
+        lambda: defaultdict(list))
+    col = f.cols.get("t_err_first_pct")
+    first_vals = col[m] if col is not None else [None] * int(m.sum())
+    for L_, v, M, e, ms, fe in zip(f["layout"][m], f["speed_mps"][m], f["mass_t"][m],
+                                   f["t_err_max_pct"][m], f["t_err_max_ms"][m], first_vals):
         cells[(L_, float(v))][float(M)].append((float(e), float(ms)))
+        if fe:
+            firsts[(L_, float(v))][float(M)].append(json.loads(fe))
+    for key, per_mass in firsts.items():
+        th = {}
+        for M, lists in per_mass.items():
+            n_ax = Counter(len(x) for x in lists).most_common(1)[0][0]
+            th[M] = thesis_time_error([x for x in lists if len(x) == n_ax])
+        out["E_mTimax_th"][key] = _finite_mean(np.array(list(th.values())))
+        Mmax = max(th, key=lambda k: th[k])
+        out["E_MTimax_th_max"][key] = (th[Mmax], Mmax)
     for key, per_mass in cells.items():
         means = {}
         worst_ms = 0.0
@@ -1507,9 +1572,13 @@ class _Report:
         rmap = {(float(r["snr_db"]), r["metric"], float(r["speed_mps"])): (float(r["value_pct"]), r["mass_t"])
                 for r in ref}
         lines = ["## FDA crossing times (thesis Tab. 3.7, Layout 6)", "",
-                 "E_Timax per passage = max over axles and sensors (conservative, see definitions). "
-                 "The thesis table is for Layout 6; our other layouts are listed without reference. "
-                 "The last column block gives the worst absolute crossing-time error in ms."]
+                 "Two definitions (see the error definitions): *thesis* = eq. 3.2 + 3.6 on the "
+                 "first sleeper (Monte Carlo mean per axle, then the worst axle), the one Tab. 3.7 "
+                 "uses; *conservative* = the maximum over axles and sensors per passage before "
+                 "the Monte Carlo mean (≥ thesis). Our thesis-definition rows are scored "
+                 "against Tab. 3.7. The thesis table is for Layout 6; our other layouts are "
+                 "listed without reference. The last row per layout gives the worst absolute "
+                 "crossing-time error in ms."]
         for snr in sorted({x for x in f.unique("snr_db", f.mask(analyzer="fda")) if math.isfinite(x)},
                           reverse=True):
             tt = time_tables(f, snr)
@@ -1517,30 +1586,39 @@ class _Report:
                 continue
             lays = sorted({k[0] for k in tt["E_mTimax"]}, key=_layout_sort_key)
             speeds = sorted({k[1] for k in tt["E_mTimax"]})
+            nan2 = (float("nan"), float("nan"))
             self.write_csv(f"crossing_times_fda_snr{snr:g}", ["layout", "speed_mps", "E_mTimax_pct",
                                                               "E_MTimax_max_pct", "mass_t", "max_abs_ms",
-                                                              "excluded_wrong_count"],
+                                                              "excluded_wrong_count", "E_mTimax_thesis_pct",
+                                                              "E_MTimax_thesis_max_pct", "thesis_mass_t"],
                            [[L_, v, tt["E_mTimax"][(L_, v)], *tt["E_MTimax_max"][(L_, v)], tt["ms_max"][(L_, v)],
-                             tt["excluded"][(L_, v)]]
+                             tt["excluded"][(L_, v)], tt["E_mTimax_th"].get((L_, v), float("nan")),
+                             *tt["E_MTimax_th_max"].get((L_, v), nan2)]
                             for L_ in lays for v in speeds if (L_, v) in tt["E_mTimax"]])
-            beat = total = 0
+            scores = {"thesis": [0, 0], "conservative": [0, 0]}
             rows = []
+            variants = (("E_mTimax thesis", "E_mTimax_th", "E_mTimax", "thesis"),
+                        ("max E_MTimax thesis", "E_MTimax_th_max", "E_MTimax_max", "thesis"),
+                        ("E_mTimax conservative", "E_mTimax", "E_mTimax", "conservative"),
+                        ("max E_MTimax conservative", "E_MTimax_max", "E_MTimax_max", "conservative"))
             for L_ in lays:
-                for metric, key in (("E_mTimax", "E_mTimax"), ("max E_MTimax", "E_MTimax_max")):
+                for metric, key, ref_metric, kind in variants:
+                    if not tt[key]:
+                        continue
                     r = [L_, metric]
                     for v in speeds:
                         if (L_, v) not in tt[key]:
                             r.append("")
                             continue
                         val = tt[key][(L_, v)]
-                        ours, M = (val, None) if key == "E_mTimax" else val
+                        ours, M = val if isinstance(val, tuple) else (val, None)
                         txt = _fmt(ours) + (f" (M={M:g})" if M is not None else "")
-                        rk = (snr, "E_mTimax" if key == "E_mTimax" else "E_MTimax_max", v)
+                        rk = (snr, ref_metric, v)
                         if L_ == "L6" and rk in rmap:
                             th, _ = rmap[rk]
                             b = _beats(ours, th)
-                            beat += bool(b)
-                            total += 1
+                            scores[kind][0] += bool(b)
+                            scores[kind][1] += 1
                             txt += f" / {th:g} {_mark(b)}"
                         r.append(txt)
                     rows.append(r)
@@ -1549,9 +1627,13 @@ class _Report:
                     + (f" ({tt['excluded'][(L_, v)]} excl.)" if tt["excluded"].get((L_, v)) else "")
                     for v in speeds])
             cap = f"### SNR {snr:g} dB"
-            if total:
-                self.score[f"Tab. 3.7 (FDA crossing times L6, SNR {snr:g} dB)"] = [beat, total]
-                cap += f": **beaten in {beat} of {total} cells**"
+            for kind in ("thesis", "conservative"):
+                beat, total = scores[kind]
+                if total:
+                    self.score[f"Tab. 3.7 (FDA crossing times L6, SNR {snr:g} dB, {kind} "
+                               f"definition)"] = [beat, total]
+                    cap += f"; {kind} definition: **beaten in {beat} of {total} cells**"
+            cap = cap.replace(" dB; ", " dB: ", 1)
             lines += ["", cap, "", _md_table(["layout", "metric"] + [f"{v:g} m/s" for v in speeds], rows)]
         self.plots += self._plot_convergence()
         return "\n".join(lines) + "\n"
@@ -2049,9 +2131,11 @@ DEFINITIONS = """## Error definitions (thesis eq. 3.1–3.7, 6.1)
   E_Mv over the masses, with that mass (Tab. 3.5/3.9/3.11). A passage without a speed estimate
   counts as 100 %.
 - **E_Ti** = |t̂_i − t_i| / t_i, crossing time t_i of axle i over a sleeper in s from the first
-  sample; per passage railrec takes the maximum over axles *and* sensors (E_Timax), then the Monte
-  Carlo mean (E_MTimax) and the mean over masses (E_mTimax). This is ≥ the thesis' maximum of the
-  per-axle means (eq. 3.6), so a beat is conservative. Passages with a wrong axle count have no
+  sample. *Thesis definition* (eq. 3.2 + 3.6, scored against Tab. 3.7): on the first sleeper
+  the train reaches, the Monte Carlo mean of each axle's E_Ti, then the maximum over the axles
+  (E_MTimax), then the mean over the masses (E_mTimax). *Conservative* (also shown): per passage
+  the maximum over axles *and* sensors (E_Timax), then the Monte Carlo mean and the mean over
+  masses; it is ≥ the thesis definition. Passages with a wrong axle count have no
   axle-to-axle match; they are left out of E_Ti (their number is shown as "excl.") and counted
   in E_N.
 - **E_N** = N_wrong / N_iter: share of noisy passages with a wrong axle count (eq. 3.5).

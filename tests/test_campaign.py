@@ -160,6 +160,35 @@ def test_wim_and_crossing_time_metrics():
     assert math.isnan(pct)  # wrong count: no axle-to-axle match
 
 
+def test_thesis_crossing_time_definition():
+    """eq. 3.2 + 3.6: per-axle errors on the first sleeper, Monte Carlo mean, then max over axles."""
+    truth = {"axle_times_s": {"b": [1.5, 2.5], "a": [1.0, 2.0]}}  # "a" is reached first
+    assert C.first_sleeper(truth) == "a"
+    e = json.loads(C._fda_first_sleeper_errors({"axle_times_s": {"a": [1.01, 1.98],
+                                                                 "b": [9.0, 9.0]}}, truth))
+    assert e == pytest.approx([1.0, 1.0])  # sensor b (not first) does not enter
+    assert C._fda_first_sleeper_errors({"axle_times_s": {"a": [1.0]}}, truth) == ""
+    # mean per axle then max differs from the mean of per-passage maxima
+    per_axle = [[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]]
+    assert C.thesis_time_error(per_axle) == pytest.approx(2 / 3)
+    assert np.mean([max(r) for r in per_axle]) == pytest.approx(1.0)
+    assert math.isnan(C.thesis_time_error([]))
+
+
+def test_count_only_units_keep_their_keys_across_metric_versions(monkeypatch):
+    """A metrics bump re-runs the speed/crossing-time units only, not the 1000-iteration count units."""
+    spec = {"name": "k", "layouts": ["L3"], "speeds_mps": [20.0], "masses_t": [20.0],
+            "snr_db": [8.0], "iterations": 4, "count_iterations": 10, "analyzers": ["tda", "fda"],
+            "timing": False, "chunk": 2}
+    c = C.campaign_from_dict(spec)
+    before = {(u.it0, u.it1): u.key for u in C.plan_campaign(c, {}).units}
+    monkeypatch.setattr(C, "METRICS_VERSION", C.METRICS_VERSION + 1)
+    after = {(u.it0, u.it1): u.key for u in C.plan_campaign(c, {}).units}
+    changed = {k for k in before if before[k] != after[k]}
+    assert changed == {(0, 2), (2, 4)}  # the units holding speed iterations 0..3
+    assert len(before) == 5
+
+
 def test_backend_hook_is_reproducible_and_resumable(tmp_path):
     """Synthetic passages through the documented test hook: same seeds -> same rows; resume."""
     spec = {"name": "syn", "layouts": ["L3"], "speeds_mps": [20.0], "masses_t": [20.0, 40.0],
