@@ -138,6 +138,8 @@ class Basis:
                 np.savez(fh, values=self.values, xi0=self.xi0, dxi=self.dxi,
                          speed_mps=self.speed_mps, method=self.method, digest=self.digest,
                          sensor_ids=np.array(self.sensor_ids))
+                fh.flush()
+                os.fsync(fh.fileno())
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -304,14 +306,89 @@ class BasisCache:
     ----------
     cache_dir : path or None — directory of the ``.npz`` files; None disables the disk cache
     maxsize : int — number of bases kept in memory
+    lock_timeout_s : float — how long to wait for another process building the same basis
+
+    A basis missing on disk is built under an exclusive ``flock`` on ``<digest>.lock`` next
+    to its ``<digest>.npz``: when several processes (batch workers) need the same new basis at
+    once, one builds it and the others wait, then load its file. The lock dies with its
+    holder (a killed builder frees it at once; the next waiter builds); after
+    ``lock_timeout_s`` (a hung holder) or when locking is impossible (read-only directory, a
+    filesystem without ``flock``) the basis is built without the lock. The ``.npz`` is written
+    atomically (temp file, fsync, rename), so a reader never sees a partial file.
     """
 
-    def __init__(self, cache_dir: str | Path | None = None, maxsize: int = 64):
+    def __init__(self, cache_dir: str | Path | None = None, maxsize: int = 64,
+                 lock_timeout_s: float = 120.0):
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
         self.maxsize = int(maxsize)
+        self.lock_timeout_s = float(lock_timeout_s)
         self._mem: OrderedDict[str, Basis] = OrderedDict()
         self.builds = 0  # number of bases built (not found in any cache)
         self.disk_hits = 0
+        self.waits = 0  # builds awaited from another process (then found on disk)
+
+    def _load(self, path: Path) -> Basis | None:
+        if not path.exists():
+            return None
+        try:
+            b = Basis.load(path)
+        except Exception as err:  # corrupt cache file: rebuild
+            logger.warning("wim: ignoring unreadable basis cache file %s (%s)", path, err)
+            return None
+        self.disk_hits += 1
+        return b
+
+    def _lock(self, path: Path) -> int | None:
+        """fd holding the build lock of ``path`` (``<digest>.lock``), or None (build anyway)."""
+        import errno
+        import fcntl
+        import time
+
+        lock_path = path.with_suffix(".lock")
+        try:
+            lock_path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            logger.debug("wim: no basis build lock %s (%s)", lock_path, err)
+            return None
+        deadline = time.monotonic() + self.lock_timeout_s
+        waited = False
+        delay = 0.005
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                if waited:
+                    self.waits += 1
+                return fd
+            except OSError as err:
+                if err.errno not in (errno.EAGAIN, errno.EACCES):
+                    logger.debug("wim: cannot lock %s (%s); building without it", lock_path, err)
+                    os.close(fd)
+                    return None
+            if time.monotonic() > deadline:
+                logger.warning("wim: basis %s still locked by another process after %g s; "
+                               "building it here too", path.stem, self.lock_timeout_s)
+                os.close(fd)
+                return None
+            waited = True
+            time.sleep(delay)
+            delay = min(2 * delay, 0.05)
+
+    def _build(self, digest: str, build: Callable[[], Basis], path: Path | None) -> Basis:
+        import time
+
+        t0 = time.perf_counter()
+        b = build()
+        b = Basis(b.sensor_ids, b.xi0, b.dxi, b.values, b.speed_mps, b.method, digest)
+        self.builds += 1
+        logger.debug("wim: built basis %s (%s) in %.3f s", digest[:12], b.method,
+                     time.perf_counter() - t0)
+        if path is not None:
+            try:
+                b.save(path)
+            except OSError as err:
+                logger.warning("wim: cannot write basis cache %s (%s)", path, err)
+        return b
 
     def get(self, key: Mapping[str, Any], build: Callable[[], Basis]) -> Basis:
         """Return the cached basis for ``key`` or build, store and return it."""
@@ -321,22 +398,17 @@ class BasisCache:
             self._mem.move_to_end(digest)
             return b
         path = self.cache_dir / f"{digest}.npz" if self.cache_dir is not None else None
-        if path is not None and path.exists():
-            try:
-                b = Basis.load(path)
-                self.disk_hits += 1
-            except Exception as err:  # corrupt cache file: rebuild
-                logger.warning("wim: ignoring unreadable basis cache file %s (%s)", path, err)
-                b = None
+        b = self._load(path) if path is not None else None
         if b is None:
-            b = build()
-            b = Basis(b.sensor_ids, b.xi0, b.dxi, b.values, b.speed_mps, b.method, digest)
-            self.builds += 1
-            if path is not None:
-                try:
-                    b.save(path)
-                except OSError as err:
-                    logger.warning("wim: cannot write basis cache %s (%s)", path, err)
+            fd = self._lock(path) if path is not None else None
+            try:
+                if fd is not None:  # another process may have built it while we waited
+                    b = self._load(path)
+                if b is None:
+                    b = self._build(digest, build, path)
+            finally:
+                if fd is not None:
+                    os.close(fd)  # releases the lock
         self._mem[digest] = b
         while len(self._mem) > self.maxsize:
             self._mem.popitem(last=False)

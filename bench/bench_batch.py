@@ -10,7 +10,12 @@ layout L5 [64 65 66] on both rails, 1 kHz):
    fresh copies of the archive — target: 2 jobs >= 50 % of the ceiling;
 3. the unchanged re-run (everything up to date) — target: >= 20x faster;
 4. ``railrec catalog build``: first build and incremental no-change re-build —
-   target: >= 2000 passages/s.
+   target: >= 2000 passages/s;
+5. start-up and steady state (``--jobs 1`` and ``--jobs 2``, warm basis cache, fresh
+   copies): ``run_batch`` in a fresh interpreter with a timestamp per outcome; the time from
+   the interpreter's launch to the first result, and the steady-state rate = the results
+   after the first 10 % over the time between the 10 % mark and the last result (the
+   one-time start-up — imports, forkserver, first calls — excluded).
 
 Usage::
 
@@ -110,13 +115,44 @@ def run_cli(*args: str, cache_home: Path | None = None) -> tuple[float, dict]:
     return wall, out
 
 
+def _stamps_child(archive: str, jobs: int) -> None:
+    """``--stamps``: run the batch in this (fresh) process, print the outcome times as JSON."""
+    from railrec.batch import run_batch
+
+    stamps: list[float] = []
+    r = run_batch(archive, names=["tda", "fda"], jobs=jobs, progress=False,
+                  on_outcome=lambda o: stamps.append(time.time()))
+    print(json.dumps({"t": stamps, "end": time.time(), "failed": r.failed}))
+
+
+def stamped_run(archive: Path, jobs: int, cache_home: Path) -> dict:
+    """Time to the first result (from the interpreter launch) and the steady-state rate."""
+    env = dict(os.environ, XDG_CACHE_HOME=str(cache_home))
+    t_launch = time.time()
+    res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--stamps", str(archive),
+                          str(jobs)], capture_output=True, text=True, env=env)
+    if res.returncode != 0:
+        raise RuntimeError(f"stamped batch failed: {res.stderr}")
+    d = json.loads(res.stdout.strip().splitlines()[-1])
+    t = d["t"]
+    n, k = len(t), len(t) // 10
+    return {"first_result_s": round(t[0] - t_launch, 2), "wall_s": round(d["end"] - t_launch, 2),
+            "steady_per_s": round((n - 1 - k) / (t[-1] - t[k]), 1) if t[-1] > t[k] else None,
+            "overall_per_s": round(n / (d["end"] - t_launch), 1), "failed": d["failed"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1000, help="passages in the archive")
     ap.add_argument("--distinct", type=int, default=20, help="distinct simulated passages")
     ap.add_argument("--workdir", type=Path, default=None, help="where to build the archive")
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
+    ap.add_argument("--stamps", nargs=2, metavar=("ARCHIVE", "JOBS"), default=None,
+                    help=argparse.SUPPRESS)  # internal: the timed child of stamped_run
     args = ap.parse_args()
+    if args.stamps:
+        _stamps_child(args.stamps[0], int(args.stamps[1]))
+        return
 
     tmp = Path(args.workdir or tempfile.mkdtemp(prefix="railrec-bench-"))
     tmp.mkdir(parents=True, exist_ok=True)
@@ -125,7 +161,8 @@ def main() -> None:
     setup_s = time.perf_counter() - t0
     base = tmp / "archive"
     a1, a2, a3 = tmp / "jobs1", tmp / "jobs2", tmp / "jobs2-warm"
-    for a in (a1, a2, a3):
+    s1, s2 = tmp / "stamps-jobs1", tmp / "stamps-jobs2"
+    for a in (a1, a2, a3, s1, s2):
         shutil.copytree(base, a)
     # FDA's crossing model builds a response basis per speed bucket on first use and keeps it
     # on disk: the first runs start from an empty cache (a fresh machine), "warm" reuses it
@@ -145,6 +182,9 @@ def main() -> None:
                      "--no-progress", cache_home=c2)
     wr1, rr1 = run_cli("batch", str(a1), "--with", "tda,fda", "--jobs", "1", "--json",
                        "--no-progress", cache_home=c1)
+    # start-up vs steady state (warm basis caches, fresh copies of the archive)
+    st1 = stamped_run(s1, 1, c1)
+    st2 = stamped_run(s2, 2, c2)
     cat = tmp / "catalog.sqlite"
     from railrec.catalog import build
 
@@ -172,6 +212,7 @@ def main() -> None:
                         "speedup_vs_first": round(w2 / wr, 1)},
         "rerun_jobs1": {"wall_s": round(wr1, 2), "skipped": rr1["skipped"],
                         "speedup_vs_first": round(w1 / wr1, 1)},
+        "startup_jobs1": st1, "startup_jobs2": st2,
         "catalog_first_per_s": round(first.rate, 1),
         "catalog_incremental_no_change_per_s": round(inc_rate, 1),
         "cpus": os.cpu_count(), "load_avg": [round(x, 2) for x in os.getloadavg()],
@@ -192,6 +233,12 @@ def main() -> None:
         print(f"unchanged re-run: jobs=2 {wr:.2f} s ({res['rerun_jobs2']['speedup_vs_first']}x "
               f"faster), jobs=1 {wr1:.2f} s ({res['rerun_jobs1']['speedup_vs_first']}x faster) "
               f"(target >= 20x)")
+        for k in ("startup_jobs1", "startup_jobs2"):
+            r = res[k]
+            print(f"{k:>12}: first result {r['first_result_s']} s after launch, steady state "
+                  f"{r['steady_per_s']} passages/s (after the first 10 %), overall "
+                  f"{r['overall_per_s']} passages/s (wall {r['wall_s']} s, warm basis cache, "
+                  f"failed {r['failed']})")
         print(f"catalog build: first {first.rate:.0f} passages/s, incremental no-change "
               f"{inc_rate:.0f} passages/s (target >= 2000)")
     if args.workdir is None:

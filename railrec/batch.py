@@ -171,6 +171,35 @@ def stale_temp_files(root: str | Path, now: float | None = None) -> list[str]:
     return sorted(out)
 
 
+def _temp_dirs(roots: Sequence[str | Path]) -> list[str]:
+    """The directory trees :func:`clean_temp_files` must search for the given batch roots.
+
+    A directory root is searched as a whole, a file root through its directory (as
+    :func:`stale_temp_files` does); each tree once, and none that lies inside another one
+    (the search is recursive): a batch given a list of 1000 files in 10 directories
+    searches 10 directories, not 1000 times.
+    """
+    dirs = set()
+    for r in roots:
+        full = os.path.abspath(os.fspath(r))
+        if os.path.isfile(full):
+            full = os.path.dirname(full)
+        elif not os.path.isdir(full):
+            continue
+        dirs.add(full)
+    def covered(d: str, k: str) -> bool:  # the walk of k reaches d (it skips hidden dirs)
+        if d == k:
+            return True
+        rel = os.path.relpath(d, k)
+        return not rel.startswith("..") and not any(x.startswith(".") for x in rel.split(os.sep))
+
+    out: list[str] = []
+    for d in sorted(dirs, key=lambda x: (len(x), x)):
+        if not any(covered(d, k) for k in out):
+            out.append(d)
+    return sorted(out)
+
+
 def clean_temp_files(root: str | Path) -> list[str]:
     """Remove the stale temp files under ``root`` (see :func:`stale_temp_files`); return them."""
     removed = []
@@ -603,6 +632,16 @@ def _chunks(items: Sequence[str], size: int) -> list[list[str]]:
     return [list(items[i:i + size]) for i in range(0, len(items), size)]
 
 
+def _pool_chunks(items: Sequence[str], workers: int) -> list[list[str]]:
+    """Chunks for the pool: each worker's first chunk is small (at most 4 files), so that the
+    first results (and the progress line) arrive after a few passages instead of 16; the
+    rest as :func:`_chunk_size` says. Every file is in exactly one chunk, in order."""
+    size = _chunk_size(len(items), workers)
+    first = min(size, 4)
+    head = list(items[: first * workers])
+    return _chunks(head, first) + _chunks(items[len(head):], size)
+
+
 def _chunk_size(n: int, workers: int, max_size: int = 16) -> int:
     """Files per task: big enough to amortise task overhead, small enough to balance load."""
     return max(1, min(max_size, n // max(1, workers * 8)))
@@ -629,35 +668,59 @@ def _preload_modules(names: list[str] | None) -> list[str]:
     """Modules the forkserver imports once, so that every worker starts with them loaded.
 
     railrec's I/O and framework, numpy/scipy, numba (the simulator's and FDA's compiled
-    kernels), and the module of every requested (None: installed) analyzer. A module that
-    cannot be imported is skipped by the forkserver.
+    kernels), the module of every requested (None: installed) analyzer and, when FDA is
+    requested, :mod:`railrec._warm` (runs FDA's numba kernel once on a tiny dummy problem,
+    so that workers inherit the loaded machine code). A module that cannot be imported is
+    skipped by the forkserver.
     """
     from railrec.analysis import available
 
     mods = ["numpy", "scipy.fft", "scipy.signal", "scipy.linalg", "numba", "railrec.analysis",
             "railrec.mcapio", "railrec.batch"]
     eps = available()
-    for name in (names if names is not None else list(eps)):
+    wanted = names if names is not None else list(eps)
+    for name in wanted:
         ep = eps.get(name)
         if ep is not None:
             mods.append(ep.value.split(":")[0].strip())
+    if "fda" in wanted and "fda" in eps:
+        mods.append("railrec._warm")
     return list(dict.fromkeys(mods))
+
+
+def _pool_context(names: list[str] | None) -> Any:
+    """The multiprocessing context of the worker pool; starts its forkserver (Linux) now.
+
+    The forkserver is started without waiting for it: it imports and warms the preload
+    modules (:func:`_preload_modules`, ~1 s) while the caller goes on (discovery, up-to-date
+    checks, building its own ``Pipeline``). Calling it again is cheap (the server of this
+    process keeps running; its preload list is the first one set).
+    """
+    import multiprocessing as mp
+
+    # one BLAS thread per worker: N workers x M BLAS threads on N cores only thrash
+    # (the WIM least-squares solve took 0.78 s instead of 15 ms that way); set before the
+    # forkserver starts, which passes its environment on to every worker
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    ctx = mp.get_context("forkserver" if sys.platform.startswith("linux") else "spawn")
+    if ctx.get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+
+        ctx.set_forkserver_preload(_preload_modules(names))
+        try:
+            forkserver.ensure_running()
+        except Exception as err:  # noqa: BLE001 - the pool starts it (or reports) later
+            logger.debug("cannot start the forkserver early: %s", err)
+    return ctx
 
 
 def _run_pool(paths: Sequence[str], jobs: int, names: list[str] | None,
               settings: dict[str, dict[str, Any]] | None, calibration: str | None,
               force: bool, on_outcome: Callable[[Any], None]) -> list[Any]:
-    import multiprocessing as mp
-
-    # one BLAS thread per worker: N workers x M BLAS threads on N cores only thrash
-    # (the WIM least-squares solve took 0.78 s instead of 15 ms that way)
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    ctx = mp.get_context("forkserver" if sys.platform.startswith("linux") else "spawn")
-    if ctx.get_start_method() == "forkserver":
-        ctx.set_forkserver_preload(_preload_modules(names))
+    ctx = _pool_context(names)
     results: dict[str, Any] = {}
-    chunks = _chunks(paths, _chunk_size(len(paths), jobs))
+    chunks = _pool_chunks(paths, jobs)
     with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
                              initargs=(names, settings, calibration, os.getpid())) as ex:
         pending = {ex.submit(_worker_process, c, force): c for c in chunks}
@@ -774,8 +837,9 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     calib = None if calibration is None else os.path.abspath(os.fspath(calibration))
     settings_d = {k: dict(v) for k, v in (settings or {}).items()}
     removed: list[str] = []
-    for r in roots:
-        removed.extend(clean_temp_files(r))
+    clean_dirs = _temp_dirs(roots)
+    for d in clean_dirs:
+        removed.extend(clean_temp_files(d))
     from railrec.analysis import AnalyzeOutcome
 
     caches: dict[str, UpToDateCache] = {}
@@ -821,6 +885,10 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
                                    engine=engine, jobs=jobs, pipeline=fingerprint or {},
                                    removed_temp_files=removed)
 
+    if engine == "local" and jobs > 1 and len(paths) > 1:
+        # start the pool's forkserver now: its imports and warm-up (~1 s) overlap with the
+        # Pipeline built here and the up-to-date checks below
+        _pool_context(names)
     pipe = Pipeline(names, settings_d, calib)  # validates names and settings once, up front
     if caches:
         key = pipeline_key(pipe)
@@ -868,8 +936,8 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     for c in caches.values():
         c.save(request, pipe.fingerprint())
     outcomes = [cached.get(p) or done[p] for p in paths]
-    for r in roots:
-        removed.extend(clean_temp_files(r))
+    for d in clean_dirs:
+        removed.extend(clean_temp_files(d))
     return BatchResult(outcomes=outcomes, seconds=time.perf_counter() - t0, engine=engine,
                        jobs=jobs, pipeline=pipe.fingerprint(), removed_temp_files=removed)
 

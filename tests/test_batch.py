@@ -387,3 +387,171 @@ def test_unchanged_rerun_uses_cache_without_loading_analyzers(tmp_path: Path, mo
     built.clear()
     assert run_batch(root, names=["fda"], progress=False).skipped == len(good)
     assert built == []  # the damaged cache was rebuilt
+
+
+# ====================================================== start-up and cold-cache costs
+def test_batch_cleans_each_directory_once_for_a_file_list(tmp_path: Path, monkeypatch):
+    from railrec import batch as B
+
+    root = tmp_path / "archive"
+    good = _make_archive(root, 6, bad=False)  # 3 directories
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = good[4].parent / f".railrec-tmp-{good[4].name}.{dead.pid}.123"
+    stale.write_bytes(b"partial")
+    searched = []
+    real = B.clean_temp_files
+    monkeypatch.setattr(B, "clean_temp_files", lambda r: searched.append(str(r)) or real(r))
+    res = run_batch([str(p) for p in good], names=["tda"], progress=False)
+    assert res.processed == len(good)
+    dirs = sorted({str(p.parent) for p in good})
+    assert len(dirs) == 3 and sorted(searched) == sorted(dirs * 2)  # at start and end only
+    assert res.removed_temp_files == [str(stale)] and not stale.exists()
+    # a directory root covers the files below it; a hidden directory is searched on its own
+    hidden = root / ".h"
+    hidden.mkdir()
+    assert B._temp_dirs([root, good[0], good[5], hidden / "x.mcap"]) == [str(root)]
+    (hidden / "x.mcap").write_bytes(b"x")
+    assert B._temp_dirs([root, good[0], hidden / "x.mcap"]) == [str(root), str(hidden)]
+
+
+_PROBE = '''
+import sys
+from concurrent.futures import ProcessPoolExecutor
+
+
+def probe():
+    """In a fresh worker, before any passage: was FDA's numba kernel loaded by the preload?"""
+    import os
+    from railrec.analyzers import fda_kernels as K
+
+    loaded = len(K._GN_KERNEL[0].overloads) if K._GN_KERNEL else 0
+    return os.getpid(), "railrec._warm" in sys.modules, loaded
+
+
+if __name__ == "__main__":
+    from railrec.batch import _pool_context
+
+    ctx = _pool_context(sys.argv[1].split(","))
+    with ProcessPoolExecutor(max_workers=2, mp_context=ctx) as ex:
+        print(sorted({f.result() for f in [ex.submit(probe) for _ in range(4)]}))
+'''
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="forkserver pool on Linux")
+def test_forkserver_workers_start_with_a_warm_fda_kernel(tmp_path: Path):
+    pytest.importorskip("numba")
+    script = tmp_path / "probe.py"
+    script.write_text(_PROBE)
+    out = {}
+    for names in ("tda,fda", "tda"):  # with FDA the preload warms its kernel, else not
+        res = subprocess.run([sys.executable, str(script), names], capture_output=True,
+                             text=True, timeout=120, cwd=tmp_path)
+        assert res.returncode == 0, res.stderr
+        out[names] = eval(res.stdout.strip().splitlines()[-1])
+    assert out["tda,fda"] and all(warm and n >= 1 for _, warm, n in out["tda,fda"])
+    assert out["tda"] and all(not warm and n == 0 for _, warm, n in out["tda"])
+
+
+def _basis_key():
+    from railrec.analyzers.wim_basis import SensorGeometry
+
+    geoms = [SensorGeometry("a", "load_cell", 1.0, "left"),
+             SensorGeometry("b", "load_cell", 1.0, "right")]
+    return geoms, {"sensors": [g.key() for g in geoms], "test": "lock"}
+
+
+def _slow_build(counter: Path, seconds: float):
+    from railrec.analyzers.wim_basis import tabulate
+
+    geoms, _ = _basis_key()
+
+    def build():
+        with open(counter, "a") as f:
+            f.write(f"{os.getpid()}\n")
+        time.sleep(seconds)
+        return tabulate(geoms, lambda k, r, xi: np.exp(-xi ** 2) * (1 + k + 2 * r), 1.0, 0.01)
+
+    return build
+
+
+def _get_basis(cache_dir, counter, seconds, barrier, queue):
+    from railrec.analyzers.wim_basis import BasisCache
+
+    c = BasisCache(cache_dir)
+    if barrier is not None:
+        barrier.wait(timeout=30)
+    b = c.get(_basis_key()[1], _slow_build(counter, seconds))
+    if queue is not None:
+        queue.put((c.builds, c.waits, c.disk_hits, b.values.tolist()))
+
+
+def test_basis_cache_two_processes_build_a_new_basis_once(tmp_path: Path):
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    counter = tmp_path / "builds.txt"
+    barrier, queue = ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_get_basis, args=(tmp_path / "cache", counter, 1.0, barrier,
+                                                  queue)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    got = [queue.get(timeout=60) for _ in procs]
+    for p in procs:
+        p.join(timeout=30)
+        assert p.exitcode == 0
+    assert len(counter.read_text().split()) == 1  # built by one process only
+    assert sorted((b, w, h) for b, w, h, _ in got) == [(0, 1, 1), (1, 0, 0)]
+    assert got[0][3] == got[1][3]
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 1
+    assert not list((tmp_path / "cache").glob("*.tmp"))
+
+
+def test_basis_cache_lock_of_a_killed_builder_is_free(tmp_path: Path):
+    import multiprocessing as mp
+    import threading
+
+    from railrec.analyzers.wim_basis import BasisCache
+
+    ctx = mp.get_context("fork")
+    counter = tmp_path / "builds.txt"
+    holder = ctx.Process(target=_get_basis, args=(tmp_path / "cache", counter, 3600, None, None))
+    holder.start()
+    deadline = time.monotonic() + 30
+    while not counter.exists() and time.monotonic() < deadline:  # the holder is building
+        time.sleep(0.01)
+    assert counter.exists()
+    killer = threading.Timer(0.3, os.kill, (holder.pid, signal.SIGKILL))
+    killer.start()
+    c = BasisCache(tmp_path / "cache", lock_timeout_s=60)
+    b = c.get(_basis_key()[1], _slow_build(counter, 0.0))  # waits for the lock, then builds
+    killer.join()
+    holder.join(timeout=30)
+    assert holder.exitcode == -signal.SIGKILL
+    assert (c.builds, c.waits) == (1, 1) and len(counter.read_text().split()) == 2
+    assert BasisCache(tmp_path / "cache").get(_basis_key()[1], lambda: None).digest == b.digest
+
+
+def test_basis_cache_builds_anyway_when_the_lock_is_held_too_long(tmp_path: Path):
+    import fcntl
+
+    from railrec.analyzers.wim_basis import BasisCache
+
+    counter = tmp_path / "builds.txt"
+    c = BasisCache(tmp_path / "cache", lock_timeout_s=0.2)
+    c.get({"other": 1}, _slow_build(counter, 0.0))  # creates the directory
+    digest = next((tmp_path / "cache").glob("*.npz")).stem
+    c._mem.clear()
+    # a live holder (another open file description) that never lets go
+    from railrec.analyzers.wim_basis import BASIS_FORMAT, _digest
+
+    key = _basis_key()[1]
+    lock = tmp_path / "cache" / f"{_digest({'format': BASIS_FORMAT, **key})}.lock"
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        b = c.get(key, _slow_build(counter, 0.0))
+    finally:
+        os.close(fd)
+    assert (c.builds, c.waits) == (2, 0) and b.digest != digest
+    assert (tmp_path / "cache" / f"{b.digest}.npz").is_file()
