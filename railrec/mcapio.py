@@ -596,19 +596,25 @@ def _parse_channel(buf) -> Channel:
         cid, sid = _HH.unpack_from(buf, 0)
         topic, pos = _parse_str(buf, 4)
         enc, pos = _parse_str(buf, pos)
-        (mlen,) = _U32.unpack_from(buf, pos)
-        pos += 4
-        end = pos + mlen
-        md: dict[str, str] = {}
-        while pos < end:
-            k, pos = _parse_str(buf, pos)
-            md[k], pos = _parse_str(buf, pos)
+        md, pos = _parse_string_map(buf, pos)
         hit = (cid, sid, topic, enc, md)
         if len(_CHANNEL_FIELDS) > 65536:
             _CHANNEL_FIELDS.clear()
         _CHANNEL_FIELDS[key] = hit
     cid, sid, topic, enc, md = hit
     return Channel(id=cid, topic=topic, message_encoding=enc, metadata=dict(md), schema_id=sid)
+
+
+def _parse_string_map(buf, pos: int) -> tuple[dict[str, str], int]:
+    """An MCAP ``Map<string, string>`` at ``pos``: the map and the position after it."""
+    (mlen,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    end = pos + mlen
+    md: dict[str, str] = {}
+    while pos < end:
+        k, pos = _parse_str(buf, pos)
+        md[k], pos = _parse_str(buf, pos)
+    return md, pos
 
 
 def _parse_message_index(buf) -> MessageIndex:
@@ -631,13 +637,7 @@ def _parse_chunk(buf) -> Chunk:
 
 def _parse_metadata(buf) -> Metadata:
     name, pos = _parse_str(buf, 0)
-    (mlen,) = _U32.unpack_from(buf, pos)
-    pos += 4
-    end = pos + mlen
-    md: dict[str, str] = {}
-    while pos < end:
-        k, pos = _parse_str(buf, pos)
-        md[k], pos = _parse_str(buf, pos)
+    md, _ = _parse_string_map(buf, pos)
     return Metadata(name=name, metadata=md)
 
 
