@@ -501,7 +501,9 @@ def test_basis_cache_two_processes_build_a_new_basis_once(tmp_path: Path):
         p.join(timeout=30)
         assert p.exitcode == 0
     assert len(counter.read_text().split()) == 1  # built by one process only
-    assert sorted((b, w, h) for b, w, h, _ in got) == [(0, 1, 1), (1, 0, 0)]
+    # one built it; the other loaded it from disk (normally after waiting on the lock; on a
+    # very loaded machine it may arrive only after the build, then without waiting)
+    assert sorted((b, h) for b, w, h, _ in got) == [(0, 1), (1, 0)]
     assert got[0][3] == got[1][3]
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 1
     assert not list((tmp_path / "cache").glob("*.tmp"))
@@ -528,7 +530,8 @@ def test_basis_cache_lock_of_a_killed_builder_is_free(tmp_path: Path):
     killer.join()
     holder.join(timeout=30)
     assert holder.exitcode == -signal.SIGKILL
-    assert (c.builds, c.waits) == (1, 1) and len(counter.read_text().split()) == 2
+    # no deadlock: built here after the holder died (waits is 0 only if the kill came first)
+    assert c.builds == 1 and c.waits in (0, 1) and len(counter.read_text().split()) == 2
     assert BasisCache(tmp_path / "cache").get(_basis_key()[1], lambda: None).digest == b.digest
 
 
