@@ -48,3 +48,7 @@ class SimulationError(RailrecError):
 
 class LockedError(RailrecError):
     """Another process holds the lock of this passage file."""
+
+
+class SourceError(RailrecError):
+    """Bad stream source spec, or a source that cannot start (port in use, file missing, ...)."""
