@@ -78,6 +78,9 @@ def simulate_command(
     track: Optional[list[str]] = typer.Option(None, "--track", help="track parameter override KEY=VALUE"),
     damping: Optional[str] = typer.Option(None, "--damping", help="physical | thesis"),
     margin: float = typer.Option(10.0, "--margin", help="record margin in m before/after the sensors"),
+    fault: Optional[list[str]] = typer.Option(
+        None, "--fault", help="sensor fault KIND:SENSOR[:PARAMS], repeatable; KIND: dead, clip, "
+        "spikes, hum, drift, gain, gap, skew (see `railrec.simulate.faults`)"),
     progress: Optional[bool] = typer.Option(None, "--progress/--no-progress",
                                             help="progress bar (default: on a terminal)"),
 ) -> None:
@@ -85,6 +88,9 @@ def simulate_command(
     import railrec
     from railrec.simulate import simulate
 
+    from railrec.simulate.faults import apply_faults, parse_fault
+
+    faults = [parse_fault(f) for f in fault] if fault else []
     flats = [parse_flat(f) for f in flat] if flat else None
     track_over = parse_track(track) if track else None
     if direction not in (1, -1):
@@ -106,6 +112,8 @@ def simulate_command(
             passage = simulate(vehicle, progress=lambda f: bar.update(task, completed=f), **kwargs)
     else:
         passage = simulate(vehicle, **kwargs)
+    if faults:
+        passage = apply_faults(passage, faults, seed=seed)
     railrec.write(passage, output)
     truth = passage.truth or {}
     typer.echo(f"{output}: {len(passage.signals)} signals, {passage.duration_s:.2f} s, "
