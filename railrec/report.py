@@ -70,6 +70,7 @@ def info(path: str | Path) -> dict[str, Any]:
                           "config": pr.get("config")}
                       for n, pr in sorted(p.provenance.items())},
         "has_truth": p.truth is not None,
+        **({"stream": p.info["stream"]} if "stream" in p.info else {}),
     }
 
 

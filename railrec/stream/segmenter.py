@@ -1,0 +1,650 @@
+"""Passage segmenter: cut a continuous multi-channel stream into train passages.
+
+Pure and incremental: :meth:`Segmenter.feed` takes :class:`~railrec.stream.source.Block` s
+and returns events; it does no I/O. Every sample fed comes out exactly once, either in an
+:class:`Idle` event or in a :class:`Data` event of an open passage, in stream order, so the
+concatenation of all ``Idle`` and ``Data`` events is the input stream.
+
+Detector
+--------
+- Each channel is reduced to window means (``window_s``, 10 ms). A robust baseline per
+  channel (the median of the quiet windows of each processing step, exponentially averaged
+  with time constant ``baseline_tau_s``, 10 s) follows offset drift and temperature; a window only
+  updates the baseline of a channel when it is quiet on that channel, so a train (even one
+  standing on the site for minutes) is never absorbed. The noise scale of the window means
+  is tracked the same way (median absolute deviation of quiet windows).
+- ``z = |window mean - baseline| / noise`` per channel, maximum over the channels at one
+  track position (both rails of a sleeper). A passage opens when any position exceeds
+  ``on_sigma`` and stays open while any position exceeds ``off_sigma`` (hysteresis).
+- Speed: the order and times at which the positions first exceed ``on_sigma`` give the
+  entry speed and direction; the times they were last above ``off_sigma`` give the exit
+  speed. Every pairwise estimate is ``|dx| / (|dt| + window)`` (a window of quantisation
+  can only make it slower, i.e. the margins longer) and the smallest one is used.
+- Margins: the passage starts ``margin_factor * standard_m / v_in + pad_s`` before the
+  trigger (the pre-trigger samples wait in a ring buffer until the entry speed is known, at
+  most ``span / v_min + 1 s``) and ends once no position was active for
+  ``max(margin_factor * standard_m, max_axle_gap_m) / v + pad_s`` with
+  ``v = min(v_in, v_out)`` clipped to [v_min, v_max]. With the defaults that is 15 m before
+  the first and 25 m after the last activity: the SPEC standard record (10 m each side)
+  with 50 % to spare, and no passage ends in the gap between two bogies (< 25 m).
+- During a passage, a channel that has been still for ``stationary_s`` at an offset below
+  ``rebase_fraction`` of its peak in that passage is re-baselined (drift under a train that
+  stands on the site for minutes; a wheel standing on a sensor loads it far more).
+- A passage longer than ``max_duration_s`` is cut; the parts follow each other without a
+  sample in between and carry ``part`` numbers and the id of their first part.
+- Gaps (a block starting after the previous block's end) are reported, never stitched: a gap
+  inside a passage up to ``max_fill_s`` is reported as a :class:`Gap` event (the recorder
+  fills it with NaN so that times stay true) and counts as activity; a longer gap closes the
+  passage. A change of rate or channels closes the passage and restarts the detector.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from railrec.errors import ConfigError
+from railrec.station import Station
+from railrec.stream.source import Block
+
+#: Smallest noise scale per SI unit (noise-free simulations would otherwise divide by ~0).
+NOISE_FLOOR = {"N": 10.0, "strain": 1e-9, "m": 1e-15}
+
+
+@dataclass
+class SegmenterConfig:
+    """Parameters of the segmenter (``record(..., trigger={...})``, ``--trigger KEY=VALUE``)."""
+
+    window_s: float = 0.01
+    step_s: float = 0.5
+    on_sigma: float = 8.0
+    off_sigma: float = 5.0
+    baseline_tau_s: float = 10.0
+    noise_tau_s: float = 30.0
+    standard_m: float = 10.0
+    margin_factor: float = 1.5
+    max_axle_gap_m: float = 25.0
+    pad_s: float = 0.25
+    v_min_mps: float = 1.0
+    v_max_mps: float = 100.0
+    max_duration_s: float = 600.0
+    max_fill_s: float = 10.0
+    min_positions: int = 2
+    stationary_s: float = 20.0
+    stationary_sigma: float = 8.0
+    rebase_fraction: float = 0.1
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise ConfigError(f"trigger.{f.name}={v!r} must be a finite number")
+        for name in ("window_s", "step_s", "on_sigma", "off_sigma", "baseline_tau_s", "noise_tau_s",
+                     "standard_m", "margin_factor", "v_min_mps", "v_max_mps", "max_duration_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"trigger.{name}={getattr(self, name)!r} must be > 0")
+        if self.off_sigma > self.on_sigma:
+            raise ConfigError(f"trigger.off_sigma={self.off_sigma} must be <= on_sigma={self.on_sigma}")
+        if self.v_min_mps >= self.v_max_mps:
+            raise ConfigError("trigger.v_min_mps must be < v_max_mps")
+        if self.step_s < self.window_s:
+            raise ConfigError("trigger.step_s must be >= window_s")
+        if self.pad_s < 0 or self.max_fill_s < 0 or self.max_axle_gap_m < 0:
+            raise ConfigError("trigger.pad_s, max_fill_s and max_axle_gap_m must be >= 0")
+        if self.min_positions < 1:
+            raise ConfigError("trigger.min_positions must be >= 1")
+
+    @classmethod
+    def from_mapping(cls, d: dict[str, Any] | None) -> "SegmenterConfig":
+        d = dict(d or {})
+        known = {f.name for f in fields(cls)}
+        bad = sorted(set(d) - known)
+        if bad:
+            raise ConfigError(f"unknown trigger setting {bad[0]!r}; known: {', '.join(sorted(known))}")
+        return cls(**d)
+
+
+# ------------------------------------------------------------------ events
+@dataclass
+class Idle:
+    """Samples that belong to no passage."""
+    first_index: int
+    data: np.ndarray
+
+
+@dataclass
+class Open:
+    """A passage starts at ``start_index`` (its first sample)."""
+    passage: int
+    start_index: int
+    trigger_index: int
+    part: int = 1
+    first_part: int | None = None
+
+
+@dataclass
+class Data:
+    """Samples of the open passage (consecutive, starting at ``first_index``)."""
+    first_index: int
+    data: np.ndarray
+
+
+@dataclass
+class Gap:
+    """``missing`` samples are missing at stream ``index``; ``in_passage`` if a passage is open."""
+    index: int
+    missing: int
+    in_passage: bool
+
+
+@dataclass
+class Close:
+    """The open passage ends before ``end_index``."""
+    passage: int
+    end_index: int
+    reason: str  # "quiet", "max_duration", "gap", "stream_change", "end"
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class StreamStart:
+    """A new stream (first block, or rate/channel change)."""
+    channels: tuple[str, ...]
+    fs: float
+    t0_ns: int
+    first_index: int
+
+
+# ------------------------------------------------------------------ ring buffer
+class _Ring:
+    """Samples of a contiguous index range [first, end), growable circular storage."""
+
+    def __init__(self, channels: int, capacity: int):
+        self.buf = np.empty((channels, max(capacity, 16)), dtype=np.float64)
+        self.first = 0
+        self.end = 0
+        self.head = 0  # buffer column of index ``first``
+
+    def reset(self, index: int) -> None:
+        self.first = self.end = index
+        self.head = 0
+
+    def __len__(self) -> int:
+        return self.end - self.first
+
+    def append(self, data: np.ndarray) -> None:
+        n = data.shape[1]
+        cap = self.buf.shape[1]
+        if len(self) + n > cap:
+            new = np.empty((self.buf.shape[0], max(2 * cap, len(self) + n)), dtype=np.float64)
+            new[:, :len(self)] = self.get(self.first, self.end)
+            self.buf, self.head, cap = new, 0, new.shape[1]
+        pos = (self.head + len(self)) % cap
+        k = min(n, cap - pos)
+        self.buf[:, pos:pos + k] = data[:, :k]
+        if k < n:
+            self.buf[:, :n - k] = data[:, k:]
+        self.end += n
+
+    def get(self, i0: int, i1: int) -> np.ndarray:
+        """Copy of samples [i0, i1) (within [first, end))."""
+        assert self.first <= i0 <= i1 <= self.end, (self.first, i0, i1, self.end)
+        cap = self.buf.shape[1]
+        p0 = (self.head + i0 - self.first) % cap
+        n = i1 - i0
+        if p0 + n <= cap:
+            return self.buf[:, p0:p0 + n].copy()
+        return np.concatenate([self.buf[:, p0:], self.buf[:, :n - (cap - p0)]], axis=1)
+
+    def drop(self, i1: int) -> None:
+        """Forget samples before ``i1``."""
+        assert self.first <= i1 <= self.end
+        cap = self.buf.shape[1]
+        self.head = (self.head + i1 - self.first) % cap
+        self.first = i1
+
+
+# ------------------------------------------------------------------ segmenter
+class Segmenter:
+    """Incremental passage segmenter for one station (see the module docstring)."""
+
+    def __init__(self, station: Station, config: SegmenterConfig | dict | None = None):
+        self.station = station
+        self.cfg = config if isinstance(config, SegmenterConfig) else SegmenterConfig.from_mapping(config)
+        self._stream: tuple | None = None
+        self._prior: tuple | None = None
+        self._next_passage = 1
+        self.stats = {"passages": 0, "rejected": 0, "gaps": 0, "samples": 0, "idle_samples": 0,
+                      "passage_samples": 0}
+
+    # -- stream set-up ---------------------------------------------------------
+    def _start_stream(self, block: Block, out: list) -> None:
+        cfg = self.cfg
+        by_id = {s.id: s for s in self.station.sensors}
+        for c in block.channels:
+            if c not in by_id:
+                raise ConfigError(f"stream channel {c!r} is not a sensor of station "
+                                  f"{self.station.name!r}")
+        self._stream = (tuple(block.channels), float(block.fs), int(block.t0_ns))
+        self.channels = tuple(block.channels)
+        self.fs = float(block.fs)
+        self.t0_ns = int(block.t0_ns)
+        C = len(self.channels)
+        self.W = max(1, int(round(cfg.window_s * self.fs)))
+        self.S = self.W * max(1, int(round(cfg.step_s * self.fs / self.W)))
+        xs = np.array([by_id[c].position_m for c in self.channels], float)
+        self.pos_x, inv = np.unique(xs, return_inverse=True)
+        self.pos_rows = [np.flatnonzero(inv == p) for p in range(len(self.pos_x))]
+        self.span = float(self.pos_x.max() - self.pos_x.min()) if len(self.pos_x) > 1 else 0.0
+        self.floor = np.array([NOISE_FLOOR.get(by_id[c].si_unit, 0.0) for c in self.channels])
+        self.baseline: np.ndarray | None = None
+        self.noise = np.zeros(C)
+        prior = self._prior
+        if prior is not None and tuple(prior[0]) == self.channels:
+            self.baseline = np.array(prior[1], float)
+            self.noise = np.maximum(np.array(prior[2], float), self.floor)
+        pre_max = self._pre_samples(cfg.v_min_mps)
+        self.ring = _Ring(C, pre_max + int((self.span / cfg.v_min_mps + 2) * self.fs) + 4 * self.S)
+        self.ring.reset(block.first_index)
+        self.proc = block.first_index  # next index the detector processes
+        self.emitted = block.first_index  # samples before this are out
+        self.state = "idle"
+        self.prev_end = block.first_index
+        self._reset_passage()
+        out.append(StreamStart(self.channels, self.fs, self.t0_ns, block.first_index))
+
+    def _reset_passage(self) -> None:
+        P = len(self.pos_x)
+        self.pid = 0
+        self.part = 1
+        self.first_part = None
+        self.trigger = -1
+        self.start = -1  # fixed start index, -1 while not yet fixed
+        self.onset = np.full(P, -1, dtype=np.int64)  # first window start > on, per position
+        self.last = np.full(P, -1, dtype=np.int64)  # last window end > off, per position
+        self.last_any = -1
+        self.gaps: list[list[int]] = []
+        self.v_in = None
+        C = len(self.channels)
+        self.peak = np.zeros(C)
+        self.still = np.zeros(C, dtype=np.int64)
+
+    # -- margins ---------------------------------------------------------------
+    def _clip_v(self, v: float | None) -> float:
+        cfg = self.cfg
+        if v is None or not math.isfinite(v):
+            return cfg.v_min_mps
+        return min(max(v, cfg.v_min_mps), cfg.v_max_mps)
+
+    def _pre_samples(self, v: float) -> int:
+        cfg = self.cfg
+        return int(math.ceil((cfg.margin_factor * cfg.standard_m / v + cfg.pad_s) * self.fs))
+
+    def _post_samples(self, v: float) -> int:
+        cfg = self.cfg
+        d = max(cfg.margin_factor * cfg.standard_m, cfg.max_axle_gap_m)
+        return int(math.ceil((d / v + cfg.pad_s) * self.fs))
+
+    def _pair_speed(self, t: np.ndarray) -> float | None:
+        """Smallest |dx| / (|dt| + window) over position pairs with a time; None if < 2."""
+        ok = t >= 0
+        if ok.sum() < 2:
+            return None
+        x = self.pos_x[ok]
+        tt = t[ok].astype(float)
+        dx = np.abs(x[:, None] - x[None, :])
+        dt = np.abs(tt[:, None] - tt[None, :]) / self.fs + self.W / self.fs
+        m = dx > 0
+        return float((dx[m] / dt[m]).min()) if m.any() else None
+
+    def _direction(self) -> int:
+        ok = self.onset >= 0
+        if ok.sum() < 2:
+            return 0
+        x, t = self.pos_x[ok], self.onset[ok]
+        if t.max() == t.min():
+            return 0
+        # slope of onset time against position
+        return 1 if np.polyfit(x, t.astype(float), 1)[0] > 0 else -1
+
+    # -- public API ------------------------------------------------------------
+    def set_prior(self, channels, baseline, noise) -> None:
+        """Start the next stream with this baseline and noise scale (a recorder resuming in
+        the middle of a train must not take the train for the baseline)."""
+        self._prior = (tuple(channels), list(baseline), list(noise))
+
+    def detector_state(self) -> dict[str, Any] | None:
+        """Baseline and noise scale per channel (JSON-able), None before the first step."""
+        if self._stream is None or self.baseline is None:
+            return None
+        return {"channels": list(self.channels), "baseline": [float(v) for v in self.baseline],
+                "noise": [float(v) for v in self.noise]}
+
+    def feed(self, block: Block) -> list:
+        """Add a block; return the events it completes."""
+        out: list = []
+        key = (tuple(block.channels), float(block.fs), int(block.t0_ns))
+        if self._stream is None:
+            self._start_stream(block, out)
+        elif key != self._stream:
+            self._end_stream("stream_change", out)
+            self._start_stream(block, out)
+        elif block.first_index < self.ring.end:
+            raise ConfigError(f"block starts at index {block.first_index}, before the end "
+                              f"{self.ring.end} of the previous block")
+        elif block.first_index > self.ring.end:
+            self._gap(block.first_index, out)
+        if block.n == 0:
+            return out
+        data = np.asarray(block.data, dtype=np.float64)
+        self.stats["samples"] += data.shape[1]
+        self.ring.append(data)
+        while self.ring.end - self.proc >= self.S:
+            self._step(self.proc, self.proc + self.S, out)
+        self._emit(out)
+        return out
+
+    def finish(self) -> list:
+        """End of the stream: close the open passage, flush every sample."""
+        out: list = []
+        if self._stream is not None:
+            self._end_stream("end", out)
+            self._stream = None
+        return out
+
+    def close_now(self, reason: str = "stop") -> list:
+        """Same as :meth:`finish` (the recorder stops on a signal)."""
+        out: list = []
+        if self._stream is not None:
+            self._end_stream(reason, out)
+            self._stream = None
+        return out
+
+    @property
+    def in_passage(self) -> bool:
+        return self.state == "active"
+
+    # -- internals -------------------------------------------------------------
+    def _flush_detector(self, out: list) -> None:
+        """Process the samples not yet seen by the detector (a partial step)."""
+        if self.ring.end > self.proc:
+            self._step(self.proc, self.ring.end, out)
+
+    def _end_stream(self, reason: str, out: list) -> None:
+        self._flush_detector(out)
+        if self.state == "active":
+            self._fix_start(out)
+            self._close(self.ring.end, reason, out)
+        self._emit(out, final=True)
+
+    def _gap(self, new_first: int, out: list) -> None:
+        missing = new_first - self.ring.end
+        self._flush_detector(out)
+        self.stats["gaps"] += 1
+        at = self.ring.end
+        if self.state == "active" and missing <= self.cfg.max_fill_s * self.fs:
+            self._fix_start(out)
+            self._emit(out)
+            out.append(Gap(at, missing, True))
+            self.gaps.append([at, missing])
+            self.last_any = new_first  # the unknown counts as activity
+        else:
+            if self.state == "active":
+                self._fix_start(out)
+                self._close(at, "gap", out)
+            self._emit(out, final=True)
+            out.append(Gap(at, missing, False))
+            self.prev_end = new_first
+        self.ring.reset(new_first)
+        self.proc = self.emitted = new_first
+
+    def _emit(self, out: list, final: bool = False) -> None:
+        """Emit decided samples: idle before the ring's pre-margin, passage data up to ``proc``."""
+        if self.state == "active":
+            if self.start < 0:
+                return
+            upto = self.proc if not final else self.ring.end
+            if upto > self.emitted:
+                d = self.ring.get(self.emitted, upto)
+                out.append(Data(self.emitted, d))
+                self.stats["passage_samples"] += d.shape[1]
+                self.emitted = upto
+                self.ring.drop(upto)
+            return
+        keep = 0 if final else self._pre_samples(self.cfg.v_min_mps)
+        upto = max(self.emitted, self.proc - keep) if not final else self.ring.end
+        # emit idle in pieces of at least a step, to keep event counts low
+        if upto > self.emitted and (final or upto - self.emitted >= self.S):
+            out.append(Idle(self.emitted, self.ring.get(self.emitted, upto)))
+            self.stats["idle_samples"] += upto - self.emitted
+            self.emitted = upto
+            self.ring.drop(upto)
+
+    def _fix_start(self, out: list) -> None:
+        """Decide the passage start (pre-margin from the entry speed) and open it."""
+        if self.state != "active" or self.start >= 0:
+            return
+        v = self._clip_v(self._pair_speed(self.onset))
+        self.v_in = v
+        start = max(self.emitted, self.prev_end, self.trigger - self._pre_samples(v))
+        if start > self.emitted:
+            out.append(Idle(self.emitted, self.ring.get(self.emitted, start)))
+            self.stats["idle_samples"] += start - self.emitted
+            self.emitted = start
+            self.ring.drop(start)
+        self.start = start
+        if self.first_part is None:
+            self.pid = self._next_passage
+            self._next_passage += 1
+        out.append(Open(self.pid, start, self.trigger, self.part, self.first_part))
+
+    def _close(self, end: int, reason: str, out: list) -> None:
+        """Close the open passage at ``end`` (samples [start, end) are its)."""
+        # everything before ``end`` is the passage's
+        if end > self.emitted:
+            d = self.ring.get(self.emitted, end)
+            out.append(Data(self.emitted, d))
+            self.stats["passage_samples"] += d.shape[1]
+            self.emitted = end
+            self.ring.drop(end)
+        v_out = self._pair_speed(self.last)
+        info = {"trigger_index": int(self.trigger), "start_index": int(self.start),
+                "end_index": int(end), "last_activity_index": int(self.last_any),
+                "speed_in_mps": None if self.v_in is None else round(float(self.v_in), 3),
+                "speed_out_mps": None if v_out is None else round(float(v_out), 3),
+                "direction": self._direction(),
+                "positions_triggered": int((self.onset >= 0).sum()),
+                "gaps": [list(g) for g in self.gaps], "part": self.part,
+                "first_part": self.first_part if self.first_part is not None else self.pid}
+        out.append(Close(self.pid, end, reason, info))
+        self.stats["passages"] += 1
+        self.prev_end = end
+        self.state = "idle"
+        self._reset_passage()
+
+    def _reject(self) -> None:
+        """Forget an unfixed trigger that did not look like a train (samples stay idle)."""
+        self.stats["rejected"] += 1
+        self.state = "idle"
+        self._reset_passage()
+
+    def _step(self, i0: int, i1: int, out: list) -> None:
+        """Run the detector over samples [i0, i1) (whole windows; a tail < window is quiet)."""
+        cfg = self.cfg
+        W = self.W
+        X = self.ring.get(i0, i1) if i0 >= self.ring.first else None
+        assert X is not None
+        nW = (i1 - i0) // W
+        self.proc = i1
+        if nW == 0:
+            self._advance_active_tail(i0, i1, out)
+            return
+        M = X[:, :nW * W].reshape(X.shape[0], nW, W).mean(axis=2)
+        if self.baseline is None:
+            self.baseline = np.median(M, axis=1)
+            mad = np.median(np.abs(M - self.baseline[:, None]), axis=1) * 1.4826
+            self.noise = np.maximum(mad, self.floor)
+        z = np.abs(M - self.baseline[:, None]) / self.noise[:, None]
+        P = len(self.pos_x)
+        if P == 1:
+            zp = z.max(axis=0)[None, :]
+        else:
+            zp = np.stack([z[r].max(axis=0) for r in self.pos_rows])
+        on = zp > cfg.on_sigma  # P x nW
+        off = zp > cfg.off_sigma
+        on_any = on.any(axis=0)
+        off_any = off.any(axis=0)
+        wstart = i0 + np.arange(nW) * W
+        k = 0
+        while k < nW:
+            if self.state == "idle":
+                hits = np.flatnonzero(on_any[k:])
+                if hits.size == 0:
+                    break
+                k += int(hits[0])
+                if wstart[k] < self.prev_end:  # window straddles the last passage's end
+                    k += 1
+                    continue
+                self.state = "active"
+                self.trigger = int(wstart[k])
+                self.start = -1
+            # active from window k
+            k = self._active(k, nW, wstart, on, off, off_any, out)
+        if self.state == "active":
+            self._rebase(M, z)
+        else:
+            self._update_baseline(M, z)
+        if self.state == "active":
+            self._advance_active_tail(i0 + nW * W, i1, out)
+
+    def _advance_active_tail(self, t0: int, t1: int, out: list) -> None:
+        """Check the open passage's clocks at ``t1`` (deadline to fix, close, max duration)."""
+        if self.state != "active":
+            return
+        self._check_fix(t1, out)
+        self._check_close(t1, out)
+
+    def _check_fix(self, now: int, out: list) -> None:
+        if self.state != "active" or self.start >= 0:
+            return
+        cfg = self.cfg
+        deadline = self.trigger + int((self.span / cfg.v_min_mps + 1.0) * self.fs)
+        if (self.onset >= 0).all() or now >= deadline:
+            if (self.onset >= 0).sum() < min(cfg.min_positions, len(self.pos_x)) and now < deadline:
+                return
+            self._fix_start(out)
+
+    def _check_close(self, now: int, out: list) -> bool:
+        """Close (or reject) if quiet long enough at index ``now``; cut at max duration."""
+        if self.state != "active":
+            return False
+        cfg = self.cfg
+        v = self._clip_v(min(x for x in (self._pair_speed(self.onset), self._pair_speed(self.last),
+                                          cfg.v_max_mps) if x is not None))
+        end = max(self.last_any, self.trigger + self.W) + self._post_samples(v)
+        if now >= end:
+            self._resume = end
+            if self.start < 0:
+                if (self.onset >= 0).sum() < min(cfg.min_positions, len(self.pos_x)):
+                    self._reject()
+                    return True
+                self._fix_start(out)
+            self._close(end, "quiet", out)
+            return True
+        if self.start >= 0 and now - self.start >= cfg.max_duration_s * self.fs:
+            cut = self.start + int(cfg.max_duration_s * self.fs)
+            first = self.first_part if self.first_part is not None else self.pid
+            part, pid = self.part, self.pid
+            keep = (self.onset, self.last, self.last_any, self.trigger, self.v_in, self.peak,
+                    self.still)
+            self._close(cut, "max_duration", out)
+            # the train goes on: a new part starts at the cut, same detector state
+            self.state = "active"
+            (self.onset, self.last, self.last_any, self.trigger, self.v_in, self.peak,
+             self.still) = keep
+            self.first_part, self.part, self.pid = first, part + 1, pid
+            self.start = cut
+            out.append(Open(self.pid, cut, self.trigger, self.part, first))
+            return False
+        return False
+
+    def _active(self, k: int, nW: int, wstart: np.ndarray, on: np.ndarray, off: np.ndarray,
+                off_any: np.ndarray, out: list) -> int:
+        """Advance the open passage over windows k..nW-1; return where idle processing resumes."""
+        W = self.W
+        # windows that matter: activity (off level) and first onsets
+        hot = np.flatnonzero(off_any[k:]) + k
+        # candidate ends lie in quiet runs; walk the hot windows in runs separated by quiet
+        # stretches longer than the shortest possible post-margin
+        min_post = self._post_samples(self.cfg.v_max_mps)
+        if hot.size:
+            # split points: a gap before hot[j] of at least min_post samples
+            prev_end = np.concatenate(([max(self.last_any, -1)], wstart[hot[:-1]] + W))
+            gap_ok = wstart[hot] - prev_end >= min_post
+            cuts = list(np.flatnonzero(gap_ok)) + [hot.size]
+        else:
+            cuts = [0]
+        j0 = 0
+        for c in cuts:
+            # absorb a run of activity, then check the quiet stretch after it
+            seg = hot[j0:c]
+            if seg.size:
+                self._absorb(seg, wstart, on, off)
+            j0 = c
+            now = int(wstart[hot[c]]) if c < hot.size else int(wstart[-1] + W)
+            self._check_fix(now, out)
+            if self._check_close(now, out):
+                # resume idle detection at the first window at/after the end
+                kk = int(np.searchsorted(wstart, self._resume))
+                return max(kk, k)
+        return nW
+
+    def _absorb(self, seg: np.ndarray, wstart: np.ndarray, on: np.ndarray, off: np.ndarray) -> None:
+        """Update onsets and last activity with the hot windows ``seg`` (indices into the step)."""
+        W = self.W
+        lo, hi = int(seg[0]), int(seg[-1]) + 1
+        onw = on[:, lo:hi]
+        has_on = onw.any(axis=1)
+        first_on = lo + onw.argmax(axis=1)
+        new = has_on & (self.onset < 0)
+        self.onset[new] = wstart[first_on[new]]
+        offw = off[:, lo:hi]
+        has_off = offw.any(axis=1)
+        last_off = hi - 1 - offw[:, ::-1].argmax(axis=1)
+        self.last[has_off] = wstart[last_off[has_off]] + W
+        self.last_any = max(self.last_any, int(wstart[seg[-1]] + W))
+
+    def _rebase(self, M: np.ndarray, z: np.ndarray) -> None:
+        """During a passage: re-baseline a channel that has been still for ``stationary_s`` at
+        a small offset (< ``rebase_fraction`` of its peak in this passage): drift under a long
+        passage, not a wheel standing on the sensor."""
+        cfg = self.cfg
+        self.peak = np.maximum(self.peak, z.max(axis=1))
+        still = (M.max(axis=1) - M.min(axis=1)) < cfg.stationary_sigma * self.noise
+        self.still = np.where(still, self.still + M.shape[1] * self.W, 0)
+        med = np.median(M, axis=1)
+        dev = np.abs(med - self.baseline) / self.noise
+        re = ((self.still >= cfg.stationary_s * self.fs) & (dev >= 1.0)
+              & (dev < cfg.rebase_fraction * self.peak))
+        if re.any():
+            self.baseline[re] = med[re]
+            self.still[re] = 0
+
+    def _update_baseline(self, M: np.ndarray, z: np.ndarray) -> None:
+        cfg = self.cfg
+        nW = M.shape[1]
+        quiet = z < cfg.off_sigma
+        nq = quiet.sum(axis=1)
+        dt = self.W / self.fs
+        for c in np.flatnonzero(nq > 0):
+            q = M[c, quiet[c]]
+            med = float(np.median(q))
+            a = min(1.0, nq[c] * dt / cfg.baseline_tau_s)
+            self.baseline[c] += a * (med - self.baseline[c])
+            if nq[c] >= nW // 2 and nq[c] >= 8:
+                s = float(np.median(np.abs(q - med))) * 1.4826
+                b = min(1.0, nq[c] * dt / cfg.noise_tau_s)
+                self.noise[c] = max(self.floor[c], self.noise[c] + b * (s - self.noise[c]))

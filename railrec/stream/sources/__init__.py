@@ -1,0 +1,1 @@
+"""Built-in stream sources (entry points of the ``railrec.sources`` group)."""

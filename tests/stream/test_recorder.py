@@ -1,0 +1,236 @@
+"""``railrec record``: passages in the archive layout, the same bytes as write_passage, samples
+identical to the source, crash recovery (SIGKILL), clean stop (SIGTERM), resume, idle files,
+analysis in worker processes with the catalog."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import railrec
+from railrec.csvimport import write_csv
+from railrec.mcapio import read_passage, write_passage
+from railrec.report import info as report_info
+from railrec.passage import Passage, Signal
+from railrec.stream.recorder import PARTIAL_SUFFIX, RecordError, passage_name, record
+from tests.stream.streams import CH4_AXLES, CH4_LOADS, T0_NS, Train, kinematic_stream, station
+
+FS = 2000.0
+NAME_RE = re.compile(r"^site-t_\d{8}T\d{6}\.\d{3}Z\.mcap$")
+START_ISO = "2026-01-01T00:00:00+00:00"
+
+
+def write_stream(tmp: Path, st, data, name="day.csv") -> Path:
+    p = Passage(station=st, signals=[Signal(sensor=s, fs=FS, t0_ns=T0_NS, samples=data[i])
+                                     for i, s in enumerate(st.sensors)])
+    write_csv(p, tmp / name)
+    (tmp / "station.toml").write_text(st.to_toml())
+    return tmp / name
+
+
+def source_data(csv: Path, st):
+    """What the file source yields (the parsed CSV), as the recorder sees it."""
+    from railrec.stream.sources.file import read_continuous
+
+    return read_continuous(csv, st, T0_NS)
+
+
+@pytest.fixture(scope="module")
+def day(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("day")
+    st = station()
+    trains = [Train(speed=20, arrive_s=15), Train(speed=70, arrive_s=40, direction=-1),
+              Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=8, arrive_s=60)]
+    data, truth = kinematic_stream(st, trains, 100, fs=FS, noise=300, drift=300, seed=4)
+    csv = write_stream(tmp, st, data)
+    return tmp, st, csv, truth
+
+
+def test_record_file_source(day, tmp_path):
+    tmp, st, csv, truth = day
+    arch = tmp_path / "arch"
+    s = record(f"file:{csv}", st, arch, status="off",
+               source_options={"start_time": START_ISO, "block_s": 0.37})
+    assert len(s.passages) == 3 and s.incomplete == 0 and not s.recovered
+    channels, fs, t0, src = source_data(csv, st)
+    assert fs == FS and t0 == T0_NS
+    total = 0
+    prev_end = 0
+    for f, t in zip(s.passages, truth):
+        f = Path(f)
+        assert NAME_RE.match(f.name) and f.parent.name == "2026-01-01"
+        assert f.parent.parent == arch / "site-t"
+        p = read_passage(f)
+        info = report_info(f)
+        stream = info["stream"]
+        assert stream["source"] == f"file:{csv.resolve()}"
+        assert stream["incomplete"] is False and stream["gaps"] == []
+        i0, n = stream["first_index"], stream["n_samples"]
+        assert i0 >= prev_end
+        prev_end = i0 + n
+        assert i0 <= t["std_start"] and i0 + n >= t["std_end"]
+        assert p.start_time_ns == T0_NS + round(i0 * 1e9 / FS)
+        assert passage_name("site-t", p.start_time_ns)[1] == f.name
+        for sig in p.signals:
+            r = channels.index(sig.sensor.id)
+            assert np.array_equal(sig.samples, src[r, i0:i0 + n].astype(np.float32).astype(np.float64))
+        total += n
+        # the recorder's file is exactly what write_passage makes of the same Passage
+        again = tmp_path / "again.mcap"
+        write_passage(p, again)
+        assert again.read_bytes() == f.read_bytes()
+    assert s.passage_samples == total
+    assert s.idle_samples + s.passage_samples == src.shape[1]
+    assert not list(arch.rglob("*" + PARTIAL_SUFFIX))
+    assert (arch / "record.log").read_text().count("passage ") >= 3
+    # a second run of the same source resumes at its end: nothing is recorded twice
+    s2 = record(f"file:{csv}", st, arch, status="off", source_options={"start_time": START_ISO})
+    assert s2.passages == [] and s2.skipped_samples == src.shape[1]
+
+
+def test_keep_idle_files_hold_the_idle_stream(day, tmp_path):
+    tmp, st, csv, truth = day
+    s = record(f"file:{csv}", st, tmp_path / "a", status="off", keep_idle=True,
+               source_options={"start_time": START_ISO}, resume=False)
+    n_idle = 0
+    for f in s.idle_files:
+        p = read_passage(f)
+        assert p.info["recording"]["idle"] is True
+        n_idle += p.info["stream"]["n_samples"]
+    assert n_idle == s.idle_samples > 0
+    assert all("/idle/" in f for f in s.idle_files)
+    from railrec.batch import discover
+
+    assert sorted(discover(tmp_path / "a" / "site-t" / "2026-01-01")) == sorted(s.passages)
+
+
+def _cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "railrec.cli", *args], capture_output=True,
+                          text=True, timeout=600, **kw)
+
+
+def test_cli_record_and_info(day, tmp_path):
+    tmp, st, csv, truth = day
+    r = _cli("record", f"file:{csv}", "--station", str(tmp / "station.toml"), "-o",
+             str(tmp_path / "arch"), "--source-option", f"start_time={START_ISO}", "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert len(d["passages"]) == 3
+    r = _cli("info", "--json", d["passages"][0])
+    assert json.loads(r.stdout)["stream"]["first_index"] > 0
+    r = _cli("record", "file:/nonexistent.csv", "--station", str(tmp / "station.toml"), "-o",
+             str(tmp_path / "x"))
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "nonexistent.csv" in r.stderr
+
+
+@pytest.fixture(scope="module")
+def slow(tmp_path_factory):
+    """A slow train (2 m/s) that takes ~40 s to cross: long passages to interrupt."""
+    tmp = tmp_path_factory.mktemp("slow")
+    st = station()
+    data, truth = kinematic_stream(st, [Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=2.0,
+                                              arrive_s=3)], 60, fs=FS, noise=300, seed=6)
+    return tmp, st, write_stream(tmp, st, data), truth
+
+
+def _start_realtime(tmp, csv, arch):
+    return subprocess.Popen(
+        [sys.executable, "-m", "railrec.cli", "record", f"file:{csv}", "--station",
+         str(tmp / "station.toml"), "-o", str(arch), "--realtime", "--status", "log",
+         "--source-option", f"start_time={START_ISO}", "--source-option", "block_s=0.05"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_partial(arch, proc, min_bytes=200_000, timeout=60):
+    t = time.monotonic()
+    while time.monotonic() - t < timeout:
+        parts = list(arch.rglob("*" + PARTIAL_SUFFIX))
+        if parts and parts[0].stat().st_size >= min_bytes:
+            return parts[0]
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    raise AssertionError("no partial passage appeared")
+
+
+def _stream_start_wall(arch) -> float:
+    """Wall time of the log line of the stream's first block."""
+    from datetime import datetime
+
+    for line in (arch / "record.log").read_text().splitlines():
+        if "stream:" in line:
+            return datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+    raise AssertionError("no stream line in the log")
+
+
+def test_sigkill_loses_at_most_a_second_and_restart_recovers(slow, tmp_path):
+    tmp, st, csv, truth = slow
+    arch = tmp_path / "arch"
+    proc = _start_realtime(tmp, csv, arch)
+    _wait_partial(arch, proc)
+    time.sleep(1.3)
+    proc.send_signal(signal.SIGKILL)
+    t_kill = time.time()
+    proc.wait()
+    partial = list(arch.rglob("*" + PARTIAL_SUFFIX))
+    assert len(partial) == 1
+    received = (t_kill - _stream_start_wall(arch)) * FS  # upper bound of what it had received
+    # restart: the partial passage becomes a valid passage flagged incomplete, recording goes on
+    s = record(f"file:{csv}", st, arch, status="off", source_options={"start_time": START_ISO})
+    assert len(s.recovered) == 1 and not list(arch.rglob("*" + PARTIAL_SUFFIX))
+    rec = read_passage(s.recovered[0])
+    stream = rec.info["stream"]
+    assert stream["incomplete"] is True and rec.info["recording"]["end_reason"] == "recovered"
+    end = stream["first_index"] + stream["n_samples"]
+    lost_s = (received - end) / FS
+    print(f"SIGKILL: {lost_s:.3f} s lost (upper bound)")
+    assert lost_s <= 1.0 + 0.05 + 0.3  # chunk + segmenter step (1 s) + a block + log/wall slack
+    channels, fs, t0, src = source_data(csv, st)
+    i0 = stream["first_index"]
+    for sig in rec.signals:
+        r = channels.index(sig.sensor.id)
+        assert np.array_equal(sig.samples, src[r, i0:end].astype(np.float32).astype(np.float64))
+    # recording resumed right after the recovered part, to the end of the file
+    assert s.skipped_samples == end
+    assert s.passages and read_passage(s.passages[0], signals=False).info["stream"]["first_index"] == end
+
+
+def test_sigterm_finishes_the_passage_and_exits_0(slow, tmp_path):
+    tmp, st, csv, truth = slow
+    arch = tmp_path / "arch"
+    proc = _start_realtime(tmp, csv, arch)
+    _wait_partial(arch, proc, min_bytes=100_000)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "stopped by SIGTERM" in out
+    assert not list(arch.rglob("*" + PARTIAL_SUFFIX))
+    files = sorted((arch / "site-t").rglob("*.mcap"))
+    assert len(files) == 1
+    p = read_passage(files[0], signals=False)
+    assert p.info["recording"]["end_reason"] == "stop"
+
+
+def test_analyzers_in_workers_and_catalog(day, tmp_path):
+    tmp, st, csv, truth = day
+    cat = tmp_path / "cat.db"
+    s = record(f"file:{csv}", st, tmp_path / "arch", status="off", analyzers=["tda"],
+               catalog=cat, source_options={"start_time": START_ISO})
+    assert s.analyzed == 3 and s.analysis_failed == 0
+    from railrec.catalog import query
+
+    for f, t in zip(s.passages, truth):
+        p = read_passage(f, signals=False)
+        assert p.estimates["tda"]["summary"]["direction"] == t["direction"]
+    cols, rows = query(cat, "SELECT COUNT(*) FROM passages")
+    assert rows[0][0] == 3
+    cols, rows = query(cat, "SELECT COUNT(DISTINCT path) FROM estimates WHERE analyzer = 'tda'")
+    assert rows[0][0] == 3

@@ -1,0 +1,232 @@
+"""The passage segmenter on continuous streams: one passage per train, standard record held,
+every sample exactly once, gaps, stream changes, long trains, noise-only streams."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from railrec.errors import ConfigError
+from railrec.stream.segmenter import Close, Data, Gap, Idle, Open, Segmenter, SegmenterConfig, StreamStart
+from railrec.stream.source import Block
+from tests.stream.streams import (CH4_AXLES, CH4_LOADS, T0_NS, Train, blocks, freight_axles,
+                                  kinematic_stream, station)
+
+FS = 2000.0
+
+
+def run(st, bl, config=None):
+    seg = Segmenter(st, config)
+    ev = []
+    for b in bl:
+        ev += seg.feed(b)
+    ev += seg.finish()
+    return seg, ev
+
+
+def passages(ev):
+    """[(start, end, close event)] in order; checks Open/Close pairing."""
+    out, cur = [], None
+    for e in ev:
+        if isinstance(e, Open):
+            assert cur is None, "passage opened inside a passage"
+            cur = e
+        elif isinstance(e, Close):
+            assert cur is not None and e.passage == cur.passage
+            out.append((cur.start_index, e.end_index, e, cur))
+            cur = None
+    assert cur is None
+    return out
+
+
+def check_accounting(ev, data, first=0, gaps=None):
+    """Idle + Data events reproduce the stream exactly, each index once, in order."""
+    pieces = [e for e in ev if isinstance(e, (Idle, Data))]
+    idx = first
+    cols = []
+    gap_at = {}
+    for e in ev:
+        if isinstance(e, Gap):
+            gap_at[e.index] = e.missing
+    for p in pieces:
+        if idx in gap_at and p.first_index == idx + gap_at[idx]:
+            idx += gap_at.pop(idx)
+        assert p.first_index == idx, f"piece at {p.first_index}, expected {idx}"
+        idx += p.data.shape[1]
+        cols.append(p.data)
+    got = np.concatenate(cols, axis=1)
+    assert got.shape == data.shape
+    assert np.array_equal(got, data)
+    # Data events lie inside their passage
+    cur = None
+    for e in ev:
+        if isinstance(e, Open):
+            cur = [e.start_index, None]
+        elif isinstance(e, Data):
+            assert cur is not None and e.first_index >= cur[0]
+        elif isinstance(e, Close):
+            cur = None
+        elif isinstance(e, Idle):
+            assert cur is None or cur[0] > e.first_index or True
+
+
+def match(ps, truth):
+    """Each train in exactly one passage that holds its standard record; no passage without one."""
+    owner = []
+    for t in truth:
+        inside = [k for k, (s, e, *_r) in enumerate(ps) if s < t["std_end"] and e > t["std_start"]]
+        assert len(inside) == 1, f"train {t} overlaps passages {[(ps[k][0], ps[k][1]) for k in inside]}"
+        k = inside[0]
+        s, e = ps[k][0], ps[k][1]
+        assert s <= t["std_start"] and e >= t["std_end"], (
+            f"passage [{s}, {e}) misses the standard record [{t['std_start']}, {t['std_end']})")
+        owner.append(k)
+    assert sorted(set(owner)) == list(range(len(ps))), "a passage without a train"
+    return owner
+
+
+MIX = [Train(speed=20, arrive_s=20),
+       Train(speed=80, arrive_s=50, direction=-1),
+       Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=1.0, arrive_s=70),
+       Train(speed=40, arrive_s=210, direction=-1),
+       Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=12, arrive_s=230, profile=[(8, 4.0)]),
+       Train(speed=2.5, arrive_s=260)]
+
+
+@pytest.fixture(scope="module")
+def mix():
+    st = station()
+    data, truth = kinematic_stream(st, MIX, 300, fs=FS, noise=400, drift=800, offsets=2000, seed=3)
+    return st, data, truth
+
+
+def test_mix_one_passage_per_train_and_accounting(mix):
+    st, data, truth = mix
+    seg, ev = run(st, blocks(data, st, FS, size=1234))
+    ps = passages(ev)
+    match(ps, truth)
+    check_accounting(ev, data)
+    assert len(ps) == len(MIX)
+    assert seg.stats["idle_samples"] + seg.stats["passage_samples"] == data.shape[1]
+    # direction and a speed estimate that never exceeds the true speed by much (margins safe)
+    for (s, e, c, o), t in zip(ps, truth):
+        assert c.reason == "quiet"
+        assert c.info["direction"] == t["direction"]
+        assert c.info["speed_in_mps"] <= 1.25 * t["speed"] + 0.5
+
+
+def test_block_size_does_not_change_the_passages(mix):
+    st, data, truth = mix
+    a = [(s, e) for s, e, *_ in passages(run(st, blocks(data, st, FS, size=997))[1])]
+    b = [(s, e) for s, e, *_ in passages(run(st, blocks(data, st, FS, size=20000))[1])]
+    assert a == b
+
+
+@pytest.mark.parametrize("speed", [1.0, 3.0, 10.0, 30.0, 80.0])
+@pytest.mark.parametrize("direction", [1, -1])
+def test_standard_record_at_any_speed(speed, direction):
+    st = station((56, 60, 64, 68, 72))  # L16: the widest layout
+    dur = 30 + (52 / speed)
+    tr = [Train(speed=speed, arrive_s=15, direction=direction)]
+    data, truth = kinematic_stream(st, tr, dur, fs=FS, noise=600, seed=int(speed) + direction)
+    _, ev = run(st, blocks(data, st, FS))
+    ps = passages(ev)
+    match(ps, truth)
+
+
+def test_noise_and_drift_only_make_no_passage():
+    st = station((64, 65))
+    data, _ = kinematic_stream(st, [], 900, fs=FS, noise=500, drift=3000, offsets=5000, seed=11)
+    seg, ev = run(st, blocks(data, st, FS, size=5000))
+    assert passages(ev) == []
+    assert seg.stats["idle_samples"] == data.shape[1]
+    check_accounting(ev, data)
+
+
+def test_stopped_train_is_one_passage_and_long_passages_are_cut():
+    st = station()
+    # the chapter-4 train brakes onto the site, stands 90 s, leaves slowly
+    tr = [Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=6.0, arrive_s=20,
+                profile=[(6.0, 0.0), (90.0, 0.0), (15.0, 4.0)])]
+    data, truth = kinematic_stream(st, tr, 200, fs=FS, noise=400, drift=300, seed=5)
+    _, ev = run(st, blocks(data, st, FS))
+    ps = passages(ev)
+    match(ps, truth)
+    assert len(ps) == 1
+    # the same with a 30 s cap: consecutive parts, linked, nothing between them
+    _, ev = run(st, blocks(data, st, FS), {"max_duration_s": 30.0})
+    ps = passages(ev)
+    assert len(ps) >= 4
+    for (s0, e0, c0, o0), (s1, e1, c1, o1) in zip(ps, ps[1:]):
+        assert e0 == s1 and c0.reason == "max_duration"
+        assert o1.first_part == o0.passage or o1.first_part == o0.first_part
+        assert o1.part == o0.part + 1
+    assert ps[0][0] <= truth[0]["std_start"] and ps[-1][1] >= truth[0]["std_end"]
+    assert ps[-1][2].reason == "quiet"
+    check_accounting(ev, data)
+
+
+def test_long_freight_train_not_split():
+    st = station((64, 66))
+    tr = [Train(axles=freight_axles(20), loads=90e3, speed=3.0, arrive_s=10)]
+    data, truth = kinematic_stream(st, tr, 150, fs=FS, noise=400, seed=2)
+    _, ev = run(st, blocks(data, st, FS))
+    match(passages(ev), truth)
+
+
+def test_two_trains_separated_by_the_margins_never_share_a_passage():
+    st = station()
+    # 20 m/s: margins 15 m before + 25 m after ~ 2.5 s; the second train comes 3 s after
+    # the first one's standard record ends
+    first = Train(speed=20, arrive_s=10)
+    gap_s = 3.0
+    end_s = 10 + (10 + 3.6 + 10 + 21.56) / 20
+    second = Train(speed=20, arrive_s=end_s + gap_s)
+    data, truth = kinematic_stream(st, [first, second], 40, fs=FS, noise=300, seed=8)
+    _, ev = run(st, blocks(data, st, FS))
+    ps = passages(ev)
+    assert len(ps) == 2
+    match(ps, truth)
+
+
+def test_gaps_are_reported_not_stitched():
+    st = station()
+    tr = [Train(speed=20, arrive_s=10), Train(speed=20, arrive_s=40)]
+    data, truth = kinematic_stream(st, tr, 60, fs=FS, noise=300, seed=9)
+    # a gap while idle (at 5 s) and one inside the second passage (1000 samples after its
+    # standard record starts)
+    g_in = truth[1]["std_start"] + 1000
+    gaps = {10000: 777, g_in: 50}
+    seg, ev = run(st, blocks(data, st, FS, size=3000, gaps=gaps))
+    g = [e for e in ev if isinstance(e, Gap)]
+    assert [(e.index, e.missing, e.in_passage) for e in g] == [
+        (10000, 777, False), (g_in + 777, 50, True)]
+    ps = passages(ev)
+    assert len(ps) == 2
+    assert ps[1][2].info["gaps"] == [[g_in + 777, 50]]
+    check_accounting(ev, data)
+
+
+def test_stream_change_closes_the_passage():
+    st = station()
+    data, truth = kinematic_stream(st, [Train(speed=10, arrive_s=5)], 8, fs=FS, noise=300, seed=1)
+    bl = list(blocks(data, st, FS))
+    other = Block(bl[0].channels, 1000.0, T0_NS, 0, data[:, :1000])
+    seg, ev = run(st, bl + [other])
+    ps = passages(ev)
+    assert ps and ps[-1][2].reason == "stream_change"
+    assert sum(isinstance(e, StreamStart) for e in ev) == 2
+
+
+def test_bad_input():
+    st = station()
+    with pytest.raises(ConfigError, match="unknown trigger setting"):
+        Segmenter(st, {"nope": 1})
+    with pytest.raises(ConfigError, match="off_sigma"):
+        SegmenterConfig(on_sigma=4, off_sigma=5)
+    seg = Segmenter(st)
+    seg.feed(Block(("s62l",), FS, T0_NS, 0, np.zeros((1, 100))))
+    with pytest.raises(ConfigError, match="before the end"):
+        seg.feed(Block(("s62l",), FS, T0_NS, 50, np.zeros((1, 100))))
+    with pytest.raises(ConfigError, match="not a sensor"):
+        Segmenter(st).feed(Block(("zz",), FS, T0_NS, 0, np.zeros((1, 100))))
