@@ -634,17 +634,26 @@ class Segmenter:
             self.still[re] = 0
 
     def _update_baseline(self, M: np.ndarray, z: np.ndarray) -> None:
+        """Idle: move each channel's baseline towards the median of its quiet windows, and its
+        noise scale towards their median absolute deviation (vectorised masked medians)."""
         cfg = self.cfg
         nW = M.shape[1]
         quiet = z < cfg.off_sigma
         nq = quiet.sum(axis=1)
+        ok = nq > 0
+        if not ok.any():
+            return
         dt = self.W / self.fs
-        for c in np.flatnonzero(nq > 0):
-            q = M[c, quiet[c]]
-            med = float(np.median(q))
-            a = min(1.0, nq[c] * dt / cfg.baseline_tau_s)
-            self.baseline[c] += a * (med - self.baseline[c])
-            if nq[c] >= nW // 2 and nq[c] >= 8:
-                s = float(np.median(np.abs(q - med))) * 1.4826
-                b = min(1.0, nq[c] * dt / cfg.noise_tau_s)
-                self.noise[c] = max(self.floor[c], self.noise[c] + b * (s - self.noise[c]))
+        rows = np.arange(M.shape[0])
+        lo, hi = np.maximum(nq - 1, 0) // 2, nq // 2
+        Ms = np.sort(np.where(quiet, M, np.inf), axis=1)
+        med = 0.5 * (Ms[rows, lo] + Ms[rows, hi])
+        a = np.minimum(1.0, nq * dt / cfg.baseline_tau_s)
+        self.baseline = np.where(ok, self.baseline + a * (med - self.baseline), self.baseline)
+        good = (nq >= nW // 2) & (nq >= 8)
+        if good.any():
+            D = np.sort(np.where(quiet, np.abs(M - med[:, None]), np.inf), axis=1)
+            mad = 0.5 * (D[rows, lo] + D[rows, hi]) * 1.4826
+            b = np.minimum(1.0, nq * dt / cfg.noise_tau_s)
+            self.noise = np.where(good, np.maximum(self.floor, self.noise + b * (mad - self.noise)),
+                                  self.noise)

@@ -154,3 +154,61 @@ def blocks(data: np.ndarray, st: Station, fs: float = 2000.0, size: int = 2000, 
 
 def standard_indices(truth, index_of=lambda i: i):
     return [(index_of(t["std_start"]), index_of(t["std_end"])) for t in truth]
+
+
+def simulated_stream(specs, fs: float = 1000.0, layout="L7", gap_s: float = 15.0,
+                     snr_db: float = 8.0, drift: float = 0.0, seed: int = 0):
+    """Physical-simulator passages (``railrec.simulate.simulate`` kwargs per spec) laid end to
+    end with ``gap_s`` of noise between them; white noise at ``snr_db`` of the mean passage
+    power over the whole stream. Returns (station, data, truth): each simulated record is the
+    SPEC standard record of its train."""
+    from railrec.simulate import simulate
+
+    rng = np.random.default_rng(seed)
+    ps = [simulate(**dict(spec, fs=fs, layout=layout, seed=seed + k)) for k, spec in enumerate(specs)]
+    st = ps[0].station
+    gap = int(gap_s * fs)
+    C = len(st.sensors)
+    pieces, truth, i = [np.zeros((C, gap))], [], gap
+    for spec, p in zip(specs, ps):
+        x = np.stack([s.samples for s in p.signals])
+        pieces.append(x)
+        truth.append({"std_start": i, "std_end": i + x.shape[1], "speed": spec.get("speed_mps", 20.0),
+                      "direction": spec.get("direction", 1)})
+        i += x.shape[1]
+        pieces.append(np.zeros((C, gap)))
+        i += gap
+    data = np.concatenate(pieces, axis=1)
+    power = np.mean([np.mean(np.stack([s.samples for s in p.signals]) ** 2) for p in ps])
+    sigma = np.sqrt(power / 10 ** (snr_db / 10))
+    data += rng.normal(0, sigma, data.shape)
+    if drift:
+        t = np.arange(data.shape[1]) / fs
+        data += drift * sigma * np.sin(2 * np.pi * t / 1800.0 + rng.uniform(0, 6, (C, 1)))
+    return st, data, truth
+
+
+class ListSource:
+    """Factory of an in-memory Source over prepared blocks (a real Source subclass)."""
+
+    def __new__(cls, st, bl, spec="mem:test"):
+        from railrec.stream.source import Source
+
+        class _Mem(Source):
+            scheme = "mem"
+
+            def __init__(self):
+                super().__init__(spec, st)
+                self._bl = list(bl)
+                self._stop = False
+
+            def blocks(self):
+                for b in self._bl:
+                    if self._stop:
+                        return
+                    yield b
+
+            def close(self):
+                self._stop = True
+
+        return _Mem()

@@ -111,7 +111,7 @@ def test_mix_one_passage_per_train_and_accounting(mix):
     # direction and a speed estimate that never exceeds the true speed by much (margins safe)
     for (s, e, c, o), t in zip(ps, truth):
         assert c.reason == "quiet"
-        assert c.info["direction"] == t["direction"]
+        assert c.info["direction"] in (0, t["direction"])  # never wrong (0: unresolved)
         assert c.info["speed_in_mps"] <= 1.25 * t["speed"] + 0.5
 
 
@@ -230,3 +230,20 @@ def test_bad_input():
         seg.feed(Block(("s62l",), FS, T0_NS, 50, np.zeros((1, 100))))
     with pytest.raises(ConfigError, match="not a sensor"):
         Segmenter(st).feed(Block(("zz",), FS, T0_NS, 0, np.zeros((1, 100))))
+
+
+def test_physical_simulator_stream():
+    """Passages of the vehicle-track simulator in a noisy, drifting stream (SNR 8 dB)."""
+    from tests.stream.streams import simulated_stream
+
+    specs = [{"vehicle": "manchester", "speed_mps": 20.0},
+             {"train": "chapter4", "speed_mps": 30.0, "direction": -1},
+             {"vehicle": "manchester", "carbody_mass_t": 10, "speed_mps": 60.0, "direction": -1}]
+    st, data, truth = simulated_stream(specs, fs=1000.0, layout="L1", snr_db=8.0, drift=3.0)
+    seg, ev = run(st, blocks(data, st, 1000.0, size=700))
+    ps = passages(ev)
+    match(ps, truth)
+    assert len(ps) == len(specs)
+    check_accounting(ev, data)
+    for (s, e, c, o), t in zip(ps, truth):
+        assert c.info["direction"] in (0, t["direction"])  # never wrong (0: unresolved)

@@ -1,0 +1,151 @@
+#!/usr/bin/env python3
+"""Recording benchmark (issue 13): segmentation + writing speed of ``record()`` (analyzers off,
+one process) in x real time for 12 channels at 2 kHz, and memory over a long stream.
+
+The stream: white noise (SNR ~12 dB over the passages), a slow offset drift per channel and a
+train every ``--headway`` s on average (random), whose signals are physical-simulator passages
+(``railrec.simulate``: Manchester wagon and the chapter-4 train at several speeds, both
+directions) added into the noise. Blocks of 0.5 s come from an in-memory source; the time the
+source spends making them is measured and subtracted (reported as well).
+
+    python bench/bench_record.py                       # 2 h of stream
+    python bench/bench_record.py --hours 24            # a day (long)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from railrec.station import Sensor, Station
+from railrec.stream.source import Block, Source
+
+FS = 2000.0
+T0_NS = 1_767_225_600_000_000_000
+SLEEPERS = (60, 62, 64, 66, 68, 70)  # 12 channels
+
+
+def bench_station() -> Station:
+    return Station("bench", tuple(Sensor(id=f"s{p}{r[0]}", kind="load_cell",
+                                         position_m=(p - 1) * 0.6, rail=r, unit="kN")
+                                  for p in SLEEPERS for r in ("left", "right")))
+
+
+def templates(st: Station) -> list[np.ndarray]:
+    from railrec.simulate import simulate
+
+    out = []
+    for k, (veh, train, v, d) in enumerate([("manchester", None, 20.0, 1), ("manchester", None, 60.0, -1),
+                                            (None, "chapter4", 8.0, 1), (None, "chapter4", 30.0, -1),
+                                            ("manchester", None, 3.0, -1)]):
+        p = simulate(veh or "manchester", train=train, speed_mps=v, direction=d, layout=st, fs=FS,
+                     seed=k)
+        out.append(np.stack([s.samples for s in p.signals]))
+    return out
+
+
+def rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+class BenchSource(Source):
+    scheme = "bench"
+
+    def __init__(self, st, hours, headway_s, seed=0):
+        super().__init__("bench:", st)
+        self.n = int(hours * 3600 * FS)
+        self.rng = np.random.default_rng(seed)
+        self.tpl = templates(st)
+        peak_power = np.mean([np.mean(t ** 2) for t in self.tpl])
+        self.sigma = float(np.sqrt(peak_power / 10 ** 1.2))
+        self.bank = self.rng.normal(0, self.sigma, (len(st.sensors), int(20 * FS)))
+        self.drift_amp = self.rng.uniform(-3, 3, len(st.sensors)) * self.sigma
+        self.drift_per = self.rng.uniform(1800, 7200, len(st.sensors))
+        t, self.trains = 30.0, []
+        while True:
+            t += self.rng.exponential(headway_s) + 60.0
+            i0 = int(t * FS)
+            k = int(self.rng.integers(len(self.tpl)))
+            if i0 + self.tpl[k].shape[1] >= self.n:
+                break
+            self.trains.append((i0, k))
+            t += self.tpl[k].shape[1] / FS
+        self.gen_s = 0.0
+        self.block = int(0.5 * FS)
+        self._stop = False
+
+    def blocks(self):
+        ch = tuple(s.id for s in self.station.sensors)
+        nb = self.bank.shape[1]
+        ti = 0
+        for i in range(0, self.n, self.block):
+            if self._stop:
+                return
+            t = time.perf_counter()
+            m = min(self.block, self.n - i)
+            j = (i * 7919) % (nb - m)
+            x = self.bank[:, j:j + m].copy()
+            x += (self.drift_amp * np.sin(2 * np.pi * (i / FS) / self.drift_per))[:, None]
+            while ti < len(self.trains) and self.trains[ti][0] + self.tpl[self.trains[ti][1]].shape[1] <= i:
+                ti += 1
+            for i0, k in self.trains[ti:ti + 2]:
+                tp = self.tpl[k]
+                a, b = max(i, i0), min(i + m, i0 + tp.shape[1])
+                if a < b:
+                    x[:, a - i:b - i] += tp[:, a - i0:b - i0]
+            self.gen_s += time.perf_counter() - t
+            yield Block(ch, FS, T0_NS, i, x)
+
+    def close(self):
+        self._stop = True
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--hours", type=float, default=2.0)
+    ap.add_argument("--headway", type=float, default=240.0, help="mean s between trains")
+    ap.add_argument("--keep", help="archive directory to keep (default: a temp dir)")
+    a = ap.parse_args()
+    from railrec.stream.recorder import record
+
+    st = bench_station()
+    src = BenchSource(st, a.hours, a.headway)
+    rss = []
+
+    def on_passage(path, info):
+        rss.append(rss_mb())
+
+    with tempfile.TemporaryDirectory() as tmp:
+        arch = Path(a.keep or tmp) / "arch"
+        rss0 = rss_mb()
+        t = time.perf_counter()
+        s = record(src, st, arch, status="off", on_passage=on_passage, log_file=True)
+        wall = time.perf_counter() - t
+        size = sum(f.stat().st_size for f in arch.rglob("*.mcap"))
+    rec_s = wall - src.gen_s
+    stream_s = src.n / FS
+    q = [rss[int(f * (len(rss) - 1))] for f in (0.1, 0.5, 1.0)] if rss else []
+    out = {"channels": len(st.sensors), "fs_hz": FS, "stream_h": round(stream_s / 3600, 3),
+           "trains": len(src.trains), "passages": len(s.passages), "incomplete": s.incomplete,
+           "wall_s": round(wall, 2), "source_s": round(src.gen_s, 2), "record_s": round(rec_s, 2),
+           "x_real_time": round(stream_s / rec_s, 1),
+           "x_real_time_incl_source": round(stream_s / wall, 1),
+           "archive_mb": round(size / 1e6, 1),
+           "rss_mb_start": round(rss0, 1),
+           "rss_mb_at_10_50_100pct_of_passages": [round(v, 1) for v in q],
+           "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3, 1),
+           "loadavg": os.getloadavg()}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
