@@ -55,7 +55,7 @@ def record(
     if status not in (None, "tty", "log", "off"):
         raise typer.BadParameter(f"{status!r} is not one of tty, log, off", param_hint="--status")
     mode = status or ("tty" if sys.stderr.isatty() else "log")
-    if mode == "log" and logger.level > 20:
+    if mode == "log" and logger.level == 30:  # default verbosity (not -q)
         logger.setLevel(20)  # plain log lines on stderr (not on a TTY: the status line)
     summary = do_record(source, station, output, analyzers=names, settings=parse_settings(set_),
                         calibration=calibration, catalog=catalog, duration_s=duration,

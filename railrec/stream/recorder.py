@@ -513,6 +513,13 @@ def _write_state(path: Path, state: dict[str, Any]) -> None:
         f.write(json.dumps(state, sort_keys=True).encode())
 
 
+class _QuietFileHandler(logging.FileHandler):
+    """The archive's log file; a full disk must not add tracebacks to the one-line error."""
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: ARG002
+        pass
+
+
 # ---------------------------------------------------------------- record()
 def record(source: Source | str, station: Station | str | Path, archive: str | Path, *,
            analyzers: Sequence[str] | None = None, settings: Mapping[str, Any] | None = None,
@@ -562,7 +569,7 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     summary = RecordSummary(archive=str(archive), source=desc)
     handler = None
     if log_file:
-        handler = logging.FileHandler(archive / LOG_NAME)
+        handler = _QuietFileHandler(archive / LOG_NAME)
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         handler.setLevel(logging.INFO)
         handler_level_restore = None
@@ -795,7 +802,8 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                 writer._f.close()  # keep the partial file: the next run recovers it
         ana.close(wait=False)
         if _is_enospc(err_out):
-            raise RecordError(f"disk full (no space left on device) while writing; recording "
+            where = getattr(err_out, "path", None) or getattr(err_out, "filename", None) or archive
+            raise RecordError(f"disk full (no space left on device) writing {where}; recording "
                               f"stopped, {len(summary.passages)} finished passages are intact",
                               archive) from None
         if isinstance(err_out, RailrecError):

@@ -234,3 +234,37 @@ def test_analyzers_in_workers_and_catalog(day, tmp_path):
     assert rows[0][0] == 3
     cols, rows = query(cat, "SELECT COUNT(DISTINCT path) FROM estimates WHERE analyzer = 'tda'")
     assert rows[0][0] == 3
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 1.5 MB filesystem (tmpfs; needs root, else the test is skipped)."""
+    d = tmp_path / "disk"
+    d.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1536k", "tmpfs", str(d)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs: {r.stderr.strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+def test_full_disk_is_a_one_line_error_and_finished_passages_stay(tmp_path, small_disk):
+    st = station()
+    trains = [Train(speed=10, arrive_s=10 + 25 * k, direction=(-1) ** k) for k in range(12)]
+    data, truth = kinematic_stream(st, trains, 320, fs=FS, noise=300, seed=12)
+    csv = write_stream(tmp_path, st, data)
+    ref = record(f"file:{csv}", st, tmp_path / "ref", status="off",
+                 source_options={"start_time": START_ISO})
+    assert len(ref.passages) == 12
+    r = _cli("-q", "record", f"file:{csv}", "--station", str(tmp_path / "station.toml"), "-o",
+             str(small_disk / "arch"), "--source-option", f"start_time={START_ISO}")
+    assert r.returncode == 1
+    assert r.stderr.count("\n") == 1 and "disk full" in r.stderr, r.stderr
+    done = sorted((small_disk / "arch" / "site-t").rglob("*.mcap"))
+    assert 0 < len(done) < 12
+    by_name = {Path(p).name: Path(p) for p in ref.passages}
+    for f in done:  # every finished passage is intact: the same bytes as without a full disk
+        assert f.read_bytes() == by_name[f.name].read_bytes()

@@ -111,7 +111,7 @@ def test_mix_one_passage_per_train_and_accounting(mix):
     # direction and a speed estimate that never exceeds the true speed by much (margins safe)
     for (s, e, c, o), t in zip(ps, truth):
         assert c.reason == "quiet"
-        assert c.info["direction"] in (0, t["direction"])  # never wrong (0: unresolved)
+        assert c.info["direction"] == t["direction"]
         assert c.info["speed_in_mps"] <= 1.25 * t["speed"] + 0.5
 
 
