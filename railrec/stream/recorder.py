@@ -718,8 +718,11 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                          "direction_estimate": e.info.get("direction"),
                          "last_activity_index": e.info.get("last_activity_index")}
                 path = writer.finish(extra, inc, compression)
-                info_rec = prev_parts.setdefault(e.passage, {"first": path.name})
-                info_rec["last"] = path.name
+                if e.reason == "max_duration":  # the next part links to this one
+                    info_rec = prev_parts.setdefault(e.passage, {"first": path.name})
+                    info_rec["last"] = path.name
+                else:
+                    prev_parts.pop(e.passage, None)
                 writer = None
                 summary.passages.append(str(path))
                 summary.incomplete += int(inc)
@@ -774,9 +777,13 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                     elapsed = time.perf_counter() - t_wall
                     lag = 0.0
                     if hdr is not None:
-                        lag = max(0.0, time.time() - (hdr[2] + last_index * 1e9 / hdr[1]) / 1e9)
+                        # live data: now - time of the newest sample; a file of another day:
+                        # how far processing is behind the stream's own clock since it started
+                        lag = time.time() - (hdr[2] + last_index * 1e9 / hdr[1]) / 1e9
+                        if not -60.0 < lag < 86400.0:
+                            lag = (time.time() - stream_t0_wall) - summary.stream_seconds
                     disp.update({"trains": trains, "passages": len(summary.passages),
-                                 "queue": ana.queued, "lag_s": lag if lag < 1e6 else 0.0,
+                                 "queue": ana.queued, "lag_s": max(0.0, lag),
                                  "speed": summary.stream_seconds / elapsed if elapsed > 0 else 0.0,
                                  "in_passage": seg.in_passage})
                     if stop["why"] is not None:

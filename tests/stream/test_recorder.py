@@ -268,3 +268,41 @@ def test_full_disk_is_a_one_line_error_and_finished_passages_stay(tmp_path, smal
     by_name = {Path(p).name: Path(p) for p in ref.passages}
     for f in done:  # every finished passage is intact: the same bytes as without a full disk
         assert f.read_bytes() == by_name[f.name].read_bytes()
+
+
+def test_long_passage_parts_are_linked(slow, tmp_path):
+    tmp, st, csv, truth = slow
+    s = record(f"file:{csv}", st, tmp_path / "arch", status="off", trigger={"max_duration_s": 10},
+               source_options={"start_time": START_ISO})
+    ps = [read_passage(f, signals=False) for f in s.passages]
+    assert len(ps) >= 4
+    names = [Path(f).name for f in s.passages]
+    for k, p in enumerate(ps):
+        rec = p.info["recording"]
+        assert rec["part"] == k + 1
+        if k:
+            assert rec["first_part"] == names[0] and rec["previous_part"] == names[k - 1]
+            prev = ps[k - 1].info["stream"]
+            assert p.info["stream"]["first_index"] == prev["first_index"] + prev["n_samples"]
+    assert [p.info["recording"]["end_reason"] for p in ps[:-1]] == ["max_duration"] * (len(ps) - 1)
+
+
+def test_gap_inside_a_passage_is_nan_filled_and_recorded(tmp_path):
+    from tests.stream.streams import ListSource, blocks
+
+    st = station()
+    data, truth = kinematic_stream(st, [Train(speed=10, arrive_s=5)], 20, fs=FS, noise=300, seed=3)
+    g = truth[0]["std_start"] + 3000
+    src = ListSource(st, blocks(data, st, FS, size=1000, gaps={g: 123}))
+    s = record(src, st, tmp_path / "arch", status="off")
+    assert s.gaps == [[g, 123]]
+    assert len(s.passages) == 1
+    p = read_passage(s.passages[0])
+    stream = p.info["stream"]
+    assert stream["gaps"] == [[g, 123]]
+    i0 = stream["first_index"]
+    x = p.signals[0].samples
+    assert np.isnan(x[g - i0:g - i0 + 123]).all() and not np.isnan(x[:g - i0]).any()
+    assert not np.isnan(x[g - i0 + 123:]).any()
+    r = st.ids.index(p.signals[0].sensor.id)
+    assert np.array_equal(x[g - i0 + 123:], data[r, g:g + len(x) - (g - i0 + 123)].astype(np.float32))
