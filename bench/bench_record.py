@@ -2,6 +2,9 @@
 """Recording benchmark (issue 13): segmentation + writing speed of ``record()`` (analyzers off,
 one process) in x real time for 12 channels at 2 kHz, and memory over a long stream.
 
+Speed is quoted per wall second and per CPU second of the recording process (on a shared
+machine the CPU figure is the one-core speed).
+
 The stream: white noise (SNR ~12 dB over the passages), a slow offset drift per channel and a
 train every ``--headway`` s on average (random), whose signals are physical-simulator passages
 (``railrec.simulate``: Manchester wagon and the chapter-4 train at several speeds, both
@@ -80,6 +83,7 @@ class BenchSource(Source):
             self.trains.append((i0, k))
             t += self.tpl[k].shape[1] / FS
         self.gen_s = 0.0
+        self.gen_cpu = 0.0
         self.block = int(0.5 * FS)
         self._stop = False
 
@@ -91,6 +95,7 @@ class BenchSource(Source):
             if self._stop:
                 return
             t = time.perf_counter()
+            c = time.process_time()
             m = min(self.block, self.n - i)
             j = (i * 7919) % (nb - m)
             x = self.bank[:, j:j + m].copy()
@@ -103,6 +108,7 @@ class BenchSource(Source):
                 if a < b:
                     x[:, a - i:b - i] += tp[:, a - i0:b - i0]
             self.gen_s += time.perf_counter() - t
+            self.gen_cpu += time.process_time() - c
             yield Block(ch, FS, T0_NS, i, x)
 
     def close(self):
@@ -128,8 +134,10 @@ def main() -> None:
         arch = Path(a.keep or tmp) / "arch"
         rss0 = rss_mb()
         t = time.perf_counter()
+        c = time.process_time()
         s = record(src, st, arch, status="off", on_passage=on_passage, log_file=True)
         wall = time.perf_counter() - t
+        cpu = time.process_time() - c
         size = sum(f.stat().st_size for f in arch.rglob("*.mcap"))
     rec_s = wall - src.gen_s
     stream_s = src.n / FS
@@ -138,6 +146,8 @@ def main() -> None:
            "trains": len(src.trains), "passages": len(s.passages), "incomplete": s.incomplete,
            "wall_s": round(wall, 2), "source_s": round(src.gen_s, 2), "record_s": round(rec_s, 2),
            "x_real_time": round(stream_s / rec_s, 1),
+           "cpu_s": round(cpu, 2), "source_cpu_s": round(src.gen_cpu, 2),
+           "x_real_time_per_cpu_s": round(stream_s / (cpu - src.gen_cpu), 1),
            "x_real_time_incl_source": round(stream_s / wall, 1),
            "archive_mb": round(size / 1e6, 1),
            "rss_mb_start": round(rss0, 1),

@@ -51,6 +51,7 @@ STATE_NAME = ".railrec-record.json"
 LOG_NAME = "record.log"
 RECORDER_VERSION = "1"
 STATE_EVERY_S = 5.0  # wall seconds between saves of the resume point
+IDLE_FILE_MAX_S = 600.0  # longest idle file (--keep-idle)
 
 
 class RecordError(RailrecError):
@@ -439,15 +440,18 @@ class _Status:
 
 # ---------------------------------------------------------------- idle files
 class _IdleWriter:
-    """``--keep-idle``: idle samples as passage-layout files, one per contiguous run and hour,
-    in ``ARCHIVE/<station>/idle/<date>/`` (not passages: ``batch ARCHIVE/<station>/<date>``
-    does not see them)."""
+    """``--keep-idle``: idle samples as passage-layout files in ``ARCHIVE/<station>/idle/<date>/``
+    (not passages: ``batch ARCHIVE/<station>/<date>`` does not see them): one file per
+    contiguous idle run, never across a full UTC hour and at most ``IDLE_FILE_MAX_S`` long
+    (the file is built in memory: 10 min of 12 channels at 2 kHz is 58 MB of float32)."""
 
-    def __init__(self, root: Path, station: Station, compression: str):
+    def __init__(self, root: Path, station: Station, compression: str, source: str = ""):
         self.root, self.station, self.compression = root, station, compression
+        self.source = source
         self.buf: list[np.ndarray] = []
         self.first = -1
         self.n = 0
+        self.limit = 0
         self.hdr: tuple | None = None
         self.files: list[str] = []
 
@@ -456,30 +460,36 @@ class _IdleWriter:
         if self.hdr != hdr or first != self.first + self.n:
             self.flush()
             self.hdr, self.first, self.n = hdr, first, 0
-        hour = int(3600 * fs)
+        hour_ns = 3600 * 10**9
         while data.shape[1]:
-            start_ns = t0 + int(round((self.first + self.n) * 1e9 / fs))
-            left = hour - int(((start_ns // 10**9) % 3600) * fs) if self.n == 0 else hour
-            room = max(1, min(left, hour) - self.n) if self.n else max(1, left)
-            k = min(room, data.shape[1])
+            if self.n == 0:  # a new file: it ends at the next full UTC hour
+                self.first = first
+                start_ns = t0 + int(round(first * 1e9 / fs))
+                to_hour = (start_ns // hour_ns + 1) * hour_ns - start_ns
+                self.limit = first + max(1, min(int(np.ceil(to_hour * fs / 1e9)),
+                                                int(IDLE_FILE_MAX_S * fs)))
+            k = min(self.limit - (self.first + self.n), data.shape[1])
             self.buf.append(data[:, :k].astype(np.float32))
             self.n += k
+            first += k
             data = data[:, k:]
-            if k == room:
-                nxt = self.first + self.n
+            if self.first + self.n >= self.limit:
                 self.flush()
-                self.first, self.n = nxt, 0
 
     def flush(self) -> None:
         if not self.buf or self.hdr is None:
             self.buf = []
             return
+        n = self.n
+        self.n = 0
+        first = self.first
+        self.first += n
         from railrec.mcapio import write_passage
 
         channels, fs, t0 = self.hdr
         data = np.concatenate(self.buf, axis=1)
         self.buf = []
-        start_ns = t0 + int(round(self.first * 1e9 / fs))
+        start_ns = t0 + int(round(first * 1e9 / fs))
         day, name = passage_name(self.station.name, start_ns)
         d = self.root / self.station.name / "idle" / day
         d.mkdir(parents=True, exist_ok=True)
@@ -490,7 +500,7 @@ class _IdleWriter:
                        samples=data[r].astype(np.float64)) for r in rows]
         p = Passage(station=self.station, signals=sigs, info={
             "start_time_ns": start_ns, "source": "measured",
-            "stream": {"source": "idle", "first_index": int(self.first),
+            "stream": {"source": self.source, "first_index": int(first),
                        "n_samples": int(data.shape[1]), "gaps": [], "incomplete": False},
             "recording": {"idle": True, "recorder_version": RECORDER_VERSION}})
         path = _unique(d / name.replace(".mcap", "_idle.mcap"))
@@ -638,7 +648,7 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                     None if calibration is None else str(calibration),
                     None if catalog is None else str(catalog), jobs)
     ana.start()
-    idle = _IdleWriter(archive, st, compression) if keep_idle else None
+    idle = _IdleWriter(archive, st, compression, desc) if keep_idle else None
     stop = {"why": None}
     old_handlers = {}
 

@@ -306,3 +306,19 @@ def test_gap_inside_a_passage_is_nan_filled_and_recorded(tmp_path):
     assert not np.isnan(x[g - i0 + 123:]).any()
     r = st.ids.index(p.signals[0].sensor.id)
     assert np.array_equal(x[g - i0 + 123:], data[r, g:g + len(x) - (g - i0 + 123)].astype(np.float32))
+
+
+def test_idle_files_never_cross_a_full_hour(tmp_path):
+    from tests.stream.streams import ListSource, blocks
+
+    st = station()
+    data, _ = kinematic_stream(st, [], 30, fs=FS, noise=300, seed=1)
+    t0 = T0_NS + (3600 - 10) * 10**9  # 00:59:50
+    s = record(ListSource(st, blocks(data, st, FS, size=1500, t0_ns=t0)), st, tmp_path / "a",
+               status="off", keep_idle=True)
+    assert s.passages == [] and len(s.idle_files) == 2
+    a, b = (read_passage(f) for f in sorted(s.idle_files))
+    assert a.info["stream"]["n_samples"] == 10 * FS and b.start_time_ns == T0_NS + 3600 * 10**9
+    assert a.info["stream"]["source"] == "mem:test"
+    assert np.array_equal(np.concatenate([a.signals[0].samples, b.signals[0].samples]),
+                          data[0].astype(np.float32))
