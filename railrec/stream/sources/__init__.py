@@ -1,0 +1,1 @@
+"""Built-in stream sources (registered in the ``railrec.sources`` entry-point group)."""
