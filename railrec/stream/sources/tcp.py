@@ -21,7 +21,8 @@ Behaviour
   sensor: the reason is logged (warning), that connection is closed and the
   source goes on listening. Frames received before the error are delivered.
 - float32 values are converted from the header's units (default: the
-  station's) to SI float64.
+  station's; any unit of the station file for that sensor kind, or the SI
+  unit N / strain / m) to SI float64.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import numpy as np
 
 from railrec.errors import SourceError
 from railrec.log import logger
-from railrec.station import UNIT_FACTORS, Station
+from railrec.station import SI_UNIT, UNIT_FACTORS, Station
 from railrec.stream.protocol import Decoder, End, Frame, ProtocolError
 from railrec.stream.source import Block, Source, StreamHeader
 
@@ -152,7 +153,7 @@ class TcpSource(Source):
         for c in h.channels:
             s = self.station.sensor(c)
             unit = h.units.get(c, s.unit)
-            table = UNIT_FACTORS[s.kind]
+            table = {**UNIT_FACTORS[s.kind], SI_UNIT[s.kind]: 1.0}
             if unit not in table:
                 raise _Rejected(f"header unit {unit!r} of {c!r} is not valid for a {s.kind} "
                                 f"(one of {sorted(table)})")

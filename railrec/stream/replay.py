@@ -1,0 +1,375 @@
+"""Replay an archive: passages in time order, with their original timing or faster.
+
+Two sinks:
+
+- :func:`send_tcp` — the reference sender of stream protocol v1: one stream
+  per station and rate, each passage's samples at its stream sample indices
+  (recorded passages: their ``stream.first_index``; others: from their start
+  time), the idle time between passages as index gaps (nothing is sent for
+  it). A recorder on the other end gets the same samples back.
+- :func:`to_rerun` — one rerun timeline of the day: every passage's signals
+  (decimated for display) at their UTC time, the estimates of every train
+  and a marker per train.
+
+Pacing (:class:`Pacer`): ``rate`` = 1 (real time), 10, ... or ``inf`` (as
+fast as possible); ``skip_idle`` leaves out the wall-clock wait between
+passages (the stream indices keep the gaps).
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from railrec.errors import RailrecError, SourceError
+from railrec.log import logger
+from railrec.mcapio import TMP_PREFIX, read_passage
+from railrec.passage import Passage
+from railrec.stream.protocol import MAX_SAMPLES, encode_end, encode_frame, encode_header
+from railrec.stream.source import StreamHeader
+
+
+class ReplayError(RailrecError):
+    """Bad replay input (no passages, bad time, unreachable receiver, mixed stations)."""
+
+
+@dataclass(frozen=True)
+class Item:
+    """One passage of the replay, from its metadata only.
+
+    path : Path — passage file
+    start_ns : int — UTC ns of the first sample
+    duration_s : float — duration in s
+    station : str — station name
+    first_index : int or None — stream sample index of the first sample (recorded passages)
+    """
+
+    path: Path
+    start_ns: int
+    duration_s: float
+    station: str
+    first_index: int | None
+
+    @property
+    def end_ns(self) -> int:
+        return self.start_ns + int(round(self.duration_s * 1e9))
+
+
+def parse_time(value: str, what: str = "time") -> int:
+    """ISO 8601 (UTC unless it names a zone) or seconds since the Unix epoch -> UTC ns."""
+    v = value.strip()
+    try:
+        return int(round(float(v) * 1e9))
+    except ValueError:
+        pass
+    try:
+        dt = datetime.fromisoformat(v.replace("Z", "+00:00"))
+    except ValueError:
+        raise ReplayError(f"{what} {value!r} is not an ISO 8601 time or epoch seconds") from None
+    if dt.tzinfo is None:
+        dt = dt.replace(tzinfo=timezone.utc)
+    return int(dt.timestamp()) * 1_000_000_000 + dt.microsecond * 1000
+
+
+def parse_rate(value: str | float) -> float:
+    """``1``, ``10``, any factor > 0, or ``max`` (as fast as possible) -> factor (inf for max)."""
+    if isinstance(value, str) and value.strip().lower() in ("max", "inf"):
+        return math.inf
+    try:
+        r = float(value)
+    except (TypeError, ValueError):
+        raise ReplayError(f"--rate {value!r} must be a factor > 0 (1, 10, ...) or 'max'") from None
+    if not (r > 0 and math.isfinite(r)):
+        raise ReplayError(f"--rate {value!r} must be a factor > 0 (1, 10, ...) or 'max'")
+    return r
+
+
+def find_passages(paths: Sequence[str | Path]) -> list[Path]:
+    """Passage files named, or found (recursively, ``*.mcap``) in the directories named."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            out.extend(sorted(f for f in p.rglob("*.mcap")
+                              if f.is_file() and not f.name.startswith(TMP_PREFIX)))
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise ReplayError("no such file or directory", p)
+    return out
+
+
+def plan(paths: Sequence[str | Path], since_ns: int | None = None,
+         until_ns: int | None = None) -> list[Item]:
+    """The passages to play, in time order, that overlap [since, until)."""
+    items = []
+    for f in find_passages(paths):
+        p = read_passage(f, signals=False, estimates=False)
+        stream = p.info.get("stream") if isinstance(p.info.get("stream"), dict) else {}
+        fi = stream.get("first_index")
+        items.append(Item(f, p.start_time_ns, float(p.info.get("duration_s", 0.0)),
+                          p.station.name, int(fi) if isinstance(fi, int) else None))
+    items.sort(key=lambda it: (it.start_ns, str(it.path)))
+    if since_ns is not None:
+        items = [it for it in items if it.end_ns > since_ns]
+    if until_ns is not None:
+        items = [it for it in items if it.start_ns < until_ns]
+    if not items:
+        raise ReplayError("no passages to replay" + (" in the time range" if paths else ""))
+    return items
+
+
+class Pacer:
+    """Wall-clock pacing of a replay: ``wait(t_ns)`` sleeps until stream time ``t_ns`` is due.
+
+    rate : float — playback speed factor (inf: never sleep)
+    skip_idle : bool — idle time between passages is not waited for
+    """
+
+    def __init__(self, rate: float, skip_idle: bool,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep):
+        self.rate, self.skip_idle = rate, skip_idle
+        self._clock, self._sleep = clock, sleep
+        self._wall0: float | None = None
+        self._t0 = 0
+        self._skipped = 0  # stream ns of idle time not waited for
+
+    def start_passage(self, start_ns: int, prev_end_ns: int | None) -> None:
+        if self._wall0 is None:
+            self._wall0, self._t0 = self._clock(), start_ns
+        elif self.skip_idle and prev_end_ns is not None and start_ns > prev_end_ns:
+            self._skipped += start_ns - prev_end_ns
+
+    def wait(self, t_ns: int) -> None:
+        if math.isinf(self.rate) or self._wall0 is None:
+            return
+        due = self._wall0 + (t_ns - self._t0 - self._skipped) / 1e9 / self.rate
+        delay = due - self._clock()
+        if delay > 0:
+            self._sleep(delay)
+
+
+
+
+@dataclass
+class SendSummary:
+    passages: int = 0
+    samples: int = 0
+    frames: int = 0
+    connections: int = 0
+    seconds: float = 0.0
+
+
+def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
+             skip_idle: bool = False, frame_s: float = 0.1,
+             on_passage: Callable[[Item], None] | None = None,
+             connect_timeout_s: float | None = None) -> SendSummary:
+    """Play ``items`` into a receiver of stream protocol v1 at ``host:port``.
+
+    One connection (and header) per stream: a passage of another rate or
+    channel set closes the connection and opens a new one with its own header
+    (a new stream for the receiver). Values are sent as float32 in SI units
+    (header ``units``): passage files hold float32 SI samples, so a receiver
+    gets them back bit for bit. The end-of-stream frame closes each connection.
+    """
+    if connect_timeout_s is None:
+        import os
+        connect_timeout_s = float(os.environ.get("RAILREC_CONNECT_TIMEOUT_S", "10"))
+    stations = sorted({it.station for it in items})
+    if len(stations) > 1:
+        raise ReplayError(f"--to tcp:// sends one station's stream; the files hold stations "
+                          f"{stations} (replay one station's directory)")
+    pacer = Pacer(rate, skip_idle)
+    summary = SendSummary()
+    started = time.monotonic()
+    sock: socket.socket | None = None
+    key = None        # (channels, fs) of the open stream
+    t0_ns = 0
+    next_index = 0
+    prev_end: int | None = None
+    max_n = MAX_SAMPLES if math.isinf(rate) else None
+    try:
+        for it in items:
+            p = read_passage(it.path, estimates=False)
+            if not p.signals:
+                continue
+            fs = p.fs
+            ids = tuple(sg.sensor.id for sg in p.signals)
+            units = {sg.sensor.id: sg.sensor.si_unit for sg in p.signals}
+            if key != (ids, fs):
+                if sock is not None:
+                    sock.sendall(encode_end(next_index))
+                    sock.close()
+                fi = it.first_index if it.first_index is not None else 0
+                t0_ns = p.start_time_ns - int(round(fi * 1e9 / fs))
+                sock = _connect(host, port, connect_timeout_s)
+                summary.connections += 1
+                sock.sendall(encode_header(StreamHeader(p.station.name, ids, fs, t0_ns, units)))
+                key, next_index = (ids, fs), 0
+            index = int(round((p.start_time_ns - t0_ns) * fs / 1e9))
+            if it.first_index is not None and index != it.first_index:
+                logger.debug("%s: first_index %d, time gives %d", it.path, it.first_index, index)
+            data = np.vstack([sg.samples for sg in p.signals])
+            skip = max(0, next_index - index)
+            if skip:
+                logger.warning("%s overlaps the previous passage by %d samples: sent from "
+                               "index %d", it.path, skip, next_index)
+            if skip >= data.shape[1]:
+                continue
+            pacer.start_passage(p.start_time_ns, prev_end)
+            n_frame = max_n or max(1, min(MAX_SAMPLES, int(round(frame_s * fs))))
+            for a in range(skip, data.shape[1], n_frame):
+                b = min(a + n_frame, data.shape[1])
+                pacer.wait(p.start_time_ns + int(round(b * 1e9 / fs)))
+                sock.sendall(encode_frame(index + a, data[:, a:b]))
+                summary.frames += 1
+            summary.samples += data.shape[1] - skip
+            next_index = index + data.shape[1]
+            prev_end = p.start_time_ns + int(round(data.shape[1] * 1e9 / fs))
+            summary.passages += 1
+            if on_passage is not None:
+                on_passage(it)
+        if sock is not None:
+            sock.sendall(encode_end(next_index))
+    except (BrokenPipeError, ConnectionResetError) as err:
+        raise ReplayError(f"receiver tcp://{host}:{port} closed the connection "
+                          f"({err.strerror or err})") from None
+    finally:
+        if sock is not None:
+            sock.close()
+    summary.seconds = time.monotonic() - started
+    return summary
+
+
+def _connect(host: str, port: int, timeout_s: float) -> socket.socket:
+    """Connect, retrying while the receiver is not up yet (for ``timeout_s``)."""
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            s = socket.create_connection((host, port), timeout=timeout_s)
+            s.settimeout(None)
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            return s
+        except ConnectionRefusedError:
+            if time.monotonic() > end:
+                raise ReplayError(f"nothing listens on tcp://{host}:{port} "
+                                  f"(tried {timeout_s:g} s)") from None
+            time.sleep(0.1)
+        except OSError as err:
+            raise ReplayError(f"cannot connect to tcp://{host}:{port}: "
+                              f"{err.strerror or err}") from None
+
+
+def parse_tcp_target(target: str) -> tuple[str, int]:
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(target)
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if parts.scheme != "tcp" or port is None:
+        raise ReplayError(f"--to {target!r} must be 'rerun' or tcp://HOST:PORT")
+    return parts.hostname or "127.0.0.1", port
+
+
+# ------------------------------------------------------------------- rerun
+def _est_scalars(p: Passage) -> dict[str, float]:
+    """Scalar results of each analyzer's summary (speed, axle count, mass, ...)."""
+    out: dict[str, float] = {}
+    for name, est in p.estimates.items():
+        summ = est.get("summary") if isinstance(est, dict) else None
+        if not isinstance(summ, dict):
+            continue
+        for k, v in summ.items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+                out[f"{name}/{k}"] = float(v)
+    return out
+
+
+def _marker_text(p: Passage, path: Path) -> str:
+    parts = [path.stem]
+    for name in ("fda", "tda"):
+        summ = p.estimates.get(name, {}).get("summary") if p.estimates.get(name) else None
+        if isinstance(summ, dict) and summ.get("speed_mps") is not None:
+            parts.append(f"{name}: {summ['speed_mps'] * 3.6:.1f} km/h, "
+                         f"{summ.get('axle_count')} axles, direction {summ.get('direction')}")
+            break
+    wim = p.estimates.get("wim", {}).get("summary") if p.estimates.get("wim") else None
+    if isinstance(wim, dict) and wim.get("total_mass_t") is not None:
+        parts.append(f"wim: {wim['total_mass_t']:.1f} t")
+    if p.truth:
+        parts.append(f"truth: {p.truth.get('train', p.truth.get('vehicle', ''))}")
+    return " | ".join(str(x) for x in parts)
+
+
+def to_rerun(items: Sequence[Item], *, output: Path | None = None, spawn: bool = False,
+             connect: str | None = None, rate: float = math.inf, skip_idle: bool = False,
+             max_points: int = 4000, application_id: str = "railrec-replay") -> int:
+    """Log the passages as one rerun timeline of the day; returns the number of passages.
+
+    Entities: ``/day/signals/<sensor>`` (Scalars, min/max-decimated to at most
+    ``max_points`` per passage and channel), ``/day/estimates/<analyzer>/<value>``
+    (one point per train at its first sample), ``/day/trains`` (TextLog marker per
+    train). Timeline ``utc`` (timestamps). ``output``: a .rrd file (atomic);
+    ``spawn``: start a viewer; ``connect``: a running viewer's gRPC URL on 127.0.0.1.
+    """
+    import rerun as rr
+
+    from railrec.viewer import DISPLAY_UNIT, minmax_indices
+
+    rec = rr.RecordingStream(application_id, send_properties=True)
+    tmp = None
+    if output is not None:
+        from railrec.mcapio import TMP_PREFIX as _TP
+        output = Path(output)
+        if not output.parent.is_dir():
+            raise ReplayError("output directory does not exist", output.parent)
+        tmp = output.with_name(f"{_TP}{output.name}.{time.monotonic_ns()}")
+        rec.save(tmp)
+    elif connect is not None:
+        rec.connect_grpc(connect)
+    elif spawn:
+        rec.spawn(connect=True)
+    else:
+        raise ReplayError("--to rerun needs -o DAY.rrd, --spawn or --connect URL")
+    pacer = Pacer(rate, skip_idle)
+    prev_end = None
+    n = 0
+    try:
+        rec.send_recording_name(f"replay of {len(items)} passages")
+        for it in items:
+            p = read_passage(it.path)
+            pacer.start_passage(p.start_time_ns, prev_end)
+            pacer.wait(it.end_ns)
+            for s in p.signals:
+                unit, fac = DISPLAY_UNIT.get(s.sensor.kind, (s.unit, 1.0))
+                x = s.samples * fac
+                q = max(1, int(math.ceil(len(x) / max_points)))
+                idx = minmax_indices(x, q) if q > 1 else np.arange(len(x))
+                t_ns = s.t0_ns + np.round(idx * 1e9 / s.fs).astype(np.int64)
+                rec.send_columns(f"day/signals/{s.sensor.id}_{unit}",
+                                 indexes=[rr.TimeColumn("utc", timestamp=t_ns.astype("datetime64[ns]"))],
+                                 columns=rr.Scalars.columns(scalars=x[idx]))
+            rec.set_time("utc", timestamp=np.datetime64(p.start_time_ns, "ns"))
+            rec.log("day/trains", rr.TextLog(_marker_text(p, it.path), level="INFO"))
+            for k, v in _est_scalars(p).items():
+                rec.log(f"day/estimates/{k}", rr.Scalars(v))
+            prev_end = it.end_ns
+            n += 1
+        rec.flush()
+        if tmp is not None:
+            rec.disconnect()
+            import os
+            os.replace(tmp, output)
+            tmp = None
+    finally:
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
+    return n
