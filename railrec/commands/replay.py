@@ -19,6 +19,12 @@ def replay(
     to: str = typer.Option("rerun", "--to", help="'rerun' or tcp://HOST:PORT (a recorder)."),
     output: Optional[Path] = typer.Option(None, "-o", "--output",
                                           help="With --to rerun: write this .rrd file."),
+    reconnect: float = typer.Option(
+        30.0, "--reconnect", help="With --to tcp://: wait up to S seconds for a receiver that "
+        "went away, then go on (0: fail at once)."),
+    frame: Optional[float] = typer.Option(
+        None, "--frame", help="With --to tcp://: seconds of samples per frame (default 0.1 s; "
+        "with --rate max 65536 samples)."),
     connect: Optional[str] = typer.Option(
         None, "--connect", help="With --to rerun: a running viewer, e.g. "
         "rerun+http://127.0.0.1:9876/proxy."),
@@ -33,10 +39,12 @@ def replay(
     items = rp.plan(paths, since_ns, until_ns)
     if to.startswith("tcp:"):
         host, port = rp.parse_tcp_target(to)
-        s = rp.send_tcp(items, host, port, rate=r, skip_idle=skip_idle,
+        s = rp.send_tcp(items, host, port, rate=r, skip_idle=skip_idle, frame_s=frame,
+                        reconnect_s=reconnect,
                         on_passage=lambda it: logger.info("sent %s", it.path))
         typer.echo(f"{to}: {s.passages} passage(s), {s.samples} samples per channel in "
-                   f"{s.frames} frames over {s.connections} connection(s), {s.seconds:.1f} s")
+                   f"{s.frames} frames over {s.connections} connection(s) "
+                   f"({s.reconnects} reconnect(s)), {s.seconds:.1f} s")
     elif to == "rerun":
         if connect is not None and not any(h in connect for h in ("127.0.0.1", "localhost")):
             raise rp.ReplayError(f"--connect {connect!r}: only a viewer on 127.0.0.1")

@@ -163,13 +163,66 @@ class SendSummary:
     samples: int = 0
     frames: int = 0
     connections: int = 0
+    reconnects: int = 0
     seconds: float = 0.0
 
 
+class _Link:
+    """The sender's connection: (re)connects, sends the stream header first, and with
+    ``reconnect_s`` > 0 survives a receiver that goes away (a restarted recorder): it
+    reconnects, sends the header again and re-sends the frame that failed."""
+
+    def __init__(self, host: str, port: int, connect_timeout_s: float, reconnect_s: float):
+        self.host, self.port = host, port
+        self.connect_timeout_s, self.reconnect_s = connect_timeout_s, reconnect_s
+        self.sock: socket.socket | None = None
+        self.header: bytes | None = None
+        self.connections = 0
+        self.reconnects = 0
+
+    def open(self, header: bytes) -> None:
+        self.close(end=None)
+        self.header = header
+        self.sock = _connect(self.host, self.port, self.connect_timeout_s)
+        self.connections += 1
+        self.sock.sendall(header)
+
+    def send(self, data: bytes) -> None:
+        try:
+            self.sock.sendall(data)
+            return
+        except (BrokenPipeError, ConnectionResetError, ConnectionAbortedError) as err:
+            if self.reconnect_s <= 0:
+                raise ReplayError(f"receiver tcp://{self.host}:{self.port} closed the connection "
+                                  f"({err.strerror or err})") from None
+            logger.warning("receiver tcp://%s:%d went away (%s); reconnecting for up to %g s",
+                           self.host, self.port, err.strerror or err, self.reconnect_s)
+        self.sock.close()
+        self.sock = _connect(self.host, self.port, self.reconnect_s)
+        self.connections += 1
+        self.reconnects += 1
+        try:
+            self.sock.sendall(self.header + data)
+        except OSError as err:
+            raise ReplayError(f"receiver tcp://{self.host}:{self.port} closed the connection "
+                              f"again ({err.strerror or err})") from None
+
+    def close(self, end: bytes | None) -> None:
+        if self.sock is None:
+            return
+        if end is not None:
+            try:
+                self.sock.sendall(end)
+            except OSError:
+                pass
+        self.sock.close()
+        self.sock = None
+
+
 def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
-             skip_idle: bool = False, frame_s: float = 0.1,
+             skip_idle: bool = False, frame_s: float | None = None,
              on_passage: Callable[[Item], None] | None = None,
-             connect_timeout_s: float | None = None) -> SendSummary:
+             connect_timeout_s: float | None = None, reconnect_s: float = 0.0) -> SendSummary:
     """Play ``items`` into a receiver of stream protocol v1 at ``host:port``.
 
     One connection (and header) per stream: a passage of another rate or
@@ -177,6 +230,10 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
     (a new stream for the receiver). Values are sent as float32 in SI units
     (header ``units``): passage files hold float32 SI samples, so a receiver
     gets them back bit for bit. The end-of-stream frame closes each connection.
+    Frames hold ``frame_s`` of samples (default: 0.1 s when paced, 65536 samples at
+    ``rate`` = inf).
+    ``reconnect_s`` > 0: a receiver that goes away is waited for that long and
+    the stream goes on where it was (data in flight to the old one is lost).
     """
     if connect_timeout_s is None:
         import os
@@ -188,12 +245,11 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
     pacer = Pacer(rate, skip_idle)
     summary = SendSummary()
     started = time.monotonic()
-    sock: socket.socket | None = None
+    link = _Link(host, port, connect_timeout_s, reconnect_s)
     key = None        # (channels, fs) of the open stream
     t0_ns = 0
     next_index = 0
     prev_end: int | None = None
-    max_n = MAX_SAMPLES if math.isinf(rate) else None
     try:
         for it in items:
             p = read_passage(it.path, estimates=False)
@@ -203,18 +259,12 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
             ids = tuple(sg.sensor.id for sg in p.signals)
             units = {sg.sensor.id: sg.sensor.si_unit for sg in p.signals}
             if key != (ids, fs):
-                if sock is not None:
-                    sock.sendall(encode_end(next_index))
-                    sock.close()
+                link.close(encode_end(next_index))
                 fi = it.first_index if it.first_index is not None else 0
                 t0_ns = p.start_time_ns - int(round(fi * 1e9 / fs))
-                sock = _connect(host, port, connect_timeout_s)
-                summary.connections += 1
-                sock.sendall(encode_header(StreamHeader(p.station.name, ids, fs, t0_ns, units)))
+                link.open(encode_header(StreamHeader(p.station.name, ids, fs, t0_ns, units)))
                 key, next_index = (ids, fs), 0
             index = int(round((p.start_time_ns - t0_ns) * fs / 1e9))
-            if it.first_index is not None and index != it.first_index:
-                logger.debug("%s: first_index %d, time gives %d", it.path, it.first_index, index)
             data = np.vstack([sg.samples for sg in p.signals])
             skip = max(0, next_index - index)
             if skip:
@@ -223,11 +273,14 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
             if skip >= data.shape[1]:
                 continue
             pacer.start_passage(p.start_time_ns, prev_end)
-            n_frame = max_n or max(1, min(MAX_SAMPLES, int(round(frame_s * fs))))
+            if frame_s is None:
+                n_frame = MAX_SAMPLES if math.isinf(rate) else max(1, int(round(0.1 * fs)))
+            else:
+                n_frame = max(1, min(MAX_SAMPLES, int(round(frame_s * fs))))
             for a in range(skip, data.shape[1], n_frame):
                 b = min(a + n_frame, data.shape[1])
                 pacer.wait(p.start_time_ns + int(round(b * 1e9 / fs)))
-                sock.sendall(encode_frame(index + a, data[:, a:b]))
+                link.send(encode_frame(index + a, data[:, a:b]))
                 summary.frames += 1
             summary.samples += data.shape[1] - skip
             next_index = index + data.shape[1]
@@ -235,14 +288,11 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
             summary.passages += 1
             if on_passage is not None:
                 on_passage(it)
-        if sock is not None:
-            sock.sendall(encode_end(next_index))
-    except (BrokenPipeError, ConnectionResetError) as err:
-        raise ReplayError(f"receiver tcp://{host}:{port} closed the connection "
-                          f"({err.strerror or err})") from None
+        link.close(encode_end(next_index))
     finally:
-        if sock is not None:
-            sock.close()
+        link.close(None)
+    summary.connections = link.connections
+    summary.reconnects = link.reconnects
     summary.seconds = time.monotonic() - started
     return summary
 

@@ -205,3 +205,41 @@ def test_replay_to_rerun_file(tmp_path):
     assert res.returncode == 0, res.stderr
     assert out.stat().st_size > 1000
     assert not list(tmp_path.glob(".railrec-tmp-*"))
+
+
+def test_sender_reconnects_to_a_restarted_receiver_and_goes_on(tmp_path):
+    """The receiver dies mid-stream; a new one on the same port gets the rest."""
+    import socket
+    import time
+
+    d = tmp_path / "a"
+    d.mkdir()
+    write_passage(_passage(0, 20_000, 1), d / "x.mcap")            # 10 s at 2 kHz
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    port = srv.getsockname()[1]
+    result = {}
+    th = threading.Thread(target=lambda: result.update(s=rp.send_tcp(
+        rp.plan([d]), "127.0.0.1", port, rate=20.0, reconnect_s=20)), daemon=True)
+    th.start()
+    conn, _ = srv.accept()
+    got_bytes = 0
+    while got_bytes < 20_000:                        # header and some frames
+        got_bytes += len(conn.recv(65536))
+    conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+    conn.close()                                     # RST: the receiver is gone
+    srv.close()
+    time.sleep(0.3)
+    rx = TcpSource(f"tcp://127.0.0.1:{port}?end=exit", STATION)
+    got = []
+    t2 = threading.Thread(target=lambda: got.extend(rx.blocks()), daemon=True)
+    t2.start()
+    th.join(30)
+    t2.join(30)
+    s = result["s"]
+    assert s.reconnects == 1 and s.connections == 2
+    assert got and got[-1].end_index == 20_000       # the stream went on to its end
+    idx = [b.first_index for b in got]
+    assert idx == sorted(idx) and got[0].first_index > 0
