@@ -354,8 +354,9 @@ def _marker_text(p: Passage, path: Path) -> str:
     wim = p.estimates.get("wim", {}).get("summary") if p.estimates.get("wim") else None
     if isinstance(wim, dict) and wim.get("total_mass_t") is not None:
         parts.append(f"wim: {wim['total_mass_t']:.1f} t")
-    if p.truth:
-        parts.append(f"truth: {p.truth.get('train', p.truth.get('vehicle', ''))}")
+    if p.truth and isinstance(p.truth.get("vehicles"), list):
+        names = [str(v.get("name")) for v in p.truth["vehicles"] if isinstance(v, dict)]
+        parts.append(f"truth: {p.truth.get('axle_count')} axles ({', '.join(names)})")
     return " | ".join(str(x) for x in parts)
 
 
