@@ -392,18 +392,21 @@ class SimSource(Source):
                 cur = pending[0] if pending else nxt
                 sigma = np.sqrt(self._ref_ms / 10 ** (cur.snr_db / 10))
                 n = b - index
-                data = self._noise_rng.standard_normal((len(ids), n)) * sigma[:, None]
+                # float32 throughout (the values are rounded to float32 anyway)
+                data = self._noise_rng.standard_normal((len(ids), n), dtype=np.float32)
+                data *= sigma.astype(np.float32)[:, None]
                 t_a, t_b = index / fs, b / fs
                 d_a = self._offset + np.sum(self._drift_a * np.sin(self._drift_w * t_a + self._drift_p), 1)
                 d_b = self._offset + np.sum(self._drift_a * np.sin(self._drift_w * t_b + self._drift_p), 1)
-                frac = np.arange(n) / n
-                data += d_a[:, None] + (d_b - d_a)[:, None] * frac[None, :]
+                data += (d_a[:, None] + (d_b - d_a)[:, None] * (np.arange(n) / n)[None, :]
+                         ).astype(np.float32)
                 for tr in pending:
                     a0, b0 = max(index, tr.active[0]), min(b, tr.active[1])
                     if a0 < b0:
-                        data[:, a0 - index:b0 - index] += self._train_signal(tr, a0, b0)
+                        seg = data[:, a0 - index:b0 - index]
+                        seg[...] = seg + self._train_signal(tr, a0, b0)
                 done = [tr for tr in pending if tr.active[1] <= b]
-                data = data.astype(np.float32).astype(np.float64)
+                data = data.astype(np.float64)
                 if o["rate"] != math.inf:
                     delay = wall0 + (b / fs) / o["rate"] - time.monotonic()
                     if delay > 0:
