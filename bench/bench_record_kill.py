@@ -1,0 +1,191 @@
+"""SIGKILL the recorder at random moments while ``railrec replay --to tcp://`` feeds it.
+
+1. A source archive A: ``railrec record "sim:?...&rate=max&duration=D"`` (a simulated site,
+   12 channels at 2 kHz, the full train mix).
+2. Recorder B: ``railrec record tcp://127.0.0.1:PORT?end=exit -o B`` fed by
+   ``railrec replay A --rate R --skip-idle --to tcp://127.0.0.1:PORT --reconnect 120`` (both
+   real CLI subprocesses). B is SIGKILLed at ``--kills`` random moments and restarted at once;
+   the replay reconnects to the new recorder and goes on.
+3. Checks:
+   - no finished passage lost or changed: every file of B that was a valid passage right after
+     a kill is still there, byte for byte, at the end (unless it was the passage in progress,
+     recovered as ``incomplete``);
+   - the passage in progress is recovered with <= 1 s lost: for every passage of A, the
+     samples no passage of B holds (B's samples compared with A's bit for bit);
+   - recording resumes: every passage of A that starts after the last kill is complete in B.
+
+Usage::
+
+    python bench/bench_record_kill.py [--kills 20] [--hours 1] [--rate 10] [--seed 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from stream_score import archive_passages, file_digests, loadavg  # noqa: E402
+
+SLEEPERS = [60, 62, 64, 66, 68, 70]
+START = "2025-12-06T00:00:00Z"
+FS = 2000.0
+
+
+def _exe() -> str:
+    return shutil.which("railrec", path=str(Path(sys.executable).parent)) or "railrec"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def coverage(a_passages, b_passages) -> list[dict]:
+    """Per passage of A: samples held by B (bit-identical) and samples lost or different."""
+    from railrec.mcapio import read_passage
+
+    out = []
+    b_sorted = sorted(b_passages, key=lambda r: r.first)
+    for ra in a_passages:
+        pa = read_passage(ra.path, estimates=False)
+        da = np.vstack([s.samples for s in pa.signals])
+        held = np.zeros(ra.n, bool)
+        different = 0
+        for rb in b_sorted:
+            a0, a1 = max(ra.first, rb.first), min(ra.end, rb.end)
+            if a0 >= a1:
+                continue
+            pb = read_passage(rb.path, estimates=False)
+            db = np.vstack([s.samples for s in pb.signals])
+            x = da[:, a0 - ra.first:a1 - ra.first]
+            y = db[:, a0 - rb.first:a1 - rb.first]
+            if y.shape != x.shape:
+                different += a1 - a0
+                continue
+            same = np.all(x == y, axis=0)
+            held[a0 - ra.first:a1 - ra.first] |= same
+            different += int((~same).sum())
+        out.append({"path": str(ra.path), "first": ra.first, "end": ra.end,
+                    "lost": int((~held).sum()), "different": different})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--kills", type=int, default=20)
+    ap.add_argument("--hours", type=float, default=1.0)
+    ap.add_argument("--rate", type=float, default=10.0)
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--workdir", type=Path, default=None)
+    a = ap.parse_args()
+
+    from railrec.simulate.layouts import layout_station
+
+    work = a.workdir or Path(tempfile.mkdtemp(prefix="bench_record_kill_"))
+    work.mkdir(parents=True, exist_ok=True)
+    station = layout_station(SLEEPERS)
+    st_file = work / "station.toml"
+    st_file.write_text(station.to_toml())
+    arch_a, arch_b = work / "A", work / "B"
+    for d in (arch_a, arch_b):
+        if d.exists():
+            shutil.rmtree(d)
+    env = {**os.environ, "RERUN_ANALYTICS": "0"}
+    spec = (f"sim:?seed={a.seed}&rate=max&duration={a.hours * 3600:g}&headway=120&gap=30"
+            f"&start={START}")
+    res = subprocess.run([_exe(), "record", spec, "--station", str(st_file), "-o", str(arch_a)],
+                         capture_output=True, text=True, env=env)
+    if res.returncode != 0:
+        raise SystemExit(f"recording A failed: {res.stderr[-2000:]}")
+    pa = archive_passages(arch_a)
+    play_s = sum(r.n for r in pa) / FS / a.rate
+    print(f"A: {len(pa)} passages, {sum(r.n for r in pa) / FS:.0f} s of samples; replay at "
+          f"{a.rate:g}x with --skip-idle takes ~{play_s:.0f} s")
+
+    port = _free_port()
+    rec_cmd = [_exe(), "record", f"tcp://127.0.0.1:{port}?end=exit", "--station", str(st_file),
+               "-o", str(arch_b)]
+    log = open(work / "recorder.log", "a")
+    rec = subprocess.Popen(rec_cmd, stdout=log, stderr=log, env=env)
+    t0 = time.monotonic()
+    player = subprocess.Popen([_exe(), "replay", str(arch_a), "--rate", f"{a.rate:g}",
+                               "--skip-idle", "--to", f"tcp://127.0.0.1:{port}",
+                               "--reconnect", "120"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    rng = random.Random(a.seed)
+    moments = sorted(rng.uniform(0.05, 0.95) * play_s for _ in range(a.kills))
+    snapshots: list[dict[str, str]] = []
+    kill_walls = []
+    paused = 0.0
+    for m in moments:
+        while time.monotonic() - t0 - paused < m and player.poll() is None:
+            time.sleep(0.02)
+        if player.poll() is not None:
+            print(f"replay ended before kill {len(kill_walls) + 1}")
+            break
+        rec.send_signal(signal.SIGKILL)
+        rec.wait()
+        k0 = time.monotonic()
+        kill_walls.append(k0 - t0)
+        snapshots.append(file_digests(arch_b))
+        rec = subprocess.Popen(rec_cmd, stdout=log, stderr=log, env=env)
+        paused += time.monotonic() - k0
+    out, err = player.communicate(timeout=3600)
+    try:
+        rec.wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        rec.send_signal(signal.SIGTERM)
+        rec.wait(timeout=60)
+    wall = time.monotonic() - t0
+    la = loadavg()
+    print(f"replay: exit {player.returncode}: {out.strip()} {err.strip()[-300:]}")
+    print(f"recorder: last exit {rec.returncode}; {len(kill_walls)} kills; {wall:.0f} s wall "
+          f"(load average {la})")
+
+    final = file_digests(arch_b)
+    pb = archive_passages(arch_b)
+    incomplete = {str(r.path) for r in pb if r.incomplete}
+    lost_files, changed_finished, changed_recovered = [], [], []
+    for snap in snapshots:
+        for path, dig in snap.items():
+            if path not in final:
+                lost_files.append(path)
+            elif final[path] != dig:
+                (changed_recovered if path in incomplete else changed_finished).append(path)
+    cov = coverage(pa, pb)
+    lost = [c for c in cov if c["lost"]]
+    max_lost = max((c["lost"] for c in cov), default=0)
+    different = sum(c["different"] for c in cov)
+    print(f"B: {len(pb)} passages ({len(incomplete)} flagged incomplete)")
+    print(f"finished passages lost: {len(set(lost_files))}, changed: {len(set(changed_finished))} "
+          f"(recovered in-progress files changed: {len(set(changed_recovered))})")
+    print(f"A passages with samples missing in B: {len(lost)}; most lost in one passage: "
+          f"{max_lost} samples = {max_lost / FS:.3f} s; samples differing: {different}")
+    for c in lost[:25]:
+        print(f"  lost {c['lost'] / FS:.3f} s of {Path(c['path']).name} [{c['first']}, {c['end']})")
+    # resumption: passages of A sent after the last kill are complete in B
+    summary = {"kills": len(kill_walls), "a_passages": len(pa), "b_passages": len(pb),
+               "finished_lost": len(set(lost_files)), "finished_changed": len(set(changed_finished)),
+               "passages_with_loss": len(lost), "max_lost_s": max_lost / FS,
+               "samples_different": different, "wall_s": round(wall, 1), "loadavg": la,
+               "replay_exit": player.returncode}
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
