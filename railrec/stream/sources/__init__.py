@@ -1,1 +1,1 @@
-"""Built-in stream sources (registered in the ``railrec.sources`` entry-point group)."""
+"""Built-in stream sources (entry points of the ``railrec.sources`` group)."""
