@@ -26,7 +26,8 @@ the track's influence lines along each train's speed profile
 (:mod:`railrec.simulate.profile`: cruising, braking, stopping on the site for
 minutes and starting again). On top: white noise at the train's SNR (relative
 to the mean square of a 4-axle passenger coach's standard record at the site,
-per channel), a constant offset and a slow drift (three sinusoids of 1-8 h
+per channel; between trains the level moves linearly in dB from one train's to the
+next one's), a constant offset and a slow drift (three sinusoids of 1-8 h
 periods) per channel. Values are rounded to float32 (an acquisition's word), so a
 recorder that stores float32 keeps every sample exactly.
 
@@ -380,7 +381,8 @@ class SimSource(Source):
         nxt = self._next_train(number, 0)
         index = 0
         wall0 = time.monotonic()
-        sigma = np.sqrt(self._ref_ms / 10 ** (nxt.snr_db / 10))
+        last_snr: float | None = None
+        last_end = 0
         try:
             while not self._closing.is_set() and (end is None or index < end):
                 b = index + n_block if end is None else min(index + n_block, end)
@@ -388,9 +390,18 @@ class SimSource(Source):
                     pending.append(nxt)
                     number += 1
                     nxt = self._next_train(number, nxt.active[1] + int(round(o["gap_s"] * fs)))
-                # noise level of the train that is on the site or comes next
-                cur = pending[0] if pending else nxt
-                sigma = np.sqrt(self._ref_ms / 10 ** (cur.snr_db / 10))
+                # noise level: the SNR of the train on the site; between trains it moves
+                # linearly (in dB) from the last train's to the next one's (a site's noise
+                # changes slowly; a step would look like a train to any detector)
+                if pending:
+                    snr = pending[0].snr_db
+                    last_snr, last_end = snr, pending[0].active[1]
+                else:
+                    if last_snr is None:
+                        last_snr, last_end = nxt.snr_db, 0
+                    f = (index - last_end) / max(1, nxt.active[0] - last_end)
+                    snr = last_snr + min(max(f, 0.0), 1.0) * (nxt.snr_db - last_snr)
+                sigma = np.sqrt(self._ref_ms / 10 ** (snr / 10))
                 n = b - index
                 # float32 throughout (the values are rounded to float32 anyway)
                 data = self._noise_rng.standard_normal((len(ids), n), dtype=np.float32)
