@@ -13,7 +13,8 @@ def replay(
                                        show_default=False),
     rate: str = typer.Option("1", "--rate", help="Speed factor: 1 (real time), 10, ... or max."),
     skip_idle: bool = typer.Option(False, "--skip-idle",
-                                   help="Do not wait through the idle time between passages."),
+                                   help="Do not wait through the idle time between passages "
+                                   "(and do not send idle files of record --keep-idle)."),
     since: Optional[str] = typer.Option(None, "--since", help="Start: ISO 8601 (UTC) or epoch s."),
     until: Optional[str] = typer.Option(None, "--until", help="End: ISO 8601 (UTC) or epoch s."),
     to: str = typer.Option("rerun", "--to", help="'rerun' or tcp://HOST:PORT (a recorder)."),
@@ -36,7 +37,8 @@ def replay(
     r = rp.parse_rate(rate)
     since_ns = rp.parse_time(since, "--since") if since else None
     until_ns = rp.parse_time(until, "--until") if until else None
-    items = rp.plan(paths, since_ns, until_ns)
+    # idle files (record --keep-idle) complete the stream, unless idle time is skipped
+    items = rp.plan(paths, since_ns, until_ns, idle=not skip_idle and to.startswith("tcp:"))
     if to.startswith("tcp:"):
         host, port = rp.parse_tcp_target(to)
         s = rp.send_tcp(items, host, port, rate=r, skip_idle=skip_idle, frame_s=frame,

@@ -49,6 +49,7 @@ class Item:
     duration_s : float — duration in s
     station : str — station name
     first_index : int or None — stream sample index of the first sample (recorded passages)
+    idle : bool — an idle file of ``railrec record --keep-idle`` (the stream between passages)
     """
 
     path: Path
@@ -56,6 +57,7 @@ class Item:
     duration_s: float
     station: str
     first_index: int | None
+    idle: bool = False
 
     @property
     def end_ns(self) -> int:
@@ -106,15 +108,23 @@ def find_passages(paths: Sequence[str | Path]) -> list[Path]:
 
 
 def plan(paths: Sequence[str | Path], since_ns: int | None = None,
-         until_ns: int | None = None) -> list[Item]:
-    """The passages to play, in time order, that overlap [since, until)."""
+         until_ns: int | None = None, idle: bool = True) -> list[Item]:
+    """The passages to play, in time order, that overlap [since, until).
+
+    Idle files (``railrec record --keep-idle``, under ``<station>/idle/``) are included when
+    ``idle`` is true: with them a replay sends the complete recorded stream.
+    """
     items = []
     for f in find_passages(paths):
         p = read_passage(f, signals=False, estimates=False)
         stream = p.info.get("stream") if isinstance(p.info.get("stream"), dict) else {}
         fi = stream.get("first_index")
+        rec = p.info.get("recording") if isinstance(p.info.get("recording"), dict) else {}
         items.append(Item(f, p.start_time_ns, float(p.info.get("duration_s", 0.0)),
-                          p.station.name, int(fi) if isinstance(fi, int) else None))
+                          p.station.name, int(fi) if isinstance(fi, int) else None,
+                          bool(rec.get("idle", False))))
+    if not idle:
+        items = [it for it in items if not it.idle]
     items.sort(key=lambda it: (it.start_ns, str(it.path)))
     if since_ns is not None:
         items = [it for it in items if it.end_ns > since_ns]
@@ -408,6 +418,9 @@ def to_rerun(items: Sequence[Item], *, output: Path | None = None, spawn: bool =
                 rec.send_columns(f"day/signals/{s.sensor.id}_{unit}",
                                  indexes=[rr.TimeColumn("utc", timestamp=t_ns.astype("datetime64[ns]"))],
                                  columns=rr.Scalars.columns(scalars=x[idx]))
+            if it.idle:
+                prev_end = it.end_ns
+                continue
             rec.set_time("utc", timestamp=np.datetime64(p.start_time_ns, "ns"))
             rec.log("day/trains", rr.TextLog(_marker_text(p, it.path), level="INFO"))
             for k, v in _est_scalars(p).items():

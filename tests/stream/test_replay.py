@@ -243,3 +243,66 @@ def test_sender_reconnects_to_a_restarted_receiver_and_goes_on(tmp_path):
     assert got and got[-1].end_index == 20_000       # the stream went on to its end
     idx = [b.first_index for b in got]
     assert idx == sorted(idx) and got[0].first_index > 0
+
+
+def _passages(archive):
+    from railrec.mcapio import TMP_PREFIX
+
+    out = {}
+    for f in sorted(archive.rglob("*.mcap")):
+        if f.name.startswith(TMP_PREFIX) or "idle" in f.parts:
+            continue
+        p = read_passage(f)
+        out[p.info["stream"]["first_index"]] = (f, p)
+    return out
+
+
+def test_replay_into_a_recorder_gives_back_the_same_passages(tmp_path):
+    """sim: -> recorder A (with tda); replay A --to tcp:// -> recorder B (with tda):
+    B holds the same passages (same first index, same samples bit for bit, equal estimates).
+
+    A keeps its idle stream (--keep-idle), so the replay sends the complete stream: the
+    recorder's detector sees what it saw the first time. (Without the idle files the passages
+    come back with the same samples where they overlap, but a detector restarting after each
+    index gap can place a passage start a few windows differently.)"""
+    import socket
+    import subprocess
+
+    from railrec.simulate.layouts import layout_station
+    from tests.conftest import railrec_exe
+
+    st = layout_station("L7")
+    st_file = tmp_path / "st.toml"
+    st_file.write_text(st.to_toml())
+    a, b = tmp_path / "A", tmp_path / "B"
+    res = run_cli("record", "sim:?seed=11&rate=max&duration=400&headway=15&gap=10&snr=12-20"
+                  "&mix=wagon:2,chapter4:1,braking:1&start=2025-12-06T00:00:00Z",
+                  "--station", st_file, "-o", a, "--with", "tda", "--keep-idle", timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    pa = _passages(a)
+    assert len(pa) >= 4
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rec = subprocess.Popen(railrec_exe() + ["record", f"tcp://127.0.0.1:{port}?end=exit",
+                                            "--station", str(st_file), "-o", str(b),
+                                            "--with", "tda"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        res = run_cli("replay", a, "--rate", "max", "--to", f"tcp://127.0.0.1:{port}",
+                      timeout=600)
+        assert res.returncode == 0, res.stderr[-2000:]
+        out, err = rec.communicate(timeout=600)
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+    assert rec.returncode == 0, err[-2000:]
+    pb = _passages(b)
+    assert sorted(pb) == sorted(pa)
+    for k, (fa, p) in pa.items():
+        fb, q = pb[k]
+        assert fb.name == fa.name                       # same UTC start -> same file name
+        assert q.info["stream"]["n_samples"] == p.info["stream"]["n_samples"]
+        for sa, sb in zip(p.signals, q.signals):
+            np.testing.assert_array_equal(sa.samples, sb.samples)
+        assert q.estimates["tda"]["summary"] == p.estimates["tda"]["summary"]
