@@ -30,6 +30,7 @@ app = typer.Typer(
 
 COMMAND_MODULES = ("simulate", "view", "batch", "catalog", "repair", "calibrate", "campaign",
                    "record")
+COMMAND_MODULES += ("replay",)
 
 
 def _version_callback(value: bool) -> None:
