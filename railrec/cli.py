@@ -65,16 +65,21 @@ def _json_default(o):
 
 @app.command("import")
 def import_cmd(
-    csv_file: Path = typer.Argument(..., help="CSV recording: time_s + one column per sensor id."),
+    csv_file: Path = typer.Argument(
+        ..., help="Recording: CSV (time_s + one column per sensor id), TDMS, MDF4 (.mf4/.mdf) or "
+                  "HDF5 (.h5/.hdf5); the format is read from the content."),
     station: Path = typer.Option(..., "--station", "-s", help="Station TOML file."),
     output: Path = typer.Option(..., "--output", "-o", help="Passage file to write (.mcap)."),
     start_time: Optional[str] = typer.Option(
         None, "--start-time", help="ISO 8601 time of the first row (default: time_s as epoch seconds)."),
     compression: str = typer.Option("zstd", help="Chunk compression: zstd, lz4 or none."),
+    resample: bool = typer.Option(
+        False, "--resample", help="Interpolate channels of different rates, non-uniform time or "
+                                  "NaN runs linearly onto one uniform grid (stated in the passage)."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output file."),
 ) -> None:
-    """Turn a recorded CSV plus a station file into a passage file."""
-    from railrec.csvimport import read_csv
-    from railrec.mcapio import write_passage
+    """Turn a recording (CSV, TDMS, MDF4, HDF5) plus a station file into a passage file."""
+    from railrec.formats import import_file
     from railrec.station import load_station
 
     if compression not in ("zstd", "lz4", "none"):
@@ -92,11 +97,11 @@ def import_cmd(
         if dt.tzinfo is None:
             dt = dt.replace(tzinfo=timezone.utc)
         start_ns = int(round(dt.timestamp() * 1e9))
-    passage = read_csv(csv_file, st, start_time_ns=start_ns)
-    write_passage(passage, output, compression="" if compression == "none" else compression)
+    out = import_file(csv_file, st, output, start_time_ns=start_ns, resample=resample,
+                      compression="" if compression == "none" else compression, force=force)
     logger.info("wrote %s", output)
-    typer.echo(f"{output}: {len(passage.signals)} sensors, {passage.duration_s:.3f} s at "
-               f"{passage.fs:g} Hz")
+    typer.echo(f"{output}: {out['sensors']} sensors, {out['duration_s']:.3f} s at "
+               f"{out['fs_hz']:g} Hz")
 
 
 @app.command("info")

@@ -42,6 +42,8 @@ UNIT_FACTORS: dict[str, dict[str, float]] = {
 
 _SENSOR_REQUIRED = ("id", "kind", "position_m", "rail", "unit")
 _SENSOR_OPTIONAL = ("gauge_factor", "fbg_wavelength_nm", "fbg_strain_optic")
+#: optional keys for imports from acquisition files (SPEC.md "Measured data formats")
+_SENSOR_IMPORT = ("channel", "scale", "offset")
 _OPTIONAL_RANGE = {"gauge_factor": (0.0, math.inf), "fbg_wavelength_nm": (0.0, math.inf),
                    "fbg_strain_optic": (-1.0, 1.0)}  # open intervals
 _TOP_REQUIRED = ("name", "sensor")
@@ -69,6 +71,9 @@ class Sensor:
     gauge_factor: float | None = None
     fbg_wavelength_nm: float = 1550.0
     fbg_strain_optic: float = 0.22
+    channel: str | None = None
+    scale: float | None = None
+    offset: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -80,6 +85,11 @@ class Sensor:
                 f"sensor {self.id!r}: unit={self.unit!r} is not valid for kind {self.kind!r} "
                 f"(one of {tuple(UNIT_FACTORS[self.kind])})"
             )
+
+    @property
+    def channel_name(self) -> str:
+        """Name of this sensor's channel in acquisition files (``channel`` key, default the id)."""
+        return self.channel if self.channel is not None else self.id
 
     @property
     def si_unit(self) -> str:
@@ -95,6 +105,9 @@ class Sensor:
         d = asdict(self)
         if d["gauge_factor"] is None:
             del d["gauge_factor"]
+        for key in _SENSOR_IMPORT:
+            if d[key] is None:
+                del d[key]
         return d
 
 
@@ -211,10 +224,11 @@ def _station_from_dict(data: Mapping[str, Any]) -> Station:
         where = f"sensor #{i}"
         if not isinstance(raw, Mapping):
             raise StationError(f"{where} must be a table")
+        allowed = _SENSOR_REQUIRED + _SENSOR_OPTIONAL + _SENSOR_IMPORT
         for key in raw:
-            if key not in _SENSOR_REQUIRED + _SENSOR_OPTIONAL:
+            if key not in allowed:
                 raise StationError(
-                    f"{where}: unknown key {key!r} (allowed: {', '.join(_SENSOR_REQUIRED + _SENSOR_OPTIONAL)})"
+                    f"{where}: unknown key {key!r} (allowed: {', '.join(allowed)})"
                 )
         for key in _SENSOR_REQUIRED:
             if key not in raw:
@@ -250,11 +264,27 @@ def _station_from_dict(data: Mapping[str, Any]) -> Station:
                 if not lo < kwargs[key] < hi:
                     raise StationError(f"{where}: key {key!r} = {kwargs[key]!r} must be in "
                                        f"({lo:g}, {hi:g})")
+        if "channel" in raw:
+            ch = raw["channel"]
+            if not isinstance(ch, str) or not ch or ch.strip() != ch:
+                raise StationError(f"{where}: key 'channel' must be a non-empty string without "
+                                   f"leading/trailing spaces, got {ch!r}")
+            kwargs["channel"] = ch
+        for key in ("scale", "offset"):
+            if key in raw:
+                kwargs[key] = _number(raw[key], f"{where}: key {key!r}")
+        if kwargs.get("scale") == 0.0:
+            raise StationError(f"{where}: key 'scale' = 0.0 must be non-zero")
         sensors.append(Sensor(**kwargs))
     ids = [s.id for s in sensors]
     for sid in ids:
         if ids.count(sid) > 1:
             raise StationError(f"duplicate sensor id {sid!r} (key 'id')")
+    names = [s.channel_name for s in sensors]
+    for s in sensors:
+        if names.count(s.channel_name) > 1:
+            raise StationError(f"sensor {s.id!r}: key 'channel' = {s.channel_name!r} is the channel "
+                               "of another sensor too")
     kwargs2: dict[str, Any] = {}
     for key in ("sleeper_pitch_m", "sleeper_origin_m"):
         if key in data:

@@ -70,7 +70,7 @@ def test_failed_import_does_not_clobber(cli, samples, tmp_path):
     out.write_bytes(b"old")
     csv = tmp_path / "d.csv"
     csv.write_text(BAD_CSV)
-    r = cli("import", csv, "-s", samples / "site-a.toml", "-o", out)
+    r = cli("import", csv, "-s", samples / "site-a.toml", "-o", out, "--force")
     assert r.returncode == 1 and "line 3, column 's64r': not a number" in r.stderr
     assert out.read_bytes() == b"old"
 

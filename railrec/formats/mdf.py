@@ -1,0 +1,105 @@
+"""ASAM MDF4 (and MDF3) files through asammdf, read in record ranges.
+
+Channels are named by their MDF channel name (unique in the file, or the
+station names which one). Time is the master channel of the channel's group
+(seconds from the header's start time). Values are the physical values: the
+channel's conversion rule (linear, rational, formula, ...) is applied by
+asammdf; the unit is the channel's unit, else its conversion's unit.
+"""
+
+from __future__ import annotations
+
+import logging
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from railrec.formats.base import ChannelInfo, FormatReader, library_message
+
+_EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
+
+
+def datetime_ns(dt: datetime) -> int:
+    """UTC ns since the Unix epoch of a datetime (naive = UTC), exact to the microsecond."""
+    if dt.tzinfo is None:
+        dt = dt.replace(tzinfo=timezone.utc)
+    d = dt - _EPOCH
+    return (d.days * 86_400 + d.seconds) * 10**9 + d.microseconds * 1000
+
+
+class MdfReader(FormatReader):
+    format = "mdf"
+
+    def __init__(self, path: str | Path):
+        super().__init__(path)
+        from asammdf import MDF
+
+        log = logging.getLogger("asammdf")
+        level = log.level
+        log.setLevel(logging.CRITICAL)  # asammdf logs and re-raises; our message names the file
+        try:
+            self._mdf = MDF(self.path)
+        except Exception as err:
+            raise self.error(f"not a readable MDF file ({library_message(err)})") from None
+        finally:
+            log.setLevel(level)
+        self._master_ids = {}
+        for g, grp in enumerate(self._mdf.groups):
+            for i, ch in enumerate(grp.channels):
+                if ch.channel_type in (2, 3):  # master / virtual master
+                    self._master_ids[g] = i
+        self._ref_ns = datetime_ns(self._mdf.header.start_time)
+
+    def names(self) -> list[str]:
+        return [n for n, occ in self._mdf.channels_db.items()
+                if any(self._master_ids.get(g) != i for g, i in occ)]
+
+    def _locate(self, name: str) -> tuple[int, int]:
+        occ = [(g, i) for g, i in self._mdf.channels_db.get(name, ())
+               if self._master_ids.get(g) != i]
+        if not occ:
+            raise KeyError(name)
+        if len(occ) > 1:
+            raise self.error(f"channel {name!r} is in several channel groups "
+                             f"({', '.join(str(g) for g, _ in occ)}); rename it in the file")
+        return occ[0]
+
+    def info(self, name: str) -> ChannelInfo:
+        g, i = self._locate(name)
+        grp = self._mdf.groups[g]
+        ch = grp.channels[i]
+        unit = (ch.unit or "").strip()
+        if not unit and ch.conversion is not None:
+            unit = (getattr(ch.conversion, "unit", "") or "").strip()
+        if g not in self._master_ids:
+            raise self.error(f"channel {name!r}: its channel group {g} has no master (time) channel")
+        return ChannelInfo(name, int(grp.channel_group.cycles_nr), unit or None,
+                           time_key=str(g), time_ref_ns=self._ref_ns)
+
+    def read(self, name: str, start: int, stop: int) -> np.ndarray:
+        g, i = self._locate(name)
+        try:
+            samples, _ = self._mdf.get(group=g, index=i, samples_only=True, record_offset=start,
+                                       record_count=stop - start)
+            out = np.asarray(samples, dtype=np.float64)
+        except (ValueError, TypeError) as err:
+            raise self.error(f"channel {name!r} does not hold numbers "
+                             f"({library_message(err)})") from None
+        except Exception as err:
+            raise self.error(f"cannot read channel {name!r} ({library_message(err)})") from None
+        if out.shape != (stop - start,):
+            raise self.error(f"channel {name!r}: asked for samples {start}..{stop}, the file gave "
+                             f"{out.size} (truncated data block?)")
+        return out
+
+    def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
+        try:
+            t = self._mdf.get_master(int(key), record_offset=start, record_count=stop - start)
+        except Exception as err:
+            raise self.error(f"cannot read the master channel of group {key} "
+                             f"({library_message(err)})") from None
+        return np.asarray(t, dtype=np.float64)
+
+    def close(self) -> None:
+        self._mdf.close()

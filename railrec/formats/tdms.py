@@ -1,0 +1,142 @@
+"""TDMS (National Instruments) files through npTDMS, read in streaming mode.
+
+Channels are named ``group/channel``; a bare ``channel`` is accepted when only
+one group has it. Time comes from the waveform properties of the channel
+(``wf_increment`` in s, ``wf_start_time`` and ``wf_start_offset``) or, when a
+channel has no ``wf_increment``, from a time channel of its group
+(:data:`TIME_CHANNELS`: float seconds, or TDMS timestamps). The unit is the
+``unit_string`` property. npTDMS applies DAQmx/NI scaling itself.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from railrec.formats.base import ChannelInfo, FormatReader, library_message
+
+#: names of a group's time channel, in order of preference
+TIME_CHANNELS = ("time_s", "time", "Time")
+_TDMS_EPOCH_S = 2_082_844_800  # 1904-01-01 -> 1970-01-01
+
+
+def timestamp_ns(ts) -> int:
+    """UTC ns since the Unix epoch of a TDMS timestamp property (exact for npTDMS raw
+    timestamps, whose fraction has 2^-64 s resolution) or a numpy datetime64."""
+    if hasattr(ts, "second_fractions"):
+        frac_ns = (int(ts.second_fractions) * 10**9 + (1 << 63)) >> 64
+        return (int(ts.seconds) - _TDMS_EPOCH_S) * 10**9 + frac_ns
+    return int(np.datetime64(ts, "ns").astype(np.int64))
+
+
+class _Capture(logging.Handler):
+    """Collects npTDMS's warnings (a truncated file is reported as a log warning)."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
+class TdmsReader(FormatReader):
+    format = "tdms"
+
+    def __init__(self, path: str | Path):
+        super().__init__(path)
+        from nptdms import TdmsFile
+
+        log = logging.getLogger("nptdms")
+        cap = _Capture()
+        log.addHandler(cap)
+        try:
+            self._file = TdmsFile.open(self.path, raw_timestamps=True)
+        except Exception as err:  # npTDMS raises many types for corrupt files
+            raise self.error(f"not a readable TDMS file ({library_message(err)})") from None
+        finally:
+            log.removeHandler(cap)
+        if cap.messages:
+            self._file.close()
+            raise self.error(f"truncated or corrupt TDMS file (npTDMS: {cap.messages[0]})")
+        self._channels = {}
+        self._bare: dict[str, list[str]] = {}
+        for g in self._file.groups():
+            for c in g.channels():
+                full = f"{g.name}/{c.name}"
+                self._channels[full] = (g, c)
+                self._bare.setdefault(c.name, []).append(full)
+        self._infos: dict[str, ChannelInfo] = {}
+
+    def names(self) -> list[str]:
+        return list(self._channels)
+
+    def _resolve(self, name: str):
+        if name in self._channels:
+            return name
+        full = self._bare.get(name, [])
+        if len(full) == 1:
+            return full[0]
+        if len(full) > 1:
+            raise self.error(f"channel {name!r} is in several groups ({', '.join(full)}); name "
+                             "it as group/channel in the station's 'channel' key")
+        raise KeyError(name)
+
+    def info(self, name: str) -> ChannelInfo:
+        full = self._resolve(name)
+        if full in self._infos:
+            return self._infos[full]
+        g, c = self._channels[full]
+        props = c.properties
+        unit = str(props.get("unit_string", "")).strip() or None
+        inc = props.get("wf_increment")
+        if inc is not None and float(inc) > 0:
+            start = props.get("wf_start_time")
+            t0 = timestamp_ns(start) if start is not None else 0
+            t0 += int(round(float(props.get("wf_start_offset", 0.0)) * 1e9))
+            info = ChannelInfo(full, len(c), unit, fs=1.0 / float(inc), t0_ns=t0)
+        else:
+            tname = next((t for t in TIME_CHANNELS if t in [x.name for x in g.channels()]
+                          and t != c.name), None)
+            if tname is None:
+                raise self.error(f"channel {full!r} has no time: no 'wf_increment' property and "
+                                 f"no time channel ({', '.join(TIME_CHANNELS)}) in group "
+                                 f"{g.name!r}")
+            tc = g[tname]
+            if len(tc) != len(c):
+                raise self.error(f"channel {full!r} has {len(c)} samples but its time channel "
+                                 f"{g.name}/{tname} has {len(tc)}")
+            ref = 0
+            if tc.data_type is not None and "Timestamp" in tc.data_type.__name__:
+                ref = timestamp_ns(tc[0:1][0])
+            elif tc.properties.get("wf_start_time") is not None:
+                ref = timestamp_ns(tc.properties["wf_start_time"])
+            info = ChannelInfo(full, len(c), unit, time_key=f"{g.name}/{tname}", time_ref_ns=ref)
+        self._infos[full] = info
+        return info
+
+    def read(self, name: str, start: int, stop: int) -> np.ndarray:
+        _, c = self._channels[self._resolve(name)]
+        try:
+            return np.asarray(c[start:stop], dtype=np.float64)
+        except Exception as err:
+            raise self.error(f"cannot read channel {name!r} ({library_message(err)})") from None
+
+    def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
+        _, c = self._channels[key]
+        info = next(i for i in self._infos.values() if i.time_key == key)
+        try:
+            raw = c[start:stop]
+            if hasattr(raw, "seconds"):  # TimestampArray of raw TDMS timestamps
+                s = raw.seconds.astype(np.int64) - _TDMS_EPOCH_S
+                frac = (raw.second_fractions >> np.uint64(32)).astype(np.float64) * (1e9 / 2**32)
+                return ((s * 10**9 - info.time_ref_ns).astype(np.float64) + frac) / 1e9
+            t = np.asarray(raw, dtype=np.float64)
+        except Exception as err:
+            raise self.error(f"cannot read time channel {key!r} ({library_message(err)})") from None
+        return t
+
+    def close(self) -> None:
+        self._file.close()
