@@ -29,6 +29,7 @@ app = typer.Typer(
 )
 
 COMMAND_MODULES = ("simulate", "view", "batch", "catalog", "repair", "calibrate", "campaign")
+COMMAND_MODULES += ("export",)
 
 
 def _version_callback(value: bool) -> None:

@@ -70,7 +70,26 @@ def info(path: str | Path) -> dict[str, Any]:
                           "config": pr.get("config")}
                       for n, pr in sorted(p.provenance.items())},
         "has_truth": p.truth is not None,
+        **_import_info(p),
     }
+
+
+def _import_info(p: Passage) -> dict[str, Any]:
+    """Source format and channel mapping of an imported passage (CSV imports before the
+    formats existed carry only ``imported_from``: their columns are the sensor ids)."""
+    fmt = p.info.get("source_format")
+    if fmt is None and p.info.get("source") == "imported" \
+            and str(p.info.get("imported_from", "")).lower().endswith(".csv"):
+        fmt = "csv"
+    if fmt is None:
+        return {}
+    out: dict[str, Any] = {"source_format": fmt, "imported_from": p.info.get("imported_from"),
+                           "channel_map": p.info.get("channel_map")
+                           or {s.id: s.id for s in p.station.sensors}}
+    for key in ("file_units", "scaling", "resample"):
+        if key in p.info:
+            out[key] = p.info[key]
+    return out
 
 
 def format_info(d: dict[str, Any]) -> str:
@@ -92,6 +111,18 @@ def format_info(d: dict[str, Any]) -> str:
     for s in d["sensors"]:
         lines.append(f"  {s['id']:<{w}}  {s['kind']:<12} {s['rail']:<5} x={s['position_m']:9.3f} m  "
                      f"unit={s['unit']:<7} ({s['n_samples']} samples)")
+    if d.get("source_format"):
+        lines.append(f"imported:  {d['source_format']} file {d.get('imported_from')}")
+        units = d.get("file_units") or {}
+        scaling = d.get("scaling") or {}
+        for sid, ch in d["channel_map"].items():
+            extra = f"  file unit {units[sid]}" if sid in units else ""
+            if sid in scaling:
+                extra += f"  scale {scaling[sid]['scale']:g} offset {scaling[sid]['offset']:g}"
+            lines.append(f"  {sid:<{w}} <- {ch}{extra}")
+        if d.get("resample"):
+            lines.append(f"  resampled: {d['resample'].get('method')} at "
+                         f"{d['resample'].get('fs_hz')} Hz ({d['resample'].get('description')})")
     lines.append(f"channels:  {len(d['channels'])}")
     for c in d["channels"]:
         lines.append(f"  {c['topic']}  [{c['schema']}] {c['messages']} msg")
