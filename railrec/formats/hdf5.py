@@ -1,7 +1,7 @@
 """HDF5 files through h5py, read in slices.
 
 Channels are 1-D numeric datasets named by their path (``/bridge/s64l`` or
-``bridge/s64l``). Time: a ``time_s`` dataset in the same group (seconds since
+``bridge/s64l``; a bare ``s64l`` when only one dataset has that name). Time: a ``time_s`` dataset in the same group (seconds since
 the epoch, or since the group's/dataset's ``t0`` attribute), or the attributes
 ``fs`` (Hz) and ``t0`` (seconds since the epoch, or an ISO 8601 string) on the
 dataset or, failing that, on its group. The unit is the ``unit`` (or
@@ -51,6 +51,12 @@ class Hdf5Reader(FormatReader):
         import h5py
 
         key = name if name.startswith("/") else "/" + name
+        if key not in self._paths and "/" not in name:  # a bare name unique in the file
+            found = [q for q in self._paths if q.rsplit("/", 1)[-1] == name]
+            if len(found) > 1:
+                raise self.error(f"dataset name {name!r} is in several groups "
+                                 f"({', '.join(found)}); give its path in the 'channel' key")
+            key = found[0] if found else key
         obj = self._f.get(key) if key in self._paths else None
         if not isinstance(obj, h5py.Dataset):
             raise KeyError(name)

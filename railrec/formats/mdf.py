@@ -28,6 +28,18 @@ def datetime_ns(dt: datetime) -> int:
     return (d.days * 86_400 + d.seconds) * 10**9 + d.microseconds * 1000
 
 
+def _collect_quietly() -> None:
+    import gc
+    import sys
+
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+
+
 class MdfReader(FormatReader):
     format = "mdf"
 
@@ -38,12 +50,16 @@ class MdfReader(FormatReader):
         log = logging.getLogger("asammdf")
         level = log.level
         log.setLevel(logging.CRITICAL)  # asammdf logs and re-raises; our message names the file
+        message = None
         try:
             self._mdf = MDF(self.path)
         except Exception as err:
-            raise self.error(f"not a readable MDF file ({library_message(err)})") from None
+            message = library_message(err)
         finally:
             log.setLevel(level)
+        if message is not None:
+            _collect_quietly()  # the half-built MDF object's __del__ fails noisily otherwise
+            raise self.error(f"not a readable MDF file ({message})")
         self._master_ids = {}
         for g, grp in enumerate(self._mdf.groups):
             for i, ch in enumerate(grp.channels):

@@ -51,13 +51,19 @@ class TdmsReader(FormatReader):
 
         log = logging.getLogger("nptdms")
         cap = _Capture()
+        from nptdms.log import log_manager
+
         log.addHandler(cap)
+        console = log_manager.console_handler
+        console_level = console.level
+        console.setLevel(logging.CRITICAL + 1)  # npTDMS prints its warnings; we report them
         try:
             self._file = TdmsFile.open(self.path, raw_timestamps=True)
         except Exception as err:  # npTDMS raises many types for corrupt files
             raise self.error(f"not a readable TDMS file ({library_message(err)})") from None
         finally:
             log.removeHandler(cap)
+            console.setLevel(console_level)
         if cap.messages:
             self._file.close()
             raise self.error(f"truncated or corrupt TDMS file (npTDMS: {cap.messages[0]})")
