@@ -6,7 +6,8 @@ the unit in the format's metadata, under the sensor's channel name (the
 of the export with the same station gives the same samples back (SPEC.md
 "Measured data formats"; the tests check every format).
 
-- ``csv``: the CSV import contract (``time_s`` from 0; give ``--start-time`` on re-import)
+- ``csv``: the CSV import contract (``time_s`` from 0; give ``--start-time`` on re-import),
+  columns named by the channel names
 - ``parquet``: table of ``time_s`` + one column per sensor id (field metadata ``unit``,
   schema metadata station TOML, start time, rate) and a second file
   ``<name>.estimates.parquet``: one row per estimate value
@@ -81,9 +82,7 @@ def export_passage(paths: Iterable[str | Path], out: str | Path, fmt: str, *,
         p = read_passage(src)
         n = _check_passage(p, src)
         if fmt == "csv":
-            from railrec.csvimport import write_csv
-
-            write_csv(p, dst)
+            _write_csv(p, n, dst)
             written.append(dst)
         elif fmt == "tdms":
             _write_tdms(p, n, dst)
@@ -94,6 +93,18 @@ def export_passage(paths: Iterable[str | Path], out: str | Path, fmt: str, *,
         else:
             written.extend(_write_parquet(p, n, dst))
     return written
+
+
+# ------------------------------------------------------------------ CSV
+def _write_csv(p: Passage, n: int, dst: Path) -> None:
+    """The CSV import contract as :func:`railrec.csvimport.write_csv` writes it, with the
+    sensors' channel names as column names (the sensor ids unless ``channel`` is set)."""
+    buf = io.StringIO()
+    buf.write(",".join(["time_s"] + [s.sensor.channel_name for s in p.signals]) + "\n")
+    np.savetxt(buf, np.column_stack([np.arange(n) / p.fs] + _values(p)), delimiter=",",
+               fmt="%.9g")
+    with atomic_output(dst) as f:
+        f.write(buf.getvalue().encode())
 
 
 # ------------------------------------------------------------------ TDMS

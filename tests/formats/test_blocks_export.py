@@ -120,8 +120,8 @@ def test_round_trip_import_export_import(fmt, imported, tmp_path, cli):
     assert b.fs == pytest.approx(a.fs, rel=1e-9)
     if fmt != "csv":  # CSV time starts at 0 (the contract); TDMS and MDF4 keep the start
         assert b.start_time_ns == a.start_time_ns
-    assert b.info["channel_map"]["s64l"] == ("Bridge/LC64L" if fmt == "tdms" else
-                                             "LC64L" if fmt == "csv" else "Bridge/LC64L")
+    assert b.info["channel_map"]["s64l"] == "Bridge/LC64L"  # exported under the channel names
+    assert b.info["channel_map"]["s65r"] == ("site-a/LC65R" if fmt == "tdms" else "LC65R")
 
 
 def test_parquet_export_signals_and_estimates(imported, tmp_path):
