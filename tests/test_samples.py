@@ -12,7 +12,7 @@ def test_manifest_checksums():
     entries = dict(reversed(line.split("  ", 1)) for line in lines if line.strip())
     listed = set(entries)
     present = {p.relative_to(SAMPLES).as_posix() for p in SAMPLES.rglob("*")
-               if p.is_file() and p.suffix in (".toml", ".csv", ".mcap")}
+               if p.is_file() and p.suffix in (".toml", ".csv", ".mcap", ".tdms", ".mf4", ".h5")}
     assert listed == present
     for rel, digest in entries.items():
         assert hashlib.sha256((SAMPLES / rel).read_bytes()).hexdigest() == digest, rel

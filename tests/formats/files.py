@@ -122,10 +122,11 @@ def write_mf4(path: Path, rec: Recording, *, names: list[str] | None = None, t=N
         else:
             sigs.append(Signal(values[j].astype(np.float32), t, name=name, unit=units[j]))
     mdf.append(sigs, comment="site-a passage, acquisition group 1")
-    fh = FileHistory(abs_time=START_NS)
+    fh = FileHistory()
+    fh.time_stamp = START  # asammdf stamps the current time otherwise
     fh.comment = ("<FHcomment><TX>created</TX><tool_id>railrec tests</tool_id>"
                   "<tool_vendor>railrec</tool_vendor><tool_version>1</tool_version></FHcomment>")
-    mdf.file_history.append(fh)
+    mdf.file_history = [fh]  # one history entry with a fixed time: reproducible bytes
     mdf.save(path, overwrite=True, add_history_block=False)
     mdf.close()
 
