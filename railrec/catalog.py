@@ -269,6 +269,40 @@ def estimate_rows(passage: Any, path: str) -> list[tuple[Any, ...]]:
 
 
 # ==================================================================== build
+#: read-only introspection pragmas a query may use (their argument is a table or index name)
+READ_PRAGMAS = frozenset({"table_info", "table_xinfo", "table_list", "index_list", "index_info",
+                          "index_xinfo", "foreign_key_list", "database_list", "collation_list",
+                          "function_list", "pragma_list"})
+_READ_ACTIONS = frozenset({sqlite3.SQLITE_SELECT, sqlite3.SQLITE_READ, sqlite3.SQLITE_FUNCTION,
+                           getattr(sqlite3, "SQLITE_RECURSIVE", 33)})
+
+
+def _read_only_authorizer(action: int, arg1: str | None, arg2: str | None, db: str | None,
+                          trigger: str | None) -> int:
+    """SQLite authorizer of ``catalog query``: reads only (no ATTACH, VACUUM INTO, PRAGMA
+    writes, CREATE, temp tables, transactions)."""
+    if action in _READ_ACTIONS:
+        return sqlite3.SQLITE_OK
+    if action == sqlite3.SQLITE_PRAGMA and (arg1 or "").lower() in READ_PRAGMAS:
+        return sqlite3.SQLITE_OK
+    return sqlite3.SQLITE_DENY
+
+
+def _uri_path(path: Path) -> str:
+    from urllib.parse import quote
+
+    return quote(str(path.resolve()), safe="/")
+
+
+def _refuse_symlink(catalog: Path) -> None:
+    from railrec.safety import refuse_symlinked_db
+
+    try:
+        refuse_symlinked_db(catalog, "catalog")
+    except RailrecError as err:
+        raise CatalogError(err.message, err.path) from None
+
+
 def connect(catalog: str | Path, *, readonly: bool = False) -> sqlite3.Connection:
     """Open (and for writing, create/upgrade) a catalog database."""
     catalog = Path(catalog)
@@ -276,15 +310,18 @@ def connect(catalog: str | Path, *, readonly: bool = False) -> sqlite3.Connectio
         if not catalog.is_file():
             raise CatalogError("no such catalog", catalog)
         try:
-            con = sqlite3.connect(f"file:{catalog.resolve()}?mode=ro", uri=True)
+            con = sqlite3.connect(f"file:{_uri_path(catalog)}?mode=ro", uri=True)
             con.execute("SELECT 1 FROM passages LIMIT 1")
         except sqlite3.DatabaseError as err:
             raise CatalogError(f"not a railrec catalog: {err}", catalog) from None
+        con.set_authorizer(_read_only_authorizer)
         return con
     if catalog.parent and not catalog.parent.exists():
         raise CatalogError("directory of the catalog does not exist", catalog.parent)
+    _refuse_symlink(catalog)
     try:
         con = sqlite3.connect(catalog)
+        _refuse_symlink(catalog)  # swapped in while SQLite opened it
         con.executescript(SCHEMA)
         con.execute("INSERT OR REPLACE INTO meta VALUES ('catalog_version', ?)",
                     (CATALOG_VERSION,))
@@ -413,6 +450,11 @@ def query(catalog: str | Path, sql: str,
         cols = [d[0] for d in cur.description] if cur.description else []
         rows = cur.fetchall()
     except sqlite3.Error as err:
+        if "not authorized" in str(err) or "authorization denied" in str(err):
+            raise CatalogError("query refused: catalog queries are read-only (SELECT and "
+                               "read-only PRAGMAs such as table_info; no ATTACH, VACUUM, "
+                               "CREATE, INSERT, UPDATE, DELETE or PRAGMA writes)",
+                               catalog) from None
         raise CatalogError(f"SQL error: {err}", catalog) from None
     finally:
         con.close()
@@ -444,6 +486,8 @@ def export(catalog: str | Path, out: str | Path, *, table: str = "passages",
     -------
     int — number of rows written
     """
+    from railrec.safety import csv_cell
+
     out = Path(out)
     suffix = out.suffix.lower()
     if suffix not in EXPORT_FORMATS:
@@ -461,8 +505,8 @@ def export(catalog: str | Path, out: str | Path, *, table: str = "passages",
         if suffix == ".csv":
             with open(tmp, "w", newline="", encoding="utf-8") as f:
                 w = csv.writer(f)
-                w.writerow(cols)
-                w.writerows(rows)
+                w.writerow([csv_cell(c) for c in cols])
+                w.writerows([csv_cell(v) for v in r] for r in rows)
                 f.flush()
                 os.fsync(f.fileno())
         else:

@@ -34,11 +34,29 @@ def build(
 
 
 def _cell(v: object) -> str:
+    from railrec.safety import printable
+
     if v is None:
         return ""
     if isinstance(v, float):
         return f"{v:.6g}" if math.isfinite(v) else str(v)
-    return str(v)
+    if isinstance(v, (bytes, bytearray, memoryview)):
+        return bytes(v).hex()
+    return printable(v)
+
+
+def _json_value(v: object) -> object:
+    """A query value as strict JSON: NaN/±inf -> null, BLOBs -> lowercase hex strings."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, (bytes, bytearray, memoryview)):
+        return bytes(v).hex()
+    return v
+
+
+def _json_rows(cols: list[str], rows: list[tuple]) -> str:
+    return json.dumps([{c: _json_value(v) for c, v in zip(cols, r)} for r in rows], indent=2,
+                      allow_nan=False)
 
 
 @catalog_app.command("query")
@@ -53,7 +71,7 @@ def query(
 
     cols, rows = do_query(catalog, sql)
     if json_out:
-        typer.echo(json.dumps([dict(zip(cols, r)) for r in rows], indent=2))
+        typer.echo(_json_rows(cols, rows))
         return
     from rich.console import Console
     from rich.table import Table
@@ -95,7 +113,7 @@ def compare(
 
     cols, rows = do_compare(catalog, analyzer, key, old, new)
     if json_out:
-        typer.echo(json.dumps([dict(zip(cols, r)) for r in rows], indent=2))
+        typer.echo(_json_rows(cols, rows))
         return
     from rich.console import Console
     from rich.table import Table
