@@ -245,7 +245,15 @@ class UpToDateCache:
     def _connect(self) -> Any:
         import sqlite3
 
+        from railrec.safety import refuse_symlinked_db
+
+        refuse_symlinked_db(self.path, "batch cache")  # a planted link must not be written
         con = sqlite3.connect(self.path, timeout=30)
+        try:
+            refuse_symlinked_db(self.path, "batch cache")  # swapped in while SQLite opened it
+        except RailrecError:
+            con.close()
+            raise
         con.execute("CREATE TABLE IF NOT EXISTS files (path TEXT NOT NULL, pipeline TEXT NOT "
                     "NULL, ino INTEGER, size INTEGER, mtime_ns INTEGER, ctime_ns INTEGER, "
                     "PRIMARY KEY (path, pipeline))")
@@ -741,49 +749,35 @@ def _run_pool(paths: Sequence[str], jobs: int, names: list[str] | None,
 
 def _run_dask(paths: Sequence[str], jobs: int, scheduler: str | None, names: list[str] | None,
               settings: dict[str, dict[str, Any]] | None, calibration: str | None,
-              force: bool, on_outcome: Callable[[Any], None]) -> list[Any]:
+              force: bool, on_outcome: Callable[[Any], None],
+              dashboard: bool = False) -> list[Any]:
     try:
-        from distributed import Client, LocalCluster, as_completed
+        from distributed import as_completed
     except ImportError as err:  # pragma: no cover - dask is a dependency
         raise BatchError(f"--engine dask needs dask.distributed: {err}") from None
     from railrec.analysis import AnalyzeOutcome
+    from railrec.daskcluster import connect
 
-    cluster = None
-    try:
-        if scheduler:
+    # a local cluster: mutual TLS on 127.0.0.1, no dashboard unless asked (docs/security.md)
+    with connect(scheduler, jobs, dashboard=dashboard) as client:
+        nworkers = max(1, len(client.scheduler_info().get("workers", {})) or jobs)
+        chunks = _chunks(paths, _chunk_size(len(paths), nworkers))
+        futs = client.map(dask_process, chunks, names=names, settings=settings,
+                          calibration=calibration, force=force, pure=False)
+        by_future = dict(zip(futs, chunks))
+        results: dict[str, Any] = {}
+        for fut in as_completed(futs):
+            chunk = by_future[fut]
             try:
-                client = Client(scheduler, timeout="15s")
-            except (OSError, TimeoutError) as err:
-                raise BatchError(f"cannot connect to Dask scheduler {scheduler!r}: {err}") \
-                    from None
-        else:
-            cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, host="127.0.0.1")
-            client = Client(cluster)
-        try:
-            nworkers = max(1, len(client.scheduler_info().get("workers", {})) or jobs)
-            chunks = _chunks(paths, _chunk_size(len(paths), nworkers))
-            futs = client.map(dask_process, chunks, names=names, settings=settings,
-                              calibration=calibration, force=force, pure=False)
-            by_future = dict(zip(futs, chunks))
-            results: dict[str, Any] = {}
-            for fut in as_completed(futs):
-                chunk = by_future[fut]
-                try:
-                    outs = [(AnalyzeOutcome(**d), None if ident is None else tuple(ident))
-                            for d, ident in fut.result()]
-                except Exception as err:  # worker lost, task error
-                    outs = [(_failed(p, f"dask task failed: {type(err).__name__}: {err}"), None)
-                            for p in chunk]
-                for o, ident in outs:
-                    results[o.path] = (o, ident)
-                    on_outcome(o)
-            return [results[p] for p in paths]
-        finally:
-            client.close()
-    finally:
-        if cluster is not None:
-            cluster.close()
+                outs = [(AnalyzeOutcome(**d), None if ident is None else tuple(ident))
+                        for d, ident in fut.result()]
+            except Exception as err:  # worker lost, task error
+                outs = [(_failed(p, f"dask task failed: {type(err).__name__}: {err}"), None)
+                        for p in chunk]
+            for o, ident in outs:
+                results[o.path] = (o, ident)
+                on_outcome(o)
+        return [results[p] for p in paths]
 
 
 def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | None = None,
@@ -792,7 +786,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
               engine: Engine = "local", scheduler: str | None = None,
               progress: bool | Progress | None = None,
               on_outcome: Callable[[Any], None] | None = None,
-              use_cache: bool = True) -> BatchResult:
+              use_cache: bool = True, dashboard: bool = False) -> BatchResult:
     """Run analyzers over every passage file of an archive.
 
     Parameters
@@ -810,6 +804,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     on_outcome : callable, optional — called with each AnalyzeOutcome as it arrives
     use_cache : bool — skip files recorded as up to date in the archive's
         :class:`UpToDateCache` without opening them (False: check every file's provenance)
+    dashboard : bool — serve the Dask dashboard of the local cluster on 127.0.0.1:8787
 
     Returns
     -------
@@ -824,10 +819,14 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
 
     if engine not in ENGINES:
         raise BatchError(f"engine={engine!r} must be one of {ENGINES}")
-    if jobs < 1:
-        raise BatchError(f"jobs={jobs} must be >= 1")
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise BatchError(f"jobs={jobs!r} must be an integer >= 1")
     if scheduler and engine != "dask":
         raise BatchError("--scheduler needs --engine dask")
+    if scheduler:  # checked before anything else, even when every file is up to date
+        from railrec.daskcluster import check_scheduler
+
+        check_scheduler(scheduler)
     t0 = time.perf_counter()
     roots = [archive] if isinstance(archive, (str, Path)) else list(archive)
     paths: list[str] = []
@@ -927,7 +926,8 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
         elif engine == "local":
             pairs = _run_pool(todo, jobs, names, settings_d, calib, force, cb)
         else:
-            pairs = _run_dask(todo, jobs, scheduler, names, settings_d, calib, force, cb)
+            pairs = _run_dask(todo, jobs, scheduler, names, settings_d, calib, force, cb,
+                              dashboard)
     done = {o.path: o for o, _ in pairs}
     for o, ident in pairs:
         c = cache_of.get(o.path)

@@ -811,16 +811,13 @@ class _DaskPool:
 
     def __init__(self, jobs: int, scheduler: str | None, names: Sequence[str],
                  settings: Mapping[str, Any], backend: Any):
-        from dask.distributed import Client, LocalCluster
+        import contextlib
 
-        self.cluster = None
-        if scheduler:
-            self.client = Client(scheduler)
-        else:
-            self.cluster = LocalCluster(n_workers=max(1, jobs), threads_per_worker=1,
-                                        processes=True, host="127.0.0.1",
-                                        dashboard_address=None)
-            self.client = Client(self.cluster)
+        from railrec.daskcluster import connect
+
+        # a local cluster: mutual TLS on 127.0.0.1, no dashboard (docs/security.md)
+        self._stack = contextlib.ExitStack()
+        self.client = self._stack.enter_context(connect(scheduler, jobs))
         # build the analyzers once in every worker (workers joining later are not initialised)
         self.client.run(_init_worker, tuple(names), dict(settings), backend)
         self.executor = self.client.get_executor(pure=False)
@@ -832,9 +829,7 @@ class _DaskPool:
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
+        self._stack.close()
 
 
 class _Inline:
@@ -1000,6 +995,13 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
     from railrec.analysis import Pipeline
 
     say = echo or (lambda s: logger.info("%s", s))
+    from railrec.safety import check_jobs
+
+    check_jobs(jobs, "jobs")
+    if scheduler:
+        from railrec.daskcluster import check_scheduler
+
+        check_scheduler(scheduler)
     out = Path(out)
     cache = out / "cache"
     (cache / "sims").mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import List, Optional
 
@@ -18,11 +17,13 @@ def batch(
         "inputs are present)."),
     set_: Optional[List[str]] = typer.Option(
         None, "--set", help="ANALYZER.PARAM=VALUE, e.g. fda.threshold_db=-24 (repeatable)."),
-    jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes (0: one per CPU core)."),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes (>= 1)."),
     engine: str = typer.Option("local", "--engine", help="local (process pool) or dask."),
     scheduler: Optional[str] = typer.Option(
-        None, "--scheduler", help="Dask scheduler address tcp://HOST:PORT (default: a local "
-        "cluster with --jobs workers)."),
+        None, "--scheduler", help="Dask scheduler address tls://HOST:PORT or tcp://HOST:PORT "
+        "(default: a local TLS cluster with --jobs workers)."),
+    dashboard: bool = typer.Option(False, "--dashboard", help="Serve the Dask dashboard of the "
+                                   "local cluster on 127.0.0.1:8787."),
     force: bool = typer.Option(False, "--force", help="Re-run even up-to-date analyzers."),
     verify: bool = typer.Option(False, "--verify", help="Check every file's provenance; ignore "
                                 "the archive's up-to-date cache (.railrec-batch-cache.sqlite)."),
@@ -41,12 +42,14 @@ def batch(
     from railrec.batch import run_batch, summary_table
 
     names = [n.strip() for n in with_.split(",") if n.strip()] if with_ else None
-    n_jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
+    from railrec.safety import check_jobs
+
+    n_jobs = check_jobs(jobs)
     result = run_batch([str(a) for a in archive], names=names, settings=parse_settings(set_),
                        calibration=calibration, force=force, jobs=n_jobs,
                        engine=engine,  # type: ignore[arg-type]
                        scheduler=scheduler, progress=None if progress else False,
-                       use_cache=not verify)
+                       use_cache=not verify, dashboard=dashboard)
     if json_out:
         typer.echo(json.dumps(result.to_dict(), indent=2, default=str))
     else:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Optional
 
@@ -15,7 +14,7 @@ def campaign(
         show_default=False),
     output: Path = typer.Option(..., "--output", "-o", help="Output directory (resumable)."),
     preset: Optional[str] = typer.Option(None, "--preset", help="Preset name (instead of SPEC)."),
-    jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes (0: one per CPU core)."),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes (>= 1)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar."),
     engine: str = typer.Option("local", "--engine", help="local (process pool) or dask."),
     scheduler: Optional[str] = typer.Option(
@@ -29,11 +28,13 @@ def campaign(
     A rerun into the same OUTPUT skips finished work.
     """
     from railrec.campaign import CampaignError, get_campaign, run_campaign
+    from railrec.safety import check_jobs
+
+    n_jobs = check_jobs(jobs)
 
     if (spec is None) == (preset is None):
         raise CampaignError("give a campaign file or preset name, or --preset NAME (not both)")
     c = get_campaign(preset if preset is not None else spec)  # type: ignore[arg-type]
-    n_jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
     if estimate_only:
         from railrec.analysis import Pipeline
         from railrec.campaign import _all_names, _init_worker, estimate, plan_campaign
