@@ -41,6 +41,7 @@ Error definitions (thesis eq. 3.1–3.7, 6.1; all in %):
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import hashlib
@@ -48,7 +49,7 @@ import io
 import json
 import math
 import os
-import pickle
+import re
 import time
 import tomllib
 from collections import Counter, defaultdict
@@ -59,8 +60,9 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from railrec.errors import ConfigError, RailrecError
+from railrec.errors import ConfigError, PassageFormatError, RailrecError
 from railrec.log import logger
+from railrec.npzpassage import load_npz, save_npz
 
 #: version of the per-iteration metrics of speed/crossing-time iterations; part of their unit
 #: keys (bump when those rows change). 3: per-axle crossing-time errors on the first sleeper.
@@ -260,6 +262,27 @@ def _group(d: Mapping[str, Any], defaults: Mapping[str, Any], where: str, name: 
         analyzers=tuple(ans), fs_hz=float(fs[0]), kind=d.get("kind", "load_cell"))
 
 
+#: campaign and group names: letters, digits and ``_ . , + = @ ( ) -`` and spaces, starting with a
+#: letter or digit, at most 80 characters (they appear in file names and in the report)
+_NAME = re.compile(r"[^\W_][\w .,+=@()-]{0,79}")
+
+
+def check_name(v: Any, where: str) -> str:
+    """A campaign or group name, or a :class:`CampaignError` (checked before any work: names
+    become parts of output file names, e.g. ``wim_<group>.png``)."""
+    if not isinstance(v, str) or not _NAME.fullmatch(v) or v != v.strip():
+        raise CampaignError(f"{where}: {v!r} is not a valid name (letters, digits, spaces and "
+                            "_ . , + = @ ( ) -, starting with a letter or digit, at most 80 "
+                            "characters; no '/', no control characters)")
+    return v
+
+
+def _file_part(name: str) -> str:
+    """``name`` as one safe file-name component (names from cached data are not trusted)."""
+    s = re.sub(r"[^\w.,+=@()-]", "_", str(name)).lstrip(".")
+    return s[:80] or "_"
+
+
 def campaign_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> Campaign:
     """Build and validate a :class:`Campaign` from the parsed TOML structure.
 
@@ -273,13 +296,16 @@ def campaign_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> Campaign
     name = d.get("name", Path(source).stem if source not in ("<dict>", "preset") else "campaign")
     defaults = {k: v for k, v in d.items() if k in _GROUP_KEYS and k != "name"}
     try:
+        check_name(name, "name")
         if "group" in d:
             if not isinstance(d["group"], list) or not d["group"]:
                 raise CampaignError("group: expected [[group]] tables")
             names = []
             groups = []
             for i, g in enumerate(d["group"]):
-                gname = g.get("name", f"group{i + 1}")
+                if not isinstance(g, dict):
+                    raise CampaignError(f"group[{i}]: expected a [[group]] table")
+                gname = check_name(g.get("name", f"group{i + 1}"), f"group[{i}].name")
                 if gname in names:
                     raise CampaignError(f"group[{i}].name: duplicate group name {gname!r}")
                 names.append(gname)
@@ -536,7 +562,7 @@ def _savefig(fig: Any, path: Path, dpi: int = 90) -> None:
 
 def _run_sim(sim: SimTask, cache: str) -> tuple[str, float, str | None]:
     """Simulate one noise-free passage into the cache; returns (key, seconds, error)."""
-    path = Path(cache) / f"{sim.key}.pkl"
+    path = Path(cache) / f"{sim.key}.npz"
     if path.exists():
         return sim.key, 0.0, None
     t0 = time.perf_counter()
@@ -547,15 +573,27 @@ def _run_sim(sim: SimTask, cache: str) -> tuple[str, float, str | None]:
         return sim.key, time.perf_counter() - t0, str(err)
     except Exception as err:  # a simulator bug must not stop the campaign
         return sim.key, time.perf_counter() - t0, f"{type(err).__name__}: {err}"
-    _atomic_bytes(path, pickle.dumps(p, protocol=pickle.HIGHEST_PROTOCOL))
+    save_npz(p, path)
     return sim.key, time.perf_counter() - t0, None
 
 
 def _load_clean(sim: SimTask, cache: str) -> Any:
+    """The cached noise-free passage of ``sim``. The cache is data (``.npz``, no pickle),
+    validated on load; a damaged or tampered file is simulated again."""
     key, p = _W.get("clean", (None, None))
     if key == sim.key:
         return p
-    p = pickle.loads((Path(cache) / f"{sim.key}.pkl").read_bytes())
+    path = Path(cache) / f"{sim.key}.npz"
+    try:
+        p = load_npz(path)
+    except PassageFormatError as err:
+        logger.warning("campaign cache: %s; simulating it again", err)
+        with contextlib.suppress(OSError):
+            path.unlink()
+        _, _, error = _run_sim(sim, cache)
+        if error is not None:
+            raise CampaignError(f"cannot re-simulate a damaged cache entry: {error}", path)
+        p = load_npz(path)
     _W["clean"] = (sim.key, p)
     return p
 
@@ -898,7 +936,7 @@ def estimate(plan: Plan, jobs: int, cache: Path, backend: Any = None,
     units = [u for u in plan.units if u.snr_db is not None] or plan.units
     if not units:
         return 0.0, {}
-    pending_sims = [s for s in plan.sims.values() if not (cache / "sims" / f"{s.key}.pkl").exists()]
+    pending_sims = [s for s in plan.sims.values() if not (cache / "sims" / f"{s.key}.npz").exists()]
     by_size = sorted(units, key=_unit_size)
     pilots: list[Unit] = []  # the smallest, the median and the largest unit (distinct sizes)
     for u in (by_size[0], by_size[len(by_size) // 2], by_size[-1]):
@@ -922,7 +960,7 @@ def estimate(plan: Plan, jobs: int, cache: Path, backend: Any = None,
     # are cheaper than speed iterations; both weighted as in Unit.cost_proxy)
     fits: list[tuple[float, float, float, float]] = []  # (size, P1, C, weight of P1)
     for pu in pilots:
-        was_pending = pu.sim in pending_sims and not (cache / "sims" / f"{pu.sim.key}.pkl").exists()
+        was_pending = pu.sim in pending_sims and not (cache / "sims" / f"{pu.sim.key}.npz").exists()
         _, t_sim, err = _run_sim(pu.sim, str(cache / "sims"))
         if err:
             raise CampaignError(f"pilot simulation failed: {err}")
@@ -958,7 +996,7 @@ def estimate(plan: Plan, jobs: int, cache: Path, backend: Any = None,
         s = _unit_size(u)
         analysis += interp(1, s) + max(u.cost_proxy() / s - w1, 0.0) * interp(2, s)
     t_iter = [fits[-1][2] * w1]
-    pending_sims = [s for s in pending_sims if not (cache / "sims" / f"{s.key}.pkl").exists()]
+    pending_sims = [s for s in pending_sims if not (cache / "sims" / f"{s.key}.npz").exists()]
     rate = max(t_sim_rate) if t_sim_rate else 0.0
     sims = sum(s.cost_proxy() for s in pending_sims) * rate
     total = (analysis + sims) / max(1, jobs)
@@ -1019,7 +1057,7 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
     _init_worker(names, campaign.settings, backend)
     done = {p.stem for p in (cache / "units").glob("*.parquet")}
     todo_units = [u for u in plan.units if u.key not in done]
-    missing_before = {k for k in plan.sims if not (cache / "sims" / f"{k}.pkl").exists()}
+    missing_before = {k for k in plan.sims if not (cache / "sims" / f"{k}.npz").exists()}
     if todo_units:
         est, parts = estimate(plan, jobs, cache, backend)
         stats.estimate_seconds = est
@@ -1031,7 +1069,7 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
             f"{1e3 * parts.get('pilot_iteration_s', 0):.1f} ms)")
     else:
         say(f"campaign {campaign.name}: all {len(plan.units)} units done (cached); writing outputs")
-    todo_sims = [s for s in plan.sims.values() if not (cache / "sims" / f"{s.key}.pkl").exists()
+    todo_sims = [s for s in plan.sims.values() if not (cache / "sims" / f"{s.key}.npz").exists()
                  and any(u.sim.key == s.key for u in todo_units)]
     if engine not in ("local", "dask"):
         raise CampaignError(f"engine={engine!r} must be 'local' or 'dask'")
@@ -1069,7 +1107,7 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
                 prog.advance(task)
             del total_cost
     stats.wall_seconds = time.perf_counter() - t_start
-    stats.sims_run = len({k for k in missing_before if (cache / "sims" / f"{k}.pkl").exists()})
+    stats.sims_run = len({k for k in missing_before if (cache / "sims" / f"{k}.npz").exists()})
     say(f"campaign {campaign.name}: ran {stats.sims_run} simulations and {stats.units_run} units in "
         f"{stats.wall_seconds / 60:.2f} min wall time")
     table = collect(plan, out)
@@ -2111,7 +2149,7 @@ class _Report:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6, ncol=2)
             fig.tight_layout()
-            name = f"wim_{g}.png"
+            name = f"wim_{_file_part(g)}.png"
             _savefig(fig, self.out / name)
             plt.close(fig)
             made.append(name)
