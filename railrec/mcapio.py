@@ -38,6 +38,7 @@ import zstandard
 from mcap.exceptions import EndOfFile, McapError
 from mcap.opcode import Opcode
 from mcap.records import (
+    Attachment,
     Channel,
     Chunk,
     DataEnd,
@@ -188,6 +189,7 @@ class _Writer:
         self.channels: dict[int, bytes] = {}  # id -> serialized Channel record
         self.chunk_indexes: list[bytes] = []
         self.metadata_indexes: list[bytes] = []
+        self.attachment_indexes: list[bytes] = []
         self.counts: dict[int, int] = {}
         self.n_messages = 0
         self.t_start: int | None = None
@@ -335,6 +337,17 @@ class _Writer:
         self._write_chunk(chunk, [_message_index_bytes(i.channel_id, i.records) for i in indexes],
                           [i.channel_id for i in indexes])
 
+    def copy_attachment(self, att: Attachment, record: bytes) -> None:
+        """Copy an Attachment record verbatim (``record``: opcode, length and content) and
+        index it in the summary."""
+        self.end_chunk()
+        offset = self.pos
+        self._emit(record)
+        self.attachment_indexes.append(_record(Opcode.ATTACHMENT_INDEX, b"".join((
+            struct.pack("<QQQQQ", offset, len(record), att.log_time, att.create_time,
+                        len(att.data)),
+            _pstr(att.name), _pstr(att.media_type)))))
+
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
         self.end_chunk()
         offset = self.pos
@@ -366,11 +379,12 @@ class _Writer:
         group(Opcode.CHANNEL, [self.channels[k] for k in sorted(self.channels)])
         counts = sorted(self.counts.items())
         group(Opcode.STATISTICS, [_record(Opcode.STATISTICS, b"".join((
-            _STATS_FIELDS.pack(self.n_messages, len(self.schemas), len(self.channels), 0,
-                               self.n_metadata, len(self.chunk_indexes), self.t_start or 0,
+            _STATS_FIELDS.pack(self.n_messages, len(self.schemas), len(self.channels),
+                               len(self.attachment_indexes), self.n_metadata, len(self.chunk_indexes), self.t_start or 0,
                                self.t_end),
             _U32.pack(10 * len(counts)), *[_HQ.pack(c, n) for c, n in counts])))])
         group(Opcode.CHUNK_INDEX, self.chunk_indexes)
+        group(Opcode.ATTACHMENT_INDEX, self.attachment_indexes)
         group(Opcode.METADATA_INDEX, self.metadata_indexes)
         summary_offset_start = summary_start + size
         summary = b"".join(parts + offsets)
@@ -559,7 +573,8 @@ class _Scan:
     header: Header | None = None
     chunks: list[tuple[Chunk, list[MessageIndex]]] = field(default_factory=list)
     metadata: list[Metadata] = field(default_factory=list)
-    order: list[tuple[str, int]] = field(default_factory=list)  # ("chunk"|"meta", index)
+    order: list[tuple[str, int]] = field(default_factory=list)  # ("chunk"|"meta"|"attach"|"msg", i)
+    attachments: list[tuple[Attachment, bytes]] = field(default_factory=list)  # (record, raw bytes)
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     loose_messages: list[Message] = field(default_factory=list)
@@ -754,11 +769,18 @@ def _scan(path: Path, data: bytes) -> _Scan:
                     out.complete = True
                     break
             elif opcode == Opcode.MESSAGE:
+                out.order.append(("msg", len(out.loose_messages)))
                 out.loose_messages.append(Message.read(ReadDataStream(io.BytesIO(view[start:end])),
                                                        length))
-            elif opcode == 0 or opcode > 0x0F and opcode < 0x80:
-                raise PassageFormatError(f"corrupt MCAP file: invalid record opcode {opcode:#x} "
+            elif opcode == Opcode.ATTACHMENT:
+                out.order.append(("attach", len(out.attachments)))
+                out.attachments.append((Attachment.read(ReadDataStream(io.BytesIO(view[start:end]))),
+                                        bytes(view[pos:end])))
+            elif opcode == 0:  # reserved, never a record: a zeroed or shifted region
+                raise PassageFormatError(f"corrupt MCAP file: invalid record opcode 0x0 "
                                          f"at offset {pos}", path)
+            # other opcodes (indexes, statistics, records of a newer MCAP version, private
+            # records 0x80-0xff) are skipped, as the MCAP specification asks of readers
             pos = end
     except EndOfFile:
         raise PassageFormatError(
@@ -1251,7 +1273,14 @@ def replace_many(path: str | Path, updates: Mapping[str, tuple[Mapping[str, Any]
         with atomic_output(path, defer=defer) as f:
             w = _Writer(f)
             w.start(scan.header.library if scan.header else f"railrec {_railrec_version()}")
+            loose_defs: set[tuple[str, int]] = set()
             for kind, i in scan.order:
+                if kind == "attach":
+                    w.copy_attachment(*scan.attachments[i])
+                    continue
+                if kind == "msg":  # an unchunked message of another writer: kept, chunked
+                    _add_loose_message(w, scan, scan.loose_messages[i], loose_defs)
+                    continue
                 if kind == "meta":
                     md = scan.metadata[i]
                     if md.name.startswith(META_PROVENANCE) and \
@@ -1286,6 +1315,19 @@ def replace_many(path: str | Path, updates: Mapping[str, tuple[Mapping[str, Any]
                                                  start_ns, str(prov.get("version", "")))
                 w.add_metadata(META_PROVENANCE + analyzer, _provenance_metadata(analyzer, prov))
             w.finish()
+
+
+def _add_loose_message(w: _Writer, scan: _Scan, msg: Message, done: set[tuple[str, int]]) -> None:
+    ch = scan.channels.get(msg.channel_id)
+    if ch is None:
+        return  # a message of an undeclared channel cannot be kept meaningfully
+    if ch.schema_id and ("s", ch.schema_id) not in done and ch.schema_id in scan.schemas:
+        w.add_schema(scan.schemas[ch.schema_id])
+        done.add(("s", ch.schema_id))
+    if ("c", ch.id) not in done:
+        w.add_channel(ch)
+        done.add(("c", ch.id))
+    w.add_message(msg.channel_id, msg.log_time, msg.data)
 
 
 def raw_message_bytes(path: str | Path) -> dict[str, list[tuple[int, bytes]]]:
