@@ -1105,6 +1105,16 @@ def _blueprint(layouts: list[dict[str, Any]]) -> Any:
     return rrb.Blueprint(root_container, collapse_panels=False)
 
 
+def _free_space(directory: Path) -> str:
+    """``" (N kB free on the device)"`` for an error message, or ``""``."""
+    try:
+        st = os.statvfs(directory)
+    except OSError:
+        return ""
+    free = st.f_bavail * st.f_frsize
+    return f"; {free // 1024} kB free on the device{': disk full?' if free < 1 << 20 else ''}"
+
+
 def export(
     passages: Passage | Sequence[Passage],
     path: str | os.PathLike,
@@ -1197,9 +1207,16 @@ def export(
         os.replace(tmp, out)
     except OSError as err:
         raise ViewerError(f"cannot write recording: {err}", out) from err
+    except RuntimeError as err:  # rerun's file writer (disk full, I/O error) says only this
+        why = (str(err).splitlines() or [type(err).__name__])[0]
+        raise ViewerError(f"cannot write recording (rerun: {why}){_free_space(out.parent)}",
+                          out) from None
     finally:
         if not done:
-            rec.disconnect()
+            try:
+                rec.disconnect()
+            except Exception:  # noqa: BLE001 - the writer already failed; report that
+                pass
         if tmp.exists():
             try:
                 tmp.unlink()
