@@ -111,7 +111,7 @@ def info_cmd(
     if as_json:
         _echo_json(d)
     else:
-        typer.echo(format_info(d))
+        typer.echo(_printable_lines(format_info(d)))
 
 
 @app.command("report")
@@ -127,7 +127,15 @@ def report_cmd(
         _echo_json(reps[0] if len(reps) == 1 else reps)
         return
     for rep in reps:
-        typer.echo(_format_report(rep))
+        typer.echo(_printable_lines(_format_report(rep)))
+
+
+def _printable_lines(text: str) -> str:
+    """Text output with the control characters of ids and names read from a file escaped
+    (ESC sequences could recolour, retitle or rewrite the terminal; docs/security.md)."""
+    from railrec.safety import printable
+
+    return "\n".join(printable(line) for line in text.split("\n"))
 
 
 def _format_report(rep: dict) -> str:
@@ -178,7 +186,7 @@ def analyze_cmd(
         out = pipe.process(p, force=force)
         if out.status == "failed":
             failed += 1
-            typer.echo(f"railrec: error: {out.error}", err=True)
+            typer.echo(f"railrec: error: {_printable_lines(out.error)}", err=True)
         elif out.status == "skipped":
             typer.echo(f"{p}: up to date ({', '.join(out.skipped)})")
         else:
@@ -230,7 +238,9 @@ def main() -> None:
     try:
         app()  # standalone mode: exits with the command's code
     except RailrecError as e:
-        typer.echo(f"railrec: error: {e}", err=True)
+        from railrec.safety import printable
+
+        typer.echo(f"railrec: error: {printable(e)}", err=True)  # one line, whatever the data
         sys.exit(1)
     except BrokenPipeError:
         sys.exit(1)

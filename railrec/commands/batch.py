@@ -42,7 +42,7 @@ def batch(
     from railrec.batch import run_batch, summary_table
 
     names = [n.strip() for n in with_.split(",") if n.strip()] if with_ else None
-    from railrec.safety import check_jobs
+    from railrec.safety import check_jobs, printable
 
     n_jobs = check_jobs(jobs)
     result = run_batch([str(a) for a in archive], names=names, settings=parse_settings(set_),
@@ -57,7 +57,7 @@ def batch(
         console.print(summary_table(result))
         for path, reason in result.failures:  # plain lines: never wrapped, easy to grep
             msg = reason if reason.startswith(path) else f"{path}: {reason}"
-            typer.echo(f"failed {msg}")
+            typer.echo(f"failed {printable(msg)}")
     if result.failed:
         raise typer.Exit(1)
 

@@ -23,11 +23,12 @@ def build(
 ) -> None:
     """Index every passage (headline estimates + analyzer versions); only changed files are read."""
     from railrec.catalog import build as do_build
+    from railrec.safety import printable
 
     rep = do_build([str(a) for a in archive], output, full=full)
     for path, reason in rep.error_paths:
         msg = reason if reason.startswith(path) else f"{path}: {reason}"
-        typer.echo(f"railrec: warning: unreadable: {msg}", err=True)
+        typer.echo(f"railrec: warning: unreadable: {printable(msg)}", err=True)
     typer.echo(f"{output}: {rep.files} passages ({rep.indexed} indexed, {rep.unchanged} "
                f"unchanged, {rep.removed} removed, {rep.errors} unreadable) in "
                f"{rep.seconds:.2f} s ({rep.rate:.0f} passages/s)")
