@@ -69,11 +69,11 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
         rrd = out_dir / "demo.rrd"
         export([read(passage_path)], rrd, names=[passage_path.stem])
         echo(f"wrote {rrd} (open with: rerun {rrd})")
-        if spawn:
-            import subprocess
-
-            subprocess.Popen(["rerun", str(rrd)])
     _print_validation_summary(echo)
+    if spawn and importlib.util.find_spec("railrec.viewer") is not None:
+        from railrec.viewer import spawn_viewer
+
+        spawn_viewer(out_dir / "demo.rrd")  # 127.0.0.1 only, ends with railrec
     return rep
 
 

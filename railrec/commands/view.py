@@ -6,7 +6,6 @@ from pathlib import Path
 
 import typer
 
-from railrec.errors import RailrecError
 
 
 def parse_decimate(value: str) -> int | str:
@@ -53,7 +52,7 @@ def view(
     # one-line error; keep it quiet unless the user asked for its logs (before importing rerun)
     user_rust_log = os.environ.get("RUST_LOG")
     os.environ.setdefault("RUST_LOG", "off")
-    from railrec.viewer import export
+    from railrec.viewer import export, spawn_viewer
 
     dec = parse_decimate(decimate)
     loaded = []
@@ -76,75 +75,7 @@ def view(
         env = dict(os.environ)
         if user_rust_log is None:
             env.pop("RUST_LOG", None)
-        _spawn_viewer(result.path, env)
-
-
-def viewer_command(exe: str, path: Path) -> list[str]:
-    """The rerun viewer command line: its gRPC server on 127.0.0.1 only (rerun's default is
-    0.0.0.0), on a free port (never hand the file to a viewer someone else already runs)."""
-    return [exe, "--bind", "127.0.0.1", "--port", "auto", str(path)]
-
-
-def _rerun_binary() -> str:
-    """The rerun executable itself: the ``rerun`` console script of rerun-sdk is a Python
-    wrapper that would survive as an orphan-maker (it does not pass signals on)."""
-    import importlib.util
-    import os
-    import shutil
-    import sys
-
-    spec = importlib.util.find_spec("rerun_cli")
-    if spec is not None and spec.origin:
-        exe = Path(spec.origin).with_name("rerun")
-        if exe.is_file() and os.access(exe, os.X_OK):
-            return str(exe)
-    return shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
-
-
-def _spawn_viewer(path: Path, env: dict[str, str] | None = None) -> None:
-    """Show ``path`` in the rerun viewer and wait until its window is closed.
-
-    The viewer runs in the foreground as a child of railrec: it ends when railrec ends
-    (Ctrl-C, SIGTERM, SIGKILL via PR_SET_PDEATHSIG on Linux), so no viewer server is left
-    behind. It needs a display; if it cannot start, a one-line error with its reason.
-    """
-    import signal
-    import subprocess
-    import sys
-    import tempfile
-
-    exe = _rerun_binary()
-    sys.stdout.flush()
-
-    def die_with_parent() -> None:  # runs in the child between fork and exec
-        if sys.platform.startswith("linux"):
-            import ctypes
-
-            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-    with tempfile.TemporaryFile(mode="w+b") as log:
-        try:
-            child = subprocess.Popen(viewer_command(exe, path), stdin=subprocess.DEVNULL,
-                                     stdout=log, stderr=log, env=env,
-                                     preexec_fn=die_with_parent)
-        except OSError as err:
-            raise RailrecError(f"cannot start the rerun viewer: {err}", path) from err
-        try:
-            rc = child.wait()
-        except BaseException:  # Ctrl-C, SystemExit: take the viewer down with us
-            child.terminate()
-            try:
-                child.wait(5)
-            except subprocess.TimeoutExpired:
-                child.kill()
-            raise
-        if rc != 0:
-            log.seek(0)
-            text = log.read().decode("utf-8", "replace")
-            lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
-            why = next((ln for ln in reversed(lines) if ln.startswith("Error")),
-                       lines[-1] if lines else f"exit code {rc}")
-            raise RailrecError(f"the rerun viewer failed: {why[:300]}", path)
+        spawn_viewer(result.path, env)
 
 
 def register(app: typer.Typer) -> None:

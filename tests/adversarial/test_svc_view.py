@@ -71,7 +71,7 @@ def display():
 
 
 def test_viewer_command_binds_loopback() -> None:
-    from railrec.commands.view import viewer_command
+    from railrec.viewer import viewer_command
 
     cmd = viewer_command("rerun", Path("x.rrd"))
     assert cmd[cmd.index("--bind") + 1] == "127.0.0.1"
