@@ -849,8 +849,6 @@ class _DaskPool:
 
     def __init__(self, jobs: int, scheduler: str | None, names: Sequence[str],
                  settings: Mapping[str, Any], backend: Any):
-        import contextlib
-
         from railrec.daskcluster import connect
 
         # a local cluster: mutual TLS on 127.0.0.1, no dashboard (docs/security.md)
