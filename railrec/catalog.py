@@ -451,9 +451,9 @@ def query(catalog: str | Path, sql: str,
         rows = cur.fetchall()
     except sqlite3.Error as err:
         if "not authorized" in str(err) or "authorization denied" in str(err):
-            raise CatalogError("query refused: catalog queries are read-only (SELECT and "
-                               "read-only PRAGMAs such as table_info; no ATTACH, VACUUM, "
-                               "CREATE, INSERT, UPDATE, DELETE or PRAGMA writes)",
+            raise CatalogError("SQL error: query refused: catalog queries are read-only "
+                               "(SELECT and read-only PRAGMAs such as table_info; no ATTACH, "
+                               "VACUUM, CREATE, INSERT, UPDATE, DELETE or PRAGMA writes)",
                                catalog) from None
         raise CatalogError(f"SQL error: {err}", catalog) from None
     finally:
