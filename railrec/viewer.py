@@ -1105,6 +1105,16 @@ def _blueprint(layouts: list[dict[str, Any]]) -> Any:
     return rrb.Blueprint(root_container, collapse_panels=False)
 
 
+def _free_space(directory: Path) -> str:
+    """``" (N kB free on the device)"`` for an error message, or ``""``."""
+    try:
+        st = os.statvfs(directory)
+    except OSError:
+        return ""
+    free = st.f_bavail * st.f_frsize
+    return f"; {free // 1024} kB free on the device{': disk full?' if free < 1 << 20 else ''}"
+
+
 def export(
     passages: Passage | Sequence[Passage],
     path: str | os.PathLike,
@@ -1197,12 +1207,87 @@ def export(
         os.replace(tmp, out)
     except OSError as err:
         raise ViewerError(f"cannot write recording: {err}", out) from err
+    except RuntimeError as err:  # rerun's file writer (disk full, I/O error) says only this
+        why = (str(err).splitlines() or [type(err).__name__])[0]
+        raise ViewerError(f"cannot write recording (rerun: {why}){_free_space(out.parent)}",
+                          out) from None
     finally:
         if not done:
-            rec.disconnect()
+            try:
+                rec.disconnect()
+            except Exception:  # noqa: BLE001 - the writer already failed; report that
+                pass
         if tmp.exists():
             try:
                 tmp.unlink()
             except OSError:
                 pass
     return ExportResult(path=out, roots=roots, n_scalars=exp.n_scalars, bytes=out.stat().st_size)
+
+
+def viewer_command(exe: str, path: Path) -> list[str]:
+    """The rerun viewer command line: its gRPC server on 127.0.0.1 only (rerun's default is
+    0.0.0.0), on a free port (never hand the file to a viewer someone else already runs)."""
+    return [exe, "--bind", "127.0.0.1", "--port", "auto", str(path)]
+
+
+def _rerun_binary() -> str:
+    """The rerun executable itself: the ``rerun`` console script of rerun-sdk is a Python
+    wrapper that would survive as an orphan-maker (it does not pass signals on)."""
+    import importlib.util
+    import os
+    import shutil
+    import sys
+
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin:
+        exe = Path(spec.origin).with_name("rerun")
+        if exe.is_file() and os.access(exe, os.X_OK):
+            return str(exe)
+    return shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+
+
+def spawn_viewer(path: Path, env: dict[str, str] | None = None) -> None:
+    """Show ``path`` in the rerun viewer and wait until its window is closed.
+
+    The viewer runs in the foreground as a child of railrec: it ends when railrec ends
+    (Ctrl-C, SIGTERM, SIGKILL via PR_SET_PDEATHSIG on Linux), so no viewer server is left
+    behind. It needs a display; if it cannot start, a one-line error with its reason.
+    """
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+
+    exe = _rerun_binary()
+    sys.stdout.flush()
+
+    def die_with_parent() -> None:  # runs in the child between fork and exec
+        if sys.platform.startswith("linux"):
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+    with tempfile.TemporaryFile(mode="w+b") as log:
+        try:
+            child = subprocess.Popen(viewer_command(exe, path), stdin=subprocess.DEVNULL,
+                                     stdout=log, stderr=log, env=env,
+                                     preexec_fn=die_with_parent)
+        except OSError as err:
+            raise ViewerError(f"cannot start the rerun viewer: {err}", path) from err
+        try:
+            rc = child.wait()
+        except BaseException:  # Ctrl-C, SystemExit: take the viewer down with us
+            child.terminate()
+            try:
+                child.wait(5)
+            except subprocess.TimeoutExpired:
+                child.kill()
+            raise
+        if rc != 0:
+            log.seek(0)
+            text = log.read().decode("utf-8", "replace")
+            lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+            why = next((ln for ln in reversed(lines) if ln.startswith("Error")),
+                       lines[-1] if lines else f"exit code {rc}")
+            raise ViewerError(f"the rerun viewer failed: {why[:300]}", path)

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import typer
 
-from railrec.errors import RailrecError
 
 
 def parse_decimate(value: str) -> int | str:
@@ -39,13 +38,21 @@ def view(
         False, "--no-spectrogram", help="Do not compute spectrograms."
     ),
     spawn: bool = typer.Option(
-        False, "--spawn", help="Open the rerun viewer on the file afterwards."
+        False, "--spawn", help="Open the rerun viewer on the file afterwards and wait until it "
+        "is closed (its server listens on 127.0.0.1 only)."
     ),
 ) -> None:
     """Export passages and everything the analyzers found to a rerun recording for review."""
+    import os
+
     import railrec
     from railrec.log import logger
-    from railrec.viewer import export
+
+    # rerun's Rust logger would print its own multi-line errors (disk full, ...) next to our
+    # one-line error; keep it quiet unless the user asked for its logs (before importing rerun)
+    user_rust_log = os.environ.get("RUST_LOG")
+    os.environ.setdefault("RUST_LOG", "off")
+    from railrec.viewer import export, spawn_viewer
 
     dec = parse_decimate(decimate)
     loaded = []
@@ -65,20 +72,10 @@ def view(
     logger.info("wrote %s (%d passages, %.1f MB)", result.path, len(loaded), result.bytes / 1e6)
     typer.echo(f"{result.path}: {len(loaded)} passage(s), {result.bytes / 1e6:.2f} MB")
     if spawn:
-        _spawn_viewer(result.path)
-
-
-def _spawn_viewer(path: Path) -> None:
-    """Start the rerun viewer on ``path`` in the background (needs a display)."""
-    import shutil
-    import subprocess
-    import sys
-
-    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
-    try:
-        subprocess.Popen([exe, str(path)], start_new_session=True)
-    except OSError as err:
-        raise RailrecError(f"cannot start the rerun viewer: {err}", path) from err
+        env = dict(os.environ)
+        if user_rust_log is None:
+            env.pop("RUST_LOG", None)
+        spawn_viewer(result.path, env)
 
 
 def register(app: typer.Typer) -> None:
