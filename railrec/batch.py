@@ -233,6 +233,13 @@ class UpToDateCache:
     A second table maps a *request key* (analyzer names, settings, calibration file and
     the identity of every installed railrec/analyzer source file) to the pipeline key, so
     that a re-run of an unchanged archive need not even import the analyzers.
+
+    A third table remembers *known-bad* files: (path, pipeline key) -> the identity the file
+    had when it failed and the error. A re-run skips such a file while its identity (inode,
+    size, mtime, ctime) is unchanged and reports it as failed with the remembered error
+    (``--retry-failed``, ``--force`` and ``--verify`` retry it; any change of the file does
+    too). Failures that may be passing (a lost worker, a failed commit, an OS error) are not
+    remembered (:func:`_remember_failure`).
     """
 
     def __init__(self, root: str):
@@ -240,6 +247,8 @@ class UpToDateCache:
         self.key: str | None = None
         self.entries: dict[str, tuple[int, int, int, int]] = {}
         self.updates: dict[str, tuple[int, int, int, int] | None] = {}
+        self.bad: dict[str, tuple[tuple[int, int, int, int], str]] = {}
+        self.bad_updates: dict[str, tuple[tuple[int, int, int, int], str]] = {}
         self.ok = True
 
     def _connect(self) -> Any:
@@ -251,6 +260,9 @@ class UpToDateCache:
                     "PRIMARY KEY (path, pipeline))")
         con.execute("CREATE TABLE IF NOT EXISTS requests (request TEXT PRIMARY KEY, "
                     "pipeline TEXT NOT NULL, fingerprint TEXT)")
+        con.execute("CREATE TABLE IF NOT EXISTS failed (path TEXT NOT NULL, pipeline TEXT NOT "
+                    "NULL, ino INTEGER, size INTEGER, mtime_ns INTEGER, ctime_ns INTEGER, "
+                    "error TEXT, PRIMARY KEY (path, pipeline))")
         return con
 
     def _safe(self, fn: Callable[[Any], Any], what: str) -> Any:
@@ -287,6 +299,10 @@ class UpToDateCache:
             "SELECT path, ino, size, mtime_ns, ctime_ns FROM files WHERE pipeline = ?",
             (key,)).fetchall(), "read") or []
         self.entries = {p: (a, b, c, d) for p, a, b, c, d in rows}
+        bad = self._safe(lambda con: con.execute(
+            "SELECT path, ino, size, mtime_ns, ctime_ns, error FROM failed WHERE pipeline = ?",
+            (key,)).fetchall(), "read") or []
+        self.bad = {p: ((a, b, c, d), e or "") for p, a, b, c, d, e in bad}
 
     def request(self, request: str) -> tuple[str, Any] | None:
         """(pipeline key, fingerprint) recorded for a request key, or None."""
@@ -299,22 +315,47 @@ class UpToDateCache:
         ident = self.entries.get(path)
         return ident is not None and ident == _identity(path)
 
+    def known_bad(self, path: str) -> str | None:
+        """The remembered error if ``path`` failed before and has not changed since, else None."""
+        hit = self.bad.get(path)
+        return hit[1] if hit is not None and hit[0] == _identity(path) else None
+
     def record(self, path: str, ident: tuple[int, int, int, int] | None) -> None:
         self.updates[path] = ident
+
+    def record_bad(self, path: str, ident: tuple[int, int, int, int], error: str) -> None:
+        """Remember that ``path`` (with identity ``ident``) failed with ``error``."""
+        self.updates[path] = None
+        self.bad_updates[path] = (ident, error)
 
     def save(self, request: str | None = None, fingerprint: Any = None) -> None:
         key = self.key
 
         def write(con: Any) -> None:
             con.executemany("DELETE FROM files WHERE path = ?", [(p,) for p in self.updates])
+            con.executemany("DELETE FROM failed WHERE path = ?", [(p,) for p in self.updates])
             con.executemany("INSERT INTO files VALUES (?, ?, ?, ?, ?, ?)",
                             [(p, key, *i) for p, i in self.updates.items() if i is not None])
+            con.executemany("INSERT INTO failed VALUES (?, ?, ?, ?, ?, ?, ?)",
+                            [(p, key, *i, e) for p, (i, e) in self.bad_updates.items()])
             if request is not None:
                 con.execute("INSERT OR REPLACE INTO requests VALUES (?, ?, ?)",
                             (request, key, json.dumps(fingerprint, default=str)))
 
         if key is not None and (self.updates or request is not None):
             self._safe(write, "update")
+
+
+#: failures that may pass on a retry of the unchanged file (not remembered as known-bad)
+_PASSING_FAILURES = ("commit failed", "worker failed", "dask task failed", "[Errno",
+                     "MemoryError", "OSError", "LockedError", "locked by", "Timeout")
+
+
+def _remember_failure(error: str | None) -> bool:
+    """True if a failure says something about the file itself (corrupt, truncated, foreign,
+    an analyzer that fails on its content), False if it may pass on a retry (a lost worker,
+    a failed commit, a full disk, a lock, an OS error)."""
+    return bool(error) and not any(m in error for m in _PASSING_FAILURES)
 
 
 def pipeline_key(pipe: "Pipeline") -> str:
@@ -411,6 +452,8 @@ class BatchResult:
     jobs : int — worker processes
     pipeline : dict — ``Pipeline.fingerprint()`` (analyzer versions and configs)
     removed_temp_files : list of str — stale temp files cleaned up before/after the run
+    known_bad : list of str — failed files not retried: unchanged since they failed with
+        the same pipeline (they are also among the failed outcomes, with the remembered error)
     """
 
     outcomes: list[Any]
@@ -419,6 +462,7 @@ class BatchResult:
     jobs: int = 1
     pipeline: dict[str, Any] = field(default_factory=dict)
     removed_temp_files: list[str] = field(default_factory=list)
+    known_bad: list[str] = field(default_factory=list)
 
     def _count(self, status: str) -> int:
         return sum(1 for o in self.outcomes if o.status == status)
@@ -445,6 +489,11 @@ class BatchResult:
         return self.total / self.seconds if self.seconds > 0 else float("inf")
 
     @property
+    def analysed_rate(self) -> float:
+        """Analysed (processed) passages per second of the run; skipped files do not count."""
+        return self.processed / self.seconds if self.seconds > 0 else 0.0
+
+    @property
     def failures(self) -> list[tuple[str, str]]:
         """(path, reason) of every failed file."""
         return [(o.path, o.error or "unknown error") for o in self.outcomes if o.status == "failed"]
@@ -457,6 +506,8 @@ class BatchResult:
         return {"processed": self.processed, "skipped": self.skipped, "failed": self.failed,
                 "total": self.total, "seconds": round(self.seconds, 6),
                 "passages_per_s": round(self.rate, 3) if self.seconds > 0 else None,
+                "analysed_per_s": round(self.analysed_rate, 3),
+                "known_bad": self.known_bad,
                 "engine": self.engine, "jobs": self.jobs, "pipeline": self.pipeline,
                 "failures": [{"path": p, "reason": r} for p, r in self.failures],
                 "removed_temp_files": self.removed_temp_files,
@@ -467,6 +518,12 @@ class BatchResult:
 class Progress:
     """Progress with ETA: a rich bar on a terminal, plain log lines otherwise.
 
+    The bar counts the files that are checked in this run, one step per result as it
+    arrives (a pool chunk's files arrive together). Files decided from the archive's cache
+    without opening them (up to date, or known bad) are counted apart (:meth:`cached`): they
+    are neither on the bar nor in the rate. The rate is *analysed* passages per second
+    (files an analyzer ran on); files found up to date count as done but not in the rate.
+
     Parameters
     ----------
     total : int — number of files
@@ -474,21 +531,47 @@ class Progress:
     tty : bool or None — force the mode (None: ``stream.isatty()``)
     interval_s : float — minimum time between plain lines in s
     enabled : bool — False: print nothing
+    on_change : callable, optional — called with :meth:`snapshot` after every update
     """
 
     def __init__(self, total: int, stream: Any = None, tty: bool | None = None,
-                 interval_s: float = 2.0, enabled: bool = True):
+                 interval_s: float = 2.0, enabled: bool = True,
+                 on_change: Callable[[dict[str, Any]], None] | None = None):
         self.total = total
         self.stream = stream if stream is not None else sys.stderr
         self.tty = bool(self.stream.isatty()) if tty is None else tty
         self.interval_s = interval_s
         self.enabled = enabled and total > 0
+        self.on_change = on_change
         self.done = 0
         self.counts = {"processed": 0, "skipped": 0, "failed": 0}
+        self.from_cache = 0  # up to date by the cache
+        self.known_bad = 0  # failed before, unchanged, not retried
         self.t0 = time.perf_counter()
         self._last = 0.0
         self._rich: Any = None
         self._task: Any = None
+
+    @property
+    def work_total(self) -> int:
+        """Files checked in this run (the bar's length)."""
+        return self.total - self.from_cache - self.known_bad
+
+    @property
+    def work_done(self) -> int:
+        return self.done - self.from_cache - self.known_bad
+
+    def snapshot(self) -> dict[str, Any]:
+        """Counts, analysed passages/s and ETA (s; None before the first checked file)."""
+        elapsed = time.perf_counter() - self.t0
+        rate = self.counts["processed"] / elapsed if elapsed > 0 else 0.0
+        left = self.work_total - self.work_done
+        eta = (left * elapsed / self.work_done if self.work_done > 0 else None) if left else 0.0
+        return {"done": self.done, "total": self.total, "checked": self.work_done,
+                "to_check": self.work_total, "processed": self.counts["processed"],
+                "skipped": self.counts["skipped"], "failed": self.counts["failed"],
+                "from_cache": self.from_cache, "known_bad": self.known_bad,
+                "elapsed_s": elapsed, "analysed_per_s": rate, "eta_s": eta}
 
     def __enter__(self) -> "Progress":
         self.t0 = time.perf_counter()
@@ -499,41 +582,90 @@ class Progress:
 
             self._rich = RichProgress(
                 TextColumn("[bold]batch"), BarColumn(), MofNCompleteColumn(),
-                TextColumn("{task.fields[rate]:>7.1f} passages/s"),
+                TextColumn("{task.fields[note]}"),
+                TextColumn("{task.fields[processed]} analysed, {task.fields[rate]:.1f}/s"),
+                TextColumn("{task.fields[skipped]} up to date"),
                 TextColumn("[red]{task.fields[failed]} failed"),
                 TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
                 console=Console(file=self.stream), transient=False)
             self._rich.start()
-            self._task = self._rich.add_task("batch", total=self.total, rate=0.0, failed=0)
+            self._task = self._rich.add_task("batch", total=self.total, rate=0.0, failed=0,
+                                             processed=0, skipped=0, note="starting…")
         return self
 
-    def update(self, outcome: Any) -> None:
+    def cached(self, outcome: Any, known_bad: bool = False) -> None:
+        """Count a file decided from the cache (up to date, or ``known_bad``) without opening it."""
         self.done += 1
         self.counts[outcome.status] = self.counts.get(outcome.status, 0) + 1
+        if known_bad:
+            self.known_bad += 1
+        else:
+            self.from_cache += 1
+        self._changed(None)
+
+    def update(self, outcome: Any) -> None:
+        """Count the result of a file checked (analysed, up to date, or failed) in this run."""
+        self.done += 1
+        self.counts[outcome.status] = self.counts.get(outcome.status, 0) + 1
+        self._changed(outcome)
+
+    def _note(self) -> str:
+        parts = []
+        if self.from_cache:
+            parts.append(f"{self.from_cache} up to date (cache)")
+        if self.known_bad:
+            parts.append(f"{self.known_bad} known bad")
+        return f"[dim]+{', '.join(parts)}[/dim]" if parts else ""
+
+    def _changed(self, outcome: Any) -> None:
+        snap = self.snapshot()
+        if self.on_change is not None:
+            self.on_change(snap)
         if not self.enabled:
             return
-        elapsed = time.perf_counter() - self.t0
-        rate = self.done / elapsed if elapsed > 0 else 0.0
         if self._rich is not None:
-            self._rich.update(self._task, completed=self.done, rate=rate,
-                              failed=self.counts["failed"])
+            note = self._note() if self.work_done > 0 or not self.work_total else \
+                f"starting… {self._note()}"
+            self._rich.update(self._task, total=self.work_total, completed=self.work_done,
+                              rate=snap["analysed_per_s"], failed=self.counts["failed"],
+                              processed=self.counts["processed"],
+                              skipped=self.counts["skipped"] - self.from_cache, note=note)
+            return
+        if outcome is None:  # decided from the cache: summarised in the next/last line
             return
         if outcome.status == "failed":
             err = outcome.error or "unknown error"
             msg = err if err.startswith(outcome.path) else f"{outcome.path}: {err}"
             print(f"batch: failed {msg}", file=self.stream, flush=True)
         now = time.perf_counter()
-        if now - self._last >= self.interval_s or self.done == self.total:
+        if now - self._last >= self.interval_s or self.work_done == self.work_total:
             self._last = now
-            eta = (self.total - self.done) / rate if rate > 0 else float("nan")
-            print(f"batch: {self.done}/{self.total} ({100 * self.done / self.total:.0f} %) "
-                  f"processed={self.counts['processed']} skipped={self.counts['skipped']} "
-                  f"failed={self.counts['failed']} {rate:.1f} passages/s ETA {eta:.0f} s",
-                  file=self.stream, flush=True)
+            self._line(snap)
+
+    def _line(self, snap: dict[str, Any]) -> None:
+        eta = snap["eta_s"]
+        n, m = snap["checked"], snap["to_check"]
+        extra = []
+        if self.from_cache:
+            extra.append(f"{self.from_cache} up to date by cache")
+        if self.known_bad:
+            extra.append(f"{self.known_bad} known bad")
+        if m == 0:
+            print(f"batch: nothing to check ({', '.join(extra)})", file=self.stream, flush=True)
+            return
+        print(f"batch: {n}/{m} checked ({100 * n / m if m else 100:.0f} %) "
+              f"analysed={snap['processed']} up-to-date={snap['skipped'] - self.from_cache} "
+              f"failed={snap['failed'] - self.known_bad} "
+              f"{snap['analysed_per_s']:.1f} analysed/s "
+              f"ETA {'-' if eta is None else f'{eta:.0f}'} s"
+              + (f" (+{', '.join(extra)})" if extra else ""), file=self.stream, flush=True)
 
     def __exit__(self, *exc: Any) -> None:
         if self._rich is not None:
+            self._rich.update(self._task, note=self._note())
             self._rich.stop()
+        elif self.enabled and self.work_total == 0 and self.done:  # all decided by the cache
+            self._line(self.snapshot())
 
 
 # ================================================================== workers
@@ -587,7 +719,7 @@ def _process_one(pipe: "Pipeline", path: str, force: bool) -> tuple[Any, Any]:
     """
     before = _identity(path)
     o = pipe.process(path, force=force)
-    after = _identity(path) if o.status != "failed" else None
+    after = _identity(path)  # of a failed file: remembered as known-bad (run_batch)
     if o.status == "skipped" and before != after:
         after = None
     return o, after
@@ -600,7 +732,7 @@ def _process_group(pipe: "Pipeline", paths: list[str], force: bool) -> list[tupl
     outs = pipe.process_many(paths, force=force)
     pairs = []
     for o in outs:
-        after = _identity(o.path) if o.status != "failed" else None
+        after = _identity(o.path)  # of a failed file: remembered as known-bad (run_batch)
         if o.status == "skipped" and before.get(o.path) != after:
             after = None
         pairs.append((o, after))
@@ -645,6 +777,13 @@ def _pool_chunks(items: Sequence[str], workers: int) -> list[list[str]]:
 def _chunk_size(n: int, workers: int, max_size: int = 16) -> int:
     """Files per task: big enough to amortise task overhead, small enough to balance load."""
     return max(1, min(max_size, n // max(1, workers * 8)))
+
+
+def _known_bad(path: str, error: str) -> Any:
+    """The outcome of a known-bad file: failed, with the error it failed with, not retried."""
+    from railrec.analysis import AnalyzeOutcome
+
+    return AnalyzeOutcome(path=path, status="failed", error=error or f"{path}: failed before")
 
 
 def _failed(path: str, reason: str) -> Any:
@@ -792,7 +931,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
               engine: Engine = "local", scheduler: str | None = None,
               progress: bool | Progress | None = None,
               on_outcome: Callable[[Any], None] | None = None,
-              use_cache: bool = True) -> BatchResult:
+              use_cache: bool = True, retry_failed: bool = False) -> BatchResult:
     """Run analyzers over every passage file of an archive.
 
     Parameters
@@ -810,6 +949,9 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     on_outcome : callable, optional — called with each AnalyzeOutcome as it arrives
     use_cache : bool — skip files recorded as up to date in the archive's
         :class:`UpToDateCache` without opening them (False: check every file's provenance)
+    retry_failed : bool — retry known-bad files (files that failed before with the same
+        pipeline and have not changed since); False: report them as failed with the
+        remembered error without opening them (``BatchResult.known_bad``)
 
     Returns
     -------
@@ -868,22 +1010,31 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
             for c in caches.values():
                 c.load(key)
             order = list(fingerprint) if isinstance(fingerprint, dict) else []
-            if all(cache_of[p].fresh(p) for p in paths):
-                outcomes = [AnalyzeOutcome(path=p, status="skipped", ran=[],
-                                           skipped=order if names is not None else [],
-                                           seconds=0.0) for p in paths]
+            fast: list[tuple[Any, bool]] = []
+            for p in paths:
+                c = cache_of[p]
+                fresh = c.fresh(p)
+                bad = None if fresh or retry_failed else c.known_bad(p)
+                if not fresh and bad is None:
+                    break
+                fast.append((_known_bad(p, bad) if bad is not None else AnalyzeOutcome(
+                    path=p, status="skipped", ran=[], skipped=order if names is not None
+                    else [], seconds=0.0), bad is not None))
+            else:
                 prog = progress if isinstance(progress, Progress) else Progress(
                     len(paths), enabled=progress is not False)
                 with prog:
-                    for o in outcomes:
-                        prog.update(o)
+                    for o, bad in fast:
+                        prog.cached(o, known_bad=bad)
                         if on_outcome is not None:
                             on_outcome(o)
-                logger.info("batch: %d files up to date (cache, analyzers not loaded)",
-                            len(paths))
-                return BatchResult(outcomes=outcomes, seconds=time.perf_counter() - t0,
-                                   engine=engine, jobs=jobs, pipeline=fingerprint or {},
-                                   removed_temp_files=removed)
+                known = [o.path for o, bad in fast if bad]
+                logger.info("batch: %d files up to date, %d known bad (cache, analyzers not "
+                            "loaded)", len(paths) - len(known), len(known))
+                return BatchResult(outcomes=[o for o, _ in fast],
+                                   seconds=time.perf_counter() - t0, engine=engine, jobs=jobs,
+                                   pipeline=fingerprint or {}, removed_temp_files=removed,
+                                   known_bad=known)
 
     if engine == "local" and jobs > 1 and len(paths) > 1:
         # start the pool's forkserver now: its imports and warm-up (~1 s) overlap with the
@@ -897,6 +1048,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
                 c.load(key)
 
     cached: dict[str, Any] = {}
+    known: dict[str, Any] = {}
     if not force:
         for p in paths:
             c = cache_of.get(p)
@@ -904,7 +1056,11 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
                 cached[p] = AnalyzeOutcome(path=p, status="skipped", ran=[],
                                            skipped=list(pipe.order) if pipe.explicit else [],
                                            seconds=0.0)
-    todo = [p for p in paths if p not in cached]
+            elif c is not None and not retry_failed:
+                bad = c.known_bad(p)
+                if bad is not None:
+                    known[p] = _known_bad(p, bad)
+    todo = [p for p in paths if p not in cached and p not in known]
 
     prog = progress if isinstance(progress, Progress) else Progress(
         len(paths), enabled=progress is not False)
@@ -914,12 +1070,15 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
         if on_outcome is not None:
             on_outcome(o)
 
-    logger.info("batch: %d files (%d up to date by cache), engine=%s, jobs=%d, pipeline=%s",
-                len(paths), len(cached), engine, jobs,
+    logger.info("batch: %d files (%d up to date by cache, %d known bad), engine=%s, jobs=%d, "
+                "pipeline=%s", len(paths), len(cached), len(known), engine, jobs,
                 json.dumps(pipe.fingerprint(), default=str))
     with prog:
-        for o in cached.values():
-            cb(o)
+        for group, bad in ((cached, False), (known, True)):
+            for o in group.values():
+                prog.cached(o, known_bad=bad)
+                if on_outcome is not None:
+                    on_outcome(o)
         if not todo:
             pairs = []
         elif engine == "local" and (jobs == 1 or len(todo) <= 1):
@@ -931,15 +1090,22 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     done = {o.path: o for o, _ in pairs}
     for o, ident in pairs:
         c = cache_of.get(o.path)
-        if c is not None:
+        if c is None:
+            continue
+        if o.status != "failed":
             c.record(o.path, ident)
+        elif ident is not None and _remember_failure(o.error):
+            c.record_bad(o.path, ident, o.error or "")
+        else:
+            c.record(o.path, None)
     for c in caches.values():
         c.save(request, pipe.fingerprint())
-    outcomes = [cached.get(p) or done[p] for p in paths]
+    outcomes = [cached.get(p) or known.get(p) or done[p] for p in paths]
     for d in clean_dirs:
         removed.extend(clean_temp_files(d))
     return BatchResult(outcomes=outcomes, seconds=time.perf_counter() - t0, engine=engine,
-                       jobs=jobs, pipeline=pipe.fingerprint(), removed_temp_files=removed)
+                       jobs=jobs, pipeline=pipe.fingerprint(), removed_temp_files=removed,
+                       known_bad=list(known))
 
 
 def summary_table(result: BatchResult) -> Any:
@@ -952,13 +1118,23 @@ def summary_table(result: BatchResult) -> Any:
     t.add_column("failed", justify="right")
     t.add_column("total", justify="right")
     t.add_column("time (s)", justify="right")
-    t.add_column("passages/s", justify="right")
+    t.add_column("analysed passages/s", justify="right")
     t.add_row(str(result.processed), str(result.skipped),
               f"[red]{result.failed}[/red]" if result.failed else "0", str(result.total),
-              f"{result.seconds:.2f}", f"{result.rate:.1f}" if result.seconds > 0 else "-")
+              f"{result.seconds:.2f}",
+              f"{result.analysed_rate:.1f}" if result.processed and result.seconds > 0 else "-")
     return t
 
 
+def known_bad_line(result: BatchResult) -> str | None:
+    """The one-line mention of the known-bad files a run did not retry, or None."""
+    n = len(result.known_bad)
+    if not n:
+        return None
+    files, they = ("files", "they") if n != 1 else ("file", "it")
+    return f"{n} known-bad {files} skipped (unchanged since {they} failed); --retry-failed to retry"
+
+
 __all__ = ["BatchError", "BatchResult", "ENGINES", "Progress", "clean_temp_files", "discover",
-           "dask_process", "iter_passage_files", "run_batch", "stale_temp_files",
-           "summary_table"]
+           "dask_process", "iter_passage_files", "known_bad_line", "run_batch",
+           "stale_temp_files", "summary_table"]

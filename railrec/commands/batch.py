@@ -26,6 +26,9 @@ def batch(
     force: bool = typer.Option(False, "--force", help="Re-run even up-to-date analyzers."),
     verify: bool = typer.Option(False, "--verify", help="Check every file's provenance; ignore "
                                 "the archive's up-to-date cache (.railrec-batch-cache.sqlite)."),
+    retry_failed: bool = typer.Option(
+        False, "--retry-failed", help="Retry known-bad files (failed before and unchanged "
+        "since; otherwise reported as failed without being opened again)."),
     calibration: Optional[Path] = typer.Option(None, "--calibration", help="WIM calibration file."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
     progress: bool = typer.Option(True, "--progress/--no-progress",
@@ -38,7 +41,7 @@ def batch(
     from rich.console import Console
 
     from railrec.analysis import parse_settings
-    from railrec.batch import run_batch, summary_table
+    from railrec.batch import known_bad_line, run_batch, summary_table
 
     names = [n.strip() for n in with_.split(",") if n.strip()] if with_ else None
     n_jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
@@ -46,15 +49,21 @@ def batch(
                        calibration=calibration, force=force, jobs=n_jobs,
                        engine=engine,  # type: ignore[arg-type]
                        scheduler=scheduler, progress=None if progress else False,
-                       use_cache=not verify)
+                       use_cache=not verify, retry_failed=retry_failed)
     if json_out:
         typer.echo(json.dumps(result.to_dict(), indent=2, default=str))
     else:
         console = Console()
         console.print(summary_table(result))
+        known = set(result.known_bad)
         for path, reason in result.failures:  # plain lines: never wrapped, easy to grep
+            if path in known:  # reported when they failed; one line below
+                continue
             msg = reason if reason.startswith(path) else f"{path}: {reason}"
             typer.echo(f"failed {msg}")
+        line = known_bad_line(result)
+        if line:
+            typer.echo(line)
     if result.failed:
         raise typer.Exit(1)
 

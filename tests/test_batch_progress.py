@@ -1,0 +1,191 @@
+"""railrec batch: progress counts and rates, and known-bad files remembered in the batch cache."""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+
+import pytest
+
+import railrec
+from railrec import analysis
+from railrec.batch import Progress, _remember_failure, run_batch
+from tests.conftest import run_cli
+from tests.synthetic import synthetic_passage
+from tests.test_batch import BAD, _make_archive
+
+
+def _bad_paths(root: Path) -> list[str]:
+    return sorted(str(p) for p in root.rglob("*.mcap")
+                  if p.name in BAD and ".hidden" not in p.parts)
+
+
+@pytest.fixture
+def counting(monkeypatch):
+    """Record every Pipeline built and every file it was asked to process."""
+    built: list[int] = []
+    opened: list[str] = []
+    real = analysis.Pipeline
+
+    class Counting(real):
+        def __init__(self, *a, **k):
+            built.append(1)
+            super().__init__(*a, **k)
+
+        def process_many(self, paths, force=False):
+            opened.extend(str(p) for p in paths)
+            return super().process_many(paths, force=force)
+
+    monkeypatch.setattr(analysis, "Pipeline", Counting)
+    return built, opened
+
+
+def test_known_bad_files_are_not_retried_until_they_change(tmp_path: Path, counting):
+    built, opened = counting
+    root = tmp_path / "archive"
+    good = _make_archive(root, 4)
+    bad = _bad_paths(root)
+    first = run_batch(root, names=["tda"], progress=False)
+    assert (first.processed, first.failed, first.known_bad) == (len(good), 3, [])
+    errors = dict(first.failures)
+    # unchanged archive: decided from the cache alone, the bad files reported with their error
+    built.clear(), opened.clear()
+    again = run_batch(root, names=["tda"], progress=False)
+    assert built == [] and opened == []
+    assert (again.skipped, again.failed, sorted(again.known_bad)) == (len(good), 3, bad)
+    assert dict(again.failures) == errors
+    # a good file changed behind the batch's back: the pipeline runs, the bad files stay skipped
+    os.utime(good[1])
+    again = run_batch(root, names=["tda"], progress=False)
+    assert built == [1] and opened == [str(good[1])]
+    assert sorted(again.known_bad) == bad and dict(again.failures) == errors
+    # --retry-failed opens them again (and they fail again)
+    opened.clear()
+    retried = run_batch(root, names=["tda"], progress=False, retry_failed=True)
+    assert sorted(opened) == bad and retried.known_bad == [] and retried.failed == 3
+    # --verify (no cache) and --force retry them too
+    for kw in ({"use_cache": False}, {"force": True}):
+        opened.clear()
+        r = run_batch(root, names=["tda"], progress=False, **kw)
+        assert set(bad) <= set(opened) and r.known_bad == [] and r.failed == 3
+    # a bad file that changes is retried: a truncated file completed, a corrupt one rewritten
+    trunc = next(p for p in bad if p.endswith("truncated.mcap"))
+    Path(trunc).write_bytes(good[0].read_bytes())
+    opened.clear()
+    r = run_batch(root, names=["tda"], progress=False)
+    assert opened == [trunc] and r.failed == 2 and r.processed + r.skipped == len(good) + 1
+    assert sorted(r.known_bad) == [p for p in bad if p != trunc]
+    # another pipeline (other settings) does not inherit the known-bad list
+    opened.clear()
+    r = run_batch(root, names=["tda"], settings={"tda": {"v_max_mps": "100"}}, progress=False)
+    assert r.known_bad == [] and set(p for p in bad if p != trunc) <= set(opened)
+
+
+def test_known_bad_identity_comes_from_the_pool_workers(tmp_path: Path, counting):
+    built, opened = counting
+    root = tmp_path / "archive"
+    good = _make_archive(root, 4)
+    first = run_batch(root, names=["tda"], jobs=2, progress=False)
+    assert first.failed == 3 and first.processed == len(good)
+    built.clear()
+    again = run_batch(root, names=["tda"], jobs=2, progress=False)
+    assert built == [] and sorted(again.known_bad) == _bad_paths(root)
+
+
+def test_failures_that_may_pass_are_not_remembered(tmp_path: Path):
+    assert _remember_failure("/a/p.mcap: truncated MCAP file (ends before the footer)")
+    assert _remember_failure("/a/p.mcap: fda: no axle found")
+    for msg in ("/a/p.mcap: commit failed: [Errno 28] No space left on device",
+                "/a/p.mcap: worker failed: BrokenProcessPool: ...",
+                "/a/p.mcap: dask task failed: KilledWorker: ...",
+                "/a/p.mcap: PermissionError: [Errno 13] Permission denied",
+                "/a/p.mcap: locked by another process for 30 s", None, ""):
+        assert not _remember_failure(msg), msg
+    # an unreadable file (an OS error) is retried every run
+    root = tmp_path / "archive"
+    _make_archive(root, 1, bad=False)
+    p = tmp_path / "archive" / "day0" / "p000.mcap"
+    if os.geteuid() == 0:
+        pytest.skip("root reads files without read permission")
+    p.chmod(0)
+    try:
+        assert run_batch(root, names=["fda"], progress=False).failed == 1
+        assert run_batch(root, names=["fda"], progress=False).known_bad == []
+    finally:
+        p.chmod(0o644)
+
+
+def test_progress_counts_increase_and_the_rate_excludes_skipped(tmp_path: Path):
+    root = tmp_path / "archive"
+    good = _make_archive(root, 6)
+    total = len(good) + len(BAD)
+    snaps: list[dict] = []
+    out = io.StringIO()
+    res = run_batch(root, names=["tda", "fda"], jobs=2,
+                    progress=Progress(total, stream=out, tty=False, interval_s=0.0,
+                                      on_change=snaps.append))
+    assert res.processed == len(good)
+    assert [s["done"] for s in snaps] == list(range(1, total + 1))  # one step per result
+    assert [s["checked"] for s in snaps] == list(range(1, total + 1))
+    for s in snaps:
+        assert s["analysed_per_s"] == pytest.approx(s["processed"] / s["elapsed_s"])
+        assert s["processed"] + s["skipped"] + s["failed"] == s["done"]
+    assert snaps[-1]["eta_s"] == 0.0 and snaps[-1]["processed"] == len(good)
+    text = out.getvalue()
+    assert f"{total}/{total} checked" in text and "analysed/s" in text
+
+    # second run: everything decided from the cache; nothing analysed, so the rate is 0
+    # (not "284 333 passages/s"), and the bar has nothing to check
+    snaps.clear()
+    out = io.StringIO()
+    res = run_batch(root, names=["tda", "fda"],
+                    progress=Progress(total, stream=out, tty=False, on_change=snaps.append))
+    assert len(res.known_bad) == 3 and res.analysed_rate == 0.0
+    assert all(s["analysed_per_s"] == 0.0 and s["checked"] == 0 for s in snaps)
+    assert snaps[-1]["to_check"] == 0
+    assert snaps[-1]["from_cache"] == len(good) and snaps[-1]["known_bad"] == 3
+    assert out.getvalue().strip() == \
+        f"batch: nothing to check ({len(good)} up to date by cache, 3 known bad)"
+
+    # one changed file among up-to-date ones: the bar is over that one file
+    p = synthetic_passage(speed=20.0, sleepers=(64, 65, 66), snr_db=30, seed=99)
+    railrec.write(p, good[2])
+    snaps.clear()
+    res = run_batch(root, names=["tda", "fda"],
+                    progress=Progress(total, stream=io.StringIO(), tty=False,
+                                      on_change=snaps.append))
+    assert res.processed == 1 and snaps[-1]["to_check"] == 1 and snaps[-1]["checked"] == 1
+    assert snaps[-1]["analysed_per_s"] > 0
+
+
+def test_progress_bar_on_a_terminal_shows_analysed_and_up_to_date(tmp_path: Path):
+    root = tmp_path / "archive"
+    good = _make_archive(root, 3, bad=False)
+    out = io.StringIO()
+    run_batch(root, names=["fda"], progress=Progress(len(good), stream=out, tty=True))
+    text = out.getvalue()
+    assert f"{len(good)}/{len(good)}" in text and "analysed" in text and "up to date" in text
+    assert "passages/s" not in text
+
+
+def test_cli_mentions_known_bad_files_in_one_line(tmp_path: Path):
+    root = tmp_path / "archive"
+    _make_archive(root, 2)
+    first = run_cli("batch", root, "--with", "fda", "--no-progress")
+    assert first.returncode == 1 and first.stdout.count("\nfailed ") + \
+        first.stdout.startswith("failed ") == 3
+    again = run_cli("batch", root, "--with", "fda", "--no-progress")
+    assert again.returncode == 1, again.stderr  # the archive still holds bad files
+    lines = [ln for ln in again.stdout.splitlines() if "known-bad" in ln]
+    assert lines == ["3 known-bad files skipped (unchanged since they failed); "
+                     "--retry-failed to retry"]
+    assert "failed /" not in again.stdout
+    retry = run_cli("batch", root, "--with", "fda", "--no-progress", "--retry-failed")
+    assert retry.returncode == 1 and "known-bad" not in retry.stdout
+    assert retry.stdout.count("failed /") == 3
+    js = run_cli("batch", root, "--with", "fda", "--no-progress", "--json")
+    import json
+
+    d = json.loads(js.stdout)
+    assert len(d["known_bad"]) == 3 and d["failed"] == 3 and d["analysed_per_s"] == 0.0
