@@ -530,8 +530,9 @@ class _Exporter:
                 )
                 self.scalars(f"{ent}/axles_truth", tt, np.interp(tt, t, x))
             if self.spectrogram and len(x) >= 16:
-                self._spectrogram(root, sig, x, t[0], est_t)
+                ext = self._spectrogram(root, sig, x, t[0], est_t)
                 layout["spectrograms"].append(sig.sensor.id)
+                layout.setdefault("spectrogram_extents", []).append(ext)
         layout["groups"] = [(pos, ent) for pos, ent in sorted(groups.items())]
         self._fda(p, root, layout, truth)
         self._tda(p, root, layout, truth)
@@ -542,7 +543,9 @@ class _Exporter:
 
     def _spectrogram(
         self, root: str, sig: Signal, x: np.ndarray, t0: float, axle_t: np.ndarray | None
-    ) -> None:
+    ) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Log the spectrogram image of one signal with axis labels; return its scene extent
+        ((x0, x1), (y0, y1)) including the labels, for the view's visual bounds."""
         rr = self.rr
         sp = spectrogram_db(x, sig.fs, **self.spec_kwargs)
         ent = f"{root}/fda/spectrogram/{sig.sensor.id}"
@@ -562,7 +565,7 @@ class _Exporter:
             f"{ent}/db",
             rr.AnyValues(
                 x_axis="time in ms from the first sample",
-                y_axis="minus frequency in Hz",
+                y_axis="minus frequency in Hz (higher frequencies drawn higher)",
                 time_start_s=t0 + float(sp.t_s[0]),
                 time_step_s=dt,
                 n_time=int(sp.db.shape[1]),
@@ -582,9 +585,33 @@ class _Exporter:
                     colors=[_EST_COLOR],
                     radii=[0.5 * dt * 1e3 / 4],
                     labels=[f"axle {i + 1}" for i in range(len(strips))],
+                    show_labels=False,
                     draw_order=10.0,
                 ),
             )
+        # axis labels in the scene (a 2D view draws no axes): frequency ticks left of the image,
+        # time ticks below it, at round values
+        t_right = t_left + dt * 1e3 * sp.db.shape[1]
+        f_step = _nice_step(f_top, 5)
+        f_ticks = np.arange(f_step, f_top + 1e-9, f_step)  # 0 Hz would crowd the time labels
+        t_lo, t_hi = t_left / 1e3, t_right / 1e3
+        t_step = _nice_step(t_hi - t_lo, 8)
+        t_ticks = np.arange(np.ceil(t_lo / t_step) * t_step, t_hi + 1e-9, t_step)
+        pad = 0.09 * (t_right - t_left)
+        fmt_t = "{:.0f} s" if t_step >= 1 else ("{:.1f} s" if t_step >= 0.1 else "{:.2f} s")
+        self.static(
+            f"{ent}/axis",
+            rr.Points2D(
+                [[t_left - pad / 2, -f] for f in f_ticks] + [[tt * 1e3, df * 3] for tt in t_ticks],
+                radii=[0.5],
+                colors=[(200, 200, 200)],
+                labels=[f"{f:.0f} Hz" for f in f_ticks] + [fmt_t.format(tt) for tt in t_ticks],
+                show_labels=True,
+                draw_order=20.0,
+            ),
+        )
+        return ((t_left - 1.1 * pad, t_right + pad / 4), (-(f_top + df / 2) - 0.05 * f_top,
+                                                          0.12 * f_top))
 
     def _fda(self, p: Passage, root: str, layout: dict, truth: Mapping) -> None:
         rr = self.rr
@@ -972,7 +999,8 @@ class _Exporter:
             lines += [
                 f"## {name}",
                 "```json",
-                json.dumps(_jsonable(summ), indent=1) if summ is not None else "(no summary)",
+                json.dumps(_for_people(_jsonable(summ)), indent=1) if summ is not None
+                else "(no summary)",
                 "```",
             ]
             prov = p.provenance.get(name)
@@ -983,7 +1011,8 @@ class _Exporter:
                     "",
                 ]
         if p.truth:
-            lines += ["## ground truth", "```json", json.dumps(_jsonable(p.truth), indent=1), "```"]
+            lines += ["## ground truth", "```json",
+                      json.dumps(_for_people(_jsonable(p.truth)), indent=1), "```"]
         self.static(f"{root}/report", rr.TextDocument("\n".join(lines), media_type="text/markdown"))
         for name in ("fda", "tda", "wim"):
             summ = p.estimates.get(name, {}).get("summary")
@@ -1004,6 +1033,30 @@ class _Exporter:
 
 
 _DB_ANNOTATION: Any = None
+
+
+def _for_people(v: Any, digits: int = 5) -> Any:
+    """JSON value with floats rounded to ``digits`` significant digits (the report is read by
+    people; the full values stay in the passage file)."""
+    if isinstance(v, float):
+        return float(f"{v:.{digits}g}") if np.isfinite(v) else v
+    if isinstance(v, list):
+        return [_for_people(x, digits) for x in v]
+    if isinstance(v, dict):
+        return {k: _for_people(x, digits) for k, x in v.items()}
+    return v
+
+
+def _nice_step(span: float, n: int) -> float:
+    """A round tick step (1, 2 or 5 × 10^k) giving about ``n`` ticks over ``span``."""
+    if not np.isfinite(span) or span <= 0:
+        return 1.0
+    raw = span / max(n, 1)
+    mag = 10.0 ** np.floor(np.log10(raw))
+    for m in (1.0, 2.0, 5.0, 10.0):
+        if raw <= m * mag:
+            return float(m * mag)
+    return float(10 * mag)
 
 
 def _db_annotation(rr: Any) -> Any:
@@ -1048,61 +1101,91 @@ def _flag_lines(flags: Any) -> list[str]:
 
 
 def _blueprint(layouts: list[dict[str, Any]]) -> Any:
+    """The default layout: one tab per passage; signals on top; below them, side by side, the
+    spectrogram (FDA), the WIM results (wheel loads, top view) and the text results.
+
+    The side panels (blueprint tree, selection, streams) start collapsed so that the first view
+    shows the passage itself; the time panel keeps its play/scrub bar.
+    """
     import rerun.blueprint as rrb
 
     tabs = []
     for lay in layouts:
         root = lay["root"]
         top = [
-            rrb.TimeSeriesView(origin=ent, name=f"x = {pos:.2f} m") for pos, ent in lay["groups"]
+            rrb.TimeSeriesView(origin=ent, name=f"x = {pos:.2f} m", plot_legend=rrb.PlotLegend(
+                corner="RightTop"))
+            for pos, ent in lay["groups"]
         ]
-        fda_views = []
-        if lay["fda_curves"]:
-            fda_views.append(
-                rrb.TimeSeriesView(origin=f"{root}/fda/max_psd_db", name="FDA max PSD [dB]")
-            )
         spec = [
             rrb.Spatial2DView(
-                origin=f"{root}/fda/spectrogram/{sid}", name=f"spectrogram {sid} (ms × −Hz)"
+                origin=f"{root}/fda/spectrogram/{sid}",
+                name=f"spectrogram {sid}: time →, frequency ↑ (Hz)",
+                visual_bounds=rrb.VisualBounds2D(x_range=ext[0], y_range=ext[1]),
             )
-            for sid in lay["spectrograms"]
+            for sid, ext in zip(lay["spectrograms"], lay.get("spectrogram_extents") or
+                                [(None, None)] * len(lay["spectrograms"]))
         ]
-        results = []
+        fda_views = []
+        if spec:
+            fda_views.append(rrb.Tabs(*spec, name="spectrograms"))
+        if lay["fda_curves"]:
+            fda_views.append(
+                rrb.TimeSeriesView(origin=f"{root}/fda/max_psd_db", name="FDA max PSD [dB]",
+                                   plot_legend=rrb.PlotLegend(corner="RightTop"))
+            )
+        wim_views = [
+            rrb.BarChartView(origin=ent, name=_WIM_VIEW_NAMES.get(ent.rsplit("/", 1)[1],
+                                                                   "WIM " + ent.rsplit("/", 1)[1]),
+                             plot_legend=rrb.PlotLegend(visible=False))  # named in the title
+            for ent in lay["wim_bars"]
+        ]
+        if lay["top_view"]:
+            wim_views.append(
+                rrb.Spatial2DView(origin=f"{root}/wim/top_view",
+                                  name="WIM top view: wheel loads (kN) and CoG, x along track (m)")
+            )
+        results = [rrb.TextDocumentView(origin=f"{root}/report", name="report")]
+        results.append(rrb.TextLogView(origin=f"{root}/log", name="results"))
         if lay["axle_log"]:
             results.append(rrb.TextLogView(origin=f"{root}/fda/axles", name="FDA axles"))
-        results.append(rrb.TextLogView(origin=f"{root}/log", name="results"))
         results += [
             rrb.BarChartView(origin=ent, name="TDA " + ent.rsplit("/tda/", 1)[1] + " (lag s)")
             for ent in lay["tda"]
         ]
-        results += [
-            rrb.BarChartView(origin=ent, name="WIM " + ent.rsplit("/", 1)[1])
-            for ent in lay["wim_bars"]
-        ]
-        if lay["top_view"]:
-            results.append(
-                rrb.Spatial2DView(origin=f"{root}/wim/top_view", name="WIM top view (m)")
-            )
-        results.append(rrb.TextDocumentView(origin=f"{root}/report", name="report"))
-        below = []
-        if spec or fda_views:
-            below.append(
-                rrb.Vertical(
-                    *fda_views,
-                    *(([rrb.Tabs(*spec, name="spectrograms")]) if spec else []),
-                    name="FDA",
-                )
-            )
+        below: list[Any] = []
+        shares: list[float] = []
+        if fda_views:
+            below.append(rrb.Vertical(*fda_views, row_shares=[3, 2][: len(fda_views)],
+                                      name="FDA"))
+            shares.append(3.0)
+        if wim_views:
+            # wheel loads first (the main WIM result), the rest as tabs beside it
+            first, rest = wim_views[0], wim_views[1:]
+            below.append(rrb.Vertical(first, *([rrb.Tabs(*rest, name="WIM more")] if rest
+                                               else []), name="WIM"))
+            shares.append(2.0)
         below.append(rrb.Tabs(*results, name="results"))
+        shares.append(2.0)
         body = rrb.Vertical(
-            rrb.Vertical(*top, name="signals"),
-            rrb.Horizontal(*below, name="analysis"),
-            row_shares=[3, 2],
+            rrb.Vertical(*top, name="signals") if len(top) <= 4 else
+            rrb.Grid(*top, name="signals"),
+            rrb.Horizontal(*below, column_shares=shares, name="analysis"),
+            row_shares=[1, 1],
             name=lay["title"],
         )
         tabs.append(body)
     root_container = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs, name="passages")
-    return rrb.Blueprint(root_container, collapse_panels=False)
+    return rrb.Blueprint(root_container, rrb.BlueprintPanel(state="collapsed"),
+                         rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(state="collapsed"))
+
+
+_WIM_VIEW_NAMES = {
+    "wheel_loads_kN": "WIM wheel loads (kN) per axle: left, right, truth green",
+    "axle_loads_kN": "WIM axle loads (kN): estimate red, truth green",
+    "vehicle_mass_t": "WIM vehicle mass (t): estimate red, truth green",
+}
 
 
 def export(
