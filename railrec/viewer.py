@@ -605,7 +605,8 @@ class _Exporter:
                 [[t_left - pad / 2, -f] for f in f_ticks] + [[tt * 1e3, df * 3] for tt in t_ticks],
                 radii=[0.5],
                 colors=[(200, 200, 200)],
-                labels=[f"{f:.0f} Hz" for f in f_ticks] + [fmt_t.format(tt + 0.0) for tt in t_ticks],
+                labels=[f"{f:.0f} Hz" for f in f_ticks]
+                + [fmt_t.format(tt + 0.0) for tt in t_ticks],  # + 0.0: no "-0.0 s"
                 show_labels=True,
                 draw_order=20.0,
             ),

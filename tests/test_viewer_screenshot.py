@@ -74,8 +74,6 @@ def _regions(reader) -> dict[str, tuple[float, float, float, float]]:
     back: passage = Vertical[signals, analysis = Horizontal[FDA, WIM, results]]."""
     containers, _ = bp_tree(reader)
     shares = {}
-    from rerun.chunk import RrdReader  # noqa: F401 - the reader's chunks carry the shares
-
     for b in reader.blueprints():
         for c in reader.stream(store=b).to_chunks():
             rb = c.to_record_batch()
