@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Literal, Mapping, get_args, get_origin
 
 from railrec.errors import AnalyzerError, ConfigError, RailrecError
+from railrec.files import GONE, FileGoneError, check_same_file
 from railrec.log import logger
 
 if TYPE_CHECKING:  # numpy-backed; imported lazily so that light commands start fast
@@ -446,10 +447,12 @@ class Pipeline:
         logger.debug("%s: %.2f ms", n, dt * 1e3)
         return res
 
-    def _process_locked(self, path: Path, force: bool, defer: list | None = None) -> AnalyzeOutcome:
+    def _process_locked(self, path: Path, force: bool, defer: list | None = None,
+                        held: "os.stat_result | None" = None) -> AnalyzeOutcome:
         from railrec import mcapio
 
-        data = path.read_bytes()
+        check_same_file(path, held)  # deleted since it was locked: gone, not "not found"
+        data = mcapio.read_file(path)
         scan = mcapio._scan(path, data)
         meta = mcapio._passage_from_scan(path, scan, signals=False, estimates=True)
         raw = mcapio.raw_digest(scan)
@@ -465,7 +468,8 @@ class Pipeline:
         ran = [n for n in run if n in results]
         updates = {n: (passage.estimates[n], passage.provenance[n]) for n in ran}
         if updates:  # keep what succeeded even if another analyzer failed
-            mcapio.replace_many(path, updates, lock=False, scan=scan, defer=defer)
+            mcapio.replace_many(path, updates, lock=False, scan=scan, defer=defer,
+                                expect=held)
         if errors:
             msg = "; ".join(f"{n}: {e}" for n, e in errors.items())
             return AnalyzeOutcome(str(path), "failed", ran, fresh, error=f"{path}: {msg}")
@@ -488,8 +492,8 @@ class Pipeline:
         t0 = time.perf_counter()
         path = Path(path)
         try:
-            with mcapio.file_lock(path):
-                out = self._process_locked(path, force)
+            with mcapio.file_lock(path) as held:
+                out = self._process_locked(path, force, held=held)
             out.seconds = time.perf_counter() - t0
             return out
         except RailrecError as err:
@@ -510,12 +514,16 @@ def _group_process(pipe: "Pipeline", paths, force: bool) -> list[AnalyzeOutcome]
     outcomes: list[AnalyzeOutcome] = []
     staged: list = []
     pending: list[AnalyzeOutcome] = []
+    target: dict[str, str] = {}
     with contextlib.ExitStack() as locks:
         for path in sorted(Path(p) for p in paths):  # ascending order: no lock cycles
             t0 = time.perf_counter()
             try:
-                locks.enter_context(mcapio.file_lock(path))
-                out = pipe._process_locked(path, force, defer=staged)
+                held = locks.enter_context(mcapio.file_lock(path))
+                n_staged = len(staged)
+                out = pipe._process_locked(path, force, defer=staged, held=held)
+                if len(staged) > n_staged:  # the target (a symlink's target) of this file
+                    target[str(staged[n_staged][1])] = str(path)
             except RailrecError as err:
                 out = AnalyzeOutcome(str(path), "failed", error=str(err))
             except Exception as err:
@@ -526,11 +534,16 @@ def _group_process(pipe: "Pipeline", paths, force: bool) -> list[AnalyzeOutcome]
             (pending if out.status == "processed" else outcomes).append(out)
         t0 = time.perf_counter()
         try:
-            mcapio.commit_deferred(staged)
+            gone = {target.get(str(p), str(p)) for p in mcapio.commit_deferred(staged)}
         except OSError as err:
             mcapio.discard_deferred(staged)
             for o in pending:
                 o.status, o.error, o.ran = "failed", f"{o.path}: commit failed: {err}", []
+            gone = set()
+        for o in pending:
+            if o.path in gone:
+                o.status, o.ran = "failed", []
+                o.error = str(FileGoneError(GONE, o.path))
         share = (time.perf_counter() - t0) / max(len(pending), 1)
         for o in pending:
             o.seconds += share

@@ -35,6 +35,7 @@ Tables
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import json
@@ -48,6 +49,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 from railrec.errors import RailrecError
+from railrec.files import keep_identity_of, rewrite_target
 from railrec.log import logger
 
 CATALOG_VERSION = "1"
@@ -283,6 +285,8 @@ def connect(catalog: str | Path, *, readonly: bool = False) -> sqlite3.Connectio
         return con
     if catalog.parent and not catalog.parent.exists():
         raise CatalogError("directory of the catalog does not exist", catalog.parent)
+    existed = os.path.lexists(catalog)
+    con = None
     try:
         con = sqlite3.connect(catalog)
         con.executescript(SCHEMA)
@@ -290,8 +294,36 @@ def connect(catalog: str | Path, *, readonly: bool = False) -> sqlite3.Connectio
                     (CATALOG_VERSION,))
         con.commit()
     except sqlite3.DatabaseError as err:
-        raise CatalogError(f"not a railrec catalog: {err}", catalog) from None
+        if con is not None:
+            con.close()
+        raise _write_error(err, catalog, created=not existed) from None
     return con
+
+
+#: SQLite result codes of a catalog that cannot be written (not: is not a catalog)
+_WRITE_ERRORS = {getattr(sqlite3, n) for n in ("SQLITE_FULL", "SQLITE_CANTOPEN", "SQLITE_READONLY",
+                                                "SQLITE_IOERR", "SQLITE_PERM", "SQLITE_BUSY",
+                                                "SQLITE_LOCKED") if hasattr(sqlite3, n)}
+
+
+def _write_error(err: sqlite3.DatabaseError, catalog: Path, *, created: bool) -> CatalogError:
+    """The one-line error of a failed catalog write; removes a catalog this call created.
+
+    A full disk says so (not "not a railrec catalog") and leaves no empty catalog behind.
+    """
+    code = getattr(err, "sqlite_errorcode", None)
+    if created:
+        for suffix in ("", "-journal", "-wal", "-shm"):
+            try:
+                os.unlink(f"{catalog}{suffix}")
+            except OSError:
+                pass
+    left = "nothing was written" if created else "the catalog keeps its last committed state"
+    if code == getattr(sqlite3, "SQLITE_FULL", -1) or "disk is full" in str(err):
+        return CatalogError(f"cannot write the catalog: the disk is full; {left}", catalog)
+    if code in _WRITE_ERRORS:
+        return CatalogError(f"cannot write the catalog: {err}; {left}", catalog)
+    return CatalogError(f"not a railrec catalog: {err}", catalog)
 
 
 def _stat_files(roots: Iterable[str | Path]) -> dict[str, tuple[int, int]]:
@@ -333,6 +365,7 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
     report = BuildReport(catalog=str(catalog))
     files = _stat_files(roots)
     report.files = len(files)
+    created = not os.path.lexists(catalog)
     con = connect(catalog)
     try:
         known = {p: (s, m) for p, s, m in con.execute("SELECT path, size, mtime_ns FROM passages")}
@@ -385,6 +418,11 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
             if (i + 1) % commit_every == 0:
                 con.commit()
         con.commit()
+    except sqlite3.DatabaseError as err:  # full disk, I/O error: say so, leave no empty catalog
+        with contextlib.suppress(sqlite3.Error):
+            con.rollback()
+        con.close()
+        raise _write_error(err, Path(catalog), created=created) from None
     finally:
         con.close()
     report.seconds = time.perf_counter() - t0
@@ -456,6 +494,7 @@ def export(catalog: str | Path, out: str | Path, *, table: str = "passages",
     cols, rows = query(catalog, sql)
     if not out.parent.is_dir():
         raise CatalogError("output directory does not exist", out.parent)
+    out, old = rewrite_target(out, CatalogError)  # a symlink's target; refuses read-only
     tmp = out.with_name(f".railrec-tmp-{out.name}.{os.getpid()}.{time.monotonic_ns()}")
     try:
         if suffix == ".csv":
@@ -475,6 +514,7 @@ def export(catalog: str | Path, out: str | Path, *, table: str = "passages",
             pq.write_table(tbl, tmp)
             with open(tmp, "rb+") as f:
                 os.fsync(f.fileno())
+        keep_identity_of(tmp, old)  # the mode (and owner/group) of the file it replaces
         os.replace(tmp, out)
     finally:
         if tmp.exists():

@@ -11,18 +11,31 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 import re
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
 from railrec.errors import ImportDataError
+from railrec.files import open_regular
 from railrec.passage import Passage, Signal
 from railrec.station import Station
 
 UNIFORM_TOLERANCE = 0.01
-MAX_TIME_S = 253_402_300_799.0  # 9999-12-31T23:59:59Z
+#: MCAP log times are unsigned 64-bit ns since the Unix epoch: they end in July 2554
+MAX_TIME_NS = 2**64 - 1
+MAX_TIME_S = MAX_TIME_NS / 1e9
+#: accepted sample rates (Hz)
+MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1e6
+#: longest accepted line in bytes (a 100 000-sensor row fits; a runaway line is refused
+#: after reading at most this much of it)
+MAX_LINE_BYTES = 16 << 20
+#: largest magnitude a passage file stores (samples are float32, in SI units)
+MAX_SAMPLE_SI = float(np.finfo(np.float32).max)
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+_BLOCK = 1 << 20
 
 
 def read_csv(path: str | Path, station: Station, *, start_time_ns: int | None = None) -> Passage:
@@ -30,40 +43,42 @@ def read_csv(path: str | Path, station: Station, *, start_time_ns: int | None = 
 
     Parameters
     ----------
-    path : str or Path — the CSV file
+    path : str or Path — the CSV file (a regular file; LF, CRLF or CR-only line endings)
     station : Station — the site; one CSV column per sensor id
     start_time_ns : int or None — absolute time of the first row in ns since the Unix epoch
         (default: ``time_s`` of the first row taken as seconds since the epoch)
+
+    Limits: sample rate 1 Hz - 1 MHz; lines up to ``MAX_LINE_BYTES``; values finite and,
+    in SI units, within the float32 range of passage files; start and end of the record
+    within MCAP's time range (1970 - 2554-07-21, unsigned 64-bit ns).
 
     Raises
     ------
     ImportDataError — naming file, row (1-based line number) and column.
     """
     path = Path(path)
-    try:
-        text = path.read_bytes().decode("utf-8-sig")
-    except FileNotFoundError:
-        raise ImportDataError("CSV file not found", path) from None
-    except UnicodeDecodeError as err:
-        raise ImportDataError(f"not UTF-8 text: {err}", path) from None
-    except OSError as err:
-        raise ImportDataError(f"cannot read: {err.strerror}", path) from None
+    text = _read_text(path)
     if not text.strip():
         raise ImportDataError("empty file", path)
     first_line, _, body = text.partition("\n")
-    header = [h.strip() for h in next(csv.reader([first_line]))]
+    try:
+        header = [h.strip() for h in next(csv.reader([first_line]))]
+    except csv.Error as err:
+        raise ImportDataError(f"line 1: invalid CSV header: {err}", path) from None
     if not header or header[0] != "time_s":
         raise ImportDataError(f"line 1: first column must be 'time_s', got {header[0] if header else ''!r}", path)
     cols = header[1:]
     ids = station.ids
-    dup = sorted({c for c in cols if cols.count(c) > 1})
-    if dup:
-        raise ImportDataError(f"line 1: duplicate column {dup[0]!r}", path)
-    extra = [c for c in cols if c not in ids]
+    counts = Counter(cols)
+    dup = next((c for c in cols if counts[c] > 1), None)
+    if dup is not None:
+        raise ImportDataError(f"line 1: duplicate column {dup!r}", path)
+    id_set = set(ids)
+    extra = [c for c in cols if c not in id_set]
     if extra:
         raise ImportDataError(f"line 1: column {extra[0]!r} is not a sensor of station "
                               f"{station.name!r}", path)
-    missing = [i for i in ids if i not in cols]
+    missing = [i for i in ids if i not in counts]
     if missing:
         raise ImportDataError(f"line 1: missing column {missing[0]!r} for sensor {missing[0]!r}", path)
     ncol = len(header)
@@ -84,21 +99,89 @@ def read_csv(path: str | Path, station: Station, *, start_time_ns: int | None = 
         r = int(bad[0]) + 3
         raise ImportDataError(f"line {r}, column 'time_s': sampling is not uniform within 1 % "
                               f"(step {dt[bad[0]]:.6g} s vs mean {step:.6g} s)", path)
-    fs = (len(t) - 1) / (t[-1] - t[0])
+    span_s = float(t[-1] - t[0])
     if start_time_ns is None:
-        if not 0 <= t[0] <= MAX_TIME_S:
+        ok = 0 <= t[0] and t[-1] < MAX_TIME_S
+        t0_ns = int(round(t[0] * 1e9)) if ok else 0
+        if not ok or t0_ns + int(round(span_s * 1e9)) > MAX_TIME_NS:
             raise ImportDataError(
                 f"line 2, column 'time_s': {float(t[0])!r} s cannot be read as seconds since "
-                "1970 (the default start time); give the record start with --start-time", path)
-        t0_ns = int(round(t[0] * 1e9))
+                "1970 (the default start time; MCAP times end in 2554); give the record start "
+                "with --start-time", path)
     else:
         t0_ns = int(start_time_ns)
+        if not (span_s < MAX_TIME_S and 0 <= t0_ns <= MAX_TIME_NS - int(round(span_s * 1e9))):
+            raise ImportDataError(
+                f"start time {t0_ns} ns (--start-time) is outside 1970 - 2554-07-21 for this "
+                f"{span_s:.6g} s record (MCAP times are unsigned 64-bit ns since the Unix "
+                "epoch)", path)
+    fs = (len(t) - 1) / span_s
+    if not MIN_RATE_HZ <= fs <= MAX_RATE_HZ:
+        raise ImportDataError(f"column 'time_s': sample rate {fs:.6g} Hz is outside "
+                              f"{MIN_RATE_HZ:g} Hz - {MAX_RATE_HZ / 1e6:g} MHz", path)
+    column = {c: j for j, c in enumerate(header)}
     signals = []
     for sensor in station.sensors:
-        j = header.index(sensor.id)
-        signals.append(Signal(sensor=sensor, fs=fs, t0_ns=t0_ns, samples=values[:, j] * sensor.to_si))
+        j = column[sensor.id]
+        samples = values[:, j] * sensor.to_si
+        over = np.flatnonzero(~(np.abs(samples) <= MAX_SAMPLE_SI))
+        if over.size:
+            i = int(over[0])
+            raise ImportDataError(
+                f"line {i + 2}, column {sensor.id!r}: {float(values[i, j])!r} {sensor.unit} "
+                f"overflows the float32 range of passage files (|value| <= "
+                f"{MAX_SAMPLE_SI:.4g} {sensor.si_unit})", path)
+        signals.append(Signal(sensor=sensor, fs=fs, t0_ns=t0_ns, samples=samples))
     info = {"start_time_ns": t0_ns, "source": "imported", "imported_from": path.name}
     return Passage(station=station, signals=signals, info=info)
+
+
+def _read_text(path: Path) -> str:
+    """The file as text with ``\\n`` line ends; a regular file, lines <= MAX_LINE_BYTES.
+
+    Read in blocks: a runaway line is refused after at most ``MAX_LINE_BYTES`` of it.
+    """
+    fd = open_regular(path, ImportDataError, what="CSV file")
+    blocks: list[bytes] = []
+    run = 0  # bytes since the last line end
+    long_line = 0  # line number of a line longer than MAX_LINE_BYTES
+    with os.fdopen(fd, "rb") as f:
+        while not long_line:
+            try:
+                block = f.read(_BLOCK)
+            except OSError as err:
+                raise ImportDataError(f"cannot read: {err.strerror or err}", path) from None
+            if not block:
+                break
+            last = max(block.rfind(b"\n"), block.rfind(b"\r"))
+            if last < 0:
+                run += len(block)
+            else:
+                first = min(i for i in (block.find(b"\n"), block.find(b"\r")) if i >= 0)
+                if run + first > MAX_LINE_BYTES:  # the line ending in this block
+                    long_line = _count_lines(blocks) + 1
+                run = len(block) - last - 1
+            blocks.append(block)
+            if run > MAX_LINE_BYTES and not long_line:  # the line still running
+                long_line = _count_lines(blocks) + 1
+    if long_line:
+        raise ImportDataError(f"line {long_line}: longer than {MAX_LINE_BYTES} bytes (the "
+                              "longest line railrec reads)", path)
+    data = b"".join(blocks)
+    del blocks
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise ImportDataError(f"not UTF-8 text: {err}", path) from None
+    del data
+    if "\r" in text:  # CRLF (Windows) or CR-only (classic Mac) line ends
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    return text
+
+
+def _count_lines(blocks: list[bytes]) -> int:
+    """Line ends in ``blocks`` (LF, or CR in a CR-only file)."""
+    return sum(b.count(b"\n") for b in blocks) or sum(b.count(b"\r") for b in blocks)
 
 
 def _parse_body(path: Path, body: str, ncol: int, header: list[str]) -> np.ndarray:
@@ -123,6 +206,13 @@ def _parse_body(path: Path, body: str, ncol: int, header: list[str]) -> np.ndarr
 
 
 def _locate_problem(path: Path, body: str, ncol: int, header: list[str]) -> None:
+    try:
+        _locate_rows(path, body, ncol, header)
+    except csv.Error as err:
+        raise ImportDataError(f"invalid CSV: {err}", path) from None
+
+
+def _locate_rows(path: Path, body: str, ncol: int, header: list[str]) -> None:
     for lineno, row in enumerate(csv.reader(io.StringIO(body)), start=2):
         if not row or (len(row) == 1 and not row[0].strip()):
             if lineno == 2 and not body.strip():

@@ -51,6 +51,8 @@ from mcap.records import (
 from mcap.data_stream import ReadDataStream
 
 from railrec.errors import LockedError, PassageFormatError, RailrecError, SchemaVersionError
+from railrec.files import (check_same_file, keep_identity, open_regular, read_regular,
+                           rewrite_target, same_file)
 from railrec.log import logger
 from railrec.passage import Passage, Signal
 from railrec.schema import (
@@ -78,7 +80,7 @@ ESTIMATE_TOPIC = "/estimates/"
 PROFILE = ""  # no MCAP well-known profile applies; the encoding is protobuf
 MAGIC = b"\x89MCAP0\r\n"
 TMP_PREFIX = ".railrec-tmp-"
-MAX_TIME_NS = 253_402_300_799 * 10**9  # 9999-12-31T23:59:59Z
+MAX_TIME_NS = 2**64 - 1  # MCAP log times are unsigned 64-bit ns: 2554-07-21T23:34:33Z
 
 
 def _railrec_version() -> str:
@@ -381,40 +383,55 @@ class _Writer:
 
 # ================================================================ atomic files
 @contextlib.contextmanager
-def atomic_output(path: str | Path, *, defer: list | None = None) -> Iterator[io.BufferedWriter]:
+def atomic_output(path: str | Path, *, defer: list | None = None,
+                  expect: os.stat_result | None = None) -> Iterator[io.BufferedWriter]:
     """Write to a hidden temp file next to ``path``; fsync and rename into place on success.
 
     On any exception the temp file is removed and an existing ``path`` is untouched.
-    With ``defer`` (a list), the flushed temp file is appended as ``(tmp, path)`` instead of
-    being synced and renamed; :func:`commit_deferred` then makes a whole group durable with
-    one filesystem sync before renaming (the old file stays in place until then).
+    With ``defer`` (a list), the flushed temp file is appended as ``(tmp, path, expect)``
+    instead of being synced and renamed; :func:`commit_deferred` then makes a whole group
+    durable with one filesystem sync before renaming (the old file stays in place until then).
+
+    The rules of :mod:`railrec.files` apply: a symlink is followed (its target is
+    rewritten), a read-only or non-regular existing file is refused, the new file keeps the
+    old one's mode (and owner/group where allowed). ``expect`` (the ``os.fstat`` of the
+    locked file, see :func:`file_lock`): if ``path`` no longer names that file just before
+    the rename (deleted or replaced meanwhile), nothing is renamed and
+    :class:`~railrec.files.FileGoneError` is raised.
     """
-    path = Path(path)
+    path, old = rewrite_target(path)
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
         raise RailrecError("output directory does not exist", directory)
-    if path.is_dir():
-        raise RailrecError("output path is a directory", path)
     tmp = directory / f"{TMP_PREFIX}{path.name}.{os.getpid()}.{time.monotonic_ns()}"
     try:
-        f = open(tmp, "xb")
+        if old is None:
+            f = open(tmp, "xb")
+        else:  # private until it gets the old file's mode
+            f = os.fdopen(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC,
+                                  0o600), "wb")
     except OSError as err:
         raise RailrecError(f"cannot write: {err.strerror}", path) from None
     try:
         yield f
         f.flush()
+        keep_identity(f.fileno(), old)
         if defer is not None:
             f.close()
-            defer.append((tmp, path))
+            defer.append((tmp, path, expect))
             return
         os.fsync(f.fileno())
         f.close()
+        check_same_file(path, expect)
         os.replace(tmp, path)
         _remove_dead_temps(directory, path.name)
     except OSError as err:
         f.close()
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if err.errno == errno.ENOSPC:
+            raise RailrecError("cannot write: the disk is full (no space left on device); "
+                               "nothing was written", path) from None
         raise RailrecError(f"cannot write: {err.strerror or err}", path) from None
     except BaseException:
         f.close()
@@ -467,16 +484,18 @@ def _syncfs(path: Path) -> bool:
         return False
 
 
-def commit_deferred(staged: list[tuple[Path, Path]]) -> None:
+def commit_deferred(staged: list[tuple[Path, Path, "os.stat_result | None"]]) -> list[Path]:
     """Make deferred temp files durable (one ``syncfs`` per filesystem), then rename them.
 
     A crash before the rename leaves the old files intact (and stale temp files that
-    ``railrec batch`` removes); after it, every renamed file is complete on disk.
+    ``railrec batch`` removes); after it, every renamed file is complete on disk. A target
+    that no longer names the file locked when it was staged (deleted or replaced meanwhile)
+    is not renamed onto: its temp file is removed and its path is returned (``gone``).
     """
     if not staged:
-        return
+        return []
     by_dev: dict[int, list[Path]] = {}
-    for tmp, _ in staged:
+    for tmp, *_ in staged:
         by_dev.setdefault(os.stat(tmp).st_dev, []).append(tmp)
     for tmps in by_dev.values():
         if not _syncfs(tmps[0]):
@@ -486,16 +505,24 @@ def commit_deferred(staged: list[tuple[Path, Path]]) -> None:
                     os.fsync(fd)
                 finally:
                     os.close(fd)
-    for tmp, path in staged:
+    gone: list[Path] = []
+    for tmp, path, *rest in staged:
+        expect = rest[0] if rest else None
+        if expect is not None and not same_file(path, expect):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            gone.append(path)
+            continue
         os.replace(tmp, path)
-    for d in {path.parent for _, path in staged}:
+    for d in {path.parent for _, path, *_ in staged}:
         _fsync_dir(d)
     staged.clear()
+    return gone
 
 
-def discard_deferred(staged: list[tuple[Path, Path]]) -> None:
+def discard_deferred(staged: list[tuple[Path, Path, "os.stat_result | None"]]) -> None:
     """Remove deferred temp files that will not be committed."""
-    for tmp, _ in staged:
+    for tmp, *_ in staged:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
     staged.clear()
@@ -515,19 +542,18 @@ def _fsync_dir(directory: Path) -> None:
 
 
 @contextlib.contextmanager
-def file_lock(path: str | Path, timeout_s: float = 60.0) -> Iterator[None]:
+def file_lock(path: str | Path, timeout_s: float = 60.0) -> Iterator[os.stat_result]:
     """Exclusive advisory lock on a passage file (``flock`` on the file itself).
 
     Because rewrites replace the file's inode, the lock is re-taken if the
     path was replaced while waiting. Raises ``LockedError`` after ``timeout_s``.
+    Yields the ``os.fstat`` of the locked file: pass it as ``expect`` to a rewrite so a
+    file deleted meanwhile stays deleted. Regular files only (see :mod:`railrec.files`).
     """
     path = Path(path)
     deadline = time.monotonic() + timeout_s
     while True:
-        try:
-            fd = os.open(path, os.O_RDONLY)
-        except FileNotFoundError:
-            raise PassageFormatError("file not found", path) from None
+        fd = open_regular(path, PassageFormatError)
         try:
             while True:
                 try:
@@ -540,15 +566,17 @@ def file_lock(path: str | Path, timeout_s: float = 60.0) -> Iterator[None]:
                         raise LockedError(f"locked by another process for {timeout_s:g} s",
                                           path) from None
                     time.sleep(0.01)
-            try:
-                same = os.stat(path).st_ino == os.fstat(fd).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                yield
+            held = os.fstat(fd)
+            if same_file(path, held):
+                yield held
                 return
         finally:
             os.close(fd)  # releases the lock
+
+
+def read_file(path: str | Path) -> bytes:
+    """The bytes of a passage file: a regular file only, one-line errors otherwise."""
+    return read_regular(path, PassageFormatError)
 
 
 # ===================================================================== reading
@@ -761,6 +789,10 @@ def _scan(path: Path, data: bytes) -> _Scan:
                                          f"at offset {pos}", path)
             pos = end
     except EndOfFile:
+        if n >= 16 and data[-8:] == MAGIC:  # complete to its closing magic: not truncated
+            raise PassageFormatError(
+                f"corrupt MCAP file: the record at offset {pos} runs past the end of the file "
+                "(a damaged length field; the file is not truncated)", path) from None
         raise PassageFormatError(
             "truncated MCAP file (ends before the footer); `railrec repair` can recover "
             "what it still holds", path) from None
@@ -864,15 +896,7 @@ def read_passage(path: str | Path, *, signals: bool = True, estimates: bool = Tr
     SchemaVersionError — written by a railrec with a newer major format/schema version.
     """
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise PassageFormatError("file not found", path) from None
-    except IsADirectoryError:
-        raise PassageFormatError("is a directory, not a passage file", path) from None
-    except OSError as err:
-        raise PassageFormatError(f"cannot read: {err.strerror}", path) from None
-    scan = _scan(path, data)
+    scan = _scan(path, read_file(path))
     return _passage_from_scan(path, scan, signals=signals, estimates=estimates)
 
 
@@ -886,7 +910,7 @@ def _station_from_json(path: Path, md: Metadata) -> Station:
     station = _STATIONS.get(text) if isinstance(text, str) else None
     if station is None:
         try:
-            station = Station.from_dict(_meta_json(path, md))
+            station = Station.from_dict(_meta_json(path, md), strict_ids=False)
         except RailrecError as err:
             raise PassageFormatError(f"invalid station metadata: {err.message}", path) from None
         if isinstance(text, str):
@@ -911,6 +935,9 @@ def _scan_meta(path: Path, scan: _Scan) -> tuple:
     pmd = meta[META_PASSAGE].metadata
     info: dict[str, Any] = _meta_json(path, meta[META_PASSAGE], "info_json") \
         if "info_json" in pmd else {}
+    if not isinstance(info, dict):
+        raise PassageFormatError("metadata 'railrec.passage': info_json must be a JSON object, "
+                                 f"got {type(info).__name__}", path)
     try:
         info["start_time_ns"] = int(pmd["start_time_ns"])
     except (KeyError, ValueError):
@@ -922,6 +949,9 @@ def _scan_meta(path: Path, scan: _Scan) -> tuple:
     if META_TRUTH in meta:
         _check_version(path, meta[META_TRUTH], "schema_version")
         truth = _meta_json(path, meta[META_TRUTH])
+        if not isinstance(truth, dict):
+            raise PassageFormatError("metadata 'railrec.truth': json must be a JSON object, "
+                                     f"got {type(truth).__name__}", path)
     provenance: dict[str, dict[str, Any]] = {}
     for md in scan.metadata:
         if md.name.startswith(META_PROVENANCE):
@@ -1136,10 +1166,12 @@ def write_passage(passage: Passage, path: str | Path, *, compression: str = "zst
         raise ValueError(f"{block_samples=} must be >= 1")
     path = Path(path)
     for t, what in [(passage.start_time_ns, "start time")] + [
-            (s.t0_ns, f"start of signal {s.sensor.id!r}") for s in passage.signals]:
+            (s.t0_ns, f"start of signal {s.sensor.id!r}") for s in passage.signals] + [
+            (s.t0_ns + max(len(s.samples) - 1, 0) * 1e9 / s.fs, f"end of signal {s.sensor.id!r}")
+            for s in passage.signals]:
         if not 0 <= t <= MAX_TIME_NS:
-            raise RailrecError(f"{what} {t} ns is outside 1970..9999 (MCAP times are unsigned "
-                               "ns since the Unix epoch)", path)
+            raise RailrecError(f"{what} {t:.0f} ns is outside 1970..2554-07-21 (MCAP times are "
+                               "unsigned 64-bit ns since the Unix epoch)", path)
     with atomic_output(path) as f:
         w = _Writer(f, compression=compression, chunk_size=chunk_size)
         w.start(f"railrec {_railrec_version()}")
@@ -1219,12 +1251,15 @@ def raw_digest(scan: _Scan) -> str:
 
 def replace_many(path: str | Path, updates: Mapping[str, tuple[Mapping[str, Any], Mapping[str, Any]]],
                  *, lock_timeout_s: float = 60.0, lock: bool = True,
-                 scan: "_Scan | None" = None, defer: list | None = None) -> None:
+                 scan: "_Scan | None" = None, defer: list | None = None,
+                 expect: os.stat_result | None = None) -> None:
     """Replace the estimates of several analyzers in one rewrite (see :func:`append_estimates`).
 
     ``lock=False`` when the caller already holds :func:`file_lock` (then ``scan`` may be the
     caller's scan of the current file content); ``defer`` as in :func:`atomic_output`
     (only with ``lock=False``: the caller holds the lock until :func:`commit_deferred`).
+    ``expect``: with ``lock=False``, what the caller's :func:`file_lock` yielded; the file
+    is not written back if it was deleted or replaced meanwhile (``FileGoneError``).
     """
     if defer is not None and lock:
         raise ValueError("defer requires lock=False (hold the lock until the commit)")
@@ -1235,9 +1270,11 @@ def replace_many(path: str | Path, updates: Mapping[str, tuple[Mapping[str, Any]
         if not name or "/" in name:
             raise ValueError(f"invalid analyzer name {name!r}")
     ctx = file_lock(path, timeout_s=lock_timeout_s) if lock else contextlib.nullcontext()
-    with ctx:
+    with ctx as held:
+        if lock:
+            expect = held
         if scan is None or lock:
-            scan = _scan(path, path.read_bytes())
+            scan = _scan(path, read_file(path))
         if not scan.complete:
             raise PassageFormatError("incomplete MCAP file", path)
         meta_names = {m.name for m in scan.metadata}
@@ -1245,10 +1282,14 @@ def replace_many(path: str | Path, updates: Mapping[str, tuple[Mapping[str, Any]
             raise PassageFormatError("not a railrec passage: missing railrec metadata", path)
         passage_md = next(m for m in scan.metadata if m.name == META_PASSAGE)
         _check_version(path, passage_md, "format_version")
-        start_ns = int(passage_md.metadata.get("start_time_ns", "0"))
+        try:
+            start_ns = int(passage_md.metadata.get("start_time_ns", "0"))
+        except ValueError:
+            raise PassageFormatError("metadata 'railrec.passage': invalid start_time_ns",
+                                     path) from None
         dropped_prefixes = tuple(f"{ESTIMATE_TOPIC}{a}/" for a in updates)
         drop_ids = {cid for cid, ch in scan.channels.items() if ch.topic.startswith(dropped_prefixes)}
-        with atomic_output(path, defer=defer) as f:
+        with atomic_output(path, defer=defer, expect=expect) as f:
             w = _Writer(f)
             w.start(scan.header.library if scan.header else f"railrec {_railrec_version()}")
             for kind, i in scan.order:
@@ -1291,7 +1332,7 @@ def replace_many(path: str | Path, updates: Mapping[str, tuple[Mapping[str, Any]
 def raw_message_bytes(path: str | Path) -> dict[str, list[tuple[int, bytes]]]:
     """All raw sensor messages as {topic: [(log_time, data), ...]} (for integrity checks)."""
     path = Path(path)
-    scan = _scan(path, path.read_bytes())
+    scan = _scan(path, read_file(path))
     out: dict[str, list[tuple[int, bytes]]] = {}
     for chunk, _ in scan.chunks:
         for rec in _chunk_records(path, chunk):
@@ -1305,7 +1346,7 @@ def raw_message_bytes(path: str | Path) -> dict[str, list[tuple[int, bytes]]]:
 def channel_topics(path: str | Path) -> dict[str, dict[str, Any]]:
     """Channels of a file from its summary: {topic: {"schema", "encoding", "messages", "metadata"}}."""
     path = Path(path)
-    scan = _scan(path, path.read_bytes())
+    scan = _scan(path, read_file(path))
     counts: dict[int, int] = {}
     for _, indexes in scan.chunks:
         for idx in indexes:

@@ -15,12 +15,14 @@ The output is written crash-safely (temporary file in the same directory,
 from __future__ import annotations
 
 import io
+import os
 import struct
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 from railrec.errors import RailrecError
+from railrec.files import open_regular
 from railrec.log import logger
 
 #: MCAP magic bytes at the start and the end of every file.
@@ -181,8 +183,9 @@ def repair(path: str | Path, out: str | Path | None = None, *, overwrite: bool =
 
     Raises
     ------
-    RepairError — the input does not exist or is not an MCAP file, or ``out`` is the input
-        and ``overwrite`` is False
+    RepairError — the input does not exist, is not a regular file or not an MCAP file, no
+        channel record survives (nothing is written then), or ``out`` is the input and
+        ``overwrite`` is False
     """
     from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
     from mcap.records import (Attachment, Channel, Chunk, DataEnd, Footer, Header, Message,
@@ -194,15 +197,19 @@ def repair(path: str | Path, out: str | Path | None = None, *, overwrite: bool =
 
     src = Path(path)
     dst = default_output(src) if out is None else Path(out)
-    if not src.is_file():
-        raise RepairError("no such file", src)
-    if dst.resolve() == src.resolve() and not overwrite:
+    fd = open_regular(src, RepairError, missing="no such file")
+    try:
+        same = dst.resolve() == src.resolve()
+    except (OSError, RuntimeError):
+        same = False
+    if same and not overwrite:
+        os.close(fd)
         raise RepairError(f"output {str(dst)!r} is the input; pass overwrite=True (CLI: "
                           f"--in-place) to replace it", src)
-    size = src.stat().st_size
+    size = os.fstat(fd).st_size
     report = RepairReport(input=str(src), output=str(dst), bytes_total=size)
 
-    with open(src, "rb") as f:
+    with os.fdopen(fd, "rb") as f:
         if f.read(len(MAGIC)) != MAGIC:
             raise RepairError("not an MCAP file (bad magic bytes)", src)
         f.seek(0)
@@ -304,6 +311,10 @@ def repair(path: str | Path, out: str | Path | None = None, *, overwrite: bool =
                                      f"{str(err) or type(err).__name__}")
                 if not reached_end and report.reason is None:
                     report.reason = "no data-end record (recording did not finish)"
+            if report.channels_saved == 0:  # an empty file would only hide the damage
+                raise RepairError("nothing to recover: no channel record survives"
+                                  + (f" ({report.reason})" if report.reason else "")
+                                  + "; nothing written", src)
             writer.finish()
 
     report.intact = reached_end and report.reason is None

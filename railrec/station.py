@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Literal, Mapping, get_args
 
 from railrec.errors import StationError
+from railrec.files import read_regular
 
 Kind = Literal["load_cell", "strain_gauge", "fbg"]
 Rail = Literal["left", "right"]
@@ -44,6 +45,8 @@ _SENSOR_REQUIRED = ("id", "kind", "position_m", "rail", "unit")
 _SENSOR_OPTIONAL = ("gauge_factor", "fbg_wavelength_nm", "fbg_strain_optic")
 _OPTIONAL_RANGE = {"gauge_factor": (0.0, math.inf), "fbg_wavelength_nm": (0.0, math.inf),
                    "fbg_strain_optic": (-1.0, 1.0)}  # open intervals
+#: largest station file read (a station of 100 000 sensors is ~15 MB of TOML)
+MAX_STATION_BYTES = 64 << 20
 _TOP_REQUIRED = ("name", "sensor")
 _TOP_OPTIONAL = ("sleeper_pitch_m", "sleeper_origin_m", "track")
 
@@ -71,6 +74,9 @@ class Sensor:
     fbg_strain_optic: float = 0.22
 
     def __post_init__(self) -> None:
+        if not isinstance(self.id, str) or _unsafe_text(self.id):
+            raise StationError(f"sensor id {self.id!r} must be a string without control "
+                               "characters")
         if self.kind not in KINDS:
             raise StationError(f"sensor {self.id!r}: kind={self.kind!r} is not one of {KINDS}")
         if self.rail not in RAILS:
@@ -110,6 +116,9 @@ class Station:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "sensors", tuple(self.sensors))
+        if not isinstance(self.name, str) or _unsafe_text(self.name):
+            raise StationError(f"station name {self.name!r} must be a string without control "
+                               "characters")
         if not self.sensors:
             raise StationError("station has no [[sensor]]")
         seen: set[str] = set()
@@ -146,10 +155,15 @@ class Station:
         return d
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], path: str | Path | None = None) -> "Station":
-        """Build a station from a parsed TOML/JSON mapping, strictly validated."""
+    def from_dict(cls, data: Mapping[str, Any], path: str | Path | None = None, *,
+                  strict_ids: bool = True) -> "Station":
+        """Build a station from a parsed TOML/JSON mapping, strictly validated.
+
+        ``strict_ids=False`` (stations stored in passage files written before the id rule)
+        accepts any id without control characters, '/' or outer spaces.
+        """
         try:
-            return _station_from_dict(data)
+            return _station_from_dict(data, strict_ids)
         except StationError as err:
             raise StationError(err.message, path) from None
 
@@ -191,7 +205,28 @@ def _number(value: Any, where: str) -> float:
     return float(value)
 
 
-def _station_from_dict(data: Mapping[str, Any]) -> Station:
+#: what a sensor id may contain (SPEC "Station file": ids are identifiers, used as CSV
+#: column names and in channel topics ``/sensors/<id>``)
+ID_RULE = ("1-128 letters, digits and the characters _ - . + : (no spaces, control "
+           "characters, '/' or ','; not 'time_s')")
+_ID_PUNCT = frozenset("_-.+:")
+
+
+def is_sensor_id(sid: str) -> bool:
+    """True if ``sid`` is a valid sensor id of a station file (see :data:`ID_RULE`)."""
+    return (0 < len(sid) <= 128 and sid != "time_s"
+            and all(c.isalnum() or c in _ID_PUNCT for c in sid))
+
+
+def _unsafe_text(text: str) -> bool:
+    """Control (Cc), format (Cf: bidi overrides, ...), separator-line/paragraph or surrogate
+    characters: text that could rewrite a terminal or a log line when printed."""
+    import unicodedata
+
+    return any(unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp", "Cs") for c in text)
+
+
+def _station_from_dict(data: Mapping[str, Any], strict_ids: bool = True) -> Station:
     if not isinstance(data, Mapping):
         raise StationError("station must be a table")
     for key in data:
@@ -203,6 +238,8 @@ def _station_from_dict(data: Mapping[str, Any]) -> Station:
     name = data["name"]
     if not isinstance(name, str) or not name:
         raise StationError(f"'name' must be a non-empty string, got {name!r}")
+    if _unsafe_text(name):
+        raise StationError(f"key 'name' = {name!r} contains a control character")
     raw_sensors = data["sensor"]
     if not isinstance(raw_sensors, list) or not raw_sensors:
         raise StationError("'sensor' must be a non-empty array of tables ([[sensor]])")
@@ -222,6 +259,10 @@ def _station_from_dict(data: Mapping[str, Any]) -> Station:
         sid = raw["id"]
         if not isinstance(sid, str) or not sid or sid.strip() != sid or "/" in sid or sid == "time_s":
             raise StationError(f"{where}: key 'id' must be a non-empty string without '/' or spaces, got {sid!r}")
+        if _unsafe_text(sid):
+            raise StationError(f"{where}: key 'id' = {sid!r} contains a control character")
+        if strict_ids and not is_sensor_id(sid):
+            raise StationError(f"{where}: key 'id' = {sid!r} is not an identifier ({ID_RULE})")
         where = f"sensor {sid!r}"
         for key in ("kind", "rail", "unit"):
             if not isinstance(raw[key], str):
@@ -251,10 +292,11 @@ def _station_from_dict(data: Mapping[str, Any]) -> Station:
                     raise StationError(f"{where}: key {key!r} = {kwargs[key]!r} must be in "
                                        f"({lo:g}, {hi:g})")
         sensors.append(Sensor(**kwargs))
-    ids = [s.id for s in sensors]
-    for sid in ids:
-        if ids.count(sid) > 1:
+    seen: set[str] = set()
+    for sid in (s.id for s in sensors):
+        if sid in seen:
             raise StationError(f"duplicate sensor id {sid!r} (key 'id')")
+        seen.add(sid)
     kwargs2: dict[str, Any] = {}
     for key in ("sleeper_pitch_m", "sleeper_origin_m"):
         if key in data:
@@ -290,10 +332,9 @@ def load_station(path: str | Path) -> Station:
     """
     p = Path(path)
     try:
-        text = p.read_bytes().decode("utf-8")
-    except FileNotFoundError:
-        raise StationError("station file not found", p) from None
-    except (OSError, UnicodeDecodeError) as err:
+        text = read_regular(p, StationError, what="station file",
+                            limit=MAX_STATION_BYTES).decode("utf-8")
+    except UnicodeDecodeError as err:
         raise StationError(f"cannot read station file: {err}", p) from None
     try:
         data = tomllib.loads(text)

@@ -1,0 +1,207 @@
+"""The files railrec reads and rewrites: regular files only, rewrites that keep identity.
+
+Reading (:func:`open_regular`, :func:`read_regular`): a path must name a regular file
+(after following symlinks). A FIFO, a device (``/dev/zero``), a socket or a directory
+named ``*.mcap`` is a one-line error, never a hang; the open uses ``O_NONBLOCK`` so a
+FIFO without a writer cannot block. Missing files, broken symlinks, symlink loops and
+permission errors have their own messages.
+
+Rewriting (:func:`rewrite_target`, :func:`keep_identity`), used by
+:func:`railrec.mcapio.atomic_output` and every other crash-safe write:
+
+- a **symlink** is followed: the target is rewritten (temp file in the target's
+  directory, renamed over the target) and the link stays a link;
+- a **read-only** file (no write permission bit at all, e.g. 0444, or not writable by
+  this user) is refused: a rewrite would otherwise replace a file its owner protected;
+- the new file gets the old one's **mode**, and its **owner and group** where the
+  process may set them (root; or the group, for a member of it);
+- **hard links** are split: the rename gives the path a new inode, the other names
+  keep the old content (a hard-linked snapshot stays a snapshot); logged as a warning;
+- a file **deleted or replaced** while its writer held the lock is not brought back:
+  :func:`same_file` compares ``st_dev``/``st_ino`` just before the rename.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import stat
+from pathlib import Path
+from typing import Callable
+
+from railrec.errors import RailrecError
+
+ErrorType = Callable[..., RailrecError]
+
+
+class FileGoneError(RailrecError):
+    """The file was deleted or replaced by another one while railrec was rewriting it."""
+
+
+#: the message of :class:`FileGoneError` (batch outcomes of such files carry it too)
+GONE = ("gone: the file was deleted or replaced while railrec held its lock; the new "
+        "content is discarded, the path is left as it is")
+
+
+def kind_of(mode: int) -> str:
+    """Human name of a non-regular file type (``a FIFO``, ``a directory``, ...)."""
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode):
+        return "a character device"
+    if stat.S_ISBLK(mode):
+        return "a block device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    if stat.S_ISREG(mode):
+        return "a regular file"
+    return "not a regular file"
+
+
+def _missing_message(path: str, what: str) -> str:
+    if os.path.islink(path):
+        return f"broken symlink (its target {os.readlink(path)!r} does not exist)"
+    return f"{what} not found"
+
+
+def open_regular(path: str | Path, error: ErrorType = RailrecError, *,
+                 what: str = "file", missing: str | None = None) -> int:
+    """Open ``path`` read-only and return the fd; a regular file only (one-line errors).
+
+    Parameters
+    ----------
+    path : str or Path — the file (symlinks are followed)
+    error : RailrecError subclass — the error type to raise (``error(message, path)``)
+    what : str — the noun of the "not found" message ("file", "CSV file", ...)
+    missing : str, optional — the whole message for a path that does not exist
+    """
+    p = os.fspath(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        if missing is not None and not os.path.islink(p):
+            raise error(missing, path) from None
+        raise error(_missing_message(p, what), path) from None
+    except PermissionError:
+        raise error("permission denied (cannot read the file)", path) from None
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise error("symlink loop (too many levels of symbolic links)", path) from None
+        if err.errno == errno.ENOTDIR:
+            raise error(f"{what} not found (a parent is not a directory)", path) from None
+        raise error(f"cannot read: {err.strerror or err}", path) from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            if stat.S_ISDIR(st.st_mode):
+                raise error("is a directory, not a file", path)
+            raise error(f"not a regular file: it is {kind_of(st.st_mode)}", path)
+        return fd
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def read_regular(path: str | Path, error: ErrorType = RailrecError, *, what: str = "file",
+                 missing: str | None = None, limit: int | None = None) -> bytes:
+    """All bytes of a regular file (see :func:`open_regular`); ``limit`` bounds its size."""
+    fd = open_regular(path, error, what=what, missing=missing)
+    with os.fdopen(fd, "rb") as f:
+        try:
+            if limit is not None and os.fstat(fd).st_size > limit:
+                raise error(f"file is larger than {limit} bytes", path)
+            return f.read()
+        except OSError as err:
+            raise error(f"cannot read: {err.strerror or err}", path) from None
+
+
+def rewrite_target(path: str | Path, error: ErrorType = RailrecError
+                   ) -> tuple[Path, os.stat_result | None]:
+    """Where a crash-safe write of ``path`` goes, and the stat of the file it replaces.
+
+    Follows a symlink to its target (the link is kept). Refuses a non-regular existing
+    target and a read-only one. Returns ``(real_path, stat or None if it does not exist)``.
+    """
+    path = Path(path)
+    real = path
+    if path.is_symlink():
+        try:
+            real = Path(os.path.realpath(path, strict=True))
+        except FileNotFoundError:
+            raise error(_missing_message(str(path), "file") + "; not written", path) from None
+        except OSError as err:
+            if err.errno == errno.ELOOP:
+                raise error("symlink loop (too many levels of symbolic links); not written",
+                            path) from None
+            raise error(f"cannot resolve the symlink: {err.strerror or err}", path) from None
+    try:
+        st = os.stat(real)
+    except FileNotFoundError:
+        return real, None
+    except OSError as err:
+        raise error(f"cannot write: {err.strerror or err}", path) from None
+    if stat.S_ISDIR(st.st_mode):
+        raise error("output path is a directory", path)
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"not a regular file: it is {kind_of(st.st_mode)}; not written", path)
+    if not st.st_mode & 0o222 or not os.access(real, os.W_OK):
+        raise error(f"read-only file (mode {stat.S_IMODE(st.st_mode):04o}, owner uid "
+                    f"{st.st_uid}): not rewritten; make it writable (chmod u+w) to let "
+                    "railrec change it", path)
+    if st.st_nlink > 1:
+        from railrec.log import logger
+
+        logger.warning("%s has %d hard links: the rewrite replaces this name only, the other "
+                       "links keep the old content", path, st.st_nlink)
+    return real, st
+
+
+def keep_identity(fd: int, old: os.stat_result | None) -> None:
+    """Give the new file (open as ``fd``) the mode, owner and group of the file it replaces.
+
+    Owner and group are set where the process may (root; the group for a member); the
+    mode always (set last: ``chown`` clears set-id bits).
+    """
+    if old is None:
+        return
+    if (old.st_uid, old.st_gid) != (os.geteuid(), os.getegid()):
+        try:
+            os.fchown(fd, old.st_uid, old.st_gid)
+        except PermissionError:
+            try:
+                os.fchown(fd, -1, old.st_gid)
+            except PermissionError:
+                pass
+    os.fchmod(fd, stat.S_IMODE(old.st_mode))
+
+
+def keep_identity_of(path: str | Path, old: os.stat_result | None) -> None:
+    """:func:`keep_identity` for a file given by path (a finished temp file)."""
+    if old is None:
+        return
+    fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    try:
+        keep_identity(fd, old)
+    finally:
+        os.close(fd)
+
+
+def same_file(path: str | Path, expect: os.stat_result) -> bool:
+    """True if ``path`` still names the file ``expect`` describes (same device and inode)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return False
+    return (st.st_dev, st.st_ino) == (expect.st_dev, expect.st_ino)
+
+
+def check_same_file(path: str | Path, expect: os.stat_result | None) -> None:
+    """Raise :class:`FileGoneError` if ``path`` no longer names the locked file ``expect``."""
+    if expect is not None and not same_file(path, expect):
+        raise FileGoneError(GONE, path)
+
+
+__all__ = ["GONE", "FileGoneError", "check_same_file", "keep_identity", "keep_identity_of", "kind_of", "open_regular",
+           "read_regular", "rewrite_target", "same_file"]
