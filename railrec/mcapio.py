@@ -426,7 +426,7 @@ def atomic_output(path: str | Path, *, defer: list | None = None,
         os.replace(tmp, path)
         _remove_dead_temps(directory, path.name)
     except OSError as err:
-        f.close()
+        _close_quietly(f)
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         if err.errno == errno.ENOSPC:
@@ -434,11 +434,18 @@ def atomic_output(path: str | Path, *, defer: list | None = None,
                                "nothing was written", path) from None
         raise RailrecError(f"cannot write: {err.strerror or err}", path) from None
     except BaseException:
-        f.close()
+        _close_quietly(f)
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
     _fsync_dir(directory)
+
+
+def _close_quietly(f: io.BufferedWriter) -> None:
+    """Close a temp file that is being discarded (its buffered bytes may not fit: ENOSPC;
+    the descriptor is closed all the same)."""
+    with contextlib.suppress(OSError):
+        f.close()
 
 
 def _remove_dead_temps(directory: Path, name: str) -> None:
@@ -792,7 +799,7 @@ def _scan(path: Path, data: bytes) -> _Scan:
         if n >= 16 and data[-8:] == MAGIC:  # complete to its closing magic: not truncated
             raise PassageFormatError(
                 f"corrupt MCAP file: the record at offset {pos} runs past the end of the file "
-                "(a damaged length field; the file is not truncated)", path) from None
+                "(a damaged length field: the file ends with its closing magic)", path) from None
         raise PassageFormatError(
             "truncated MCAP file (ends before the footer); `railrec repair` can recover "
             "what it still holds", path) from None
@@ -810,9 +817,22 @@ def _check_summary_crc(path: Path, data: bytes, footer: Footer) -> None:
         raise PassageFormatError("corrupt MCAP file: summary CRC mismatch", path)
 
 
+#: largest uncompressed chunk read (railrec writes ~1 MiB chunks): a damaged size field
+#: must not make the reader allocate gigabytes
+MAX_CHUNK_BYTES = 1 << 30
+
+
 def _decompress(path: Path, chunk: Chunk) -> bytes:
+    if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+        raise PassageFormatError(f"corrupt MCAP chunk: uncompressed size "
+                                 f"{chunk.uncompressed_size} > {MAX_CHUNK_BYTES} bytes", path)
     try:
         if chunk.compression == "zstd":
+            declared = zstandard.frame_content_size(chunk.data)
+            if declared >= 0 and declared != chunk.uncompressed_size:
+                raise PassageFormatError(
+                    f"corrupt MCAP chunk: its zstd frame holds {declared} bytes, the chunk "
+                    f"record says {chunk.uncompressed_size}", path)
             raw = zstandard.ZstdDecompressor().decompress(chunk.data,
                                                         max_output_size=chunk.uncompressed_size)
         elif chunk.compression == "lz4":
@@ -823,8 +843,12 @@ def _decompress(path: Path, chunk: Chunk) -> bytes:
             raw = chunk.data
         else:
             raise PassageFormatError(f"unsupported chunk compression {chunk.compression!r}", path)
-    except zstandard.ZstdError as err:
-        raise PassageFormatError(f"corrupt MCAP chunk: {err}", path) from None
+    except (zstandard.ZstdError, RuntimeError, MemoryError) as err:  # lz4: RuntimeError
+        raise PassageFormatError(f"corrupt MCAP chunk: {err or type(err).__name__}",
+                                 path) from None
+    if len(raw) != chunk.uncompressed_size and chunk.compression:
+        raise PassageFormatError(f"corrupt MCAP chunk: {len(raw)} bytes uncompressed, the "
+                                 f"chunk record says {chunk.uncompressed_size}", path)
     if chunk.uncompressed_crc and zlib.crc32(raw) != chunk.uncompressed_crc:
         raise PassageFormatError("corrupt MCAP chunk: CRC mismatch", path)
     return raw
@@ -1282,6 +1306,7 @@ def replace_many(path: str | Path, updates: Mapping[str, tuple[Mapping[str, Any]
             raise PassageFormatError("not a railrec passage: missing railrec metadata", path)
         passage_md = next(m for m in scan.metadata if m.name == META_PASSAGE)
         _check_version(path, passage_md, "format_version")
+        _scan_meta(path, scan)  # a passage that does not read back is not rewritten
         try:
             start_ns = int(passage_md.metadata.get("start_time_ns", "0"))
         except ValueError:

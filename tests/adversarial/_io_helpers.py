@@ -118,68 +118,48 @@ def delete_while_locked(args: list, watch: Path, delete: list[Path],
     return None
 
 
-@contextlib.contextmanager
-def world_dir():
-    """A temp directory every user can enter (pytest's tmp_path is private to root)."""
-    d = Path(tempfile.mkdtemp(prefix="railrec-adv-", dir="/tmp"))
-    os.chmod(d, 0o777)
-    try:
-        yield d
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
+#: run a command as root without the capabilities that bypass file permissions, so that
+#: a 0000-mode file is unreadable (the interpreter under /root stays reachable)
+NO_DAC = ["setpriv", "--bounding-set=-dac_override,-dac_read_search"]
 
 
-def run_cli_as(uid: int, args: list[str], timeout: float = 120) -> tuple[int, str]:
-    """Run ``railrec.cli.main`` with ``args`` in a forked child with uid/gid ``uid``.
+def can_drop_dac() -> bool:
+    return os.geteuid() == 0 and shutil.which("setpriv") is not None
 
-    The interpreter lives under /root (not reachable by other users), so the child is a
-    fork of this process that drops its privileges for real (setgroups/setgid/setuid)
-    before running the CLI. Returns (exit code, stderr).
-    """
-    import sys
 
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child
-        code = 70
-        try:
-            os.close(r)
-            os.dup2(w, 2)
-            sys.stderr = os.fdopen(w, "w", buffering=1)  # not pytest's capture
-            sys.stdout = open(os.devnull, "w")
-            os.setgroups([])
-            os.setgid(uid)
-            os.setuid(uid)
-            from railrec.cli import main
+def run_without_dac(args: list, timeout: float = 300) -> subprocess.CompletedProcess:
+    """``args`` (a full command line) as root without CAP_DAC_OVERRIDE/READ_SEARCH."""
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    return subprocess.run(NO_DAC + [str(a) for a in args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
 
-            sys.argv = ["railrec", *args]
-            try:
-                main()
-                code = 0
-            except SystemExit as e:
-                code = e.code if isinstance(e.code, int) else 1
-        except BaseException:  # noqa: BLE001 - report anything on stderr
-            import traceback
 
-            traceback.print_exc()
-            code = 71
-        finally:
-            sys.stderr.flush()
-            os._exit(code)
-    os.close(w)
-    chunks = []
-    deadline = time.monotonic() + timeout
-    with os.fdopen(r, "rb") as f:
-        while True:
-            b = f.read(65536)
-            if not b:
-                break
-            chunks.append(b)
-            if time.monotonic() > deadline:
-                os.kill(pid, signal.SIGKILL)
-                break
-    _, status = os.waitpid(pid, 0)
-    return os.waitstatus_to_exitcode(status), b"".join(chunks).decode(errors="replace")
+def rewrite_metadata(src: Path, dst: Path, name: str, update) -> None:
+    """Copy a passage record by record with the mcap library; ``update(d)`` changes the
+    string map of the metadata record ``name`` in place."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        metas = list(reader.iter_metadata())
+        msgs = list(reader.iter_messages())
+    with open(dst, "wb") as out:
+        w = Writer(out)
+        w.start(profile="", library="test")
+        sid = {k: w.register_schema(s.name, s.encoding, s.data)
+               for k, s in summary.schemas.items()}
+        cid = {k: w.register_channel(c.topic, c.message_encoding, sid[c.schema_id],
+                                     dict(c.metadata)) for k, c in summary.channels.items()}
+        for md in metas:
+            d = dict(md.metadata)
+            if md.name == name:
+                update(d)
+            w.add_metadata(md.name, d)
+        for _, ch, m in msgs:
+            w.add_message(cid[ch.id], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
 
 
 def is_root() -> bool:
