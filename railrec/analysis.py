@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Literal, Mapping, get_args, get_origin
 
 from railrec.errors import AnalyzerError, ConfigError, RailrecError
-from railrec.files import GONE, FileGoneError, check_same_file
+from railrec.files import GONE, FileGoneError, check_same_file, rewrite_target
 from railrec.log import logger
 
 if TYPE_CHECKING:  # numpy-backed; imported lazily so that light commands start fast
@@ -461,6 +461,7 @@ class Pipeline:
         run, fresh = self.plan(meta, raw, force=force)
         if not run:
             return AnalyzeOutcome(str(path), "skipped", [], fresh)
+        rewrite_target(path, warn=False)  # refuse a read-only file before analyzing, not after
         passage = mcapio._passage_from_scan(path, scan, signals=True, estimates=False)
         passage.estimates, passage.provenance = meta.estimates, meta.provenance  # decoded once
         errors: dict[str, str] = {}

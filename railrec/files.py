@@ -117,12 +117,13 @@ def read_regular(path: str | Path, error: ErrorType = RailrecError, *, what: str
             raise error(f"cannot read: {err.strerror or err}", path) from None
 
 
-def rewrite_target(path: str | Path, error: ErrorType = RailrecError
+def rewrite_target(path: str | Path, error: ErrorType = RailrecError, *, warn: bool = True
                    ) -> tuple[Path, os.stat_result | None]:
     """Where a crash-safe write of ``path`` goes, and the stat of the file it replaces.
 
     Follows a symlink to its target (the link is kept). Refuses a non-regular existing
     target and a read-only one. Returns ``(real_path, stat or None if it does not exist)``.
+    ``warn``: log a warning for a hard-linked file (off for a pre-check).
     """
     path = Path(path)
     real = path
@@ -150,7 +151,7 @@ def rewrite_target(path: str | Path, error: ErrorType = RailrecError
         raise error(f"read-only file (mode {stat.S_IMODE(st.st_mode):04o}, owner uid "
                     f"{st.st_uid}): not rewritten; make it writable (chmod u+w) to let "
                     "railrec change it", path)
-    if st.st_nlink > 1:
+    if st.st_nlink > 1 and warn:
         from railrec.log import logger
 
         logger.warning("%s has %d hard links: the rewrite replaces this name only, the other "
