@@ -79,6 +79,10 @@ def iter_passage_files(root: str | Path) -> Iterator[str]:
         yield root
         return
     if not os.path.isdir(root):
+        if os.path.lexists(root):  # a FIFO, a device, a broken link: say what it is
+            from railrec.files import open_regular
+
+            os.close(open_regular(root, BatchError))
         raise BatchError("no such archive directory", root)
     stack = [root]
     while stack:

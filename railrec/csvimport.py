@@ -123,7 +123,8 @@ def read_csv(path: str | Path, station: Station, *, start_time_ns: int | None = 
     signals = []
     for sensor in station.sensors:
         j = column[sensor.id]
-        samples = values[:, j] * sensor.to_si
+        with np.errstate(over="ignore"):  # an overflow to inf is reported just below
+            samples = values[:, j] * sensor.to_si
         over = np.flatnonzero(~(np.abs(samples) <= MAX_SAMPLE_SI))
         if over.size:
             i = int(over[0])

@@ -58,10 +58,9 @@ def test_special_files_are_one_line_errors(specials, command, name):
 
 
 def test_batch_on_a_fifo_and_dev_zero(specials):
-    res = run("batch", specials / "fifo.mcap", specials / "zero.mcap", "--with", "tda",
-              "--no-progress", timeout=HANG_S)
-    assert res.returncode != 0
-    assert "Traceback" not in res.stderr
+    for name in ("fifo.mcap", "zero.mcap"):
+        res = run("batch", specials / name, "--with", "tda", "--no-progress", timeout=HANG_S)
+        one_line_error(res, EXPECT[name])  # main: "no such archive directory"
     # the archive walk of a directory skips them (not regular files): nothing to do, no hang
     res = run("batch", specials, "--with", "tda", "--no-progress", timeout=HANG_S)
     assert "Traceback" not in res.stderr, res.stderr
