@@ -13,6 +13,7 @@ source spends making them is measured and subtracted (reported as well).
 
     python bench/bench_record.py                       # 2 h of stream
     python bench/bench_record.py --hours 24            # a day (long)
+    python bench/bench_record.py --latency [--jobs 2]  # real time: passage -> catalog delay
 """
 
 from __future__ import annotations
@@ -157,5 +158,115 @@ def main() -> None:
     print(json.dumps(out))
 
 
-if __name__ == "__main__":
+if __name__ == "__main__" and "--latency" not in sys.argv:
     main()
+
+
+# ------------------------------------------------------------------ real-time latency
+class PacedSource(Source):
+    """Live-like: sample times are wall-clock times; blocks of 50 ms at the stream's pace."""
+
+    scheme = "paced"
+
+    def __init__(self, st, plan, gap_s=12.0, seed=1):
+        super().__init__("paced:", st)
+        rng = np.random.default_rng(seed)
+        self.tpl = [t for t, _ in plan]
+        power = np.mean([np.mean(t ** 2) for t in self.tpl])
+        sigma = np.sqrt(power / 10 ** 1.2)
+        pieces, self.trains, i = [], [], int(gap_s * FS)
+        pieces.append(rng.normal(0, sigma, (len(st.sensors), i)))
+        for (tp, label) in plan:
+            pieces.append(tp + rng.normal(0, sigma, tp.shape))
+            self.trains.append((i, i + tp.shape[1], label))
+            i += tp.shape[1]
+            g = rng.normal(0, sigma, (len(st.sensors), int(gap_s * FS)))
+            pieces.append(g)
+            i += g.shape[1]
+        self.data = np.concatenate(pieces, axis=1)
+        self._stop = False
+        self.t_wall0 = None
+
+    def blocks(self):
+        ch = tuple(s.id for s in self.station.sensors)
+        n = int(0.05 * FS)
+        self.t_wall0 = time.time()
+        t0_ns = int(self.t_wall0 * 1e9)
+        for i in range(0, self.data.shape[1], n):
+            due = self.t_wall0 + min(i + n, self.data.shape[1]) / FS
+            while not self._stop and time.time() < due:
+                time.sleep(min(0.01, max(0.0, due - time.time())))
+            if self._stop:
+                return
+            yield Block(ch, FS, t0_ns, i, self.data[:, i:i + n])
+
+    def close(self):
+        self._stop = True
+
+
+def latency(jobs: int, names: list[str]) -> None:
+    import sqlite3
+    import threading
+
+    from railrec.simulate import simulate
+    from railrec.stream.recorder import record
+    from railrec.mcapio import read_passage
+
+    st = bench_station()
+    plan = []
+    for veh, train, v, d in [("manchester", None, 20.0, 1), ("manchester", None, 80.0, -1),
+                             (None, "chapter4", 40.0, 1), ("manchester", None, 10.0, -1),
+                             ("manchester", None, 5.0, 1)]:
+        p = simulate(veh or "manchester", train=train, speed_mps=v, direction=d, layout=st, fs=FS)
+        plan.append((np.stack([s.samples for s in p.signals]), f"{train or veh} {v:g} m/s"))
+    src = PacedSource(st, plan)
+    seen: dict[str, float] = {}
+    stop = threading.Event()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cat = Path(tmp) / "cat.db"
+
+        def poll():
+            while not stop.is_set():
+                if cat.exists():
+                    try:
+                        con = sqlite3.connect(f"file:{cat}?mode=ro", uri=True, timeout=0.1)
+                        rows = con.execute("SELECT path, COUNT(DISTINCT analyzer) FROM estimates "
+                                           "GROUP BY path").fetchall()
+                        con.close()
+                        now = time.time()
+                        for path, n in rows:
+                            if n >= len(names) and path not in seen:
+                                seen[path] = now
+                    except sqlite3.Error:
+                        pass
+                time.sleep(0.02)
+
+        th = threading.Thread(target=poll, daemon=True)
+        th.start()
+        s = record(src, st, Path(tmp) / "arch", analyzers=names, catalog=cat,
+                   status="off", jobs=jobs)
+        time.sleep(0.5)
+        stop.set()
+        th.join()
+        rows = []
+        for f in s.passages:
+            info = read_passage(f, signals=False).info
+            i0 = info["stream"]["first_index"]
+            i1 = i0 + info["stream"]["n_samples"]
+            for a, b, label in src.trains:
+                if i0 <= a and b <= i1:
+                    t_leave = src.t_wall0 + b / FS  # last axle 10 m past the last sensor
+                    lat = seen.get(str(Path(f).resolve()), seen.get(f, float("nan"))) - t_leave
+                    rows.append({"train": label, "latency_s": round(lat, 2),
+                                 "passage_end_after_leave_s": round((i1 - b) / FS, 2)})
+    print(json.dumps({"mode": "realtime latency (estimates of every analyzer in the catalog "
+                              "after the last axle is 10 m past the last sensor)", "jobs": jobs,
+                      "analyzers": names,
+                      "passages": len(s.passages), "trains": len(src.trains), "rows": rows,
+                      "loadavg": os.getloadavg()}))
+
+
+if __name__ == "__main__" and "--latency" in sys.argv:
+    latency(int(sys.argv[sys.argv.index("--jobs") + 1]) if "--jobs" in sys.argv else 2,
+            (sys.argv[sys.argv.index("--with") + 1] if "--with" in sys.argv else "tda,fda,wim").split(","))
