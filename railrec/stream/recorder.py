@@ -648,6 +648,8 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                     None if calibration is None else str(calibration),
                     None if catalog is None else str(catalog), jobs)
     ana.start()
+    for f in summary.recovered:  # recovered passages get their estimates too
+        ana.submit(Path(f))
     idle = _IdleWriter(archive, st, compression, desc) if keep_idle else None
     stop = {"why": None}
     old_handlers = {}
@@ -720,13 +722,15 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                 if e.in_passage and writer is not None:
                     writer.add_gap(e.index, e.missing)
             elif isinstance(e, Close):
-                inc = e.reason in ("end", "stream_change", "gap", "stop") and \
-                    e.info.get("last_activity_index", -1) + 1 >= e.end_index - seg.W
+                # cut before its quiet end (stream end, signal, long gap, stream change): the
+                # passage may miss the end of its standard record
+                inc = e.reason not in ("quiet", "max_duration")
                 extra = {"end_reason": e.reason, "end_index": e.end_index,
                          "speed_estimate_mps": e.info.get("speed_in_mps"),
                          "speed_out_mps": e.info.get("speed_out_mps"),
                          "direction_estimate": e.info.get("direction"),
-                         "last_activity_index": e.info.get("last_activity_index")}
+                         "last_activity_index": e.info.get("last_activity_index"),
+                         "pre_margin_short": bool(e.info.get("pre_margin_short", False))}
                 path = writer.finish(extra, inc, compression)
                 if e.reason == "max_duration":  # the next part links to this one
                     info_rec = prev_parts.setdefault(e.passage, {"first": path.name})

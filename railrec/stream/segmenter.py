@@ -253,6 +253,7 @@ class Segmenter:
         self.emitted = block.first_index  # samples before this are out
         self.state = "idle"
         self.prev_end = block.first_index
+        self.prev_is_passage = False
         self._reset_passage()
         out.append(StreamStart(self.channels, self.fs, self.t0_ns, block.first_index))
 
@@ -268,6 +269,7 @@ class Segmenter:
         self.last_any = -1
         self.gaps: list[list[int]] = []
         self.v_in = None
+        self.pre_short = False
         C = len(self.channels)
         self.peak = np.zeros(C)
         self.still = np.zeros(C, dtype=np.int64)
@@ -398,6 +400,7 @@ class Segmenter:
             self._emit(out, final=True)
             out.append(Gap(at, missing, False))
             self.prev_end = new_first
+            self.prev_is_passage = False
         self.ring.reset(new_first)
         self.proc = self.emitted = new_first
 
@@ -429,7 +432,10 @@ class Segmenter:
             return
         v = self._clip_v(self._pair_speed(self.onset))
         self.v_in = v
-        start = max(self.emitted, self.prev_end, self.trigger - self._pre_samples(v))
+        want = self.trigger - self._pre_samples(v)
+        start = max(self.emitted, self.prev_end, want)
+        # the ring did not hold the whole pre-margin (stream start, after a gap)
+        self.pre_short = start > want and not (self.prev_is_passage and start == self.prev_end)
         if start > self.emitted:
             out.append(Idle(self.emitted, self.ring.get(self.emitted, start)))
             self.stats["idle_samples"] += start - self.emitted
@@ -458,10 +464,12 @@ class Segmenter:
                 "direction": self._direction(),
                 "positions_triggered": int((self.onset >= 0).sum()),
                 "gaps": [list(g) for g in self.gaps], "part": self.part,
+                "pre_margin_short": bool(self.pre_short) and self.part == 1,
                 "first_part": self.first_part if self.first_part is not None else self.pid}
         out.append(Close(self.pid, end, reason, info))
         self.stats["passages"] += 1
         self.prev_end = end
+        self.prev_is_passage = True
         self.state = "idle"
         self._reset_passage()
 

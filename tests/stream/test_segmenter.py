@@ -247,3 +247,13 @@ def test_physical_simulator_stream():
     check_accounting(ev, data)
     for (s, e, c, o), t in zip(ps, truth):
         assert c.info["direction"] in (0, t["direction"])  # never wrong (0: unresolved)
+
+
+def test_train_at_the_stream_start_is_flagged_short():
+    st = station()
+    data, truth = kinematic_stream(st, [Train(speed=20, arrive_s=0.2), Train(speed=20, arrive_s=30)],
+                                   40, fs=FS, noise=300, seed=2)
+    _, ev = run(st, blocks(data, st, FS))
+    ps = passages(ev)
+    assert len(ps) == 2
+    assert ps[0][2].info["pre_margin_short"] is True and ps[1][2].info["pre_margin_short"] is False
