@@ -257,3 +257,80 @@ def test_train_at_the_stream_start_is_flagged_short():
     ps = passages(ev)
     assert len(ps) == 2
     assert ps[0][2].info["pre_margin_short"] is True and ps[1][2].info["pre_margin_short"] is False
+
+
+def random_day(hours, fs, seed, stops=True):
+    """Random traffic: vehicle mix, speeds 1-80 m/s log-uniform, both directions, braking and
+    stopping trains, loads x0.5-2 (SNR ~8-20 dB over the standard records), headways above
+    the margins; drift and offsets."""
+    rng = np.random.default_rng(seed)
+    kinds = [(np.array([0.0, 2.56, 19.0, 21.56]), 53.5e3), (CH4_AXLES, CH4_LOADS),
+             (np.array([0.0, 9.0]), 39e3), (freight_axles(20), 90e3)]
+    trains, t, total = [], 20.0, hours * 3600
+    prev_v = 20.0
+    while True:
+        k = int(rng.integers(len(kinds)))
+        v = float(np.exp(rng.uniform(np.log(1.0), np.log(80.0))))
+        if k == 3:
+            v = min(v, 25.0)
+        ax, P = kinds[k]
+        profile = []
+        r = rng.uniform()
+        if stops and r < 0.1 and v < 30:  # stops on the site for 30-120 s, leaves at 2-10 m/s
+            profile = [(20.0 / v * 2, 0.0), (float(rng.uniform(30, 120)), 0.0),
+                       (10.0, float(rng.uniform(2, 10)))]
+        elif r < 0.2:  # brakes over the site to 60 %
+            profile = [(30.0 / v, 0.6 * v)]
+        t += 1.5 * (25.0 / prev_v + 15.0 / v) + 1.0 + float(rng.exponential(60.0))
+        tr = Train(axles=ax, loads=np.asarray(P) * rng.uniform(0.5, 2.0), speed=v,
+                   direction=int(rng.choice([-1, 1])), arrive_s=t, profile=profile)
+        v_end = profile[-1][1] if profile else v
+        length = (20 + 10 + ax[-1]) / max(min(v, v_end), 1.0)
+        stop = sum(d for d, _ in profile)
+        dur = length + stop + 5
+        if t + dur + 30 > total:
+            break
+        trains.append(tr)
+        t += dur
+        prev_v = max(min(v, v_end), 1.0)
+    return trains
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_random_traffic(seed):
+    st = station((60, 63, 66))
+    fs = 1000.0
+    trains = random_day(0.5, fs, seed, stops=False)
+    data, truth = kinematic_stream(st, trains, 1800, fs=fs, noise=800, drift=1500, offsets=3000,
+                                   seed=seed)
+    seg, ev = run(st, blocks(data, st, fs, size=1000))
+    ps = passages(ev)
+    owner = match(ps, truth)  # 0 missed, 0 split, 0 merged, 0 false; standard records held
+    assert len(ps) == len(trains) >= 8
+    check_accounting(ev, data)
+
+
+@pytest.mark.slow
+def test_random_traffic_long():
+    st = station((60, 63, 66))
+    fs = 2000.0
+    trains = random_day(6.0, fs, 7, stops=False)
+    data, truth = kinematic_stream(st, trains, 6 * 3600, fs=fs, noise=800, drift=3000,
+                                   offsets=3000, seed=7)
+    seg, ev = run(st, blocks(data, st, fs, size=4000))
+    ps = passages(ev)
+    match(ps, truth)
+    assert len(ps) == len(trains)
+
+
+@pytest.mark.xfail(strict=True, reason="known limitation: a train standing with no axle near any "
+                   "sensor (a bogie gap over the site) for longer than the post-margin is split")
+def test_stop_with_no_axle_near_the_sensors():
+    st = station((60, 63, 66))
+    # 80-axle freight train braking from 2.3 m/s: it stands 55 s with the 10.2 m gap between
+    # the bogies of its first wagon over the sensors, then leaves
+    tr = [Train(axles=freight_axles(20), loads=90e3, speed=2.28, arrive_s=10,
+                profile=[(17.56, 0.0), (54.7, 0.0), (10.0, 7.26)])]
+    data, truth = kinematic_stream(st, tr, 200, fs=1000.0, noise=800, seed=2)
+    _, ev = run(st, blocks(data, st, 1000.0))
+    assert len(passages(ev)) == 1
