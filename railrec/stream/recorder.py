@@ -138,6 +138,12 @@ class _PassageWriter:
         from railrec.mcapio import META_PASSAGE, META_STATION, _passage_metadata
         from railrec.schema import SAMPLE_BLOCK, descriptor_set_bytes
 
+        if len(channels) < len(station.sensors):  # a stream of some of the sensors
+            import dataclasses
+
+            keep = set(channels)
+            station = dataclasses.replace(
+                station, sensors=tuple(x for x in station.sensors if x.id in keep))
         self.station = station
         self.channels = channels
         self.fs = fs
@@ -313,6 +319,15 @@ def recover(archive: str | Path, station: str | None = None, *,
 
 
 # ---------------------------------------------------------------- analysis
+def _init_analysis_worker(*args: Any) -> None:
+    """Worker set-up: a Ctrl-C at the terminal reaches the whole process group; the recorder
+    decides (it finishes the queued analyses), so workers ignore SIGINT."""
+    from railrec.batch import _init_worker
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_worker(*args)
+
+
 class _Analysis:
     """Worker pool running the analyzers on closed passages; results update the catalog."""
 
@@ -334,12 +349,12 @@ class _Analysis:
         from concurrent.futures import ProcessPoolExecutor
 
         from railrec.analysis import Pipeline
-        from railrec.batch import _init_worker, _pool_context
+        from railrec.batch import _pool_context
 
         Pipeline(self.names, self.settings, self.calibration)  # validate now, fail early
         ctx = _pool_context(self.names)
         self.ex = ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx,
-                                      initializer=_init_worker,
+                                      initializer=_init_analysis_worker,
                                       initargs=(self.names, self.settings, self.calibration,
                                                 os.getpid()))
 

@@ -322,3 +322,20 @@ def test_idle_files_never_cross_a_full_hour(tmp_path):
     assert a.info["stream"]["source"] == "mem:test"
     assert np.array_equal(np.concatenate([a.signals[0].samples, b.signals[0].samples]),
                           data[0].astype(np.float32))
+
+
+def test_stream_of_some_sensors_makes_readable_passages(tmp_path):
+    from tests.stream.streams import ListSource, blocks
+
+    st = station()
+    data, truth = kinematic_stream(st, [Train(speed=15, arrive_s=3)], 15, fs=FS, noise=300, seed=5)
+    sub = [0, 1, 4, 5]  # the first and last sleeper only, channel order reversed
+    bl = [type(b)(tuple(b.channels[i] for i in sub[::-1]), b.fs, b.t0_ns, b.first_index,
+                  b.data[sub[::-1]]) for b in blocks(data, st, FS)]
+    s = record(ListSource(st, bl), st, tmp_path / "a", status="off")
+    assert len(s.passages) == 1
+    p = read_passage(s.passages[0])
+    assert [x.sensor.id for x in p.signals] == [st.sensors[i].id for i in sub]
+    i0 = p.info["stream"]["first_index"]
+    n = p.info["stream"]["n_samples"]
+    assert np.array_equal(p.signals[2].samples, data[4, i0:i0 + n].astype(np.float32))
