@@ -277,8 +277,11 @@ def recover(archive: str | Path, station: str | None = None, *,
     out = []
     for part in find_partials(Path(archive), station):
         final = Path(str(part)[:-len(PARTIAL_SUFFIX)])
-        if final.exists():
+        if final.exists():  # killed after the final file was written: it is complete
             os.unlink(part)
+            with contextlib.suppress(RailrecError):
+                out.append((final, dict(read_passage(final, signals=False).info.get("stream") or {},
+                                        already_final=True)))
             continue
         tmp = part.with_name(f".railrec-tmp-recover-{part.name}.{os.getpid()}.mcap")
         try:
@@ -626,15 +629,18 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             duration_s, keep_idle, status, jobs, chunk_s, fsync_s, compression,
             handle_signals, resume, on_passage, t_wall) -> RecordSummary:
     state_path = archive / st.name / STATE_NAME
+    touched = []
     for final, info in recover(archive, st.name, compression=compression):
-        summary.recovered.append(str(final))
+        touched.append(str(final))
+        if not info.get("already_final"):
+            summary.recovered.append(str(final))
     state = _read_state(state_path) if resume else {}
-    resume_at: dict[str, Any] = state if state.get("source") == desc else {}
+    resume_at: dict[str, Any] = dict(state) if state.get("source") == desc else {}
     if resume:
         # a recovered partial passage of this stream moves the resume point to its end
         from railrec.mcapio import read_passage
 
-        for f in summary.recovered:
+        for f in touched:
             try:
                 p = read_passage(f, signals=False)
             except RailrecError:
@@ -652,6 +658,9 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                 resume_at = dict(ident, source=desc, index=end)
     if resume_at.get("index"):
         logger.info("resuming %s at stream index %d (recorded before)", desc, resume_at["index"])
+        if resume_at != state:  # persist now: the recovered partial files are gone
+            with contextlib.suppress(RailrecError, OSError):
+                _write_state(state_path, resume_at)
     seg = Segmenter(st, cfg)
     saved_det: dict[str, Any] = {}
     if resume and isinstance(state.get("detector"), dict) and state.get("source") == desc:
@@ -690,6 +699,8 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             return
         d = {"source": desc, "channels": list(hdr[0]), "fs": hdr[1], "t0_ns": hdr[2],
              "index": int(index)}
+        if resume_at and all(resume_at.get(k) == d[k] for k in ("channels", "fs", "t0_ns")):
+            d["index"] = max(d["index"], int(resume_at.get("index", 0)))  # never backwards
         det = seg.detector_state()
         if det is not None and not seg.in_passage:
             d["detector"] = det

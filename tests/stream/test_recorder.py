@@ -339,3 +339,37 @@ def test_stream_of_some_sensors_makes_readable_passages(tmp_path):
     i0 = p.info["stream"]["first_index"]
     n = p.info["stream"]["n_samples"]
     assert np.array_equal(p.signals[2].samples, data[4, i0:i0 + n].astype(np.float32))
+
+
+@pytest.mark.slow
+def test_repeated_sigkill_never_changes_finished_passages(tmp_path):
+    import hashlib
+
+    st = station()
+    trains = [Train(speed=v, arrive_s=a, direction=d) for v, a, d in
+              [(10, 3, 1), (4, 14, -1), (20, 30, 1), (2, 38, 1), (30, 60, -1)]]
+    data, truth = kinematic_stream(st, trains, 75, fs=FS, noise=300, seed=21)
+    csv = write_stream(tmp_path, st, data)
+    arch = tmp_path / "arch"
+    rng = np.random.default_rng(5)
+    digests: dict[str, str] = {}
+    for k in range(6):
+        proc = _start_realtime(tmp_path, csv, arch)
+        time.sleep(float(rng.uniform(4, 12)))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        for f in (arch / "site-t").rglob("*.mcap"):
+            d = hashlib.sha256(f.read_bytes()).hexdigest()
+            assert digests.setdefault(str(f), d) == d, f"{f} changed after it was written"
+    s = record(f"file:{csv}", st, arch, status="off", source_options={"start_time": START_ISO})
+    files = sorted((arch / "site-t").rglob("*.mcap"))
+    for f in files:
+        if str(f) in digests:
+            assert hashlib.sha256(f.read_bytes()).hexdigest() == digests[str(f)]
+    # passages never overlap, and each train's samples are in the archive
+    spans = sorted((p.info["stream"]["first_index"], p.info["stream"]["first_index"]
+                    + p.info["stream"]["n_samples"]) for p in (read_passage(f, signals=False)
+                                                               for f in files))
+    for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
+        assert a1 <= b0
+    assert not list(arch.rglob("*" + PARTIAL_SUFFIX))
