@@ -203,15 +203,16 @@ def test_sigkill_loses_at_most_a_second_and_restart_recovers(slow, tmp_path):
     assert s.passages and read_passage(s.passages[0], signals=False).info["stream"]["first_index"] == end
 
 
-def test_sigterm_finishes_the_passage_and_exits_0(slow, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_sigterm_finishes_the_passage_and_exits_0(slow, tmp_path, sig):
     tmp, st, csv, truth = slow
     arch = tmp_path / "arch"
     proc = _start_realtime(tmp, csv, arch)
     _wait_partial(arch, proc, min_bytes=100_000)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
-    assert "stopped by SIGTERM" in out
+    assert f"stopped by {sig.name}" in out
     assert not list(arch.rglob("*" + PARTIAL_SUFFIX))
     files = sorted((arch / "site-t").rglob("*.mcap"))
     assert len(files) == 1
