@@ -28,8 +28,8 @@ app = typer.Typer(
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 
-COMMAND_MODULES = ("simulate", "view", "batch", "catalog", "repair", "calibrate", "campaign",
-                   "record")
+COMMAND_MODULES = ("simulate", "view", "batch", "catalog", "repair", "calibrate", "campaign")
+COMMAND_MODULES += ("record",)
 
 
 def _version_callback(value: bool) -> None:
