@@ -28,8 +28,8 @@ Detector
   the first and 25 m after the last activity: the SPEC standard record (10 m each side)
   with 50 % to spare, and no passage ends in the gap between two bogies (< 25 m).
 - During a passage, a channel that has been still for ``stationary_s`` at an offset below
-  ``rebase_fraction`` of its peak in that passage is re-baselined (drift under a train that
-  stands on the site for minutes; a wheel standing on a sensor loads it far more).
+  ``rebase_fraction`` of its peak in that passage or below ``rebase_sigma`` is re-baselined
+  (drift under a long or standing train; a wheel standing on a sensor loads it far more).
 - A passage longer than ``max_duration_s`` is cut; the parts follow each other without a
   sample in between and carry ``part`` numbers and the id of their first part.
 - Gaps (a block starting after the previous block's end) are reported, never stitched: a gap
@@ -76,6 +76,7 @@ class SegmenterConfig:
     stationary_s: float = 20.0
     stationary_sigma: float = 8.0
     rebase_fraction: float = 0.1
+    rebase_sigma: float = 10.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -627,8 +628,8 @@ class Segmenter:
 
     def _rebase(self, M: np.ndarray, z: np.ndarray) -> None:
         """During a passage: re-baseline a channel that has been still for ``stationary_s`` at
-        a small offset (< ``rebase_fraction`` of its peak in this passage): drift under a long
-        passage, not a wheel standing on the sensor."""
+        a small offset (< ``rebase_fraction`` of its peak in this passage, or < ``rebase_sigma``):
+        drift under a long passage, not a wheel standing on the sensor."""
         cfg = self.cfg
         self.peak = np.maximum(self.peak, z.max(axis=1))
         still = (M.max(axis=1) - M.min(axis=1)) < cfg.stationary_sigma * self.noise
@@ -636,7 +637,7 @@ class Segmenter:
         med = np.median(M, axis=1)
         dev = np.abs(med - self.baseline) / self.noise
         re = ((self.still >= cfg.stationary_s * self.fs) & (dev >= 1.0)
-              & (dev < cfg.rebase_fraction * self.peak))
+              & (dev < np.maximum(cfg.rebase_fraction * self.peak, cfg.rebase_sigma)))
         if re.any():
             self.baseline[re] = med[re]
             self.still[re] = 0

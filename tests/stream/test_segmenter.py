@@ -296,11 +296,23 @@ def random_day(hours, fs, seed, stops=True):
     return trains
 
 
+def at_snr(st, trains, duration, fs, noise, seed):
+    """Scale each train's loads so that its SNR (SPEC: signal power over its standard record /
+    noise power) is drawn uniformly from 8-20 dB; returns (trains, SNRs in dB)."""
+    rng = np.random.default_rng(seed + 100)
+    clean, truth = kinematic_stream(st, trains, duration, fs=fs, noise=0, seed=seed)
+    target = rng.uniform(8.0, 20.0, len(trains))
+    for tr, t, want in zip(trains, truth, target):
+        snr = 10 * np.log10(np.mean(clean[:, t["std_start"]:t["std_end"]] ** 2) / noise ** 2)
+        tr.loads = np.asarray(tr.loads, float) * 10 ** ((want - snr) / 20)
+    return trains, target
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 def test_random_traffic(seed):
     st = station((60, 63, 66))
     fs = 1000.0
-    trains = random_day(0.5, fs, seed, stops=False)
+    trains, snr = at_snr(st, random_day(0.5, fs, seed, stops=False), 1800, fs, 800.0, seed)
     data, truth = kinematic_stream(st, trains, 1800, fs=fs, noise=800, drift=1500, offsets=3000,
                                    seed=seed)
     seg, ev = run(st, blocks(data, st, fs, size=1000))
@@ -314,7 +326,7 @@ def test_random_traffic(seed):
 def test_random_traffic_long():
     st = station((60, 63, 66))
     fs = 2000.0
-    trains = random_day(6.0, fs, 7, stops=False)
+    trains, snr = at_snr(st, random_day(6.0, fs, 7, stops=False), 6 * 3600, fs, 800.0, 7)
     data, truth = kinematic_stream(st, trains, 6 * 3600, fs=fs, noise=800, drift=3000,
                                    offsets=3000, seed=7)
     seg, ev = run(st, blocks(data, st, fs, size=4000))
