@@ -32,6 +32,11 @@ def record(
     status: Optional[str] = typer.Option(None, "--status", help="tty, log or off (default: tty on a "
                                                                 "terminal, else log lines)."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON at the end."),
+    view: bool = typer.Option(False, "--view", help="Show each passage live in a rerun viewer "
+                                                    "(spawned on this machine)."),
+    connect: Optional[str] = typer.Option(None, "--connect", help="With --view: send to a running "
+                                                                  "rerun viewer/server (port or URL; "
+                                                                  "host 127.0.0.1 by default)."),
 ) -> None:
     """Record a stream: every train becomes a passage file in ARCHIVE/<station>/<date>/."""
     from railrec.analysis import parse_settings, parse_value
@@ -60,7 +65,8 @@ def record(
     summary = do_record(source, station, output, analyzers=names, settings=parse_settings(set_),
                         calibration=calibration, catalog=catalog, duration_s=duration,
                         keep_idle=keep_idle, trigger=kv(trigger, "--trigger"), status=mode,
-                        jobs=jobs, source_options=opts)
+                        jobs=jobs, source_options=opts,
+                        view=(connect or True) if (view or connect) else None)
     if json_out:
         typer.echo(json.dumps(summary.to_dict(), indent=2))
     else:

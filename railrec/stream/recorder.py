@@ -335,8 +335,9 @@ class _Analysis:
     """Worker pool running the analyzers on closed passages; results update the catalog."""
 
     def __init__(self, names: list[str] | None, settings: Mapping[str, Any] | None,
-                 calibration: str | None, catalog: str | None, jobs: int):
+                 calibration: str | None, catalog: str | None, jobs: int, live: Any = None):
         self.names, self.settings, self.calibration = names, dict(settings or {}), calibration
+        self.live = live
         self.catalog = catalog
         self.jobs = jobs
         self.ex = None
@@ -401,6 +402,8 @@ class _Analysis:
             self._catalog(Path(path))
 
     def _catalog(self, path: Path) -> None:
+        if self.live is not None:
+            self.live.passage(path)
         if self.catalog is None:
             return
         from railrec.catalog import build
@@ -557,7 +560,8 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
            status: Any = None, jobs: int = 1, chunk_s: float = 0.5, fsync_s: float = 1.0,
            compression: str = "zstd", handle_signals: bool = True, resume: bool = True,
            log_file: bool = True, source_options: Mapping[str, Any] | None = None,
-           on_passage: Callable[[Path, dict], None] | None = None) -> RecordSummary:
+           on_passage: Callable[[Path, dict], None] | None = None,
+           view: str | bool | None = None) -> RecordSummary:
     """Record a stream into an archive of passage files (see the module docstring).
 
     Parameters
@@ -579,6 +583,8 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     handle_signals : bool — SIGINT/SIGTERM finish the passage in progress and return
     resume : bool — skip stream samples already recorded (same source and stream, state file)
     on_passage : callable(path, info) — called after each passage file is written
+    view : None, True (spawn a rerun viewer) or a port/URL to connect to — live view of each
+        passage once written and analyzed
     """
     from railrec.station import load_station
 
@@ -614,7 +620,7 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     try:
         return _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibration,
                        catalog, duration_s, keep_idle, status, jobs, chunk_s, fsync_s,
-                       compression, handle_signals, resume, on_passage, t_wall)
+                       compression, handle_signals, resume, on_passage, t_wall, view)
     finally:
         if handler is not None:
             logger.removeHandler(handler)
@@ -627,7 +633,7 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
 
 def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibration, catalog,
             duration_s, keep_idle, status, jobs, chunk_s, fsync_s, compression,
-            handle_signals, resume, on_passage, t_wall) -> RecordSummary:
+            handle_signals, resume, on_passage, t_wall, view=None) -> RecordSummary:
     state_path = archive / st.name / STATE_NAME
     touched = []
     for final, info in recover(archive, st.name, compression=compression):
@@ -668,9 +674,14 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
         with contextlib.suppress(Exception):
             seg.set_prior(det["channels"], det["baseline"], det["noise"])
             saved_det["detector"] = det
+    live = None
+    if view:
+        from railrec.stream.live import LiveView
+
+        live = LiveView(None if view is True else str(view))
     ana = _Analysis(list(analyzers) if analyzers is not None else None, settings,
                     None if calibration is None else str(calibration),
-                    None if catalog is None else str(catalog), jobs)
+                    None if catalog is None else str(catalog), jobs, live)
     ana.start()
     for f in summary.recovered:  # recovered passages get their estimates too
         ana.submit(Path(f))
@@ -848,6 +859,8 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             with contextlib.suppress(Exception):
                 writer._f.close()  # keep the partial file: the next run recovers it
         ana.close(wait=False)
+        if live is not None:
+            live.close()
         if _is_enospc(err_out):
             where = getattr(err_out, "path", None) or getattr(err_out, "filename", None) or archive
             raise RecordError(f"disk full (no space left on device) writing {where}; recording "
@@ -857,6 +870,8 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             raise err_out
         raise RecordError(f"cannot write: {err_out}", archive) from None
     ana.close(wait=True)
+    if live is not None:
+        live.close()
     summary.analyzed, summary.analysis_failed = ana.analyzed, ana.failed
     summary.rejected = seg.stats["rejected"]
     summary.samples = seg.stats["samples"]

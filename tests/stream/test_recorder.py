@@ -374,3 +374,44 @@ def test_repeated_sigkill_never_changes_finished_passages(tmp_path):
     for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
         assert a1 <= b0
     assert not list(arch.rglob("*" + PARTIAL_SUFFIX))
+
+
+def test_view_streams_each_passage_to_a_rerun_server(tmp_path):
+    """--view --connect: a real rerun server (127.0.0.1) saving what it receives to a file."""
+    import socket
+    import shutil as _sh
+
+    from rerun.chunk import RrdReader
+
+    from tests.stream.streams import ListSource, blocks
+
+    rerun_bin = _sh.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    st = station()
+    data, truth = kinematic_stream(st, [Train(speed=15, arrive_s=3),
+                                        Train(speed=30, arrive_s=12, direction=-1)], 20,
+                                   fs=FS, noise=300, seed=5)
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    out = tmp_path / "live.rrd"
+    srv = subprocess.Popen([rerun_bin, "--save", str(out), "--bind", "127.0.0.1", "--port",
+                            str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        for _ in range(300):
+            try:
+                socket.create_connection(("127.0.0.1", port), 0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        summ = record(ListSource(st, blocks(data, st, FS)), st, tmp_path / "a", status="off",
+                      view=str(port))
+        time.sleep(1.0)
+    finally:
+        srv.send_signal(signal.SIGINT)
+        srv.communicate(timeout=60)
+    assert len(summ.passages) == 2
+    ents = {c.entity_path for c in RrdReader(out).stream().to_chunks()}
+    for f in summ.passages:
+        name = Path(f).name[:-len(".mcap")]
+        assert any(e.startswith(f"/{name}/") for e in ents), (name, sorted(ents)[:5])
