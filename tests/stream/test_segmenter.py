@@ -67,7 +67,7 @@ def check_accounting(ev, data, first=0, gaps=None):
         elif isinstance(e, Close):
             cur = None
         elif isinstance(e, Idle):
-            assert cur is None or cur[0] > e.first_index or True
+            assert cur is None, "idle samples while a passage is open"
 
 
 def match(ps, truth):
