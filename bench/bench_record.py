@@ -13,6 +13,7 @@ source spends making them is measured and subtracted (reported as well).
 
     python bench/bench_record.py                       # 2 h of stream
     python bench/bench_record.py --hours 24            # a day (long)
+    python bench/bench_record.py --channels 24 --fs 5000 --hours 0.5 --headway 60
     python bench/bench_record.py --latency [--jobs 2]  # real time: passage -> catalog delay
 """
 
@@ -121,7 +122,12 @@ def main() -> None:
     ap.add_argument("--hours", type=float, default=2.0)
     ap.add_argument("--headway", type=float, default=240.0, help="mean s between trains")
     ap.add_argument("--keep", help="archive directory to keep (default: a temp dir)")
+    ap.add_argument("--channels", type=int, default=12, help="even number: 2 per sleeper")
+    ap.add_argument("--fs", type=float, default=2000.0)
     a = ap.parse_args()
+    global FS, SLEEPERS
+    FS = a.fs
+    SLEEPERS = tuple(56 + 2 * k for k in range(a.channels // 2))
     from railrec.stream.recorder import record
 
     st = bench_station()
