@@ -2,7 +2,7 @@
 
 Data path (one thread, never waits for analysis)::
 
-    source.blocks() -> Segmenter.feed() -> events -> _PassageWriter (partial file, <= 1 s chunks)
+    source.blocks() -> Segmenter.feed() -> events -> _PassageWriter (partial file, 0.5 s chunks)
                                                    -> write_passage(final) -> analysis pool
                                                                            -> catalog
 
@@ -292,8 +292,6 @@ def recover(archive: str | Path, station: str | None = None, *,
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
             continue
-        finally:
-            pass
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         n = min((len(s.samples) for s in p.signals), default=0)

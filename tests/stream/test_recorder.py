@@ -5,7 +5,6 @@ analysis in worker processes with the catalog."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import subprocess
@@ -16,12 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import railrec
 from railrec.csvimport import write_csv
 from railrec.mcapio import read_passage, write_passage
 from railrec.report import info as report_info
 from railrec.passage import Passage, Signal
-from railrec.stream.recorder import PARTIAL_SUFFIX, RecordError, passage_name, record
+from railrec.stream.recorder import PARTIAL_SUFFIX, passage_name, record
 from tests.stream.streams import CH4_AXLES, CH4_LOADS, T0_NS, Train, kinematic_stream, station
 
 FS = 2000.0
