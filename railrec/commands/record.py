@@ -12,7 +12,8 @@ import typer
 
 def record(
     source: str = typer.Argument(..., help="Stream source: file:PATH, tcp://127.0.0.1:PORT, sim: "
-                                           "(installed: see `railrec record --sources`)."),
+                                           "(the scheme names a plugin of the railrec.sources "
+                                           "entry-point group; an unknown one lists them)."),
     station: Path = typer.Option(..., "--station", "-s", help="Station TOML file."),
     output: Path = typer.Option(..., "--output", "-o", help="Archive directory."),
     with_: Optional[str] = typer.Option(None, "--with", help="Analyzers to run on each passage, "
