@@ -589,15 +589,16 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     t_wall = time.perf_counter()
     st = station if isinstance(station, Station) else load_station(station)
     archive = Path(archive)
+    # bad input fails before anything is created
+    src = source if isinstance(source, Source) else open_source(source, st, **dict(source_options or {}))
+    desc = src.describe()
+    cfg = trigger if isinstance(trigger, SegmenterConfig) else SegmenterConfig.from_mapping(
+        dict(trigger or {}))
     try:
         archive.mkdir(parents=True, exist_ok=True)
         (archive / st.name).mkdir(exist_ok=True)
     except OSError as err:
         raise RecordError(f"cannot create the archive: {err.strerror}", archive) from None
-    src = source if isinstance(source, Source) else open_source(source, st, **dict(source_options or {}))
-    desc = src.describe()
-    cfg = trigger if isinstance(trigger, SegmenterConfig) else SegmenterConfig.from_mapping(
-        dict(trigger or {}))
     summary = RecordSummary(archive=str(archive), source=desc)
     handler = None
     if log_file:

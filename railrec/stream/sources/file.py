@@ -57,6 +57,8 @@ class FileSource(Source):
         if not rest:
             raise SourceError(f"source {spec!r}: expected file:PATH")
         self.path = Path(rest)
+        if not self.path.is_file():
+            raise SourceError("no such file", self.path)
         self.block_s = float(options.get("block_s", 1.0))
         if not self.block_s > 0:
             raise SourceError(f"file source: block_s={self.block_s!r} must be > 0")
