@@ -2,7 +2,7 @@
 
 Data path (one thread, never waits for analysis)::
 
-    source.blocks() -> Segmenter.feed() -> events -> _PassageWriter (partial file, <= 1 s chunks)
+    source.blocks() -> Segmenter.feed() -> events -> _PassageWriter (partial file, 0.5 s chunks)
                                                    -> write_passage(final) -> analysis pool
                                                                            -> catalog
 
@@ -138,6 +138,12 @@ class _PassageWriter:
         from railrec.mcapio import META_PASSAGE, META_STATION, _passage_metadata
         from railrec.schema import SAMPLE_BLOCK, descriptor_set_bytes
 
+        if len(channels) < len(station.sensors):  # a stream of some of the sensors
+            import dataclasses
+
+            keep = set(channels)
+            station = dataclasses.replace(
+                station, sensors=tuple(x for x in station.sensors if x.id in keep))
         self.station = station
         self.channels = channels
         self.fs = fs
@@ -271,8 +277,11 @@ def recover(archive: str | Path, station: str | None = None, *,
     out = []
     for part in find_partials(Path(archive), station):
         final = Path(str(part)[:-len(PARTIAL_SUFFIX)])
-        if final.exists():
+        if final.exists():  # killed after the final file was written: it is complete
             os.unlink(part)
+            with contextlib.suppress(RailrecError):
+                out.append((final, dict(read_passage(final, signals=False).info.get("stream") or {},
+                                        already_final=True)))
             continue
         tmp = part.with_name(f".railrec-tmp-recover-{part.name}.{os.getpid()}.mcap")
         try:
@@ -283,8 +292,6 @@ def recover(archive: str | Path, station: str | None = None, *,
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
             continue
-        finally:
-            pass
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         n = min((len(s.samples) for s in p.signals), default=0)
@@ -313,12 +320,22 @@ def recover(archive: str | Path, station: str | None = None, *,
 
 
 # ---------------------------------------------------------------- analysis
+def _init_analysis_worker(*args: Any) -> None:
+    """Worker set-up: a Ctrl-C at the terminal reaches the whole process group; the recorder
+    decides (it finishes the queued analyses), so workers ignore SIGINT."""
+    from railrec.batch import _init_worker
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_worker(*args)
+
+
 class _Analysis:
     """Worker pool running the analyzers on closed passages; results update the catalog."""
 
     def __init__(self, names: list[str] | None, settings: Mapping[str, Any] | None,
-                 calibration: str | None, catalog: str | None, jobs: int):
+                 calibration: str | None, catalog: str | None, jobs: int, live: Any = None):
         self.names, self.settings, self.calibration = names, dict(settings or {}), calibration
+        self.live = live
         self.catalog = catalog
         self.jobs = jobs
         self.ex = None
@@ -334,12 +351,12 @@ class _Analysis:
         from concurrent.futures import ProcessPoolExecutor
 
         from railrec.analysis import Pipeline
-        from railrec.batch import _init_worker, _pool_context
+        from railrec.batch import _pool_context
 
         Pipeline(self.names, self.settings, self.calibration)  # validate now, fail early
         ctx = _pool_context(self.names)
         self.ex = ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx,
-                                      initializer=_init_worker,
+                                      initializer=_init_analysis_worker,
                                       initargs=(self.names, self.settings, self.calibration,
                                                 os.getpid()))
 
@@ -383,6 +400,8 @@ class _Analysis:
             self._catalog(Path(path))
 
     def _catalog(self, path: Path) -> None:
+        if self.live is not None:
+            self.live.passage(path)
         if self.catalog is None:
             return
         from railrec.catalog import build
@@ -539,7 +558,8 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
            status: Any = None, jobs: int = 1, chunk_s: float = 0.5, fsync_s: float = 1.0,
            compression: str = "zstd", handle_signals: bool = True, resume: bool = True,
            log_file: bool = True, source_options: Mapping[str, Any] | None = None,
-           on_passage: Callable[[Path, dict], None] | None = None) -> RecordSummary:
+           on_passage: Callable[[Path, dict], None] | None = None,
+           view: str | bool | None = None) -> RecordSummary:
     """Record a stream into an archive of passage files (see the module docstring).
 
     Parameters
@@ -561,21 +581,24 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     handle_signals : bool — SIGINT/SIGTERM finish the passage in progress and return
     resume : bool — skip stream samples already recorded (same source and stream, state file)
     on_passage : callable(path, info) — called after each passage file is written
+    view : None, True (spawn a rerun viewer) or a port/URL to connect to — live view of each
+        passage once written and analyzed
     """
     from railrec.station import load_station
 
     t_wall = time.perf_counter()
     st = station if isinstance(station, Station) else load_station(station)
     archive = Path(archive)
+    # bad input fails before anything is created
+    src = source if isinstance(source, Source) else open_source(source, st, **dict(source_options or {}))
+    desc = src.describe()
+    cfg = trigger if isinstance(trigger, SegmenterConfig) else SegmenterConfig.from_mapping(
+        dict(trigger or {}))
     try:
         archive.mkdir(parents=True, exist_ok=True)
         (archive / st.name).mkdir(exist_ok=True)
     except OSError as err:
         raise RecordError(f"cannot create the archive: {err.strerror}", archive) from None
-    src = source if isinstance(source, Source) else open_source(source, st, **dict(source_options or {}))
-    desc = src.describe()
-    cfg = trigger if isinstance(trigger, SegmenterConfig) else SegmenterConfig.from_mapping(
-        dict(trigger or {}))
     summary = RecordSummary(archive=str(archive), source=desc)
     handler = None
     if log_file:
@@ -596,7 +619,7 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     try:
         return _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibration,
                        catalog, duration_s, keep_idle, status, jobs, chunk_s, fsync_s,
-                       compression, handle_signals, resume, on_passage, t_wall)
+                       compression, handle_signals, resume, on_passage, t_wall, view)
     finally:
         if handler is not None:
             logger.removeHandler(handler)
@@ -609,17 +632,20 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
 
 def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibration, catalog,
             duration_s, keep_idle, status, jobs, chunk_s, fsync_s, compression,
-            handle_signals, resume, on_passage, t_wall) -> RecordSummary:
+            handle_signals, resume, on_passage, t_wall, view=None) -> RecordSummary:
     state_path = archive / st.name / STATE_NAME
+    touched = []
     for final, info in recover(archive, st.name, compression=compression):
-        summary.recovered.append(str(final))
+        touched.append(str(final))
+        if not info.get("already_final"):
+            summary.recovered.append(str(final))
     state = _read_state(state_path) if resume else {}
-    resume_at: dict[str, Any] = state if state.get("source") == desc else {}
+    resume_at: dict[str, Any] = dict(state) if state.get("source") == desc else {}
     if resume:
         # a recovered partial passage of this stream moves the resume point to its end
         from railrec.mcapio import read_passage
 
-        for f in summary.recovered:
+        for f in touched:
             try:
                 p = read_passage(f, signals=False)
             except RailrecError:
@@ -637,6 +663,9 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                 resume_at = dict(ident, source=desc, index=end)
     if resume_at.get("index"):
         logger.info("resuming %s at stream index %d (recorded before)", desc, resume_at["index"])
+        if resume_at != state:  # persist now: the recovered partial files are gone
+            with contextlib.suppress(RailrecError, OSError):
+                _write_state(state_path, resume_at)
     seg = Segmenter(st, cfg)
     saved_det: dict[str, Any] = {}
     if resume and isinstance(state.get("detector"), dict) and state.get("source") == desc:
@@ -644,10 +673,17 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
         with contextlib.suppress(Exception):
             seg.set_prior(det["channels"], det["baseline"], det["noise"])
             saved_det["detector"] = det
+    live = None
+    if view:
+        from railrec.stream.live import LiveView
+
+        live = LiveView(None if view is True else str(view))
     ana = _Analysis(list(analyzers) if analyzers is not None else None, settings,
                     None if calibration is None else str(calibration),
-                    None if catalog is None else str(catalog), jobs)
+                    None if catalog is None else str(catalog), jobs, live)
     ana.start()
+    for f in summary.recovered:  # recovered passages get their estimates too
+        ana.submit(Path(f))
     idle = _IdleWriter(archive, st, compression, desc) if keep_idle else None
     stop = {"why": None}
     old_handlers = {}
@@ -673,6 +709,8 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             return
         d = {"source": desc, "channels": list(hdr[0]), "fs": hdr[1], "t0_ns": hdr[2],
              "index": int(index)}
+        if resume_at and all(resume_at.get(k) == d[k] for k in ("channels", "fs", "t0_ns")):
+            d["index"] = max(d["index"], int(resume_at.get("index", 0)))  # never backwards
         det = seg.detector_state()
         if det is not None and not seg.in_passage:
             d["detector"] = det
@@ -720,13 +758,15 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                 if e.in_passage and writer is not None:
                     writer.add_gap(e.index, e.missing)
             elif isinstance(e, Close):
-                inc = e.reason in ("end", "stream_change", "gap", "stop") and \
-                    e.info.get("last_activity_index", -1) + 1 >= e.end_index - seg.W
+                # cut before its quiet end (stream end, signal, long gap, stream change): the
+                # passage may miss the end of its standard record
+                inc = e.reason not in ("quiet", "max_duration")
                 extra = {"end_reason": e.reason, "end_index": e.end_index,
                          "speed_estimate_mps": e.info.get("speed_in_mps"),
                          "speed_out_mps": e.info.get("speed_out_mps"),
                          "direction_estimate": e.info.get("direction"),
-                         "last_activity_index": e.info.get("last_activity_index")}
+                         "last_activity_index": e.info.get("last_activity_index"),
+                         "pre_margin_short": bool(e.info.get("pre_margin_short", False))}
                 path = writer.finish(extra, inc, compression)
                 if e.reason == "max_duration":  # the next part links to this one
                     info_rec = prev_parts.setdefault(e.passage, {"first": path.name})
@@ -818,6 +858,8 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             with contextlib.suppress(Exception):
                 writer._f.close()  # keep the partial file: the next run recovers it
         ana.close(wait=False)
+        if live is not None:
+            live.close()
         if _is_enospc(err_out):
             where = getattr(err_out, "path", None) or getattr(err_out, "filename", None) or archive
             raise RecordError(f"disk full (no space left on device) writing {where}; recording "
@@ -827,6 +869,8 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             raise err_out
         raise RecordError(f"cannot write: {err_out}", archive) from None
     ana.close(wait=True)
+    if live is not None:
+        live.close()
     summary.analyzed, summary.analysis_failed = ana.analyzed, ana.failed
     summary.rejected = seg.stats["rejected"]
     summary.samples = seg.stats["samples"]

@@ -5,7 +5,6 @@ analysis in worker processes with the catalog."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import subprocess
@@ -16,12 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import railrec
 from railrec.csvimport import write_csv
 from railrec.mcapio import read_passage, write_passage
 from railrec.report import info as report_info
 from railrec.passage import Passage, Signal
-from railrec.stream.recorder import PARTIAL_SUFFIX, RecordError, passage_name, record
+from railrec.stream.recorder import PARTIAL_SUFFIX, passage_name, record
 from tests.stream.streams import CH4_AXLES, CH4_LOADS, T0_NS, Train, kinematic_stream, station
 
 FS = 2000.0
@@ -203,15 +201,16 @@ def test_sigkill_loses_at_most_a_second_and_restart_recovers(slow, tmp_path):
     assert s.passages and read_passage(s.passages[0], signals=False).info["stream"]["first_index"] == end
 
 
-def test_sigterm_finishes_the_passage_and_exits_0(slow, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_sigterm_finishes_the_passage_and_exits_0(slow, tmp_path, sig):
     tmp, st, csv, truth = slow
     arch = tmp_path / "arch"
     proc = _start_realtime(tmp, csv, arch)
     _wait_partial(arch, proc, min_bytes=100_000)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
-    assert "stopped by SIGTERM" in out
+    assert f"stopped by {sig.name}" in out
     assert not list(arch.rglob("*" + PARTIAL_SUFFIX))
     files = sorted((arch / "site-t").rglob("*.mcap"))
     assert len(files) == 1
@@ -322,3 +321,95 @@ def test_idle_files_never_cross_a_full_hour(tmp_path):
     assert a.info["stream"]["source"] == "mem:test"
     assert np.array_equal(np.concatenate([a.signals[0].samples, b.signals[0].samples]),
                           data[0].astype(np.float32))
+
+
+def test_stream_of_some_sensors_makes_readable_passages(tmp_path):
+    from tests.stream.streams import ListSource, blocks
+
+    st = station()
+    data, truth = kinematic_stream(st, [Train(speed=15, arrive_s=3)], 15, fs=FS, noise=300, seed=5)
+    sub = [0, 1, 4, 5]  # the first and last sleeper only, channel order reversed
+    bl = [type(b)(tuple(b.channels[i] for i in sub[::-1]), b.fs, b.t0_ns, b.first_index,
+                  b.data[sub[::-1]]) for b in blocks(data, st, FS)]
+    s = record(ListSource(st, bl), st, tmp_path / "a", status="off")
+    assert len(s.passages) == 1
+    p = read_passage(s.passages[0])
+    assert [x.sensor.id for x in p.signals] == [st.sensors[i].id for i in sub]
+    i0 = p.info["stream"]["first_index"]
+    n = p.info["stream"]["n_samples"]
+    assert np.array_equal(p.signals[2].samples, data[4, i0:i0 + n].astype(np.float32))
+
+
+@pytest.mark.slow
+def test_repeated_sigkill_never_changes_finished_passages(tmp_path):
+    import hashlib
+
+    st = station()
+    trains = [Train(speed=v, arrive_s=a, direction=d) for v, a, d in
+              [(10, 3, 1), (4, 14, -1), (20, 30, 1), (2, 38, 1), (30, 60, -1)]]
+    data, truth = kinematic_stream(st, trains, 75, fs=FS, noise=300, seed=21)
+    csv = write_stream(tmp_path, st, data)
+    arch = tmp_path / "arch"
+    rng = np.random.default_rng(5)
+    digests: dict[str, str] = {}
+    for k in range(6):
+        proc = _start_realtime(tmp_path, csv, arch)
+        time.sleep(float(rng.uniform(4, 12)))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        for f in (arch / "site-t").rglob("*.mcap"):
+            d = hashlib.sha256(f.read_bytes()).hexdigest()
+            assert digests.setdefault(str(f), d) == d, f"{f} changed after it was written"
+    s = record(f"file:{csv}", st, arch, status="off", source_options={"start_time": START_ISO})
+    files = sorted((arch / "site-t").rglob("*.mcap"))
+    for f in files:
+        if str(f) in digests:
+            assert hashlib.sha256(f.read_bytes()).hexdigest() == digests[str(f)]
+    # passages never overlap, and each train's samples are in the archive
+    spans = sorted((p.info["stream"]["first_index"], p.info["stream"]["first_index"]
+                    + p.info["stream"]["n_samples"]) for p in (read_passage(f, signals=False)
+                                                               for f in files))
+    for (a0, a1), (b0, b1) in zip(spans, spans[1:]):
+        assert a1 <= b0
+    assert not list(arch.rglob("*" + PARTIAL_SUFFIX))
+
+
+def test_view_streams_each_passage_to_a_rerun_server(tmp_path):
+    """--view --connect: a real rerun server (127.0.0.1) saving what it receives to a file."""
+    import socket
+    import shutil as _sh
+
+    from rerun.chunk import RrdReader
+
+    from tests.stream.streams import ListSource, blocks
+
+    rerun_bin = _sh.which("rerun") or str(Path(sys.executable).parent / "rerun")
+    st = station()
+    data, truth = kinematic_stream(st, [Train(speed=15, arrive_s=3),
+                                        Train(speed=30, arrive_s=12, direction=-1)], 20,
+                                   fs=FS, noise=300, seed=5)
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    out = tmp_path / "live.rrd"
+    srv = subprocess.Popen([rerun_bin, "--save", str(out), "--bind", "127.0.0.1", "--port",
+                            str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        for _ in range(300):
+            try:
+                socket.create_connection(("127.0.0.1", port), 0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        summ = record(ListSource(st, blocks(data, st, FS)), st, tmp_path / "a", status="off",
+                      view=str(port))
+        time.sleep(1.0)
+    finally:
+        srv.send_signal(signal.SIGINT)
+        srv.communicate(timeout=60)
+    assert len(summ.passages) == 2
+    ents = {c.entity_path for c in RrdReader(out).stream().to_chunks()}
+    for f in summ.passages:
+        name = Path(f).name[:-len(".mcap")]
+        assert any(e.startswith(f"/{name}/") for e in ents), (name, sorted(ents)[:5])
