@@ -73,16 +73,23 @@ def main() -> None:
     print(f"station: {len(station.sensors)} channels at 2 kHz; {a.hours:g} h of stream; {spec}")
     print(f"load average before: {loadavg()}")
     exe = shutil.which("railrec", path=str(Path(sys.executable).parent)) or "railrec"
+    import resource
+
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     res = subprocess.run([exe, "record", spec, "--station", str(st_file), "-o", str(archive)],
                          capture_output=True, text=True)
     wall = time.perf_counter() - t
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
     la = loadavg()
     if res.returncode != 0:
         print(res.stdout[-3000:], res.stderr[-3000:])
         raise SystemExit(f"railrec record failed ({res.returncode})")
     print(f"recorded {duration / 3600:g} h in {wall:.1f} s = {duration / wall:.0f}x real time "
-          f"(load average after: {la})")
+          f"wall clock; CPU {cpu:.1f} s = {duration / cpu:.0f}x real time per CPU second "
+          f"(source simulation included; load average after: {la}; max RSS "
+          f"{ru1.ru_maxrss / 1024:.0f} MB)")
     truths = sorted(archive.rglob("sim-truth_*.jsonl"))
     if len(truths) != 1:
         raise SystemExit(f"expected one truth file, found {truths}")
@@ -104,7 +111,8 @@ def main() -> None:
           f"({cmp['compared']} samples per channel compared, {len(cmp['different'])} different, "
           f"{len(cmp['not_seen'])} outside the stream) [{time.perf_counter() - t:.1f} s]")
     summary = {"hours": a.hours, "channels": len(station.sensors), "wall_s": round(wall, 2),
-               "realtime_factor": round(duration / wall, 1), "loadavg": la,
+               "realtime_factor": round(duration / wall, 1), "cpu_s": round(cpu, 1),
+               "realtime_factor_cpu": round(duration / cpu, 1), "loadavg": la,
                "trains": len(trains), "kinds": kinds, "passages": len(passages),
                "missed": len(seg.missed), "split": len(seg.split), "merged": len(seg.merged),
                "false": len(seg.false), "record_short": len(seg.record_short),

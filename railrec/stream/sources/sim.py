@@ -7,7 +7,7 @@ key            meaning                                                          
 =============  ==================================================================  ==========
 ``seed``       seed of everything (trains, headways, noise, drift)                 0
 ``fs``         sampling rate in Hz                                                 2000
-``snr``        SNR in dB, one value or a range ``8-20`` (each train draws one)     8-20
+``snr``        SNR in dB, one value or a range ``8-20`` (the site moves through it)  8-20
 ``headway``    mean idle time in s between two trains (exponential, >= ``gap``)     288
 ``gap``        minimum idle time in s between two trains                           30
 ``drift``      slow offset drift amplitude, as a fraction of a 20 t axle's peak     0.2
@@ -26,8 +26,8 @@ the track's influence lines along each train's speed profile
 (:mod:`railrec.simulate.profile`: cruising, braking, stopping on the site for
 minutes and starting again). On top: white noise at the train's SNR (relative
 to the mean square of a 4-axle passenger coach's standard record at the site,
-per channel; between trains the level moves linearly in dB from one train's to the
-next one's), a constant offset and a slow drift (three sinusoids of 1-8 h
+per channel) that moves slowly through the ``snr`` range (three sinusoids of 1-6 h
+periods; each train's truth has the SNR at its time), a constant offset and a slow drift (three sinusoids of 1-8 h
 periods) per channel. Values are rounded to float32 (an acquisition's word), so a
 recorder that stores float32 keeps every sample exactly.
 
@@ -224,6 +224,17 @@ class SimSource(Source):
         self._drift_a = self._rng.uniform(0.2, 1.0, (len(peak), 3)) * d[:, None] / 2
         self._drift_w = 2 * np.pi / self._rng.uniform(3600, 8 * 3600, (len(peak), 3))
         self._drift_p = self._rng.uniform(0, 2 * np.pi, (len(peak), 3))
+        # the site's SNR moves slowly through its range: three sinusoids of 1-6 h periods
+        self._snr_a = self._rng.uniform(0.5, 1.0, 3)
+        self._snr_w = 2 * np.pi / self._rng.uniform(3600, 6 * 3600, 3)
+        self._snr_p = self._rng.uniform(0, 2 * np.pi, 3)
+
+    def _snr_at(self, t_s: float) -> float:
+        """SNR of the site in dB at stream time ``t_s`` (s)."""
+        lo, hi = self.opts["snr_db"]
+        u = float(np.sum(self._snr_a * np.sin(self._snr_w * t_s + self._snr_p)) / self._snr_a.sum())
+        u = min(1.0, max(-1.0, u / 0.7))  # reach the ends of the range now and then
+        return 0.5 * (lo + hi) + 0.5 * (hi - lo) * u
 
     def _make(self, number, kind, name, tm, profile, direction, snr, start=0,
               lead=0.0) -> _Train:
@@ -276,7 +287,6 @@ class SimSource(Source):
         w = np.array([o["mix"][k] for k in kinds], float)
         kind = kinds[int(rng.choice(len(kinds), p=w / w.sum()))]
         direction = int(rng.choice([1, -1]))
-        snr = float(rng.uniform(*o["snr_db"]))
         span = float(self._xs.max() - self._xs.min())
         extra: dict[str, Any] = {}
         lead = 0.0
@@ -322,7 +332,8 @@ class SimSource(Source):
             extra = {"v0_mps": v0, "dwell_s": dwell, "standing_axle": k + 1}
         headway = float(rng.exponential(o["headway_s"]))
         start = earliest + int(round(max(headway, o["gap_s"]) * o["fs"]))
-        tr = self._make(number, kind, name, tm, profile, direction, snr, start, lead)
+        tr = self._make(number, kind, name, tm, profile, direction, 0.0, start, lead)
+        tr.snr_db = self._snr_at(0.5 * (tr.record[0] + tr.record[1]) / o["fs"])
         tr.extra = extra
         return tr
 
@@ -381,8 +392,6 @@ class SimSource(Source):
         nxt = self._next_train(number, 0)
         index = 0
         wall0 = time.monotonic()
-        last_snr: float | None = None
-        last_end = 0
         try:
             while not self._closing.is_set() and (end is None or index < end):
                 b = index + n_block if end is None else min(index + n_block, end)
@@ -390,18 +399,7 @@ class SimSource(Source):
                     pending.append(nxt)
                     number += 1
                     nxt = self._next_train(number, nxt.active[1] + int(round(o["gap_s"] * fs)))
-                # noise level: the SNR of the train on the site; between trains it moves
-                # linearly (in dB) from the last train's to the next one's (a site's noise
-                # changes slowly; a step would look like a train to any detector)
-                if pending:
-                    snr = pending[0].snr_db
-                    last_snr, last_end = snr, pending[0].active[1]
-                else:
-                    if last_snr is None:
-                        last_snr, last_end = nxt.snr_db, 0
-                    f = (index - last_end) / max(1, nxt.active[0] - last_end)
-                    snr = last_snr + min(max(f, 0.0), 1.0) * (nxt.snr_db - last_snr)
-                sigma = np.sqrt(self._ref_ms / 10 ** (snr / 10))
+                sigma = np.sqrt(self._ref_ms / 10 ** (self._snr_at(index / fs) / 10))
                 n = b - index
                 # float32 throughout (the values are rounded to float32 anyway)
                 data = self._noise_rng.standard_normal((len(ids), n), dtype=np.float32)
