@@ -161,6 +161,10 @@ class TcpSource(Source):
         return np.asarray(factors, dtype=np.float64)[:, None]
 
     def blocks(self) -> Iterator[Block]:
+        if self._wake_r.fileno() == -1:  # a second run of this source
+            self._wake_r, self._wake_w = socket.socketpair()
+            self._wake_r.setblocking(False)
+            self._wake_w.setblocking(False)
         srv = self._bind()
         self._conn: socket.socket | None = None
         self._stream: tuple | None = None  # (channels, fs, t0_ns) of the Blocks
@@ -189,6 +193,8 @@ class TcpSource(Source):
                 self._conn = None
             srv.close()
             self._listening.clear()
+            self._wake_r.close()
+            self._wake_w.close()
 
     def _accept(self, srv: socket.socket) -> None:
         try:
