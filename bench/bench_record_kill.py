@@ -80,8 +80,12 @@ def coverage(a_passages, b_passages) -> list[dict]:
             same = np.all(x == y, axis=0)
             held[a0 - ra.first:a1 - ra.first] |= same
             different += int((~same).sum())
+        # runs of missing samples: one per interruption (a kill inside this passage)
+        miss = np.concatenate([[0], (~held).astype(np.int8), [0]])
+        edges = np.diff(miss)
+        runs = (np.nonzero(edges == -1)[0] - np.nonzero(edges == 1)[0]).tolist()
         out.append({"path": str(ra.path), "first": ra.first, "end": ra.end,
-                    "lost": int((~held).sum()), "different": different})
+                    "lost": int((~held).sum()), "runs": runs, "different": different})
     return out
 
 
@@ -92,7 +96,13 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument("--analyze", action="store_true",
+                    help="only score an earlier run's WORKDIR/A and WORKDIR/B")
     a = ap.parse_args()
+    if a.analyze:
+        pa, pb = archive_passages(a.workdir / "A"), archive_passages(a.workdir / "B")
+        report(pa, pb, [], {}, {"kills": None})
+        return
 
     from railrec.simulate.layouts import layout_station
 
@@ -159,6 +169,11 @@ def main() -> None:
 
     final = file_digests(arch_b)
     pb = archive_passages(arch_b)
+    report(pa, pb, snapshots, final, {"kills": len(kill_walls), "wall_s": round(wall, 1),
+                                       "loadavg": la, "replay_exit": player.returncode})
+
+
+def report(pa, pb, snapshots, final, summary) -> None:
     incomplete = {str(r.path) for r in pb if r.incomplete}
     lost_files, changed_finished, changed_recovered = [], [], []
     for snap in snapshots:
@@ -169,21 +184,25 @@ def main() -> None:
                 (changed_recovered if path in incomplete else changed_finished).append(path)
     cov = coverage(pa, pb)
     lost = [c for c in cov if c["lost"]]
-    max_lost = max((c["lost"] for c in cov), default=0)
+    runs = [r for c in cov for r in c["runs"]]
+    max_run = max(runs, default=0)
     different = sum(c["different"] for c in cov)
     print(f"B: {len(pb)} passages ({len(incomplete)} flagged incomplete)")
     print(f"finished passages lost: {len(set(lost_files))}, changed: {len(set(changed_finished))} "
           f"(recovered in-progress files changed: {len(set(changed_recovered))})")
-    print(f"A passages with samples missing in B: {len(lost)}; most lost in one passage: "
-          f"{max_lost} samples = {max_lost / FS:.3f} s; samples differing: {different}")
+    print(f"A passages with samples missing in B: {len(lost)}; {len(runs)} interruptions; "
+          f"most lost at one interruption: {max_run} samples = {max_run / FS:.3f} s; total lost "
+          f"{sum(runs) / FS:.3f} s; samples differing: {different}")
     for c in lost[:25]:
-        print(f"  lost {c['lost'] / FS:.3f} s of {Path(c['path']).name} [{c['first']}, {c['end']})")
-    # resumption: passages of A sent after the last kill are complete in B
-    summary = {"kills": len(kill_walls), "a_passages": len(pa), "b_passages": len(pb),
-               "finished_lost": len(set(lost_files)), "finished_changed": len(set(changed_finished)),
-               "passages_with_loss": len(lost), "max_lost_s": max_lost / FS,
-               "samples_different": different, "wall_s": round(wall, 1), "loadavg": la,
-               "replay_exit": player.returncode}
+        print(f"  {Path(c['path']).name} [{c['first']}, {c['end']}): lost "
+              + ", ".join(f"{r / FS:.3f} s" for r in c["runs"]))
+    summary.update({"a_passages": len(pa), "b_passages": len(pb),
+                    "b_incomplete": len(incomplete),
+                    "finished_lost": len(set(lost_files)),
+                    "finished_changed": len(set(changed_finished)),
+                    "passages_with_loss": len(lost), "interruptions": len(runs),
+                    "max_lost_per_interruption_s": max_run / FS, "total_lost_s": sum(runs) / FS,
+                    "samples_different": different})
     print(json.dumps(summary))
 
 
