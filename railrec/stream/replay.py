@@ -372,10 +372,10 @@ def _marker_text(p: Passage, path: Path) -> str:
 
 def to_rerun(items: Sequence[Item], *, output: Path | None = None, spawn: bool = False,
              connect: str | None = None, rate: float = math.inf, skip_idle: bool = False,
-             max_points: int = 4000, application_id: str = "railrec-replay") -> int:
+             max_points: int = 2000, application_id: str = "railrec-replay") -> int:
     """Log the passages as one rerun timeline of the day; returns the number of passages.
 
-    Entities: ``/day/signals/<sensor>`` (Scalars, min/max-decimated to at most
+    Entities: ``/day/signals/<sensor>`` (Scalars, min/max-decimated to about
     ``max_points`` per passage and channel), ``/day/estimates/<analyzer>/<value>``
     (one point per train at its first sample), ``/day/trains`` (TextLog marker per
     train). Timeline ``utc`` (timestamps). ``output``: a .rrd file (atomic);
@@ -412,7 +412,7 @@ def to_rerun(items: Sequence[Item], *, output: Path | None = None, spawn: bool =
             for s in p.signals:
                 unit, fac = DISPLAY_UNIT.get(s.sensor.kind, (s.unit, 1.0))
                 x = s.samples * fac
-                q = max(1, int(math.ceil(len(x) / max_points)))
+                q = max(1, int(math.ceil(2 * len(x) / max_points)))  # min + max per bucket
                 idx = minmax_indices(x, q) if q > 1 else np.arange(len(x))
                 t_ns = s.t0_ns + np.round(idx * 1e9 / s.fs).astype(np.int64)
                 rec.send_columns(f"day/signals/{s.sensor.id}_{unit}",

@@ -205,6 +205,16 @@ def test_replay_to_rerun_file(tmp_path):
     assert res.returncode == 0, res.stderr
     assert out.stat().st_size > 1000
     assert not list(tmp_path.glob(".railrec-tmp-*"))
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+    if exe:
+        dump = subprocess.run([exe, "rrd", "print", "-v", str(out)], capture_output=True,
+                              text=True, timeout=120).stdout
+        assert "/day/trains" in dump and "/day/signals/s64l_kN" in dump
 
 
 def test_sender_reconnects_to_a_restarted_receiver_and_goes_on(tmp_path):
