@@ -254,3 +254,42 @@ def test_end_exit_ends_the_iterator_and_close_drains_received_data():
     blocks = r.stop()
     s.close()
     assert sum(b.n for b in blocks) in (10, 30)  # the loop may have ended before the data came
+
+
+def test_railrec_record_from_tcp_ends_cleanly_on_sigterm(tmp_path):
+    """The real CLI listening on tcp://: a sender pushes noise; SIGTERM -> exit 0."""
+    import signal
+    import subprocess
+
+    from tests.conftest import railrec_exe
+
+    st_file = tmp_path / "st.toml"
+    st_file.write_text(STATION.to_toml())
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rec = subprocess.Popen(railrec_exe() + ["record", f"tcp://127.0.0.1:{port}", "--station",
+                                            str(st_file), "-o", str(tmp_path / "arch")],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                snd = socket.create_connection(("127.0.0.1", port), timeout=5)
+                break
+            except ConnectionRefusedError:
+                assert time.monotonic() < deadline and rec.poll() is None, rec.stderr.read()
+                time.sleep(0.1)
+        rng = np.random.default_rng(0)
+        snd.sendall(header())
+        for k in range(20):
+            snd.sendall(encode_frame(k * 200, rng.normal(0, 0.01, (3, 200)).astype(np.float32)))
+        time.sleep(1.0)
+        rec.send_signal(signal.SIGTERM)
+        out, err = rec.communicate(timeout=60)
+        snd.close()
+    finally:
+        if rec.poll() is None:
+            rec.kill()
+    assert rec.returncode == 0, err[-2000:]
+    assert "sender 127.0.0.1" in err and "connected" in err
