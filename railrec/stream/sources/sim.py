@@ -44,7 +44,8 @@ delivered (append, flush and fsync per line; :func:`read_truth` ignores a
 partial last line). Each train line has ``record_index`` — the stream index
 range [first, end) of its standard record (first axle 10 m before the first
 sensor to the last axle 10 m past the last one) — and ``active_index``, the
-range in which any axle is within the influence zone of a sensor.
+range in which any axle is within the influence zone of a sensor. A train that the end of
+the stream cuts is written at the end with ``cut_by_stream_end_index``.
 """
 
 from __future__ import annotations
@@ -427,6 +428,12 @@ class SimSource(Source):
                     self.trains_done += 1
                 index = b
         finally:
+            # trains the end of the stream cut: their truth too, flagged
+            for tr in pending:
+                if tr.active[0] < index:
+                    line = self._truth_line(tr)
+                    line["cut_by_stream_end_index"] = index
+                    self._write_truth(line)
             if self._truth_f is not None:
                 self._truth_f.close()
                 self._truth_f = None
