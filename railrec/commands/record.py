@@ -12,7 +12,8 @@ import typer
 
 def record(
     source: str = typer.Argument(..., help="Stream source: file:PATH, tcp://127.0.0.1:PORT, sim: "
-                                           "(installed: see `railrec record --sources`)."),
+                                           "(the scheme names a plugin of the railrec.sources "
+                                           "entry-point group; an unknown one lists them)."),
     station: Path = typer.Option(..., "--station", "-s", help="Station TOML file."),
     output: Path = typer.Option(..., "--output", "-o", help="Archive directory."),
     with_: Optional[str] = typer.Option(None, "--with", help="Analyzers to run on each passage, "
@@ -32,6 +33,11 @@ def record(
     status: Optional[str] = typer.Option(None, "--status", help="tty, log or off (default: tty on a "
                                                                 "terminal, else log lines)."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON at the end."),
+    view: bool = typer.Option(False, "--view", help="Show each passage live in a rerun viewer "
+                                                    "(spawned on this machine)."),
+    connect: Optional[str] = typer.Option(None, "--connect", help="With --view: send to a running "
+                                                                  "rerun viewer/server (port or URL; "
+                                                                  "host 127.0.0.1 by default)."),
 ) -> None:
     """Record a stream: every train becomes a passage file in ARCHIVE/<station>/<date>/."""
     from railrec.analysis import parse_settings, parse_value
@@ -55,12 +61,13 @@ def record(
     if status not in (None, "tty", "log", "off"):
         raise typer.BadParameter(f"{status!r} is not one of tty, log, off", param_hint="--status")
     mode = status or ("tty" if sys.stderr.isatty() else "log")
-    if mode == "log" and logger.level > 20:
+    if mode == "log" and logger.level == 30:  # default verbosity (not -q)
         logger.setLevel(20)  # plain log lines on stderr (not on a TTY: the status line)
     summary = do_record(source, station, output, analyzers=names, settings=parse_settings(set_),
                         calibration=calibration, catalog=catalog, duration_s=duration,
                         keep_idle=keep_idle, trigger=kv(trigger, "--trigger"), status=mode,
-                        jobs=jobs, source_options=opts)
+                        jobs=jobs, source_options=opts,
+                        view=(connect or True) if (view or connect) else None)
     if json_out:
         typer.echo(json.dumps(summary.to_dict(), indent=2))
     else:

@@ -2,7 +2,7 @@
 
 Data path (one thread, never waits for analysis)::
 
-    source.blocks() -> Segmenter.feed() -> events -> _PassageWriter (partial file, <= 1 s chunks)
+    source.blocks() -> Segmenter.feed() -> events -> _PassageWriter (partial file, 0.5 s chunks)
                                                    -> write_passage(final) -> analysis pool
                                                                            -> catalog
 
@@ -51,6 +51,7 @@ STATE_NAME = ".railrec-record.json"
 LOG_NAME = "record.log"
 RECORDER_VERSION = "1"
 STATE_EVERY_S = 5.0  # wall seconds between saves of the resume point
+IDLE_FILE_MAX_S = 600.0  # longest idle file (--keep-idle)
 
 
 class RecordError(RailrecError):
@@ -137,6 +138,12 @@ class _PassageWriter:
         from railrec.mcapio import META_PASSAGE, META_STATION, _passage_metadata
         from railrec.schema import SAMPLE_BLOCK, descriptor_set_bytes
 
+        if len(channels) < len(station.sensors):  # a stream of some of the sensors
+            import dataclasses
+
+            keep = set(channels)
+            station = dataclasses.replace(
+                station, sensors=tuple(x for x in station.sensors if x.id in keep))
         self.station = station
         self.channels = channels
         self.fs = fs
@@ -270,8 +277,11 @@ def recover(archive: str | Path, station: str | None = None, *,
     out = []
     for part in find_partials(Path(archive), station):
         final = Path(str(part)[:-len(PARTIAL_SUFFIX)])
-        if final.exists():
+        if final.exists():  # killed after the final file was written: it is complete
             os.unlink(part)
+            with contextlib.suppress(RailrecError):
+                out.append((final, dict(read_passage(final, signals=False).info.get("stream") or {},
+                                        already_final=True)))
             continue
         tmp = part.with_name(f".railrec-tmp-recover-{part.name}.{os.getpid()}.mcap")
         try:
@@ -282,8 +292,6 @@ def recover(archive: str | Path, station: str | None = None, *,
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
             continue
-        finally:
-            pass
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         n = min((len(s.samples) for s in p.signals), default=0)
@@ -312,12 +320,22 @@ def recover(archive: str | Path, station: str | None = None, *,
 
 
 # ---------------------------------------------------------------- analysis
+def _init_analysis_worker(*args: Any) -> None:
+    """Worker set-up: a Ctrl-C at the terminal reaches the whole process group; the recorder
+    decides (it finishes the queued analyses), so workers ignore SIGINT."""
+    from railrec.batch import _init_worker
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_worker(*args)
+
+
 class _Analysis:
     """Worker pool running the analyzers on closed passages; results update the catalog."""
 
     def __init__(self, names: list[str] | None, settings: Mapping[str, Any] | None,
-                 calibration: str | None, catalog: str | None, jobs: int):
+                 calibration: str | None, catalog: str | None, jobs: int, live: Any = None):
         self.names, self.settings, self.calibration = names, dict(settings or {}), calibration
+        self.live = live
         self.catalog = catalog
         self.jobs = jobs
         self.ex = None
@@ -333,12 +351,12 @@ class _Analysis:
         from concurrent.futures import ProcessPoolExecutor
 
         from railrec.analysis import Pipeline
-        from railrec.batch import _init_worker, _pool_context
+        from railrec.batch import _pool_context
 
         Pipeline(self.names, self.settings, self.calibration)  # validate now, fail early
         ctx = _pool_context(self.names)
         self.ex = ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx,
-                                      initializer=_init_worker,
+                                      initializer=_init_analysis_worker,
                                       initargs=(self.names, self.settings, self.calibration,
                                                 os.getpid()))
 
@@ -382,6 +400,8 @@ class _Analysis:
             self._catalog(Path(path))
 
     def _catalog(self, path: Path) -> None:
+        if self.live is not None:
+            self.live.passage(path)
         if self.catalog is None:
             return
         from railrec.catalog import build
@@ -439,15 +459,18 @@ class _Status:
 
 # ---------------------------------------------------------------- idle files
 class _IdleWriter:
-    """``--keep-idle``: idle samples as passage-layout files, one per contiguous run and hour,
-    in ``ARCHIVE/<station>/idle/<date>/`` (not passages: ``batch ARCHIVE/<station>/<date>``
-    does not see them)."""
+    """``--keep-idle``: idle samples as passage-layout files in ``ARCHIVE/<station>/idle/<date>/``
+    (not passages: ``batch ARCHIVE/<station>/<date>`` does not see them): one file per
+    contiguous idle run, never across a full UTC hour and at most ``IDLE_FILE_MAX_S`` long
+    (the file is built in memory: 10 min of 12 channels at 2 kHz is 58 MB of float32)."""
 
-    def __init__(self, root: Path, station: Station, compression: str):
+    def __init__(self, root: Path, station: Station, compression: str, source: str = ""):
         self.root, self.station, self.compression = root, station, compression
+        self.source = source
         self.buf: list[np.ndarray] = []
         self.first = -1
         self.n = 0
+        self.limit = 0
         self.hdr: tuple | None = None
         self.files: list[str] = []
 
@@ -456,30 +479,36 @@ class _IdleWriter:
         if self.hdr != hdr or first != self.first + self.n:
             self.flush()
             self.hdr, self.first, self.n = hdr, first, 0
-        hour = int(3600 * fs)
+        hour_ns = 3600 * 10**9
         while data.shape[1]:
-            start_ns = t0 + int(round((self.first + self.n) * 1e9 / fs))
-            left = hour - int(((start_ns // 10**9) % 3600) * fs) if self.n == 0 else hour
-            room = max(1, min(left, hour) - self.n) if self.n else max(1, left)
-            k = min(room, data.shape[1])
+            if self.n == 0:  # a new file: it ends at the next full UTC hour
+                self.first = first
+                start_ns = t0 + int(round(first * 1e9 / fs))
+                to_hour = (start_ns // hour_ns + 1) * hour_ns - start_ns
+                self.limit = first + max(1, min(int(np.ceil(to_hour * fs / 1e9)),
+                                                int(IDLE_FILE_MAX_S * fs)))
+            k = min(self.limit - (self.first + self.n), data.shape[1])
             self.buf.append(data[:, :k].astype(np.float32))
             self.n += k
+            first += k
             data = data[:, k:]
-            if k == room:
-                nxt = self.first + self.n
+            if self.first + self.n >= self.limit:
                 self.flush()
-                self.first, self.n = nxt, 0
 
     def flush(self) -> None:
         if not self.buf or self.hdr is None:
             self.buf = []
             return
+        n = self.n
+        self.n = 0
+        first = self.first
+        self.first += n
         from railrec.mcapio import write_passage
 
         channels, fs, t0 = self.hdr
         data = np.concatenate(self.buf, axis=1)
         self.buf = []
-        start_ns = t0 + int(round(self.first * 1e9 / fs))
+        start_ns = t0 + int(round(first * 1e9 / fs))
         day, name = passage_name(self.station.name, start_ns)
         d = self.root / self.station.name / "idle" / day
         d.mkdir(parents=True, exist_ok=True)
@@ -490,7 +519,7 @@ class _IdleWriter:
                        samples=data[r].astype(np.float64)) for r in rows]
         p = Passage(station=self.station, signals=sigs, info={
             "start_time_ns": start_ns, "source": "measured",
-            "stream": {"source": "idle", "first_index": int(self.first),
+            "stream": {"source": self.source, "first_index": int(first),
                        "n_samples": int(data.shape[1]), "gaps": [], "incomplete": False},
             "recording": {"idle": True, "recorder_version": RECORDER_VERSION}})
         path = _unique(d / name.replace(".mcap", "_idle.mcap"))
@@ -513,6 +542,13 @@ def _write_state(path: Path, state: dict[str, Any]) -> None:
         f.write(json.dumps(state, sort_keys=True).encode())
 
 
+class _QuietFileHandler(logging.FileHandler):
+    """The archive's log file; a full disk must not add tracebacks to the one-line error."""
+
+    def handleError(self, record: logging.LogRecord) -> None:  # noqa: ARG002
+        pass
+
+
 # ---------------------------------------------------------------- record()
 def record(source: Source | str, station: Station | str | Path, archive: str | Path, *,
            analyzers: Sequence[str] | None = None, settings: Mapping[str, Any] | None = None,
@@ -522,7 +558,8 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
            status: Any = None, jobs: int = 1, chunk_s: float = 0.5, fsync_s: float = 1.0,
            compression: str = "zstd", handle_signals: bool = True, resume: bool = True,
            log_file: bool = True, source_options: Mapping[str, Any] | None = None,
-           on_passage: Callable[[Path, dict], None] | None = None) -> RecordSummary:
+           on_passage: Callable[[Path, dict], None] | None = None,
+           view: str | bool | None = None) -> RecordSummary:
     """Record a stream into an archive of passage files (see the module docstring).
 
     Parameters
@@ -544,25 +581,28 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     handle_signals : bool — SIGINT/SIGTERM finish the passage in progress and return
     resume : bool — skip stream samples already recorded (same source and stream, state file)
     on_passage : callable(path, info) — called after each passage file is written
+    view : None, True (spawn a rerun viewer) or a port/URL to connect to — live view of each
+        passage once written and analyzed
     """
     from railrec.station import load_station
 
     t_wall = time.perf_counter()
     st = station if isinstance(station, Station) else load_station(station)
     archive = Path(archive)
+    # bad input fails before anything is created
+    src = source if isinstance(source, Source) else open_source(source, st, **dict(source_options or {}))
+    desc = src.describe()
+    cfg = trigger if isinstance(trigger, SegmenterConfig) else SegmenterConfig.from_mapping(
+        dict(trigger or {}))
     try:
         archive.mkdir(parents=True, exist_ok=True)
         (archive / st.name).mkdir(exist_ok=True)
     except OSError as err:
         raise RecordError(f"cannot create the archive: {err.strerror}", archive) from None
-    src = source if isinstance(source, Source) else open_source(source, st, **dict(source_options or {}))
-    desc = src.describe()
-    cfg = trigger if isinstance(trigger, SegmenterConfig) else SegmenterConfig.from_mapping(
-        dict(trigger or {}))
     summary = RecordSummary(archive=str(archive), source=desc)
     handler = None
     if log_file:
-        handler = logging.FileHandler(archive / LOG_NAME)
+        handler = _QuietFileHandler(archive / LOG_NAME)
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         handler.setLevel(logging.INFO)
         handler_level_restore = None
@@ -579,7 +619,7 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     try:
         return _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibration,
                        catalog, duration_s, keep_idle, status, jobs, chunk_s, fsync_s,
-                       compression, handle_signals, resume, on_passage, t_wall)
+                       compression, handle_signals, resume, on_passage, t_wall, view)
     finally:
         if handler is not None:
             logger.removeHandler(handler)
@@ -592,17 +632,20 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
 
 def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibration, catalog,
             duration_s, keep_idle, status, jobs, chunk_s, fsync_s, compression,
-            handle_signals, resume, on_passage, t_wall) -> RecordSummary:
+            handle_signals, resume, on_passage, t_wall, view=None) -> RecordSummary:
     state_path = archive / st.name / STATE_NAME
+    touched = []
     for final, info in recover(archive, st.name, compression=compression):
-        summary.recovered.append(str(final))
+        touched.append(str(final))
+        if not info.get("already_final"):
+            summary.recovered.append(str(final))
     state = _read_state(state_path) if resume else {}
-    resume_at: dict[str, Any] = state if state.get("source") == desc else {}
+    resume_at: dict[str, Any] = dict(state) if state.get("source") == desc else {}
     if resume:
         # a recovered partial passage of this stream moves the resume point to its end
         from railrec.mcapio import read_passage
 
-        for f in summary.recovered:
+        for f in touched:
             try:
                 p = read_passage(f, signals=False)
             except RailrecError:
@@ -620,6 +663,9 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                 resume_at = dict(ident, source=desc, index=end)
     if resume_at.get("index"):
         logger.info("resuming %s at stream index %d (recorded before)", desc, resume_at["index"])
+        if resume_at != state:  # persist now: the recovered partial files are gone
+            with contextlib.suppress(RailrecError, OSError):
+                _write_state(state_path, resume_at)
     seg = Segmenter(st, cfg)
     saved_det: dict[str, Any] = {}
     if resume and isinstance(state.get("detector"), dict) and state.get("source") == desc:
@@ -627,11 +673,18 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
         with contextlib.suppress(Exception):
             seg.set_prior(det["channels"], det["baseline"], det["noise"])
             saved_det["detector"] = det
+    live = None
+    if view:
+        from railrec.stream.live import LiveView
+
+        live = LiveView(None if view is True else str(view))
     ana = _Analysis(list(analyzers) if analyzers is not None else None, settings,
                     None if calibration is None else str(calibration),
-                    None if catalog is None else str(catalog), jobs)
+                    None if catalog is None else str(catalog), jobs, live)
     ana.start()
-    idle = _IdleWriter(archive, st, compression) if keep_idle else None
+    for f in summary.recovered:  # recovered passages get their estimates too
+        ana.submit(Path(f))
+    idle = _IdleWriter(archive, st, compression, desc) if keep_idle else None
     stop = {"why": None}
     old_handlers = {}
 
@@ -656,6 +709,8 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             return
         d = {"source": desc, "channels": list(hdr[0]), "fs": hdr[1], "t0_ns": hdr[2],
              "index": int(index)}
+        if resume_at and all(resume_at.get(k) == d[k] for k in ("channels", "fs", "t0_ns")):
+            d["index"] = max(d["index"], int(resume_at.get("index", 0)))  # never backwards
         det = seg.detector_state()
         if det is not None and not seg.in_passage:
             d["detector"] = det
@@ -703,16 +758,21 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                 if e.in_passage and writer is not None:
                     writer.add_gap(e.index, e.missing)
             elif isinstance(e, Close):
-                inc = e.reason in ("end", "stream_change", "gap", "stop") and \
-                    e.info.get("last_activity_index", -1) + 1 >= e.end_index - seg.W
+                # cut before its quiet end (stream end, signal, long gap, stream change): the
+                # passage may miss the end of its standard record
+                inc = e.reason not in ("quiet", "max_duration")
                 extra = {"end_reason": e.reason, "end_index": e.end_index,
                          "speed_estimate_mps": e.info.get("speed_in_mps"),
                          "speed_out_mps": e.info.get("speed_out_mps"),
                          "direction_estimate": e.info.get("direction"),
-                         "last_activity_index": e.info.get("last_activity_index")}
+                         "last_activity_index": e.info.get("last_activity_index"),
+                         "pre_margin_short": bool(e.info.get("pre_margin_short", False))}
                 path = writer.finish(extra, inc, compression)
-                info_rec = prev_parts.setdefault(e.passage, {"first": path.name})
-                info_rec["last"] = path.name
+                if e.reason == "max_duration":  # the next part links to this one
+                    info_rec = prev_parts.setdefault(e.passage, {"first": path.name})
+                    info_rec["last"] = path.name
+                else:
+                    prev_parts.pop(e.passage, None)
                 writer = None
                 summary.passages.append(str(path))
                 summary.incomplete += int(inc)
@@ -767,9 +827,13 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                     elapsed = time.perf_counter() - t_wall
                     lag = 0.0
                     if hdr is not None:
-                        lag = max(0.0, time.time() - (hdr[2] + last_index * 1e9 / hdr[1]) / 1e9)
+                        # live data: now - time of the newest sample; a file of another day:
+                        # how far processing is behind the stream's own clock since it started
+                        lag = time.time() - (hdr[2] + last_index * 1e9 / hdr[1]) / 1e9
+                        if not -60.0 < lag < 86400.0:
+                            lag = (time.time() - stream_t0_wall) - summary.stream_seconds
                     disp.update({"trains": trains, "passages": len(summary.passages),
-                                 "queue": ana.queued, "lag_s": lag if lag < 1e6 else 0.0,
+                                 "queue": ana.queued, "lag_s": max(0.0, lag),
                                  "speed": summary.stream_seconds / elapsed if elapsed > 0 else 0.0,
                                  "in_passage": seg.in_passage})
                     if stop["why"] is not None:
@@ -794,14 +858,19 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             with contextlib.suppress(Exception):
                 writer._f.close()  # keep the partial file: the next run recovers it
         ana.close(wait=False)
+        if live is not None:
+            live.close()
         if _is_enospc(err_out):
-            raise RecordError(f"disk full (no space left on device) while writing; recording "
+            where = getattr(err_out, "path", None) or getattr(err_out, "filename", None) or archive
+            raise RecordError(f"disk full (no space left on device) writing {where}; recording "
                               f"stopped, {len(summary.passages)} finished passages are intact",
                               archive) from None
         if isinstance(err_out, RailrecError):
             raise err_out
         raise RecordError(f"cannot write: {err_out}", archive) from None
     ana.close(wait=True)
+    if live is not None:
+        live.close()
     summary.analyzed, summary.analysis_failed = ana.analyzed, ana.failed
     summary.rejected = seg.stats["rejected"]
     summary.samples = seg.stats["samples"]

@@ -28,8 +28,8 @@ Detector
   the first and 25 m after the last activity: the SPEC standard record (10 m each side)
   with 50 % to spare, and no passage ends in the gap between two bogies (< 25 m).
 - During a passage, a channel that has been still for ``stationary_s`` at an offset below
-  ``rebase_fraction`` of its peak in that passage is re-baselined (drift under a train that
-  stands on the site for minutes; a wheel standing on a sensor loads it far more).
+  ``rebase_fraction`` of its peak in that passage or below ``rebase_sigma`` is re-baselined
+  (drift under a long or standing train; a wheel standing on a sensor loads it far more).
 - A passage longer than ``max_duration_s`` is cut; the parts follow each other without a
   sample in between and carry ``part`` numbers and the id of their first part.
 - Gaps (a block starting after the previous block's end) are reported, never stitched: a gap
@@ -76,6 +76,7 @@ class SegmenterConfig:
     stationary_s: float = 20.0
     stationary_sigma: float = 8.0
     rebase_fraction: float = 0.1
+    rebase_sigma: float = 10.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -253,6 +254,7 @@ class Segmenter:
         self.emitted = block.first_index  # samples before this are out
         self.state = "idle"
         self.prev_end = block.first_index
+        self.prev_is_passage = False
         self._reset_passage()
         out.append(StreamStart(self.channels, self.fs, self.t0_ns, block.first_index))
 
@@ -268,6 +270,7 @@ class Segmenter:
         self.last_any = -1
         self.gaps: list[list[int]] = []
         self.v_in = None
+        self.pre_short = False
         C = len(self.channels)
         self.peak = np.zeros(C)
         self.still = np.zeros(C, dtype=np.int64)
@@ -398,6 +401,7 @@ class Segmenter:
             self._emit(out, final=True)
             out.append(Gap(at, missing, False))
             self.prev_end = new_first
+            self.prev_is_passage = False
         self.ring.reset(new_first)
         self.proc = self.emitted = new_first
 
@@ -429,7 +433,10 @@ class Segmenter:
             return
         v = self._clip_v(self._pair_speed(self.onset))
         self.v_in = v
-        start = max(self.emitted, self.prev_end, self.trigger - self._pre_samples(v))
+        want = self.trigger - self._pre_samples(v)
+        start = max(self.emitted, self.prev_end, want)
+        # the ring did not hold the whole pre-margin (stream start, after a gap)
+        self.pre_short = start > want and not (self.prev_is_passage and start == self.prev_end)
         if start > self.emitted:
             out.append(Idle(self.emitted, self.ring.get(self.emitted, start)))
             self.stats["idle_samples"] += start - self.emitted
@@ -458,10 +465,12 @@ class Segmenter:
                 "direction": self._direction(),
                 "positions_triggered": int((self.onset >= 0).sum()),
                 "gaps": [list(g) for g in self.gaps], "part": self.part,
+                "pre_margin_short": bool(self.pre_short) and self.part == 1,
                 "first_part": self.first_part if self.first_part is not None else self.pid}
         out.append(Close(self.pid, end, reason, info))
         self.stats["passages"] += 1
         self.prev_end = end
+        self.prev_is_passage = True
         self.state = "idle"
         self._reset_passage()
 
@@ -619,8 +628,8 @@ class Segmenter:
 
     def _rebase(self, M: np.ndarray, z: np.ndarray) -> None:
         """During a passage: re-baseline a channel that has been still for ``stationary_s`` at
-        a small offset (< ``rebase_fraction`` of its peak in this passage): drift under a long
-        passage, not a wheel standing on the sensor."""
+        a small offset (< ``rebase_fraction`` of its peak in this passage, or < ``rebase_sigma``):
+        drift under a long passage, not a wheel standing on the sensor."""
         cfg = self.cfg
         self.peak = np.maximum(self.peak, z.max(axis=1))
         still = (M.max(axis=1) - M.min(axis=1)) < cfg.stationary_sigma * self.noise
@@ -628,23 +637,32 @@ class Segmenter:
         med = np.median(M, axis=1)
         dev = np.abs(med - self.baseline) / self.noise
         re = ((self.still >= cfg.stationary_s * self.fs) & (dev >= 1.0)
-              & (dev < cfg.rebase_fraction * self.peak))
+              & (dev < np.maximum(cfg.rebase_fraction * self.peak, cfg.rebase_sigma)))
         if re.any():
             self.baseline[re] = med[re]
             self.still[re] = 0
 
     def _update_baseline(self, M: np.ndarray, z: np.ndarray) -> None:
+        """Idle: move each channel's baseline towards the median of its quiet windows, and its
+        noise scale towards their median absolute deviation (vectorised masked medians)."""
         cfg = self.cfg
         nW = M.shape[1]
         quiet = z < cfg.off_sigma
         nq = quiet.sum(axis=1)
+        ok = nq > 0
+        if not ok.any():
+            return
         dt = self.W / self.fs
-        for c in np.flatnonzero(nq > 0):
-            q = M[c, quiet[c]]
-            med = float(np.median(q))
-            a = min(1.0, nq[c] * dt / cfg.baseline_tau_s)
-            self.baseline[c] += a * (med - self.baseline[c])
-            if nq[c] >= nW // 2 and nq[c] >= 8:
-                s = float(np.median(np.abs(q - med))) * 1.4826
-                b = min(1.0, nq[c] * dt / cfg.noise_tau_s)
-                self.noise[c] = max(self.floor[c], self.noise[c] + b * (s - self.noise[c]))
+        rows = np.arange(M.shape[0])
+        lo, hi = np.maximum(nq - 1, 0) // 2, nq // 2
+        Ms = np.sort(np.where(quiet, M, np.inf), axis=1)
+        med = 0.5 * (Ms[rows, lo] + Ms[rows, hi])
+        a = np.minimum(1.0, nq * dt / cfg.baseline_tau_s)
+        self.baseline = np.where(ok, self.baseline + a * (med - self.baseline), self.baseline)
+        good = (nq >= nW // 2) & (nq >= 8)
+        if good.any():
+            D = np.sort(np.where(quiet, np.abs(M - med[:, None]), np.inf), axis=1)
+            mad = 0.5 * (D[rows, lo] + D[rows, hi]) * 1.4826
+            b = np.minimum(1.0, nq * dt / cfg.noise_tau_s)
+            self.noise = np.where(good, np.maximum(self.floor, self.noise + b * (mad - self.noise)),
+                                  self.noise)

@@ -112,9 +112,8 @@ class TcpSource(Source):
         return self.address
 
     def describe(self) -> str:
-        if self.address:
-            return f"tcp://{self.address[0]}:{self.address[1]}"
-        return self.spec
+        """``tcp://HOST:PORT`` as configured (stable across restarts: the recorder's resume key)."""
+        return f"tcp://{self.host}:{self.port}"
 
     # ------------------------------------------------------------ stream
     def _bind(self) -> socket.socket:
