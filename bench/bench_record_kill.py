@@ -95,6 +95,8 @@ def main() -> None:
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--rate", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--resend", type=float, default=0.0,
+                    help="replay --resend S: re-send the last S seconds after a reconnect")
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--analyze", action="store_true",
                     help="only score an earlier run's WORKDIR/A and WORKDIR/B")
@@ -135,7 +137,7 @@ def main() -> None:
     t0 = time.monotonic()
     player = subprocess.Popen([_exe(), "replay", str(arch_a), "--rate", f"{a.rate:g}",
                                "--skip-idle", "--to", f"tcp://127.0.0.1:{port}",
-                               "--reconnect", "120"],
+                               "--reconnect", "120", "--resend", f"{a.resend:g}"],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     rng = random.Random(a.seed)
     moments = sorted(rng.uniform(0.05, 0.95) * play_s for _ in range(a.kills))
@@ -169,7 +171,8 @@ def main() -> None:
 
     final = file_digests(arch_b)
     pb = archive_passages(arch_b)
-    report(pa, pb, snapshots, final, {"kills": len(kill_walls), "wall_s": round(wall, 1),
+    report(pa, pb, snapshots, final, {"kills": len(kill_walls), "resend_s": a.resend,
+                                       "wall_s": round(wall, 1),
                                        "loadavg": la, "replay_exit": player.returncode})
 
 

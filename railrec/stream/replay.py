@@ -18,6 +18,7 @@ passages (the stream indices keep the gaps).
 
 from __future__ import annotations
 
+import collections
 import math
 import socket
 import time
@@ -182,24 +183,40 @@ class _Link:
     ``reconnect_s`` > 0 survives a receiver that goes away (a restarted recorder): it
     reconnects, sends the header again and re-sends the frame that failed."""
 
-    def __init__(self, host: str, port: int, connect_timeout_s: float, reconnect_s: float):
+    def __init__(self, host: str, port: int, connect_timeout_s: float, reconnect_s: float,
+                 resend_n: int = 0):
         self.host, self.port = host, port
         self.connect_timeout_s, self.reconnect_s = connect_timeout_s, reconnect_s
         self.sock: socket.socket | None = None
         self.header: bytes | None = None
         self.connections = 0
         self.reconnects = 0
+        self.resend_n = resend_n  # samples per channel kept for re-sending after a reconnect
+        self._recent: collections.deque = collections.deque()  # (frame bytes, n)
+        self._recent_n = 0
+
+    def _keep(self, data: bytes, n: int) -> None:
+        if self.resend_n <= 0 or n <= 0:
+            return
+        self._recent.append((data, n))
+        self._recent_n += n
+        while self._recent and self._recent_n - self._recent[0][1] >= self.resend_n:
+            self._recent_n -= self._recent.popleft()[1]
 
     def open(self, header: bytes) -> None:
         self.close(end=None)
+        self._recent.clear()
+        self._recent_n = 0
         self.header = header
         self.sock = _connect(self.host, self.port, self.connect_timeout_s)
         self.connections += 1
         self.sock.sendall(header)
 
-    def send(self, data: bytes) -> None:
+    def send(self, data: bytes, n: int = 0) -> None:
+        """Send a frame of ``n`` samples per channel (kept for re-sending after a reconnect)."""
         try:
             self.sock.sendall(data)
+            self._keep(data, n)
             return
         except (BrokenPipeError, ConnectionResetError, ConnectionAbortedError) as err:
             if self.reconnect_s <= 0:
@@ -212,7 +229,9 @@ class _Link:
         self.connections += 1
         self.reconnects += 1
         try:
-            self.sock.sendall(self.header + data)
+            # what the old receiver may not have kept: the receiver drops what it has
+            self.sock.sendall(self.header + b"".join(f for f, _ in self._recent) + data)
+            self._keep(data, n)
         except OSError as err:
             raise ReplayError(f"receiver tcp://{self.host}:{self.port} closed the connection "
                               f"again ({err.strerror or err})") from None
@@ -232,7 +251,8 @@ class _Link:
 def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
              skip_idle: bool = False, frame_s: float | None = None,
              on_passage: Callable[[Item], None] | None = None,
-             connect_timeout_s: float | None = None, reconnect_s: float = 0.0) -> SendSummary:
+             connect_timeout_s: float | None = None, reconnect_s: float = 0.0,
+             resend_s: float = 0.0) -> SendSummary:
     """Play ``items`` into a receiver of stream protocol v1 at ``host:port``.
 
     One connection (and header) per stream: a passage of another rate or
@@ -243,7 +263,10 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
     Frames hold ``frame_s`` of samples (default: 0.1 s when paced, 65536 samples at
     ``rate`` = inf).
     ``reconnect_s`` > 0: a receiver that goes away is waited for that long and
-    the stream goes on where it was (data in flight to the old one is lost).
+    the stream goes on where it was; ``resend_s`` > 0: the frames of the last
+    ``resend_s`` seconds before the failed one are sent again first (a gateway's
+    retransmit buffer: what was in flight or not yet stored by a receiver that died is
+    not lost; a ``tcp://`` receiver drops the samples it already has).
     """
     if connect_timeout_s is None:
         import os
@@ -256,6 +279,7 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
     summary = SendSummary()
     started = time.monotonic()
     link = _Link(host, port, connect_timeout_s, reconnect_s)
+    resend_s = max(0.0, float(resend_s))
     key = None        # (channels, fs) of the open stream
     t0_ns = 0
     next_index = 0
@@ -273,6 +297,7 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
                 fi = it.first_index if it.first_index is not None else 0
                 t0_ns = p.start_time_ns - int(round(fi * 1e9 / fs))
                 link.open(encode_header(StreamHeader(p.station.name, ids, fs, t0_ns, units)))
+                link.resend_n = int(math.ceil(resend_s * fs))
                 key, next_index = (ids, fs), 0
             index = int(round((p.start_time_ns - t0_ns) * fs / 1e9))
             data = np.vstack([sg.samples for sg in p.signals])
@@ -290,7 +315,7 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
             for a in range(skip, data.shape[1], n_frame):
                 b = min(a + n_frame, data.shape[1])
                 pacer.wait(p.start_time_ns + int(round(b * 1e9 / fs)))
-                link.send(encode_frame(index + a, data[:, a:b]))
+                link.send(encode_frame(index + a, data[:, a:b]), b - a)
                 summary.frames += 1
             summary.samples += data.shape[1] - skip
             next_index = index + data.shape[1]

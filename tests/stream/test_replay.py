@@ -217,8 +217,10 @@ def test_replay_to_rerun_file(tmp_path):
         assert "/day/trains" in dump and "/day/signals/s64l_kN" in dump
 
 
-def test_sender_reconnects_to_a_restarted_receiver_and_goes_on(tmp_path):
-    """The receiver dies mid-stream; a new one on the same port gets the rest."""
+@pytest.mark.parametrize("resend_s", [0.0, 20.0])
+def test_sender_reconnects_to_a_restarted_receiver_and_goes_on(tmp_path, resend_s):
+    """The receiver dies mid-stream; a new one on the same port gets the rest (with a
+    retransmit buffer longer than the stream: everything from index 0)."""
     import socket
     import time
 
@@ -232,7 +234,8 @@ def test_sender_reconnects_to_a_restarted_receiver_and_goes_on(tmp_path):
     port = srv.getsockname()[1]
     result = {}
     th = threading.Thread(target=lambda: result.update(s=rp.send_tcp(
-        rp.plan([d]), "127.0.0.1", port, rate=20.0, reconnect_s=20)), daemon=True)
+        rp.plan([d]), "127.0.0.1", port, rate=20.0, reconnect_s=20, resend_s=resend_s)),
+        daemon=True)
     th.start()
     conn, _ = srv.accept()
     got_bytes = 0
@@ -252,7 +255,11 @@ def test_sender_reconnects_to_a_restarted_receiver_and_goes_on(tmp_path):
     assert s.reconnects == 1 and s.connections == 2
     assert got and got[-1].end_index == 20_000       # the stream went on to its end
     idx = [b.first_index for b in got]
-    assert idx == sorted(idx) and got[0].first_index > 0
+    assert all(x.end_index == y.first_index for x, y in zip(got, got[1:]))   # contiguous
+    if resend_s:
+        assert got[0].first_index == 0
+    else:
+        assert got[0].first_index > 0
 
 
 def _passages(archive):

@@ -138,18 +138,23 @@ def test_reconnect_continues_indices_and_a_gap_stays_a_gap():
     assert r.src.stats["connections"] == 3 and r.src.stats["errors"] == 0
 
 
-def test_reconnect_that_goes_back_is_refused_and_listening_continues(caplog):
+def test_reconnect_that_resends_is_trimmed_and_going_back_in_a_connection_fails(caplog):
     caplog.set_level(logging.WARNING, logger="railrec")
     r = Running()
     r.send(header(), frame(0, 100)[0])
     r.wait(lambda: r.src.stats["samples"] == 100 and r.src._conn is None)
-    r.send(header(), frame(50, 100)[0])                              # overlaps: error
+    b2, v2 = frame(50, 100)
+    r.send(header(), b2)                                   # re-sends 50..99, then 100..149
+    r.wait(lambda: r.src.stats["samples"] == 150)
+    r.send(header(), frame(150, 10)[0], frame(140, 10)[0])  # back inside one connection
     r.wait(lambda: r.src.stats["errors"] == 1)
-    r.send(header(), frame(100, 10)[0])                              # listener still there
-    r.wait(lambda: r.src.stats["samples"] == 110)
+    r.send(header(), frame(160, 10)[0])                    # listener still there
+    r.wait(lambda: r.src.stats["samples"] == 170)
     blocks = r.stop()
-    assert [(b.first_index, b.n) for b in blocks] == [(0, 100), (100, 10)]
-    assert "index 50 goes back (expected >= 100)" in r.src.errors[0]
+    assert [(b.first_index, b.n) for b in blocks] == [(0, 100), (100, 50), (150, 10), (160, 10)]
+    np.testing.assert_array_equal(blocks[1].data[0], v2[0, 50:].astype(np.float64) * 1e3)
+    assert r.src.stats["resent_dropped"] == 50
+    assert "index 140 goes back (expected >= 160)" in r.src.errors[0]
     assert any("closed connection" in m and "goes back" in m for m in caplog.messages)
 
 

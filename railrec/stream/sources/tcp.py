@@ -10,9 +10,12 @@ Behaviour
 ---------
 - One sender at a time: a second connection while one is active is refused
   (closed at once, logged).
-- A sender that reconnects sends a new header and continues its indices: an
-  index below the end of what was already received is a protocol error; a
-  larger one is a gap (delivered as such, never stitched).
+- A sender that reconnects sends a new header and continues its indices; a
+  larger index is a gap (delivered as such, never stitched). Samples it
+  re-sends below the end of what was already received (a retransmit buffer,
+  like ``railrec replay --resend``) are dropped, counted in
+  ``stats["resent_dropped"]``; within one connection an index that goes back is
+  a protocol error.
 - A header with the same channels and rate but another ``t0_ns`` continues
   the stream with its indices shifted by ``(t0_new - t0_old)·fs``; one with
   another rate or channel list starts a new stream (indices from 0 again).
@@ -94,7 +97,8 @@ class TcpSource(Source):
         self._wake_w.setblocking(False)
         self.address: tuple[str, int] | None = None
         #: what happened, for tests and the recorder's log: connections, refused, errors
-        self.stats = {"connections": 0, "refused": 0, "errors": 0, "frames": 0, "samples": 0}
+        self.stats = {"connections": 0, "refused": 0, "errors": 0, "frames": 0, "samples": 0,
+                      "resent_dropped": 0}
         self.errors: list[str] = []
 
     # ------------------------------------------------------------ control
@@ -211,6 +215,7 @@ class TcpSource(Source):
         self._dec = Decoder(0, on_header=self._on_header)
         self._factors = None
         self._shift = 0
+        self._resent_below = 0
         self.stats["connections"] += 1
         logger.info("%s: sender %s connected", self.spec, self._peer)
 
@@ -220,12 +225,15 @@ class TcpSource(Source):
         if self._stream is not None and self._stream[:2] == (h.channels, h.fs):
             # a reconnect: same stream, indices continue (re-based if t0 moved)
             self._shift = round((h.t0_ns - self._stream[2]) * h.fs / 1e9)
-            return max(0, self._stream_end - self._shift)
+            # a sender may re-send what it sent just before the connection broke (its
+            # retransmit buffer): samples below what was already delivered are dropped
+            self._resent_below = self._stream_end
+            return 0
         if self._stream is not None:
             logger.info("%s: new stream from %s (%d channels at %g Hz)", self.spec,
                         self._peer, len(h.channels), h.fs)
         self._stream = (h.channels, h.fs, h.t0_ns)
-        self._stream_end, self._shift = 0, 0
+        self._stream_end, self._shift, self._resent_below = 0, 0, 0
         return 0
 
     def _pump(self, drain: bool) -> Iterator[Block]:
@@ -246,10 +254,17 @@ class TcpSource(Source):
                     if isinstance(ev, Frame):
                         ch, fs, t0 = self._stream
                         first = ev.index + self._shift
-                        self._stream_end = first + ev.n
+                        vals = ev.values
+                        if first < self._resent_below:  # re-sent after a reconnect
+                            k = min(ev.n, self._resent_below - first)
+                            self.stats["resent_dropped"] += k
+                            if k == ev.n:
+                                continue
+                            vals, first = vals[:, k:], first + k
+                        self._stream_end = first + vals.shape[1]
                         self.stats["frames"] += 1
-                        self.stats["samples"] += ev.n
-                        yield Block(ch, fs, t0, first, ev.values.astype(np.float64) * self._factors)
+                        self.stats["samples"] += vals.shape[1]
+                        yield Block(ch, fs, t0, first, vals.astype(np.float64) * self._factors)
                     elif isinstance(ev, End):
                         ended = True
                         logger.info("%s: sender %s ended the stream at index %d", self.spec,
