@@ -68,8 +68,13 @@ class FormatReader:
 
     # -- data
     def read(self, name: str, start: int, stop: int) -> np.ndarray:
-        """Samples ``[start, stop)`` of channel ``name`` as float64 (file conversions applied)."""
+        """Samples ``[start, stop)`` of channel ``name``, numeric, in the file's dtype (file
+        conversions applied); the plan converts them to float64 SI in one pass."""
         raise NotImplementedError
+
+    def read_many(self, names: list[str], start: int, stop: int) -> list[np.ndarray]:
+        """:meth:`read` of several channels (readers that can read them in one pass do)."""
+        return [self.read(n, start, stop) for n in names]
 
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
         """Times of samples ``[start, stop)`` of time source ``key``: float64 seconds from the

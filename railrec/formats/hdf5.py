@@ -124,7 +124,7 @@ class Hdf5Reader(FormatReader):
     def read(self, name: str, start: int, stop: int) -> np.ndarray:
         _, ds = self._dataset(name)
         try:
-            return np.asarray(ds[start:stop], dtype=np.float64)
+            return ds[start:stop]
         except Exception as err:
             raise self.error(f"cannot read dataset {name!r} ({library_message(err)})") from None
 

@@ -118,31 +118,38 @@ class Plan:
             return self._resampled[:, start:stop]
         out = np.empty((len(self.maps), stop - start))
         checked: set[str] = set()
-        for i, m in enumerate(self.maps):
+        for m in self.maps:
             key = m.info.time_key
             if key is not None and key not in checked:
                 checked.add(key)
                 self._check_times(m, start, stop)
-            raw = self.reader.read(m.info.name, start, stop)
-            bad = ~np.isfinite(raw)
-            if bad.any():
-                j = int(np.argmax(bad))
-                run = int(np.argmax(~bad[j:])) if not bad[j:].all() else bad.size - j
-                raise ImportDataError(
-                    f"{m.where}: {run} NaN/inf sample{'s' if run > 1 else ''} from sample "
-                    f"{start + j} (t = {(start + j) / self.fs:.6f} s); "
-                    "--resample interpolates over them", self.reader.path)
-            out[i] = self._convert(m, raw)
+        raws = self.reader.read_many([m.info.name for m in self.maps], start, stop)
+        for i, (m, raw) in enumerate(zip(self.maps, raws)):
+            self._convert(m, raw, out=out[i])
+        if not np.isfinite(out).all():  # one pass over the chunk; locate only when needed
+            for i, m in enumerate(self.maps):
+                bad = ~np.isfinite(out[i])
+                if bad.any():
+                    j = int(np.argmax(bad))
+                    run = int(np.argmax(~bad[j:])) if not bad[j:].all() else bad.size - j
+                    raise ImportDataError(
+                        f"{m.where}: {run} NaN/inf sample{'s' if run > 1 else ''} from sample "
+                        f"{start + j} (t = {(start + j) / self.fs:.6f} s); "
+                        "--resample interpolates over them", self.reader.path)
         return out
 
     @staticmethod
-    def _convert(m: SensorMap, raw: np.ndarray) -> np.ndarray:
+    def _convert(m: SensorMap, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """SI values (float64) = ((scale * raw) + offset) * to_si, in this order of float64
+        operations (no scale/offset: raw * to_si, as the CSV importer computes)."""
         v = raw
-        if m.scale is not None:
-            v = v * m.scale
-        if m.offset is not None:
-            v = v + m.offset
-        return v * m.sensor.to_si
+        if m.scale is not None or m.offset is not None:
+            v = np.asarray(raw, dtype=np.float64)
+            if m.scale is not None:
+                v = v * m.scale
+            if m.offset is not None:
+                v = v + m.offset
+        return np.multiply(v, m.sensor.to_si, out=out, dtype=np.float64)
 
     def _check_times(self, m: SensorMap, start: int, stop: int) -> None:
         key = m.info.time_key

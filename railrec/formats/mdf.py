@@ -98,7 +98,9 @@ class MdfReader(FormatReader):
         try:
             samples, _ = self._mdf.get(group=g, index=i, samples_only=True, record_offset=start,
                                        record_count=stop - start)
-            out = np.asarray(samples, dtype=np.float64)
+            out = np.asarray(samples)
+            if out.dtype.kind not in "fiub":
+                raise TypeError(f"values of dtype {out.dtype}")
         except (ValueError, TypeError) as err:
             raise self.error(f"channel {name!r} does not hold numbers "
                              f"({library_message(err)})") from None
@@ -107,6 +109,28 @@ class MdfReader(FormatReader):
         if out.shape != (stop - start,):
             raise self.error(f"channel {name!r}: asked for samples {start}..{stop}, the file gave "
                              f"{out.size} (truncated data block?)")
+        return out
+
+    def read_many(self, names: list[str], start: int, stop: int) -> list[np.ndarray]:
+        """All channels of a channel group from one pass over its records (``MDF.select``)."""
+        locs = [self._locate(n) for n in names]
+        if len({g for g, _ in locs}) != 1 or len(names) == 1:
+            return [self.read(n, start, stop) for n in names]
+        try:
+            sigs = self._mdf.select([(None, g, i) for g, i in locs], record_offset=start,
+                                    record_count=stop - start, copy_master=False)
+            out = [np.asarray(s.samples) for s in sigs]
+            if any(o.dtype.kind not in "fiub" for o in out):
+                raise TypeError("not numbers")
+        except (ValueError, TypeError):
+            return [self.read(n, start, stop) for n in names]  # names the failing channel
+        except Exception as err:
+            raise self.error(f"cannot read channels {', '.join(names)} "
+                             f"({library_message(err)})") from None
+        for name, o in zip(names, out):
+            if o.shape != (stop - start,):
+                raise self.error(f"channel {name!r}: asked for samples {start}..{stop}, the file "
+                                 f"gave {o.size} (truncated data block?)")
         return out
 
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:

@@ -126,7 +126,7 @@ class TdmsReader(FormatReader):
     def read(self, name: str, start: int, stop: int) -> np.ndarray:
         _, c = self._channels[self._resolve(name)]
         try:
-            return np.asarray(c[start:stop], dtype=np.float64)
+            return np.asarray(c[start:stop])
         except Exception as err:
             raise self.error(f"cannot read channel {name!r} ({library_message(err)})") from None
 
