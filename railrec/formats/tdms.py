@@ -75,6 +75,7 @@ class TdmsReader(FormatReader):
                 self._channels[full] = (g, c)
                 self._bare.setdefault(c.name, []).append(full)
         self._infos: dict[str, ChannelInfo] = {}
+        self._seq: dict | None = None  # state of the sequential data_chunks pass
 
     def names(self) -> list[str]:
         return list(self._channels)
@@ -129,6 +130,49 @@ class TdmsReader(FormatReader):
             return np.asarray(c[start:stop])
         except Exception as err:
             raise self.error(f"cannot read channel {name!r} ({library_message(err)})") from None
+
+    def read_many(self, names: list[str], start: int, stop: int) -> list[np.ndarray]:
+        """Sequential reads come from one pass over the file's segments (npTDMS
+        ``data_chunks``: every segment read once for all channels); others are slices."""
+        fulls = [self._resolve(n) for n in names]
+        seq = self._seq
+        if seq is None or seq["names"] != fulls or seq["pos"] != start:
+            if start != 0:
+                return super().read_many(names, start, stop)
+            seq = self._seq = {"names": fulls, "pos": 0, "it": self._file.data_chunks(),
+                               "buf": [[] for _ in fulls], "have": [0] * len(fulls)}
+        need = stop - start
+        try:
+            while min(seq["have"]) < need:
+                chunk = next(seq["it"], None)
+                if chunk is None:
+                    break
+                for j, full in enumerate(fulls):
+                    g, c = self._channels[full]
+                    try:
+                        data = chunk[g.name][c.name][:]
+                    except KeyError:  # channel not in this segment
+                        continue
+                    if len(data):
+                        seq["buf"][j].append(np.asarray(data))
+                        seq["have"][j] += len(data)
+        except Exception as err:
+            self._seq = None
+            raise self.error(f"cannot read channels {', '.join(names)} "
+                             f"({library_message(err)})") from None
+        if min(seq["have"]) < need:  # uneven segments: fall back to slicing
+            self._seq = None
+            return super().read_many(names, start, stop)
+        out = []
+        for j in range(len(fulls)):
+            pieces = seq["buf"][j]
+            whole = pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
+            out.append(whole[:need])
+            rest = whole[need:]
+            seq["buf"][j] = [rest] if rest.size else []
+            seq["have"][j] = rest.size
+        seq["pos"] = stop
+        return out
 
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
         _, c = self._channels[key]
