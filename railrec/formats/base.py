@@ -73,7 +73,10 @@ class FormatReader:
         raise NotImplementedError
 
     def read_many(self, names: list[str], start: int, stop: int) -> list[np.ndarray]:
-        """:meth:`read` of several channels (readers that can read them in one pass do)."""
+        """:meth:`read` of several channels (readers that can read them in one pass do).
+
+        An entry may also be a list of consecutive arrays (pieces of the range, e.g. the
+        file's segments) to spare a concatenation."""
         return [self.read(n, start, stop) for n in names]
 
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:

@@ -125,8 +125,16 @@ class Plan:
                 self._check_times(m, start, stop)
         raws = self.reader.read_many([m.info.name for m in self.maps], start, stop)
         for i, (m, raw) in enumerate(zip(self.maps, raws)):
-            self._convert(m, raw, out=out[i])
-        if not np.isfinite(out).all():  # one pass over the chunk; locate only when needed
+            if isinstance(raw, list):  # consecutive pieces (a reader's segments), no concatenation
+                k = 0
+                for piece in raw:
+                    self._convert(m, piece, out=out[i, k:k + len(piece)])
+                    k += len(piece)
+            else:
+                self._convert(m, raw, out=out[i])
+        # one pass, no temporary: a NaN/inf makes the sum non-finite (a finite sum can only
+        # overflow for values near 1e308, which the exact check below then clears)
+        if not np.isfinite(np.add.reduce(out, axis=None)) and not np.isfinite(out).all():
             for i, m in enumerate(self.maps):
                 bad = ~np.isfinite(out[i])
                 if bad.any():

@@ -31,6 +31,21 @@ def timestamp_ns(ts) -> int:
     return int(np.datetime64(ts, "ns").astype(np.int64))
 
 
+#: largest raw data chunk (bytes, all channels) read whole by the sequential pass; files
+#: written as one huge chunk are sliced instead, so memory stays bounded
+SEQUENTIAL_MAX_CHUNK = 64 << 20
+
+
+def _largest_chunk_bytes(tdms_file) -> float:
+    """Size of the largest raw data chunk of the file (npTDMS's segment index; inf when it
+    cannot be told, which selects slicing)."""
+    try:
+        return max(((seg.next_segment_pos - seg.data_position) / max(seg.num_chunks, 1)
+                    for seg in tdms_file._reader._segments), default=0.0)
+    except (AttributeError, TypeError):
+        return float("inf")
+
+
 class _Capture(logging.Handler):
     """Collects npTDMS's warnings (a truncated file is reported as a log warning)."""
 
@@ -76,6 +91,7 @@ class TdmsReader(FormatReader):
                 self._bare.setdefault(c.name, []).append(full)
         self._infos: dict[str, ChannelInfo] = {}
         self._seq: dict | None = None  # state of the sequential data_chunks pass
+        self._sequential = _largest_chunk_bytes(self._file) <= SEQUENTIAL_MAX_CHUNK
 
     def names(self) -> list[str]:
         return list(self._channels)
@@ -137,7 +153,7 @@ class TdmsReader(FormatReader):
         fulls = [self._resolve(n) for n in names]
         seq = self._seq
         if seq is None or seq["names"] != fulls or seq["pos"] != start:
-            if start != 0:
+            if start != 0 or not self._sequential:
                 return super().read_many(names, start, stop)
             seq = self._seq = {"names": fulls, "pos": 0, "it": self._file.data_chunks(),
                                "buf": [[] for _ in fulls], "have": [0] * len(fulls)}
@@ -163,14 +179,22 @@ class TdmsReader(FormatReader):
         if min(seq["have"]) < need:  # uneven segments: fall back to slicing
             self._seq = None
             return super().read_many(names, start, stop)
-        out = []
+        out: list = []
         for j in range(len(fulls)):
-            pieces = seq["buf"][j]
-            whole = pieces[0] if len(pieces) == 1 else np.concatenate(pieces)
-            out.append(whole[:need])
-            rest = whole[need:]
-            seq["buf"][j] = [rest] if rest.size else []
-            seq["have"][j] = rest.size
+            take, k, rest = [], 0, []
+            for piece in seq["buf"][j]:
+                if k >= need:
+                    rest.append(piece)
+                elif k + len(piece) <= need:
+                    take.append(piece)
+                    k += len(piece)
+                else:
+                    take.append(piece[:need - k])
+                    rest.append(piece[need - k:])
+                    k = need
+            out.append(take[0] if len(take) == 1 else take)
+            seq["buf"][j] = rest
+            seq["have"][j] -= need
         seq["pos"] = stop
         return out
 

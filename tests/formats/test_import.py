@@ -260,3 +260,19 @@ def test_long_file_crosses_read_chunks(tmp_path):
         import_file(src, load_station(SAMPLES / "site-a.toml"), tmp_path / "x.mcap")
     assert not (tmp_path / "x.mcap").exists()
     assert [f.name for f in tmp_path.iterdir() if f.name.startswith(".railrec-tmp")] == []
+
+
+def test_tdms_one_huge_segment_is_sliced(rec, reference, tmp_path, monkeypatch):
+    """A file written as one raw data chunk larger than the sequential limit is read by
+    slices (bounded memory), with the same samples."""
+    from railrec.formats import tdms
+
+    src = tmp_path / "one.tdms"
+    files.write_tdms(src, rec, segments=1)
+    monkeypatch.setattr(tdms, "SEQUENTIAL_MAX_CHUNK", 1000)
+    with tdms.TdmsReader(src) as r:
+        assert not r._sequential
+    out = tmp_path / "p.mcap"
+    import_file(src, load_station(SAMPLES / "site-a.toml"), out)
+    for s, t in zip(railrec.read(out).signals, reference.signals):
+        assert np.array_equal(s.samples, t.samples)
