@@ -43,11 +43,19 @@ class Hdf5Reader(FormatReader):
         except Exception as err:
             raise self.error(f"not a readable HDF5 file ({library_message(err)})") from None
         self._paths = paths
+        self._cache: dict = {}  # name -> (path, Dataset): h5py lookups cost ~0.1 ms each
 
     def names(self) -> list[str]:
         return list(self._paths)
 
     def _dataset(self, name: str):
+        hit = self._cache.get(name)
+        if hit is not None:
+            return hit
+        hit = self._cache[name] = self._lookup(name)
+        return hit
+
+    def _lookup(self, name: str):
         import h5py
 
         key = name if name.startswith("/") else "/" + name
