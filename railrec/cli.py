@@ -67,7 +67,7 @@ def _json_default(o):
 @app.command("import")
 def import_cmd(
     csv_file: Path = typer.Argument(
-        ..., help="Recording: CSV (time_s + one column per sensor id), TDMS, MDF4 (.mf4/.mdf) or "
+        ..., metavar="DATA_FILE", help="Recording: CSV (time_s + one column per sensor id), TDMS, MDF4 (.mf4/.mdf) or "
                   "HDF5 (.h5/.hdf5); the format is read from the content."),
     station: Path = typer.Option(..., "--station", "-s", help="Station TOML file."),
     output: Path = typer.Option(..., "--output", "-o", help="Passage file to write (.mcap)."),
