@@ -10,6 +10,7 @@ asammdf; the unit is the channel's unit, else its conversion's unit.
 from __future__ import annotations
 
 import logging
+import mmap
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -131,7 +132,19 @@ class MdfReader(FormatReader):
             if o.shape != (stop - start,):
                 raise self.error(f"channel {name!r}: asked for samples {start}..{stop}, the file "
                                  f"gave {o.size} (truncated data block?)")
+        self._release()
         return out
+
+    def _release(self) -> None:
+        """asammdf memory-maps the file: drop the pages read so far from our resident set
+        (read-only file pages; the kernel keeps them cached), so RSS stays at one chunk."""
+        inner = getattr(self._mdf, "_mdf", self._mdf)  # asammdf.MDF wraps an MDF4/MDF3 object
+        mm = getattr(inner, "_file", None)
+        if isinstance(mm, mmap.mmap) and hasattr(mm, "madvise"):
+            try:
+                mm.madvise(mmap.MADV_DONTNEED)
+            except (OSError, ValueError):
+                pass
 
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
         try:
