@@ -10,6 +10,7 @@ asammdf; the unit is the channel's unit, else its conversion's unit.
 from __future__ import annotations
 
 import logging
+import mmap
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -98,7 +99,9 @@ class MdfReader(FormatReader):
         try:
             samples, _ = self._mdf.get(group=g, index=i, samples_only=True, record_offset=start,
                                        record_count=stop - start)
-            out = np.asarray(samples, dtype=np.float64)
+            out = np.asarray(samples)
+            if out.dtype.kind not in "fiub":
+                raise TypeError(f"values of dtype {out.dtype}")
         except (ValueError, TypeError) as err:
             raise self.error(f"channel {name!r} does not hold numbers "
                              f"({library_message(err)})") from None
@@ -108,6 +111,40 @@ class MdfReader(FormatReader):
             raise self.error(f"channel {name!r}: asked for samples {start}..{stop}, the file gave "
                              f"{out.size} (truncated data block?)")
         return out
+
+    def read_many(self, names: list[str], start: int, stop: int) -> list[np.ndarray]:
+        """All channels of a channel group from one pass over its records (``MDF.select``)."""
+        locs = [self._locate(n) for n in names]
+        if len({g for g, _ in locs}) != 1 or len(names) == 1:
+            return [self.read(n, start, stop) for n in names]
+        try:
+            sigs = self._mdf.select([(None, g, i) for g, i in locs], record_offset=start,
+                                    record_count=stop - start, copy_master=False)
+            out = [np.asarray(s.samples) for s in sigs]
+            if any(o.dtype.kind not in "fiub" for o in out):
+                raise TypeError("not numbers")
+        except (ValueError, TypeError):
+            return [self.read(n, start, stop) for n in names]  # names the failing channel
+        except Exception as err:
+            raise self.error(f"cannot read channels {', '.join(names)} "
+                             f"({library_message(err)})") from None
+        for name, o in zip(names, out):
+            if o.shape != (stop - start,):
+                raise self.error(f"channel {name!r}: asked for samples {start}..{stop}, the file "
+                                 f"gave {o.size} (truncated data block?)")
+        self._release()
+        return out
+
+    def _release(self) -> None:
+        """asammdf memory-maps the file: drop the pages read so far from our resident set
+        (read-only file pages; the kernel keeps them cached), so RSS stays at one chunk."""
+        inner = getattr(self._mdf, "_mdf", self._mdf)  # asammdf.MDF wraps an MDF4/MDF3 object
+        mm = getattr(inner, "_file", None)
+        if isinstance(mm, mmap.mmap) and hasattr(mm, "madvise"):
+            try:
+                mm.madvise(mmap.MADV_DONTNEED)
+            except (OSError, ValueError):
+                pass
 
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
         try:

@@ -31,6 +31,21 @@ def timestamp_ns(ts) -> int:
     return int(np.datetime64(ts, "ns").astype(np.int64))
 
 
+#: largest raw data chunk (bytes, all channels) read whole by the sequential pass; files
+#: written as one huge chunk are sliced instead, so memory stays bounded
+SEQUENTIAL_MAX_CHUNK = 64 << 20
+
+
+def _largest_chunk_bytes(tdms_file) -> float:
+    """Size of the largest raw data chunk of the file (npTDMS's segment index; inf when it
+    cannot be told, which selects slicing)."""
+    try:
+        return max(((seg.next_segment_pos - seg.data_position) / max(seg.num_chunks, 1)
+                    for seg in tdms_file._reader._segments), default=0.0)
+    except (AttributeError, TypeError):
+        return float("inf")
+
+
 class _Capture(logging.Handler):
     """Collects npTDMS's warnings (a truncated file is reported as a log warning)."""
 
@@ -75,6 +90,8 @@ class TdmsReader(FormatReader):
                 self._channels[full] = (g, c)
                 self._bare.setdefault(c.name, []).append(full)
         self._infos: dict[str, ChannelInfo] = {}
+        self._seq: dict | None = None  # state of the sequential data_chunks pass
+        self._sequential = _largest_chunk_bytes(self._file) <= SEQUENTIAL_MAX_CHUNK
 
     def names(self) -> list[str]:
         return list(self._channels)
@@ -126,9 +143,60 @@ class TdmsReader(FormatReader):
     def read(self, name: str, start: int, stop: int) -> np.ndarray:
         _, c = self._channels[self._resolve(name)]
         try:
-            return np.asarray(c[start:stop], dtype=np.float64)
+            return np.asarray(c[start:stop])
         except Exception as err:
             raise self.error(f"cannot read channel {name!r} ({library_message(err)})") from None
+
+    def read_many(self, names: list[str], start: int, stop: int) -> list[np.ndarray]:
+        """Sequential reads come from one pass over the file's segments (npTDMS
+        ``data_chunks``: every segment read once for all channels); others are slices."""
+        fulls = [self._resolve(n) for n in names]
+        seq = self._seq
+        if seq is None or seq["names"] != fulls or seq["pos"] != start:
+            if start != 0 or not self._sequential:
+                return super().read_many(names, start, stop)
+            seq = self._seq = {"names": fulls, "pos": 0, "it": self._file.data_chunks(),
+                               "buf": [[] for _ in fulls], "have": [0] * len(fulls)}
+        need = stop - start
+        try:
+            while min(seq["have"]) < need:
+                chunk = next(seq["it"], None)
+                if chunk is None:
+                    break
+                for j, full in enumerate(fulls):
+                    g, c = self._channels[full]
+                    try:
+                        data = chunk[g.name][c.name][:]
+                    except KeyError:  # channel not in this segment
+                        continue
+                    if len(data):
+                        seq["buf"][j].append(np.asarray(data))
+                        seq["have"][j] += len(data)
+        except Exception as err:
+            self._seq = None
+            raise self.error(f"cannot read channels {', '.join(names)} "
+                             f"({library_message(err)})") from None
+        if min(seq["have"]) < need:  # uneven segments: fall back to slicing
+            self._seq = None
+            return super().read_many(names, start, stop)
+        out: list = []
+        for j in range(len(fulls)):
+            take, k, rest = [], 0, []
+            for piece in seq["buf"][j]:
+                if k >= need:
+                    rest.append(piece)
+                elif k + len(piece) <= need:
+                    take.append(piece)
+                    k += len(piece)
+                else:
+                    take.append(piece[:need - k])
+                    rest.append(piece[need - k:])
+                    k = need
+            out.append(take[0] if len(take) == 1 else take)
+            seq["buf"][j] = rest
+            seq["have"][j] -= need
+        seq["pos"] = stop
+        return out
 
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
         _, c = self._channels[key]
