@@ -13,6 +13,7 @@ chunks with :meth:`FormatReader.read_times`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import os
 from pathlib import Path
 
 import numpy as np
@@ -107,14 +108,13 @@ def detect_format(path: str | Path) -> str:
     Returns one of :data:`FORMATS`. A file whose content contradicts its extension is read
     as what its content is (a ``.csv`` that is really TDMS is read as TDMS).
     """
+    from railrec.files import open_regular
+
     path = Path(path)
+    fd = open_regular(path, ImportDataError, what="file")  # regular files only: no FIFO hangs
     try:
-        with open(path, "rb") as f:
+        with os.fdopen(fd, "rb") as f:
             head = f.read(1024)
-    except FileNotFoundError:
-        raise ImportDataError("file not found", path) from None
-    except IsADirectoryError:
-        raise ImportDataError("is a directory, not a data file", path) from None
     except OSError as err:
         raise ImportDataError(f"cannot read: {err.strerror}", path) from None
     if head.startswith(b"TDSm"):

@@ -76,7 +76,8 @@ def test_read_only_file_is_refused_and_untouched(tmp_path, command, samples):
     elif command == "repair":
         args = ["repair", p, "--in-place"]
     elif command == "import":
-        args = ["import", samples / "site-a.csv", "--station", samples / "site-a.toml", "-o", p]
+        args = ["import", samples / "site-a.csv", "--station", samples / "site-a.toml", "-o", p,
+                "--force"]  # without --force an existing output is refused before this check
     else:
         cat = tmp_path / "c.db"
         assert run("catalog", "build", p, "-o", cat).returncode == 0

@@ -261,7 +261,7 @@ def test_full_disk_is_a_one_line_error_and_finished_passages_stay(tmp_path, smal
     r = _cli("-q", "record", f"file:{csv}", "--station", str(tmp_path / "station.toml"), "-o",
              str(small_disk / "arch"), "--source-option", f"start_time={START_ISO}")
     assert r.returncode == 1
-    assert r.stderr.count("\n") == 1 and "disk full" in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1 and "disk is full" in r.stderr, r.stderr
     done = sorted((small_disk / "arch" / "site-t").rglob("*.mcap"))
     assert 0 < len(done) < 12
     by_name = {Path(p).name: Path(p) for p in ref.passages}
