@@ -73,7 +73,7 @@ class SegmenterConfig:
     max_duration_s: float = 600.0
     max_fill_s: float = 10.0
     min_positions: int = 2
-    stationary_s: float = 20.0
+    stationary_s: float = 10.0
     stationary_sigma: float = 8.0
     rebase_fraction: float = 0.1
     rebase_sigma: float = 10.0

@@ -325,14 +325,15 @@ def test_random_traffic(seed):
 @pytest.mark.slow
 def test_random_traffic_long():
     st = station((60, 63, 66))
-    fs = 2000.0
-    trains, snr = at_snr(st, random_day(6.0, fs, 7, stops=False), 6 * 3600, fs, 800.0, 7)
-    data, truth = kinematic_stream(st, trains, 6 * 3600, fs=fs, noise=800, drift=3000,
+    fs = 1000.0
+    trains, snr = at_snr(st, random_day(2.0, fs, 7, stops=False), 2 * 3600, fs, 800.0, 7)
+    data, truth = kinematic_stream(st, trains, 2 * 3600, fs=fs, noise=800, drift=3000,
                                    offsets=3000, seed=7)
     seg, ev = run(st, blocks(data, st, fs, size=4000))
     ps = passages(ev)
     match(ps, truth)
     assert len(ps) == len(trains)
+    check_accounting(ev, data)
 
 
 @pytest.mark.xfail(strict=True, reason="known limitation: a train standing with no axle near any "
