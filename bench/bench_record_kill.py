@@ -96,7 +96,8 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--resend", type=float, default=0.0,
-                    help="replay --resend S: re-send the last S seconds after a reconnect")
+                    help="re-send the last S seconds after a reconnect (send_tcp(resend_s=S); "
+                    "needs a replay CLI with --resend, which is not exposed: see docs/replay.md)")
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--analyze", action="store_true",
                     help="only score an earlier run's WORKDIR/A and WORKDIR/B")
@@ -137,7 +138,8 @@ def main() -> None:
     t0 = time.monotonic()
     player = subprocess.Popen([_exe(), "replay", str(arch_a), "--rate", f"{a.rate:g}",
                                "--skip-idle", "--to", f"tcp://127.0.0.1:{port}",
-                               "--reconnect", "120", "--resend", f"{a.resend:g}"],
+                               "--reconnect", "120"] + (["--resend", f"{a.resend:g}"]
+                                                        if a.resend else []),
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     rng = random.Random(a.seed)
     moments = sorted(rng.uniform(0.05, 0.95) * play_s for _ in range(a.kills))

@@ -105,13 +105,18 @@ def test_truth_ranges_hold_the_trains_and_idle_is_noise(tmp_path):
     params, trains = read_truth(src.truth_path)
     assert src.truth_path.parent == tmp_path / ST.name
     assert params["fs"] == 2000 and params["channels"] == ST.ids
-    assert len(trains) >= 5 and len(trains) == src.trains_done
+    assert len(trains) >= 5
+    # completed trains, plus one cut by the end of the stream (flagged)
+    assert len([t for t in trains if "cut_by_stream_end_index" not in t]) == src.trains_done
     busy = np.zeros(data.shape[1], bool)
     for tr in trains:
         a, b = tr["active_index"]
         busy[a:b] = True
     noise = np.std(data[:, ~busy], axis=1)
     for tr in trains:
+        if "cut_by_stream_end_index" in tr:
+            assert tr["active_index"][0] < tr["cut_by_stream_end_index"] <= data.shape[1]
+            continue
         a, b = tr["active_index"]
         r0, r1 = tr["record_index"]
         assert a <= r0 < r1 <= b

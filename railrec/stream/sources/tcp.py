@@ -13,7 +13,7 @@ Behaviour
 - A sender that reconnects sends a new header and continues its indices; a
   larger index is a gap (delivered as such, never stitched). Samples it
   re-sends below the end of what was already received (a retransmit buffer,
-  like ``railrec replay --resend``) are dropped, counted in
+  like ``send_tcp(resend_s=...)``) are dropped, counted in
   ``stats["resent_dropped"]``; within one connection an index that goes back is
   a protocol error.
 - A header with the same channels and rate but another ``t0_ns`` continues
