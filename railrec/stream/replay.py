@@ -25,11 +25,11 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
-from railrec.errors import RailrecError, SourceError
+from railrec.errors import RailrecError
 from railrec.log import logger
 from railrec.mcapio import TMP_PREFIX, read_passage
 from railrec.passage import Passage
