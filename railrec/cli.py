@@ -144,22 +144,48 @@ def _format_report(rep: dict) -> str:
                                                for v in rep["fda"]["vehicles"]))
     wim = rep.get("wim")
     if wim:
-        lines.append(f"  wim: total mass {wim.get('total_mass_t')} t; axle loads "
+        lines.append(f"  wim: total mass {_num(wim.get('total_mass_t'), 2)} t; axle loads "
                      + ", ".join(f"{a:.1f}" for a in wim.get("axle_loads_kN", [])) + " kN")
         for v in wim.get("vehicles", []):
             cog = v.get("cog_m", {})
-            lines.append(f"    vehicle from axle {v['first_axle']}: {v.get('mass_t')} t, "
-                         f"CoG x={cog.get('x')} m y={cog.get('y')} m")
-        if wim.get("flags"):
-            lines.append("    flags: " + "; ".join(str(f) for f in wim["flags"]))
+            lines.append(f"    vehicle from axle {v['first_axle']}: {_num(v.get('mass_t'), 2)} t, "
+                         f"CoG x={_num(cog.get('x'), 3)} m y={_num(cog.get('y'), 3)} m")
+        for f in wim.get("flags") or []:
+            lines.append(f"    flag {f}: {WIM_FLAG_HELP.get(str(f), 'see docs/wim.md')}")
     for name in sorted(set(rep) - {"file", "duration_s", "sensors", "tda", "fda", "wim"}):
         lines.append(f"  {name}: {json.dumps(rep[name])}")
+    if not set(rep) - {"file", "duration_s", "sensors"}:
+        lines.append(f"  no estimates yet: run `railrec analyze {rep['file']}` first")
     return "\n".join(lines)
+
+
+#: one-line explanations of the WIM flags for the text report (docs/wim.md has the details)
+WIM_FLAG_HELP = {
+    "unbalance": "an axle's left/right wheel loads differ by more than unbalance_limit",
+    "vehicle_unbalance": "a vehicle's left/right loads differ by more than unbalance_limit",
+    "axle_overload": "an axle load exceeds axle_load_limit_kN",
+    "bogie_ratio": "a vehicle's front/rear load ratio is outside bogie_ratio_limit",
+    "ill_conditioned": "the axles are too close for these sensors to separate their loads "
+                       "(condition number above condition_limit); wheel loads are uncertain",
+    "poor_fit": "the modelled response of the estimated loads misses the measured signals "
+                "(relative rms residual above residual_limit): check speed/axle detection and "
+                "the site's calibration before trusting the loads",
+    "basis_mismatch": "the response model does not describe this site: run `railrec calibrate`",
+}
+
+
+def _num(x, digits: int) -> str:
+    """A report number rounded for people (``-0.0`` shown as ``0.0``; None as ``-``)."""
+    if x is None:
+        return "-"
+    s = f"{float(x):.{digits}f}"
+    return s[1:] if s.lstrip("-0.") == "" and s.startswith("-") else s
 
 
 @app.command("analyze")
 def analyze_cmd(
-    passages: List[Path] = typer.Argument(..., help="Passage file(s) to analyze in place."),
+    passages: List[Path] = typer.Argument(
+        ..., help="Passage file(s) to analyze in place; a directory means every *.mcap under it."),
     with_: Optional[str] = typer.Option(
         None, "--with", help="Comma-separated analyzers (default: all whose inputs are present)."),
     set_: Optional[List[str]] = typer.Option(
@@ -170,7 +196,9 @@ def analyze_cmd(
 ) -> None:
     """Run analyzers and append their estimates to the passage files (crash-safe)."""
     from railrec.analysis import Pipeline, parse_settings
+    from railrec.paths import expand_passage_paths
 
+    passages = expand_passage_paths(passages)
     names = [n.strip() for n in with_.split(",") if n.strip()] if with_ else None
     pipe = Pipeline(names, parse_settings(set_), calibration)
     failed = 0
@@ -227,13 +255,36 @@ def main() -> None:
     Usage errors are handled by click (message + usage, exit code 2); a ``RailrecError``
     becomes one line on stderr with exit code 1.
     """
+    from typer import Abort
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError
+
     try:
-        app()  # standalone mode: exits with the command's code
+        rv = app(standalone_mode=False)  # click exceptions come here instead of being printed
     except RailrecError as e:
         typer.echo(f"railrec: error: {e}", err=True)
         sys.exit(1)
     except BrokenPipeError:
         sys.exit(1)
+    except NoArgsIsHelpError as e:  # bare `railrec` / `railrec catalog`: the help, exit 2
+        e.show()
+        sys.exit(e.exit_code)
+    except ClickException as e:  # usage errors (exit 2) read like the other errors: one line
+        typer.echo(f"railrec: error: {format_usage_error(e)}", err=True)
+        sys.exit(e.exit_code)
+    except Abort:
+        typer.echo("railrec: aborted", err=True)
+        sys.exit(1)
+    sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def format_usage_error(e) -> str:
+    """One line for a click usage error: ``COMMAND: message (see 'railrec COMMAND --help')``."""
+    msg = " ".join(e.format_message().split())
+    ctx = getattr(e, "ctx", None)
+    path = ctx.command_path if ctx is not None else ""
+    sub = path.split(" ", 1)[1] if " " in path else ""
+    where = f"{sub}: " if sub else ""
+    return f"{where}{msg.rstrip('.')} (see '{path or 'railrec'} --help')"
 
 
 if __name__ == "__main__":

@@ -61,7 +61,7 @@ class Signal:
 
     def __repr__(self) -> str:
         return (f"Signal({self.sensor.id!r}, kind={self.sensor.kind}, rail={self.sensor.rail}, "
-                f"x={self.sensor.position_m} m, fs={self.fs:g} Hz, n={len(self.samples)})")
+                f"x={round(self.sensor.position_m, 9):g} m, fs={self.fs:.9g} Hz, n={len(self.samples)})")
 
 
 @dataclass

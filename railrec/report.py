@@ -73,6 +73,11 @@ def info(path: str | Path) -> dict[str, Any]:
     }
 
 
+def _rates(r: Any) -> str:
+    """Sample rate(s) for people: 999.9999999999999 -> 1000 (the JSON keeps the exact value)."""
+    return ", ".join(f"{x:.9g}" for x in r) if isinstance(r, list) else f"{r:.9g}"
+
+
 def format_info(d: dict[str, Any]) -> str:
     """Human-readable rendering of :func:`info`."""
     from datetime import datetime, timezone
@@ -85,7 +90,7 @@ def format_info(d: dict[str, Any]) -> str:
         f"format {d['format_version']})",
         f"start:     {start.isoformat()}",
         f"duration:  {d['duration_s']:.3f} s",
-        f"rate:      {d['sample_rate_hz']} Hz",
+        f"rate:      {_rates(d['sample_rate_hz'])} Hz",
         f"sensors:   {len(d['sensors'])}",
     ]
     w = max(len(s["id"]) for s in d["sensors"])

@@ -91,11 +91,26 @@ class Sensor:
         """Factor converting values in ``unit`` to SI."""
         return UNIT_FACTORS[self.kind][self.unit]
 
+    def __repr__(self) -> str:
+        # for display only (positions like 40.199999999999996 read as 40.2); values unchanged
+        opt = "".join(f", {k}={_short(getattr(self, k))}" for k in _SENSOR_OPTIONAL
+                      if getattr(self, k) != _SENSOR_DEFAULTS[k])
+        return (f"Sensor(id={self.id!r}, kind={self.kind!r}, position_m={_short(self.position_m)}, "
+                f"rail={self.rail!r}, unit={self.unit!r}{opt})")
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         if d["gauge_factor"] is None:
             del d["gauge_factor"]
         return d
+
+
+_SENSOR_DEFAULTS = {"gauge_factor": None, "fbg_wavelength_nm": 1550.0, "fbg_strain_optic": 0.22}
+
+
+def _short(x: Any) -> str:
+    """A float for display: rounded to 1e-9 (``40.199999999999996`` -> ``40.2``)."""
+    return repr(round(x, 9)) if isinstance(x, float) else repr(x)
 
 
 @dataclass(frozen=True)
@@ -119,6 +134,13 @@ class Station:
             seen.add(s.id)
         if not (self.sleeper_pitch_m > 0):
             raise StationError(f"sleeper_pitch_m={self.sleeper_pitch_m!r} must be > 0")
+
+    def __repr__(self) -> str:
+        # for display only; the stored values are unchanged
+        track = f", track={dict(self.track)!r}" if self.track else ""
+        return (f"Station(name={self.name!r}, sensors=[{', '.join(map(repr, self.sensors))}], "
+                f"sleeper_pitch_m={_short(self.sleeper_pitch_m)}, "
+                f"sleeper_origin_m={_short(self.sleeper_origin_m)}{track})")
 
     def sensor(self, sensor_id: str) -> Sensor:
         for s in self.sensors:

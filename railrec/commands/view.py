@@ -26,7 +26,7 @@ def parse_decimate(value: str) -> int | str:
 
 def view(
     passages: list[Path] = typer.Argument(
-        ..., help="Passage files (.mcap) to export.", show_default=False
+        ..., help="Passage files (.mcap) or directories of them to export.", show_default=False
     ),
     output: Path = typer.Option(..., "-o", "--output", help="Output rerun recording (.rrd)."),
     decimate: str = typer.Option(
@@ -49,9 +49,10 @@ def view(
 
     dec = parse_decimate(decimate)
     loaded = []
+    from railrec.paths import expand_passage_paths
+
+    passages = expand_passage_paths(passages)  # a directory: every passage under it
     for path in passages:
-        if not path.is_file():
-            raise railrec.PassageFormatError("passage file not found", path)
         loaded.append(railrec.read(path))
     names = [p.stem for p in passages]
     result = export(
