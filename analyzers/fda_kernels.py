@@ -1235,6 +1235,37 @@ _gn_solve_py = _gn_solve
 _gn_eval_row_py = _gn_eval_row
 
 
+def _numba_cached(dispatcher) -> bool:
+    """True if a numba dispatcher has machine code in this process or an on-disk cache index."""
+    if getattr(dispatcher, "signatures", None):
+        return True
+    try:  # numba internals, best effort: the index is empty when missing or stale (source edited)
+        return bool(dispatcher._cache._cache_file._load_index())
+    except Exception:  # noqa: BLE001 - unknown numba layout: say nothing
+        return True
+
+
+def kernels_to_compile() -> list[str]:
+    """Numba kernels FDA will compile on its next run (empty: all cached; fast start).
+
+    FDA's crossing-time fit and the simulator's time loop (FDA's templates and WIM's bases
+    come from the simulator) compile once per installation and numba cache directory
+    (~10-30 s together); later runs load them from numba's cache. Empty without numba.
+    """
+    kernel = _gn_kernel()
+    if kernel is None:
+        return []
+    out = [] if _numba_cached(kernel) else ["FDA's crossing-time fit"]
+    try:
+        from railrec.simulate import _kernel as sim_kernel  # type: ignore[import-not-found]
+    except ImportError:
+        return out
+    disp = [v for v in vars(sim_kernel).values() if hasattr(v, "py_func") and hasattr(v, "_cache")]
+    if not all(_numba_cached(d) for d in disp):
+        out.append("the simulator's time loop")
+    return out
+
+
 def fit_crossing_times_numpy(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray,
                              speeds: np.ndarray, xi0: float, dxi: float, G: np.ndarray,
                              dG: np.ndarray, halfwidth_m: float, iterations: int = 8,

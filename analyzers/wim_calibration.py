@@ -46,6 +46,18 @@ from railrec.errors import ConfigError
 
 logger = logging.getLogger("railrec")
 
+#: track parameters that act only on the antisymmetric (left minus right) response of a
+#: sleeper: they set how much of a load on one rail the other rail's sensors see (the cross-rail
+#: coupling that separates the two rails' bases) and are invisible to balanced references
+ROLL_PARAMETERS = ("ballast_roll_k", "ballast_roll_c", "sleeper_roll_inertia")
+#: a reference "has a left/right unbalance" when an axle's known loads differ by this fraction
+UNBALANCE_MIN = 0.02
+#: a fitted track parameter counts as identified when its standard error is below this (log
+#: scale, i.e. about this fraction of its value)
+IDENTIFIED_SE = 0.10
+#: fewest references for judging a calibration on held-out references (leave-one-out)
+LOO_MIN_REFERENCES = 3
+
 FORMAT = "railrec-wim-calibration"
 VERSION = 1
 DEFAULT_PARAMETERS = ("pad_k", "ballast_roll_k")
@@ -245,6 +257,72 @@ def load_known(path: str | Path) -> tuple[list[Reference], dict[str, Any]]:
     return refs, opts
 
 
+# --------------------------------------------------------------------------- identifiability
+class CalibrationError(ConfigError):
+    """A calibration the references cannot determine, or one that would make WIM worse."""
+
+
+def reference_unbalance(loads: np.ndarray) -> float:
+    """Largest left/right difference of one axle's known loads, as a fraction of their mean."""
+    L, R = np.asarray(loads, float)
+    return float(np.max(np.abs(L - R) / (0.5 * (L + R))))
+
+
+def check_identifiable(parameters: Sequence[str], loads: Sequence[np.ndarray],
+                       fit_gains: bool = True) -> None:
+    """Refuse, before any fitting, a calibration the references cannot determine.
+
+    What the references identify: the per-sensor gains and the parameters that shape the
+    symmetric response (``pad_k``, ``ballast_k``, ...) from any reference with known loads; the
+    :data:`ROLL_PARAMETERS` (the cross-rail coupling) only from a reference whose known loads
+    differ between the rails: under balanced loads both sleeper ends move together and no roll
+    parameter changes any signal.
+
+    Raises
+    ------
+    CalibrationError — nothing to fit, or a roll parameter without an unbalanced reference
+    (the message names the reference that is missing)
+    """
+    if not parameters and not fit_gains:
+        raise CalibrationError("nothing to fit: no track parameters and --no-gains")
+    roll = [p for p in parameters if p in ROLL_PARAMETERS]
+    worst = max((reference_unbalance(ld) for ld in loads), default=0.0)
+    if roll and worst < UNBALANCE_MIN:
+        rest = ",".join(p for p in parameters if p not in ROLL_PARAMETERS)
+        raise CalibrationError(
+            f"cannot fit {', '.join(roll)}: it sets how much of a load on one rail the other "
+            f"rail's sensors see (what separates the two rails' bases), and every reference is "
+            f"balanced (left/right known loads differ by at most {100 * worst:.1f} %); add a "
+            f"reference with a known left/right unbalance of at least {100 * UNBALANCE_MIN:g} % "
+            f"(e.g. a wagon loaded off-centre) or fit without it (--parameters '{rest}')")
+
+
+def parameter_standard_errors(jac: np.ndarray, residuals: np.ndarray) -> np.ndarray:
+    """Standard errors of log-scale parameters from the Jacobian at the optimum (Gauss–Newton).
+
+    ``sigma^2 (J^T J)^-1`` with ``sigma`` the rms residual (dof-corrected); inf for a direction
+    the residuals do not depend on.
+    """
+    J = np.asarray(jac, float)
+    n, k = J.shape
+    if k == 0:
+        return np.zeros(0)
+    sigma2 = float(residuals @ residuals) / max(n - k, 1)
+    nrm = np.sqrt((J * J).sum(0))
+    se = np.full(k, np.inf)
+    ok = nrm > 0
+    if not ok.any():
+        return se
+    Js = J[:, ok] / nrm[ok]                       # unit columns: conditioning, not scale
+    w, V = np.linalg.eigh(Js.T @ Js)
+    null = w <= 1e-12 * w.max()
+    inv = (V[:, ~null] / w[~null]) @ V[:, ~null].T
+    s_ok = np.sqrt(sigma2 * np.diag(inv)) / nrm[ok]
+    s_ok[np.abs(V[:, null]).max(axis=1, initial=0.0) > 1e-3] = np.inf  # in a null direction
+    se[ok] = s_ok
+    return se
+
+
 # --------------------------------------------------------------------------- fitting
 @dataclass
 class RefProblem:
@@ -319,7 +397,8 @@ def wheel_load_errors(problems: Sequence[RefProblem], wim: Any) -> np.ndarray:
 def fit_calibration(problems: Sequence[RefProblem], wim: Any, *,
                     parameters: Sequence[str] = DEFAULT_PARAMETERS, fit_gains: bool = True,
                     station: str | None = None, base_track: Mapping[str, Any] | None = None,
-                    max_nfev: int = 60, references: Sequence[str] = ()) -> Calibration:
+                    max_nfev: int = 60, references: Sequence[str] = (),
+                    z0: np.ndarray | None = None) -> Calibration:
     """Fit track parameters and sensor gains to reference passages with known wheel loads.
 
     Parameters
@@ -331,6 +410,7 @@ def fit_calibration(problems: Sequence[RefProblem], wim: Any, *,
     station : str or None — station name recorded in the file
     base_track : mapping or None — the station's own track overrides (starting point)
     max_nfev : int — maximum residual evaluations of the optimiser
+    z0 : ndarray or None — starting point (log factors on the start values; None: zeros)
 
     Returns
     -------
@@ -349,11 +429,8 @@ def fit_calibration(problems: Sequence[RefProblem], wim: Any, *,
             raise ConfigError(f"calibration parameter {name!r} is not a track parameter")
     x0 = np.array([float(base.get(n, getattr(defaults, n))) for n in parameters])
     ids = list(dict.fromkeys(g.id for pr in problems for g in pr.prep["geoms"]))
-    unbalanced = any(np.max(np.abs(pr.loads[0] - pr.loads[1]) / pr.loads.mean()) > 0.01
-                     for pr in problems)
-    if "ballast_roll_k" in parameters and not unbalanced:
-        logger.warning("calibration: no reference has a left/right unbalance; the roll stiffness "
-                       "(cross-rail coupling) is poorly identified")
+    check_identifiable(parameters, [pr.loads for pr in problems], fit_gains)
+    unbalanced = max(reference_unbalance(pr.loads) for pr in problems) >= UNBALANCE_MIN
 
     def track_of(z: np.ndarray) -> dict[str, Any]:
         return {**base, **{n: float(v) for n, v in zip(parameters, x0 * np.exp(z))}}
@@ -369,10 +446,13 @@ def fit_calibration(problems: Sequence[RefProblem], wim: Any, *,
     r_before, _ = _residuals(problems, wim, base, False, ids)
     saved_track = {**base}
     err_before = _errors_with(problems, wim, saved_track, {})
+    se = np.zeros(0)
     if parameters:
-        opt = least_squares(fun, np.zeros(len(parameters)), method="trf", x_scale=0.3,
+        start = np.zeros(len(parameters)) if z0 is None else np.clip(z0, -2.999, 2.999)
+        opt = least_squares(fun, start, method="trf", x_scale=0.3,
                             diff_step=1e-3, max_nfev=max_nfev, bounds=(-3.0, 3.0))
         z = opt.x
+        se = parameter_standard_errors(opt.jac, opt.fun)
     else:
         z = np.zeros(0)
     track = track_of(z)
@@ -389,6 +469,10 @@ def fit_calibration(problems: Sequence[RefProblem], wim: Any, *,
         "residual_rms_after_N": rms(r_after),
         "max_wheel_load_error_before_pct": float(100 * np.max(np.abs(err_before))),
         "max_wheel_load_error_after_pct": float(100 * np.max(np.abs(err_after))),
+        "start": [float(v) for v in x0],
+        "fitted_log_factor": [float(v) for v in z],
+        "standard_error_pct": [float(100 * v) if np.isfinite(v) else "inf" for v in se],
+        "identified": [bool(v < IDENTIFIED_SE) for v in se],
     }
     cal = Calibration(station=station, track={k: v for k, v in track.items()}, gains=gains, fit=fit)
     return cal
@@ -411,7 +495,8 @@ def calibrate_passages(passages: Sequence[Any], loads: Sequence[np.ndarray], *,
                        wim_settings: Mapping[str, Any] | None = None,
                        parameters: Sequence[str] = DEFAULT_PARAMETERS, fit_gains: bool = True,
                        names: Sequence[str] = (),
-                       basis_override: Callable[[Mapping[str, Any]], Any] | None = None) -> Calibration:
+                       basis_override: Callable[[Mapping[str, Any]], Any] | None = None,
+                       leave_one_out: bool | None = None) -> Calibration:
     """Calibrate from in-memory passages that carry ``fda`` estimates.
 
     Parameters
@@ -421,7 +506,18 @@ def calibrate_passages(passages: Sequence[Any], loads: Sequence[np.ndarray], *,
     wim_settings : mapping or None — WIM configuration overrides (method, cache_dir, lowpass_hz, ...)
     parameters, fit_gains : see :func:`fit_calibration`
     names : sequence of str — reference names for the diagnostics
+    leave_one_out : bool or None — see :func:`judge_calibration`
+
+    Returns
+    -------
+    Calibration — judged: ``fit`` holds the before/after errors per reference, the verdict
+    ``improves`` and, per track parameter, its standard error and whether it is identified
+
+    Raises
+    ------
+    CalibrationError — the references cannot determine the requested fit
     """
+    check_identifiable(parameters, [np.asarray(ld, float) for ld in loads], fit_gains)
     from railrec.analyzers.wim import WIM
 
     settings = {k: v for k, v in dict(wim_settings or {}).items() if k != "calibration"}
@@ -440,5 +536,105 @@ def calibrate_passages(passages: Sequence[Any], loads: Sequence[np.ndarray], *,
             base_track = dict(p.station.track or {})
         elif p.station.name != station:
             raise ConfigError(f"reference {name}: station {p.station.name!r} differs from {station!r}")
-    return fit_calibration(problems, wim, parameters=parameters, fit_gains=fit_gains,
-                           station=station, base_track=base_track, references=names)
+    names = [pr.name for pr in problems]
+    cal = fit_calibration(problems, wim, parameters=parameters, fit_gains=fit_gains,
+                          station=station, base_track=base_track, references=names)
+    return judge_calibration(problems, wim, cal, parameters=parameters, fit_gains=fit_gains,
+                             base_track=base_track, leave_one_out=leave_one_out)
+
+
+def _ref_errors(problems: Sequence[RefProblem], wim: Any, track: Mapping[str, Any],
+                gains: Mapping[str, float]) -> list[np.ndarray]:
+    """Relative wheel-load errors per reference (one array of 2 x n_axles values each)."""
+    return [_errors_with([pr], wim, track, gains) for pr in problems]
+
+
+def judge_calibration(problems: Sequence[RefProblem], wim: Any, cal: Calibration, *,
+                      parameters: Sequence[str], fit_gains: bool,
+                      base_track: Mapping[str, Any], leave_one_out: bool | None = None
+                      ) -> Calibration:
+    """Judge a calibration by the wheel loads of the references: does it improve them?
+
+    With at least :data:`LOO_MIN_REFERENCES` references (and every leave-one-out subset still
+    determining the fit, see :func:`check_identifiable`) each reference is judged by a
+    calibration fitted *without* it (leave-one-out: a calibration that only fits the references'
+    noise or an inconsistent reference shows up as worse); otherwise on the references it was
+    fitted to (in-sample). The verdict is ``fit["improves"]``: the rms wheel-load error over all
+    wheels of all references is lower with the calibration than without.
+
+    Parameters
+    ----------
+    leave_one_out : bool or None — force (True) or forbid (False) leave-one-out; None: when
+        there are enough references
+    """
+    n = len(problems)
+    loads = [pr.loads for pr in problems]
+    folds_ok = n >= LOO_MIN_REFERENCES
+    if folds_ok:
+        try:
+            for j in range(n):
+                check_identifiable(parameters, loads[:j] + loads[j + 1:], fit_gains)
+        except CalibrationError:
+            folds_ok = False
+    loo = folds_ok if leave_one_out is None else (leave_one_out and folds_ok)
+    before = _ref_errors(problems, wim, base_track, {})
+    insample = _ref_errors(problems, wim, cal.track, cal.gains)
+    z_full = np.asarray(cal.fit.get("fitted_log_factor", []), float)
+    judged = insample
+    if loo:
+        judged = []
+        for j in range(n):
+            rest = [pr for k, pr in enumerate(problems) if k != j]
+            fold = fit_calibration(rest, wim, parameters=parameters, fit_gains=fit_gains,
+                                   station=cal.station, base_track=base_track,
+                                   z0=z_full if len(z_full) else None)
+            judged.extend(_ref_errors([problems[j]], wim, fold.track, fold.gains))
+    rms = lambda es: float(100 * np.sqrt(np.mean(np.concatenate(es) ** 2)))  # noqa: E731
+    mx = lambda e: float(100 * np.max(np.abs(e)))  # noqa: E731
+    fit = dict(cal.fit)
+    fit.update({
+        "judged_on": "leave-one-out" if loo else "in-sample",
+        "reference_unbalance_pct": [100 * reference_unbalance(ld) for ld in loads],
+        "reference_error_before_pct": [mx(e) for e in before],
+        "reference_error_after_pct": [mx(e) for e in insample],
+        "reference_error_judged_pct": [mx(e) for e in judged],
+        "rms_wheel_load_error_before_pct": rms(before),
+        "rms_wheel_load_error_judged_pct": rms(judged),
+    })
+    fit["improves"] = bool(fit["rms_wheel_load_error_judged_pct"]
+                           < fit["rms_wheel_load_error_before_pct"])
+    return Calibration(station=cal.station, track=cal.track, gains=cal.gains, fit=fit)
+
+
+def format_table(cal: Calibration) -> str:
+    """The before/after table of a judged calibration (parameters, then references)."""
+    f = cal.fit
+    lines = []
+    params = f.get("parameters", [])
+    if params:
+        lines.append(f"{'parameter':<22}{'start':>12}{'fitted':>12}{'std err':>10}  identified")
+        for k, name in enumerate(params):
+            se = f["standard_error_pct"][k]
+            ses = "inf" if se == "inf" else f"{se:.2g} %"
+            lines.append(f"{name:<22}{f['start'][k]:>12.4g}{cal.track[name]:>12.4g}{ses:>10}  "
+                         f"{'yes' if f['identified'][k] else 'NO'}")
+    if f.get("gains_fitted"):
+        g = np.array(list(cal.gains.values()))
+        lines.append(f"sensor gains: {len(g)} fitted, {g.min():.4f} .. {g.max():.4f}")
+    held = f.get("judged_on") == "leave-one-out"
+    names = list(f.get("references", []))
+    w = max([len("rms over all wheels"), *map(len, names)])
+    lines.append(f"{'':<{w}}  {'L/R':>9}  {'max wheel-load error':^30}")
+    lines.append(f"{'reference':<{w}}  {'unbalance':>9}  {'before':>12}  "
+                 f"{'after (held out)' if held else 'after':>16}")
+    for k, name in enumerate(names):
+        lines.append(f"{name:<{w}}  {f['reference_unbalance_pct'][k]:>7.1f} %  "
+                     f"{f['reference_error_before_pct'][k]:>10.3f} %  "
+                     f"{f['reference_error_judged_pct'][k]:>14.3f} %")
+    lines.append(f"{'rms over all wheels':<{w}}  {'':>9}  "
+                 f"{f['rms_wheel_load_error_before_pct']:>10.3f} %  "
+                 f"{f['rms_wheel_load_error_judged_pct']:>14.3f} %")
+    lines.append("judged on held-out references (leave-one-out)" if held else
+                 f"judged on the references themselves (in-sample): leave-one-out needs "
+                 f"{LOO_MIN_REFERENCES} or more references that still determine the fit")
+    return "\n".join(lines)

@@ -7,6 +7,7 @@ live in ``railrec/commands/<name>.py`` and register themselves.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.util
 import json
@@ -131,6 +132,8 @@ def report_cmd(
 
 
 def _format_report(rep: dict) -> str:
+    from railrec.report import wim_flag_help
+
     lines = [f"{rep['file']}: {rep['duration_s']:.3f} s, sensors {', '.join(rep['sensors'])}"]
     for name in ("tda", "fda"):
         sec = rep.get(name)
@@ -150,28 +153,13 @@ def _format_report(rep: dict) -> str:
             cog = v.get("cog_m", {})
             lines.append(f"    vehicle from axle {v['first_axle']}: {_num(v.get('mass_t'), 2)} t, "
                          f"CoG x={_num(cog.get('x'), 3)} m y={_num(cog.get('y'), 3)} m")
-        for f in wim.get("flags") or []:
-            lines.append(f"    flag {f}: {WIM_FLAG_HELP.get(str(f), 'see docs/wim.md')}")
+        for f in dict.fromkeys(map(str, wim.get("flags") or [])):
+            lines.append(f"    flag {f}: {wim_flag_help(f)}")
     for name in sorted(set(rep) - {"file", "duration_s", "sensors", "tda", "fda", "wim"}):
         lines.append(f"  {name}: {json.dumps(rep[name])}")
     if not set(rep) - {"file", "duration_s", "sensors"}:
         lines.append(f"  no estimates yet: run `railrec analyze {rep['file']}` first")
     return "\n".join(lines)
-
-
-#: one-line explanations of the WIM flags for the text report (docs/wim.md has the details)
-WIM_FLAG_HELP = {
-    "unbalance": "an axle's left/right wheel loads differ by more than unbalance_limit",
-    "vehicle_unbalance": "a vehicle's left/right loads differ by more than unbalance_limit",
-    "axle_overload": "an axle load exceeds axle_load_limit_kN",
-    "bogie_ratio": "a vehicle's front/rear load ratio is outside bogie_ratio_limit",
-    "ill_conditioned": "the axles are too close for these sensors to separate their loads "
-                       "(condition number above condition_limit); wheel loads are uncertain",
-    "poor_fit": "the modelled response of the estimated loads misses the measured signals "
-                "(relative rms residual above residual_limit): check speed/axle detection and "
-                "the site's calibration before trusting the loads",
-    "basis_mismatch": "the response model does not describe this site: run `railrec calibrate`",
-}
 
 
 def _num(x, digits: int) -> str:
@@ -202,8 +190,9 @@ def analyze_cmd(
     names = [n.strip() for n in with_.split(",") if n.strip()] if with_ else None
     pipe = Pipeline(names, parse_settings(set_), calibration)
     failed = 0
-    for p in passages:
-        out = pipe.process(p, force=force)
+    for k, p in enumerate(passages):
+        with first_run_notice(pipe if k == 0 else None):
+            out = pipe.process(p, force=force)
         if out.status == "failed":
             failed += 1
             typer.echo(f"railrec: error: {out.error}", err=True)
@@ -213,6 +202,36 @@ def analyze_cmd(
             typer.echo(f"{p}: {', '.join(out.ran)} ({out.seconds * 1e3:.0f} ms)")
     if failed:
         raise typer.Exit(1)
+
+
+@contextlib.contextmanager
+def first_run_notice(pipe=None):
+    """Say so while numba compiles FDA's kernel on the very first analysis (~10-25 s, once).
+
+    A spinner on a terminal, one line on stderr otherwise; nothing when the compiled kernel is
+    in numba's cache (every later run) or FDA is not part of ``pipe``.
+    """
+    todo: list[str] = []
+    if pipe is not None and "fda" in getattr(pipe, "order", ()):
+        try:
+            from railrec.analyzers.fda_kernels import kernels_to_compile
+
+            todo = kernels_to_compile()
+        except ImportError:
+            pass
+    if not todo:
+        yield
+        return
+    msg = (f"first run: numba is compiling {' and '.join(todo)} (once; cached for later runs; "
+           f"10-30 s)")
+    if sys.stderr.isatty():
+        from rich.console import Console
+
+        with Console(stderr=True).status(msg + " ..."):
+            yield
+    else:
+        typer.echo(f"railrec: {msg}", err=True)
+        yield
 
 
 @app.command("analyzers")

@@ -1,8 +1,10 @@
-"""``railrec demo``: the main job on built-in defaults.
+"""``railrec demo``: the main job on built-in defaults, ending with one screen a newcomer reads.
 
-Simulate a Manchester-wagon passage (or, without the simulator, import the
-sample CSV), analyze it with every installed analyzer, write the JSON report
-and a rerun review file.
+Simulate a Manchester-wagon passage (or, without the simulator, import the sample CSV),
+analyze it with every installed analyzer, write the JSON report, a rerun review file
+(``demo.rrd``) and a PNG overview (``demo.png``: signals, detected axles, wheel loads), then
+print truth beside estimate for speed, axles, spacing, wheel loads, mass and CoG with the
+error of each.
 """
 
 from __future__ import annotations
@@ -10,9 +12,16 @@ from __future__ import annotations
 import importlib.util
 import json
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from railrec.errors import RailrecError
+
+VALIDATION_DOC = "docs/validation/README.md"
+VALIDATION_SENTENCE = (
+    "Validation: in Monte Carlo campaigns over the thesis' layouts, speeds and noise levels the "
+    "TDA and FDA speed errors sit at the Cramer-Rao bound of the noise, the axle count was right "
+    "in all 1.44 million noisy passages and noise-free WIM wheel loads are within 0.01 % (more "
+    "with noise: docs/wim.md); the reports are in " + VALIDATION_DOC + ".")
 
 
 def _samples_dir() -> Path | None:
@@ -20,10 +29,12 @@ def _samples_dir() -> Path | None:
     return here if here.is_dir() else None
 
 
-def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] = print) -> dict:
+def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] = print,
+             png: bool = True) -> dict:
+    """Simulate, analyze, write report/.rrd/.png into ``out_dir``; returns the report dict."""
     from railrec.analysis import Pipeline
-    from railrec.mcapio import atomic_output, write_passage
-    from railrec.report import report
+    from railrec.mcapio import atomic_output, read_passage, write_passage
+    from railrec.report import build_report
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -34,10 +45,10 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
         import railrec.simulate as rs
 
         if hasattr(rs, "simulate"):
-            echo("simulating a Manchester wagon (30 t car body) at 20 m/s over layout L5, "
-                 "1 kHz, SNR 20 dB ...")
+            echo("simulating a Manchester wagon (30 t car body, CoG 1 m forward and 0.1 m left) "
+                 "at 20 m/s over layout L5, 1 kHz, SNR 20 dB ...")
             passage = rs.simulate(vehicle="manchester", carbody_mass_t=30, speed_mps=20.0,
-                                  layout="L5", fs=1000.0, snr_db=20.0, seed=1)
+                                  layout="L5", fs=1000.0, snr_db=20.0, seed=1, xb=1.0, yb=0.1)
     if passage is None:
         samples = _samples_dir()
         if samples is None:
@@ -48,55 +59,223 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
         echo(f"importing {samples / 'site-a.csv'} ...")
         passage = read_csv(samples / "site-a.csv", load_station(samples / "site-a.toml"))
     write_passage(passage, passage_path)
-    echo(f"wrote {passage_path}")
     pipe = Pipeline()
+    try:
+        from railrec.analyzers.fda_kernels import kernels_to_compile
+
+        todo = kernels_to_compile() if "fda" in pipe.order else []
+        if todo:
+            echo(f"first run: numba is compiling {' and '.join(todo)} (once; cached for later "
+                 f"runs; 10-30 s) ...")
+    except ImportError:
+        pass
     out = pipe.process(passage_path, force=True)
     if out.status == "failed":
         raise RailrecError(out.error or "analysis failed", passage_path)
-    echo(f"analyzers: {', '.join(out.ran) or 'none installed'} ({out.seconds * 1e3:.0f} ms)")
-    rep = report(passage_path)
+    echo(f"analyzed with {', '.join(out.ran) or 'no analyzer'} ({out.seconds * 1e3:.0f} ms)")
+    analyzed = read_passage(passage_path)
+    rep = build_report(analyzed, str(passage_path))
     rep_path = out_dir / "demo-report.json"
     with atomic_output(rep_path) as f:
         f.write(json.dumps(rep, indent=2).encode())
-    echo(f"wrote {rep_path}")
-    from railrec.cli import _format_report
-
-    echo(_format_report(rep))
+    echo("")
+    echo(format_comparison(comparison_rows(analyzed)))
+    for line in flag_lines(analyzed):
+        echo(line)
+    echo("")
+    echo(f"passage:  {passage_path}   report: {rep_path}")
+    if png:
+        png_path = out_dir / "demo.png"
+        write_overview_png(analyzed, png_path)
+        echo(f"overview: {png_path}  (signals, detected axles, wheel loads)")
     if importlib.util.find_spec("railrec.viewer") is not None:
-        from railrec import read
         from railrec.viewer import export
 
         rrd = out_dir / "demo.rrd"
-        export([read(passage_path)], rrd, names=[passage_path.stem])
-        echo(f"wrote {rrd} (open with: rerun {rrd})")
+        export([analyzed], rrd, names=[passage_path.stem])
+        echo(f"review:   {rrd}  -> open it with: rerun {rrd}")
         if spawn:
             import subprocess
 
             subprocess.Popen(["rerun", str(rrd)])
-    _print_validation_summary(echo)
+    echo("")
+    echo(VALIDATION_SENTENCE)
     return rep
 
 
-def _print_validation_summary(echo: Callable[[str], None]) -> None:
-    """Point to the committed validation campaign reports and print their summary tables."""
-    root = Path(__file__).resolve().parent.parent / "docs" / "validation"
-    reports = sorted(root.glob("*/report.md"))
-    if not reports:
-        echo("no committed validation report found; run `railrec campaign quick -o results/`")
-        return
-    echo("")
-    echo("validation campaigns (committed reports; rerun with `railrec campaign PRESET -o DIR`):")
-    for rep in reports:
-        lines = rep.read_text().splitlines()
-        versions = next((ln.strip("| ").split("|")[-1].strip() for ln in lines
-                         if ln.startswith("| analyzer versions |")), None)
-        echo(f"  {rep}" + (f" ({versions})" if versions else ""))
-        try:
-            i = next(k for k, ln in enumerate(lines) if ln.startswith("## Summary"))
-        except StopIteration:
-            continue
-        for ln in lines[i + 1:]:
-            if ln.startswith("## "):
-                break
-            if ln.startswith("|") and not ln.startswith("|---"):
-                echo("    " + ln)
+# --------------------------------------------------------------------------- truth vs estimate
+def _pct(est: float, true: float) -> str:
+    return f"{100 * (est / true - 1):+.2f} %" if true else "-"
+
+
+def comparison_rows(p: Any) -> list[tuple[str, str, str, str]]:
+    """(quantity, truth, estimate, error) rows of an analyzed passage; no truth: truth '-'."""
+    import numpy as np
+
+    t = p.truth or {}
+    est = p.estimates
+    fda = (est.get("fda") or {}).get("summary") or {}
+    tda = (est.get("tda") or {}).get("summary") or {}
+    wim = (est.get("wim") or {}).get("summary") or {}
+    rows: list[tuple[str, str, str, str]] = []
+
+    def row(q, true, val, err):
+        rows.append((q, true, val, err))
+
+    v_true = t.get("speed_mps")
+    for name, sec in (("FDA", fda), ("TDA", tda)):
+        v = sec.get("speed_mps")
+        if sec:
+            row(f"speed ({name}), m/s", "-" if v_true is None else f"{v_true:.3f}",
+                "no train" if v is None else f"{v:.3f}",
+                _pct(v, v_true) if v is not None and v_true else "-")
+    n_true, n = t.get("axle_count"), fda.get("axle_count", tda.get("axle_count"))
+    if n is not None:
+        row("axles", "-" if n_true is None else str(n_true), str(n),
+            "-" if n_true is None else ("exact" if n == n_true else f"{n - n_true:+d}"))
+    sp = fda.get("axle_spacing_m")
+    if sp:
+        pos = t.get("axle_positions_m")
+        sp_true = list(np.diff(pos)) if pos is not None and len(pos) == len(sp) + 1 else None
+        err = "-" if sp_true is None else \
+            f"max {1e3 * max(abs(a - b) for a, b in zip(sp, sp_true)):.1f} mm"
+        row("axle spacing, m", "-" if sp_true is None else " ".join(f"{x:.3f}" for x in sp_true),
+            " ".join(f"{x:.3f}" for x in sp), err)
+    wl = wim.get("wheel_loads_kN") or {}
+    static = t.get("static_wheel_loads_N")
+    for i, (L, R) in enumerate(zip(wl.get("left", []), wl.get("right", [])), start=1):
+        if static is not None and i <= len(static["left"]):
+            tl, tr = static["left"][i - 1] / 1e3, static["right"][i - 1] / 1e3
+            row(f"axle {i} wheel loads L / R, kN", f"{tl:.2f} / {tr:.2f}", f"{L:.2f} / {R:.2f}",
+                f"{_pct(L, tl)} / {_pct(R, tr)}")
+        else:
+            row(f"axle {i} wheel loads L / R, kN", "-", f"{L:.2f} / {R:.2f}", "-")
+    tv = t.get("vehicles") or []
+    for j, v in enumerate(wim.get("vehicles") or [], start=1):
+        tj = tv[j - 1] if j <= len(tv) else None
+        tag = f"vehicle {j} " if len(wim["vehicles"]) > 1 else ""
+        m = v.get("mass_t")
+        if m is not None:
+            tm = tj.get("mass_t") if tj else None
+            row(f"{tag}mass, t", "-" if tm is None else f"{tm:.2f}", f"{m:.2f}",
+                _pct(m, tm) if tm else "-")
+        for ax in ("x", "y"):
+            c = (v.get("cog_m") or {}).get(ax)
+            tc = ((tj or {}).get("cog_m") or {}).get(ax)
+            if c is not None:
+                row(f"{tag}CoG {ax}, m", "-" if tc is None else f"{tc + 0.0:.3f}", f"{c + 0.0:.3f}",
+                    "-" if tc is None else f"{1e3 * (c - tc):+.1f} mm")
+    return rows
+
+
+def flag_lines(p: Any) -> list[str]:
+    """One line per distinct WIM flag of a passage, with what it means."""
+    from railrec.report import wim_flag_help
+
+    flags = ((p.estimates.get("wim") or {}).get("summary") or {}).get("flags") or []
+    return [f"WIM flag {f}: {wim_flag_help(f)}" for f in dict.fromkeys(map(str, flags))]
+
+
+def format_comparison(rows: list[tuple[str, str, str, str]]) -> str:
+    """The truth-vs-estimate table as aligned text."""
+    head = ("", "truth", "estimate", "error")
+    w = [max(len(r[k]) for r in [head, *rows]) for k in range(4)]
+    fmt = lambda r: (f"{r[0]:<{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]:>{w[3]}}").rstrip()  # noqa: E731
+    return "\n".join([fmt(head), *map(fmt, rows)])
+
+
+# --------------------------------------------------------------------------- PNG overview
+def write_overview_png(p: Any, path: Path) -> Path:
+    """A one-page PNG of an analyzed passage: signals with detected axles, wheel loads.
+
+    Written with matplotlib's headless Agg backend, through a temp file + fsync + rename.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from railrec.mcapio import atomic_output
+
+    t0 = min(s.t0_ns for s in p.signals)
+    fda = p.estimates.get("fda") or {}
+    wim = (p.estimates.get("wim") or {}).get("summary") or {}
+    rails = [r for r in ("left", "right") if any(x.sensor.rail == r for x in p.signals)]
+    fig = plt.figure(figsize=(12, 10), layout="constrained")
+    gs = fig.add_gridspec(len(rails) + 1, 1, height_ratios=[2] * len(rails) + [2.2])
+    axes = [fig.add_subplot(gs[0])]
+    axes += [fig.add_subplot(gs[k], sharex=axes[0]) for k in range(1, len(rails))]
+    ax2 = fig.add_subplot(gs[len(rails)])
+    cmap = plt.get_cmap("tab10")
+    unit = "kN" if all(x.sensor.kind == "load_cell" for x in p.signals) else "SI units"
+    v = (fda.get("summary") or {}).get("speed_mps")
+    for ax, rail in zip(axes, rails):
+        sig = [x for x in p.signals if x.sensor.rail == rail]
+        for k, s in enumerate(sig):
+            scale = 1e-3 if s.sensor.kind == "load_cell" else 1.0
+            t = (s.t0_ns - t0) / 1e9 + s.times()
+            ax.plot(t, s.samples * scale, lw=0.7, color=cmap(k % 10),
+                    label=f"{s.id}, x={round(s.sensor.position_m, 3):g} m")
+            times = fda.get(f"axle_times_s/{s.id}")
+            if times is not None:
+                for ta in np.asarray(times, float):
+                    if np.isfinite(ta):
+                        ax.axvline(ta, color=cmap(k % 10), lw=0.9, ls="--", alpha=0.9)
+        ref = next((np.asarray(fda[f"axle_times_s/{x.id}"], float) for x in sig
+                    if f"axle_times_s/{x.id}" in fda), None)
+        if ref is not None:
+            lo, hi = ax.get_ylim()
+            ax.set_ylim(lo, hi + 0.15 * (hi - lo))
+            for i, ta in enumerate(ref, start=1):
+                if np.isfinite(ta):
+                    ax.annotate(f"axle {i}", (ta, 1.0), xycoords=("data", "axes fraction"),
+                                xytext=(0, -3), textcoords="offset points", ha="center",
+                                va="top", fontsize=9,
+                                bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="0.7"))
+        ax.set_ylabel(f"{rail} rail ({unit})")
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.005, 1.0), title="sensor",
+                  title_fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].set_title(f"station {p.station.name}: sensor signals; dashed lines: axle crossings "
+                      f"found by FDA" + (f" (speed {v:.2f} m/s)" if v else ""), fontsize=11)
+    axes[-1].set_xlabel("time from the first sample (s)")
+    wl = wim.get("wheel_loads_kN") or {}
+    left, right = np.asarray(wl.get("left", []), float), np.asarray(wl.get("right", []), float)
+    static = (p.truth or {}).get("static_wheel_loads_N")
+    n = len(left)
+    if n:
+        x = np.arange(1, n + 1)
+        w = 0.38
+        ax2.bar(x - w / 2, left, w, color=cmap(0), label="left, estimate")
+        ax2.bar(x + w / 2, right, w, color=cmap(1), label="right, estimate")
+        if static is not None and len(static["left"]) == n:
+            tl, tr = np.asarray(static["left"]) / 1e3, np.asarray(static["right"]) / 1e3
+            ax2.scatter(x - w / 2, tl, marker="_", s=900, color="k", zorder=3,
+                        label="truth (static load)")
+            ax2.scatter(x + w / 2, tr, marker="_", s=900, color="k", zorder=3)
+            for xi, e, tv in [*zip(x - w / 2, left, tl), *zip(x + w / 2, right, tr)]:
+                ax2.annotate(f"{e:.1f} kN\n{100 * (e / tv - 1):+.2f} %", (xi, e),
+                             xytext=(0, 3), textcoords="offset points", ha="center",
+                             va="bottom", fontsize=8)
+        else:
+            for xi, e in [*zip(x - w / 2, left), *zip(x + w / 2, right)]:
+                ax2.annotate(f"{e:.1f}", (xi, e), xytext=(0, 3), textcoords="offset points",
+                             ha="center", va="bottom", fontsize=8)
+        ax2.set_xticks(x, [f"axle {i}" for i in x])
+        ax2.set_ylim(0, 1.25 * max(left.max(), right.max()))
+        ax2.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.005, 1.0), markerscale=0.4)
+        masses = ", ".join(f"{vv['mass_t']:.2f} t" for vv in wim.get("vehicles") or []
+                           if vv.get("mass_t") is not None)
+        ax2.set_title("wheel loads from WIM" + (f" (vehicle mass {masses})" if masses else "")
+                      + ("; black lines: truth, labels: estimate and its error"
+                         if static is not None else ""), fontsize=11)
+    else:
+        ax2.text(0.5, 0.5, "no wheel loads (WIM did not run)", ha="center", va="center",
+                 transform=ax2.transAxes)
+    ax2.set_ylabel("wheel load (kN)")
+    ax2.grid(axis="y", alpha=0.3)
+    with atomic_output(Path(path)) as fh:
+        fig.savefig(fh, format="png", dpi=100)
+    plt.close(fig)
+    return Path(path)

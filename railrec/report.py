@@ -73,6 +73,26 @@ def info(path: str | Path) -> dict[str, Any]:
     }
 
 
+#: one-line explanations of the WIM flags for the text report (docs/wim.md has the details)
+WIM_FLAG_HELP = {
+    "unbalance": "an axle's left/right wheel loads differ by more than unbalance_limit",
+    "vehicle_unbalance": "a vehicle's left/right loads differ by more than unbalance_limit",
+    "axle_overload": "an axle load exceeds axle_load_limit_kN",
+    "bogie_ratio": "a vehicle's front/rear load ratio is outside bogie_ratio_limit",
+    "ill_conditioned": "the axles are too close for these sensors to separate their loads "
+                       "(condition number above condition_limit); wheel loads are uncertain",
+    "poor_fit": "the modelled response of the estimated loads misses the measured signals "
+                "(relative rms residual above residual_limit): check speed/axle detection and "
+                "the site's calibration before trusting the loads",
+    "basis_mismatch": "the response model does not describe this site: run `railrec calibrate`",
+}
+
+
+def wim_flag_help(code: Any) -> str:
+    """One-line explanation of a WIM flag code for people (docs/wim.md has the details)."""
+    return WIM_FLAG_HELP.get(str(code), "see docs/wim.md")
+
+
 def _rates(r: Any) -> str:
     """Sample rate(s) for people: 999.9999999999999 -> 1000 (the JSON keeps the exact value)."""
     return ", ".join(f"{x:.9g}" for x in r) if isinstance(r, list) else f"{r:.9g}"
