@@ -16,10 +16,13 @@ import math
 
 import numpy as np
 import scipy.fft
-from scipy.signal import ShortTimeFFT
-from scipy.signal.windows import bartlett, taylor
 
 from railrec.analyzers.tda_kernels import _clip, median_last
+
+# scipy.signal is not imported here: importing it pulls in scipy.stats, optimize, interpolate
+# and spatial (~1 s of start-up per process). The few pieces FDA needs on its default path are
+# below, operation for operation as scipy 1.17 computes them (tests/analyzers/
+# test_fast_paths.py checks them bit for bit against scipy); the rest imports scipy lazily.
 
 #: Thesis Tab. 2.4: spectrogram window size in samples at 1 kHz vs speed in m/s.
 TAB_2_4: tuple[tuple[float, int], ...] = (
@@ -53,8 +56,82 @@ def window_samples(speed_mps: float, fs: float,
     return max(int(min_samples), int(round(n1k * fs / 1000.0 * scale)))
 
 
+def taylor_window(M: int, nbar: int = 4, sll: float = 30.0, norm: bool = True) -> np.ndarray:
+    """Symmetric Taylor window, as ``scipy.signal.windows.taylor(M, nbar, sll, norm, sym=True)``.
+
+    Parameters
+    ----------
+    M : int — length in samples; nbar : int — nearly constant side lobes;
+    sll : float — side-lobe level below the main lobe, dB (positive); norm : bool — peak 1
+    """
+    if int(M) != M or M < 0:
+        raise ValueError("Window length M must be a non-negative integer")
+    if M <= 1:
+        return np.ones(M, dtype=np.float64)
+    B = np.asarray(10 ** (sll / 20))
+    A = np.arccosh(B) / np.pi
+    s2 = nbar ** 2 / (A ** 2 + (nbar - 0.5) ** 2)
+    ma = np.arange(1, nbar, dtype=np.float64)
+    Fm = np.empty(nbar - 1, dtype=np.float64)
+    signs = np.empty_like(ma)
+    signs[::2] = 1
+    signs[1::2] = -1
+    m2 = ma * ma
+    for mi, m in enumerate(ma):
+        numer = signs[mi] * np.prod(1 - m2[mi] / s2 / (A ** 2 + (ma - 0.5) ** 2))
+        denom = 2 * np.prod(1 - m2[mi] / m2[:mi]) * np.prod(1 - m2[mi] / m2[mi + 1:])
+        Fm[mi] = numer / denom
+
+    def W(n):
+        return 1 + 2 * np.matmul(Fm, np.cos(2 * np.pi * ma[:, np.newaxis] * (n - M / 2. + 0.5) / M))
+
+    w = W(np.arange(M, dtype=np.float64))
+    if norm:
+        w *= 1.0 / W((M - 1) / 2)
+    return w
+
+
+def bartlett_window(M: int) -> np.ndarray:
+    """Symmetric Bartlett window, as ``scipy.signal.windows.bartlett(M)`` (zero end points)."""
+    if int(M) != M or M < 0:
+        raise ValueError("Window length M must be a non-negative integer")
+    if M <= 1:
+        return np.ones(M, dtype=np.float64)
+    n = np.arange(0, M, dtype=np.float64)
+    return np.where(n <= (M - 1) / 2.0, 2.0 * n / (M - 1), 2.0 - 2.0 * n / (M - 1))
+
+
+class STFTPlan:
+    """A planned one-sided spectrogram: window, hop, FFT length and frequency axis.
+
+    The attributes FDA's kernels use (``win``, ``hop``, ``fs``, ``mfft``, ``m_num``,
+    ``m_num_mid``, ``f``) with the values ``scipy.signal.ShortTimeFFT(win, hop, fs,
+    fft_mode="onesided", mfft=mfft)`` has; anything else (``spectrogram``, ``p_max``, ...) is
+    delegated to that ShortTimeFFT, built on first use.
+    """
+
+    def __init__(self, win: np.ndarray, hop: int, fs: float, mfft: int):
+        self.win = win
+        self.win.setflags(write=False)
+        self.hop, self.fs, self.mfft = hop, fs, mfft
+        self.m_num = len(win)
+        self.m_num_mid = self.m_num // 2
+        self.f = scipy.fft.rfftfreq(self.mfft, 1 / self.fs)
+        self._scipy = None
+
+    def __getattr__(self, name: str):
+        if name.startswith("__") or name == "_scipy":
+            raise AttributeError(name)
+        if self._scipy is None:
+            from scipy.signal import ShortTimeFFT
+
+            self._scipy = ShortTimeFFT(self.win, hop=self.hop, fs=self.fs, fft_mode="onesided",
+                                       mfft=self.mfft)
+        return getattr(self._scipy, name)
+
+
 def make_stft(kind: str, n_win: int, overlap: float, fs: float,
-              taylor_sll_db: float = 50.0, taylor_nbar: int = 8) -> ShortTimeFFT:
+              taylor_sll_db: float = 50.0, taylor_nbar: int = 8) -> STFTPlan:
     """Plan a spectrogram: Taylor (detection) or Bartlett (crossing times) window.
 
     Parameters
@@ -68,20 +145,56 @@ def make_stft(kind: str, n_win: int, overlap: float, fs: float,
 
     Returns
     -------
-    scipy.signal.ShortTimeFFT — with ``hop = max(1, round(n_win * (1 - overlap)))``
+    STFTPlan — with ``hop = max(1, round(n_win * (1 - overlap)))`` (the attributes of
+    ``scipy.signal.ShortTimeFFT``; its methods are delegated)
     """
     if kind == "taylor":
-        win = taylor(n_win, nbar=taylor_nbar, sll=taylor_sll_db, norm=True, sym=True)
+        win = taylor_window(n_win, nbar=taylor_nbar, sll=taylor_sll_db, norm=True)
     elif kind == "bartlett":
         # scipy's bartlett has zero end points; use n_win + 2 points and drop them
-        win = bartlett(n_win + 2)[1:-1]
+        win = bartlett_window(n_win + 2)[1:-1]
     else:
         raise ValueError(f"{kind=} must be 'taylor' or 'bartlett'")
     hop = max(1, int(round(n_win * (1.0 - overlap))))
-    return ShortTimeFFT(win, hop=hop, fs=fs, fft_mode="onesided", mfft=n_win)
+    return STFTPlan(win, hop=hop, fs=fs, mfft=n_win)
 
 
-def max_psd_db(stft: ShortTimeFFT, X: np.ndarray, fmax_hz: float | None = None) -> np.ndarray:
+def find_peaks_prominent(x: np.ndarray, height: float, prominence: float) -> np.ndarray:
+    """Indices of peaks, as ``scipy.signal.find_peaks(x, height=h, prominence=p)[0]``.
+
+    Local maxima (the middle of a flat top, rounded down), then those with ``x >= height``,
+    then those whose topographic prominence (without a window) is ``>= prominence``; the
+    same comparisons as scipy's implementation, so the same peaks (NaN stops a search).
+    """
+    x = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(-1))
+    n = len(x)
+    peaks = []
+    i, i_max = 1, n - 1
+    xs = x.tolist()
+    while i < i_max:
+        if xs[i - 1] < xs[i]:
+            i_ahead = i + 1
+            while i_ahead < i_max and xs[i_ahead] == xs[i]:
+                i_ahead += 1
+            if xs[i_ahead] < xs[i]:
+                peaks.append((i + i_ahead - 1) // 2)
+                i = i_ahead
+        i += 1
+    pk = np.array(peaks, dtype=np.intp)
+    pk = pk[height <= x[pk]]
+    keep = np.zeros(len(pk), bool)
+    for j, p in enumerate(pk.tolist()):
+        xp_ = x[p]
+        stop_l = np.flatnonzero(~(x[:p] <= xp_))
+        lo = stop_l[-1] + 1 if len(stop_l) else 0
+        stop_r = np.flatnonzero(~(x[p + 1:] <= xp_))
+        hi = p + 1 + stop_r[0] if len(stop_r) else n
+        left_min, right_min = x[lo:p + 1].min(), x[p:hi].min()
+        keep[j] = prominence <= xp_ - max(left_min, right_min)
+    return pk[keep]
+
+
+def max_psd_db(stft: STFTPlan, X: np.ndarray, fmax_hz: float | None = None) -> np.ndarray:
     """Maximum over frequency of the spectrogram of each row, per window, in dB.
 
     The plan ``stft`` gives window, hop and frequency axis; the transform itself is one batched
@@ -90,7 +203,7 @@ def max_psd_db(stft: ShortTimeFFT, X: np.ndarray, fmax_hz: float | None = None) 
 
     Parameters
     ----------
-    stft : ShortTimeFFT — the planned transform (window, hop, fs, mfft)
+    stft : STFTPlan — the planned transform (window, hop, fs, mfft)
     X : ndarray (n_positions, n_samples) — conditioned signals (dimensionless)
     fmax_hz : float or None — only bins at or below this frequency (Hz) enter the maximum
 
@@ -119,7 +232,7 @@ def max_psd_db(stft: ShortTimeFFT, X: np.ndarray, fmax_hz: float | None = None) 
     return 10.0 * np.log10(S.max(axis=-1) + _TINY)
 
 
-def max_psd_db_at(stft: ShortTimeFFT, X: np.ndarray, rows: np.ndarray, slices: np.ndarray
+def max_psd_db_at(stft: STFTPlan, X: np.ndarray, rows: np.ndarray, slices: np.ndarray
                   ) -> np.ndarray:
     """:func:`max_psd_db` evaluated only at given (row, slice) pairs (same values).
 
@@ -128,7 +241,7 @@ def max_psd_db_at(stft: ShortTimeFFT, X: np.ndarray, rows: np.ndarray, slices: n
 
     Parameters
     ----------
-    stft : ShortTimeFFT — the planned transform (window, hop, mfft)
+    stft : STFTPlan — the planned transform (window, hop, mfft)
     X : ndarray (n_positions, n_samples) — conditioned signals (dimensionless)
     rows, slices : int ndarrays of one shape — row and slice index of each value
         (``0 <= slices < ceil(n_samples / hop)``)
@@ -219,11 +332,9 @@ def detect_peaks(c: np.ndarray, threshold: float, prominence: float | None
     if prominence is None:
         peaks = np.array([a + int(np.argmax(c[a:b])) for a, b in zip(starts, stops)], int)
         return peaks, starts, stops
-    from scipy.signal import find_peaks
-
     # pad with -inf so that maxima on the edges count too
     cp = np.concatenate([[-np.inf], c, [-np.inf]])
-    peaks, _ = find_peaks(cp, height=threshold, prominence=prominence)
+    peaks = find_peaks_prominent(cp, height=threshold, prominence=prominence)
     peaks = peaks - 1
     if len(peaks) == 0:
         z = np.zeros(0, int)

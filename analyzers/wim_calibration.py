@@ -637,4 +637,4 @@ def format_table(cal: Calibration) -> str:
     lines.append("judged on held-out references (leave-one-out)" if held else
                  f"judged on the references themselves (in-sample): leave-one-out needs "
                  f"{LOO_MIN_REFERENCES} or more references that still determine the fit")
-    return "\n".join(lines)
+    return "\n".join(ln.rstrip() for ln in lines)

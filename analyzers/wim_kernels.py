@@ -625,8 +625,6 @@ def axle_bases(basis: np.ndarray, xi0: float, dxi: float, speeds: np.ndarray, fs
         :func:`design_matrix_axles` with ``u_ref`` corrects it to each axle's speed to first
         order (error O(speed_rtol²)). 0 = one basis per distinct speed
     """
-    from scipy.signal import sosfiltfilt
-
     out = []
     half = max(abs(xi0), abs(xi0 + dxi * (basis.shape[-1] - 1)))
     cache: dict[float, AxleBasis] = {}
@@ -644,6 +642,8 @@ def axle_bases(basis: np.ndarray, xi0: float, dxi: float, speeds: np.ndarray, fs
         vals = np.stack([sample_basis(xi0, dxi, row, grid) for row in flat])
         dv = None
         if sos is not None:
+            from scipy.signal import sosfiltfilt  # only with a filter: scipy.signal is slow to import
+
             # F(xi; v) = filt_n[B(n v / fs)] at xi = n v / fs, so at fixed xi
             # dF/dv = (filt[xi B'] - xi F') / v  (exact: the filter is linear in the samples)
             xb = grid * np.gradient(vals, h, axis=-1)
