@@ -50,7 +50,6 @@ from typing import Literal, get_args
 
 import numpy as np
 from scipy import fft as sfft
-from scipy.ndimage import maximum_filter1d
 
 try:  # the ufunc behind np.clip, without np.clip's Python wrapper (same computation)
     from numpy._core.umath import clip as _clip
@@ -639,8 +638,22 @@ def peaks_min_distance_reference(x: np.ndarray, threshold, distance: float,
 
 
 def sliding_max(x: np.ndarray, half_width: int) -> np.ndarray:
-    """Maximum of ``x`` over ``[i - half_width, i + half_width]`` (clipped at the ends)."""
-    return maximum_filter1d(x, size=2 * int(half_width) + 1, mode="nearest")
+    """Maximum of ``x`` over ``[i - half_width, i + half_width]`` (clipped at the ends).
+
+    The values of ``scipy.ndimage.maximum_filter1d(x, 2 half_width + 1, mode="nearest")``
+    along the last axis (a maximum involves no rounding); numpy for finite float input and
+    windows up to 512 samples, scipy otherwise (importing scipy.ndimage costs start-up time).
+    """
+    h = int(half_width)
+    x = np.asarray(x)
+    if x.dtype == np.float64 and x.ndim >= 1 and x.shape[-1] > 0 and 0 <= h <= 256 \
+            and np.isfinite(x).all():
+        xp = np.concatenate([np.repeat(x[..., :1], h, axis=-1), x,
+                             np.repeat(x[..., -1:], h, axis=-1)], axis=-1)
+        return np.lib.stride_tricks.sliding_window_view(xp, 2 * h + 1, axis=-1).max(axis=-1)
+    from scipy.ndimage import maximum_filter1d
+
+    return maximum_filter1d(x, size=2 * h + 1, mode="nearest")
 
 
 def sliding_max_reference(x: np.ndarray, half_width: int) -> np.ndarray:

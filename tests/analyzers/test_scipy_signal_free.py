@@ -76,16 +76,36 @@ class _nowarn:
         return self._w.__exit__(*exc)
 
 
-def test_analyzing_a_passage_does_not_import_scipy_signal(tmp_path):
+def test_analyzing_a_passage_does_not_import_scipy_signal(cli, tmp_path):
+    path = tmp_path / "p.mcap"
+    cli("simulate", "--speed", "15", "--layout", "L5", "--fs", "500", "--snr", "20", "--seed", "3",
+        "-o", path, check=True)
     code = (
-        "import sys\n"
-        "from railrec.simulate import simulate\n"
+        "import sys, railrec\n"
         "from railrec.analysis import Pipeline\n"
-        "p = simulate('manchester', layout='L5', fs=500, speed_mps=15, snr_db=20, seed=3)\n"
-        "before = 'scipy.signal' in sys.modules\n"
-        "Pipeline(['tda', 'fda']).run_passage(p)\n"
-        "print(before, 'scipy.signal' in sys.modules, p.estimates['fda']['axle_count'])\n")
+        f"p = railrec.read({str(path)!r})\n"
+        "Pipeline().run_passage(p)\n"
+        "slow = [m for m in ('scipy.signal', 'scipy.ndimage', 'scipy.stats') if m in sys.modules]\n"
+        "print(','.join(slow) or 'none', p.estimates['fda']['axle_count'], sorted(p.estimates))\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
-    before, after, axles = r.stdout.split()
-    assert (before, after, axles) == ("False", "False", "4"), r.stdout
+    assert r.stdout.split(None, 2)[:2] == ["none", "4"], r.stdout
+    assert "'wim'" in r.stdout
+
+
+def test_sliding_max_equals_scipy_maximum_filter1d():
+    from scipy.ndimage import maximum_filter1d
+
+    from railrec.analyzers.tda_kernels import sliding_max
+
+    rng = np.random.default_rng(3)
+    for shape in [(1,), (7,), (500,), (3, 200), (2, 4, 50)]:
+        x = np.round(rng.normal(size=shape), 2)
+        for h in [0, 1, 2, 5, 40, 300]:
+            got = sliding_max(x, h)
+            ref = maximum_filter1d(x, size=2 * h + 1, mode="nearest")
+            assert got.dtype == ref.dtype and np.array_equal(got, ref), (shape, h)
+    x = rng.normal(size=100)
+    x[5] = np.nan  # not finite: scipy decides
+    assert np.array_equal(sliding_max(x, 3), maximum_filter1d(x, 7, mode="nearest"),
+                          equal_nan=True)
