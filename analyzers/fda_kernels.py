@@ -1357,7 +1357,7 @@ def _numba_cached(dispatcher) -> bool:
 
 
 def kernels_to_compile() -> list[str]:
-    """Numba kernels FDA will compile on its next run (empty: all cached; fast start).
+    """Numba kernels FDA will compile on its next run (empty: FDA's kernel is cached).
 
     FDA's crossing-time fit and the simulator's time loop (FDA's templates and WIM's bases
     come from the simulator) compile once per installation and numba cache directory
@@ -1366,7 +1366,9 @@ def kernels_to_compile() -> list[str]:
     kernel = _gn_kernel()
     if kernel is None:
         return []
-    out = [] if _numba_cached(kernel) else ["FDA's crossing-time fit"]
+    if _numba_cached(kernel):  # warm: do not import the simulator's kernels just to look
+        return []
+    out = ["FDA's crossing-time fit"]
     try:
         from railrec.simulate import _kernel as sim_kernel  # type: ignore[import-not-found]
     except ImportError:
