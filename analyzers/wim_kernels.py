@@ -642,7 +642,7 @@ def axle_bases(basis: np.ndarray, xi0: float, dxi: float, speeds: np.ndarray, fs
         vals = np.stack([sample_basis(xi0, dxi, row, grid) for row in flat])
         dv = None
         if sos is not None:
-            from scipy.signal import sosfiltfilt  # only with a filter: scipy.signal is slow to import
+            from scipy.signal import sosfiltfilt  # only here: scipy.signal is slow to import
 
             # F(xi; v) = filt_n[B(n v / fs)] at xi = n v / fs, so at fixed xi
             # dF/dv = (filt[xi B'] - xi F') / v  (exact: the filter is linear in the samples)

@@ -180,7 +180,10 @@ def format_comparison(rows: list[tuple[str, str, str, str]]) -> str:
     """The truth-vs-estimate table as aligned text."""
     head = ("", "truth", "estimate", "error")
     w = [max(len(r[k]) for r in [head, *rows]) for k in range(4)]
-    fmt = lambda r: (f"{r[0]:<{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]:>{w[3]}}").rstrip()  # noqa: E731
+
+    def fmt(r):
+        return f"{r[0]:<{w[0]}}  {r[1]:>{w[1]}}  {r[2]:>{w[2]}}  {r[3]:>{w[3]}}".rstrip()
+
     return "\n".join([fmt(head), *map(fmt, rows)])
 
 

@@ -42,7 +42,8 @@ def test_directories_are_expanded_or_refused_in_one_line(cli, samples, tmp_path)
     assert r.returncode == 0, r.stderr
     assert [ln.split(":")[0] for ln in r.stdout.splitlines()] == [
         str(arch / "a.mcap"), str(arch / "sub" / "b.mcap")]
-    assert all(railrec.read(p).estimates.get("tda") for p in (arch / "a.mcap", arch / "sub" / "b.mcap"))
+    assert all(railrec.read(p).estimates.get("tda")
+               for p in (arch / "a.mcap", arch / "sub" / "b.mcap"))
     r = cli("view", arch, "--no-spectrogram", "-o", tmp_path / "arch.rrd")
     assert r.returncode == 0 and "2 passage(s)" in r.stdout, r.stderr
     empty = tmp_path / "empty"
@@ -50,7 +51,8 @@ def test_directories_are_expanded_or_refused_in_one_line(cli, samples, tmp_path)
     for args in (("analyze", empty), ("view", empty, "-o", tmp_path / "e.rrd")):
         r = cli(*args)
         assert r.returncode == 1, r.stderr
-        assert r.stderr.strip() == f"railrec: error: {empty}: directory holds no passage files (*.mcap)"
+        assert r.stderr.strip() == (f"railrec: error: {empty}: directory holds no passage files "
+                                    "(*.mcap)")
     assert not (tmp_path / "e.rrd").exists()
 
 
@@ -91,3 +93,18 @@ def test_wim_flags_are_explained_in_the_text_report(code):
     assert "CoG x=0.000 m y=0.012 m" in text
     line = [ln for ln in text.splitlines() if f"flag {code}:" in ln]
     assert len(line) == 1 and len(line[0]) > len(f"    flag {code}: ") + 20
+
+
+@pytest.mark.slow
+def test_first_analysis_says_numba_is_compiling_once(cli, tmp_path):
+    """A fresh numba cache: the first analyze says why it is slow, the second says nothing."""
+    p = tmp_path / "p.mcap"
+    cli("simulate", "--speed", "20", "--seed", "1", "-o", p, check=True)
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
+    first = cli("analyze", p, env=env, timeout=1800)
+    assert first.returncode == 0, first.stderr
+    assert "first run: numba is compiling FDA's crossing-time fit" in first.stderr
+    second = cli("analyze", p, env=env, timeout=1800)
+    assert second.returncode == 0 and "numba" not in second.stderr, second.stderr
+    assert cli("analyze", p, "--with", "tda", env={"NUMBA_CACHE_DIR": str(tmp_path / "other")}
+               ).stderr == ""  # TDA alone needs no compiled kernel: no notice

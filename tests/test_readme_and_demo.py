@@ -1,4 +1,4 @@
-"""The README's Python section runs as written; ``railrec demo`` ends with a screen a newcomer reads."""
+"""The README's Python section runs as written; ``railrec demo`` ends with a screen for newcomers."""
 
 from __future__ import annotations
 

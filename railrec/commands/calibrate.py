@@ -88,7 +88,8 @@ def calibrate_command(
                              parameters=params, fit_gains=fit_gains, names=names)
     fit = cal.fit
     typer.echo(format_table(cal))
-    unidentified = [n for n, ok in zip(fit.get("parameters", []), fit.get("identified", [])) if not ok]
+    unidentified = [n for n, ok in zip(fit.get("parameters", []), fit.get("identified", []))
+                    if not ok]
     problems = []
     if unidentified:
         problems.append(f"the references do not identify {', '.join(unidentified)} (standard "

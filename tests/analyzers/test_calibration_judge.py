@@ -41,7 +41,7 @@ def _known(path, refs, header=""):
 
 @pytest.fixture(scope="module")
 def refs(tmp_path_factory):
-    """Reference sets, simulated on first use: {"balanced": ref, "site": [...], "inconsistent": [...]}."""
+    """Reference sets, simulated on first use: "balanced" (one), "site", "inconsistent" (three)."""
     tmp = tmp_path_factory.mktemp("refs")
     right_low = {"right": 0.95}  # the right-rail sensors of this site read 5 % low
     recipes = {
