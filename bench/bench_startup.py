@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import resource
 import shutil
 import statistics
 import subprocess
@@ -35,10 +36,17 @@ def railrec_cmd() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "railrec.cli"]
 
 
+CPU: list[float] = []  # user + sys CPU seconds of each timed child
+
+
 def timed(cmd: list[str], cwd: Path) -> tuple[float, str]:
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     r = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=True)
-    return time.perf_counter() - t0, r.stdout
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    CPU.append(r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
+    return wall, r.stdout
 
 
 def main() -> None:
@@ -56,17 +64,19 @@ def main() -> None:
                    cwd=work, check=True, capture_output=True)
     first, _ = timed(cmd + ["analyze", "p.mcap"], work)
     print(f"first analyze (may compile numba kernels / build a basis): {first:.2f} s")
-    walls, inner = [], []
+    walls, inner, cpus = [], [], []
     for _ in range(args.runs):
         w, out = timed(cmd + ["analyze", "p.mcap"], work)
         walls.append(w)
+        cpus.append(CPU[-1])
         m = re.search(r"\((\d+) ms\)", out)
         inner.append(int(m.group(1)) / 1e3 if m else float("nan"))
     med, med_in = statistics.median(walls), statistics.median(inner)
     print(f"warm `railrec analyze p.mcap`, {args.runs} runs: median {med:.3f} s wall "
           f"(min {min(walls):.3f}, max {max(walls):.3f}); analyzers median {med_in:.3f} s; "
           f"process overhead {med - med_in:.3f} s; target <= 1 s wall: "
-          f"{'met' if med <= 1.0 else 'NOT met'}")
+          f"{'met' if med <= 1.0 else 'NOT met'}; CPU (user+sys) median "
+          f"{statistics.median(cpus):.3f} s")
     t_none = statistics.median(timed([sys.executable, "-c", "pass"], work)[0] for _ in range(3))
     print(f"python -c pass: {t_none:.3f} s")
     for mod in MODULES:

@@ -99,12 +99,12 @@ def test_wim_flags_are_explained_in_the_text_report(code):
 def test_first_analysis_says_numba_is_compiling_once(cli, tmp_path):
     """A fresh numba cache: the first analyze says why it is slow, the second says nothing."""
     p = tmp_path / "p.mcap"
-    cli("simulate", "--speed", "20", "--seed", "1", "-o", p, check=True)
+    cli("simulate", "--speed", "20", "--seed", "1", "-o", p, check=True, timeout=1800)
     env = {"NUMBA_CACHE_DIR": str(tmp_path / "numba-cache")}
     first = cli("analyze", p, env=env, timeout=1800)
     assert first.returncode == 0, first.stderr
     assert "first run: numba is compiling FDA's crossing-time fit" in first.stderr
     second = cli("analyze", p, env=env, timeout=1800)
     assert second.returncode == 0 and "numba" not in second.stderr, second.stderr
-    assert cli("analyze", p, "--with", "tda", env={"NUMBA_CACHE_DIR": str(tmp_path / "other")}
-               ).stderr == ""  # TDA alone needs no compiled kernel: no notice
+    assert cli("analyze", p, "--with", "tda", env={"NUMBA_CACHE_DIR": str(tmp_path / "other")},
+               timeout=1800).stderr == ""  # TDA alone needs no compiled kernel: no notice
