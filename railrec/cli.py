@@ -7,6 +7,7 @@ live in ``railrec/commands/<name>.py`` and register themselves.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.util
 import json
@@ -147,6 +148,8 @@ def _printable_lines(text: str) -> str:
 
 
 def _format_report(rep: dict) -> str:
+    from railrec.report import wim_flag_help
+
     lines = [f"{rep['file']}: {rep['duration_s']:.3f} s, sensors {', '.join(rep['sensors'])}"]
     for name in ("tda", "fda"):
         sec = rep.get(name)
@@ -160,22 +163,33 @@ def _format_report(rep: dict) -> str:
                                                for v in rep["fda"]["vehicles"]))
     wim = rep.get("wim")
     if wim:
-        lines.append(f"  wim: total mass {wim.get('total_mass_t')} t; axle loads "
+        lines.append(f"  wim: total mass {_num(wim.get('total_mass_t'), 2)} t; axle loads "
                      + ", ".join(f"{a:.1f}" for a in wim.get("axle_loads_kN", [])) + " kN")
         for v in wim.get("vehicles", []):
             cog = v.get("cog_m", {})
-            lines.append(f"    vehicle from axle {v['first_axle']}: {v.get('mass_t')} t, "
-                         f"CoG x={cog.get('x')} m y={cog.get('y')} m")
-        if wim.get("flags"):
-            lines.append("    flags: " + "; ".join(str(f) for f in wim["flags"]))
+            lines.append(f"    vehicle from axle {v['first_axle']}: {_num(v.get('mass_t'), 2)} t, "
+                         f"CoG x={_num(cog.get('x'), 3)} m y={_num(cog.get('y'), 3)} m")
+        for f in dict.fromkeys(map(str, wim.get("flags") or [])):
+            lines.append(f"    flag {f}: {wim_flag_help(f)}")
     for name in sorted(set(rep) - {"file", "duration_s", "sensors", "tda", "fda", "wim"}):
         lines.append(f"  {name}: {json.dumps(rep[name])}")
+    if not set(rep) - {"file", "duration_s", "sensors"}:
+        lines.append(f"  no estimates yet: run `railrec analyze {rep['file']}` first")
     return "\n".join(lines)
+
+
+def _num(x, digits: int) -> str:
+    """A report number rounded for people (``-0.0`` shown as ``0.0``; None as ``-``)."""
+    if x is None:
+        return "-"
+    s = f"{float(x):.{digits}f}"
+    return s[1:] if s.lstrip("-0.") == "" and s.startswith("-") else s
 
 
 @app.command("analyze")
 def analyze_cmd(
-    passages: List[Path] = typer.Argument(..., help="Passage file(s) to analyze in place."),
+    passages: List[Path] = typer.Argument(
+        ..., help="Passage file(s) to analyze in place; a directory means every *.mcap under it."),
     with_: Optional[str] = typer.Option(
         None, "--with", help="Comma-separated analyzers (default: all whose inputs are present)."),
     set_: Optional[List[str]] = typer.Option(
@@ -186,12 +200,15 @@ def analyze_cmd(
 ) -> None:
     """Run analyzers and append their estimates to the passage files (crash-safe)."""
     from railrec.analysis import Pipeline, parse_settings
+    from railrec.paths import expand_passage_paths
 
+    passages = expand_passage_paths(passages)
     names = [n.strip() for n in with_.split(",") if n.strip()] if with_ else None
     pipe = Pipeline(names, parse_settings(set_), calibration)
     failed = 0
-    for p in passages:
-        out = pipe.process(p, force=force)
+    for k, p in enumerate(passages):
+        with first_run_notice(pipe if k == 0 else None):
+            out = pipe.process(p, force=force)
         if out.status == "failed":
             failed += 1
             typer.echo(f"railrec: error: {_printable_lines(out.error)}", err=True)
@@ -201,6 +218,36 @@ def analyze_cmd(
             typer.echo(f"{p}: {', '.join(out.ran)} ({out.seconds * 1e3:.0f} ms)")
     if failed:
         raise typer.Exit(1)
+
+
+@contextlib.contextmanager
+def first_run_notice(pipe=None):
+    """Say so while numba compiles FDA's kernel on the very first analysis (~10-25 s, once).
+
+    A spinner on a terminal, one line on stderr otherwise; nothing when the compiled kernel is
+    in numba's cache (every later run) or FDA is not part of ``pipe``.
+    """
+    todo: list[str] = []
+    if pipe is not None and "fda" in getattr(pipe, "order", ()):
+        try:
+            from railrec.analyzers.fda_kernels import kernels_to_compile
+
+            todo = kernels_to_compile()
+        except ImportError:
+            pass
+    if not todo:
+        yield
+        return
+    msg = (f"first run: numba is compiling {' and '.join(todo)} (once; cached for later runs; "
+           f"10-30 s)")
+    if sys.stderr.isatty():
+        from rich.console import Console
+
+        with Console(stderr=True).status(msg + " ..."):
+            yield
+    else:
+        typer.echo(f"railrec: {msg}", err=True)
+        yield
 
 
 @app.command("analyzers")
@@ -243,8 +290,11 @@ def main() -> None:
     Usage errors are handled by click (message + usage, exit code 2); a ``RailrecError``
     becomes one line on stderr with exit code 1.
     """
+    from typer import Abort
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError
+
     try:
-        app()  # standalone mode: exits with the command's code
+        rv = app(standalone_mode=False)  # click exceptions come here instead of being printed
     except RailrecError as e:
         from railrec.safety import printable
 
@@ -252,6 +302,26 @@ def main() -> None:
         sys.exit(1)
     except BrokenPipeError:
         sys.exit(1)
+    except NoArgsIsHelpError as e:  # bare `railrec` / `railrec catalog`: the help, exit 2
+        e.show()
+        sys.exit(e.exit_code)
+    except ClickException as e:  # usage errors (exit 2) read like the other errors: one line
+        typer.echo(f"railrec: error: {format_usage_error(e)}", err=True)
+        sys.exit(e.exit_code)
+    except Abort:
+        typer.echo("railrec: aborted", err=True)
+        sys.exit(1)
+    sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def format_usage_error(e) -> str:
+    """One line for a click usage error: ``COMMAND: message (see 'railrec COMMAND --help')``."""
+    msg = " ".join(e.format_message().split())
+    ctx = getattr(e, "ctx", None)
+    path = ctx.command_path if ctx is not None else ""
+    sub = path.split(" ", 1)[1] if " " in path else ""
+    where = f"{sub}: " if sub else ""
+    return f"{where}{msg.rstrip('.')} (see '{path or 'railrec'} --help')"
 
 
 if __name__ == "__main__":
