@@ -157,6 +157,7 @@ Decimate = Literal["auto", "never"]
 CrossingModel = Literal["auto", "never"]
 ModelBasis = Literal["dynamic", "quasi_static"]
 CrossingTimes = Literal["fit", "measured"]
+ThresholdRef = Literal["peak", "psd"]
 
 
 def _check_choice(name: str, value: Any, lit: Any) -> None:
@@ -174,6 +175,11 @@ class FDAConfig:
     Parameters
     ----------
     threshold_db : float — axle threshold below the peak of the smoothed max-PSD curve, dB (Tab. 2.5)
+    threshold_ref : str — what ``threshold_db`` is measured from: "peak" (the peak of the curve)
+        or "psd" (the thesis, Tab. 2.5 and Fig. 2.15–2.17: an absolute level of the max-PSD
+        curve of the peak-normalised signal in MATLAB's one-sided PSD scaling, dB/Hz; see
+        :func:`~railrec.analyzers.fda_kernels.max_psd_db` ``density``). Only the per-position
+        detection (``combine="none"``) reads it.
     detect_overlap : float — overlap of the Taylor windows, fraction (Tab. 2.5: 0.4; 0.7 keeps the
         dip between bogie axles resolved at 70–80 m/s on 2-sleeper layouts)
     taylor_sll_db : float — Taylor side-lobe attenuation, dB (Tab. 2.5: 50)
@@ -296,6 +302,7 @@ class FDAConfig:
     model_bucket_ratio: float = 1.2
     model_cache_dir: str | None = None
     crossing_times: CrossingTimes = "fit"
+    threshold_ref: ThresholdRef = "peak"
 
     def __post_init__(self) -> None:
         _check_choice("refine", self.refine, Refine)
@@ -308,6 +315,7 @@ class FDAConfig:
         _check_choice("crossing_model", self.crossing_model, CrossingModel)
         _check_choice("model_basis", self.model_basis, ModelBasis)
         _check_choice("crossing_times", self.crossing_times, CrossingTimes)
+        _check_choice("threshold_ref", self.threshold_ref, ThresholdRef)
         if not (isinstance(self.model_iterations, int) and self.model_iterations >= 1):
             raise AnalyzerError(f"fda: model_iterations={self.model_iterations!r} must be an "
                                 "integer >= 1")
@@ -362,11 +370,25 @@ class FDAConfig:
 
     @classmethod
     def thesis(cls, **overrides: Any) -> "FDAConfig":
-        """The thesis variant: window-centre times, eq. 2.5 speeds, per-position axle detection."""
+        """The thesis variant (§2.2): window-centre times, eq. 2.5 speeds, per-position detection.
+
+        Windows of Tab. 2.4 at the recorded rate (no decimation), Taylor overlap 40 % (Tab. 2.5),
+        one axle per run of the max-PSD curve above −24 dB, that level an absolute one of the
+        peak-normalised signal in the PSD scaling of MATLAB's ``spectrogram`` (dB/Hz,
+        ``threshold_ref="psd"``): the thesis normalises the signal before the spectrogram, which
+        only a fixed level needs, and ch. 4 carries the same level to other sensors. Until
+        FDA 1.4.0 the level was taken below each curve's peak: at 10 m/s the dip between the two
+        axles of a Manchester bogie stays above −24 dB of the peak even without noise (−21.7 dB
+        on L3), so bogies merged, counts differed between positions and most noisy 10 m/s
+        passages had no speed or a wrong one. The span of the thesis' smoothing is not given;
+        a 3-window moving average lowers the 70–80 m/s peaks (about −21 dB/Hz noise-free) below
+        −24 dB, so none is applied (``smooth_windows=1``).
+        """
         base = dict(refine="none", speed_method="pairs", combine="none", accel_sigma=1e9,
                     peak_prominence_db=None, detect_window_m=None, refine_window_m=None,
                     detect_overlap=0.4, resolve="never", amplitude_margin_db=None,
-                    crossing_model="never", crossing_times="measured")
+                    crossing_model="never", crossing_times="measured", decimate="never",
+                    threshold_ref="psd", smooth_windows=1)
         base.update(overrides)
         return cls(**base)
 
@@ -408,6 +430,17 @@ class FDA(Analyzer):
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
+
+    #: configuration fields added after 1.4.0 that leave the configuration digest (provenance,
+    #: campaign unit keys) unchanged while they keep their default: existing files stay up to date
+    _DIGEST_NEUTRAL: ClassVar[dict[str, Any]] = {"threshold_ref": "peak"}
+
+    def config_dict(self) -> dict[str, Any]:
+        d = super().config_dict()
+        for k, default in self._DIGEST_NEUTRAL.items():
+            if d.get(k, default) == default:
+                d.pop(k, None)
+        return d
 
     def __init__(self, config: FDAConfig | None = None, **overrides: Any) -> None:
         super().__init__(config, **overrides)
@@ -529,7 +562,9 @@ class FDA(Analyzer):
 
         # 4. detection spectrogram (Taylor)
         pd = self._plan("taylor", Ld, cfg.detect_overlap, fsd)
-        C = K.moving_average(K.max_psd_db(pd, Xd, cfg.fmax_hz), cfg.smooth_windows)
+        psd_ref = cfg.threshold_ref == "psd" and not (cfg.combine == "aligned" and npos > 1)
+        C = K.moving_average(K.max_psd_db(pd, Xd, cfg.fmax_hz, density=psd_ref),
+                             cfg.smooth_windows)
         hop_d = pd.hop / fsd
         if cfg.combine == "aligned" and npos > 1:
             comb = K.align_mean_db(C, hop_d, delays)
@@ -562,7 +597,8 @@ class FDA(Analyzer):
         if aligned:
             T = self._cross_aligned(comb, peak + thr_rel, hop_d, delays, B, pc, Lc, Xd, fsd)
         else:
-            T = self._cross_per_position(C, cfg.threshold_db, hop_d, B, pc.hop, Lc, Xd, fsd)
+            T = self._cross_per_position(C, cfg.threshold_db, hop_d, B, pc.hop, Lc, Xd, fsd,
+                                         absolute=psd_ref)
         T = T + t_dec
         if cfg.refine == "signal" and q > 1 and T.size:
             T = self._polish_full_rate(X, T, Lc_full, pc.hop * q, fs)
@@ -931,12 +967,16 @@ class FDA(Analyzer):
             T = T[keep]
         return T
 
-    def _cross_per_position(self, C, thr_db, hop_d, B, hop_c, Lc, X, fs) -> np.ndarray:
-        """Thesis variant: axles detected on each position's own curve; modal count kept."""
+    def _cross_per_position(self, C, thr_db, hop_d, B, hop_c, Lc, X, fs,
+                            absolute: bool = False) -> np.ndarray:
+        """Thesis variant: axles detected on each position's own curve; modal count kept.
+
+        ``absolute``: ``thr_db`` is a level of the curves (PSD scaling), else below each peak.
+        """
         npos = X.shape[0]
         found = []
         for j in range(npos):
-            _, starts, stops = K.detect_peaks(C[j], C[j].max() + thr_db,
+            _, starts, stops = K.detect_peaks(C[j], thr_db if absolute else C[j].max() + thr_db,
                                               self.config.peak_prominence_db)
             found.append((starts, stops))
         counts = [len(s) for s, _ in found]

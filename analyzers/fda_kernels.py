@@ -81,7 +81,8 @@ def make_stft(kind: str, n_win: int, overlap: float, fs: float,
     return ShortTimeFFT(win, hop=hop, fs=fs, fft_mode="onesided", mfft=n_win)
 
 
-def max_psd_db(stft: ShortTimeFFT, X: np.ndarray, fmax_hz: float | None = None) -> np.ndarray:
+def max_psd_db(stft: ShortTimeFFT, X: np.ndarray, fmax_hz: float | None = None,
+               density: bool = False) -> np.ndarray:
     """Maximum over frequency of the spectrogram of each row, per window, in dB.
 
     The plan ``stft`` gives window, hop and frequency axis; the transform itself is one batched
@@ -93,6 +94,10 @@ def max_psd_db(stft: ShortTimeFFT, X: np.ndarray, fmax_hz: float | None = None) 
     stft : ShortTimeFFT — the planned transform (window, hop, fs, mfft)
     X : ndarray (n_positions, n_samples) — conditioned signals (dimensionless)
     fmax_hz : float or None — only bins at or below this frequency (Hz) enter the maximum
+    density : bool — scale as MATLAB's one-sided power spectral density ``P`` of
+        ``spectrogram(x, w, noverlap, nfft, fs)`` (the thesis' curve): ``|STFT|^2 / (fs Σw²)``,
+        doubled in every bin but DC and Nyquist; the value is then in dB/Hz of the normalised
+        signal (absolute, not relative to the peak)
 
     Returns
     -------
@@ -113,6 +118,12 @@ def max_psd_db(stft: ShortTimeFFT, X: np.ndarray, fmax_hz: float | None = None) 
                                              st[:-1] + (st[-1] * hop, st[-1]), writeable=False)
     S = np.abs(scipy.fft.rfft(frames * stft.win, n=stft.mfft, axis=-1))
     np.square(S, out=S)                                   # = ** 2
+    if density:
+        scale = np.full(S.shape[-1], 2.0 / (stft.fs * float(np.sum(stft.win ** 2))))
+        scale[0] *= 0.5
+        if stft.mfft % 2 == 0:
+            scale[-1] *= 0.5
+        S = S * scale
     if fmax_hz is not None:
         k = int(np.searchsorted(stft.f, fmax_hz, side="right"))
         S = S[..., : max(k, 1)]

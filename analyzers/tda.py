@@ -74,6 +74,18 @@ class TDAConfig(TDAParams):
         if self.kind not in get_args(KindChoice):
             raise ValueError(f"kind={self.kind!r} must be one of {get_args(KindChoice)}")
 
+    @classmethod
+    def thesis(cls, **overrides: Any) -> "TDAConfig":
+        """The thesis variant (§2.1): integer-lag correlation peaks (eq. 2.2–2.3), the mean of
+        the pair speeds over the pairs of Tab. 2.2 (1, 3, 6, 9 pairs for 2–5 sleepers: pairs
+        up to 3 positions apart), the low-pass of Tab. 2.1 (``v + 25`` Hz) and the axle count
+        from the autocorrelation peaks above 0.12 (Tab. 2.3)."""
+        base: dict[str, Any] = dict(interpolation="integer", combine="mean",
+                                    count_method="thesis", cutoff_mode="tab2.1",
+                                    max_pair_span=3)
+        base.update(overrides)
+        return cls(**base)
+
     def params(self) -> TDAParams:
         """The kernel parameters (every field except ``kind``)."""
         names = {f.name for f in fields(TDAParams)}
