@@ -27,7 +27,12 @@ times: the thesis-definition columns).
 
 Usage::
 
-    python bench/bench_bounds.py [--jobs 2] [--cache DIR] [--out FILE.md]
+    python bench/bench_bounds.py [--jobs 2] [--cache DIR] [--out FILE.md] [--refresh-report]
+
+It also writes the bound of every cell to ``docs/validation/thesis-ch3/tables/bounds.csv``
+(mean and max over the masses), which the campaign report reads for the verdict of each cell;
+``--refresh-report`` then rebuilds the comparison sections and plots of the committed
+``docs/validation/thesis-ch3/report.md`` from its tables (:func:`railrec.campaign.refresh_report`).
 """
 
 from __future__ import annotations
@@ -48,67 +53,10 @@ sys.path.insert(0, str(ROOT))
 
 TABLES = ROOT / "docs" / "validation" / "thesis-ch3" / "tables"
 FLOOR = 0.05  # SPEC "Targets" floor, %
-MAE_GAUSS = float(np.sqrt(2.0 / np.pi))
 SPEED_TABS = (("tda", 8.0, "3.4"), ("tda", 4.0, "3.6"), ("fda", 8.0, "3.8"), ("fda", 4.0, "3.10"))
 
 
-def _derivative(x: np.ndarray, fs: float) -> np.ndarray:
-    """ds/dt by the spectral derivative (the signals are band-limited)."""
-    n = x.size
-    k = np.fft.rfftfreq(n, 1.0 / fs)
-    return np.fft.irfft(2j * np.pi * k * np.fft.rfft(x), n)
-
-
-def bounds_of(passage, snrs=(8.0, 4.0)) -> dict[str, float]:
-    """Speed and first-sleeper crossing-time bounds (MAE in %) of one noise-free passage."""
-    st = passage.station
-    truth = passage.truth
-    v = float(truth["speed_mps"])
-    sigs = [s for s in passage.signals]
-    pos = np.array([s.sensor.position_m for s in sigs])
-    sids = [s.sensor.id for s in sigs]
-    deriv = [_derivative(np.asarray(s.samples, float), s.fs) for s in sigs]
-    power = np.array([np.mean(np.asarray(s.samples, float) ** 2) for s in sigs])
-    out: dict[str, float] = {}
-    axle_times = truth.get("axle_times_s") or {}
-    first = min(axle_times, key=lambda sid: min(axle_times[sid])) if axle_times else None
-    for snr in snrs:
-        var = power / 10 ** (snr / 10)
-        e = np.array([np.sum(d ** 2) for d in deriv]) / var
-        xbar = np.sum(e * pos) / e.sum()
-        fisher_q = np.sum(e * (pos - xbar) ** 2)
-        out[f"speed_{snr:g}"] = MAE_GAUSS * v / np.sqrt(fisher_q) * 100.0
-        if first is None:
-            continue
-        # crossing times: unknowns (t_1..t_K, q); pulse energies per signal and axle
-        k_ax = len(axle_times[first])
-        n_par = k_ax + 1
-        fim = np.zeros((n_par, n_par))
-        for s, sid, d, vp, xp in zip(sigs, sids, deriv, var, pos):
-            tt = np.asarray(axle_times[sid], float)
-            order = np.argsort(tt)
-            t = np.arange(d.size) / s.fs
-            edges = np.concatenate(([-np.inf], 0.5 * (tt[order][1:] + tt[order][:-1]), [np.inf]))
-            for rank, k in enumerate(order):
-                m = (t >= edges[rank]) & (t < edges[rank + 1])
-                ek = np.sum(d[m] ** 2) / vp
-                g = np.zeros(n_par)
-                g[k] = 1.0
-                g[-1] = xp  # d(t_k + q x_p)
-                fim += ek * np.outer(g, g)
-        cov = np.linalg.inv(fim)
-        x1 = pos[sids.index(first)]
-        t1 = np.asarray(axle_times[first], float)
-        per_axle = []
-        for k in range(k_ax):
-            g = np.zeros(n_par)
-            g[k] = 1.0
-            g[-1] = x1
-            per_axle.append(MAE_GAUSS * np.sqrt(g @ cov @ g) / t1[k] * 100.0)
-        out[f"times_{snr:g}"] = float(np.max(per_axle))
-        sel = np.eye(n_par)[:k_ax] + x1 * np.eye(n_par)[-1]
-        out[f"times_ms_{snr:g}"] = float(np.sqrt(np.max(np.einsum("ki,ij,kj->k", sel, cov, sel))) * 1e3)
-    return out
+from railrec.bounds import MAE_GAUSS, _derivative, bounds_of  # noqa: E402,F401  (moved to the library)
 
 
 def _one(args):
@@ -143,6 +91,8 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=Path("/tmp/railrec-bounds-cache"))
     ap.add_argument("--out", type=Path, default=None, help="also write the report here (.md)")
+    ap.add_argument("--refresh-report", action="store_true",
+                    help="rebuild the committed thesis-ch3 report's comparison from its tables")
     a = ap.parse_args()
     from railrec.campaign import get_campaign, plan_campaign
 
@@ -165,6 +115,10 @@ def main() -> None:
             c.setdefault(m, []).append(val)
     bound = {cell: {m: float(np.mean(v)) for m, v in d.items()} for cell, d in cells.items()}
     bound_max = {cell: {m: float(np.max(v)) for m, v in d.items()} for cell, d in cells.items()}
+    from railrec.campaign import write_bounds_csv
+
+    write_bounds_csv(TABLES / "bounds.csv",
+                     {cell: {"mean": bound[cell], "max": bound_max[cell]} for cell in bound})
 
     lines = [f"# Cramér–Rao bounds of the thesis-ch3 grid (`python bench/bench_bounds.py`, "
              f"{time.perf_counter() - t0:.0f} s)", "",
@@ -235,6 +189,10 @@ def main() -> None:
 
         with atomic_output(a.out) as fh:
             fh.write(text.encode())
+    if a.refresh_report:
+        from railrec.campaign import refresh_report
+
+        print(f"refreshed {refresh_report(TABLES.parent)}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -1169,7 +1169,7 @@ def speed_tables(f: Frame, analyzer: str, snr: float) -> dict[str, Any]:
     """
     m = f.mask(analyzer=analyzer, snr_db=snr, phase="speed")
     out: dict[str, Any] = {"E_mv": {}, "E_Mv_max": {}, "E_mv_signed": {}, "n_iter": {},
-                           "no_speed": {}}
+                           "no_speed": {}, "E_Mv_max_signed": {}}
     if not m.any():
         return out
     lay, spd, mass = f["layout"][m], f["speed_mps"][m], f["mass_t"][m]
@@ -1189,6 +1189,7 @@ def speed_tables(f: Frame, analyzer: str, snr: float) -> dict[str, Any]:
         out["E_mv"][key] = float(np.mean(list(means.values())))
         Mmax = max(means, key=lambda k: means[k])
         out["E_Mv_max"][key] = (means[Mmax], Mmax)
+        out["E_Mv_max_signed"][key] = signed[list(means).index(Mmax)]
         out["E_mv_signed"][key] = float(np.nanmean(signed)) if np.any(np.isfinite(signed)) else float("nan")
         out["n_iter"][key] = min(len(v) for v in per_mass.values())
         out["no_speed"][key] = n_bad
@@ -1316,6 +1317,393 @@ def _mark(b: bool | None) -> str:
     return "–" if b is None else ("✅" if b else "❌")
 
 
+# ================================================================== verdicts
+#: SPEC.md "Targets": a cell within this factor of the Cramér–Rao bound is "at the bound"
+BOUND_FACTOR = 1.15
+VERDICTS = ("beats thesis", "at the bound", "behind")
+
+
+def verdict(ours: float | None, thesis: float, bound: float | None) -> str | None:
+    """The verdict of one cell (SPEC "Targets": MAE ≤ max(|thesis|, 0.05 %, 1.15 × B)).
+
+    ``"beats thesis"`` when ``ours ≤ max(|thesis|, 0.05 %)``; else ``"at the bound"`` when
+    ``ours ≤ 1.15 × bound``; else ``"behind"``; None without our value. A missing or non-finite
+    bound cannot make a cell "at the bound".
+    """
+    if ours is None or not math.isfinite(ours):
+        return None
+    if ours <= max(abs(float(thesis)), TARGET_FLOOR_PCT) + 1e-12:
+        return "beats thesis"
+    if bound is not None and math.isfinite(bound) and bound > 0 \
+            and ours <= BOUND_FACTOR * bound + 1e-12:
+        return "at the bound"
+    return "behind"
+
+
+def _tally(verdicts: Iterable[str | None]) -> dict[str, int]:
+    c = Counter(v for v in verdicts if v is not None)
+    return {k: c.get(k, 0) for k in VERDICTS}
+
+
+def _cell_of(k: Any) -> tuple[str, float]:
+    return str(k[0]), float(k[1])
+
+
+def read_bounds_csv(path: Path) -> dict[tuple[str, float], dict[str, dict[str, float]]]:
+    """Cell bounds written by ``bench/bench_bounds.py`` (``tables/bounds.csv``): columns
+    ``layout, speed_mps`` and ``<metric>_mean`` / ``<metric>_max`` (metric e.g. ``speed_8``)."""
+    out: dict[tuple[str, float], dict[str, dict[str, float]]] = {}
+    with open(path, newline="", encoding="utf-8") as fh:
+        for r in csv.DictReader(fh):
+            d = out.setdefault((r["layout"], float(r["speed_mps"])), {"mean": {}, "max": {}})
+            for k, val in r.items():
+                for agg in ("mean", "max"):
+                    if k.endswith("_" + agg) and val not in ("", None):
+                        d[agg][k[: -len(agg) - 1]] = float(val)
+    return out
+
+
+def write_bounds_csv(path: Path, bounds: Mapping[tuple[str, float], Mapping[str, Mapping[str, float]]]
+                     ) -> None:
+    metrics = sorted({m for b in bounds.values() for m in b.get("mean", {})})
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(["layout", "speed_mps"] + [f"{m}_{agg}" for m in metrics for agg in ("mean", "max")])
+    for cell in sorted(bounds, key=lambda c: (_layout_sort_key(c[0]), c[1])):
+        b = bounds[cell]
+        w.writerow([cell[0], f"{cell[1]:g}"] + [
+            "" if m not in b.get(agg, {}) else f"{b[agg][m]:.6g}"
+            for m in metrics for agg in ("mean", "max")])
+    _atomic_bytes(Path(path), fh.getvalue().encode("utf-8"))
+
+
+def _speed_refs() -> dict[str, dict[tuple[str, float], tuple[float, str | None]]]:
+    return {tab: {(r["layout"], float(r["speed_mps"])): (float(r["value_pct"]), r.get("mass_t") or None)
+                  for r in load_reference(f"tab{tab.replace('.', '_')}")}
+            for tab, *_ in SPEED_REFS}
+
+
+def _ratio_txt(o: float, b: float | None) -> str:
+    return "–" if b is None or not math.isfinite(o) or not b else f"{o / b:.2f}"
+
+
+def _signed_txt(x: float | None) -> str:
+    return "–" if x is None or not math.isfinite(x) else f"{x:+.3f}"
+
+
+def speed_verdict_section(sts: Mapping[tuple[str, float], Mapping[str, Any]],
+                          bounds: Mapping[tuple[str, float], Mapping[str, Mapping[str, float]]],
+                          score: dict[str, dict[str, int]], long_rows: list[list[Any]]) -> str:
+    """Markdown of the speed comparison (Tab. 3.4–3.6, 3.8–3.11) from :func:`speed_tables`
+    outputs ``sts[(analyzer, snr)]``; adds the per-table tallies to ``score`` and one row per
+    cell and table to ``long_rows`` (``tables/verdicts.csv``)."""
+    refs = _speed_refs()
+    lines = ["## Speed (thesis Tab. 3.4–3.6, 3.8–3.11)", "",
+             "Each cell: our mean absolute error (E_mv, or the worst mass' E_Mv) beside our signed "
+             "mean, the thesis' value, the Cramér–Rao bound B of the cell (`bench/bench_bounds.py`: "
+             "the MAE of an efficient unbiased estimator on the same noise-free passages; for the "
+             "max-over-masses tables the largest bound over the masses) and ours/B. Verdict: "
+             f"**beats thesis** (ours ≤ max(|thesis|, {TARGET_FLOOR_PCT} %)), **at the bound** "
+             f"(ours ≤ {BOUND_FACTOR} × B) or **behind**; the target is met by the first two. "
+             "A thesis value below B can only come from an estimator biased towards the true "
+             "speed: the thesis' integer lags at speeds whose delays are whole numbers of "
+             "samples (see the thesis-method comparison in `docs/validation/thesis-method/`). "
+             "Many thesis cells behave like signed means (negative entries); they are compared "
+             "by magnitude."]
+    for (an, snr), st in sts.items():
+        if not st.get("E_mv"):
+            continue
+        for tab, a2, s2, metric in SPEED_REFS:
+            if a2 != an or s2 != snr:
+                continue
+            rmap = refs[tab]
+            rows, vs, ratios = [], [], []
+            for cell in sorted(st["E_mv"], key=lambda c: (_layout_sort_key(c[0]), c[1])):
+                if cell not in rmap:
+                    continue
+                th, thm = rmap[cell]
+                b = bounds.get(cell, {}).get("mean" if metric == "E_mv" else "max", {}).get(f"speed_{snr:g}")
+                if metric == "E_mv":
+                    o, M = st["E_mv"][cell], None
+                    sg = st.get("E_mv_signed", {}).get(cell)
+                else:
+                    o, M = st["E_Mv_max"][cell]
+                    sg = st.get("E_Mv_max_signed", {}).get(cell)
+                v = verdict(o, th, b)
+                vs.append(v)
+                if b and math.isfinite(o):
+                    ratios.append(o / b)
+                ours_txt = _fmt(o, 3) + (f" (M={M:g})" if M is not None and math.isfinite(M) else "")
+                th_txt = f"{th:g}" + (f" (M={thm})" if thm else "")
+                rows.append([cell[0], f"{cell[1]:g}", ours_txt, _signed_txt(sg), th_txt,
+                             _fmt(b, 3) if b else "–", _ratio_txt(o, b), v or "–"])
+                long_rows.append([tab, an, snr, metric, cell[0], cell[1], o, sg, th, b,
+                                  (o / b) if b else float("nan"), v or ""])
+            if not rows:
+                continue
+            t = _tally(vs)
+            key = f"Tab. {tab} ({an.upper()} {metric}, SNR {snr:g} dB)"
+            score[key] = {**t, "cells": len(rows)}
+            q = np.percentile(ratios, [50, 5, 95]) if ratios else [float("nan")] * 3
+            name = {"E_mv": "E_mv [%] (mean over masses)",
+                    "E_Mv_max": "max over masses of E_Mv [%] (mass in t)"}[metric]
+            behind = [r for r in rows if r[-1] == "behind"]
+            lines += ["", f"### {an.upper()}, SNR {snr:g} dB: {name} — vs thesis Tab. {tab}", "",
+                      f"**beats thesis {t['beats thesis']}, at the bound {t['at the bound']}, "
+                      f"behind {t['behind']}** of {len(rows)} cells; ours/B median {q[0]:.2f} "
+                      f"(5–95 %: {q[1]:.2f}–{q[2]:.2f})."]
+            hdr = ["layout", "V m/s", "ours %", "ours signed %", "thesis %", "B %", "ours/B", "verdict"]
+            if behind:
+                lines += ["", "Cells behind:", "", _md_table(hdr, behind)]
+            lines += ["", f"<details><summary>All {len(rows)} cells</summary>", "",
+                      _md_table(hdr, rows), "", "</details>"]
+    return "\n".join(lines) + "\n"
+
+
+def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
+                         bounds: Mapping[tuple[str, float], Mapping[str, Mapping[str, float]]],
+                         score: dict[str, dict[str, int]], long_rows: list[list[Any]]) -> str:
+    """Markdown of the FDA crossing-time comparison (Tab. 3.7, L6) from :func:`time_tables`
+    outputs ``tts[snr]``, and a grid of every layout's values (no thesis counterpart)."""
+    ref = load_reference("tab3_7")
+    rmap = {(float(r["snr_db"]), r["metric"], float(r["speed_mps"])): float(r["value_pct"]) for r in ref}
+    lines = ["## FDA crossing times (thesis Tab. 3.7, Layout 6)", "",
+             "Two definitions (see the error definitions): *thesis* = eq. 3.2 + 3.6 on the first "
+             "sleeper (Monte Carlo mean per axle, then the worst axle), the one Tab. 3.7 uses; "
+             "*conservative* = the maximum over axles and sensors per passage before the Monte "
+             "Carlo mean (≥ thesis). B = the Cramér–Rao bound of the thesis-definition quantity "
+             "(first sleeper, worst axle; mean over the masses, for max E_MTimax the largest over "
+             "the masses). Verdicts as for speed, for the thesis definition; the conservative "
+             "value (about 1.45 × the thesis definition for an efficient estimator) has no bound "
+             "of its own and is only compared with the thesis (its ours/B is shown for scale). Signed means: the result rows store |t̂ − t| per axle "
+             "(metrics version 3), so no signed crossing-time mean is shown."]
+    for snr in sorted(tts, reverse=True):
+        tt = tts[snr]
+        if not tt.get("E_mTimax"):
+            continue
+        rows = []
+        vs: dict[str, list[str | None]] = {"thesis": [], "conservative": []}
+        for metric, th_key, cons_key, agg in (("E_mTimax", "E_mTimax_th", "E_mTimax", "mean"),
+                                               ("E_MTimax_max", "E_MTimax_th_max", "E_MTimax_max", "max")):
+            for v in sorted({k[2] for k in rmap if k[0] == snr and k[1] == metric}):
+                cell = ("L6", float(v))
+                if cell not in tt.get(cons_key, {}):
+                    continue
+                th = rmap[(snr, metric, v)]
+                b = bounds.get(cell, {}).get(agg, {}).get(f"times_{snr:g}")
+                sig = bounds.get(cell, {}).get(agg, {}).get(f"times_ms_{snr:g}")
+                o_th = tt.get(th_key, {}).get(cell)
+                o_th = o_th[0] if isinstance(o_th, tuple) else o_th
+                o_c = tt[cons_key][cell]
+                o_c = o_c[0] if isinstance(o_c, tuple) else o_c
+                v_th = verdict(o_th, th, b) if o_th is not None else None
+                # the conservative quantity has no bound of its own (B is the thesis-definition
+                # one, ~1.45x below it): only whether it beats the thesis
+                v_c = None if o_c is None or not math.isfinite(o_c) else (
+                    "beats thesis" if verdict(o_c, th, None) == "beats thesis" else "not below thesis")
+                vs["thesis"].append(v_th)
+                vs["conservative"].append(v_c)
+                rows.append([metric.replace("_max", " (max over masses)"), f"{v:g}",
+                             _fmt(o_th if o_th is not None else float("nan"), 3), f"{th:g}",
+                             _fmt(b, 3) if b else "–", _fmt(sig, 3) if sig else "–",
+                             _ratio_txt(o_th if o_th is not None else float("nan"), b), v_th or "–",
+                             _fmt(o_c, 3), _ratio_txt(o_c, b), v_c or "–"])
+                long_rows.append(["3.7", "fda", snr, metric + " thesis", "L6", v,
+                                  o_th if o_th is not None else float("nan"), float("nan"), th, b,
+                                  (o_th / b) if (b and o_th is not None) else float("nan"), v_th or ""])
+                long_rows.append(["3.7", "fda", snr, metric + " conservative", "L6", v, o_c,
+                                  float("nan"), th, b, (o_c / b) if b else float("nan"), v_c or ""])
+        caps = []
+        if any(x is not None for x in vs["thesis"]):
+            t = _tally(vs["thesis"])
+            n = sum(t.values())
+            score[f"Tab. 3.7 (FDA crossing times L6, SNR {snr:g} dB, thesis definition)"] = {**t, "cells": n}
+            caps.append(f"thesis definition: beats thesis {t['beats thesis']}, at the bound "
+                        f"{t['at the bound']}, behind {t['behind']} of {n}")
+        cons = [x for x in vs["conservative"] if x is not None]
+        if cons:
+            nb = sum(x == "beats thesis" for x in cons)
+            score[f"Tab. 3.7 (FDA crossing times L6, SNR {snr:g} dB, conservative definition; no "
+                  f"bound of its own)"] = [nb, len(cons)]
+            caps.append(f"conservative definition: beats thesis {nb} of {len(cons)}")
+        lines += ["", f"### SNR {snr:g} dB: " + "; ".join(caps)]
+        if rows:
+            lines += ["", _md_table(["metric", "V m/s", "ours (thesis def.) %", "thesis %", "B %",
+                                     "B σ ms", "ours/B", "verdict", "ours (conservative) %",
+                                     "ours/B", "verdict"], rows)]
+        # every layout, no thesis counterpart
+        lays = sorted({k[0] for k in tt["E_mTimax"]}, key=_layout_sort_key)
+        speeds = sorted({k[1] for k in tt["E_mTimax"]})
+        grid = []
+        for L_ in lays:
+            for label, key in (("E_mTimax thesis", "E_mTimax_th"), ("E_mTimax conservative", "E_mTimax"),
+                               ("max \\|Δt\\| ms", "ms_max")):
+                if not tt.get(key):
+                    continue
+                r = [L_, label]
+                for v in speeds:
+                    val = tt[key].get((L_, v))
+                    val = val[0] if isinstance(val, tuple) else val
+                    txt = "" if val is None else _fmt(val, 3 if key != "ms_max" else 2)
+                    if key == "ms_max" and tt.get("excluded", {}).get((L_, v)):
+                        txt += f" ({tt['excluded'][(L_, v)]} excl.)"
+                    r.append(txt)
+                grid.append(r)
+        lines += ["", f"<details><summary>Every layout, SNR {snr:g} dB (no thesis counterpart "
+                  "outside L6)</summary>", "",
+                  _md_table(["layout", "metric"] + [f"{v:g} m/s" for v in speeds], grid), "",
+                  "</details>"]
+    return "\n".join(lines) + "\n"
+
+
+def score_summary_md(score: Mapping[str, Any], plots: Sequence[str]) -> str:
+    lines = ["## Summary: ours against the thesis and the Cramér–Rao bound", ""]
+    if not score:
+        return "\n".join(lines + ["No cell has a thesis counterpart in this campaign."])
+    ver = {k: v for k, v in score.items() if isinstance(v, dict)}
+    other = {k: v for k, v in score.items() if not isinstance(v, dict)}
+    if ver:
+        lines += [f"Target per cell (docs/campaign.md, \"Targets and verdicts\"): ours ≤ "
+                  f"max(|thesis|, {TARGET_FLOOR_PCT} %, {BOUND_FACTOR} × B), B = the Cramér–Rao "
+                  "bound of the cell, for the E_mv tables (3.4, 3.6, 3.8, 3.10) and Tab. 3.7. The "
+                  "max-over-masses tables (3.5, 3.9, 3.11) are shown with the same verdicts but are "
+                  "no target: a maximum of 5 Monte Carlo means lies above the bound by their "
+                  "spread (for an efficient estimator with 50 passages per mass about 1.12 × B on "
+                  "average).", ""]
+        rows = [[k, str(v["cells"]), str(v["beats thesis"]), str(v["at the bound"]), str(v["behind"]),
+                 f"{v['beats thesis'] + v['at the bound']} / {v['cells']}"] for k, v in ver.items()]
+        lines.append(_md_table(["comparison", "cells", "beats thesis", "at the bound (≤ "
+                                f"{BOUND_FACTOR}× B)", "behind", "target met"], rows))
+    if other:
+        rows = [[k, f"{b} / {n}"] for k, (b, n) in other.items()]
+        lines += ["", _md_table(["comparison", "met / cells"], rows)]
+    if plots:
+        lines += ["", "Plots: " + ", ".join(f"[{p}]({p})" for p in plots)]
+    return "\n".join(lines)
+
+
+def _thesis_tab(an: str, snr: float, metric: str = "E_mv") -> str | None:
+    return next((t for t, a2, s2, m2 in SPEED_REFS if a2 == an and s2 == snr and m2 == metric), None)
+
+
+def plot_speed(sts: Mapping[tuple[str, float], Mapping[str, Any]],
+               bounds: Mapping[tuple[str, float], Mapping[str, Mapping[str, float]]], out: Path,
+               layout_info: Mapping[str, tuple[int, float]]) -> list[str]:
+    """E_mv vs speed per layout (ours, thesis, bound) and vs sensor spacing (Fig. 3.6/3.30)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    refs = _speed_refs()
+    made = []
+    for (an, snr), st in sts.items():
+        if not st.get("E_mv"):
+            continue
+        tab = _thesis_tab(an, snr)
+        rmap = refs[tab] if tab else {}
+        lays = sorted({k[0] for k in st["E_mv"]}, key=_layout_sort_key)
+        ncol = min(4, len(lays))
+        nrow = -(-len(lays) // ncol)
+        fig, axs = plt.subplots(nrow, ncol, figsize=(3.1 * ncol, 2.35 * nrow + 0.6), squeeze=False,
+                                sharex=True, sharey=True)
+        for ax in axs.ravel()[len(lays):]:
+            ax.set_visible(False)
+        for ax, L_ in zip(axs.ravel(), lays):
+            vs = sorted(v for (l2, v) in st["E_mv"] if l2 == L_)
+            ax.plot(vs, [st["E_mv"][(L_, v)] for v in vs], "o-", color="C0", ms=3.5, lw=1.4,
+                    label="ours")
+            bv = [(v, bounds.get((L_, v), {}).get("mean", {}).get(f"speed_{snr:g}")) for v in vs]
+            bv = [(v, b) for v, b in bv if b]
+            if bv:
+                ax.plot([v for v, _ in bv], [b for _, b in bv], ":", color="k", lw=1.6,
+                        zorder=4, label="Cramér–Rao bound B")
+                ax.fill_between([v for v, _ in bv], [b for _, b in bv],
+                                [BOUND_FACTOR * b for _, b in bv], color="0.5", alpha=0.18, lw=0,
+                                label=f"B … {BOUND_FACTOR}×B")
+            tv = [(v, rmap[(L_, v)][0]) for v in vs if (L_, v) in rmap]
+            if tv:
+                mag = [max(abs(t), 0.005) for _, t in tv]
+                ax.plot([v for v, _ in tv], mag, "s--", color="C1", ms=3.5, lw=1.0,
+                        mfc="C1", label=f"thesis Tab. {tab} (|value|)")
+                neg = [(v, m) for (v, t), m in zip(tv, mag) if t <= 0]
+                if neg:
+                    ax.plot([v for v, _ in neg], [m for _, m in neg], "s", color="C1", mfc="white",
+                            ms=4.5, label="thesis ≤ 0 (|value|, 0 at 0.005)")
+            ax.set_yscale("log")
+            n, length = layout_info.get(L_, (0, float("nan")))
+            ax.set_title(f"{L_}: {n} sleepers, {length:g} m", fontsize=8)
+            ax.grid(alpha=0.3, which="both")
+            ax.tick_params(labelsize=7)
+        for ax in axs[-1]:
+            ax.set_xlabel("speed [m/s]", fontsize=8)
+        for ax in axs[:, 0]:
+            ax.set_ylabel("E_mv [%]", fontsize=8)
+        handles, labels = [], []
+        for ax in axs.ravel():
+            for h, lab in zip(*ax.get_legend_handles_labels()):
+                if lab not in labels:
+                    handles.append(h)
+                    labels.append(lab)
+        fig.legend(handles, labels, loc="upper center", ncol=len(labels), fontsize=7, frameon=False,
+                   bbox_to_anchor=(0.5, 1.0))
+        fig.suptitle(f"{an.upper()} speed error vs speed, SNR {snr:g} dB", y=1.0 - 0.35 / (2.35 * nrow + 0.6) - 0.02,
+                     fontsize=9)
+        fig.tight_layout(rect=(0, 0, 1, 1 - 0.6 / (2.35 * nrow + 0.6)))
+        name = f"speed_vs_speed_{an}_snr{snr:g}.png"
+        _savefig(fig, out / name)
+        plt.close(fig)
+        made.append(name)
+        # error vs number / spacing of sensors (Fig. 3.6 / 3.30): ours, thesis, bound
+        fig, ax = plt.subplots(figsize=(6.4, 4.6))
+        ns = sorted({layout_info.get(L_, (0, 0.0))[0] for L_ in lays})
+        for i, n in enumerate(ns):
+            pts = []
+            for L_ in lays:
+                nn, length = layout_info.get(L_, (0, float("nan")))
+                if nn != n:
+                    continue
+                cells = [(l2, v) for (l2, v) in st["E_mv"] if l2 == L_]
+                ours = float(np.mean([st["E_mv"][c] for c in cells]))
+                th = [abs(rmap[c][0]) for c in cells if c in rmap]
+                bb = [bounds.get(c, {}).get("mean", {}).get(f"speed_{snr:g}") for c in cells]
+                bb = [b for b in bb if b]
+                pts.append((length / max(1, n - 1), ours, float(np.mean(th)) if th else float("nan"),
+                            float(np.mean(bb)) if len(bb) == len(cells) else float("nan")))
+            pts.sort()
+            x = [p[0] for p in pts]
+            ax.plot(x, [p[1] for p in pts], "o-", color=f"C{i}", label=f"{n} sleepers: ours")
+            if any(math.isfinite(p[2]) for p in pts):
+                ax.plot(x, [p[2] for p in pts], "s--", color=f"C{i}", mfc="white", lw=1,
+                        label=f"{n} sleepers: thesis")
+            if any(math.isfinite(p[3]) for p in pts):
+                ax.plot(x, [p[3] for p in pts], ":", color=f"C{i}", lw=1.5, label=f"{n} sleepers: bound")
+        ax.set_yscale("log")
+        ax.set_xlabel("mean distance between instrumented sleepers [m]")
+        ax.set_ylabel("E_mv averaged over speeds [%]")
+        ax.set_title(f"{an.upper()}, SNR {snr:g} dB (cf. thesis Fig. 3.6/3.30)", fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+        fig.legend(*ax.get_legend_handles_labels(), fontsize=6.5, ncol=max(1, len(ns)),
+                   loc="lower center", frameon=False)
+        fig.tight_layout(rect=(0, 0.14, 1, 1))
+        name = f"speed_vs_layout_{an}_snr{snr:g}.png"
+        _savefig(fig, out / name)
+        plt.close(fig)
+        made.append(name)
+    return made
+
+
+def _write_verdicts(out: Path, rows: list[list[Any]]) -> None:
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(["table", "analyzer", "snr_db", "metric", "layout", "speed_mps", "ours_pct",
+                "ours_signed_pct", "thesis_pct", "bound_pct", "ours_over_bound", "verdict"])
+    for r in rows:
+        w.writerow(["" if (isinstance(x, float) and not math.isfinite(x)) or x is None else
+                    (round(x, 6) if isinstance(x, float) else x) for x in r])
+    _atomic_bytes(out / "tables" / "verdicts.csv", fh.getvalue().encode("utf-8"))
+
+
 # ==================================================================== timing
 def measure_timings(campaign: Campaign, layouts: Sequence[str] = ("L1", "L5", "L9", "L13"),
                     speed_mps: float = 20.0, mass_t: float = 30.0, snr_db: float = 8.0,
@@ -1422,7 +1810,40 @@ class _Report:
         self.c = plan.campaign
         self.parts: list[str] = []
         self.plots: list[str] = []
-        self.score: dict[str, list[int]] = {}
+        self.score: dict[str, Any] = {}
+        self.verdict_rows: list[list[Any]] = []
+        self._bounds: dict[tuple[str, float], dict[str, dict[str, float]]] | None = None
+
+    @property
+    def bounds(self) -> dict[tuple[str, float], dict[str, dict[str, float]]]:
+        """Cramér–Rao bounds per cell (:mod:`railrec.bounds`) of the noise-free passages this
+        campaign simulated (read from its simulation cache); else ``tables/bounds.csv``."""
+        if self._bounds is None:
+            self._bounds = {}
+            snrs = sorted({float(x) for g in self.c.groups if set(COUNTERS) & set(g.analyzers)
+                           for x in g.snrs_db if x is not None}, reverse=True)
+            items = []
+            sims_dir = self.out / "cache" / "sims"
+            if snrs:
+                from railrec.bounds import bounds_of
+
+                for sim in self.plan.sims.values():
+                    if not (sims_dir / f"{sim.key}.pkl").exists():
+                        continue
+                    p = _load_clean(sim, str(sims_dir))
+                    if not (p.truth or {}).get("speed_mps"):
+                        continue
+                    try:
+                        items.append(((sim.layout.name, sim.speed_mps), bounds_of(p, snrs)))
+                    except (ValueError, np.linalg.LinAlgError) as err:
+                        logger.debug("bound of %s: %s", sim.key, err)
+            if items:
+                from railrec.bounds import cell_bounds
+
+                self._bounds = cell_bounds(items)
+            elif (self.out / "tables" / "bounds.csv").exists():
+                self._bounds = read_bounds_csv(self.out / "tables" / "bounds.csv")
+        return self._bounds
 
     # ------------------------------------------------------------ helpers
     def add(self, *s: str) -> None:
@@ -1501,21 +1922,14 @@ class _Report:
     # --------------------------------------------------------------- speed
     def _speed_section(self) -> str:
         f = self.f
-        refs = {}
-        src = reference_sources()
-        lines = ["## Speed (thesis Tab. 3.4–3.6, 3.8–3.11)", "",
-                 "Cells: **ours / thesis** mark. ✅: our value ≤ |thesis| (or ≤ 0.05 % where the "
-                 "thesis shows less, SPEC.md Targets); ❌: not beaten. Thesis values printed "
-                 "negative are compared by magnitude."]
-        for tab, an, snr, metric in SPEED_REFS:
-            refs[tab] = {(r["layout"], float(r["speed_mps"])): (float(r["value_pct"]),
-                                                                  r.get("mass_t")) for r in load_reference(f"tab{tab.replace('.', '_')}")}
+        sts: dict[tuple[str, float], dict[str, Any]] = {}
         for an in COUNTERS:
             for snr in (8.0, 4.0) + tuple(x for x in f.unique("snr_db", f.mask(analyzer=an))
                                           if math.isfinite(x) and x not in (8.0, 4.0)):
                 st = speed_tables(f, an, snr)
                 if not st["E_mv"]:
                     continue
+                sts[(an, snr)] = st
                 lays = sorted({k[0] for k in st["E_mv"]}, key=_layout_sort_key)
                 speeds = sorted({k[1] for k in st["E_mv"]})
                 self.write_csv(f"speed_{an}_snr{snr:g}", ["layout", "speed_mps", "E_mv_pct",
@@ -1525,65 +1939,25 @@ class _Report:
                                  st["E_mv_signed"][(L_, v)], st["n_iter"][(L_, v)],
                                  st["no_speed"][(L_, v)]] for L_ in lays for v in speeds
                                 if (L_, v) in st["E_mv"]])
-                for metric in ("E_mv", "E_Mv_max"):
-                    ref = [(t, refs[t]) for t, a2, s2, m2 in SPEED_REFS if a2 == an and s2 == snr
-                           and m2 == metric]
-                    tab, rmap = ref[0] if ref else (None, {})
-                    title = {"E_mv": "E_mv [%] (mean over masses)",
-                             "E_Mv_max": "max over masses of E_Mv [%] (mass in t)"}[metric]
-                    cap = f"### {an.upper()}, SNR {snr:g} dB: {title}"
-                    if tab:
-                        s = src[f"tab{tab.replace('.', '_')}.csv"]
-                        cap += f" — vs thesis Tab. {tab} (thesis.txt lines {s['thesis_lines'][0]}–{s['thesis_lines'][1]})"
-                    rows = []
-                    beat = total = 0
-                    for L_ in lays:
-                        r = [L_]
-                        for v in speeds:
-                            if (L_, v) not in st["E_mv"]:
-                                r.append("")
-                                continue
-                            if metric == "E_mv":
-                                ours = st["E_mv"][(L_, v)]
-                                txt = _fmt(ours)
-                            else:
-                                ours, M = st["E_Mv_max"][(L_, v)]
-                                txt = f"{_fmt(ours)} (M={M:g})"
-                            if (L_, v) in rmap:
-                                th, thm = rmap[(L_, v)]
-                                b = _beats(ours, th)
-                                total += 1
-                                beat += bool(b)
-                                txt += f" / {th:g}" + (f" (M={thm})" if thm else "") + f" {_mark(b)}"
-                            r.append(txt)
-                        rows.append(r)
-                    if tab:
-                        self.score[f"Tab. {tab} ({an.upper()} {metric}, SNR {snr:g} dB)"] = [beat, total]
-                        cap += f": **beaten in {beat} of {total} cells**"
-                    lines += ["", cap, "", _md_table(["layout"] + [f"{v:g} m/s" for v in speeds], rows)]
-        self.plots += self._plot_speed()
-        return "\n".join(lines) + "\n"
+        text = speed_verdict_section(sts, self.bounds, self.score, self.verdict_rows)
+        info = {}
+        for L_ in self.f.unique("layout"):
+            sel = self.f["layout"] == L_
+            info[L_] = (int(self.f["n_sleepers"][sel][0]), float(self.f["length_m"][sel][0]))
+        self.plots += plot_speed(sts, self.bounds, self.out, info)
+        return text
 
     def _time_section(self) -> str:
         f = self.f
         if not (f["analyzer"] == "fda").any():
             return ""
-        ref = load_reference("tab3_7")
-        rmap = {(float(r["snr_db"]), r["metric"], float(r["speed_mps"])): (float(r["value_pct"]), r["mass_t"])
-                for r in ref}
-        lines = ["## FDA crossing times (thesis Tab. 3.7, Layout 6)", "",
-                 "Two definitions (see the error definitions): *thesis* = eq. 3.2 + 3.6 on the "
-                 "first sleeper (Monte Carlo mean per axle, then the worst axle), the one Tab. 3.7 "
-                 "uses; *conservative* = the maximum over axles and sensors per passage before "
-                 "the Monte Carlo mean (≥ thesis). Our thesis-definition rows are scored "
-                 "against Tab. 3.7. The thesis table is for Layout 6; our other layouts are "
-                 "listed without reference. The last row per layout gives the worst absolute "
-                 "crossing-time error in ms."]
+        tts = {}
         for snr in sorted({x for x in f.unique("snr_db", f.mask(analyzer="fda")) if math.isfinite(x)},
                           reverse=True):
             tt = time_tables(f, snr)
             if not tt["E_mTimax"]:
                 continue
+            tts[snr] = tt
             lays = sorted({k[0] for k in tt["E_mTimax"]}, key=_layout_sort_key)
             speeds = sorted({k[1] for k in tt["E_mTimax"]})
             nan2 = (float("nan"), float("nan"))
@@ -1595,48 +1969,9 @@ class _Report:
                              tt["excluded"][(L_, v)], tt["E_mTimax_th"].get((L_, v), float("nan")),
                              *tt["E_MTimax_th_max"].get((L_, v), nan2)]
                             for L_ in lays for v in speeds if (L_, v) in tt["E_mTimax"]])
-            scores = {"thesis": [0, 0], "conservative": [0, 0]}
-            rows = []
-            variants = (("E_mTimax thesis", "E_mTimax_th", "E_mTimax", "thesis"),
-                        ("max E_MTimax thesis", "E_MTimax_th_max", "E_MTimax_max", "thesis"),
-                        ("E_mTimax conservative", "E_mTimax", "E_mTimax", "conservative"),
-                        ("max E_MTimax conservative", "E_MTimax_max", "E_MTimax_max", "conservative"))
-            for L_ in lays:
-                for metric, key, ref_metric, kind in variants:
-                    if not tt[key]:
-                        continue
-                    r = [L_, metric]
-                    for v in speeds:
-                        if (L_, v) not in tt[key]:
-                            r.append("")
-                            continue
-                        val = tt[key][(L_, v)]
-                        ours, M = val if isinstance(val, tuple) else (val, None)
-                        txt = _fmt(ours) + (f" (M={M:g})" if M is not None else "")
-                        rk = (snr, ref_metric, v)
-                        if L_ == "L6" and rk in rmap:
-                            th, _ = rmap[rk]
-                            b = _beats(ours, th)
-                            scores[kind][0] += bool(b)
-                            scores[kind][1] += 1
-                            txt += f" / {th:g} {_mark(b)}"
-                        r.append(txt)
-                    rows.append(r)
-                rows.append([L_, "max \\|Δt\\| ms"] + [
-                    _fmt(tt["ms_max"].get((L_, v), float("nan")), 2)
-                    + (f" ({tt['excluded'][(L_, v)]} excl.)" if tt["excluded"].get((L_, v)) else "")
-                    for v in speeds])
-            cap = f"### SNR {snr:g} dB"
-            for kind in ("thesis", "conservative"):
-                beat, total = scores[kind]
-                if total:
-                    self.score[f"Tab. 3.7 (FDA crossing times L6, SNR {snr:g} dB, {kind} "
-                               f"definition)"] = [beat, total]
-                    cap += f"; {kind} definition: **beaten in {beat} of {total} cells**"
-            cap = cap.replace(" dB; ", " dB: ", 1)
-            lines += ["", cap, "", _md_table(["layout", "metric"] + [f"{v:g} m/s" for v in speeds], rows)]
+        text = time_verdict_section(tts, self.bounds, self.score, self.verdict_rows)
         self.plots += self._plot_convergence()
-        return "\n".join(lines) + "\n"
+        return text
 
     def _count_section(self) -> str:
         f = self.f
@@ -1645,7 +1980,7 @@ class _Report:
                  "`E_N (wrong/passages)`. The thesis gives figures, not tables: TDA (SNR 8 dB) "
                  "counts wrongly above 60 m/s on every layout; FDA fails at 70/80 m/s (8 dB) and "
                  "60/80 m/s (4 dB) on two-sleeper layouts, above 60 m/s on layouts 5–10 and never on "
-                 "layouts 11–16. SPEC target: zero wrong counts at SNR 4 dB for every layout."]
+                 "layouts 11–16. Target: zero wrong counts at SNR 4 dB for every layout."]
         for an in COUNTERS:
             for snr in sorted({x for x in f.unique("snr_db", f.mask(analyzer=an)) if math.isfinite(x)},
                               reverse=True):
@@ -1681,7 +2016,7 @@ class _Report:
                  "e_max [%] (eq. 6.1) against the static wheel loads; mass error [%] of the vehicle; "
                  "CoG errors in mm. Noise-free records low-passed at f_n as in the thesis. "
                  "The thesis' worst case over its Tab. 6.1 grid is 1.9 % (V = 40 m/s, M = 50 t, "
-                 "f_n = 10 Hz); SPEC target ≤ 0.5 %, mass ≤ 0.25 %, CoG lateral ≤ 5 mm."]
+                 "f_n = 10 Hz); target ≤ 0.5 %, mass ≤ 0.25 %, CoG lateral ≤ 5 mm."]
         rows_all = []
         for i in np.nonzero(m)[0]:
             rows_all.append([f["group"][i], f["layout"][i], f["speed_mps"][i], f["mass_t"][i],
@@ -1707,7 +2042,7 @@ class _Report:
             lines += ["", f"Worst e_max over all WIM cells: **{_fmt(worst)} %** at V = "
                       f"{f['speed_mps'][i]:g} m/s, M = {f['mass_t'][i]:g} t, f_n = "
                       f"{f['lowpass_hz'][i]:g} Hz, {f['layout'][i]} — thesis 1.9 % {_mark(b)}; "
-                      f"SPEC 0.5 % {_mark(worst <= 0.5)}.",
+                      f"target 0.5 % {_mark(worst <= 0.5)}.",
                       f"Worst mass error (cells with an estimate): "
                       f"{_fmt(float(np.nanmax(np.abs(f['mass_err_pct'][m][np.isfinite(e)]))), 3)} %; "
                       f"worst CoG error x / y: "
@@ -1942,14 +2277,9 @@ class _Report:
         return "\n".join(lines)
 
     def _score_summary(self) -> str:
-        lines = ["## Summary: where we beat the thesis", ""]
-        if not self.score:
-            return "\n".join(lines + ["No cell has a thesis counterpart in this campaign."])
-        rows = [[k, f"{b} / {n}", _mark(b == n)] for k, (b, n) in self.score.items()]
-        lines.append(_md_table(["comparison", "beaten / cells", "all"], rows))
-        if self.plots:
-            lines += ["", "Plots: " + ", ".join(f"[{p}]({p})" for p in self.plots)]
-        return "\n".join(lines)
+        if self.verdict_rows:
+            _write_verdicts(self.out, self.verdict_rows)
+        return score_summary_md(self.score, self.plots)
 
     def _failures(self) -> str:
         f = self.f
@@ -1968,102 +2298,97 @@ class _Report:
         return "\n".join(lines)
 
     # --------------------------------------------------------------- plots
-    def _plot_speed(self) -> list[str]:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        f = self.f
-        made = []
-        for an in COUNTERS:
-            for snr in [x for x in f.unique("snr_db", f.mask(analyzer=an)) if math.isfinite(x)]:
-                st = speed_tables(f, an, snr)
-                if not st["E_mv"]:
-                    continue
-                lays = sorted({k[0] for k in st["E_mv"]}, key=_layout_sort_key)
-                ns = sorted({int(f["n_sleepers"][f["layout"] == L_][0]) for L_ in lays})
-                fig, axs = plt.subplots(1, len(ns), figsize=(4.2 * len(ns), 3.4), squeeze=False, sharey=True)
-                for ax, n in zip(axs[0], ns):
-                    for L_ in lays:
-                        if int(f["n_sleepers"][f["layout"] == L_][0]) != n:
-                            continue
-                        vs = sorted(v for (l2, v) in st["E_mv"] if l2 == L_)
-                        ax.plot(vs, [st["E_mv"][(L_, v)] for v in vs], "o-", label=L_)
-                    ax.set_title(f"{n} sleepers")
-                    ax.set_xlabel("speed [m/s]")
-                    ax.grid(alpha=0.3)
-                    ax.legend(fontsize=7)
-                axs[0][0].set_ylabel("E_mv [%]")
-                fig.suptitle(f"{an.upper()} speed error vs speed per layout, SNR {snr:g} dB")
-                fig.tight_layout()
-                name = f"speed_vs_speed_{an}_snr{snr:g}.png"
-                _savefig(fig, self.out / name)
-                plt.close(fig)
-                made.append(name)
-                # error vs number / spacing of sensors (Fig. 3.6 / 3.30)
-                fig, ax = plt.subplots(figsize=(5, 3.6))
-                for n in ns:
-                    pts = []
-                    for L_ in lays:
-                        sel = f["layout"] == L_
-                        if int(f["n_sleepers"][sel][0]) != n:
-                            continue
-                        vals = [st["E_mv"][(l2, v)] for (l2, v) in st["E_mv"] if l2 == L_]
-                        pts.append((float(f["length_m"][sel][0]) / max(1, n - 1), float(np.mean(vals))))
-                    pts.sort()
-                    ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=f"{n} sleepers")
-                ax.set_xlabel("mean distance between instrumented sleepers [m]")
-                ax.set_ylabel("E_mv averaged over speeds [%]")
-                ax.set_title(f"{an.upper()}, SNR {snr:g} dB (cf. thesis Fig. 3.6/3.30)")
-                ax.grid(alpha=0.3)
-                ax.legend(fontsize=8)
-                fig.tight_layout()
-                name = f"speed_vs_layout_{an}_snr{snr:g}.png"
-                _savefig(fig, self.out / name)
-                plt.close(fig)
-                made.append(name)
-        return made
-
     def _plot_convergence(self) -> list[str]:
-        """Monte Carlo convergence (thesis Fig. 3.21): running mean of E_mTimax and E_mv vs n_iter."""
+        """Monte Carlo convergence (thesis Fig. 3.21/3.24): running E_mTimax (thesis definition)
+        and E_mv vs the number of iterations, with the thesis' Tab. 3.7 / speed-table values and
+        the bounds drawn at the right end. Layout 6 (the layout of Tab. 3.7) when present."""
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.ticker import MaxNLocator
 
         f = self.f
         m = f.mask(analyzer="fda", phase="speed") & np.isfinite(f["snr_db"].astype(float))
         if not m.any():
             return []
-        lay = self.layouts(m)[0]
+        lays = self.layouts(m)
+        lay = "L6" if "L6" in lays else lays[0]
         snr = max(x for x in f.unique("snr_db", m) if math.isfinite(x))
         m &= (f["layout"] == lay) & (f["snr_db"] == snr)
-        fig, axs = plt.subplots(1, 2, figsize=(10, 3.6))
-        for v in f.unique("speed_mps", m):
+        tab37 = {(float(r["snr_db"]), float(r["speed_mps"])): float(r["value_pct"])
+                 for r in load_reference("tab3_7") if r["metric"] == "E_mTimax"} if lay == "L6" else {}
+        tab = _thesis_tab("fda", snr)
+        spd = _speed_refs()[tab] if tab else {}
+        first = f.cols.get("t_err_first_pct")
+        fig, axs = plt.subplots(1, 2, figsize=(11, 4.0))
+        n_max = 1
+        for ci, v in enumerate(f.unique("speed_mps", m)):
             sv = m & (f["speed_mps"] == v)
             its = f["it"][sv]
-            for ax, col in zip(axs, ("t_err_max_pct", "speed_err_pct")):
-                vals = np.abs(f[col][sv].astype(float))
-                if col == "speed_err_pct":  # as in the tables: no speed estimate counts as 100 %
-                    vals = np.where(np.isfinite(vals), vals, 100.0)
-                n_it = int(its.max()) + 1
-                # running Monte Carlo mean per mass, then the mean over masses (eq. 3.4 / 3.7)
-                run = []
+            n_it = int(its.max()) + 1
+            n_max = max(n_max, n_it)
+            x_it = np.arange(1, n_it + 1)
+            # left: running Monte Carlo mean of each axle's first-sleeper error, worst axle (eq.
+            # 3.2 + 3.6) per mass, then the mean over masses
+            run_t = []
+            if first is not None:
                 for M in np.unique(f["mass_t"][sv]):
-                    mm = f["mass_t"][sv] == M
-                    x = np.full(n_it, np.nan)
-                    x[its[mm]] = vals[mm]
-                    ok = np.isfinite(x)
-                    run.append(np.cumsum(np.where(ok, x, 0.0)) / np.maximum(1, np.cumsum(ok)))
-                ax.plot(np.arange(1, n_it + 1), np.nanmean(np.array(run), axis=0), label=f"{v:g} m/s")
-        axs[0].set_ylabel("running Em_Timax [%]")
+                    mm = np.flatnonzero(sv & (f["mass_t"] == M))
+                    lists = {int(f["it"][i]): json.loads(first[i]) for i in mm if first[i]}
+                    if not lists:
+                        continue
+                    n_ax = Counter(len(x) for x in lists.values()).most_common(1)[0][0]
+                    acc = np.zeros(n_ax)
+                    cnt = 0
+                    r = np.full(n_it, np.nan)
+                    for it in range(n_it):
+                        x = lists.get(it)
+                        if x is not None and len(x) == n_ax:
+                            acc += np.asarray(x, float)
+                            cnt += 1
+                        if cnt:
+                            r[it] = float(np.max(acc / cnt))
+                    run_t.append(r)
+            if run_t:
+                axs[0].plot(x_it, np.nanmean(np.array(run_t), axis=0), color=f"C{ci % 10}",
+                            label=f"{v:g} m/s")
+            # right: running E_mv (no speed estimate counts as 100 %)
+            vals = np.abs(f["speed_err_pct"][sv].astype(float))
+            vals = np.where(np.isfinite(vals), vals, 100.0)
+            run = []
+            for M in np.unique(f["mass_t"][sv]):
+                mm = f["mass_t"][sv] == M
+                x = np.full(n_it, np.nan)
+                x[its[mm]] = vals[mm]
+                ok = np.isfinite(x)
+                run.append(np.cumsum(np.where(ok, x, 0.0)) / np.maximum(1, np.cumsum(ok)))
+            axs[1].plot(x_it, np.nanmean(np.array(run), axis=0), color=f"C{ci % 10}", label=f"{v:g} m/s")
+            # thesis values and bounds as short segments at the right end
+            b = self.bounds.get((lay, float(v)), {}).get("mean", {})
+            seg = [n_it * 1.03, n_it * 1.13]
+            for ax, th, bd in ((axs[0], tab37.get((snr, float(v))), b.get(f"times_{snr:g}")),
+                               (axs[1], spd.get((lay, float(v)), (None,))[0], b.get(f"speed_{snr:g}"))):
+                if th is not None:
+                    ax.plot(seg, [abs(th)] * 2, "--", color=f"C{ci % 10}", lw=1.2)
+                if bd:
+                    ax.plot(seg, [bd] * 2, ":", color=f"C{ci % 10}", lw=2.0)
+        axs[0].set_ylabel("running E_mTimax, thesis definition [%]")
         axs[1].set_ylabel("running E_mv [%]")
         for ax in axs:
             ax.set_xlabel("Monte Carlo iterations")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
-        fig.suptitle(f"FDA Monte Carlo convergence, {lay}, SNR {snr:g} dB (cf. thesis Fig. 3.21/3.24)")
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.set_xlim(0.5, n_max * 1.15)
+            ax.set_yscale("log")
+            ax.grid(alpha=0.3, which="both")
+            ax.plot([], [], "--", color="0.3", label="thesis (right end)")
+            ax.plot([], [], ":", color="0.3", lw=2, label="bound B (right end)")
+            ax.legend(fontsize=6.5, ncol=2)
+        refs = ["Tab. 3.7"] if tab37 else []
+        if tab:
+            refs.append(f"Tab. {tab}")
+        fig.suptitle(f"FDA Monte Carlo convergence, {lay}, SNR {snr:g} dB (cf. thesis Fig. 3.21/3.24;"
+                     f" thesis values {', '.join(refs) or '–'})", fontsize=10)
         fig.tight_layout()
         name = "convergence_fda.png"
         _savefig(fig, self.out / name)
@@ -2071,49 +2396,374 @@ class _Report:
         return [name]
 
     def _plot_wim(self, m: np.ndarray) -> list[str]:
-        import matplotlib
+        return plot_wim(self.f, m, self.out)
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
 
-        f = self.f
-        e = f["e_max_pct"].astype(float)
-        if not np.any(np.isfinite(e[m])):
-            return []
-        made = []
-        groups = list(dict.fromkeys(f["group"][m].tolist()))
-        for g in groups:
-            gm = m & (f["group"] == g) & (f["xb_m"] == 0) & (f["yb_m"] == 0)
-            lays = self.layouts(gm)
-            if not gm.any():
-                continue
-            fig, ax = plt.subplots(figsize=(5.5, 3.6))
-            if len(lays) > 1:
-                for L_ in lays:
-                    sel = gm & (f["layout"] == L_)
+def plot_wim(f: Frame, m: np.ndarray, out: Path) -> list[str]:
+    """WIM e_max vs speed per group (cf. thesis Fig. 6.3–6.7), with the thesis' values (Tab. 6.2
+    worst wheel at 40 m/s, 50 t; Tab. 6.4/6.5 without CoG offset) and the 0.5 % target, on a
+    log axis that always spans ours, the thesis and the target (one cell is still readable)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    e = f["e_max_pct"].astype(float)
+    if not np.any(np.isfinite(e[m])):
+        return []
+    made = []
+    tab62: dict[float, float] = {}
+    for r in load_reference("tab6_2"):
+        fn = float(r["lowpass_hz"])
+        tab62[fn] = max(tab62.get(fn, 0.0), abs(float(r["error_pct"])))
+    groups = list(dict.fromkeys(f["group"][m].tolist()))
+    for g in groups:
+        gm = m & (f["group"] == g) & (f["xb_m"] == 0) & (f["yb_m"] == 0)
+        if not gm.any():
+            continue
+        lays = sorted(f.unique("layout", gm), key=_layout_sort_key)
+        fig, ax = plt.subplots(figsize=(6.4, 4.0))
+        shown: list[float] = []
+        if len(lays) > 1:
+            for i, L_ in enumerate(lays):
+                sel = gm & (f["layout"] == L_)
+                vs = f.unique("speed_mps", sel)
+                ys = [np.nanmax(e[sel & (f["speed_mps"] == v)]) for v in vs]
+                ax.plot(vs, ys, "o-", color=plt.cm.viridis(i / max(1, len(lays) - 1)), ms=3,
+                        lw=1, label=L_)
+                shown += ys
+            ax.set_title(f"WIM e_max vs speed per layout (`{g}`; cf. Fig. 6.4–6.7)", fontsize=10)
+        else:
+            cog = bool(np.any(f["xb_m"][m & (f["group"] == g)] != 0)
+                       or np.any(f["yb_m"][m & (f["group"] == g)] != 0))
+            fns = f.unique("lowpass_hz", gm)
+            masses = f.unique("mass_t", gm)
+            for i_fn, fn in enumerate(fns):
+                col = f"C{i_fn % 10}"
+                for i_m, M in enumerate(masses):
+                    sel = gm & (f["mass_t"] == M) & ((f["lowpass_hz"] == fn) if math.isfinite(fn)
+                                                     else np.isnan(f["lowpass_hz"]))
                     vs = f.unique("speed_mps", sel)
-                    ax.plot(vs, [np.nanmax(e[sel & (f["speed_mps"] == v)]) for v in vs], "o-", label=L_)
-                ax.set_title(f"WIM e_max vs speed per layout (`{g}`; cf. Fig. 6.4–6.7)")
-            else:
-                for fn in f.unique("lowpass_hz", gm):
-                    for M in f.unique("mass_t", gm):
-                        sel = gm & (f["mass_t"] == M) & ((f["lowpass_hz"] == fn) if math.isfinite(fn)
-                                                         else np.isnan(f["lowpass_hz"]))
-                        vs = f.unique("speed_mps", sel)
-                        if vs:
-                            ax.plot(vs, [np.nanmax(e[sel & (f["speed_mps"] == v)]) for v in vs], "o-",
-                                    label=f"f_n {fn:g} Hz, M {M:g} t")
-                ax.set_title(f"WIM e_max vs speed (`{g}`; cf. Fig. 6.3)")
+                    if not vs:
+                        continue
+                    ys = [np.nanmax(e[sel & (f["speed_mps"] == v)]) for v in vs]
+                    ax.plot(vs, ys, "os^Dv<>p"[i_m % 8] + "-", color=col, ms=4, lw=1,
+                            alpha=0.6 + 0.4 * (i_m + 1) / len(masses),
+                            label=f"ours: f_n {fn:g} Hz, M {M:g} t")
+                    shown += ys
+                if 50.0 in masses and fn in tab62 and not cog:
+                    ax.plot([40.0], [tab62[fn]], "*", color=col, ms=11, mec="k", mew=0.5,
+                            label=f"thesis Tab. 6.2, f_n {fn:g} Hz")
+                    shown.append(tab62[fn])
+            if cog:
+                lateral = bool(np.any(f["yb_m"][m & (f["group"] == g)] != 0))
+                ref = load_reference("tab6_5" if lateral else "tab6_4")
+                key = "yb_m" if lateral else "xb_m"
+                tv = sorted((float(r["speed_mps"]), abs(float(r["e_max_pct"]))) for r in ref
+                            if float(r[key]) == 0.0)
+                if tv:
+                    ax.plot([v for v, _ in tv], [t for _, t in tv], "s--", color="C1", mfc="white",
+                            label=f"thesis Tab. {'6.5' if lateral else '6.4'} (no offset)")
+                    shown += [t for _, t in tv]
+            ax.set_title(f"WIM e_max vs speed (`{g}`; cf. Fig. 6.3)"
+                         + ("" if cog or not tab62 else "; ★ thesis Tab. 6.2: worst wheel at "
+                            "40 m/s, 50 t"), fontsize=9)
+        ax.axhline(0.5, color="C3", lw=1, ls="-.", label="target 0.5 %")
+        vals = [x for x in shown if math.isfinite(x) and x > 0] + [0.5]
+        ax.set_yscale("log")
+        ax.set_ylim(min(vals) / 3, max(vals) * 3)
+        ax.set_xlabel("speed [m/s]")
+        ax.set_ylabel("e_max [%]")
+        ax.grid(alpha=0.3, which="both")
+        n_lab = len(ax.get_legend_handles_labels()[1])
+        if n_lab > 8:
+            fig.set_size_inches(9.0, 4.4)
+            ax.legend(fontsize=6, ncol=1 if len(lays) <= 1 else 2, loc="upper left",
+                      bbox_to_anchor=(1.01, 1.0))
+        else:
+            ax.legend(fontsize=6.5, loc="best")
+        fig.tight_layout()
+        name = f"wim_{g}.png"
+        _savefig(fig, out / name)
+        plt.close(fig)
+        made.append(name)
+    return made
+
+
+# ====================================================== reports from their tables
+def _f(x: str) -> float:
+    return float(x) if x not in ("", None) else float("nan")
+
+
+def speed_tables_from_csv(path: Path) -> dict[str, Any]:
+    """:func:`speed_tables`' dict read back from a ``tables/speed_<an>_snr<S>.csv`` file (the
+    signed mean of the worst mass is not in the file)."""
+    out: dict[str, Any] = {"E_mv": {}, "E_Mv_max": {}, "E_mv_signed": {}, "n_iter": {},
+                           "no_speed": {}, "E_Mv_max_signed": {}}
+    with open(path, newline="", encoding="utf-8") as fh:
+        for r in csv.DictReader(fh):
+            k = (r["layout"], float(r["speed_mps"]))
+            out["E_mv"][k] = _f(r["E_mv_pct"])
+            out["E_Mv_max"][k] = (_f(r["E_Mv_max_pct"]), _f(r["E_Mv_max_mass_t"]))
+            out["E_mv_signed"][k] = _f(r["E_mv_signed_pct"])
+            out["n_iter"][k] = int(float(r["n_iter"]))
+            out["no_speed"][k] = int(float(r["no_speed"]))
+    return out
+
+
+def time_tables_from_csv(path: Path) -> dict[str, Any]:
+    """:func:`time_tables`' dict read back from ``tables/crossing_times_fda_snr<S>.csv``."""
+    out: dict[str, Any] = {"E_mTimax": {}, "E_MTimax_max": {}, "ms_max": {}, "excluded": {},
+                           "E_mTimax_th": {}, "E_MTimax_th_max": {}}
+    with open(path, newline="", encoding="utf-8") as fh:
+        for r in csv.DictReader(fh):
+            k = (r["layout"], float(r["speed_mps"]))
+            out["E_mTimax"][k] = _f(r["E_mTimax_pct"])
+            out["E_MTimax_max"][k] = (_f(r["E_MTimax_max_pct"]), _f(r["mass_t"]))
+            out["ms_max"][k] = _f(r["max_abs_ms"])
+            out["excluded"][k] = int(float(r["excluded_wrong_count"] or 0))
+            if r.get("E_mTimax_thesis_pct"):
+                out["E_mTimax_th"][k] = _f(r["E_mTimax_thesis_pct"])
+                out["E_MTimax_th_max"][k] = (_f(r["E_MTimax_thesis_max_pct"]), _f(r["thesis_mass_t"]))
+    return out
+
+
+def _sections(text: str) -> list[str]:
+    """Split markdown at its level-2 headings (each part starts with its heading)."""
+    parts, cur = [], []
+    for line in text.splitlines():
+        if line.startswith("## ") and cur:
+            parts.append("\n".join(cur).rstrip() + "\n")
+            cur = []
+        cur.append(line)
+    if cur:
+        parts.append("\n".join(cur).rstrip() + "\n")
+    return parts
+
+
+def refresh_report(out: str | Path) -> Path:
+    """Rebuild a committed report's comparison from its ``tables/`` (for reports whose result
+    rows are not kept, e.g. the 67-min thesis-ch3 run): the error definitions, the speed and
+    crossing-time sections with the bound and the verdict of every cell (bounds from
+    ``tables/bounds.csv``, written by ``bench/bench_bounds.py``), the summary, ``tables/
+    verdicts.csv`` and the plots that the tables determine (speed, WIM). Other sections and
+    the convergence plot (it needs the result rows) are kept as they are."""
+    out = Path(out)
+    tables = out / "tables"
+    report = out / "report.md"
+    bounds = read_bounds_csv(tables / "bounds.csv") if (tables / "bounds.csv").exists() else {}
+    sts: dict[tuple[str, float], dict[str, Any]] = {}
+    for an in COUNTERS:
+        for snr in (8.0, 4.0):
+            p = tables / f"speed_{an}_snr{snr:g}.csv"
+            if p.exists():
+                sts[(an, snr)] = speed_tables_from_csv(p)
+    tts = {snr: time_tables_from_csv(tables / f"crossing_times_fda_snr{snr:g}.csv")
+           for snr in (8.0, 4.0) if (tables / f"crossing_times_fda_snr{snr:g}.csv").exists()}
+    score: dict[str, Any] = {}
+    rows: list[list[Any]] = []
+    speed_md = speed_verdict_section(sts, bounds, score, rows) if sts else None
+    time_md = time_verdict_section(tts, bounds, score, rows) if tts else None
+    for an in COUNTERS:
+        for snr in (8.0, 4.0):
+            p = tables / f"count_{an}_snr{snr:g}.csv"
+            if p.exists():
+                with open(p, newline="", encoding="utf-8") as fh:
+                    wrong = [int(float(r["wrong"])) for r in csv.DictReader(fh)]
+                score[f"axle count {an.upper()} SNR {snr:g} dB (cells with 0 wrong)"] = \
+                    [sum(w == 0 for w in wrong), len(wrong)]
+    if sts:
+        info = {}
+        if (tables / "layouts.csv").exists():
+            with open(tables / "layouts.csv", newline="", encoding="utf-8") as fh:
+                info = {r["layout"]: (int(r["n_sleepers"]), float(r["length_m"])) for r in csv.DictReader(fh)}
+        plot_speed(sts, bounds, out, info)
+    if (tables / "wim.csv").exists():
+        import pyarrow.csv as pcsv
+
+        wt = pcsv.read_csv(tables / "wim.csv")
+        f = Frame(wt)
+        plot_wim(f, np.ones(f.n, bool), out)
+    if rows:
+        _write_verdicts(out, rows)
+    plots = sorted(p.name for p in out.glob("*.png"))
+    new = []
+    for part in _sections(report.read_text(encoding="utf-8")):
+        head = part.splitlines()[0]
+        if head.startswith("## Error definitions"):
+            part = DEFINITIONS + "\n"
+        elif head.startswith("## Speed (") and speed_md:
+            part = speed_md
+        elif head.startswith("## FDA crossing times") and time_md:
+            part = time_md
+        elif head.startswith("## Summary") and (speed_md or time_md):
+            part = score_summary_md(score, plots) + "\n"
+        new.append(part)
+    _atomic_bytes(report, "\n".join(new).encode("utf-8"))
+    return report
+
+
+# ============================================== thesis method vs ours, same passages
+def _cell_stats(f: Frame, an: str, snr: float) -> dict[tuple[str, str, float], dict[str, float]]:
+    """Per (group, layout, speed): MAE, signed mean, share exactly right, passages without a
+    speed and wrong axle counts of one analyzer at one SNR."""
+    m = f.mask(analyzer=an, snr_db=snr)
+    acc: dict[tuple[str, str, float], list[tuple[float, bool]]] = defaultdict(list)
+    for g, L_, v, e, ok in zip(f["group"][m], f["layout"][m], f["speed_mps"][m],
+                               f["speed_err_pct"][m].astype(float), f["count_ok"][m]):
+        acc[(str(g), str(L_), float(v))].append((float(e), bool(ok)))
+    out = {}
+    for k, xs in acc.items():
+        e = np.array([x for x, _ in xs])
+        fin = np.isfinite(e)
+        out[k] = {"mae": float(np.mean(np.where(fin, np.abs(e), 100.0))),
+                  "signed": float(np.mean(e[fin])) if fin.any() else float("nan"),
+                  "exact": float(np.mean(np.abs(e[fin]) < 1e-9)) if fin.any() else float("nan"),
+                  "no_speed": int(np.sum(~fin)), "wrong": int(sum(not ok for _, ok in xs)),
+                  "n": len(xs)}
+    return out
+
+
+def method_comparison(runs: Mapping[str, str | Path], campaign: str | Path, dest: str | Path,
+                      reference: str | Path | None = None, intro: str = "") -> Path:
+    """Markdown, CSV and plot of two (or more) campaigns run on the same passages with different
+    analyzer configurations (e.g. the thesis' methods and ours), against the Cramér–Rao bound.
+
+    ``runs``: {label: campaign output directory} (each with ``results.parquet``; the first also
+    with its ``cache/sims``); ``campaign``: the campaign file (or preset) of the first run, whose
+    plan maps the simulations to cells; ``reference``: a tables directory of an earlier run of the first label
+    whose per-cell E_mv (``speed_<an>_snr<S>.csv``) is shown beside (e.g. the 67-min thesis-ch3
+    run of our method on a superset of the same passages). Writes ``dest/report.md``,
+    ``dest/cells.csv`` and ``dest/ratio_to_bound_<an>.png``; returns the report path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pyarrow.parquet as pq
+
+    from railrec.bounds import bounds_of
+
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    frames = {lab: Frame(pq.read_table(Path(d) / "results.parquet")) for lab, d in runs.items()}
+    first = next(iter(runs.values()))
+    sims = Path(first) / "cache" / "sims"
+    f0 = next(iter(frames.values()))
+    snrs = sorted({float(x) for x in f0["snr_db"].astype(float) if math.isfinite(x)}, reverse=True)
+    bounds: dict[tuple[str, float], dict[str, float]] = {}
+    for s in plan_campaign(get_campaign(campaign), {}).sims.values():
+        p = sims / f"{s.key}.pkl"
+        if p.exists():
+            bounds[(s.layout.name, float(s.speed_mps))] = bounds_of(pickle.loads(p.read_bytes()), snrs)
+    ref_tabs: dict[tuple[str, float], dict[tuple[str, float], float]] = {}
+    if reference is not None:
+        for an in COUNTERS:
+            for snr in snrs:
+                p = Path(reference) / f"speed_{an}_snr{snr:g}.csv"
+                if p.exists():
+                    ref_tabs[(an, snr)] = speed_tables_from_csv(p)["E_mv"]
+    labels = list(runs)
+    stats = {(lab, an, snr): _cell_stats(frames[lab], an, snr) for lab in labels for an in COUNTERS
+             for snr in snrs}
+    rows_csv = []
+    lines = []
+    for an in COUNTERS:
+        for snr in snrs:
+            cells = sorted({k for lab in labels for k in stats[(lab, an, snr)]},
+                           key=lambda k: (k[0], _layout_sort_key(k[1]), k[2]))
+            for k in cells:
+                b = bounds.get((k[1], k[2]), {}).get(f"speed_{snr:g}", float("nan"))
+                for lab in labels:
+                    s = stats[(lab, an, snr)].get(k)
+                    if s is None:
+                        continue
+                    rows_csv.append([lab, an, snr, k[0], k[1], k[2], s["mae"], s["signed"], s["exact"],
+                                     s["no_speed"], s["wrong"], s["n"], b, s["mae"] / b if b else float("nan")])
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(["method", "analyzer", "snr_db", "speeds", "layout", "speed_mps", "mae_pct", "signed_pct",
+                "share_exact", "no_speed", "wrong_counts", "passages", "bound_pct", "mae_over_bound"])
+    for r in rows_csv:
+        w.writerow(["" if isinstance(x, float) and not math.isfinite(x) else
+                    (round(x, 6) if isinstance(x, float) else x) for x in r])
+    _atomic_bytes(dest / "cells.csv", fh.getvalue().encode("utf-8"))
+    groups = sorted({k[0] for st in stats.values() for k in st}, key=lambda g: (g != "nominal", g))
+    for an in COUNTERS:
+        lines += ["", f"## {an.upper()}", ""]
+        fig, axs = plt.subplots(1, len(snrs), figsize=(6.2 * len(snrs), 3.9), squeeze=False, sharey=True)
+        for ax, snr in zip(axs[0], snrs):
+            lines += [f"### {an.upper()}, SNR {snr:g} dB", "",
+                      "Per speed, over the 16 layouts: mean MAE [%] (signed mean), share of "
+                      "passages with an exactly right speed, passages without a speed and wrong "
+                      "axle counts (of all passages at that speed), median MAE/B and the number "
+                      "of layouts whose MAE is below the bound B (only a biased estimator gets "
+                      "there)." + (" *67-min run*: our E_mv of the committed thesis-ch3 run "
+                                   "(5 masses × 50 iterations, the same noise for M = 30 t, "
+                                   "iterations 0–19), mean over the layouts." if ref_tabs else ""), ""]
+            hdr = ["speeds", "V m/s", "method", "MAE % (signed)", "exactly right",
+                   "no speed / wrong count", "MAE/B median", "layouts below B"]
+            if ref_tabs:
+                hdr.append("67-min run")
+            hdr.append("B % (mean)")
+            tab = []
+            for gi, g in enumerate(groups):
+                speeds = sorted({k[2] for lab in labels for k in stats[(lab, an, snr)] if k[0] == g})
+                for lab_i, lab in enumerate(labels):
+                    med = []
+                    for v in speeds:
+                        r = [(stats[(lab, an, snr)][k], bounds.get((k[1], v), {}).get(f"speed_{snr:g}"))
+                             for k in stats[(lab, an, snr)] if k[0] == g and k[2] == v]
+                        rat = [s["mae"] / b for s, b in r if b]
+                        # exactly right estimates give 0: drawn at the floor of the log axis
+                        med.append((v, np.maximum(np.percentile(rat, [25, 50, 75]), 0.01)
+                                    if rat else [np.nan] * 3))
+                    mk = "o-" if g == "nominal" else "s--"
+                    ax.plot([v for v, _ in med], [q[1] for _, q in med], mk, color=f"C{lab_i}",
+                            ms=4, label=f"{lab}, {g} speeds")
+                    ax.fill_between([v for v, _ in med], [q[0] for _, q in med], [q[2] for _, q in med],
+                                    color=f"C{lab_i}", alpha=0.12 if g == "nominal" else 0.06, lw=0)
+                for v in speeds:
+                    for lab_i, lab in enumerate(labels):
+                        ks = [k for k in stats[(lab, an, snr)] if k[0] == g and k[2] == v]
+                        ss = [stats[(lab, an, snr)][k] for k in ks]
+                        b = [bounds.get((k[1], v), {}).get(f"speed_{snr:g}") for k in ks]
+                        bs = [x for x in b if x]
+                        rat = [s["mae"] / x for s, x in zip(ss, b) if x]
+                        n_all = sum(s["n"] for s in ss)
+                        row = [g if lab_i == 0 else "", f"{v:g}" if lab_i == 0 else "", lab,
+                               f"{np.mean([s['mae'] for s in ss]):.3f} ({np.nanmean([s['signed'] for s in ss]):+.3f})",
+                               f"{100 * np.nanmean([s['exact'] for s in ss]):.0f} %",
+                               f"{sum(s['no_speed'] for s in ss)} / {sum(s['wrong'] for s in ss)} of {n_all}",
+                               f"{np.median(rat):.2f}" if rat else "–",
+                               f"{sum(r < 1 for r in rat)} / {len(rat)}"]
+                        if ref_tabs:
+                            ref = ref_tabs.get((an, snr), {})
+                            vals = [ref[(L_, v)] for L_ in THESIS_LAYOUTS if (L_, v) in ref]
+                            row.append(f"{np.mean(vals):.3f}" if g == "nominal" and vals
+                                       and lab_i == len(labels) - 1 else "")
+                        row.append(f"{np.mean(bs):.3f}" if bs and lab_i == 0 else "")
+                        tab.append(row)
+            lines += [_md_table(hdr, tab), ""]
+            ax.axhline(1.0, color="0.3", lw=1, ls=":")
+            ax.axhline(BOUND_FACTOR, color="0.3", lw=0.8, ls="-.")
+            ax.set_yscale("log")
+            ax.set_title(f"{an.upper()}, SNR {snr:g} dB", fontsize=10)
             ax.set_xlabel("speed [m/s]")
-            ax.set_ylabel("e_max [%]")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=6, ncol=2)
-            fig.tight_layout()
-            name = f"wim_{g}.png"
-            _savefig(fig, self.out / name)
-            plt.close(fig)
-            made.append(name)
-        return made
+            ax.grid(alpha=0.3, which="both")
+        axs[0][0].set_ylabel("MAE / bound B")
+        for ax in axs[0]:
+            ax.set_ylim(0.008, None)
+        axs[0][-1].legend(fontsize=7)
+        fig.suptitle(f"{an.upper()}: thesis method and ours on the same passages, MAE / Cramér–Rao "
+                     f"bound, median over the layouts (band 25–75 %; 0 drawn at 0.01); dotted: B, "
+                     f"dash-dot: {BOUND_FACTOR} B", fontsize=9)
+        fig.tight_layout()
+        _savefig(fig, dest / f"ratio_to_bound_{an}.png")
+        plt.close(fig)
+    path = dest / "report.md"
+    _atomic_bytes(path, (intro.rstrip() + "\n\n" + "\n".join(lines).lstrip("\n")).lstrip().encode("utf-8"))
+    return path
 
 
 class Frame_view(Frame):
@@ -2142,7 +2792,14 @@ DEFINITIONS = """## Error definitions (thesis eq. 3.1–3.7, 6.1)
 - **e_max** = max_i max(|e_Ri|, |e_Li|), e = (N̂ − N)/N against the static wheel loads (eq. 6.1).
 - Noise: white, SNR = 10·log10(signal power / noise power) per signal over the whole standard
   record (first axle 10 m before the first instrumented sleeper to the last axle 10 m past the
-  last; SPEC.md Targets). Each iteration re-noises the cached noise-free passage with a seed
-  derived from the cell, SNR and iteration (reproducible).
-- The thesis defines absolute errors but prints some negative cells; we compare with their
-  magnitude. SPEC floor: where the thesis shows less than 0.05 %, the target is 0.05 %."""
+  last). Each iteration re-noises the cached noise-free passage with a seed derived from the
+  cell, SNR and iteration (reproducible).
+- **B** = the Cramér–Rao bound of a cell: the mean absolute error of an efficient unbiased
+  estimator on the same noise-free passages and noise (`railrec.bounds`, `bench/bench_bounds.py`);
+  mean over the masses (max over the masses for the max-over-masses tables).
+- **Verdict** per speed and crossing-time cell: *beats thesis* when ours ≤ max(|thesis|, 0.05 %),
+  *at the bound* when ours ≤ 1.15 × B, else *behind*; the target (docs/campaign.md, "Targets and
+  verdicts") is met by the first two. The thesis defines absolute errors but prints some negative
+  cells (they behave like signed means); they are compared by magnitude.
+- Thesis values: the tables of the thesis "Development of train parameters estimation
+  algorithms …" (ch. 3 and 6), shipped as `railrec/campaign_reference/tab*.csv`."""

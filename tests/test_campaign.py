@@ -270,15 +270,22 @@ def test_quick_preset_end_to_end(tmp_path):
     for needle in ("# Validation campaign `quick`", "## Error definitions", "E_mv", "## Speed",
                    "vs thesis Tab. 3.4", "vs thesis Tab. 3.8", "vs thesis Tab. 3.11",
                    "## Axle counting", "## Weigh-in-motion", "## Layout recommendation",
-                   "## Computing time: TDA vs FDA", "Tab. 3.14", "## Summary: where we beat the thesis"):
+                   "## Computing time: TDA vs FDA", "Tab. 3.14",
+                   "## Summary: ours against the thesis and the Cramér–Rao bound"):
         assert needle in report, needle
     assert re.search(r"\*\*(Recommended: L\d+|No layout meets the criteria)", report)
-    assert "✅" in report or "❌" in report
-    # every speed cell of the grid is in the Tab. 3.4 comparison, with our value, thesis value, mark
-    sect = report.split("vs thesis Tab. 3.4")[1].split("###")[0]
+    # every speed cell of the grid is in the Tab. 3.4 comparison: ours, signed, thesis, bound,
+    # ours/bound and a verdict (no ✅/❌ marks in the speed tables)
+    sect = report.split("vs thesis Tab. 3.4")[1].split("###")[0].split("<details>")[1]
+    assert "❌" not in report.split("## Speed")[1].split("## Axle counting")[0]
     for lay in ("L1", "L3", "L7"):
-        line = next(x for x in sect.splitlines() if x.startswith(f"| {lay} |"))
-        assert len(re.findall(r"[\d.]+ / -?[\d.]+ (✅|❌)", line)) == 3, line
+        lines = [x for x in sect.splitlines() if x.startswith(f"| {lay} |")]
+        assert len(lines) == 3, lines
+        for x in lines:
+            cols = [c.strip() for c in x.strip("|").split("|")]
+            assert cols[-1] in C.VERDICTS, x
+            assert float(cols[5]) > 0 and float(cols[6]) == pytest.approx(  # ours / bound
+                float(cols[2]) / float(cols[5]), rel=0.02, abs=0.006), x  # of 3-decimal values
     # the reported numbers are recomputed independently from the tidy rows
     rows = [r for r in t.to_pylist() if r["analyzer"] == "tda" and r["snr_db"] == 8.0
             and r["phase"] == "speed" and r["layout"] == "L3" and r["speed_mps"] == 40.0]
@@ -290,8 +297,8 @@ def test_quick_preset_end_to_end(tmp_path):
     tab = {(r["layout"], float(r["speed_mps"])): float(r["E_mv_pct"])
            for r in csv.DictReader(open(out / "tables" / "speed_tda_snr8.csv"))}
     assert tab[("L3", 40.0)] == pytest.approx(e_mv, rel=1e-5)
-    line = next(x for x in sect.splitlines() if x.startswith("| L3 |"))
-    assert C._fmt(e_mv) in line.split("|")[3]
+    line = next(x for x in sect.splitlines() if x.startswith("| L3 | 40 |"))
+    assert C._fmt(e_mv, 3) == line.split("|")[3].strip()
     # plots are real PNG files
     pngs = sorted(out.glob("*.png"))
     assert {p.name for p in pngs} >= {"speed_vs_speed_fda_snr8.png", "speed_vs_layout_tda_snr4.png",

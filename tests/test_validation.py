@@ -80,3 +80,76 @@ def test_thesis_tda_uses_integer_lags_and_tab22_pairs():
     cfg = TDAConfig.thesis()
     assert (cfg.interpolation, cfg.combine, cfg.count_method, cfg.cutoff_mode, cfg.max_pair_span) \
         == ("integer", "mean", "thesis", "tab2.1", 3)
+
+
+# ------------------------------------------------------------------ verdicts
+def test_verdict_logic():
+    from railrec.campaign import verdict
+
+    assert verdict(0.30, 0.40, 0.50) == "beats thesis"
+    assert verdict(0.40, -0.50, 0.10) == "beats thesis"          # thesis by magnitude
+    assert verdict(0.05, 0.0, 0.30) == "beats thesis"            # the 0.05 % floor
+    assert verdict(0.0501, 0.0, 0.01) == "behind"
+    assert verdict(0.31, 0.01, 0.27) == "at the bound"           # 0.31 <= 1.15 x 0.27 = 0.3105
+    assert verdict(0.32, 0.01, 0.27) == "behind"
+    assert verdict(0.20, 0.01, 0.27) == "at the bound"           # below the bound: at it
+    assert verdict(0.32, 0.01, None) == "behind"                 # no bound, no excuse
+    assert verdict(0.32, 0.01, float("nan")) == "behind"
+    assert verdict(float("nan"), 0.5, 0.3) is None
+    assert verdict(None, 0.5, 0.3) is None
+
+
+def _st(cells):
+    return {"E_mv": {k: v[0] for k, v in cells.items()},
+            "E_Mv_max": {k: (v[0] * 1.2, 30.0) for k, v in cells.items()},
+            "E_mv_signed": {k: v[1] for k, v in cells.items()},
+            "E_Mv_max_signed": {k: v[1] for k, v in cells.items()}, "n_iter": {}, "no_speed": {}}
+
+
+def test_speed_section_counts_verdicts_against_thesis_and_bound(tmp_path):
+    from railrec.campaign import (load_reference, read_bounds_csv, speed_verdict_section,
+                                  write_bounds_csv)
+
+    th = {(r["layout"], float(r["speed_mps"])): float(r["value_pct"]) for r in load_reference("tab3_4")}
+    c1, c2, c3 = ("L1", 2.0), ("L2", 40.0), ("L3", 40.0)   # thesis 0.26, 0.01, 0.17
+    assert (th[c1], th[c2], th[c3]) == (0.26, 0.01, 0.17)
+    st = _st({c1: (0.20, -0.01), c2: (0.50, 0.02), c3: (0.60, 0.3)})
+    bounds = {c1: {"mean": {"speed_8": 0.3}, "max": {"speed_8": 0.3}},
+              c2: {"mean": {"speed_8": 0.45}, "max": {"speed_8": 0.45}},
+              c3: {"mean": {"speed_8": 0.40}, "max": {"speed_8": 0.40}}}
+    write_bounds_csv(tmp_path / "b.csv", bounds)
+    back = read_bounds_csv(tmp_path / "b.csv")
+    assert back[c2]["mean"]["speed_8"] == pytest.approx(0.45)
+    score, rows = {}, []
+    md = speed_verdict_section({("tda", 8.0): st}, back, score, rows)
+    s = score["Tab. 3.4 (TDA E_mv, SNR 8 dB)"]
+    assert (s["beats thesis"], s["at the bound"], s["behind"], s["cells"]) == (1, 1, 1, 3)
+    assert "❌" not in md and "+0.020" in md and "1.11" in md     # signed mean, ours/B of c2
+    assert {r[-1] for r in rows if r[0] == "3.4"} == {"beats thesis", "at the bound", "behind"}
+
+
+def test_refresh_report_replaces_the_comparison_sections(tmp_path):
+    """A committed report rebuilt from its tables: the ✅/❌ speed section becomes verdicts."""
+    import csv
+
+    from railrec.campaign import refresh_report, write_bounds_csv
+
+    (tmp_path / "tables").mkdir()
+    with open(tmp_path / "tables" / "speed_tda_snr8.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["layout", "speed_mps", "E_mv_pct", "E_Mv_max_pct", "E_Mv_max_mass_t",
+                    "E_mv_signed_pct", "n_iter", "no_speed"])
+        w.writerow(["L2", 40.0, 0.5, 0.6, 30.0, 0.02, 50, 0])
+    with open(tmp_path / "tables" / "layouts.csv", "w", newline="") as fh:
+        fh.write("layout,n_sleepers,length_m\nL2,2,1.2\n")
+    write_bounds_csv(tmp_path / "tables" / "bounds.csv",
+                     {("L2", 40.0): {"mean": {"speed_8": 0.45}, "max": {"speed_8": 0.5}}})
+    (tmp_path / "report.md").write_text("# R\n\n## Error definitions (old)\n\nold\n\n## Summary: where "
+                                        "we beat the thesis\n\n| x | 0 / 1 | ❌ |\n\n## Layout "
+                                        "recommendation\n\nkeep me\n\n## Speed (thesis Tab. 3.4)"
+                                        "\n\n| L2 | 0.50 / 0.01 ❌ |\n")
+    text = refresh_report(tmp_path).read_text()
+    assert "❌" not in text and "keep me" in text and "at the bound" in text
+    assert "## Error definitions" in text and "old\n" not in text
+    assert (tmp_path / "tables" / "verdicts.csv").exists()
+    assert (tmp_path / "speed_vs_speed_tda_snr8.png").exists()
