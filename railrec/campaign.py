@@ -2316,6 +2316,7 @@ class _Report:
         lay = "L6" if "L6" in lays else lays[0]
         snr = max(x for x in f.unique("snr_db", m) if math.isfinite(x))
         m &= (f["layout"] == lay) & (f["snr_db"] == snr)
+        m &= f["group"] == f["group"][np.flatnonzero(m)[0]]      # one group: at most its speeds
         tab37 = {(float(r["snr_db"]), float(r["speed_mps"])): float(r["value_pct"])
                  for r in load_reference("tab3_7") if r["metric"] == "E_mTimax"} if lay == "L6" else {}
         tab = _thesis_tab("fda", snr)
@@ -2350,9 +2351,9 @@ class _Report:
                         if cnt:
                             r[it] = float(np.max(acc / cnt))
                     run_t.append(r)
-            if run_t:
-                axs[0].plot(x_it, np.nanmean(np.array(run_t), axis=0), color=f"C{ci % 10}",
-                            label=f"{v:g} m/s")
+            if run_t:  # exactly right estimates (0) drawn at the 1e-3 % floor of the log axis
+                axs[0].plot(x_it, np.maximum(np.nanmean(np.array(run_t), axis=0), 1e-3),
+                            color=f"C{ci % 10}", label=f"{v:g} m/s")
             # right: running E_mv (no speed estimate counts as 100 %)
             vals = np.abs(f["speed_err_pct"][sv].astype(float))
             vals = np.where(np.isfinite(vals), vals, 100.0)
@@ -2363,7 +2364,8 @@ class _Report:
                 x[its[mm]] = vals[mm]
                 ok = np.isfinite(x)
                 run.append(np.cumsum(np.where(ok, x, 0.0)) / np.maximum(1, np.cumsum(ok)))
-            axs[1].plot(x_it, np.nanmean(np.array(run), axis=0), color=f"C{ci % 10}", label=f"{v:g} m/s")
+            axs[1].plot(x_it, np.maximum(np.nanmean(np.array(run), axis=0), 1e-3), color=f"C{ci % 10}",
+                        label=f"{v:g} m/s")
             # thesis values and bounds as short segments at the right end
             b = self.bounds.get((lay, float(v)), {}).get("mean", {})
             seg = [n_it * 1.03, n_it * 1.13]
