@@ -1,4 +1,4 @@
-"""``file:PATH``: a continuous recording read as a stream.
+"""``file:PATH``: a continuous recording (CSV, TDMS, MDF4 or HDF5) read as a stream.
 
 Options: ``block_s`` (seconds per block, default 1.0), ``realtime`` (pace blocks at the
 recording's own rate, ``--realtime``), ``start_time`` (ISO 8601) or ``start_time_ns`` (UTC of
@@ -13,41 +13,25 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
-import numpy as np
 
 from railrec.errors import SourceError
 from railrec.station import Station
 from railrec.stream.source import Block, Source
 
 
-def read_continuous(path: Path, station: Station,
-                    start_time_ns: int | None = None) -> tuple[tuple[str, ...], float, int, np.ndarray]:
-    """(channels, fs, t0_ns, data C x N in SI units) of a continuous recording.
-
-    THE single place that decides how a file becomes a stream: CSV through
-    :func:`railrec.csvimport.read_csv` today. When ``railrec.formats.iter_blocks`` lands, switch
-    :meth:`FileSource.blocks` to it for every format it reads (it yields the blocks itself,
-    without holding the whole file in memory).
-    """
-    from railrec.csvimport import read_csv
-
-    if path.suffix.lower() != ".csv":
-        raise SourceError(f"file source: unsupported format {path.suffix or '(none)'!r} "
-                          "(CSV for now)", path)
-    p = read_csv(path, station, start_time_ns=start_time_ns)
-    channels = tuple(s.sensor.id for s in p.signals)
-    data = np.stack([s.samples for s in p.signals]) if p.signals else np.zeros((0, 0))
-    fs = float(p.fs)
-    if abs(fs - round(fs)) < 1e-6 * fs:  # printed time_s: (n-1)/(t_n - t_0) is a hair off
-        fs = float(round(fs))
-    return channels, fs, int(p.signals[0].t0_ns), data
+def _stream_rate(fs: float) -> float:
+    """The rate of a file's time base, with printing noise removed: a ``time_s`` column printed
+    to microseconds gives (n-1)/(t_n - t_0) a hair off 1000 Hz."""
+    fs = float(fs)
+    return float(round(fs)) if abs(fs - round(fs)) < 1e-6 * fs else fs
 
 
 class FileSource(Source):
-    """A continuous file (CSV in the import format) played as a stream."""
+    """A continuous file (any format of ``railrec import``) played as a stream."""
 
     scheme = "file"
-    description = "a continuous recording file (CSV in the import format), as fast as possible or --realtime"
+    description = ("a continuous recording file (CSV, TDMS, MDF4, HDF5 as for `railrec import`), "
+                   "as fast as possible or --realtime")
 
     def __init__(self, spec: str, station: Station, **options: Any):
         super().__init__(spec, station, **options)
@@ -78,24 +62,32 @@ class FileSource(Source):
         self._stop = threading.Event()
 
     def blocks(self) -> Iterator[Block]:
-        if not self.path.is_file():
+        """The file in blocks of ``block_s``, read chunk by chunk by the format readers of
+        :mod:`railrec.formats` (CSV, TDMS, MDF4, HDF5; the same channel mapping, units and
+        scaling as ``railrec import``): memory ~ one block, whatever the file's length."""
+        from railrec.formats import open_reader, plan
+
+        if not self.path.exists():
             raise SourceError("no such file", self.path)
-        channels, fs, t0_ns, data = read_continuous(self.path, self.station, self.start_time_ns)
-        n = max(1, int(round(self.block_s * fs)))
-        t_start = time.monotonic()
-        for i in range(0, data.shape[1], n):
-            if self._stop.is_set():
-                return
-            if self.realtime:
-                due = t_start + min(i + n, data.shape[1]) / fs
-                while not self._stop.is_set():
-                    wait = due - time.monotonic()
-                    if wait <= 0:
-                        break
-                    self._stop.wait(min(wait, 0.1))
+        with open_reader(self.path) as reader:
+            pl = plan(reader, self.station, start_time_ns=self.start_time_ns)
+            fs = _stream_rate(pl.fs)
+            ids = tuple(self.station.ids)
+            n = max(1, int(round(self.block_s * fs)))
+            t_start = time.monotonic()
+            for i, rows in pl.blocks(n):
                 if self._stop.is_set():
                     return
-            yield Block(channels, fs, t0_ns, i, data[:, i:i + n])
+                if self.realtime:
+                    due = t_start + (i + rows.shape[1]) / fs
+                    while not self._stop.is_set():
+                        wait = due - time.monotonic()
+                        if wait <= 0:
+                            break
+                        self._stop.wait(min(wait, 0.1))
+                    if self._stop.is_set():
+                        return
+                yield Block(ids, fs, int(pl.t0_ns), i, rows)
 
     def close(self) -> None:
         self._stop.set()
