@@ -72,6 +72,9 @@ class FormatReader:
         conversions applied); the plan converts them to float64 SI in one pass."""
         raise NotImplementedError
 
+    def prepare(self, names: list[str]) -> None:
+        """Told once which channels will be read (readers with a sequential pass use it)."""
+
     def read_many(self, names: list[str], start: int, stop: int) -> list[np.ndarray]:
         """:meth:`read` of several channels (readers that can read them in one pass do).
 

@@ -216,6 +216,7 @@ def plan(reader: FormatReader, station: Station, *, start_time_ns: int | None = 
         if extra:
             raise ImportDataError(f"line 1: column {extra[0]!r} is not a channel of a sensor "
                                   f"of station {station.name!r}", path)
+    reader.prepare([m.info.name for m in maps])
     for m in maps:
         _time_base(reader, m)
     if resample:

@@ -67,6 +67,13 @@ class MdfReader(FormatReader):
                 if ch.channel_type in (2, 3):  # master / virtual master
                     self._master_ids[g] = i
         self._ref_ns = datetime_ns(self._mdf.header.start_time)
+        self._inner = getattr(self._mdf, "_mdf", self._mdf)  # the MDF4/MDF3 object
+        self._wanted: dict[int, set[int]] = {}
+        self._seq: dict[int, dict] = {}
+        try:
+            self._mdf.configure(read_fragment_size=2 << 20)  # ~2 MB record fragments
+        except Exception:  # an older asammdf: its default fragments
+            pass
 
     def names(self) -> list[str]:
         return [n for n, occ in self._mdf.channels_db.items()
@@ -97,9 +104,11 @@ class MdfReader(FormatReader):
     def read(self, name: str, start: int, stop: int) -> np.ndarray:
         g, i = self._locate(name)
         try:
-            samples, _ = self._mdf.get(group=g, index=i, samples_only=True, record_offset=start,
-                                       record_count=stop - start)
-            out = np.asarray(samples)
+            seq = self._take(g, i, start, stop)
+            if seq is not None:
+                return seq if not isinstance(seq, list) else np.concatenate(seq)
+            out = np.asarray(self._mdf.get(group=g, index=i, record_offset=start,
+                                           record_count=stop - start).samples)
             if out.dtype.kind not in "fiub":
                 raise TypeError(f"values of dtype {out.dtype}")
         except (ValueError, TypeError) as err:
@@ -117,6 +126,9 @@ class MdfReader(FormatReader):
         locs = [self._locate(n) for n in names]
         if len({g for g, _ in locs}) != 1 or len(names) == 1:
             return [self.read(n, start, stop) for n in names]
+        seq = [self._take(g, i, start, stop) for g, i in locs]
+        if all(x is not None for x in seq):
+            return seq
         try:
             sigs = self._mdf.select([(None, g, i) for g, i in locs], record_offset=start,
                                     record_count=stop - start, copy_master=False)
@@ -135,11 +147,80 @@ class MdfReader(FormatReader):
         self._release()
         return out
 
+    def time_bounds(self, key: str, n: int) -> tuple[float, float]:
+        try:  # by offset: leaves the sequential pass untouched
+            first = self._mdf.get_master(int(key), record_offset=0, record_count=1)
+            last = self._mdf.get_master(int(key), record_offset=n - 1, record_count=1)
+            return float(first[0]), float(last[0])
+        except Exception as err:
+            raise self.error(f"cannot read the master channel of group {key} "
+                             f"({library_message(err)})") from None
+
+    def prepare(self, names: list[str]) -> None:
+        """The channels that will be read: a sequential pass extracts them all from each
+        fragment of their group's records."""
+        for n in names:
+            g, i = self._locate(n)
+            self._wanted.setdefault(g, set()).add(i)
+
+    def _take(self, g: int, key, start: int, stop: int):
+        """Samples ``[start, stop)`` of channel index ``key`` (or ``"t"``, the master) of group
+        ``g`` from one sequential pass over the group's record fragments (asammdf's own
+        fragment reader: each fragment read once for all wanted channels). None when the
+        request is not the next range of that channel (the caller then reads by offset)."""
+        st = self._seq.get(g)
+        if st is None:
+            if start != 0 or g not in self._wanted or not hasattr(self._inner, "_load_data"):
+                return None
+            keys = ["t"] + sorted(self._wanted[g])
+            st = self._seq[g] = {"it": self._inner._load_data(self._inner.groups[g]),
+                                 "buf": {k: [] for k in keys}, "have": dict.fromkeys(keys, 0),
+                                 "pos": dict.fromkeys(keys, 0)}
+        if key not in st["buf"] or st["pos"][key] != start:
+            return None
+        need = stop - start
+        try:
+            while st["have"][key] < need:
+                frag = next(st["it"], None)
+                if frag is None:
+                    break
+                for k in st["buf"]:
+                    if k == "t":
+                        v = self._mdf.get_master(g, data=frag)
+                    else:
+                        v, _ = self._mdf.get(group=g, index=k, data=frag, samples_only=True)
+                    v = np.asarray(v)
+                    if v.dtype.kind not in "fiub":
+                        raise TypeError(f"values of dtype {v.dtype}")
+                    st["buf"][k].append(v)
+                    st["have"][k] += len(v)
+                self._release()
+        except Exception as err:
+            self._seq.pop(g, None)
+            raise self.error(f"cannot read channel group {g} ({library_message(err)})") from None
+        if st["have"][key] < need:
+            raise self.error(f"channel group {g}: asked for samples {start}..{stop}, the file "
+                             f"gave {start + st['have'][key]} (truncated data block?)")
+        take, k, rest = [], 0, []
+        for piece in st["buf"][key]:
+            if k >= need:
+                rest.append(piece)
+            elif k + len(piece) <= need:
+                take.append(piece)
+                k += len(piece)
+            else:
+                take.append(piece[:need - k])
+                rest.append(piece[need - k:])
+                k = need
+        st["buf"][key] = rest
+        st["have"][key] -= need
+        st["pos"][key] = stop
+        return take[0] if len(take) == 1 else take
+
     def _release(self) -> None:
         """asammdf memory-maps the file: drop the pages read so far from our resident set
         (read-only file pages; the kernel keeps them cached), so RSS stays at one chunk."""
-        inner = getattr(self._mdf, "_mdf", self._mdf)  # asammdf.MDF wraps an MDF4/MDF3 object
-        mm = getattr(inner, "_file", None)
+        mm = getattr(self._inner, "_file", None)
         if isinstance(mm, mmap.mmap) and hasattr(mm, "madvise"):
             try:
                 mm.madvise(mmap.MADV_DONTNEED)
@@ -147,6 +228,9 @@ class MdfReader(FormatReader):
                 pass
 
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
+        seq = self._take(int(key), "t", start, stop)
+        if seq is not None:
+            return seq if not isinstance(seq, list) else np.concatenate(seq)
         try:
             t = self._mdf.get_master(int(key), record_offset=start, record_count=stop - start)
         except Exception as err:
