@@ -9,6 +9,8 @@ asammdf; the unit is the channel's unit, else its conversion's unit.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import mmap
 from datetime import datetime, timezone
@@ -19,6 +21,16 @@ import numpy as np
 from railrec.formats.base import ChannelInfo, FormatReader, library_message
 
 _EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
+
+
+class _Discard(io.TextIOBase):
+    """A stdout sink for asammdf's stray prints."""
+
+    def write(self, text: str) -> int:
+        return len(text)
+
+
+_NULL = _Discard()
 
 
 def datetime_ns(dt: datetime) -> int:
@@ -181,7 +193,8 @@ class MdfReader(FormatReader):
         need = stop - start
         try:
             while st["have"][key] < need:
-                frag = next(st["it"], None)
+                with contextlib.redirect_stdout(_NULL):  # asammdf 8.8 prints timing lines here
+                    frag = next(st["it"], None)
                 if frag is None:
                     break
                 for k in st["buf"]:
