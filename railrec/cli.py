@@ -81,8 +81,13 @@ def import_cmd(
         False, "--resample", help="Interpolate channels of different rates, non-uniform time or "
                                   "NaN runs linearly onto one uniform grid (stated in the passage)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output file."),
+    split: bool = typer.Option(
+        False, "--split", help="A continuous recording: cut it into passages with the recorder's "
+                               "segmenter; -o is then the archive directory (same code path as "
+                               "`railrec record file:DATA_FILE`)."),
 ) -> None:
-    """Turn a recording (CSV, TDMS, MDF4, HDF5) plus a station file into a passage file."""
+    """Turn a recording (CSV, TDMS, MDF4, HDF5) plus a station file into a passage file, or with
+    --split into an archive of passages (ARCHIVE/<station>/<date>/<station>_<UTC>Z.mcap)."""
     from railrec.formats import import_file
     from railrec.station import load_station
 
@@ -101,6 +106,19 @@ def import_cmd(
         if dt.tzinfo is None:
             dt = dt.replace(tzinfo=timezone.utc)
         start_ns = int(round(dt.timestamp() * 1e9))
+    if split:
+        if resample:
+            raise RailrecError("--resample does not go with --split (the recorder reads one "
+                               "uniform time base); resample the file first")
+        from railrec.stream.recorder import record
+        from railrec.stream.sources.file import FileSource
+
+        source = FileSource(f"file:{csv_file}", st, start_time_ns=start_ns)
+        summary = record(source, st, output, status="off",
+                         compression="" if compression == "none" else compression)
+        typer.echo(f"{output}: {len(summary.passages)} passages from {csv_file} "
+                   f"({summary.stream_seconds:.1f} s of data, {summary.incomplete} incomplete)")
+        return
     out = import_file(csv_file, st, output, start_time_ns=start_ns, resample=resample,
                       compression="" if compression == "none" else compression, force=force)
     logger.info("wrote %s", output)

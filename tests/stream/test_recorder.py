@@ -413,3 +413,48 @@ def test_view_streams_each_passage_to_a_rerun_server(tmp_path):
     for f in summ.passages:
         name = Path(f).name[:-len(".mcap")]
         assert any(e.startswith(f"/{name}/") for e in ents), (name, sorted(ents)[:5])
+
+
+def test_import_split_is_record_of_the_file(day, tmp_path):
+    """`railrec import DAY.tdms --split -o ARCHIVE/` is the recorder's file: path: a TDMS day
+    (written by npTDMS, waveform properties, several segments) gives the passages that
+    `record file:` gives, with the samples of the file over each passage's index range."""
+    from nptdms import ChannelObject, GroupObject, TdmsWriter
+
+    from railrec.formats.export import tdms_timestamp
+
+    tmp, st, csv, truth = day
+    channels, fs, t0, src = source_data(csv, st)
+    tdms = tmp_path / "day.tdms"
+    kn = src / 1e3  # the station's unit
+    with TdmsWriter(tdms) as w:
+        for a, b in ((0, 70_000), (70_000, kn.shape[1])):
+            objs = [GroupObject("site-t")] if a == 0 else []
+            for j, sid in enumerate(channels):
+                props = {"unit_string": "kN", "wf_start_time": tdms_timestamp(T0_NS),
+                         "wf_increment": 1.0 / fs} if a == 0 else {}
+                objs.append(ChannelObject("site-t", sid, kn[j, a:b], properties=props))
+            w.write_segment(objs)
+    arch = tmp_path / "arch"
+    res = subprocess.run([sys.executable, "-m", "railrec.cli", "import", str(tdms), "--station",
+                          str(tmp / "station.toml"), "--split", "-o", str(arch)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    files = sorted(arch.rglob("*.mcap"))
+    assert len(files) == len(truth) == 3 and "3 passages" in res.stdout
+    ref = record(f"file:{csv}", st, tmp_path / "ref", status="off",
+                 source_options={"start_time": START_ISO})
+    assert [Path(f).name for f in ref.passages] == [f.name for f in files]
+    for f, t in zip(files, truth):
+        stream = report_info(f)["stream"]
+        i0, n = stream["first_index"], stream["n_samples"]
+        assert stream["source"] == f"file:{tdms.resolve()}" and not stream["incomplete"]
+        assert i0 <= t["std_start"] and i0 + n >= t["std_end"]
+        p = read_passage(f)
+        for sig in p.signals:
+            want = (kn[channels.index(sig.sensor.id), i0:i0 + n] * 1e3).astype(np.float32)
+            assert np.array_equal(sig.samples, want.astype(np.float64))
+    bad = subprocess.run([sys.executable, "-m", "railrec.cli", "import", str(tdms), "--station",
+                          str(tmp / "station.toml"), "--split", "--resample", "-o", str(arch)],
+                         capture_output=True, text=True, timeout=600)
+    assert bad.returncode != 0 and "--resample does not go with --split" in bad.stderr

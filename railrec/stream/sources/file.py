@@ -26,6 +26,20 @@ def _stream_rate(fs: float) -> float:
     return float(round(fs)) if abs(fs - round(fs)) < 1e-6 * fs else fs
 
 
+def read_continuous(path: str | Path, station: Station, start_time_ns: int | None = None
+                    ) -> tuple[tuple[str, ...], float, int, "np.ndarray"]:
+    """(channels, fs, t0_ns, data C x N in SI units) of a whole continuous recording, exactly as
+    :class:`FileSource` yields it (for tests and small files: this holds it all in memory)."""
+    import numpy as np
+
+    src = FileSource(f"file:{path}", station, start_time_ns=start_time_ns)
+    blocks = list(src.blocks())
+    if not blocks:
+        return tuple(station.ids), 0.0, 0, np.zeros((len(station.ids), 0))
+    b0 = blocks[0]
+    return b0.channels, b0.fs, b0.t0_ns, np.concatenate([b.data for b in blocks], axis=1)
+
+
 class FileSource(Source):
     """A continuous file (any format of ``railrec import``) played as a stream."""
 
