@@ -51,7 +51,10 @@ def test_special_files_are_one_line_errors(specials, command, name):
         res = run(*args, timeout=HANG_S)
     except subprocess.TimeoutExpired:  # main: info/analyze on a FIFO or /dev/zero hang
         pytest.fail(f"railrec {command} {name} hung")
-    one_line_error(res, EXPECT[name])
+    # `analyze DIR` analyzes the passages under DIR (issue #17): an empty one says so
+    expect = "directory holds no passage files" if (command, name) == ("analyze", "dir.mcap") \
+        else EXPECT[name]
+    one_line_error(res, expect)
     assert "no such file" not in res.stderr  # main: repair said "no such file"
     assert sorted(q.name for q in specials.iterdir()) == sorted(EXPECT)  # nothing written
 
