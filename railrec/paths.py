@@ -31,7 +31,7 @@ def expand_passage_paths(paths: Iterable[str | Path]) -> list[Path]:
             if not found:
                 raise PassageFormatError("directory holds no passage files (*.mcap)", p)
             out.extend(found)
-        elif not p.exists():
+        elif not os.path.lexists(p):  # a broken link or a loop: the reader names what it is
             raise PassageFormatError("passage file not found", p)
         else:
             out.append(p)
