@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -54,8 +55,8 @@ def _archive(tmp_path, specs):
 
 
 class Receiver:
-    def __init__(self):
-        self.src = TcpSource("tcp://127.0.0.1:0?end=exit", STATION)
+    def __init__(self, end_exit: bool = True):
+        self.src = TcpSource("tcp://127.0.0.1:0" + ("?end=exit" if end_exit else ""), STATION)
         self.blocks = []
         self.t = threading.Thread(target=lambda: self.blocks.extend(self.src.blocks()), daemon=True)
         self.t.start()
@@ -160,11 +161,16 @@ def test_rate_change_in_the_archive_opens_a_new_stream(tmp_path):
     d.mkdir()
     write_passage(_passage(0, 100, 1), d / "x.mcap")
     write_passage(_passage(500, 100, 2, fs=5000.0, t0=T0 + 10**9), d / "y.mcap")
-    rx = Receiver()
+    rx = Receiver(end_exit=False)  # keeps listening: the second connection is not a race
     s = rp.send_tcp(rp.plan([d]), "127.0.0.1", rx.port, rate=math.inf)
     assert s.connections == 2
-    # the receiver ended after the first connection's end frame (end=exit)
-    assert [(b.fs, b.first_index) for b in rx.join()] == [(FS, 0)]
+    deadline = time.monotonic() + 30
+    while sum(b.n for b in rx.blocks) < 200 and time.monotonic() < deadline:
+        time.sleep(0.05)  # the second connection's frames may still be in the socket
+    rx.src.close()
+    blocks = rx.join()
+    assert [b.fs for b in blocks] == [FS, 5000.0]  # a new stream at the new rate
+    assert [b.n for b in blocks] == [100, 100]
 
 
 def test_real_time_replay_takes_the_stream_time(tmp_path):

@@ -184,10 +184,12 @@ class TcpSource(Source):
                         self._wake_r.recv(64)
                     except OSError:
                         pass
-                if srv in ready:
-                    self._accept(srv)
+                # the connection first: a sender that ended its stream (end frame, close) and
+                # reconnected at once must find the slot free, not be refused as a second sender
                 if self._conn is not None and self._conn in ready:
                     yield from self._pump(drain=False)
+                if srv in ready:
+                    self._accept(srv)
             if self._conn is not None:  # closing: deliver what the kernel already holds
                 yield from self._pump(drain=True)
         finally:
