@@ -160,6 +160,25 @@ def open_reader(path: str | Path, fmt: str | None = None) -> FormatReader:
     return cls(path)
 
 
+def split_pieces(pieces: list, need: int) -> tuple[list, list]:
+    """The first ``need`` samples of a queue of array pieces, and the rest of the queue.
+
+    Streaming readers keep what a library handed them in pieces; a read of ``need`` samples
+    takes whole pieces while they fit and cuts the one that straddles the boundary."""
+    take, k, rest = [], 0, []
+    for piece in pieces:
+        if k >= need:
+            rest.append(piece)
+        elif k + len(piece) <= need:
+            take.append(piece)
+            k += len(piece)
+        else:
+            take.append(piece[:need - k])
+            rest.append(piece[need - k:])
+            k = need
+    return take, rest
+
+
 def library_message(err: BaseException) -> str:
     """One line of what a format library said."""
     text = " ".join(str(err).split()) or type(err).__name__

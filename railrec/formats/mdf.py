@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from railrec.formats.base import ChannelInfo, FormatReader, library_message
+from railrec.formats.base import ChannelInfo, FormatReader, library_message, split_pieces
 
 _EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
 
@@ -214,17 +214,7 @@ class MdfReader(FormatReader):
         if st["have"][key] < need:
             raise self.error(f"channel group {g}: asked for samples {start}..{stop}, the file "
                              f"gave {start + st['have'][key]} (truncated data block?)")
-        take, k, rest = [], 0, []
-        for piece in st["buf"][key]:
-            if k >= need:
-                rest.append(piece)
-            elif k + len(piece) <= need:
-                take.append(piece)
-                k += len(piece)
-            else:
-                take.append(piece[:need - k])
-                rest.append(piece[need - k:])
-                k = need
+        take, rest = split_pieces(st["buf"][key], need)
         st["buf"][key] = rest
         st["have"][key] -= need
         st["pos"][key] = stop

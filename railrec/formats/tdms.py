@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from railrec.formats.base import ChannelInfo, FormatReader, library_message
+from railrec.formats.base import ChannelInfo, FormatReader, library_message, split_pieces
 
 #: names of a group's time channel, in order of preference
 TIME_CHANNELS = ("time_s", "time", "Time")
@@ -181,17 +181,7 @@ class TdmsReader(FormatReader):
             return super().read_many(names, start, stop)
         out: list = []
         for j in range(len(fulls)):
-            take, k, rest = [], 0, []
-            for piece in seq["buf"][j]:
-                if k >= need:
-                    rest.append(piece)
-                elif k + len(piece) <= need:
-                    take.append(piece)
-                    k += len(piece)
-                else:
-                    take.append(piece[:need - k])
-                    rest.append(piece[need - k:])
-                    k = need
+            take, rest = split_pieces(seq["buf"][j], need)
             out.append(take[0] if len(take) == 1 else take)
             seq["buf"][j] = rest
             seq["have"][j] -= need
