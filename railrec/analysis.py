@@ -42,12 +42,35 @@ class AnalyzerResult:
 
     estimates: dict[str, Any] = field(default_factory=dict)
     summary: dict[str, Any] = field(default_factory=dict)
+    #: the analyzer's own quality reasons (SPEC.md "Signal quality" vocabulary, e.g.
+    #: ``marginal_peak``, ``speed_varies``, ``not_weighable``); the pipeline combines them with
+    #: the signal-health decisions into ``summary["quality"]``
+    quality: list[str] = field(default_factory=list)
+    #: a verdict the analyzer imposes (``"failed"`` when it could not estimate; None: derived)
+    verdict: str | None = None
 
     def stored(self) -> dict[str, Any]:
         """Estimates as stored in the file (summary included)."""
         out = dict(self.estimates)
         out["summary"] = self.summary
         return out
+
+
+@dataclass(frozen=True)
+class CatalogColumn:
+    """A headline column of the catalog's ``passages`` table that analyzers can fill.
+
+    type : "REAL", "INTEGER" or "TEXT" (SQLite)
+    priority : when several analyzers fill one column, the one with the highest priority that
+        has a value wins
+    source_column : name of a TEXT column that records which analyzer won (None: not recorded)
+    doc : one line for people (``railrec catalog --help``, docs)
+    """
+
+    type: str = "REAL"
+    priority: int = 0
+    source_column: str | None = None
+    doc: str = ""
 
 
 @dataclass(frozen=True)
@@ -86,6 +109,46 @@ class Analyzer:
 
     def run(self, passage: Passage, upstream: Mapping[str, Mapping[str, Any]]) -> AnalyzerResult:
         raise NotImplementedError
+
+    # ------------------------------------------------------------ owned outputs
+    # An analyzer owns everything the applications show of it. All hooks are optional: the
+    # defaults let an analyzer that declares none of them work everywhere (its report section
+    # is shown as JSON, it has no panel, no catalog column, no campaign metric).
+
+    #: JSON Schema of this analyzer's report section (its ``summary``); the report schema
+    #: holds it under ``properties[<name>]`` (None: any object)
+    report_schema: ClassVar[Mapping[str, Any] | None] = None
+    #: headline columns of the catalog this analyzer can fill: {column: CatalogColumn}
+    catalog_columns: ClassVar[Mapping[str, CatalogColumn]] = {}
+
+    @classmethod
+    def report_lines(cls, section: Mapping[str, Any]) -> list[str]:
+        """Lines of the text report (``railrec report``) for this analyzer's section."""
+        return [f"{cls.name}: {json.dumps(section)}"]
+
+    @classmethod
+    def catalog_values(cls, summary: Mapping[str, Any]) -> dict[str, Any]:
+        """Values of :attr:`catalog_columns` from a stored summary (None: not available)."""
+        return {}
+
+    @classmethod
+    def viewer_panels(cls, panel: Any, estimates: Mapping[str, Any]) -> list[Any]:
+        """Log this analyzer's entities through ``panel`` (a ``railrec.viewer.PanelContext``)
+        and return its rerun blueprint views (``rerun.blueprint`` objects) for the results
+        area of the passage. ``estimates`` is the stored dict (``summary`` included)."""
+        return []
+
+    @classmethod
+    def campaign_metrics(cls, summary: Mapping[str, Any], estimates: Mapping[str, Any],
+                         truth: Mapping[str, Any]) -> dict[str, Any]:
+        """Per-passage errors against the simulator's ground truth: {column: value} of the
+        campaign's result table (one row per passage and analyzer)."""
+        return {}
+
+    @classmethod
+    def warm_up(cls) -> None:
+        """Load or compile what the first passage would otherwise pay for (batch workers call
+        it once before their first passage). Must not change any estimate."""
 
     def config_dict(self) -> dict[str, Any]:
         """The full configuration as plain JSON-able values (cached per config object)."""
@@ -269,6 +332,14 @@ def dependency_order(names: list[str]) -> list[str]:
     return order
 
 
+def run_analyzer(analyzer: Analyzer, passage: Passage,
+                 upstream: Mapping[str, Mapping[str, Any]]) -> AnalyzerResult:
+    """Run one analyzer on a passage: the one call every application uses (pipeline,
+    campaign), so that what surrounds ``run`` (the signal-health stage, the quality verdict)
+    is the same everywhere."""
+    return analyzer.run(passage, upstream)
+
+
 # ================================================================== pipeline
 _DIGEST_JSON = json.JSONEncoder(sort_keys=True, separators=(",", ":"), default=str)
 
@@ -422,7 +493,7 @@ class Pipeline:
         upstream = {r: passage.estimates[r] for r in a.requires}
         t0 = time.perf_counter()
         try:
-            res = a.run(passage, upstream)
+            res = run_analyzer(a, passage, upstream)
         except RailrecError:
             raise
         except Exception as err:

@@ -60,6 +60,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from railrec.analysis import run_analyzer
 from railrec.errors import ConfigError, PassageFormatError, RailrecError
 from railrec.log import logger
 from railrec.npzpassage import load_npz, save_npz
@@ -712,7 +713,7 @@ def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy:
         upstream = {r: results[r].stored() for r in a.requires}
         t0 = time.perf_counter()
         try:
-            res = a.run(noisy, upstream)
+            res = run_analyzer(a, noisy, upstream)
         except Exception as err:  # record, never stop the campaign
             row.update(status="failed", error=f"{type(err).__name__}: {err}"[:300],
                        time_ms=1e3 * (time.perf_counter() - t0))
