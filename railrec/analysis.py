@@ -11,7 +11,6 @@ This module never imports an analyzer directly: the registry connects them.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import time
 import types
@@ -20,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Literal, Mapping, get_args, get_origin
 
+from railrec.digest import bytes_digest, key_digest, output_digest, passage_digest
 from railrec.errors import AnalyzerError, ConfigError, RailrecError
 from railrec.files import GONE, FileGoneError, check_same_file, rewrite_target
 from railrec.log import logger
@@ -341,19 +341,6 @@ def run_analyzer(analyzer: Analyzer, passage: Passage,
 
 
 # ================================================================== pipeline
-_DIGEST_JSON = json.JSONEncoder(sort_keys=True, separators=(",", ":"), default=str)
-
-
-def _digest(*parts: Any) -> str:
-    """sha256 over ``json.dumps(part, sort_keys=True, separators=(",", ":"), default=str)``
-    of each part, NUL-separated (one reused encoder, one update)."""
-    from json.encoder import encode_basestring_ascii
-
-    text = "\0".join(encode_basestring_ascii(p) if type(p) is str else _DIGEST_JSON.encode(p)
-                     for p in parts)
-    return hashlib.sha256(text.encode() + b"\0").hexdigest()[:32]
-
-
 @dataclass
 class AnalyzeOutcome:
     """Result of processing one file."""
@@ -394,7 +381,7 @@ class Pipeline:
         if calibration is not None:
             cpath = Path(calibration)
             try:
-                self.calibration_digest = hashlib.sha256(cpath.read_bytes()).hexdigest()[:32]
+                self.calibration_digest = bytes_digest(cpath.read_bytes())
             except OSError as err:
                 raise ConfigError(f"cannot read calibration file: {err.strerror}", cpath) from None
         self.analyzers: dict[str, Analyzer] = {}
@@ -425,7 +412,7 @@ class Pipeline:
             return hit[3]
         config = a.config_dict()
         extra = self.calibration_digest if "calibration" in config else None
-        digest = _digest(a.version, config, extra)
+        digest = key_digest(a.version, config, extra)
         cache[name] = (a.config, a.version, self.calibration_digest, digest)
         return digest
 
@@ -433,7 +420,7 @@ class Pipeline:
                          provenance: Mapping[str, Mapping[str, Any]]) -> str:
         a = self.analyzers[name]
         ups = [provenance.get(r, {}).get("output_digest") for r in a.requires]
-        return _digest(raw_digest, self._config_digest(name), ups)
+        return key_digest(raw_digest, self._config_digest(name), ups)
 
     def plan(self, passage: Passage, raw_digest: str, force: bool = False) -> tuple[list[str], list[str]]:
         """Which analyzers must run (stale or forced) and which are up to date."""
@@ -508,7 +495,7 @@ class Pipeline:
 
         prov = {"analyzer": n, "version": a.version, "config": a.config_dict(),
                 "input_digest": input_digest,
-                "output_digest": _output_digest(input_digest, stored),
+                "output_digest": output_digest(input_digest, stored),
                 "railrec_version": __version__, "created_ns": time.time_ns(),
                 "seconds": round(dt, 6)}
         if self.calibration_digest and "calibration" in a.config_dict():
@@ -524,8 +511,8 @@ class Pipeline:
 
         check_same_file(path, held)  # deleted since it was locked: gone, not "not found"
         data = mcapio.read_file(path)
-        scan = mcapio._scan(path, data)
-        meta = mcapio._passage_from_scan(path, scan, signals=False, estimates=True)
+        scan = mcapio.scan_mcap(path, data)
+        meta = mcapio.passage_from_scan(path, scan, signals=False, estimates=True)
         raw = mcapio.raw_digest(scan)
         # applicability needs the sensors only: a signal-less view of the station
         meta.signals = _placeholder_signals(meta)
@@ -533,7 +520,7 @@ class Pipeline:
         if not run:
             return AnalyzeOutcome(str(path), "skipped", [], fresh)
         rewrite_target(path, warn=False)  # refuse a read-only file before analyzing, not after
-        passage = mcapio._passage_from_scan(path, scan, signals=True, estimates=False)
+        passage = mcapio.passage_from_scan(path, scan, signals=True, estimates=False)
         passage.estimates, passage.provenance = meta.estimates, meta.provenance  # decoded once
         errors: dict[str, str] = {}
         results = self.run_passage(passage, run, raw_digest=raw, errors=errors)
@@ -623,37 +610,6 @@ def _group_process(pipe: "Pipeline", paths, force: bool) -> list[AnalyzeOutcome]
     return sorted(outcomes + pending, key=lambda o: order.get(o.path, 0))
 
 
-_SHAPE_TEXT: dict[tuple, bytes] = {}
-
-
-def _output_digest(input_digest: str, stored: Mapping[str, Any]) -> str:
-    """Digest of an analyzer's stored estimates (arrays by bytes, the rest as canonical JSON)."""
-    import numpy as np
-
-    from railrec.jsonutil import compact_json
-
-    h = hashlib.sha256(input_digest.encode())
-    update = h.update
-    f8 = np.dtype(np.float64)
-    for k in sorted(stored):
-        v = stored[k]
-        update(k.encode() + b"\0")
-        if isinstance(v, np.ndarray) and v.dtype.kind in "fiub":
-            key = (v.dtype.kind, v.shape)
-            text = _SHAPE_TEXT.get(key)
-            if text is None:
-                if len(_SHAPE_TEXT) > 65536:
-                    _SHAPE_TEXT.clear()
-                text = _SHAPE_TEXT[key] = repr(key).encode()
-            update(text)
-            if not (type(v) is np.ndarray and v.dtype == f8 and v.flags.c_contiguous):
-                v = np.ascontiguousarray(v, dtype=np.float64)
-            update(v)  # the buffer: the bytes of tobytes() without the copy
-        else:
-            update(compact_json(v, sort_keys=True, default=repr).encode())
-    return h.hexdigest()[:32]
-
-
 def _placeholder_signals(p: Passage):
     import numpy as np
 
@@ -661,17 +617,6 @@ def _placeholder_signals(p: Passage):
 
     return [Signal(sensor=s, fs=1.0, t0_ns=p.start_time_ns, samples=np.empty(0))
             for s in p.station.sensors]
-
-
-def passage_digest(passage: Passage) -> str:
-    """Digest of a passage's raw inputs (station + samples), for in-memory passages."""
-    h = hashlib.sha256()
-    h.update(json.dumps(passage.station.to_dict(), sort_keys=True).encode())
-    for s in passage.signals:
-        h.update(s.sensor.id.encode())
-        h.update(repr((s.fs, s.t0_ns)).encode())
-        h.update(s.samples.astype("<f4").tobytes())
-    return h.hexdigest()[:32]
 
 
 def analyze(passage: Passage, names: list[str] | None = None,

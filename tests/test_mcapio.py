@@ -200,10 +200,10 @@ def test_missing_station_metadata(tmp_path):
 
 
 def test_newer_major_version_refused(tmp_path, passage, monkeypatch):
-    monkeypatch.setattr(mcapio, "FORMAT_VERSION", "2.0")
+    monkeypatch.setattr(mcapio.passages, "FORMAT_VERSION", "2.0")  # the mapping writes it
     p = tmp_path / "future.mcap"
     railrec.write(passage, p)
-    monkeypatch.setattr(mcapio, "FORMAT_VERSION", "1.0")
+    monkeypatch.setattr(mcapio.passages, "FORMAT_VERSION", "1.0")
     with pytest.raises(SchemaVersionError, match=r"newer than this railrec supports"):
         railrec.read(p)
 
