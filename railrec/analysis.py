@@ -10,19 +10,21 @@ This module never imports an analyzer directly: the registry connects them.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, Literal, Mapping, get_args, get_origin
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, Mapping
 
+from railrec._version import __version__
 from railrec.digest import bytes_digest, key_digest, output_digest, passage_digest
 from railrec.errors import AnalyzerError, ConfigError, RailrecError
 from railrec.files import GONE, FileGoneError, check_same_file, rewrite_target
 from railrec.log import logger
+from railrec.options import coerce, fail, literal_text, one_of, parse_value
 
 if TYPE_CHECKING:  # numpy-backed; imported lazily so that light commands start fast
     from railrec.passage import Passage
@@ -171,92 +173,6 @@ def _plain(v: Any) -> Any:
 
 
 # ===================================================================== config
-def parse_value(text: str) -> Any:
-    """Parse a ``--set`` value: JSON (numbers, true/false, null, lists, quoted strings) or a bare string."""
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        low = text.strip().lower()
-        if low in ("true", "false"):
-            return low == "true"
-        if low in ("none", "null"):
-            return None
-        return text
-
-
-def _literal_text(tp: Any, text: str) -> bool:
-    """True if ``text`` is, verbatim, one of the string literals ``tp`` allows.
-
-    Such a ``--set`` value stays a string (an option value called "none" or "true" is not
-    turned into None or a bool).
-    """
-    origin = get_origin(tp)
-    if origin is Literal:
-        return text in get_args(tp)
-    if origin in (typing.Union, types.UnionType):
-        return any(_literal_text(a, text) for a in get_args(tp))
-    return False
-
-
-def _coerce(value: Any, tp: Any, where: str) -> Any:
-    origin = get_origin(tp)
-    if tp is Any:
-        return value
-    if origin is Literal:
-        if value not in get_args(tp):
-            raise ConfigError(f"{where}={value!r} must be one of {get_args(tp)}")
-        return value
-    if origin in (typing.Union, types.UnionType):
-        args = get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(value, a, where)
-            except ConfigError as err:
-                errors.append(str(err))
-        raise ConfigError(errors[0] if errors else f"{where}={value!r} is invalid")
-    if origin in (tuple, list):
-        if isinstance(value, str):
-            value = [parse_value(x) for x in value.split(",") if x.strip()]
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}={value!r} must be a list")
-        args = get_args(tp)
-        if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_coerce(v, args[0], where) for v in value)
-        if origin is tuple and args:
-            if len(args) != len(value):
-                raise ConfigError(f"{where}={value!r} must have {len(args)} items")
-            return tuple(_coerce(v, a, where) for v, a in zip(value, args))
-        item = args[0] if args else Any
-        seq = [_coerce(v, item, where) for v in value]
-        return tuple(seq) if origin is tuple else seq
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(f"{where}={value!r} must be true or false")
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
-            raise ConfigError(f"{where}={value!r} must be an integer")
-        return int(value)
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}={value!r} must be a number")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            return json.dumps(value) if not isinstance(value, (int, float)) else str(value)
-        return value
-    if origin is dict or tp is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where}={value!r} must be a table")
-        return value
-    return value
-
-
 def make_config(cls: type[Analyzer], settings: Mapping[str, Any]) -> Any:
     """Build and validate ``cls.Config`` from settings (unknown keys are errors)."""
     cfg_cls = cls.Config
@@ -267,10 +183,10 @@ def make_config(cls: type[Analyzer], settings: Mapping[str, Any]) -> Any:
     kwargs = {}
     for key, value in settings.items():
         if key not in names:
-            raise ConfigError(f"{cls.name}.{key}: unknown parameter (known: {', '.join(names) or 'none'})")
-        if isinstance(value, str) and not _literal_text(hints.get(key, Any), value):
+            fail(f"{cls.name}.{key}", "unknown parameter", one_of(names) if names else "none")
+        if isinstance(value, str) and not literal_text(hints.get(key, Any), value):
             value = parse_value(value)
-        kwargs[key] = _coerce(value, hints.get(key, Any), f"{cls.name}.{key}")
+        kwargs[key] = coerce(value, hints.get(key, Any), f"{cls.name}.{key}")
     try:
         return cfg_cls(**kwargs)
     except (ValueError, TypeError) as err:
@@ -292,7 +208,7 @@ def parse_settings(items: list[str] | None) -> dict[str, dict[str, Any]]:
 # =================================================================== registry
 def available() -> dict[str, Any]:
     """Installed analyzers: {name: entry point} (not loaded)."""
-    from importlib.metadata import entry_points
+    from importlib.metadata import entry_points  # lazy: ~20 ms; only the registry needs it
 
     eps = entry_points(group=ENTRY_POINT_GROUP)
     return {ep.name: ep for ep in sorted(eps, key=lambda e: e.name)}
@@ -491,8 +407,6 @@ class Pipeline:
                                 "not an AnalyzerResult")
         stored = res.stored()
         input_digest = self._expected_digest(n, raw_digest, passage.provenance)
-        from railrec import __version__
-
         prov = {"analyzer": n, "version": a.version, "config": a.config_dict(),
                 "input_digest": input_digest,
                 "output_digest": output_digest(input_digest, stored),
@@ -507,7 +421,7 @@ class Pipeline:
 
     def _process_locked(self, path: Path, force: bool, defer: list | None = None,
                         held: "os.stat_result | None" = None) -> AnalyzeOutcome:
-        from railrec import mcapio
+        from railrec import mcapio  # lazy: MCAP/numpy, not needed to list or configure analyzers
 
         check_same_file(path, held)  # deleted since it was locked: gone, not "not found"
         data = mcapio.read_file(path)
@@ -546,7 +460,7 @@ class Pipeline:
 
     def process(self, path: str | Path, force: bool = False) -> AnalyzeOutcome:
         """Analyze one file in place (locked, crash-safe). Never raises for a bad file."""
-        from railrec import mcapio
+        from railrec import mcapio  # lazy: MCAP/numpy, not needed to list or configure analyzers
 
         t0 = time.perf_counter()
         path = Path(path)
@@ -566,9 +480,7 @@ class Pipeline:
 
 def _group_process(pipe: "Pipeline", paths, force: bool) -> list[AnalyzeOutcome]:
     """See :meth:`Pipeline.process_many`."""
-    import contextlib
-
-    from railrec import mcapio
+    from railrec import mcapio  # lazy: MCAP/numpy, not needed to list or configure analyzers
 
     outcomes: list[AnalyzeOutcome] = []
     staged: list = []
@@ -611,7 +523,7 @@ def _group_process(pipe: "Pipeline", paths, force: bool) -> list[AnalyzeOutcome]
 
 
 def _placeholder_signals(p: Passage):
-    import numpy as np
+    import numpy as np  # lazy: numpy-backed; `railrec analyzers` and --help start without it
 
     from railrec.passage import Signal
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 import hashlib
 import json
 import struct
+from json.encoder import encode_basestring_ascii
 from typing import Any, Mapping
 
 _DIGEST_JSON = json.JSONEncoder(sort_keys=True, separators=(",", ":"), default=str)
@@ -58,8 +59,6 @@ def key_digest(*parts: Any) -> str:
     """sha256 over ``json.dumps(part, sort_keys=True, separators=(",", ":"), default=str)``
     of each part, NUL-separated and NUL-terminated, 32 hex (one reused encoder, one update).
     The pipeline's configuration and input digests (provenance ``input_digest``)."""
-    from json.encoder import encode_basestring_ascii
-
     text = "\0".join(encode_basestring_ascii(p) if type(p) is str else _DIGEST_JSON.encode(p)
                      for p in parts)
     return hashlib.sha256(text.encode() + b"\0").hexdigest()[:32]

@@ -314,7 +314,7 @@ def _remove_dead_temps(directory: Path, name: str) -> None:
 def _syncfs(path: Path) -> bool:
     """Flush the whole filesystem holding ``path`` (Linux ``syncfs``); False if unavailable."""
     try:
-        import ctypes
+        import ctypes  # lazy: only a batch group commit needs libc's syncfs
 
         libc = ctypes.CDLL(None, use_errno=True)
         fd = os.open(path, os.O_RDONLY)

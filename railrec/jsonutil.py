@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+from json.encoder import encode_basestring_ascii
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -108,14 +110,10 @@ def compact_json(obj: Any, *, sort_keys: bool = False, default: Any = None) -> s
         return "null"
     enc = _ENCODERS.get((sort_keys, default))
     if enc is None:
-        import json
-
         enc = _ENCODERS[(sort_keys, default)] = json.JSONEncoder(
             sort_keys=sort_keys, separators=(",", ":"), default=default)
     return enc.encode(obj if is_plain(obj) else to_jsonable(obj))
 
 
 def _encode_str(s: str) -> str:
-    from json.encoder import encode_basestring_ascii
-
     return encode_basestring_ascii(s)

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from railrec.errors import PassageFormatError
+from railrec.files import atomic_output
 from railrec.passage import Passage, Signal
 from railrec.station import Sensor, Station
 
@@ -80,8 +81,6 @@ def _dec(v: Any, arrays: Any, path: Path) -> Any:
 
 def save_npz(passage: Passage, path: str | Path) -> None:
     """Write ``passage`` to ``path`` (atomic: temp file, fsync, rename)."""
-    from railrec.mcapio import atomic_output
-
     arrays: dict[str, np.ndarray] = {}
     st = passage.station
     doc = {

@@ -21,12 +21,19 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from railrec.errors import RailrecError
-from railrec.files import open_regular
-from railrec.log import logger
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
+from mcap.opcode import Opcode
+from mcap.records import (Attachment, Channel, Chunk, DataEnd, Footer, Header, Message,
+                          Metadata, Schema, Statistics)
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.writer import CompressionType, Writer
 
-#: MCAP magic bytes at the start and the end of every file.
-MAGIC = b"\x89MCAP0\r\n"
+from railrec.errors import RailrecError
+from railrec.files import atomic_output, open_regular
+from railrec.log import logger
+from railrec.mcapio import read_passage
+from railrec.mcapio.records import MAGIC  # MCAP magic bytes at the start and the end of every file
 
 
 class RepairError(RailrecError):
@@ -111,8 +118,6 @@ class _StrictStream:
         self._f = f
 
     def read(self, n: int = -1) -> bytes:
-        from mcap.exceptions import EndOfFile
-
         data = self._f.read(n)
         if n >= 0 and len(data) != n:
             raise EndOfFile()
@@ -131,10 +136,6 @@ def default_output(path: str | Path) -> Path:
 
 def _tail_statistics(f: IO[bytes], size: int) -> Any | None:
     """The Statistics record of an intact summary section at the end of the file, else None."""
-    from mcap.records import Footer, Statistics
-    from mcap.data_stream import ReadDataStream
-    from mcap.opcode import Opcode
-
     footer_len = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc
     if size < len(MAGIC) * 2 + footer_len:
         return None
@@ -187,14 +188,6 @@ def repair(path: str | Path, out: str | Path | None = None, *, overwrite: bool =
         channel record survives (nothing is written then), or ``out`` is the input and
         ``overwrite`` is False
     """
-    from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
-    from mcap.records import (Attachment, Channel, Chunk, DataEnd, Footer, Header, Message,
-                              Metadata, Schema)
-    from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
-    from mcap.writer import CompressionType, Writer
-
-    from railrec.mcapio import atomic_output
-
     src = Path(path)
     dst = default_output(src) if out is None else Path(out)
     fd = open_regular(src, RepairError, missing="no such file")
@@ -328,8 +321,6 @@ def repair(path: str | Path, out: str | Path | None = None, *, overwrite: bool =
         report.messages_lost = report.chunks_lost = report.metadata_lost = 0
     if check_passage:
         try:
-            from railrec.mcapio import read_passage
-
             read_passage(dst)
             report.passage_ok = True
         except ImportError:  # pragma: no cover - reader not available

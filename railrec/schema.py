@@ -21,6 +21,7 @@ import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from railrec.errors import PassageFormatError, SchemaVersionError
+from railrec.jsonutil import compact_json, to_jsonable
 
 PROTO_PACKAGE = "railrec.v1"
 SCHEMA_MAJOR = 1
@@ -268,8 +269,6 @@ def _shape_field(shape: tuple) -> bytes:
 
 def json_text(value: Any) -> str:
     """Compact JSON of a value as :func:`encode_estimate` stores it (NaN allowed)."""
-    from railrec.jsonutil import compact_json
-
     return compact_json(value)
 
 
@@ -409,7 +408,5 @@ def _decode_estimate_fast(data: bytes):
 
 
 def _jsonable(v: Any) -> Any:
-    from railrec.jsonutil import to_jsonable
-
     return to_jsonable(v)
 

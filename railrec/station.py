@@ -24,6 +24,7 @@ from typing import Any, Literal, Mapping, get_args
 
 from railrec.errors import StationError
 from railrec.files import read_regular
+from railrec.options import check_choice, check_keys, check_number, fail, one_of
 
 Kind = Literal["load_cell", "strain_gauge", "fbg"]
 Rail = Literal["left", "right"]
@@ -233,11 +234,7 @@ def _toml_value(v: Any) -> str:
 
 
 def _number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise StationError(f"{where} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise StationError(f"{where} must be finite, got {value!r}")
-    return float(value)
+    return check_number(value, where, error=StationError)
 
 
 #: what a sensor id may contain (SPEC "Station file": ids are identifiers, used as CSV
@@ -256,7 +253,7 @@ def is_sensor_id(sid: str) -> bool:
 def _unsafe_text(text: str) -> bool:
     """Control (Cc), format (Cf: bidi overrides, ...), separator-line/paragraph or surrogate
     characters: text that could rewrite a terminal or a log line when printed."""
-    import unicodedata
+    import unicodedata  # lazy: the Unicode database loads on the first name checked
 
     return any(unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp", "Cs") for c in text)
 
@@ -264,12 +261,7 @@ def _unsafe_text(text: str) -> bool:
 def _station_from_dict(data: Mapping[str, Any], strict_ids: bool = True) -> Station:
     if not isinstance(data, Mapping):
         raise StationError("station must be a table")
-    for key in data:
-        if key not in _TOP_REQUIRED + _TOP_OPTIONAL:
-            raise StationError(f"unknown key {key!r} (allowed: {', '.join(_TOP_REQUIRED + _TOP_OPTIONAL)})")
-    for key in _TOP_REQUIRED:
-        if key not in data:
-            raise StationError(f"missing required key {key!r}")
+    check_keys(data, _TOP_REQUIRED + _TOP_OPTIONAL, required=_TOP_REQUIRED, error=StationError)
     name = data["name"]
     if not isinstance(name, str) or not name:
         raise StationError(f"'name' must be a non-empty string, got {name!r}")
@@ -283,15 +275,8 @@ def _station_from_dict(data: Mapping[str, Any], strict_ids: bool = True) -> Stat
         where = f"sensor #{i}"
         if not isinstance(raw, Mapping):
             raise StationError(f"{where} must be a table")
-        allowed = _SENSOR_REQUIRED + _SENSOR_OPTIONAL + _SENSOR_IMPORT
-        for key in raw:
-            if key not in allowed:
-                raise StationError(
-                    f"{where}: unknown key {key!r} (allowed: {', '.join(allowed)})"
-                )
-        for key in _SENSOR_REQUIRED:
-            if key not in raw:
-                raise StationError(f"{where}: missing required key {key!r}")
+        check_keys(raw, _SENSOR_REQUIRED + _SENSOR_OPTIONAL + _SENSOR_IMPORT,
+                   required=_SENSOR_REQUIRED, where=where, error=StationError)
         sid = raw["id"]
         if not isinstance(sid, str) or not sid or sid.strip() != sid or "/" in sid or sid == "time_s":
             raise StationError(f"{where}: key 'id' must be a non-empty string without '/' or spaces, got {sid!r}")
@@ -303,16 +288,12 @@ def _station_from_dict(data: Mapping[str, Any], strict_ids: bool = True) -> Stat
         for key in ("kind", "rail", "unit"):
             if not isinstance(raw[key], str):
                 raise StationError(f"{where}: key {key!r} must be a string, got {raw[key]!r}")
-        if raw["kind"] not in KINDS:
-            raise StationError(f"{where}: key 'kind' = {raw['kind']!r} is not one of {', '.join(KINDS)}")
-        if raw["rail"] not in RAILS:
-            raise StationError(f"{where}: key 'rail' = {raw['rail']!r} is not one of {', '.join(RAILS)}")
+        check_choice(raw["kind"], f"{where}: key 'kind'", KINDS, error=StationError)
+        check_choice(raw["rail"], f"{where}: key 'rail'", RAILS, error=StationError)
         units = UNIT_FACTORS[raw["kind"]]
         if raw["unit"] not in units:
-            raise StationError(
-                f"{where}: key 'unit' = {raw['unit']!r} is not valid for kind {raw['kind']!r} "
-                f"(one of {', '.join(units)})"
-            )
+            fail(f"{where}: key 'unit'", f"{raw['unit']!r} is not a unit of kind {raw['kind']!r}",
+                 one_of(units), error=StationError)
         kwargs: dict[str, Any] = {
             "id": sid,
             "kind": raw["kind"],
@@ -322,11 +303,9 @@ def _station_from_dict(data: Mapping[str, Any], strict_ids: bool = True) -> Stat
         }
         for key in _SENSOR_OPTIONAL:
             if key in raw:
-                kwargs[key] = _number(raw[key], f"{where}: key {key!r}")
                 lo, hi = _OPTIONAL_RANGE[key]
-                if not lo < kwargs[key] < hi:
-                    raise StationError(f"{where}: key {key!r} = {kwargs[key]!r} must be in "
-                                       f"({lo:g}, {hi:g})")
+                kwargs[key] = check_number(raw[key], f"{where}: key {key!r}", lo=lo,
+                                           hi=None if hi == math.inf else hi, error=StationError)
         if "channel" in raw:
             ch = raw["channel"]
             if not isinstance(ch, str) or not ch or ch.strip() != ch:
@@ -337,7 +316,7 @@ def _station_from_dict(data: Mapping[str, Any], strict_ids: bool = True) -> Stat
             if key in raw:
                 kwargs[key] = _number(raw[key], f"{where}: key {key!r}")
         if kwargs.get("scale") == 0.0:
-            raise StationError(f"{where}: key 'scale' = 0.0 must be non-zero")
+            fail(f"{where}: key 'scale'", "0.0 is zero", "a non-zero number", error=StationError)
         sensors.append(Sensor(**kwargs))
     seen: set[str] = set()
     for sid in (s.id for s in sensors):
@@ -364,16 +343,17 @@ def _station_from_dict(data: Mapping[str, Any], strict_ids: bool = True) -> Stat
 def _validate_track(track: Mapping[str, Any]) -> None:
     """Check the ``track`` overrides against the simulator's parameter names, if installed."""
     try:
+        # lazy: optional upward lookup (the simulator's parameter names), see tests/test_layers.py
         from railrec.simulate.params import TRACK_PARAMETER_NAMES  # type: ignore[import-not-found]
     except ImportError:  # simulator not available: accept numbers only
         TRACK_PARAMETER_NAMES = None
     for key, value in track.items():
         if TRACK_PARAMETER_NAMES is not None and key not in TRACK_PARAMETER_NAMES:
-            raise StationError(
-                f"track: unknown key {key!r} (allowed: {', '.join(sorted(TRACK_PARAMETER_NAMES))})"
-            )
+            fail("track", f"unknown key {key!r}", one_of(sorted(TRACK_PARAMETER_NAMES)),
+                 error=StationError)
         if not isinstance(value, (int, float, str, bool)):
-            raise StationError(f"track: key {key!r} must be a number or string, got {value!r}")
+            fail(f"track: key {key!r}", f"{value!r} is not a number or string",
+                 "a number or a string", error=StationError)
 
 
 def load_station(path: str | Path) -> Station:

@@ -141,7 +141,7 @@ def test_plugin_config_validation(with_plugin):
     cls = get_analyzer_class("peak")
     with pytest.raises(ConfigError, match=r"peak.colour: unknown parameter"):
         make_config(cls, {"colour": 1})
-    with pytest.raises(ConfigError, match=r"peak.gain='x' must be a number"):
+    with pytest.raises(ConfigError, match=r"peak.gain: 'x' is not a number \(expected a number\)"):
         make_config(cls, {"gain": "x"})
     with pytest.raises(ConfigError, match=r"gain=-1.0 must be > 0"):
         make_config(cls, {"gain": -1})

@@ -53,19 +53,19 @@ def test_toml_and_dict_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("text, match", [
-    (GOOD.replace('name = "site-a"', 'name = "site-a"\ncolour = "red"'), r"unknown key 'colour'"),
+    (GOOD.replace('name = "site-a"', 'name = "site-a"\ncolour = "red"'), r"unknown key 'colour' \(expected one of name, sensor,"),
     (GOOD.replace('unit = "kN"', 'unit = "kN"\nweight = 3'), r"sensor 's64l'.*unknown key 'weight'|sensor #1: unknown key 'weight'"),
     (GOOD.replace('id = "g1"', 'id = "s64l"'), r"duplicate sensor id 's64l'"),
-    (GOOD.replace('kind = "load_cell"', 'kind = "laser"'), r"key 'kind' = 'laser'"),
-    (GOOD.replace('rail = "left"', 'rail = "middle"'), r"key 'rail' = 'middle'"),
-    (GOOD.replace('unit = "kN"', 'unit = "lbf"'), r"key 'unit' = 'lbf'"),
+    (GOOD.replace('kind = "load_cell"', 'kind = "laser"'), r"key 'kind': 'laser' is not valid \(expected one of load_cell, strain_gauge, fbg\)"),
+    (GOOD.replace('rail = "left"', 'rail = "middle"'), r"key 'rail': 'middle' is not valid \(expected one of left, right\)"),
+    (GOOD.replace('unit = "kN"', 'unit = "lbf"'), r"key 'unit': 'lbf' is not a unit of kind 'load_cell' \(expected one of N, kN\)"),
     (GOOD.replace('position_m = 37.8\n', ''), r"missing required key 'position_m'"),
     (GOOD.replace('name = "site-a"', ''), r"missing required key 'name'"),
-    (GOOD.replace('position_m = 37.8', 'position_m = "far"'), r"'position_m' must be a number"),
+    (GOOD.replace('position_m = 37.8', 'position_m = "far"'), r"sensor 's64l': key 'position_m': 'far' is not a number \(expected a finite number\)"),
     ('name = "x"\n[[sensor]\n', r"invalid TOML"),
     ('name = "x"\n', r"missing required key 'sensor'"),
-    (GOOD.replace('fbg_wavelength_nm = 1551.0', 'fbg_wavelength_nm = -3.0'), r"'fbg_wavelength_nm' = -3.0 must be in"),
-    (GOOD.replace('fbg_wavelength_nm = 1551.0', 'fbg_strain_optic = 1.5'), r"'fbg_strain_optic' = 1.5 must be in"),
+    (GOOD.replace('fbg_wavelength_nm = 1551.0', 'fbg_wavelength_nm = -3.0'), r"key 'fbg_wavelength_nm': -3.0 is out of range \(expected a number in \(0, inf\)\)"),
+    (GOOD.replace('fbg_wavelength_nm = 1551.0', 'fbg_strain_optic = 1.5'), r"key 'fbg_strain_optic': 1.5 is out of range \(expected a number in \(-1, 1\)\)"),
 ])
 def test_bad_station(tmp_path, text, match):
     p = write(tmp_path, text)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -29,8 +30,10 @@ import numpy as np
 from mcap.opcode import Opcode
 from mcap.records import Channel, Message, Metadata, Schema
 
+from railrec._version import __version__
 from railrec.errors import PassageFormatError, RailrecError, SchemaVersionError
 from railrec.files import atomic_output, file_lock
+from railrec.jsonutil import compact_json, to_jsonable
 from railrec.mcapio.records import (
     MESSAGE_HEAD,
     McapWriter,
@@ -68,10 +71,8 @@ MAX_TIME_NS = 2**64 - 1  # MCAP log times are unsigned 64-bit ns: 2554-07-21T23:
 
 
 def railrec_version() -> str:
-    from railrec import __version__
-
+    """The railrec version written into a file's header and metadata."""
     return __version__
-
 
 
 def _meta_json(path: Path, md: Metadata, key: str = "json") -> Any:
@@ -253,21 +254,26 @@ def _take_message(path, rec, kinds, channels, blocks, est, signals, estimates) -
 
 
 # ===================================================================== writing
+def station_json(station: Station) -> str:
+    """The station as stored in the ``railrec.station`` record (compact JSON)."""
+    return json.dumps(station.to_dict(), separators=(",", ":"))
+
+
 def station_metadata(station: Station) -> dict[str, str]:
-    return {"schema_version": FORMAT_VERSION,
-            "json": json.dumps(station.to_dict(), separators=(",", ":")),
+    """The ``railrec.station`` metadata record of a passage file."""
+    return {"schema_version": FORMAT_VERSION, "json": station_json(station),
             "toml": station.to_toml()}
 
 
 def passage_metadata(passage: Passage) -> dict[str, str]:
+    """The ``railrec.passage`` metadata record of a passage file (format, start time, source,
+    railrec version, the passage info as JSON)."""
     info = dict(passage.info)
     start = int(info.pop("start_time_ns", passage.start_time_ns))
     source = str(info.pop("source", "measured"))
     info.pop("railrec_version", None)
     info.pop("format_version", None)
     info.setdefault("duration_s", passage.duration_s)
-    from datetime import datetime, timezone
-
     iso = datetime.fromtimestamp(start / 1e9, tz=timezone.utc).isoformat()
     return {"format": FORMAT_NAME, "format_version": FORMAT_VERSION,
             "start_time_ns": str(start), "start_time": iso, "source": source,
@@ -276,8 +282,6 @@ def passage_metadata(passage: Passage) -> dict[str, str]:
 
 
 def _jsonable(v: Any) -> Any:
-    from railrec.jsonutil import to_jsonable
-
     return to_jsonable(v)
 
 
@@ -352,8 +356,6 @@ def _write_estimate_chunk_records(w: McapWriter, values: Mapping[str, Any], sche
 
 
 def _provenance_metadata(analyzer: str, prov: Mapping[str, Any]) -> dict[str, str]:
-    from railrec.jsonutil import compact_json
-
     out = {"schema_version": FORMAT_VERSION, "analyzer": analyzer}
     for k, v in prov.items():
         out[k] = v if isinstance(v, str) else compact_json(v, sort_keys=True)
@@ -497,7 +499,7 @@ def passage_chunk_fields(passage: Passage) -> tuple[str, list[tuple[int, int, in
     write for ``passage``, without writing or compressing anything."""
     w = _ChunkFieldWriter()
     write_signals(w, passage)
-    return station_metadata(passage.station)["json"], w.fields
+    return station_json(passage.station), w.fields
 
 
 def replace_many(path: str | Path, updates: Mapping[str, tuple[Mapping[str, Any], Mapping[str, Any]]],

@@ -138,7 +138,7 @@ class McapWriter:
         if compression not in ("zstd", "lz4", ""):
             raise ValueError(f"{compression=} must be 'zstd', 'lz4' or ''")
         if compression == "lz4":
-            import lz4.frame  # noqa: F401  (optional dependency)
+            import lz4.frame  # noqa: F401  # lazy: optional dependency, checked up front
         self.stream = stream
         self.compression = compression
         self.chunk_size = chunk_size
@@ -241,7 +241,7 @@ class McapWriter:
         if self.compression == "zstd":
             data = _zstd_compress(raw)
         elif self.compression == "lz4":
-            import lz4.frame
+            import lz4.frame  # lazy: optional dependency
 
             data = lz4.frame.compress(raw)
         else:
@@ -350,7 +350,6 @@ class McapWriter:
         footer_head = _FOOTER.pack(Opcode.FOOTER, 20, summary_start, summary_offset_start, 0)[:-4]
         crc = zlib.crc32(footer_head, zlib.crc32(summary))
         self.stream.write(summary + footer_head + _U32.pack(crc) + MAGIC)
-
 
 
 def read_file(path: str | Path) -> bytes:
@@ -616,7 +615,7 @@ def decompress_chunk(path: Path, chunk: Chunk) -> bytes:
             raw = zstandard.ZstdDecompressor().decompress(chunk.data,
                                                         max_output_size=chunk.uncompressed_size)
         elif chunk.compression == "lz4":
-            import lz4.frame
+            import lz4.frame  # lazy: optional dependency
 
             raw = lz4.frame.decompress(chunk.data)
         elif chunk.compression == "":

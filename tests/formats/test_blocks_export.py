@@ -198,9 +198,9 @@ def test_station_without_the_keys_is_unchanged():
 @pytest.mark.parametrize("extra, match", [
     ('channel = ""', "key 'channel' must be a non-empty string"),
     ("channel = 3", "key 'channel' must be a non-empty string"),
-    ('scale = "x"', "key 'scale' must be a number"),
-    ("scale = 0.0", "key 'scale' = 0.0 must be non-zero"),
-    ("offset = nan", "key 'offset' must be finite"),
+    ('scale = "x"', "key 'scale': 'x' is not a number"),
+    ("scale = 0.0", "key 'scale': 0.0 is zero"),
+    ("offset = nan", "key 'offset': nan is not finite"),
     ('channel = "s64r"', "key 'channel' = 's64r' is the channel of another sensor too"),
 ])
 def test_station_key_errors(tmp_path, extra, match):
