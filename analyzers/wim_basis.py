@@ -23,8 +23,6 @@ per station/track/speed bucket, not once per passage.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import os
 import tempfile
@@ -34,6 +32,8 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+
+from railrec.digest import json_digest
 
 logger = logging.getLogger("railrec")
 
@@ -174,7 +174,7 @@ def tabulate(sensors: Sequence[SensorGeometry], fn: Callable[[int, int, np.ndarr
 
 # --------------------------------------------------------------------------- simulator bases
 def _digest(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+    return json_digest(obj)  # railrec.digest: the one definition
 
 
 def _track_params(track: Mapping[str, Any]) -> Any:

@@ -32,7 +32,6 @@ Its SHA-256 digest enters the WIM provenance (``railrec.analysis.Pipeline``).
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import tomllib
@@ -42,6 +41,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from railrec.digest import bytes_digest
 from railrec.errors import ConfigError
 
 logger = logging.getLogger("railrec")
@@ -120,7 +120,7 @@ def _toml(v: Any) -> str:
 
 def file_digest(data: bytes) -> str:
     """Digest of a calibration file (same as ``railrec.analysis.Pipeline.calibration_digest``)."""
-    return hashlib.sha256(data).hexdigest()[:32]
+    return bytes_digest(data)  # railrec.digest: the one definition
 
 
 def write_calibration(cal: Calibration, path: str | Path) -> str:

@@ -263,3 +263,40 @@ def test_next_write_removes_temp_files_of_killed_writers(tmp_path, passage):
     railrec.write(passage, target)
     assert not stale.exists() and live.exists() and other.exists()
     assert railrec.read(target).signals
+
+
+#: every name other modules, tests and benches take from railrec.mcapio (before the split)
+OLD_NAMES = ["MAX_TIME_NS", "META_PASSAGE", "META_STATION", "SENSOR_TOPIC", "TMP_PREFIX",
+             "FORMAT_VERSION", "FORMAT_MAJOR", "FORMAT_NAME", "META_TRUTH", "META_PROVENANCE",
+             "ESTIMATE_TOPIC", "MAGIC", "PROFILE", "MAX_CHUNK_BYTES", "append_estimates",
+             "atomic_output", "channel_topics", "commit_deferred", "discard_deferred",
+             "file_lock", "raw_digest", "raw_message_bytes", "read_file", "read_passage",
+             "replace_many", "write_passage",
+             # TODO(merge): private aliases of McapWriter, Scan, scan_mcap, passage_from_scan,
+             # passage_metadata, station_metadata, railrec_version
+             "_Writer", "_Scan", "_scan", "_passage_from_scan", "_passage_metadata",
+             "_station_metadata", "_railrec_version"]
+
+
+def test_the_package_keeps_every_name_and_one_definition_of_each():
+    from railrec import digest, files
+    from railrec.mcapio import passages, records
+
+    for name in OLD_NAMES:
+        assert hasattr(mcapio, name), name
+    assert set(mcapio.__all__) <= set(dir(mcapio))
+    # re-exports, not copies
+    assert mcapio.atomic_output is files.atomic_output and mcapio.file_lock is files.file_lock
+    assert mcapio.raw_digest is digest.raw_digest
+    assert mcapio._Writer is records.McapWriter and mcapio._scan is records.scan_mcap
+    assert mcapio._passage_metadata is passages.passage_metadata
+
+
+def test_write_signals_is_the_raw_part_of_write_passage(tmp_path, passage):
+    """The digest's in-memory chunks come from the same function as the file's."""
+    from railrec.mcapio import passages
+
+    p = tmp_path / "p.mcap"
+    railrec.write(passage, p, compression="")
+    scan = mcapio.scan_mcap(p, mcapio.read_file(p))
+    assert passages.passage_chunk_fields(passage) == passages.raw_chunk_fields(scan)
