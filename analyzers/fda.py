@@ -418,6 +418,9 @@ def _nan_list(a: np.ndarray) -> list[float | None]:
     return [v if ok else None for v, ok in zip(a.tolist(), np.isfinite(a).tolist())]
 
 
+from railrec.analysis import CatalogColumn  # noqa: E402 - the output hooks' column type
+
+
 class FDA(Analyzer):
     """Frequency-domain approach: axles, crossing times, speed, spacing, vehicles (see module doc).
 
@@ -430,6 +433,50 @@ class FDA(Analyzer):
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
+
+    # -- outputs (railrec.analysis.Analyzer hooks; the code is in fda_report / fda_view)
+    from railrec.analyzers.fda_report import SCHEMA as report_schema  # noqa: E402
+    report_order: ClassVar[int] = 20
+    catalog_columns: ClassVar[dict[str, Any]] = {
+        "speed_mps": CatalogColumn("REAL", 2, "speed_source", "train speed (m/s)"),
+        "direction": CatalogColumn("INTEGER", 2, None, "+1 or -1", follows="speed_mps"),
+        "axle_count": CatalogColumn("INTEGER", 2, "axle_source", "axles of the train"),
+        "vehicle_count": CatalogColumn("INTEGER", 2, None, "vehicles of the train"),
+    }
+
+    @classmethod
+    def report_lines(cls, section: Any) -> list[str]:
+        from railrec.analyzers.fda_report import report_lines
+
+        return report_lines(cls.name, section)
+
+    @classmethod
+    def catalog_values(cls, summary: Any) -> dict[str, Any]:
+        from railrec.analyzers.fda_report import catalog_values
+
+        return catalog_values(summary)
+
+    @classmethod
+    def viewer_hints(cls, estimates: Any) -> dict[str, Any]:
+        from railrec.analyzers.fda_view import viewer_hints
+
+        return viewer_hints(estimates)
+
+    @classmethod
+    def viewer_panels(cls, panel: Any, estimates: Any) -> list[Any]:
+        from railrec.analyzers.fda_view import viewer_panels  # rerun only when viewing
+
+        return viewer_panels(panel, estimates)
+
+    @classmethod
+    def compile_pending(cls) -> list[str]:
+        return K.kernels_to_compile()
+
+    @classmethod
+    def warm_up(cls) -> None:
+        from railrec.analyzers.fda_warm import warm_kernel
+
+        warm_kernel()
 
     #: configuration fields added after 1.4.0 that leave the configuration digest (provenance,
     #: campaign unit keys) unchanged while they keep their default: existing files stay up to date

@@ -169,6 +169,9 @@ def extract(passage: Passage, kind: str = "auto", tol_m: float = 1e-3) -> TDAInp
                     t_offset_s=(t0 - t_first) / 1e9, kind=k)
 
 
+from railrec.analysis import CatalogColumn  # noqa: E402 - the output hooks' column type
+
+
 class TDA(Analyzer):
     """Time-domain approach: speed, direction, axle count from auto/cross-correlations."""
 
@@ -177,6 +180,39 @@ class TDA(Analyzer):
     requires: tuple[str, ...] = ()
     kinds: tuple[str, ...] = ("load_cell", "strain_gauge", "fbg")
     Config = TDAConfig
+
+    # -- outputs (railrec.analysis.Analyzer hooks; the code is in tda_report / tda_view)
+    from railrec.analyzers.tda_report import SCHEMA as report_schema  # noqa: E402
+    report_order = 10
+    catalog_columns = {
+        "speed_mps": CatalogColumn("REAL", 1, "speed_source", "train speed (m/s)"),
+        "direction": CatalogColumn("INTEGER", 1, None, "+1 or -1", follows="speed_mps"),
+        "axle_count": CatalogColumn("INTEGER", 1, "axle_source", "axles of the train"),
+    }
+
+    @classmethod
+    def report_lines(cls, section: Mapping[str, Any]) -> list[str]:
+        from railrec.analyzers.tda_report import report_lines
+
+        return report_lines(cls.name, section)
+
+    @classmethod
+    def catalog_values(cls, summary: Mapping[str, Any]) -> dict[str, Any]:
+        from railrec.analyzers.tda_report import catalog_values
+
+        return catalog_values(summary)
+
+    @classmethod
+    def viewer_hints(cls, estimates: Mapping[str, Any]) -> dict[str, Any]:
+        from railrec.analyzers.tda_view import viewer_hints
+
+        return viewer_hints(estimates)
+
+    @classmethod
+    def viewer_panels(cls, panel: Any, estimates: Mapping[str, Any]) -> list[Any]:
+        from railrec.analyzers.tda_view import viewer_panels  # rerun only when viewing
+
+        return viewer_panels(panel, estimates)
 
     def __init__(self, config: TDAConfig | None = None, **overrides: Any):
         super().__init__(config, **overrides)

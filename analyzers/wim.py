@@ -179,6 +179,9 @@ class WIMConfig:
             object.__setattr__(self, "consist", c)
 
 
+from railrec.analysis import CatalogColumn  # noqa: E402 - the output hooks' column type
+
+
 class WIM(Analyzer):
     """Weigh-in-motion: wheel loads, axle loads, vehicle mass and CoG (thesis ch. 5)."""
 
@@ -187,6 +190,33 @@ class WIM(Analyzer):
     requires = ("fda",)
     kinds = USABLE_KINDS
     Config = WIMConfig
+
+    # -- outputs (railrec.analysis.Analyzer hooks; the code is in wim_report / wim_view)
+    from railrec.analyzers.wim_report import SCHEMA as report_schema  # noqa: E402
+    report_order = 30
+    catalog_columns = {
+        "vehicle_count": CatalogColumn("INTEGER", 1, None, "vehicles of the train"),
+        "total_mass_t": CatalogColumn("REAL", 1, None, "train mass (t)"),
+        "max_wheel_load_kN": CatalogColumn("REAL", 1, None, "largest wheel load (kN)"),
+    }
+
+    @classmethod
+    def report_lines(cls, section: Mapping[str, Any]) -> list[str]:
+        from railrec.analyzers.wim_report import report_lines
+
+        return report_lines(cls.name, section)
+
+    @classmethod
+    def catalog_values(cls, summary: Mapping[str, Any]) -> dict[str, Any]:
+        from railrec.analyzers.wim_report import catalog_values
+
+        return catalog_values(summary)
+
+    @classmethod
+    def viewer_panels(cls, panel: Any, estimates: Mapping[str, Any]) -> list[Any]:
+        from railrec.analyzers.wim_view import viewer_panels  # rerun only when viewing
+
+        return viewer_panels(panel, estimates)
 
     def __init__(self, config: WIMConfig | None = None, **overrides: Any):
         super().__init__(config, **overrides)

@@ -71,6 +71,9 @@ class CatalogColumn:
     priority: int = 0
     source_column: str | None = None
     doc: str = ""
+    #: take the value from the analyzer that won this other column (e.g. a direction that
+    #: belongs to the chosen speed); when that column has no value, ``priority`` decides
+    follows: str | None = None
 
 
 @dataclass(frozen=True)
@@ -149,6 +152,24 @@ class Analyzer:
     def warm_up(cls) -> None:
         """Load or compile what the first passage would otherwise pay for (batch workers call
         it once before their first passage). Must not change any estimate."""
+
+    #: position of this analyzer's section in the text report (lower first; ties by name)
+    report_order: ClassVar[int] = 1000
+
+    @classmethod
+    def compile_pending(cls) -> list[str]:
+        """What the first run of this analyzer in this environment will compile (e.g. numba
+        kernels not yet in their cache), for a one-line notice; [] when nothing is pending."""
+        return []
+
+    @classmethod
+    def viewer_hints(cls, estimates: Mapping[str, Any]) -> dict[str, Any]:
+        """What the viewer's signal plots may use from this analyzer's stored estimates:
+        ``speed_mps`` (float: sizes the full-resolution windows), ``lowpass_hz`` (float: cut-off
+        of the filtered trace) and ``axle_times_s`` ({sensor id: array}: samples kept at full
+        resolution around them). A key several analyzers give is taken from the one with the
+        highest ``catalog_columns[key].priority``. ``estimates`` is {} when it has not run."""
+        return {}
 
     def config_dict(self) -> dict[str, Any]:
         """The full configuration as plain JSON-able values (cached per config object)."""

@@ -818,23 +818,31 @@ def _run_inprocess(pipe: "Pipeline", paths: Sequence[str], force: bool,
 def _preload_modules(names: list[str] | None) -> list[str]:
     """Modules the forkserver imports once, so that every worker starts with them loaded.
 
-    railrec's I/O and framework, numpy/scipy, numba (the simulator's and FDA's compiled
-    kernels), the module of every requested (None: installed) analyzer and, when FDA is
-    requested, :mod:`railrec._warm` (runs FDA's numba kernel once on a tiny dummy problem,
-    so that workers inherit the loaded machine code). A module that cannot be imported is
-    skipped by the forkserver.
+    railrec's I/O and framework, numpy/scipy, numba (analyzers' compiled kernels), the
+    module of every requested (None: installed) analyzer and, when one of them has a
+    :meth:`~railrec.analysis.Analyzer.warm_up`, :mod:`railrec._warm` (runs those warm-ups,
+    e.g. a numba kernel once on a tiny dummy problem, so that workers inherit the loaded
+    machine code; the analyzers to warm go to the forkserver in ``RAILREC_WARM_UP``). A module
+    that cannot be imported is skipped by the forkserver.
     """
-    from railrec.analysis import available
+    from railrec.analysis import Analyzer, available
+    from railrec.plugins import class_of
 
     mods = ["numpy", "scipy.fft", "scipy.signal", "scipy.linalg", "numba", "railrec.analysis",
             "railrec.mcapio", "railrec.batch"]
     eps = available()
     wanted = names if names is not None else list(eps)
+    warm = []
     for name in wanted:
         ep = eps.get(name)
         if ep is not None:
             mods.append(ep.value.split(":")[0].strip())
-    if "fda" in wanted and "fda" in eps:
+            cls = class_of(name)
+            if cls is not None and getattr(cls.warm_up, "__func__", None) is not \
+                    getattr(Analyzer.warm_up, "__func__", None):
+                warm.append(name)
+    if warm:
+        os.environ["RAILREC_WARM_UP"] = ",".join(warm)  # read by railrec._warm in the forkserver
         mods.append("railrec._warm")
     return list(dict.fromkeys(mods))
 

@@ -23,8 +23,11 @@ Tables
     vehicle_count, total_mass_t, max_wheel_load_kN, flags (JSON list),
     analyzers (JSON {name: version}), error (why the file is unreadable, else NULL),
     indexed_ns.
-    Headline values come from the best available analyzer: fda > tda for
-    speed, direction and axles; wim for masses and wheel loads.
+    Headline values come from the installed analyzers' ``catalog_columns`` and
+    ``catalog_values`` (railrec.analysis.CatalogColumn): per column the analyzer with the
+    highest priority that has a value; ``speed_source``/``axle_source`` name it. A column
+    an installed analyzer declares that is not listed here is added to the table (ALTER
+    TABLE ... ADD COLUMN, after ``indexed_ns``) when the catalog is opened for writing.
 ``estimates`` — scalar estimates of every analyzer version ever indexed:
     path, analyzer, version, config_digest, input_digest, created_ns, key, value,
     current (1 if the file holds this version now). Rows of older versions stay
@@ -161,8 +164,8 @@ def _summary(passage: Any, name: str) -> dict[str, Any]:
     return s if isinstance(s, dict) else {}
 
 
-def _max_wheel_load(wim: Mapping[str, Any]) -> float | None:
-    loads = wim.get("wheel_loads_kN")
+def _max_wheel_load(summary: Mapping[str, Any]) -> float | None:
+    loads = summary.get("wheel_loads_kN")
     vals: list[float] = []
     if isinstance(loads, Mapping):
         for side in loads.values():
@@ -209,22 +212,55 @@ def config_digest(config: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
+#: SQLite types a plugin column may have
+_COLUMN_TYPES = ("REAL", "INTEGER", "TEXT")
+
+
+def _typed(v: Any, sql_type: str) -> Any:
+    """A headline value as its column's type (None when it is not one)."""
+    if sql_type == "TEXT":
+        return None if v is None else str(v)
+    if _num(v) is None:
+        return None
+    return int(v) if sql_type == "INTEGER" else _num(v)
+
+
+def plugin_columns() -> dict[str, str]:
+    """Headline columns the installed analyzers declare that the core table does not have:
+    {column: SQLite type}, source columns included (TEXT), in analyzer then declaration
+    order."""
+    import re
+
+    from railrec.plugins import classes
+
+    out: dict[str, str] = {}
+    for name, cls in classes().items():
+        for col, spec in (cls.catalog_columns or {}).items():
+            for c, t in ((col, spec.type), (spec.source_column, "TEXT")):
+                if c is None or c in PASSAGE_COLUMNS or c in out:
+                    continue
+                if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]{0,62}", c) or t not in _COLUMN_TYPES:
+                    raise CatalogError(f"analyzer {name!r} declares catalog column {c!r} of "
+                                       f"type {t!r} (want an identifier and one of "
+                                       f"{', '.join(_COLUMN_TYPES)})")
+                out[c] = t
+    return out
+
+
+def _headline_types() -> dict[str, str]:
+    from railrec.plugins import catalog_columns
+
+    return {col: entries[0][1].type for col, entries in catalog_columns().items()}
+
+
 def passage_row(passage: Any, path: str, size: int, mtime_ns: int) -> dict[str, Any]:
-    """The ``passages`` row of a passage read without its signals (headline estimates)."""
-    fda, tda, wim = _summary(passage, "fda"), _summary(passage, "tda"), _summary(passage, "wim")
+    """The ``passages`` row of a passage read without its signals (headline estimates from
+    the installed analyzers' ``catalog_columns``; see :func:`railrec.plugins.headline`)."""
+    from railrec.plugins import catalog_columns, headline
 
-    def best(key: str) -> tuple[Any, str | None]:
-        for name, s in (("fda", fda), ("tda", tda)):
-            v = s.get(key)
-            if v is not None and _num(v) is not None:
-                return v, name
-        return None, None
-
-    speed, speed_src = best("speed_mps")
-    axles, axle_src = best("axle_count")
-    direction = fda.get("direction") if speed_src == "fda" else tda.get("direction")
-    vehicles = fda.get("vehicles") if isinstance(fda.get("vehicles"), list) else \
-        wim.get("vehicles") if isinstance(wim.get("vehicles"), list) else None
+    summaries = {name: _summary(passage, name) for name in passage.estimates}
+    values = headline(summaries)
+    types = _headline_types()
     start_ns = int(passage.info.get("start_time_ns", 0))
     info_start = passage.info.get("start_time")
     start_iso = info_start if isinstance(info_start, str) else \
@@ -236,19 +272,22 @@ def passage_row(passage: Any, path: str, size: int, mtime_ns: int) -> dict[str, 
     versions = {n: str(p.get("version", "")) for n, p in sorted(passage.provenance.items())}
     for n in passage.estimates:
         versions.setdefault(n, "")
-    return {
+    row = {
         "path": path, "size": size, "mtime_ns": mtime_ns, "station": passage.station.name,
         "source": passage.info.get("source"), "start_time": start_iso, "start_time_ns": start_ns,
         "duration_s": _num(duration), "sensors": json.dumps(sensors), "n_sensors": len(sensors),
-        "speed_mps": _num(speed), "speed_source": speed_src,
-        "direction": int(direction) if _num(direction) is not None else None,
-        "axle_count": int(axles) if _num(axles) is not None else None, "axle_source": axle_src,
-        "vehicle_count": len(vehicles) if vehicles is not None else None,
-        "total_mass_t": _num(wim.get("total_mass_t")),
-        "max_wheel_load_kN": _max_wheel_load(wim),
         "flags": json.dumps(_flags(passage)), "analyzers": json.dumps(versions, sort_keys=True),
         "error": None, "indexed_ns": time.time_ns(),
     }
+    for col in PASSAGE_COLUMNS:
+        row.setdefault(col, None)
+    for col, entries in catalog_columns().items():
+        v, src = values.get(col, (None, None))
+        row[col] = _typed(v, types[col])
+        for _, spec in entries:
+            if spec.source_column:
+                row[spec.source_column] = src if row[col] is not None else None
+    return {c: row[c] for c in (*PASSAGE_COLUMNS, *(k for k in row if k not in PASSAGE_COLUMNS))}
 
 
 def estimate_rows(passage: Any, path: str) -> list[tuple[Any, ...]]:
@@ -327,6 +366,10 @@ def connect(catalog: str | Path, *, readonly: bool = False) -> sqlite3.Connectio
         con = sqlite3.connect(catalog)
         _refuse_symlink(catalog)  # swapped in while SQLite opened it
         con.executescript(SCHEMA)
+        have = {r[1] for r in con.execute("PRAGMA table_info(passages)")}
+        for col, sql_type in plugin_columns().items():  # a new plugin's columns; old files too
+            if col not in have:
+                con.execute(f'ALTER TABLE passages ADD COLUMN "{col}" {sql_type}')
         con.execute("INSERT OR REPLACE INTO meta VALUES ('catalog_version', ?)",
                     (CATALOG_VERSION,))
         con.commit()
@@ -417,8 +460,9 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
                 con.executemany("UPDATE estimates SET current = 0 WHERE path = ?",
                                 [(p,) for p in gone])
                 report.removed = len(gone)
-        cols = ", ".join(PASSAGE_COLUMNS)
-        marks = ", ".join("?" for _ in PASSAGE_COLUMNS)
+        all_cols = (*PASSAGE_COLUMNS, *plugin_columns())
+        cols = ", ".join(f'"{c}"' for c in all_cols)
+        marks = ", ".join("?" for _ in all_cols)
         for i, p in enumerate(todo):
             size, mtime = files[p]
             try:
@@ -427,7 +471,7 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
                 est = estimate_rows(passage, p)
                 status = "indexed"
             except RailrecError as err:
-                row = {c: None for c in PASSAGE_COLUMNS}
+                row = {c: None for c in all_cols}
                 row.update(path=p, size=size, mtime_ns=mtime, error=str(err),
                            indexed_ns=time.time_ns())
                 est = []
@@ -435,7 +479,7 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
                 report.error_paths.append((p, str(err)))
                 status = "error"
             except Exception as err:  # noqa: BLE001 - one odd file must not stop the index
-                row = {c: None for c in PASSAGE_COLUMNS}
+                row = {c: None for c in all_cols}
                 row.update(path=p, size=size, mtime_ns=mtime,
                            error=f"{p}: {type(err).__name__}: {err}", indexed_ns=time.time_ns())
                 est = []
@@ -443,7 +487,7 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
                 report.error_paths.append((p, row["error"]))
                 status = "error"
             con.execute(f"INSERT OR REPLACE INTO passages ({cols}) VALUES ({marks})",
-                        [row[c] for c in PASSAGE_COLUMNS])
+                        [row.get(c) for c in all_cols])
             con.execute("UPDATE estimates SET current = 0 WHERE path = ?", (p,))
             con.executemany(
                 "INSERT OR REPLACE INTO estimates (path, analyzer, version, config_digest, "

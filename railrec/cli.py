@@ -166,34 +166,9 @@ def _printable_lines(text: str) -> str:
 
 
 def _format_report(rep: dict) -> str:
-    from railrec.report import wim_flag_help
+    from railrec.report import report_lines
 
-    lines = [f"{rep['file']}: {rep['duration_s']:.3f} s, sensors {', '.join(rep['sensors'])}"]
-    for name in ("tda", "fda"):
-        sec = rep.get(name)
-        if sec:
-            v = sec.get("speed_mps")
-            vs = "no train" if v is None else f"{v:.3f} m/s ({v * 3.6:.2f} km/h)"
-            lines.append(f"  {name}: speed {vs}, direction {sec.get('direction')}, "
-                         f"{sec.get('axle_count')} axles")
-    if rep.get("fda", {}).get("vehicles"):
-        lines.append("  vehicles: " + ", ".join(f"#{v['first_axle']}+{v['axle_count']}"
-                                               for v in rep["fda"]["vehicles"]))
-    wim = rep.get("wim")
-    if wim:
-        lines.append(f"  wim: total mass {_num(wim.get('total_mass_t'), 2)} t; axle loads "
-                     + ", ".join(f"{a:.1f}" for a in wim.get("axle_loads_kN", [])) + " kN")
-        for v in wim.get("vehicles", []):
-            cog = v.get("cog_m", {})
-            lines.append(f"    vehicle from axle {v['first_axle']}: {_num(v.get('mass_t'), 2)} t, "
-                         f"CoG x={_num(cog.get('x'), 3)} m y={_num(cog.get('y'), 3)} m")
-        for f in dict.fromkeys(map(str, wim.get("flags") or [])):
-            lines.append(f"    flag {f}: {wim_flag_help(f)}")
-    for name in sorted(set(rep) - {"file", "duration_s", "sensors", "tda", "fda", "wim"}):
-        lines.append(f"  {name}: {json.dumps(rep[name])}")
-    if not set(rep) - {"file", "duration_s", "sensors"}:
-        lines.append(f"  no estimates yet: run `railrec analyze {rep['file']}` first")
-    return "\n".join(lines)
+    return "\n".join(report_lines(rep))
 
 
 def _num(x, digits: int) -> str:

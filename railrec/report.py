@@ -34,9 +34,45 @@ def report(path: str | Path) -> dict[str, Any]:
 
 @lru_cache(maxsize=1)
 def report_schema() -> dict[str, Any]:
-    """The JSON Schema of the report (schemas/report.schema.json)."""
+    """The JSON Schema of the report: the core part (schemas/report.schema.json: file,
+    duration_s, sensors, the shared ``$defs``) with each installed analyzer's
+    ``report_schema`` fragment under ``properties[<name>]`` (an analyzer without one, or a
+    section of an analyzer that is not installed, is any object: ``additionalProperties``)."""
+    import copy
+
+    from railrec.plugins import classes
+
     text = resources.files("railrec.schemas").joinpath("report.schema.json").read_text()
-    return json.loads(text)
+    schema = json.loads(text)
+    props = schema.setdefault("properties", {})
+    for name, cls in classes().items():
+        if cls.report_schema is not None and name not in props:
+            props[name] = copy.deepcopy(dict(cls.report_schema))
+    return schema
+
+
+#: keys of the report that are not analyzer sections
+CORE_KEYS = ("file", "duration_s", "sensors")
+
+
+def report_lines(rep: dict[str, Any]) -> list[str]:
+    """The text report of one passage (``railrec report``): a header line, then each
+    analyzer's ``report_lines`` (indented; sections in ``report_order``, then by name)."""
+    from railrec.plugins import hooks_of
+
+    lines = [f"{rep['file']}: {rep['duration_s']:.3f} s, sensors {', '.join(rep['sensors'])}"]
+    names = [k for k in rep if k not in CORE_KEYS]
+    hooks = {n: hooks_of(n) for n in names}
+    for name in sorted(names, key=lambda n: (hooks[n].report_order, n)):
+        try:
+            body = hooks[name].report_lines(rep[name])
+        except Exception as err:  # noqa: BLE001 - one plugin's bug must not hide the others
+            body = [f"{name}: {json.dumps(rep[name])} (report_lines failed: "
+                    f"{type(err).__name__}: {err})"]
+        lines += [f"  {line}" for line in body]
+    if not names:
+        lines.append(f"  no estimates yet: run `railrec analyze {rep['file']}` first")
+    return lines
 
 
 def info(path: str | Path) -> dict[str, Any]:
@@ -91,26 +127,6 @@ def _import_info(p: Passage) -> dict[str, Any]:
         if key in p.info:
             out[key] = p.info[key]
     return out
-#: one-line explanations of the WIM flags for the text report (docs/wim.md has the details)
-WIM_FLAG_HELP = {
-    "unbalance": "an axle's left/right wheel loads differ by more than unbalance_limit",
-    "vehicle_unbalance": "a vehicle's left/right loads differ by more than unbalance_limit",
-    "axle_overload": "an axle load exceeds axle_load_limit_kN",
-    "bogie_ratio": "a vehicle's front/rear load ratio is outside bogie_ratio_limit",
-    "ill_conditioned": "the axles are too close for these sensors to separate their loads "
-                       "(condition number above condition_limit); wheel loads are uncertain",
-    "poor_fit": "the modelled response of the estimated loads misses the measured signals "
-                "(relative rms residual above residual_limit): check speed/axle detection and "
-                "the site's calibration before trusting the loads",
-    "basis_mismatch": "the response model does not describe this site: run `railrec calibrate`",
-}
-
-
-def wim_flag_help(code: Any) -> str:
-    """One-line explanation of a WIM flag code for people (docs/wim.md has the details)."""
-    return WIM_FLAG_HELP.get(str(code), "see docs/wim.md")
-
-
 def _rates(r: Any) -> str:
     """Sample rate(s) for people: 999.9999999999999 -> 1000 (the JSON keeps the exact value)."""
     return ", ".join(f"{x:.9g}" for x in r) if isinstance(r, list) else f"{r:.9g}"
