@@ -1,28 +1,23 @@
 """Export passages and their estimates to a rerun recording (.rrd) for visual review.
 
 One recording holds any number of passages, each under its own entity path
-``/<name>`` (``name`` from the file stem, made unique)::
+``/<name>`` (``name`` from the file stem, made unique). The core logs::
 
     /<name>/signals/x_<pos>m/<rail>/<sensor>_<unit>/raw          Scalars on timeline "time" (s)
-    /<name>/signals/x_<pos>m/<rail>/<sensor>_<unit>/filtered     low-pass (TDA cut-off, Tab. 2.1)
-    /<name>/signals/x_<pos>m/<rail>/<sensor>_<unit>/axles_fda    SeriesPoints at estimated crossings
+    /<name>/signals/x_<pos>m/<rail>/<sensor>_<unit>/filtered     low-pass (cut-off: an
+                                              analyzer's ``lowpass_hz`` hint, else Tab. 2.1)
     /<name>/signals/x_<pos>m/<rail>/<sensor>_<unit>/axles_truth  SeriesPoints at true crossings
-    /<name>/fda/spectrogram/<sensor>/db       SegmentationImage of dB levels (colours, labels from
-                                              the AnnotationContext on .../spectrogram),
-                                              Transform3D to scene (time ms, -frequency Hz)
-    /<name>/fda/max_psd_db/<sensor>           max-PSD curve on "time"; .../threshold: the cut-off
-    /<name>/fda/axles                         TextLog, one line per axle at its crossing time
-    /<name>/tda/autocorr, /<name>/tda/xcorr/<a>-<b>   BarCharts over lag (s) + picked peaks
-    /<name>/wim/wheel_loads_kN/<rail>[_truth], /<name>/wim/axle_loads_kN[_truth],
-    /<name>/wim/vehicle_mass_t[_truth]        BarCharts over axle / vehicle number
-    /<name>/wim/top_view/vehicle_<i>          top-view sketch with wheel loads and CoG
     /<name>/log                               TextLog of results and flags
     /<name>/report                            TextDocument (markdown) of summaries and truth
+
+and every installed analyzer adds its own entities and blueprint views through
+:meth:`railrec.analysis.Analyzer.viewer_panels` with a :class:`PanelContext` (the built-in
+analyzers' panels are described in ``analyzers/*_view.py``).
 
 Station, passage info and provenance are recording properties
 (``/__properties/<name>/...``) and static ``AnyValues`` on ``/<name>``. The
 default blueprint is saved in the file: one tab per passage, signal plots on
-top, spectrograms and results below.
+top; below them the analyzers' columns side by side and the results tabs.
 
 Long records are decimated for display (min/max per bucket, so peaks stay),
 keeping full resolution in a window around every detected axle.
@@ -55,8 +50,9 @@ DISPLAY_UNIT: dict[str, tuple[str, float]] = {
     "fbg": ("pm", 1e12),
 }
 
-#: thesis Tab. 2.1: speed (m/s) -> low-pass cut-off (Hz) used by TDA
-TDA_CUTOFF_TABLE = np.array(
+#: thesis Tab. 2.1: speed (m/s) -> low-pass cut-off (Hz) of the filtered trace (when no
+#: analyzer gives a ``lowpass_hz`` hint)
+LOWPASS_CUTOFF_TABLE = np.array(
     [[2, 27], [10, 35], [20, 45], [30, 55], [40, 65], [50, 75], [60, 85], [70, 95], [80, 105]],
     dtype=float,
 )
@@ -167,9 +163,10 @@ def window_mask(times_s: np.ndarray, centres_s: Iterable[float], half_width_s: f
     return np.cumsum(delta[:-1]) > 0
 
 
-def tda_cutoff_hz(speed_mps: float) -> float:
+def lowpass_cutoff_hz(speed_mps: float) -> float:
     """Low-pass cut-off in Hz for a speed in m/s (thesis Tab. 2.1, linear, clamped)."""
-    return float(np.interp(abs(speed_mps), TDA_CUTOFF_TABLE[:, 0], TDA_CUTOFF_TABLE[:, 1]))
+    return float(np.interp(abs(speed_mps), LOWPASS_CUTOFF_TABLE[:, 0],
+                           LOWPASS_CUTOFF_TABLE[:, 1]))
 
 
 @dataclass(frozen=True)
@@ -208,7 +205,7 @@ def spectrogram_db(
     max_columns: int = 2000,
     floor_db: float = -80.0,
 ) -> Spectrogram:
-    """Spectrogram of a normalised signal (Taylor window, as FDA), in dB re its maximum.
+    """Spectrogram of a normalised signal (Taylor window), in dB re its maximum.
 
     Parameters
     ----------
@@ -338,18 +335,6 @@ def _group_entity(root: str, position_m: float) -> str:
     return f"{root}/signals/x_{position_m:.2f}m"
 
 
-def _speed_of(p: Passage) -> float | None:
-    for name in ("fda", "tda"):
-        est = p.estimates.get(name, {})
-        v = est.get("speed_mps")
-        if v is None and isinstance(est.get("summary"), Mapping):
-            v = est["summary"].get("speed_mps")
-        a = _finite(v)
-        if a is not None and a != 0:
-            return a
-    return None
-
-
 def _finite(v: Any) -> float | None:
     """First value of a scalar/array estimate as float, or None if missing, empty or not finite."""
     if v is None:
@@ -361,12 +346,165 @@ def _finite(v: Any) -> float | None:
     return float(a[0]) if a.size and np.isfinite(a[0]) else None
 
 
-def _axle_times(p: Passage, sensor_id: str) -> np.ndarray | None:
-    fda = p.estimates.get("fda", {})
-    v = fda.get(f"axle_times_s/{sensor_id}")
-    if v is None and isinstance(fda.get("summary"), Mapping):
-        v = (fda["summary"].get("axle_times_s") or {}).get(sensor_id)
-    return None if v is None else _arr(v)
+@dataclass
+class SignalView:
+    """A signal as the recording shows it (what panels draw on top of).
+
+    Attributes
+    ----------
+    signal : Signal — the passage's signal (``.sensor``, ``.fs``, ``.samples`` in SI units)
+    entity : str — its entity path; ``<entity>/raw`` and ``<entity>/filtered`` are the core's,
+        panels add markers as further children (e.g. ``<entity>/axles_<analyzer>``)
+    t : numpy.ndarray — sample times in s from the passage's first sample (timeline "time")
+    x : numpy.ndarray — samples in the display unit (every sample, not decimated)
+    unit : str — the display unit (``DISPLAY_UNIT``)
+    """
+
+    signal: Signal
+    entity: str
+    t: np.ndarray
+    x: np.ndarray
+    unit: str
+
+    @property
+    def sensor(self) -> Any:
+        return self.signal.sensor
+
+
+@dataclass(frozen=True)
+class ViewOptions:
+    """The export options a panel may follow (see :func:`export`)."""
+
+    spectrogram: bool = True
+    max_points: int = 10_000
+    spectrogram_options: Mapping[str, Any] = field(default_factory=dict)
+
+
+class PanelContext:
+    """What an analyzer's :meth:`~railrec.analysis.Analyzer.viewer_panels` gets for one passage.
+
+    Logging (entity paths are absolute; put yours under ``f"{panel.root}/<analyzer>/..."``):
+    :meth:`scalars` (a series on the "time" timeline), :meth:`static` (static archetypes),
+    :meth:`bars` (a static bar chart), :meth:`text_log` (a text log on "time"),
+    :meth:`log_line` (a line of the passage's ``/log``), :meth:`log_summary`,
+    :meth:`spectrogram` (a signal's spectrogram image with axis labels).
+
+    Layout: ``viewer_panels`` returns the columns it adds to the passage's "analysis" row
+    (rerun blueprint views or containers; :meth:`column` sets a column's width share, default
+    2); :meth:`result` adds a view to the "results" tabs (after the report and the log).
+    Analyzers are called in name order, every installed one for every passage (``estimates``
+    is {} when it has not run: a panel may still show something, or return []).
+
+    Attributes: ``rr`` and ``rrb`` (the ``rerun`` and ``rerun.blueprint`` modules), ``root``
+    (the passage's entity path), ``title``, ``passage``, ``truth`` (the simulator's ground
+    truth, {} without), ``t_ref`` (ns of the first sample: time 0 of the timeline),
+    ``signals`` (:class:`SignalView` per signal, in passage order), ``options``
+    (:class:`ViewOptions`), colours ``EST_COLOR``, ``TRUTH_COLOR``, ``RAIL_COLOR``.
+    """
+
+    EST_COLOR = _EST_COLOR
+    TRUTH_COLOR = _TRUTH_COLOR
+    RAIL_COLOR = _RAIL_COLOR
+
+    def __init__(self, exporter: "_Exporter", passage: Passage, root: str, title: str,
+                 t_ref: int):
+        import rerun.blueprint as rrb
+
+        self._exp = exporter
+        self.rr = exporter.rr
+        self.rrb = rrb
+        self.root = root
+        self.title = title
+        self.passage = passage
+        self.truth: Mapping[str, Any] = passage.truth or {}
+        self.t_ref = int(t_ref)
+        self.signals: list[SignalView] = []
+        self.options = ViewOptions(exporter.spectrogram, exporter.max_points,
+                                   dict(exporter.spec_kwargs))
+        self._shares: dict[int, float] = {}
+        self._results: list[Any] = []
+        self._late: list[tuple[float, str, str]] = []
+
+    # -- logging ---------------------------------------------------------------
+    def scalars(self, entity: str, t_s: np.ndarray, values: np.ndarray) -> None:
+        """A series of scalars on the "time" timeline (t in s from the first sample)."""
+        self._exp.scalars(entity, t_s, values)
+
+    def static(self, entity: str, *archetypes: Any) -> None:
+        """Static archetypes (styles, bar charts, images, text) at ``entity``."""
+        self._exp.static(entity, *archetypes)
+
+    def bars(self, entity: str, values: np.ndarray, x: np.ndarray, width: float,
+             color: tuple) -> None:
+        """A static bar chart: ``values`` at abscissae ``x``, bars ``width`` wide."""
+        self._exp.static(entity, self.rr.BarChart(values, abscissa=x,
+                                                  widths=np.full(len(values), width),
+                                                  color=color))
+
+    def text_log(self, entity: str, t_s: Sequence[float], lines: Sequence[str],
+                 level: str = "INFO") -> None:
+        """A text log at ``entity``: ``lines[i]`` at time ``t_s[i]`` (s)."""
+        rr = self.rr
+        self._exp.rec.send_columns(
+            entity, indexes=[rr.TimeColumn("time", duration=np.asarray(t_s, float))],
+            columns=rr.TextLog.columns(text=list(lines), level=[level] * len(lines)))
+
+    def log_line(self, msg: str, level: str = "INFO", t: float = 0.0,
+                 after_panels: bool = False) -> None:
+        """A line of the passage's results log (``<root>/log``). Lines come in the order of
+        the calls; ``after_panels`` lines follow those of every panel (summaries)."""
+        (self._late if after_panels else self._exp._log).append((t, msg, level))
+
+    def log_summary(self, label: str, summary: Mapping[str, Any],
+                    keys: Sequence[str] = ("speed_mps", "direction", "axle_count",
+                                           "total_mass_t")) -> None:
+        """``LABEL: key value, ...`` of the headline keys a summary has (after the panels)."""
+        parts = [f"{k} {summary[k]:.4g}" if isinstance(summary[k], float) else f"{k} {summary[k]}"
+                 for k in keys if k in summary]
+        if parts:
+            self.log_line(f"{label}: " + ", ".join(parts), after_panels=True)
+
+    def spectrogram(self, entity: str, sv: SignalView,
+                    marks_s: np.ndarray | None = None) -> tuple[tuple[float, float],
+                                                                tuple[float, float]]:
+        """Log the spectrogram image of a signal at ``<entity>/db`` with axis labels
+        (``<entity>/axis``) and, at the times ``marks_s``, vertical lines (``<entity>/axles``);
+        return its scene extent ((x0, x1), (y0, y1)) for the view's visual bounds. The dB
+        levels are class ids: log :meth:`db_annotation` at a parent of ``entity``."""
+        return self._exp._spectrogram(entity, sv.signal, sv.x, float(sv.t[0]), marks_s)
+
+    def db_annotation(self) -> Any:
+        """The AnnotationContext colouring and labelling the spectrogram's dB class ids."""
+        return _db_annotation(self.rr)
+
+    # -- helpers -----------------------------------------------------------------
+    def signal(self, sensor_id: str) -> SignalView | None:
+        """The :class:`SignalView` of a sensor (None: the passage has no such signal)."""
+        return next((sv for sv in self.signals if sv.sensor.id == sensor_id), None)
+
+    def decimated(self, values: np.ndarray) -> np.ndarray:
+        """Indices of ``values`` kept for display (min/max within the point budget)."""
+        return minmax_indices(values, auto_decimation(len(values), self.options.max_points))
+
+    @staticmethod
+    def flag_lines(flags: Any) -> list[str]:
+        """One line per raised flag: ``{"code", "message"}`` records, strings, {name: value}."""
+        return _flag_lines(flags)
+
+    @staticmethod
+    def safe(name: str) -> str:
+        """``name`` as one entity path part (other characters become ``_``)."""
+        return _safe(name)
+
+    # -- layout ------------------------------------------------------------------
+    def column(self, view: Any, share: float = 2.0) -> Any:
+        """Mark ``view`` (returned by ``viewer_panels``) as a column of width ``share``."""
+        self._shares[id(view)] = float(share)
+        return view
+
+    def result(self, view: Any) -> None:
+        """Add ``view`` to the passage's "results" tabs."""
+        self._results.append(view)
 
 
 class _Exporter:
@@ -410,44 +548,38 @@ class _Exporter:
     # -- one passage ---------------------------------------------------------
     def passage(self, p: Passage, root: str, title: str) -> dict[str, Any]:
         """Log one passage under ``root``; returns the layout facts for the blueprint."""
+        from railrec.plugins import classes, viewer_hints
+
         rr = self.rr
         t_ref = min(s.t0_ns for s in p.signals) if p.signals else p.start_time_ns
-        layout: dict[str, Any] = {
-            "root": root,
-            "title": title,
-            "groups": [],
-            "spectrograms": [],
-            "fda_curves": False,
-            "axle_log": False,
-            "tda": [],
-            "wim_bars": [],
-            "top_view": False,
-        }
-        speed = _speed_of(p)
+        layout: dict[str, Any] = {"root": root, "title": title, "groups": [], "columns": [],
+                                  "results": []}
+        hints = viewer_hints(p.estimates)
+        speed = _finite(hints.get("speed_mps"))
+        speed = speed if speed else None
         half = self.axle_window_s
         if half is None:
             half = float(np.clip(0.6 / abs(speed), 0.005, 0.1)) if speed else 0.05
-        tda_est = p.estimates.get("tda", {})
-        tda_cut = _finite(tda_est.get("cutoff_hz"))
-        if tda_cut is not None and tda_cut > 0:
-            cutoff = tda_cut  # the cut-off TDA used
+        cut = _finite(hints.get("lowpass_hz"))
+        if cut is not None and cut > 0:
+            cutoff = cut  # the cut-off the analyzer used
         else:
-            cutoff = tda_cutoff_hz(speed if speed else (p.truth or {}).get("speed_mps", 20.0))
-        tda_ref = tda_est.get("reference") if isinstance(tda_est.get("reference"), str) else None
+            cutoff = lowpass_cutoff_hz(speed if speed else (p.truth or {}).get("speed_mps", 20.0))
+        axle_hint = hints.get("axle_times_s") or {}
 
         self._metadata(p, root, title, t_ref)
+        panel = PanelContext(self, p, root, title, t_ref)
         truth = p.truth or {}
         truth_times = truth.get("axle_times_s") or {}
         groups: dict[float, str] = {}
-        if self.spectrogram:
-            self.static(f"{root}/fda/spectrogram", _db_annotation(rr))
         for sig in p.signals:
             unit, factor = DISPLAY_UNIT[sig.sensor.kind]
             ent = _signal_entity(root, sig)
             groups.setdefault(sig.sensor.position_m, _group_entity(root, sig.sensor.position_m))
             t = (sig.t0_ns - t_ref) / 1e9 + sig.times()
             x = sig.samples * factor
-            est_t = _axle_times(p, sig.sensor.id)
+            est_t = axle_hint.get(sig.sensor.id)
+            est_t = None if est_t is None else _arr(est_t)
             if self.decimate == "auto":
                 q = auto_decimation(len(x), self.max_points)
             else:
@@ -492,30 +624,6 @@ class _Exporter:
                     ),
                 )
                 self.scalars(f"{ent}/filtered", t[fidx], xf[fidx])
-            if est_t is not None and est_t.size:
-                self.static(
-                    f"{ent}/axles_fda",
-                    rr.SeriesPoints(
-                        colors=[_EST_COLOR],
-                        markers=["cross"],
-                        marker_sizes=[6.0],
-                        names=[f"{sig.sensor.id} FDA axles"],
-                    ),
-                )
-                self.scalars(f"{ent}/axles_fda", est_t, np.interp(est_t, t, x))
-            if tda_ref == sig.sensor.id and tda_est.get("axle_times_s") is not None:
-                ta = _arr(tda_est["axle_times_s"])
-                if ta.size:
-                    self.static(
-                        f"{ent}/axles_tda",
-                        rr.SeriesPoints(
-                            colors=[(148, 103, 189)],
-                            markers=["diamond"],
-                            marker_sizes=[5.0],
-                            names=[f"{sig.sensor.id} TDA axles"],
-                        ),
-                    )
-                    self.scalars(f"{ent}/axles_tda", ta, np.interp(ta, t, x))
             tt = truth_times.get(sig.sensor.id)
             if tt is not None and len(tt):
                 tt = _arr(tt)
@@ -529,26 +637,28 @@ class _Exporter:
                     ),
                 )
                 self.scalars(f"{ent}/axles_truth", tt, np.interp(tt, t, x))
-            if self.spectrogram and len(x) >= 16:
-                ext = self._spectrogram(root, sig, x, t[0], est_t)
-                layout["spectrograms"].append(sig.sensor.id)
-                layout.setdefault("spectrogram_extents", []).append(ext)
+            panel.signals.append(SignalView(sig, ent, t, x, unit))
         layout["groups"] = [(pos, ent) for pos, ent in sorted(groups.items())]
-        self._fda(p, root, layout, truth)
-        self._tda(p, root, layout, truth)
-        self._wim(p, root, layout, truth)
-        self._report(p, root, title)
+        for name, cls in classes().items():
+            try:
+                views = cls.viewer_panels(panel, p.estimates.get(name) or {}) or []
+            except Exception as err:  # noqa: BLE001 - one plugin's bug must not stop the review
+                logger.warning("%s: the viewer panel of analyzer %r failed: %s: %s", title, name,
+                               type(err).__name__, err)
+                continue
+            layout["columns"] += [(v, panel._shares.get(id(v), 2.0)) for v in views]
+        layout["results"] = list(panel._results)
+        self._report(p, root, title, panel._late)
         self.flush_log(root)
         return layout
 
     def _spectrogram(
-        self, root: str, sig: Signal, x: np.ndarray, t0: float, axle_t: np.ndarray | None
+        self, ent: str, sig: Signal, x: np.ndarray, t0: float, axle_t: np.ndarray | None
     ) -> tuple[tuple[float, float], tuple[float, float]]:
         """Log the spectrogram image of one signal with axis labels; return its scene extent
         ((x0, x1), (y0, y1)) including the labels, for the view's visual bounds."""
         rr = self.rr
         sp = spectrogram_db(x, sig.fs, **self.spec_kwargs)
-        ent = f"{root}/fda/spectrogram/{sig.sensor.id}"
         dt, df = sp.dt_s, sp.df_hz
         # image row 0 = highest frequency; scene units: x = time in ms, y = -frequency in Hz.
         # One byte per pixel: dB level as class id, coloured and labelled by the annotation context.
@@ -614,142 +724,6 @@ class _Exporter:
         return ((t_left - 1.1 * pad, t_right + pad / 4), (-(f_top + df / 2) - 0.05 * f_top,
                                                           0.12 * f_top))
 
-    def _fda(self, p: Passage, root: str, layout: dict, truth: Mapping) -> None:
-        rr = self.rr
-        fda = p.estimates.get("fda")
-        if not fda:
-            return
-        summ = fda.get("summary") if isinstance(fda.get("summary"), Mapping) else {}
-        tmin, tmax = np.inf, -np.inf
-        curves = [
-            (k, f"max_psd_t_s/{k.split('/', 1)[1]}", k.split("/", 1)[1])
-            for k in fda
-            if k.startswith("max_psd_db/")
-        ]
-        curves.append(("combined_psd_db", "combined_psd_t_s", "all_sensors"))
-        for key, tk, sid in curves:
-            if key in fda and tk in fda:
-                tt, vv = _arr(fda[tk]), _arr(fda[key])
-                if tt.size != vv.size or tt.size == 0:
-                    logger.warning("fda: %s and %s differ in length; not shown", key, tk)
-                    continue
-                style = dict(widths=[2.5], colors=[_EST_COLOR]) if sid == "all_sensors" else {}
-                self.static(
-                    f"{root}/fda/max_psd_db/{sid}",
-                    rr.SeriesLines(names=[f"{sid} max PSD [dB]"], **style),
-                )
-                self.scalars(f"{root}/fda/max_psd_db/{sid}", tt, vv)
-                tmin, tmax = min(tmin, tt[0]), max(tmax, tt[-1])
-                layout["fda_curves"] = True
-        if layout["fda_curves"]:
-            thr = _finite(fda.get("threshold_db"))
-            thr = -24.0 if thr is None else thr
-            self.static(
-                f"{root}/fda/max_psd_db/threshold",
-                rr.SeriesLines(colors=[(0, 0, 0)], widths=[2.0], names=[f"threshold {thr:g} dB"]),
-            )
-            self.scalars(
-                f"{root}/fda/max_psd_db/threshold", np.array([tmin, tmax]), np.array([thr, thr])
-            )
-        # one text-log line per axle
-        times = [(_arr(fda[k]), k.split("/", 1)[1]) for k in fda if k.startswith("axle_times_s/")]
-        if not times and isinstance(summ.get("axle_times_s"), Mapping):
-            times = [(_arr(v), k) for k, v in summ["axle_times_s"].items()]
-        speed = fda.get("speed_mps", summ.get("speed_mps"))
-        axle_speeds = fda.get("axle_speeds_mps", summ.get("axle_speeds_mps"))
-        axle_speeds = None if axle_speeds is None else _arr(axle_speeds)
-        n = max((len(a) for a, _ in times), default=0)
-        if n:
-            tmat = np.full((len(times), n), np.nan)
-            for i, (a, _) in enumerate(times):
-                tmat[i, : len(a)] = a
-            tmean = np.nanmean(tmat, axis=0)
-            lines, when = [], []
-            tt_truth = truth.get("axle_times_s") or {}
-            for j in range(n):
-                v = axle_speeds[j] if axle_speeds is not None and j < len(axle_speeds) else speed
-                n_sens = int(np.sum(np.isfinite(tmat[:, j])))
-                msg = f"axle {j + 1}: t = {tmean[j]:.4f} s (mean of {n_sens} sensors)"
-                if _finite(v) is not None:
-                    msg += f", v = {_finite(v):.2f} m/s"
-                tj = [tt_truth[s][j] for _, s in times if s in tt_truth and j < len(tt_truth[s])]
-                if tj:
-                    msg += f"; truth t = {np.mean(tj):.4f} s"
-                lines.append(msg)
-                when.append(tmean[j])
-            order = np.argsort(when)
-            self.rec.send_columns(
-                f"{root}/fda/axles",
-                indexes=[rr.TimeColumn("time", duration=np.asarray(when)[order])],
-                columns=rr.TextLog.columns(
-                    text=[lines[i] for i in order], level=["INFO"] * len(lines)
-                ),
-            )
-            layout["axle_log"] = True
-
-    def _tda(self, p: Passage, root: str, layout: dict, truth: Mapping) -> None:
-        rr = self.rr
-        tda = p.estimates.get("tda")
-        if not tda:
-            return
-        curves: list[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]] = []
-        if "autocorr/lag_s" in tda and "autocorr/value" in tda:
-            pk = _arr(tda["peaks/lag_s"]) if "peaks/lag_s" in tda else None
-            curves.append(
-                ("autocorr", _arr(tda["autocorr/lag_s"]), _arr(tda["autocorr/value"]), pk)
-            )
-        for key in sorted(tda):
-            m = re.fullmatch(r"xcorr/(.+)/lag_s", key)
-            if m and f"xcorr/{m.group(1)}/value" in tda:
-                lag, val = _arr(tda[key]), _arr(tda[f"xcorr/{m.group(1)}/value"])
-                pk = lag[[int(np.argmax(val))]] if val.size else None
-                curves.append((f"xcorr/{_safe(m.group(1))}", lag, val, pk))
-        for name, lag, val, pk in curves:
-            if lag.size != val.size or lag.size < 2:
-                logger.warning("tda: %s lag and value differ in length; not shown", name)
-                continue
-            idx = minmax_indices(val, auto_decimation(len(val), self.max_points))
-            w = float(np.median(np.diff(lag)))
-            ent = f"{root}/tda/{name}"
-            self.static(
-                ent,
-                rr.BarChart(
-                    val[idx].astype(np.float32),
-                    abscissa=lag[idx].astype(np.float32),
-                    widths=np.full(len(idx), w, dtype=np.float32),
-                    color=(100, 100, 100),
-                ),
-            )
-            if pk is not None and pk.size:
-                self.static(
-                    f"{ent}/peaks",
-                    rr.BarChart(
-                        np.interp(pk, lag, val),
-                        abscissa=pk,
-                        widths=np.full(len(pk), 4 * w),
-                        color=_EST_COLOR,
-                    ),
-                )
-            layout["tda"].append(ent)
-        summ = tda.get("summary") if isinstance(tda.get("summary"), Mapping) else {}
-        speed = tda.get("speed_mps", summ.get("speed_mps"))
-        if speed is not None:
-            sp = _finite(speed)
-            msg = f"TDA: speed {sp:.3f} m/s" if sp is not None else "TDA: no speed"
-            for k, label in (("direction", "direction"), ("axle_count", "axles")):
-                v = _finite(tda.get(k, summ.get(k)))
-                if v is not None:
-                    msg += f", {label} {int(v):+d}" if k == "direction" else f", {label} {int(v)}"
-            if "pair_speeds_mps" in tda:
-                msg += (
-                    " (pairs: "
-                    + ", ".join(f"{v:.2f}" for v in _arr(tda["pair_speeds_mps"]))
-                    + " m/s)"
-                )
-            if truth.get("speed_mps") is not None:
-                msg += f"; truth {float(truth['speed_mps']):.3f} m/s"
-            self.log_line(root, msg)
-
     def log_line(self, root: str, msg: str, level: str = "INFO", t: float = 0.0) -> None:
         self._log.append((t, msg, level))
 
@@ -763,191 +737,6 @@ class _Exporter:
                 columns=rr.TextLog.columns(text=list(text), level=list(level)),
             )
         self._log = []
-
-    def _bars(
-        self, ent: str, values: np.ndarray, x: np.ndarray, width: float, color: tuple
-    ) -> None:
-        self.static(
-            ent,
-            self.rr.BarChart(values, abscissa=x, widths=np.full(len(values), width), color=color),
-        )
-
-    def _wim(self, p: Passage, root: str, layout: dict, truth: Mapping) -> None:
-        wim = p.estimates.get("wim")
-        truth_loads = truth.get("static_wheel_loads_N") or {}
-        if not wim:
-            return
-        rails = [("left", -0.3, (31, 119, 180)), ("right", 0.1, (255, 127, 14))]
-        loads: dict[str, np.ndarray] = {}
-        for rail, off, color in rails:
-            key = f"wheel_loads_N/{rail}"
-            if key in wim:
-                v = _arr(wim[key]) / 1e3
-                loads[rail] = v
-                self._bars(
-                    f"{root}/wim/wheel_loads_kN/{rail}",
-                    v,
-                    np.arange(1, len(v) + 1) + off,
-                    0.18,
-                    color,
-                )
-            if rail in truth_loads:
-                v = _arr(truth_loads[rail]) / 1e3
-                self._bars(
-                    f"{root}/wim/wheel_loads_kN/{rail}_truth",
-                    v,
-                    np.arange(1, len(v) + 1) + off + 0.2,
-                    0.18,
-                    _TRUTH_COLOR,
-                )
-        if loads:
-            layout["wim_bars"].append(f"{root}/wim/wheel_loads_kN")
-        axle = wim.get("axle_loads_N")
-        if axle is None and len(loads) == 2 and len(loads["left"]) == len(loads["right"]):
-            axle = (loads["left"] + loads["right"]) * 1e3
-        if axle is not None:
-            a = _arr(axle) / 1e3
-            self._bars(
-                f"{root}/wim/axle_loads_kN/estimate",
-                a,
-                np.arange(1, len(a) + 1) - 0.2,
-                0.35,
-                _EST_COLOR,
-            )
-            if "left" in truth_loads and "right" in truth_loads:
-                ta = (_arr(truth_loads["left"]) + _arr(truth_loads["right"])) / 1e3
-                self._bars(
-                    f"{root}/wim/axle_loads_kN/truth",
-                    ta,
-                    np.arange(1, len(ta) + 1) + 0.2,
-                    0.35,
-                    _TRUTH_COLOR,
-                )
-            layout["wim_bars"].append(f"{root}/wim/axle_loads_kN")
-        vehicles = wim.get("vehicles")
-        if vehicles is None and isinstance(wim.get("summary"), Mapping):
-            vehicles = wim["summary"].get("vehicles")
-        truth_veh = truth.get("vehicles") or []
-        if vehicles:
-            mass = np.array([float(v.get("mass_t", np.nan)) for v in vehicles])
-            self._bars(
-                f"{root}/wim/vehicle_mass_t/estimate",
-                mass,
-                np.arange(1, len(mass) + 1) - 0.2,
-                0.35,
-                _EST_COLOR,
-            )
-            if truth_veh:
-                tm = np.array([float(v.get("mass_t", np.nan)) for v in truth_veh])
-                self._bars(
-                    f"{root}/wim/vehicle_mass_t/truth",
-                    tm,
-                    np.arange(1, len(tm) + 1) + 0.2,
-                    0.35,
-                    _TRUTH_COLOR,
-                )
-            layout["wim_bars"].append(f"{root}/wim/vehicle_mass_t")
-            self._top_view(p, root, vehicles, truth_veh, loads)
-            layout["top_view"] = True
-        flags = wim.get("flags")
-        if flags:
-            for msg in _flag_lines(flags):
-                self.log_line(root, f"WIM flag: {msg}", level="WARN")
-        cond = _finite(wim.get("condition_number"))
-        if cond is not None:
-            self.log_line(root, f"WIM: condition number {cond:.3g}")
-
-    def _top_view(
-        self,
-        p: Passage,
-        root: str,
-        vehicles: Sequence[Mapping],
-        truth_veh: Sequence[Mapping],
-        loads: Mapping[str, np.ndarray],
-    ) -> None:
-        """Top view per vehicle: x along the vehicle in m (+ towards the first axle), up = left."""
-        rr = self.rr
-        fda = p.estimates.get("fda", {})
-        spacing = fda.get("axle_spacing_m")
-        if spacing is None and isinstance(fda.get("summary"), Mapping):
-            spacing = fda["summary"].get("axle_spacing_m")
-        truth_pos = (p.truth or {}).get("axle_positions_m")
-        if spacing is not None:
-            behind = np.concatenate([[0.0], np.cumsum(_arr(spacing))])
-        elif truth_pos is not None:
-            behind = _arr(truth_pos) - _arr(truth_pos)[0]
-        else:
-            behind = None
-        s = 1.5  # m between wheel contact points (SPEC default)
-        for i, v in enumerate(vehicles):
-            ent = f"{root}/wim/top_view/vehicle_{i + 1}"
-            first = int(v.get("first_axle", 1)) - 1
-            n = int(v.get("axle_count", 0))
-            if behind is not None and first + n <= len(behind) and n > 0:
-                d = behind[first : first + n] - behind[first]
-            else:
-                d = np.arange(n) * 2.0
-            length = float(d[-1]) if n else 0.0
-            ax_x = length / 2 - d  # from the midpoint, + towards the first axle
-            over = 1.5
-            self.static(
-                f"{ent}/body",
-                rr.Boxes2D(
-                    mins=[[-length / 2 - over, -1.6]],
-                    sizes=[[length + 2 * over, 3.2]],
-                    colors=[(150, 150, 150)],
-                    labels=[f"vehicle {i + 1}: {v.get('mass_t', float('nan')):.2f} t"],
-                ),
-            )
-            self.static(
-                f"{ent}/axles",
-                rr.LineStrips2D(
-                    [[[x, -s / 2], [x, s / 2]] for x in ax_x], colors=[(60, 60, 60)], radii=[0.04]
-                ),
-            )
-            wheels, labels, radii = [], [], []
-            for rail, ysign in (("left", 1.0), ("right", -1.0)):
-                if rail not in loads:
-                    continue
-                for j, x in enumerate(ax_x):
-                    k = first + j
-                    if k < len(loads[rail]):
-                        wheels.append(
-                            [x, -ysign * s / 2]
-                        )  # screen y down: left rail (+y) drawn on top
-                        labels.append(f"{loads[rail][k]:.1f} kN")
-                        radii.append(0.08 + 0.004 * abs(loads[rail][k]))
-            if wheels:
-                self.static(
-                    f"{ent}/wheels",
-                    rr.Points2D(wheels, radii=radii, labels=labels, colors=[(31, 119, 180)]),
-                )
-            cog = v.get("cog_m")
-            if isinstance(cog, Mapping):
-                cx, cy = float(cog.get("x", 0.0)), float(cog.get("y", 0.0))
-                self.static(
-                    f"{ent}/cog",
-                    rr.Points2D(
-                        [[cx, -cy]],
-                        radii=[0.25],
-                        colors=[_EST_COLOR],
-                        labels=[f"CoG x={cx:+.3f} m y={cy:+.3f} m"],
-                        draw_order=20.0,
-                    ),
-                )
-            if i < len(truth_veh) and isinstance(truth_veh[i].get("cog_m"), Mapping):
-                tc = truth_veh[i]["cog_m"]
-                tx, ty = float(tc.get("x", 0.0)), float(tc.get("y", 0.0))
-                self.static(
-                    f"{ent}/cog_truth",
-                    rr.Points2D(
-                        [[tx, -ty]],
-                        radii=[0.15],
-                        colors=[_TRUTH_COLOR],
-                        labels=[f"true CoG x={tx:+.3f} y={ty:+.3f}"],
-                        draw_order=21.0,
-                    ),
-                )
 
     def _metadata(self, p: Passage, root: str, title: str, t_ref: int) -> None:
         rr = self.rr
@@ -986,7 +775,8 @@ class _Exporter:
                     rr.AnyValues(**{f"provenance_{k}": v for k, v in kv.items()}),
                 )
 
-    def _report(self, p: Passage, root: str, title: str) -> None:
+    def _report(self, p: Passage, root: str, title: str,
+                late: Sequence[tuple[float, str, str]] = ()) -> None:
         rr = self.rr
         lines = [
             f"# {title}",
@@ -1015,16 +805,7 @@ class _Exporter:
             lines += ["## ground truth", "```json",
                       json.dumps(_for_people(_jsonable(p.truth)), indent=1), "```"]
         self.static(f"{root}/report", rr.TextDocument("\n".join(lines), media_type="text/markdown"))
-        for name in ("fda", "tda", "wim"):
-            summ = p.estimates.get(name, {}).get("summary")
-            if isinstance(summ, Mapping) and name != "tda":
-                parts = [
-                    f"{k} {summ[k]:.4g}" if isinstance(summ[k], float) else f"{k} {summ[k]}"
-                    for k in ("speed_mps", "direction", "axle_count", "total_mass_t")
-                    if k in summ
-                ]
-                if parts:
-                    self.log_line(root, f"{name.upper()}: " + ", ".join(parts))
+        self._log.extend(late)  # the panels' summary lines
         if p.truth and p.truth.get("speed_mps") is not None:
             self.log_line(
                 root,
@@ -1103,7 +884,8 @@ def _flag_lines(flags: Any) -> list[str]:
 
 def _blueprint(layouts: list[dict[str, Any]]) -> Any:
     """The default layout: one tab per passage; signals on top; below them, side by side, the
-    spectrogram (FDA), the WIM results (wheel loads, top view) and the text results.
+    analyzers' columns (in analyzer name order) and the results tabs (report, log, then the
+    analyzers' result views).
 
     The side panels (blueprint tree, selection, streams) start collapsed so that the first view
     shows the passage itself; the time panel keeps its play/scrub bar.
@@ -1118,54 +900,11 @@ def _blueprint(layouts: list[dict[str, Any]]) -> Any:
                 corner="RightTop"))
             for pos, ent in lay["groups"]
         ]
-        spec = [
-            rrb.Spatial2DView(
-                origin=f"{root}/fda/spectrogram/{sid}",
-                name=f"spectrogram {sid}: time →, frequency ↑ (Hz)",
-                visual_bounds=rrb.VisualBounds2D(x_range=ext[0], y_range=ext[1]),
-            )
-            for sid, ext in zip(lay["spectrograms"], lay.get("spectrogram_extents") or
-                                [(None, None)] * len(lay["spectrograms"]))
-        ]
-        fda_views = []
-        if spec:
-            fda_views.append(rrb.Tabs(*spec, name="spectrograms"))
-        if lay["fda_curves"]:
-            fda_views.append(
-                rrb.TimeSeriesView(origin=f"{root}/fda/max_psd_db", name="FDA max PSD [dB]",
-                                   plot_legend=rrb.PlotLegend(corner="RightTop"))
-            )
-        wim_views = [
-            rrb.BarChartView(origin=ent, name=_WIM_VIEW_NAMES.get(ent.rsplit("/", 1)[1],
-                                                                   "WIM " + ent.rsplit("/", 1)[1]),
-                             plot_legend=rrb.PlotLegend(visible=False))  # named in the title
-            for ent in lay["wim_bars"]
-        ]
-        if lay["top_view"]:
-            wim_views.append(
-                rrb.Spatial2DView(origin=f"{root}/wim/top_view",
-                                  name="WIM top view: wheel loads (kN) and CoG, x along track (m)")
-            )
         results = [rrb.TextDocumentView(origin=f"{root}/report", name="report")]
         results.append(rrb.TextLogView(origin=f"{root}/log", name="results"))
-        if lay["axle_log"]:
-            results.append(rrb.TextLogView(origin=f"{root}/fda/axles", name="FDA axles"))
-        results += [
-            rrb.BarChartView(origin=ent, name="TDA " + ent.rsplit("/tda/", 1)[1] + " (lag s)")
-            for ent in lay["tda"]
-        ]
-        below: list[Any] = []
-        shares: list[float] = []
-        if fda_views:
-            below.append(rrb.Vertical(*fda_views, row_shares=[3, 2][: len(fda_views)],
-                                      name="FDA"))
-            shares.append(3.0)
-        if wim_views:
-            # wheel loads first (the main WIM result), the rest as tabs beside it
-            first, rest = wim_views[0], wim_views[1:]
-            below.append(rrb.Vertical(first, *([rrb.Tabs(*rest, name="WIM more")] if rest
-                                               else []), name="WIM"))
-            shares.append(2.0)
+        results += lay["results"]
+        below: list[Any] = [view for view, _ in lay["columns"]]
+        shares: list[float] = [share for _, share in lay["columns"]]
         below.append(rrb.Tabs(*results, name="results"))
         shares.append(2.0)
         body = rrb.Vertical(
@@ -1180,13 +919,6 @@ def _blueprint(layouts: list[dict[str, Any]]) -> Any:
     return rrb.Blueprint(root_container, rrb.BlueprintPanel(state="collapsed"),
                          rrb.SelectionPanel(state="collapsed"),
                          rrb.TimePanel(state="collapsed"))
-
-
-_WIM_VIEW_NAMES = {
-    "wheel_loads_kN": "WIM wheel loads (kN) per axle: left, right, truth green",
-    "axle_loads_kN": "WIM axle loads (kN): estimate red, truth green",
-    "vehicle_mass_t": "WIM vehicle mass (t): estimate red, truth green",
-}
 
 
 def _free_space(directory: Path) -> str:
@@ -1227,7 +959,8 @@ def export(
         estimated axle crossing (default 0.6 m / speed, clipped to
         0.005–0.1 s; 0.05 s without a speed estimate)
     spectrogram : bool — compute and log a spectrogram per sensor
-    filtered : bool — log the low-pass filtered signal (TDA cut-off for the estimated speed)
+    filtered : bool — log the low-pass filtered signal (an analyzer's ``lowpass_hz`` hint, else
+        the thesis' Tab. 2.1 cut-off for the estimated speed)
     spectrogram_options : mapping or None — keyword arguments of :func:`spectrogram_db`
     application_id : str — rerun application id
 

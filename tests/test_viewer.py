@@ -27,7 +27,7 @@ from railrec.viewer import (
     minmax_indices,
     quantize_db,
     spectrogram_db,
-    tda_cutoff_hz,
+    lowpass_cutoff_hz as tda_cutoff_hz,  # renamed: the core viewer names no analyzer
     window_mask,
 )
 from tests.synthetic import synthetic_passage
