@@ -213,6 +213,12 @@ class WIM(Analyzer):
         return catalog_values(summary)
 
     @classmethod
+    def flag_help(cls, code: str) -> str | None:
+        from railrec.analyzers.wim_report import flag_help
+
+        return flag_help(code)
+
+    @classmethod
     def viewer_panels(cls, panel: Any, estimates: Mapping[str, Any]) -> list[Any]:
         from railrec.analyzers.wim_view import viewer_panels  # rerun only when viewing
 

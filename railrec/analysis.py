@@ -157,6 +157,12 @@ class Analyzer:
     report_order: ClassVar[int] = 1000
 
     @classmethod
+    def flag_help(cls, code: str) -> str | None:
+        """One line for people on a flag code of this analyzer's summary (``flags``); None:
+        no explanation (``railrec demo`` says "see the analyzer's documentation")."""
+        return None
+
+    @classmethod
     def compile_pending(cls) -> list[str]:
         """What the first run of this analyzer in this environment will compile (e.g. numba
         kernels not yet in their cache), for a one-line notice; [] when nothing is pending."""

@@ -186,8 +186,8 @@ def analyze_cmd(
     with_: Optional[str] = typer.Option(
         None, "--with", help="Comma-separated analyzers (default: all whose inputs are present)."),
     set_: Optional[List[str]] = typer.Option(
-        None, "--set", help="ANALYZER.PARAM=VALUE, e.g. fda.threshold_db=-24 (repeatable)."),
-    calibration: Optional[Path] = typer.Option(None, "--calibration", help="WIM calibration file."),
+        None, "--set", help="ANALYZER.PARAM=VALUE (repeatable; `railrec analyzers` lists the analyzers)."),
+    calibration: Optional[Path] = typer.Option(None, "--calibration", help="Site calibration file (for the analyzers with a calibration setting)."),
     force: bool = typer.Option(True, "--force/--skip-up-to-date",
                                help="Re-run even if the estimates are up to date (default)."),
 ) -> None:
@@ -215,19 +215,17 @@ def analyze_cmd(
 
 @contextlib.contextmanager
 def first_run_notice(pipe=None):
-    """Say so while numba compiles FDA's kernel on the very first analysis (~10-25 s, once).
+    """Say so while the analyzers of ``pipe`` compile their kernels on the very first analysis
+    (:meth:`~railrec.analysis.Analyzer.compile_pending`; numba: ~10-25 s, once).
 
-    A spinner on a terminal, one line on stderr otherwise; nothing when the compiled kernel is
-    in numba's cache (every later run) or FDA is not part of ``pipe``.
+    A spinner on a terminal, one line on stderr otherwise; nothing when nothing is pending
+    (compiled kernels in numba's cache: every later run).
     """
     todo: list[str] = []
-    if pipe is not None and "fda" in getattr(pipe, "order", ()):
-        try:
-            from railrec.analyzers.fda_kernels import kernels_to_compile
+    if pipe is not None and getattr(pipe, "order", ()):
+        from railrec.plugins import compile_pending
 
-            todo = kernels_to_compile()
-        except ImportError:
-            pass
+        todo = compile_pending(list(pipe.order))
     if not todo:
         yield
         return

@@ -16,12 +16,7 @@ from typing import Any, Callable
 
 from railrec.errors import RailrecError
 
-VALIDATION_DOC = "docs/validation/README.md"
-VALIDATION_SENTENCE = (
-    "Validation: in Monte Carlo campaigns over the thesis' layouts, speeds and noise levels the "
-    "TDA and FDA speed errors sit at the Cramer-Rao bound of the noise, the axle count was right "
-    "in all 1.44 million noisy passages and noise-free WIM wheel loads are within 0.01 % (more "
-    "with noise: docs/wim.md); the reports are in " + VALIDATION_DOC + ".")
+from railrec.builtin import VALIDATION_DOC, VALIDATION_SENTENCE  # noqa: F401 - re-exported
 
 
 def _samples_dir() -> Path | None:
@@ -60,15 +55,12 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
         passage = read_csv(samples / "site-a.csv", load_station(samples / "site-a.toml"))
     write_passage(passage, passage_path)
     pipe = Pipeline()
-    try:
-        from railrec.analyzers.fda_kernels import kernels_to_compile
+    from railrec.plugins import compile_pending
 
-        todo = kernels_to_compile() if "fda" in pipe.order else []
-        if todo:
-            echo(f"first run: numba is compiling {' and '.join(todo)} (once; cached for later "
-                 f"runs; 10-30 s) ...")
-    except ImportError:
-        pass
+    todo = compile_pending(list(pipe.order))
+    if todo:
+        echo(f"first run: numba is compiling {' and '.join(todo)} (once; cached for later "
+             f"runs; 10-30 s) ...")
     out = pipe.process(passage_path, force=True)
     if out.status == "failed":
         raise RailrecError(out.error or "analysis failed", passage_path)
@@ -108,32 +100,53 @@ def _pct(est: float, true: float) -> str:
     return f"{100 * (est / true - 1):+.2f} %" if true else "-"
 
 
+def _summaries(p: Any) -> dict[str, dict]:
+    return {n: e["summary"] for n, e in p.estimates.items()
+            if isinstance(e, dict) and isinstance(e.get("summary"), dict)}
+
+
+def _sources(p: Any, column: str) -> list[str]:
+    """Analyzers of the passage that declare the catalog column ``column``, best first."""
+    from railrec.plugins import catalog_columns
+
+    have = _summaries(p)
+    return [n for n, _ in catalog_columns().get(column, []) if n in have]
+
+
 def comparison_rows(p: Any) -> list[tuple[str, str, str, str]]:
-    """(quantity, truth, estimate, error) rows of an analyzed passage; no truth: truth '-'."""
+    """(quantity, truth, estimate, error) rows of an analyzed passage; no truth: truth '-'.
+
+    Which analyzer's summary gives a quantity is the catalog's choice (the installed
+    analyzers' ``catalog_columns``): every source of ``speed_mps``, the best source of
+    ``axle_count`` (and its ``axle_spacing_m``), of ``max_wheel_load_kN`` (its wheel loads
+    and vehicles)."""
     import numpy as np
 
+    from railrec.plugins import headline
+
     t = p.truth or {}
-    est = p.estimates
-    fda = (est.get("fda") or {}).get("summary") or {}
-    tda = (est.get("tda") or {}).get("summary") or {}
-    wim = (est.get("wim") or {}).get("summary") or {}
+    summ = _summaries(p)
+    best = headline(summ)
+    motion = summ.get((_sources(p, "axle_count") or [None])[0]) or {}
+    weigh = summ.get((_sources(p, "max_wheel_load_kN") or [None])[0]) or {}
     rows: list[tuple[str, str, str, str]] = []
 
     def row(q, true, val, err):
         rows.append((q, true, val, err))
 
     v_true = t.get("speed_mps")
-    for name, sec in (("FDA", fda), ("TDA", tda)):
+    for name in _sources(p, "speed_mps"):
+        sec = summ[name]
         v = sec.get("speed_mps")
         if sec:
-            row(f"speed ({name}), m/s", "-" if v_true is None else f"{v_true:.3f}",
+            row(f"speed ({name.upper()}), m/s", "-" if v_true is None else f"{v_true:.3f}",
                 "no train" if v is None else f"{v:.3f}",
                 _pct(v, v_true) if v is not None and v_true else "-")
-    n_true, n = t.get("axle_count"), fda.get("axle_count", tda.get("axle_count"))
+    n_true, n = t.get("axle_count"), best.get("axle_count", (None, None))[0]
     if n is not None:
         row("axles", "-" if n_true is None else str(n_true), str(n),
             "-" if n_true is None else ("exact" if n == n_true else f"{n - n_true:+d}"))
-    sp = fda.get("axle_spacing_m")
+    sp = motion.get("axle_spacing_m")
     if sp:
         pos = t.get("axle_positions_m")
         sp_true = list(np.diff(pos)) if pos is not None and len(pos) == len(sp) + 1 else None
@@ -141,7 +154,7 @@ def comparison_rows(p: Any) -> list[tuple[str, str, str, str]]:
             f"max {1e3 * max(abs(a - b) for a, b in zip(sp, sp_true)):.1f} mm"
         row("axle spacing, m", "-" if sp_true is None else " ".join(f"{x:.3f}" for x in sp_true),
             " ".join(f"{x:.3f}" for x in sp), err)
-    wl = wim.get("wheel_loads_kN") or {}
+    wl = weigh.get("wheel_loads_kN") or {}
     static = t.get("static_wheel_loads_N")
     for i, (L, R) in enumerate(zip(wl.get("left", []), wl.get("right", [])), start=1):
         if static is not None and i <= len(static["left"]):
@@ -151,9 +164,9 @@ def comparison_rows(p: Any) -> list[tuple[str, str, str, str]]:
         else:
             row(f"axle {i} wheel loads L / R, kN", "-", f"{L:.2f} / {R:.2f}", "-")
     tv = t.get("vehicles") or []
-    for j, v in enumerate(wim.get("vehicles") or [], start=1):
+    for j, v in enumerate(weigh.get("vehicles") or [], start=1):
         tj = tv[j - 1] if j <= len(tv) else None
-        tag = f"vehicle {j} " if len(wim["vehicles"]) > 1 else ""
+        tag = f"vehicle {j} " if len(weigh["vehicles"]) > 1 else ""
         m = v.get("mass_t")
         if m is not None:
             tm = tj.get("mass_t") if tj else None
@@ -169,11 +182,19 @@ def comparison_rows(p: Any) -> list[tuple[str, str, str, str]]:
 
 
 def flag_lines(p: Any) -> list[str]:
-    """One line per distinct WIM flag of a passage, with what it means."""
-    from railrec.report import wim_flag_help
+    """One line per distinct flag of each analyzer of a passage, with what it means."""
+    from railrec.plugins import hooks_of
 
-    flags = ((p.estimates.get("wim") or {}).get("summary") or {}).get("flags") or []
-    return [f"WIM flag {f}: {wim_flag_help(f)}" for f in dict.fromkeys(map(str, flags))]
+    out = []
+    for name, summ in sorted(_summaries(p).items()):
+        flags = summ.get("flags") or []
+        if not isinstance(flags, list):
+            continue
+        cls = hooks_of(name)
+        for f in dict.fromkeys(map(str, flags)):
+            why = cls.flag_help(f) or f"see the documentation of {name}"
+            out.append(f"{name.upper()} flag {f}: {why}")
+    return out
 
 
 def format_comparison(rows: list[tuple[str, str, str, str]]) -> str:
@@ -202,8 +223,16 @@ def write_overview_png(p: Any, path: Path) -> Path:
     from railrec.mcapio import atomic_output
 
     t0 = min(s.t0_ns for s in p.signals)
-    fda = p.estimates.get("fda") or {}
-    wim = (p.estimates.get("wim") or {}).get("summary") or {}
+    from railrec.plugins import classes, headline
+
+    axle_src, axle_times = None, {}
+    for name, cls in classes().items():  # the first analyzer that gives crossing times
+        hints = cls.viewer_hints(p.estimates.get(name) or {}) if name in p.estimates else {}
+        if hints.get("axle_times_s"):
+            axle_src, axle_times = name, hints["axle_times_s"]
+            break
+    weigh_src = (_sources(p, "max_wheel_load_kN") or [None])[0]
+    weigh = _summaries(p).get(weigh_src) or {}
     rails = [r for r in ("left", "right") if any(x.sensor.rail == r for x in p.signals)]
     fig = plt.figure(figsize=(12, 10), layout="constrained")
     gs = fig.add_gridspec(len(rails) + 1, 1, height_ratios=[2] * len(rails) + [2.2])
@@ -212,7 +241,7 @@ def write_overview_png(p: Any, path: Path) -> Path:
     ax2 = fig.add_subplot(gs[len(rails)])
     cmap = plt.get_cmap("tab10")
     unit = "kN" if all(x.sensor.kind == "load_cell" for x in p.signals) else "SI units"
-    v = (fda.get("summary") or {}).get("speed_mps")
+    v = headline(_summaries(p)).get("speed_mps", (None, None))[0]
     for ax, rail in zip(axes, rails):
         sig = [x for x in p.signals if x.sensor.rail == rail]
         for k, s in enumerate(sig):
@@ -220,13 +249,13 @@ def write_overview_png(p: Any, path: Path) -> Path:
             t = (s.t0_ns - t0) / 1e9 + s.times()
             ax.plot(t, s.samples * scale, lw=0.7, color=cmap(k % 10),
                     label=f"{s.id}, x={round(s.sensor.position_m, 3):g} m")
-            times = fda.get(f"axle_times_s/{s.id}")
+            times = axle_times.get(s.id)
             if times is not None:
                 for ta in np.asarray(times, float):
                     if np.isfinite(ta):
                         ax.axvline(ta, color=cmap(k % 10), lw=0.9, ls="--", alpha=0.9)
-        ref = next((np.asarray(fda[f"axle_times_s/{x.id}"], float) for x in sig
-                    if f"axle_times_s/{x.id}" in fda), None)
+        ref = next((np.asarray(axle_times[x.id], float) for x in sig if x.id in axle_times),
+                   None)
         if ref is not None:
             lo, hi = ax.get_ylim()
             ax.set_ylim(lo, hi + 0.15 * (hi - lo))
@@ -241,9 +270,10 @@ def write_overview_png(p: Any, path: Path) -> Path:
                   title_fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].set_title(f"station {p.station.name}: sensor signals; dashed lines: axle crossings "
-                      f"found by FDA" + (f" (speed {v:.2f} m/s)" if v else ""), fontsize=11)
+                      f"found by {str(axle_src).upper()}" + (f" (speed {v:.2f} m/s)" if v else ""),
+                      fontsize=11)
     axes[-1].set_xlabel("time from the first sample (s)")
-    wl = wim.get("wheel_loads_kN") or {}
+    wl = weigh.get("wheel_loads_kN") or {}
     left, right = np.asarray(wl.get("left", []), float), np.asarray(wl.get("right", []), float)
     static = (p.truth or {}).get("static_wheel_loads_N")
     n = len(left)
@@ -268,13 +298,13 @@ def write_overview_png(p: Any, path: Path) -> Path:
         ax2.set_xticks(x, [f"axle {i}" for i in x])
         ax2.set_ylim(0, 1.25 * max(left.max(), right.max()))
         ax2.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.005, 1.0), markerscale=0.4)
-        masses = ", ".join(f"{vv['mass_t']:.2f} t" for vv in wim.get("vehicles") or []
+        masses = ", ".join(f"{vv['mass_t']:.2f} t" for vv in weigh.get("vehicles") or []
                            if vv.get("mass_t") is not None)
-        ax2.set_title("wheel loads from WIM" + (f" (vehicle mass {masses})" if masses else "")
+        ax2.set_title(f"wheel loads from {str(weigh_src).upper()}" + (f" (vehicle mass {masses})" if masses else "")
                       + ("; black lines: truth, labels: estimate and its error"
                          if static is not None else ""), fontsize=11)
     else:
-        ax2.text(0.5, 0.5, "no wheel loads (WIM did not run)", ha="center", va="center",
+        ax2.text(0.5, 0.5, "no wheel loads (no analyzer gave them)", ha="center", va="center",
                  transform=ax2.transAxes)
     ax2.set_ylabel("wheel load (kN)")
     ax2.grid(axis="y", alpha=0.3)

@@ -31,9 +31,28 @@ def classes() -> dict[str, type[Analyzer]]:
     return _CLASSES
 
 
+_ONE: dict[str, type[Analyzer] | None] = {}
+
+
 def class_of(name: str) -> type[Analyzer] | None:
-    """The installed class of analyzer ``name`` (None: not installed or broken)."""
-    return classes().get(name)
+    """The installed class of analyzer ``name`` (None: not installed or broken); loads only
+    that plugin (and what it imports)."""
+    if _CLASSES is not None:
+        return _CLASSES.get(name)
+    if name not in _ONE:
+        try:
+            _ONE[name] = get_analyzer_class(name)
+        except AnalyzerError as err:
+            logger.debug("analyzer plugin left out: %s", err)
+            _ONE[name] = None
+    return _ONE[name]
+
+
+def _selected(names: list[str] | None) -> dict[str, type[Analyzer]]:
+    if names is None:
+        return classes()
+    out = {n: class_of(n) for n in sorted(set(names))}
+    return {n: c for n, c in out.items() if c is not None}
 
 
 def hooks_of(name: str) -> type[Analyzer]:
@@ -126,9 +145,7 @@ def viewer_hints(estimates: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
 def compile_pending(names: list[str] | None = None) -> list[str]:
     """What the first run of the analyzers ``names`` (None: all installed) will compile."""
     todo: list[str] = []
-    for name, cls in classes().items():
-        if names is not None and name not in names:
-            continue
+    for name, cls in _selected(names).items():
         try:
             todo += [t for t in cls.compile_pending() if t not in todo]
         except Exception as err:  # noqa: BLE001 - a notice only
@@ -142,9 +159,7 @@ def warm_up(names: list[str] | None = None) -> dict[str, float]:
     import time
 
     out: dict[str, float] = {}
-    for name, cls in classes().items():
-        if names is not None and name not in names:
-            continue
+    for name, cls in _selected(names).items():
         if getattr(cls.warm_up, "__func__", None) is getattr(Analyzer.warm_up, "__func__", None):
             continue
         t0 = time.perf_counter()

@@ -13,10 +13,10 @@ def batch(
     archive: List[Path] = typer.Argument(..., help="Archive directory (searched recursively for "
                                          "*.mcap) or passage files.", show_default=False),
     with_: Optional[str] = typer.Option(
-        None, "--with", help="Comma-separated analyzers, e.g. tda,fda,wim (default: all whose "
-        "inputs are present)."),
+        None, "--with", help="Comma-separated analyzers (`railrec analyzers` lists them; default: "
+        "all whose inputs are present)."),
     set_: Optional[List[str]] = typer.Option(
-        None, "--set", help="ANALYZER.PARAM=VALUE, e.g. fda.threshold_db=-24 (repeatable)."),
+        None, "--set", help="ANALYZER.PARAM=VALUE (repeatable; `railrec analyzers` lists the analyzers)."),
     jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes (>= 1)."),
     engine: str = typer.Option("local", "--engine", help="local (process pool) or dask."),
     scheduler: Optional[str] = typer.Option(
@@ -30,7 +30,7 @@ def batch(
     retry_failed: bool = typer.Option(
         False, "--retry-failed", help="Retry known-bad files (failed before and unchanged "
         "since; otherwise reported as failed without being opened again)."),
-    calibration: Optional[Path] = typer.Option(None, "--calibration", help="WIM calibration file."),
+    calibration: Optional[Path] = typer.Option(None, "--calibration", help="Site calibration file (for the analyzers with a calibration setting)."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
     progress: bool = typer.Option(True, "--progress/--no-progress",
                                   help="Progress bar on a terminal, plain lines otherwise."),

@@ -103,15 +103,26 @@ def export(
 @catalog_app.command("compare")
 def compare(
     catalog: Path = typer.Argument(..., help="Catalog file.", show_default=False),
-    analyzer: str = typer.Option("fda", "--analyzer", help="Analyzer name."),
+    analyzer: Optional[str] = typer.Option(
+        None, "--analyzer", help="Analyzer name (default: the best source of the catalog "
+        "column named --key, e.g. speed_mps)."),
     key: str = typer.Option("speed_mps", "--key", help="Summary value to compare."),
     old: str = typer.Option(..., "--old", help="Old analyzer version."),
     new: str = typer.Option(..., "--new", help="New analyzer version."),
     json_out: bool = typer.Option(False, "--json", help="Print rows as JSON."),
 ) -> None:
     """Old vs new value of one estimate per passage (two analyzer versions over an archive)."""
+    from railrec.catalog import CatalogError
     from railrec.catalog import compare as do_compare
 
+    if analyzer is None:
+        from railrec.plugins import catalog_columns
+
+        best = catalog_columns().get(key)
+        if not best:
+            raise CatalogError(f"--key {key} is not a headline column of an installed "
+                               "analyzer: give --analyzer", catalog)
+        analyzer = best[0][0]
     cols, rows = do_compare(catalog, analyzer, key, old, new)
     if json_out:
         typer.echo(_json_rows(cols, rows))

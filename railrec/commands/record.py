@@ -17,9 +17,9 @@ def record(
     station: Path = typer.Option(..., "--station", "-s", help="Station TOML file."),
     output: Path = typer.Option(..., "--output", "-o", help="Archive directory."),
     with_: Optional[str] = typer.Option(None, "--with", help="Analyzers to run on each passage, "
-                                                             "e.g. tda,fda,wim (default: none)."),
+                                                             "comma-separated (default: none)."),
     set_: Optional[List[str]] = typer.Option(None, "--set", help="ANALYZER.PARAM=VALUE (repeatable)."),
-    calibration: Optional[Path] = typer.Option(None, "--calibration", help="WIM calibration file."),
+    calibration: Optional[Path] = typer.Option(None, "--calibration", help="Site calibration file (for the analyzers with a calibration setting)."),
     catalog: Optional[Path] = typer.Option(None, "--catalog", help="Catalog to update as passages "
                                                                    "and estimates arrive."),
     duration: Optional[float] = typer.Option(None, "--duration", help="Stop after S seconds of stream."),

@@ -379,16 +379,19 @@ def _est_scalars(p: Passage) -> dict[str, float]:
 
 
 def _marker_text(p: Passage, path: Path) -> str:
+    from railrec.plugins import headline
+
     parts = [path.stem]
-    for name in ("fda", "tda"):
-        summ = p.estimates.get(name, {}).get("summary") if p.estimates.get(name) else None
-        if isinstance(summ, dict) and summ.get("speed_mps") is not None:
-            parts.append(f"{name}: {summ['speed_mps'] * 3.6:.1f} km/h, "
-                         f"{summ.get('axle_count')} axles, direction {summ.get('direction')}")
-            break
-    wim = p.estimates.get("wim", {}).get("summary") if p.estimates.get("wim") else None
-    if isinstance(wim, dict) and wim.get("total_mass_t") is not None:
-        parts.append(f"wim: {wim['total_mass_t']:.1f} t")
+    summaries = {n: e.get("summary") for n, e in p.estimates.items() if isinstance(e, dict)}
+    best = headline({n: s for n, s in summaries.items() if isinstance(s, dict)})
+    speed, name = best.get("speed_mps", (None, None))
+    if name is not None:  # the catalog's best source of the speed, with its axles and direction
+        summ = summaries[name]
+        parts.append(f"{name}: {speed * 3.6:.1f} km/h, "
+                     f"{summ.get('axle_count')} axles, direction {summ.get('direction')}")
+    mass, name = best.get("total_mass_t", (None, None))
+    if name is not None:
+        parts.append(f"{name}: {mass:.1f} t")
     if p.truth and isinstance(p.truth.get("vehicles"), list):
         names = [str(v.get("name")) for v in p.truth["vehicles"] if isinstance(v, dict)]
         parts.append(f"truth: {p.truth.get('axle_count')} axles ({', '.join(names)})")
