@@ -305,7 +305,7 @@ def make_config(cls: type[Analyzer], settings: Mapping[str, Any]) -> Any:
 
 
 def parse_settings(items: list[str] | None) -> dict[str, dict[str, Any]]:
-    """Parse ``["fda.threshold_db=-24", ...]`` into ``{"fda": {"threshold_db": "-24"}}``."""
+    """Parse ``["ana.threshold_db=-24", ...]`` into ``{"ana": {"threshold_db": "-24"}}``."""
     out: dict[str, dict[str, Any]] = {}
     for item in items or []:
         key, sep, value = item.partition("=")
@@ -402,7 +402,7 @@ class Pipeline:
         inputs a passage has); required analyzers are added in dependency order
     settings : dict — {analyzer: {param: value}} overrides (``--set``)
     calibration : str or None — calibration file passed to analyzers with a ``calibration``
-        config field (WIM); its content digest enters their provenance
+        config field; its content digest enters their provenance
     """
 
     def __init__(self, names: list[str] | None = None,
@@ -429,7 +429,7 @@ class Pipeline:
                 any(f.name == "calibration" for f in dataclasses.fields(get_analyzer_class(n).Config))
                 for n in self.order):
             raise ConfigError(f"--calibration given but none of {', '.join(self.order)} uses one "
-                              "(add --with wim)", calibration)
+                              "(add an analyzer with a calibration setting to --with)", calibration)
         for n in self.order:
             cls = get_analyzer_class(n)
             s = dict(settings.get(n, {}))

@@ -858,7 +858,7 @@ def _pool_context(names: list[str] | None) -> Any:
     import multiprocessing as mp
 
     # one BLAS thread per worker: N workers x M BLAS threads on N cores only thrash
-    # (the WIM least-squares solve took 0.78 s instead of 15 ms that way); set before the
+    # (the weighing's least-squares solve took 0.78 s instead of 15 ms that way); set before the
     # forkserver starts, which passes its environment on to every worker
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
@@ -947,7 +947,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
         for ``*.mcap``), a single file, or an explicit list of files/directories
     names : list of str or None — analyzers to run (None: every applicable installed one)
     settings : dict — ``{analyzer: {param: value}}`` overrides (``--set``)
-    calibration : str or Path or None — WIM calibration file
+    calibration : str or Path or None — site calibration file
     force : bool — re-run even up-to-date analyzers
     jobs : int — worker processes (local engine; LocalCluster size for dask without scheduler)
     engine : ``"local"`` or ``"dask"``
