@@ -367,9 +367,11 @@ def connect(catalog: str | Path, *, readonly: bool = False) -> sqlite3.Connectio
         _refuse_symlink(catalog)  # swapped in while SQLite opened it
         con.executescript(SCHEMA)
         have = {r[1] for r in con.execute("PRAGMA table_info(passages)")}
-        for col, sql_type in plugin_columns().items():  # a new plugin's columns; old files too
-            if col not in have:
-                con.execute(f'ALTER TABLE passages ADD COLUMN "{col}" {sql_type}')
+        added = [c for c in plugin_columns() if c not in have]
+        for col in added:  # a new plugin's columns (a catalog from before opens the same way)
+            con.execute(f'ALTER TABLE passages ADD COLUMN "{col}" {plugin_columns()[col]}')
+        if added and have:  # the rows already indexed lack them: the next build reads all
+            con.execute("INSERT OR REPLACE INTO meta VALUES ('reindex', '1')")
         con.execute("INSERT OR REPLACE INTO meta VALUES ('catalog_version', ?)",
                     (CATALOG_VERSION,))
         con.commit()
@@ -449,6 +451,9 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
     con = connect(catalog)
     try:
         known = {p: (s, m) for p, s, m in con.execute("SELECT path, size, mtime_ns FROM passages")}
+        reindex = con.execute("SELECT 1 FROM meta WHERE key = 'reindex'").fetchone()
+        if reindex:
+            full = True  # columns were added since these rows were indexed
         todo = [p for p, sm in files.items() if full or known.get(p) != sm]
         report.unchanged = report.files - len(todo)
         if prune:
@@ -498,6 +503,8 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
                 on_file(p, status)
             if (i + 1) % commit_every == 0:
                 con.commit()
+        if reindex:  # every row read again: done
+            con.execute("DELETE FROM meta WHERE key = 'reindex'")
         con.commit()
     except sqlite3.DatabaseError as err:  # full disk, I/O error: say so, leave no empty catalog
         with contextlib.suppress(sqlite3.Error):
