@@ -819,14 +819,15 @@ def _preload_modules(names: list[str] | None) -> list[str]:
     """Modules the forkserver imports once, so that every worker starts with them loaded.
 
     railrec's I/O and framework, numpy/scipy, numba (analyzers' compiled kernels), the
-    module of every requested (None: installed) analyzer and, when one of them has a
-    :meth:`~railrec.analysis.Analyzer.warm_up`, :mod:`railrec._warm` (runs those warm-ups,
-    e.g. a numba kernel once on a tiny dummy problem, so that workers inherit the loaded
-    machine code; the analyzers to warm go to the forkserver in ``RAILREC_WARM_UP``). A module
-    that cannot be imported is skipped by the forkserver.
+    module of every requested (None: installed) analyzer and :mod:`railrec._forkserver`, which
+    imports :mod:`railrec._warm` there when one of them has a
+    :meth:`~railrec.analysis.Analyzer.warm_up` (e.g. a numba kernel run once on a tiny dummy
+    problem, so that workers inherit the loaded machine code). The analyzers go to the
+    forkserver in ``RAILREC_WARM_UP``; their classes are loaded there, not here (the forkserver
+    imports them while this process goes on). A module that cannot be imported is skipped by
+    the forkserver.
     """
-    from railrec.analysis import Analyzer, available
-    from railrec.plugins import class_of
+    from railrec.analysis import available
 
     mods = ["numpy", "scipy.fft", "scipy.signal", "scipy.linalg", "numba", "railrec.analysis",
             "railrec.mcapio", "railrec.batch"]
@@ -837,13 +838,10 @@ def _preload_modules(names: list[str] | None) -> list[str]:
         ep = eps.get(name)
         if ep is not None:
             mods.append(ep.value.split(":")[0].strip())
-            cls = class_of(name)
-            if cls is not None and getattr(cls.warm_up, "__func__", None) is not \
-                    getattr(Analyzer.warm_up, "__func__", None):
-                warm.append(name)
+            warm.append(name)
     if warm:
-        os.environ["RAILREC_WARM_UP"] = ",".join(warm)  # read by railrec._warm in the forkserver
-        mods.append("railrec._warm")
+        os.environ["RAILREC_WARM_UP"] = ",".join(warm)  # read by railrec._forkserver
+        mods.append("railrec._forkserver")
     return list(dict.fromkeys(mods))
 
 

@@ -171,14 +171,6 @@ def _format_report(rep: dict) -> str:
     return "\n".join(report_lines(rep))
 
 
-def _num(x, digits: int) -> str:
-    """A report number rounded for people (``-0.0`` shown as ``0.0``; None as ``-``)."""
-    if x is None:
-        return "-"
-    s = f"{float(x):.{digits}f}"
-    return s[1:] if s.lstrip("-0.") == "" and s.startswith("-") else s
-
-
 @app.command("analyze")
 def analyze_cmd(
     passages: List[Path] = typer.Argument(

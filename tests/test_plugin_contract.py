@@ -63,6 +63,33 @@ def test_no_core_module_names_an_analyzer():
     assert not bad, "analyzer names in the core:\n" + "\n".join(bad)
 
 
+
+def test_assembled_report_schema_is_the_schema_before_the_split():
+    """The core schema plus the built-in analyzers' fragments is the old schema file, key for
+    key (so it validates exactly what it validated before)."""
+    from railrec.report import report_schema
+
+    before = json.loads((ROOT / "tests" / "data" / "report.schema.before-plugins.json").read_text())
+    assert report_schema() == before
+
+
+def test_text_report_of_a_section_without_its_analyzer():
+    from railrec.report import report_lines
+
+    rep = {"file": "x.mcap", "duration_s": 1.0, "sensors": ["a"], "zzz": {"k": 1}}
+    assert report_lines(rep) == ["x.mcap: 1.000 s, sensors a", '  zzz: {"k": 1}']
+
+
+def test_importing_the_builtin_analyzers_does_not_import_rerun():
+    code = ("import sys, railrec.analyzers.fda, railrec.analyzers.tda, railrec.analyzers.wim; "
+            "from railrec.plugins import classes; c = classes(); "
+            "print(sorted(c), any(m == 'rerun' or m.startswith('rerun.') for m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    names, rerun = r.stdout.split("]")
+    assert "'fda'" in names and rerun.strip() == "False"
+
+
 # ------------------------------------------------------------------ a third-party analyzer
 PLUGIN = '''
 """A third-party analyzer: the peak of every signal (railrec knows nothing of it)."""
