@@ -73,6 +73,9 @@ class CatalogColumn:
     priority: int = 0
     source_column: str | None = None
     doc: str = ""
+    #: take the value from the analyzer that won this other column (e.g. a direction that
+    #: belongs to the chosen speed); when that column has no value, ``priority`` decides
+    follows: str | None = None
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,30 @@ class Analyzer:
         """Load or compile what the first passage would otherwise pay for (batch workers call
         it once before their first passage). Must not change any estimate."""
 
+    #: position of this analyzer's section in the text report (lower first; ties by name)
+    report_order: ClassVar[int] = 1000
+
+    @classmethod
+    def flag_help(cls, code: str) -> str | None:
+        """One line for people on a flag code of this analyzer's summary (``flags``); None:
+        no explanation (``railrec demo`` says "see the analyzer's documentation")."""
+        return None
+
+    @classmethod
+    def compile_pending(cls) -> list[str]:
+        """What the first run of this analyzer in this environment will compile (e.g. numba
+        kernels not yet in their cache), for a one-line notice; [] when nothing is pending."""
+        return []
+
+    @classmethod
+    def viewer_hints(cls, estimates: Mapping[str, Any]) -> dict[str, Any]:
+        """What the viewer's signal plots may use from this analyzer's stored estimates:
+        ``speed_mps`` (float: sizes the full-resolution windows), ``lowpass_hz`` (float: cut-off
+        of the filtered trace) and ``axle_times_s`` ({sensor id: array}: samples kept at full
+        resolution around them). A key several analyzers give is taken from the one with the
+        highest ``catalog_columns[key].priority``. ``estimates`` is {} when it has not run."""
+        return {}
+
     def config_dict(self) -> dict[str, Any]:
         """The full configuration as plain JSON-able values (cached per config object)."""
         cached = getattr(self, "_config_dict_cache", None)
@@ -194,7 +221,7 @@ def make_config(cls: type[Analyzer], settings: Mapping[str, Any]) -> Any:
 
 
 def parse_settings(items: list[str] | None) -> dict[str, dict[str, Any]]:
-    """Parse ``["fda.threshold_db=-24", ...]`` into ``{"fda": {"threshold_db": "-24"}}``."""
+    """Parse ``["ana.threshold_db=-24", ...]`` into ``{"ana": {"threshold_db": "-24"}}``."""
     out: dict[str, dict[str, Any]] = {}
     for item in items or []:
         key, sep, value = item.partition("=")
@@ -278,7 +305,7 @@ class Pipeline:
         inputs a passage has); required analyzers are added in dependency order
     settings : dict — {analyzer: {param: value}} overrides (``--set``)
     calibration : str or None — calibration file passed to analyzers with a ``calibration``
-        config field (WIM); its content digest enters their provenance
+        config field; its content digest enters their provenance
     """
 
     def __init__(self, names: list[str] | None = None,
@@ -305,7 +332,7 @@ class Pipeline:
                 any(f.name == "calibration" for f in dataclasses.fields(get_analyzer_class(n).Config))
                 for n in self.order):
             raise ConfigError(f"--calibration given but none of {', '.join(self.order)} uses one "
-                              "(add --with wim)", calibration)
+                              "(add an analyzer with a calibration setting to --with)", calibration)
         for n in self.order:
             cls = get_analyzer_class(n)
             s = dict(settings.get(n, {}))

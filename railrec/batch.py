@@ -818,11 +818,14 @@ def _run_inprocess(pipe: "Pipeline", paths: Sequence[str], force: bool,
 def _preload_modules(names: list[str] | None) -> list[str]:
     """Modules the forkserver imports once, so that every worker starts with them loaded.
 
-    railrec's I/O and framework, numpy/scipy, numba (the simulator's and FDA's compiled
-    kernels), the module of every requested (None: installed) analyzer and, when FDA is
-    requested, :mod:`railrec._warm` (runs FDA's numba kernel once on a tiny dummy problem,
-    so that workers inherit the loaded machine code). A module that cannot be imported is
-    skipped by the forkserver.
+    railrec's I/O and framework, numpy/scipy, numba (analyzers' compiled kernels), the
+    module of every requested (None: installed) analyzer and :mod:`railrec._forkserver`, which
+    imports :mod:`railrec._warm` there when one of them has a
+    :meth:`~railrec.analysis.Analyzer.warm_up` (e.g. a numba kernel run once on a tiny dummy
+    problem, so that workers inherit the loaded machine code). The analyzers go to the
+    forkserver in ``RAILREC_WARM_UP``; their classes are loaded there, not here (the forkserver
+    imports them while this process goes on). A module that cannot be imported is skipped by
+    the forkserver.
     """
     from railrec.analysis import available
 
@@ -830,12 +833,15 @@ def _preload_modules(names: list[str] | None) -> list[str]:
             "railrec.mcapio", "railrec.batch"]
     eps = available()
     wanted = names if names is not None else list(eps)
+    warm = []
     for name in wanted:
         ep = eps.get(name)
         if ep is not None:
             mods.append(ep.value.split(":")[0].strip())
-    if "fda" in wanted and "fda" in eps:
-        mods.append("railrec._warm")
+            warm.append(name)
+    if warm:
+        os.environ["RAILREC_WARM_UP"] = ",".join(warm)  # read by railrec._forkserver
+        mods.append("railrec._forkserver")
     return list(dict.fromkeys(mods))
 
 
@@ -850,7 +856,7 @@ def _pool_context(names: list[str] | None) -> Any:
     import multiprocessing as mp
 
     # one BLAS thread per worker: N workers x M BLAS threads on N cores only thrash
-    # (the WIM least-squares solve took 0.78 s instead of 15 ms that way); set before the
+    # (the weighing's least-squares solve took 0.78 s instead of 15 ms that way); set before the
     # forkserver starts, which passes its environment on to every worker
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
@@ -939,7 +945,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
         for ``*.mcap``), a single file, or an explicit list of files/directories
     names : list of str or None — analyzers to run (None: every applicable installed one)
     settings : dict — ``{analyzer: {param: value}}`` overrides (``--set``)
-    calibration : str or Path or None — WIM calibration file
+    calibration : str or Path or None — site calibration file
     force : bool — re-run even up-to-date analyzers
     jobs : int — worker processes (local engine; LocalCluster size for dask without scheduler)
     engine : ``"local"`` or ``"dask"``

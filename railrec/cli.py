@@ -166,42 +166,9 @@ def _printable_lines(text: str) -> str:
 
 
 def _format_report(rep: dict) -> str:
-    from railrec.report import wim_flag_help
+    from railrec.report import report_lines
 
-    lines = [f"{rep['file']}: {rep['duration_s']:.3f} s, sensors {', '.join(rep['sensors'])}"]
-    for name in ("tda", "fda"):
-        sec = rep.get(name)
-        if sec:
-            v = sec.get("speed_mps")
-            vs = "no train" if v is None else f"{v:.3f} m/s ({v * 3.6:.2f} km/h)"
-            lines.append(f"  {name}: speed {vs}, direction {sec.get('direction')}, "
-                         f"{sec.get('axle_count')} axles")
-    if rep.get("fda", {}).get("vehicles"):
-        lines.append("  vehicles: " + ", ".join(f"#{v['first_axle']}+{v['axle_count']}"
-                                               for v in rep["fda"]["vehicles"]))
-    wim = rep.get("wim")
-    if wim:
-        lines.append(f"  wim: total mass {_num(wim.get('total_mass_t'), 2)} t; axle loads "
-                     + ", ".join(f"{a:.1f}" for a in wim.get("axle_loads_kN", [])) + " kN")
-        for v in wim.get("vehicles", []):
-            cog = v.get("cog_m", {})
-            lines.append(f"    vehicle from axle {v['first_axle']}: {_num(v.get('mass_t'), 2)} t, "
-                         f"CoG x={_num(cog.get('x'), 3)} m y={_num(cog.get('y'), 3)} m")
-        for f in dict.fromkeys(map(str, wim.get("flags") or [])):
-            lines.append(f"    flag {f}: {wim_flag_help(f)}")
-    for name in sorted(set(rep) - {"file", "duration_s", "sensors", "tda", "fda", "wim"}):
-        lines.append(f"  {name}: {json.dumps(rep[name])}")
-    if not set(rep) - {"file", "duration_s", "sensors"}:
-        lines.append(f"  no estimates yet: run `railrec analyze {rep['file']}` first")
-    return "\n".join(lines)
-
-
-def _num(x, digits: int) -> str:
-    """A report number rounded for people (``-0.0`` shown as ``0.0``; None as ``-``)."""
-    if x is None:
-        return "-"
-    s = f"{float(x):.{digits}f}"
-    return s[1:] if s.lstrip("-0.") == "" and s.startswith("-") else s
+    return "\n".join(report_lines(rep))
 
 
 @app.command("analyze")
@@ -211,8 +178,8 @@ def analyze_cmd(
     with_: Optional[str] = typer.Option(
         None, "--with", help="Comma-separated analyzers (default: all whose inputs are present)."),
     set_: Optional[List[str]] = typer.Option(
-        None, "--set", help="ANALYZER.PARAM=VALUE, e.g. fda.threshold_db=-24 (repeatable)."),
-    calibration: Optional[Path] = typer.Option(None, "--calibration", help="WIM calibration file."),
+        None, "--set", help="ANALYZER.PARAM=VALUE (repeatable; `railrec analyzers` lists the analyzers)."),
+    calibration: Optional[Path] = typer.Option(None, "--calibration", help="Site calibration file (for the analyzers with a calibration setting)."),
     force: bool = typer.Option(True, "--force/--skip-up-to-date",
                                help="Re-run even if the estimates are up to date (default)."),
 ) -> None:
@@ -240,19 +207,17 @@ def analyze_cmd(
 
 @contextlib.contextmanager
 def first_run_notice(pipe=None):
-    """Say so while numba compiles FDA's kernel on the very first analysis (~10-25 s, once).
+    """Say so while the analyzers of ``pipe`` compile their kernels on the very first analysis
+    (:meth:`~railrec.analysis.Analyzer.compile_pending`; numba: ~10-25 s, once).
 
-    A spinner on a terminal, one line on stderr otherwise; nothing when the compiled kernel is
-    in numba's cache (every later run) or FDA is not part of ``pipe``.
+    A spinner on a terminal, one line on stderr otherwise; nothing when nothing is pending
+    (compiled kernels in numba's cache: every later run).
     """
     todo: list[str] = []
-    if pipe is not None and "fda" in getattr(pipe, "order", ()):
-        try:
-            from railrec.analyzers.fda_kernels import kernels_to_compile
+    if pipe is not None and getattr(pipe, "order", ()):
+        from railrec.plugins import compile_pending
 
-            todo = kernels_to_compile()
-        except ImportError:
-            pass
+        todo = compile_pending(list(pipe.order))
     if not todo:
         yield
         return
