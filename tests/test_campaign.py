@@ -182,7 +182,9 @@ def test_count_only_units_keep_their_keys_across_metric_versions(monkeypatch):
             "timing": False, "chunk": 2}
     c = C.campaign_from_dict(spec)
     before = {(u.it0, u.it1): u.key for u in C.plan_campaign(c, {}).units}
-    monkeypatch.setattr(C, "METRICS_VERSION", C.METRICS_VERSION + 1)
+    from railrec.campaign import plan as planning
+
+    monkeypatch.setattr(planning, "METRICS_VERSION", C.METRICS_VERSION + 1)
     after = {(u.it0, u.it1): u.key for u in C.plan_campaign(c, {}).units}
     changed = {k for k in before if before[k] != after[k]}
     assert changed == {(0, 2), (2, 4)}  # the units holding speed iterations 0..3

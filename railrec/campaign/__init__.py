@@ -1,0 +1,73 @@
+"""Validation campaigns: Monte Carlo grids of simulated passages, error tables and the thesis comparison.
+
+A campaign is a grid (thesis ch. 3 and 6): measurement layouts × vehicle × speeds × car-body
+masses × f_n (low-pass cut frequency of the measurement chain) × CoG offsets × SNRs, with a
+number of noisy Monte Carlo iterations per cell. It is defined in a TOML file (see
+``docs/campaign.md``) or taken from a built-in preset (:data:`PRESETS`: ``quick``,
+``thesis-ch3``, ``thesis-ch6``).
+
+Work plan (what makes the full presets affordable):
+
+1. every noise-free passage is simulated **once** per (layout, vehicle, speed, mass, f_n, CoG)
+   and cached in ``OUT/cache/sims/`` (shared by all SNRs and iterations);
+2. each Monte Carlo iteration re-noises the cached passage (:func:`railrec.simulate.add_noise`,
+   seeded from the cell key, so results are reproducible and independent of the grid order)
+   and runs only the analyzers the metrics need: all requested analyzers for the first
+   ``iterations`` (speed / crossing times / WIM), only the axle counters (tda, fda) for the
+   remaining ``count_iterations``;
+3. analyzer objects are built once per worker process; units of work (one cell, one SNR, a
+   chunk of iterations) run in parallel (``jobs``) and each finished unit is kept as one small
+   Parquet file in ``OUT/cache/units/`` — a rerun skips finished units (resumable).
+
+Outputs in ``OUT/``: ``results.parquet`` and ``results.csv`` (tidy: one row per cell, SNR,
+iteration and analyzer), ``tables/*.csv`` (summary tables in the thesis' form), ``*.png``
+plots and ``report.md`` (our numbers beside the thesis' numbers, cell by cell, with the error
+definitions and the layout recommendation).
+
+Error definitions (thesis eq. 3.1–3.7, 6.1; all in %):
+
+- ``E_v = |V̂ − V| / V`` per passage; ``E_Mv`` = its Monte Carlo mean for one mass;
+  ``E_mv`` = the mean of ``E_Mv`` over the masses (eq. 3.3/3.4); "max E_Mv" = the largest
+  ``E_Mv`` over the masses, reported with that mass (Tab. 3.5, 3.9, 3.11).
+- ``E_Ti = |t̂_i − t_i| / t_i`` (crossing time of axle i over a sleeper, t from the first sample).
+  Thesis definition (eq. 3.2 + 3.6, scored against Tab. 3.7): on the first sleeper, the Monte
+  Carlo mean of each axle's error, then the maximum over the axles (E_MTimax), then the mean
+  over masses (E_mTimax). Conservative variant, also reported: per passage the maximum over
+  axles *and* sensors, then the Monte Carlo mean — at least as large.
+- ``E_N = N_wrong / N_iter`` — share of passages whose axle count differs from the truth (eq. 3.5).
+- ``e_max = max_i max(|e_Ri|, |e_Li|)`` with ``e = (N̂ − N) / N`` against the static wheel
+  loads (eq. 6.1); the vehicle-mass error and the CoG errors (m) come from the WIM summary.
+"""
+
+from __future__ import annotations
+
+from railrec.campaign.spec import (CH6_LAYOUT, COUNTERS, Campaign, CampaignError, Group, Layout,
+                                   PITCH_M, Recommendation, SPEEDS_CH3, THESIS_LAYOUTS,
+                                   _GROUP_KEYS, _NAME, _TOP_KEYS, _file_part, _floats, _group,
+                                   _none, campaign_from_dict, check_name, load_campaign,
+                                   parse_layout)  # noqa: F401
+from railrec.campaign.presets import PRESETS, get_campaign  # noqa: F401
+from railrec.campaign.plan import (COUNT_METRICS_VERSION, METRICS_VERSION, Plan, SimTask, Unit,
+                                   _all_names, _digest, _stable_seed, _unit_size, plan_campaign)  # noqa: F401
+from railrec.campaign.metrics import (_fda_first_sleeper_errors, _fda_time_errors, _rel_pct,
+                                      _wim_metrics, first_sleeper)  # noqa: F401
+from railrec.campaign.store import (Frame, Frame_view, ROW_COLUMNS, _arrow_table, _atomic_bytes,
+                                    _campaign_json, _cell_of, _f, _finite_mean, _layout_sort_key,
+                                    collect, read_bounds_csv, speed_tables_from_csv,
+                                    time_tables_from_csv, write_bounds_csv)  # noqa: F401
+from railrec.campaign.execute import (RunStats, _DaskPool, _Inline, _W, _as_completed, _backend,
+                                      _default_backend, _init_worker, _load_clean, _pool,
+                                      _progress, _run_sim, _run_unit, _unit_rows,
+                                      analyze_iteration, estimate)  # noqa: F401
+from railrec.campaign.tables import (_cell_stats, count_tables, speed_tables, thesis_time_error,
+                                     time_tables)  # noqa: F401
+from railrec.campaign.thesis import (BOUND_FACTOR, SPEED_REFS, TARGET_FLOOR_PCT, VERDICTS, _beats,
+                                     _fmt, _mark, _md_table, _ratio_txt, _signed_txt, _speed_refs,
+                                     _tally, _thesis_tab, _write_verdicts, load_reference,
+                                     reference_dir, reference_sources, score_summary_md,
+                                     speed_verdict_section, time_verdict_section, verdict)  # noqa: F401
+from railrec.campaign.plots import _savefig, plot_speed, plot_wim  # noqa: F401
+from railrec.campaign.timing import (TASK_FUNCTIONS, _machine, _task_split, measure_timings)  # noqa: F401
+from railrec.campaign.report import (DEFINITIONS, _Report, _sections, method_comparison,
+                                     refresh_report, write_outputs)  # noqa: F401
+from railrec.campaign.run import run_campaign  # noqa: F401

@@ -1,0 +1,95 @@
+"""Per-passage metrics: errors of one analysis against the simulator's ground truth."""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Mapping
+
+import numpy as np
+
+
+def _rel_pct(est: float | None, true: float) -> float:
+    if est is None or not np.isfinite(est) or true == 0:
+        return float("nan")
+    return 100.0 * (float(est) - true) / true
+
+
+def _fda_time_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> tuple[float, float]:
+    """(max over axles and sensors of |t̂−t|/t in %, the same in ms); NaN when counts differ."""
+    est = summary.get("axle_times_s") or {}
+    true = truth.get("axle_times_s") or {}
+    worst_pct, worst_ms, n = 0.0, 0.0, 0
+    for sid, tt in true.items():
+        te = est.get(sid)
+        if te is None or len(te) != len(tt):
+            return float("nan"), float("nan")
+        for a, b in zip(te, tt):
+            if a is None or b is None or not np.isfinite(a):
+                return float("nan"), float("nan")
+            d = abs(float(a) - float(b))
+            worst_ms = max(worst_ms, d * 1e3)
+            if b > 0:
+                worst_pct = max(worst_pct, 100.0 * d / float(b))
+            n += 1
+    return (worst_pct, worst_ms) if n else (float("nan"), float("nan"))
+
+
+def first_sleeper(truth: Mapping[str, Any]) -> str | None:
+    """The sensor the train reaches first (smallest true crossing time; ties: truth order)."""
+    times = truth.get("axle_times_s") or {}
+    return min(times, key=lambda sid: min(times[sid])) if times else None
+
+
+def _fda_first_sleeper_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> str:
+    """Per-axle |t̂−t|/t in % on the first sleeper (thesis eq. 3.2, Fig. 3.17), as a JSON list;
+    "" when the axle counts differ (no axle-to-axle match)."""
+    sid = first_sleeper(truth)
+    if sid is None:
+        return ""
+    tt = (truth.get("axle_times_s") or {})[sid]
+    te = (summary.get("axle_times_s") or {}).get(sid)
+    if te is None or len(te) != len(tt):
+        return ""
+    out = []
+    for a, b in zip(te, tt):
+        if a is None or not np.isfinite(a) or not b:
+            return ""
+        out.append(round(100.0 * abs(float(a) - float(b)) / float(b), 9))
+    return json.dumps(out)
+
+
+def _wim_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {"e_max_pct": float("nan"), "mass_err_pct": float("nan"),
+                           "cog_x_err_m": float("nan"), "cog_y_err_m": float("nan"),
+                           "wheel_err_pct": ""}
+    wl = summary.get("wheel_loads_kN") or {}
+    st = truth.get("static_wheel_loads_N") or {}
+    errs: dict[str, list[float]] = {}
+    ok = True
+    for rail in ("left", "right"):
+        e, t = wl.get(rail), st.get(rail)
+        if e is None or t is None or len(e) != len(t):
+            ok = False
+            out["status"] = "axle_mismatch"
+            out["error"] = f"{0 if e is None else len(e)} wheels estimated, {len(t or [])} true"
+            break
+        errs[rail] = [_rel_pct(None if a is None else a * 1e3, b) for a, b in zip(e, t)]
+    if ok and errs:
+        allv = np.abs(np.array(errs["left"] + errs["right"], dtype=float))
+        out["e_max_pct"] = float(np.max(allv)) if np.all(np.isfinite(allv)) else float("nan")
+        out["wheel_err_pct"] = json.dumps({k: [round(x, 6) for x in v] for k, v in errs.items()})
+    tv = truth.get("vehicles") or []
+    true_mass = sum(float(v.get("mass_t", 0.0)) for v in tv)
+    if summary.get("total_mass_t") is not None and true_mass > 0:
+        out["mass_err_pct"] = _rel_pct(summary["total_mass_t"], true_mass)
+    ev = summary.get("vehicles") or []
+    if ev and tv and len(ev) == len(tv):
+        dx = [abs(float(a["cog_m"]["x"]) - float(b["cog_m"]["x"])) for a, b in zip(ev, tv)
+              if a.get("cog_m") and a["cog_m"].get("x") is not None]
+        dy = [abs(float(a["cog_m"]["y"]) - float(b["cog_m"]["y"])) for a, b in zip(ev, tv)
+              if a.get("cog_m") and a["cog_m"].get("y") is not None]
+        if dx:
+            out["cog_x_err_m"] = max(dx)
+        if dy:
+            out["cog_y_err_m"] = max(dy)
+    return out

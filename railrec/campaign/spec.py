@@ -1,0 +1,305 @@
+"""Campaign files: the grid model (layouts, groups, campaign) and the TOML/dict parser with its
+checks.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from railrec.errors import RailrecError
+
+
+#: analyzers that count axles (they run for every count iteration)
+COUNTERS = ("tda", "fda")
+
+
+#: default sleeper pitch of the thesis layouts, m
+PITCH_M = 0.6
+
+
+SPEEDS_CH3 = (2.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0)
+
+
+THESIS_LAYOUTS = tuple(f"L{i}" for i in range(1, 17))
+
+
+#: thesis ch. 6 reference station: sleepers at x = 33, 34.2, 38.4 m (sleeper p at (p-1)·0.6 m)
+CH6_LAYOUT = (56, 58, 65)
+
+
+class CampaignError(RailrecError):
+    """Invalid campaign file or preset, or a campaign that cannot run."""
+
+
+# ====================================================================== spec
+@dataclass(frozen=True)
+class Layout:
+    """A measurement layout: a thesis name (``L7``) or a custom list of sleeper ids.
+
+    name : str — label in tables (``L7`` or ``S60-64-68``)
+    sleepers : tuple of int — instrumented sleeper ids (1-based, both rails)
+    """
+
+    name: str
+    sleepers: tuple[int, ...]
+
+    @property
+    def n_sleepers(self) -> int:
+        return len(self.sleepers)
+
+    @property
+    def spacing(self) -> int | None:
+        """Number of uninstrumented sleepers between neighbours (thesis Tab. 3.2), None if uneven."""
+        d = np.diff(sorted(self.sleepers))
+        return int(d[0]) - 1 if len(d) and np.all(d == d[0]) else None
+
+    @property
+    def length_m(self) -> float:
+        """Occupied length in m: distance between the outer instrumented sleepers (Tab. 3.2)."""
+        return (max(self.sleepers) - min(self.sleepers)) * PITCH_M
+
+    @property
+    def sim_spec(self) -> Any:
+        return self.name if self.name in THESIS_LAYOUTS else list(self.sleepers)
+
+
+@dataclass(frozen=True)
+class Group:
+    """One sub-grid of a campaign (all combinations of its axes).
+
+    speeds_mps : m/s; masses_t : car-body masses in t (None: the vehicle's own);
+    snrs_db : dB (None: noise-free, one iteration); lowpass_hz : f_n in Hz (None: no filter);
+    cog_offsets_m : (xb, yb) car-body CoG offsets in m; iterations : Monte Carlo iterations for
+    speed, crossing times and WIM; count_iterations : iterations for the axle count (≥ iterations
+    means extra count-only iterations).
+    """
+
+    name: str
+    layouts: tuple[Layout, ...]
+    vehicle: str = "manchester"
+    train: str | None = None
+    speeds_mps: tuple[float, ...] = (20.0,)
+    masses_t: tuple[float | None, ...] = (None,)
+    snrs_db: tuple[float | None, ...] = (None,)
+    lowpass_hz: tuple[float | None, ...] = (None,)
+    cog_offsets_m: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
+    iterations: int = 1
+    count_iterations: int = 0
+    analyzers: tuple[str, ...] = ("tda", "fda")
+    fs_hz: float = 1000.0
+    kind: str = "load_cell"
+
+    def n_iter(self, snr: float | None) -> int:
+        if snr is None:
+            return 1
+        return max(self.iterations, self.count_iterations)
+
+
+@dataclass(frozen=True)
+class Recommendation:
+    """Criteria of the layout recommendation (all in %)."""
+
+    speed_pct: float = 0.5
+    count_pct: float = 0.0
+    wim_pct: float = 0.5
+
+
+@dataclass(frozen=True)
+class Campaign:
+    name: str
+    groups: tuple[Group, ...]
+    seed: int = 1
+    settings: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    chunk: int = 100
+    description: str = ""
+    recommendation: Recommendation = Recommendation()
+    timing: bool = True
+    source: str = "preset"
+
+
+_GROUP_KEYS = {"name", "layouts", "vehicle", "train", "speeds_mps", "masses_t", "snr_db",
+               "lowpass_hz", "cog_offsets_m", "iterations", "count_iterations", "analyzers",
+               "fs_hz", "kind"}
+
+
+_TOP_KEYS = _GROUP_KEYS | {"seed", "settings", "group", "chunk", "description", "recommendation",
+                           "timing"}
+
+
+def _none(v: Any) -> bool:
+    return isinstance(v, str) and v.strip().lower() in ("none", "off", "null", "")
+
+
+def _floats(v: Any, where: str, allow_none: bool) -> tuple[float | None, ...]:
+    items = v if isinstance(v, list) else [v]
+    out: list[float | None] = []
+    for x in items:
+        if allow_none and _none(x):
+            out.append(None)
+        elif isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x):
+            out.append(float(x))
+        else:
+            raise CampaignError(f"{where}: {x!r} is not a number" + (" or \"none\"" if allow_none else ""))
+    if not out:
+        raise CampaignError(f"{where}: empty list")
+    return tuple(out)
+
+
+def parse_layout(v: Any, where: str) -> Layout:
+    """A layout from ``"L7"`` or a list of sleeper ids."""
+    if isinstance(v, str):
+        key = v.strip().upper()
+        if key not in THESIS_LAYOUTS:
+            raise CampaignError(f"{where}: unknown layout {v!r} (L1…L16 or a list of sleeper ids)")
+        from railrec.simulate.layouts import LAYOUTS
+
+        return Layout(key, tuple(LAYOUTS[key]))
+    if isinstance(v, list) and len(v) >= 1 and all(isinstance(x, int) and not isinstance(x, bool)
+                                                   and x >= 1 for x in v):
+        if len(set(v)) != len(v):
+            raise CampaignError(f"{where}: duplicate sleeper ids in {v!r}")
+        s = tuple(sorted(v))
+        return Layout("S" + "-".join(str(x) for x in s), s)
+    raise CampaignError(f"{where}: {v!r} is not a layout (L1…L16 or a list of sleeper ids ≥ 1)")
+
+
+def _group(d: Mapping[str, Any], defaults: Mapping[str, Any], where: str, name: str) -> Group:
+    d = {**defaults, **d}
+    for k in d:
+        if k not in _GROUP_KEYS:
+            raise CampaignError(f"{where}: unknown key {k!r} (known: {', '.join(sorted(_GROUP_KEYS))})")
+    if "layouts" not in d:
+        raise CampaignError(f"{where}: missing key 'layouts'")
+    lays = d["layouts"] if isinstance(d["layouts"], list) and (
+        not d["layouts"] or not isinstance(d["layouts"][0], int)) else [d["layouts"]]
+    layouts = tuple(parse_layout(x, f"{where}.layouts") for x in lays)
+    if not layouts:
+        raise CampaignError(f"{where}.layouts: empty list")
+    cog = d.get("cog_offsets_m", [[0.0, 0.0]])
+    if not (isinstance(cog, list) and all(isinstance(c, list) and len(c) == 2 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in c) for c in cog) and cog):
+        raise CampaignError(f"{where}.cog_offsets_m: expected a list of [xb, yb] pairs in m")
+    ans = d.get("analyzers", ["tda", "fda"])
+    if isinstance(ans, str):
+        ans = [a.strip() for a in ans.split(",") if a.strip()]
+    if not (isinstance(ans, list) and ans and all(isinstance(a, str) for a in ans)):
+        raise CampaignError(f"{where}.analyzers: expected a list of analyzer names")
+    for key in ("iterations", "count_iterations"):
+        v = d.get(key, 1 if key == "iterations" else 0)
+        if not isinstance(v, int) or isinstance(v, bool) or v < (1 if key == "iterations" else 0):
+            raise CampaignError(f"{where}.{key}: {v!r} must be an integer ≥ "
+                                f"{1 if key == 'iterations' else 0}")
+    for key in ("vehicle", "train", "kind"):
+        if key in d and not isinstance(d[key], str):
+            raise CampaignError(f"{where}.{key}: {d[key]!r} must be a string")
+    fs = _floats(d.get("fs_hz", 1000.0), f"{where}.fs_hz", False)
+    speeds = _floats(d.get("speeds_mps", [20.0]), f"{where}.speeds_mps", False)
+    if any(v <= 0 for v in speeds):  # type: ignore[operator]
+        raise CampaignError(f"{where}.speeds_mps: speeds must be > 0")
+    masses = _floats(d.get("masses_t", ["none"]), f"{where}.masses_t", True)
+    if any(m is not None and m <= 0 for m in masses):
+        raise CampaignError(f"{where}.masses_t: masses must be > 0")
+    lp = _floats(d.get("lowpass_hz", ["none"]), f"{where}.lowpass_hz", True)
+    if any(f is not None and (f <= 0 or f >= fs[0] / 2) for f in lp):  # type: ignore[operator]
+        raise CampaignError(f"{where}.lowpass_hz: f_n must be in (0, fs/2)")
+    return Group(
+        name=name, layouts=layouts, vehicle=d.get("vehicle", "manchester"), train=d.get("train"),
+        speeds_mps=speeds, masses_t=masses,  # type: ignore[arg-type]
+        snrs_db=_floats(d.get("snr_db", ["none"]), f"{where}.snr_db", True),
+        lowpass_hz=lp, cog_offsets_m=tuple((float(a), float(b)) for a, b in cog),
+        iterations=d.get("iterations", 1), count_iterations=d.get("count_iterations", 0),
+        analyzers=tuple(ans), fs_hz=float(fs[0]), kind=d.get("kind", "load_cell"))
+
+
+#: campaign and group names: letters, digits and ``_ . , + = @ ( ) -`` and spaces, starting with a
+#: letter or digit, at most 80 characters (they appear in file names and in the report)
+_NAME = re.compile(r"[^\W_][\w .,+=@()-]{0,79}")
+
+
+def check_name(v: Any, where: str) -> str:
+    """A campaign or group name, or a :class:`CampaignError` (checked before any work: names
+    become parts of output file names, e.g. ``wim_<group>.png``)."""
+    if not isinstance(v, str) or not _NAME.fullmatch(v) or v != v.strip():
+        raise CampaignError(f"{where}: {v!r} is not a valid name (letters, digits, spaces and "
+                            "_ . , + = @ ( ) -, starting with a letter or digit, at most 80 "
+                            "characters; no '/', no control characters)")
+    return v
+
+
+def _file_part(name: str) -> str:
+    """``name`` as one safe file-name component (names from cached data are not trusted)."""
+    s = re.sub(r"[^\w.,+=@()-]", "_", str(name)).lstrip(".")
+    return s[:80] or "_"
+
+
+def campaign_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> Campaign:
+    """Build and validate a :class:`Campaign` from the parsed TOML structure.
+
+    Raises
+    ------
+    CampaignError — unknown key, bad value (the message names the file and key).
+    """
+    for k in d:
+        if k not in _TOP_KEYS:
+            raise CampaignError(f"unknown key {k!r} (known: {', '.join(sorted(_TOP_KEYS))})", source)
+    name = d.get("name", Path(source).stem if source not in ("<dict>", "preset") else "campaign")
+    defaults = {k: v for k, v in d.items() if k in _GROUP_KEYS and k != "name"}
+    try:
+        check_name(name, "name")
+        if "group" in d:
+            if not isinstance(d["group"], list) or not d["group"]:
+                raise CampaignError("group: expected [[group]] tables")
+            names = []
+            groups = []
+            for i, g in enumerate(d["group"]):
+                if not isinstance(g, dict):
+                    raise CampaignError(f"group[{i}]: expected a [[group]] table")
+                gname = check_name(g.get("name", f"group{i + 1}"), f"group[{i}].name")
+                if gname in names:
+                    raise CampaignError(f"group[{i}].name: duplicate group name {gname!r}")
+                names.append(gname)
+                groups.append(_group({k: v for k, v in g.items() if k != "name"}, defaults,
+                                     f"group[{i}]", gname))
+        else:
+            groups = [_group({}, defaults, "campaign", "main")]
+        settings = d.get("settings", {})
+        if not isinstance(settings, dict) or not all(isinstance(v, dict) for v in settings.values()):
+            raise CampaignError("settings: expected [settings.<analyzer>] tables")
+        rec = d.get("recommendation", {})
+        try:
+            recommendation = Recommendation(**{k: float(v) for k, v in rec.items()})
+        except TypeError:
+            raise CampaignError(f"recommendation: unknown key in {sorted(rec)} "
+                                "(known: speed_pct, count_pct, wim_pct)") from None
+        seed = d.get("seed", 1)
+        chunk = d.get("chunk", 100)
+        if not isinstance(seed, int) or seed < 0:
+            raise CampaignError(f"seed: {seed!r} must be an integer ≥ 0")
+        if not isinstance(chunk, int) or chunk < 1:
+            raise CampaignError(f"chunk: {chunk!r} must be an integer ≥ 1")
+    except CampaignError as err:
+        if err.path is None and source not in ("<dict>",):
+            raise CampaignError(err.message, source) from None
+        raise
+    return Campaign(name=str(name), groups=tuple(groups), seed=seed, settings=settings, chunk=chunk,
+                    description=str(d.get("description", "")), recommendation=recommendation,
+                    timing=bool(d.get("timing", True)), source=source)
+
+
+def load_campaign(path: str | Path) -> Campaign:
+    """Read a campaign TOML file."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise CampaignError(f"cannot read campaign file: {err.strerror}", p) from None
+    except tomllib.TOMLDecodeError as err:
+        raise CampaignError(f"invalid TOML: {err}", p) from None
+    return campaign_from_dict(data, str(p))
