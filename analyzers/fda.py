@@ -431,6 +431,18 @@ class FDA(Analyzer):
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
 
+    #: campaign metrics kept in the count-only iterations (railrec.campaign)
+    campaign_count_columns: ClassVar[tuple[str, ...]] = (
+        "status", "speed_est_mps", "speed_err_pct", "axle_count", "true_axle_count", "count_ok")
+
+    @classmethod
+    def campaign_metrics(cls, summary: dict[str, Any], estimates: dict[str, Any],
+                         truth: dict[str, Any]) -> dict[str, Any]:
+        """Speed, axle-count and crossing-time errors (analyzers/campaign_metrics.py)."""
+        from railrec.analyzers.campaign_metrics import crossing_time_metrics
+
+        return crossing_time_metrics(summary, truth)
+
     #: configuration fields added after 1.4.0 that leave the configuration digest (provenance,
     #: campaign unit keys) unchanged while they keep their default: existing files stay up to date
     _DIGEST_NEUTRAL: ClassVar[dict[str, Any]] = {"threshold_ref": "peak"}

@@ -178,6 +178,18 @@ class TDA(Analyzer):
     kinds: tuple[str, ...] = ("load_cell", "strain_gauge", "fbg")
     Config = TDAConfig
 
+    #: campaign metrics kept in the count-only iterations (railrec.campaign)
+    campaign_count_columns = ("status", "speed_est_mps", "speed_err_pct", "axle_count",
+                              "true_axle_count", "count_ok")
+
+    @classmethod
+    def campaign_metrics(cls, summary: Mapping[str, Any], estimates: Mapping[str, Any],
+                         truth: Mapping[str, Any]) -> dict[str, Any]:
+        """Speed and axle-count errors (analyzers/campaign_metrics.py)."""
+        from railrec.analyzers.campaign_metrics import count_metrics
+
+        return count_metrics(summary, truth)
+
     def __init__(self, config: TDAConfig | None = None, **overrides: Any):
         super().__init__(config, **overrides)
         self._params = self.config.params()

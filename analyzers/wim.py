@@ -188,6 +188,14 @@ class WIM(Analyzer):
     kinds = USABLE_KINDS
     Config = WIMConfig
 
+    @classmethod
+    def campaign_metrics(cls, summary: Mapping[str, Any], estimates: Mapping[str, Any],
+                         truth: Mapping[str, Any]) -> dict[str, Any]:
+        """Wheel-load, mass and CoG errors (analyzers/campaign_metrics.py)."""
+        from railrec.analyzers.campaign_metrics import weighing_metrics
+
+        return weighing_metrics(summary, truth)
+
     def __init__(self, config: WIMConfig | None = None, **overrides: Any):
         super().__init__(config, **overrides)
         c = self.config

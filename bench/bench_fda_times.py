@@ -10,7 +10,7 @@ Passages: ``railrec.simulate.simulate`` (Manchester wagon, car-body mass 10/30/5
 cells, standard record), one noise-free simulation per (layout, speed, mass) and
 ``add_noise(clean, snr, seed)`` per passage, seeds 0..n-1, as in ``railrec campaign``.
 
-Metric: the campaign's (``railrec.campaign._fda_time_errors``): per passage
+Metric: the campaign's (``railrec.analyzers.campaign_metrics.time_errors``): per passage
 ``E_Ti = max over axles and sensors of |t̂ − t| / t`` (t from the first sample, truth = the
 axle exactly over the sensor's sleeper), Monte Carlo mean per mass; ``E_mTimax`` = mean over the
 masses, ``max E_MTimax`` = the worst mass. Target per cell = ``max(|thesis|, 0.05 %)`` (SPEC
@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from railrec.analyzers.fda import FDA  # noqa: E402
-from railrec.campaign import _fda_time_errors  # noqa: E402
+from railrec.analyzers.campaign_metrics import time_errors as _fda_time_errors  # noqa: E402
 
 TAB37 = ROOT / "railrec" / "campaign_reference" / "tab3_7.csv"
 FLOOR_PCT = 0.05

@@ -120,6 +120,10 @@ class Analyzer:
     report_schema: ClassVar[Mapping[str, Any] | None] = None
     #: headline columns of the catalog this analyzer can fill: {column: CatalogColumn}
     catalog_columns: ClassVar[Mapping[str, CatalogColumn]] = {}
+    #: an axle counter's :meth:`campaign_metrics` columns that campaigns also keep for their
+    #: count-only Monte Carlo iterations (those past ``iterations``, up to
+    #: ``count_iterations``); an analyzer that declares any is run there (empty: not run)
+    campaign_count_columns: ClassVar[tuple[str, ...]] = ()
 
     @classmethod
     def report_lines(cls, section: Mapping[str, Any]) -> list[str]:

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from railrec import campaign as C
+from railrec.analyzers import campaign_metrics as M
 from railrec.passage import Passage, Signal
 
 try:  # the real simulator and analyzers (built by other parts of railrec)
@@ -149,25 +150,25 @@ def test_wim_and_crossing_time_metrics():
              "axle_times_s": {"a": [1.0, 2.0], "b": [1.5, 2.5]}}
     s = {"wheel_loads_kN": {"left": [50.5, 50.0], "right": [40.0, 39.0]}, "total_mass_t": 18.18,
          "vehicles": [{"cog_m": {"x": 0.1, "y": 0.045}}]}
-    m = C._wim_metrics(s, truth)
+    m = M.wheel_load_metrics(s, truth)
     assert m["e_max_pct"] == pytest.approx(2.5)  # right wheel 2: 1 kN of 40 kN
     assert m["mass_err_pct"] == pytest.approx(1.0)
     assert m["cog_y_err_m"] == pytest.approx(0.005) and m["cog_x_err_m"] == pytest.approx(0.0)
     assert json.loads(m["wheel_err_pct"])["left"][0] == pytest.approx(1.0)
-    pct, ms = C._fda_time_errors({"axle_times_s": {"a": [1.01, 2.0], "b": [1.5, 2.5]}}, truth)
+    pct, ms = M.time_errors({"axle_times_s": {"a": [1.01, 2.0], "b": [1.5, 2.5]}}, truth)
     assert pct == pytest.approx(1.0) and ms == pytest.approx(10.0)
-    pct, _ = C._fda_time_errors({"axle_times_s": {"a": [1.0], "b": [1.5, 2.5]}}, truth)
+    pct, _ = M.time_errors({"axle_times_s": {"a": [1.0], "b": [1.5, 2.5]}}, truth)
     assert math.isnan(pct)  # wrong count: no axle-to-axle match
 
 
 def test_thesis_crossing_time_definition():
     """eq. 3.2 + 3.6: per-axle errors on the first sleeper, Monte Carlo mean, then max over axles."""
     truth = {"axle_times_s": {"b": [1.5, 2.5], "a": [1.0, 2.0]}}  # "a" is reached first
-    assert C.first_sleeper(truth) == "a"
-    e = json.loads(C._fda_first_sleeper_errors({"axle_times_s": {"a": [1.01, 1.98],
+    assert M.first_sleeper(truth) == "a"
+    e = json.loads(M.first_sleeper_errors({"axle_times_s": {"a": [1.01, 1.98],
                                                                  "b": [9.0, 9.0]}}, truth))
     assert e == pytest.approx([1.0, 1.0])  # sensor b (not first) does not enter
-    assert C._fda_first_sleeper_errors({"axle_times_s": {"a": [1.0]}}, truth) == ""
+    assert M.first_sleeper_errors({"axle_times_s": {"a": [1.0]}}, truth) == ""
     # mean per axle then max differs from the mean of per-passage maxima
     per_axle = [[1.0, 0.0], [0.0, 1.0], [1.0, 0.0]]
     assert C.thesis_time_error(per_axle) == pytest.approx(2 / 3)

@@ -49,8 +49,6 @@ from railrec.campaign.spec import (CH6_LAYOUT, COUNTERS, Campaign, CampaignError
 from railrec.campaign.presets import PRESETS, get_campaign  # noqa: F401
 from railrec.campaign.plan import (COUNT_METRICS_VERSION, METRICS_VERSION, Plan, SimTask, Unit,
                                    _all_names, _digest, _stable_seed, _unit_size, plan_campaign)  # noqa: F401
-from railrec.campaign.metrics import (_fda_first_sleeper_errors, _fda_time_errors, _rel_pct,
-                                      _wim_metrics, first_sleeper)  # noqa: F401
 from railrec.campaign.store import (Frame, Frame_view, ROW_COLUMNS, _arrow_table, _atomic_bytes,
                                     _campaign_json, _cell_of, _f, _finite_mean, _layout_sort_key,
                                     collect, read_bounds_csv, speed_tables_from_csv,

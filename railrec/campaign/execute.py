@@ -18,10 +18,8 @@ from railrec.analysis import run_analyzer
 from railrec.errors import PassageFormatError, RailrecError
 from railrec.log import logger
 from railrec.npzpassage import load_npz, save_npz
-from railrec.campaign.spec import COUNTERS, CampaignError
+from railrec.campaign.spec import CampaignError
 from railrec.campaign.plan import Plan, SimTask, Unit, _stable_seed, _unit_size
-from railrec.campaign.metrics import (_fda_first_sleeper_errors, _fda_time_errors, _rel_pct,
-                                      _wim_metrics)
 from railrec.campaign.store import _arrow_table, _atomic_bytes
 
 
@@ -92,15 +90,26 @@ def _load_clean(sim: SimTask, cache: str) -> Any:
     return p
 
 
+def count_columns(analyzer: Any) -> tuple[str, ...]:
+    """The metric columns ``analyzer`` keeps in count-only iterations (the contract's
+    ``campaign_count_columns``; empty: it is not run there)."""
+    return tuple(getattr(type(analyzer), "campaign_count_columns", ()) or ())
+
+
 def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy: Any,
                       truth: Mapping[str, Any], count_only: bool) -> list[dict[str, Any]]:
-    """Run the analyzers on one noisy passage; one metrics dict per analyzer (no base columns)."""
+    """Run the analyzers on one noisy passage; one metrics dict per analyzer (no base columns).
+
+    The metrics are each analyzer's ``campaign_metrics(summary, estimates, truth)`` (plugin
+    contract); in count-only iterations only the analyzers with ``campaign_count_columns`` run
+    and only those columns are kept."""
     results: dict[str, Any] = {}
     rows = []
     for name in order:
-        if count_only and name not in COUNTERS:
-            continue
         a = analyzers[name]
+        keep = count_columns(a)
+        if count_only and not keep:
+            continue
         row: dict[str, Any] = {"analyzer": name, "phase": "count" if count_only else "speed",
                                "status": "ok", "error": ""}
         missing = [r for r in a.requires if r not in results]
@@ -119,22 +128,15 @@ def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy:
             continue
         row["time_ms"] = 1e3 * (time.perf_counter() - t0)
         results[name] = res
-        s = res.summary
-        if name in COUNTERS or "speed_mps" in s:
-            v = s.get("speed_mps")
-            row["speed_est_mps"] = float("nan") if v is None else float(v)
-            row["speed_err_pct"] = _rel_pct(v, float(truth["speed_mps"]))
-            n = s.get("axle_count")
-            row["axle_count"] = -1 if n is None else int(n)
-            row["true_axle_count"] = int(truth.get("axle_count", -1))
-            row["count_ok"] = bool(n is not None and int(n) == int(truth.get("axle_count", -1)))
-            if v is None:
-                row["status"] = "no_train"
-        if name == "fda" and not count_only:
-            row["t_err_max_pct"], row["t_err_max_ms"] = _fda_time_errors(s, truth)
-            row["t_err_first_pct"] = _fda_first_sleeper_errors(s, truth)
-        if name == "wim":
-            row.update(_wim_metrics(s, truth))  # may set status "axle_mismatch"
+        stored = res.stored()
+        try:
+            metrics = type(a).campaign_metrics(res.summary, stored, truth)
+        except Exception as err:  # a plugin's metric bug: recorded in its row
+            row.update(status="failed", error=f"campaign_metrics: {type(err).__name__}: {err}"[:300])
+            metrics = {}
+        if count_only:
+            metrics = {k: v for k, v in metrics.items() if k in keep}
+        row.update(metrics)
         rows.append(row)
     return rows
 

@@ -9,7 +9,7 @@ import json
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from railrec.campaign.spec import COUNTERS, Campaign, Layout
+from railrec.campaign.spec import Campaign, Layout
 
 
 #: version of the per-iteration metrics of speed/crossing-time iterations; part of their unit
@@ -82,8 +82,10 @@ class Unit:
         n_speed = max(0, min(self.it1, self.speed_iterations) - self.it0)
         n_count = (self.it1 - self.it0) - n_speed
         per = self.sim.cost_proxy() * (1 + 0.5 * self.sim.layout.n_sleepers)
-        weight = len(self.analyzers) + (3 if "wim" in self.analyzers else 0)
-        return per * (n_speed * weight + n_count * len(COUNTERS))
+        # relative weights only (the estimate scales them by pilot runs): one per requested
+        # analyzer in both phases
+        weight = len(self.analyzers)
+        return per * (n_speed * weight + n_count * weight)
 
 
 @dataclass
@@ -132,10 +134,6 @@ def _all_names(c: Campaign) -> list[str]:
         for a in g.analyzers:
             if a not in names:
                 names.append(a)
-        if g.count_iterations > g.iterations:
-            for a in COUNTERS:
-                if a in g.analyzers and a not in names:
-                    names.append(a)
     return names
 
 

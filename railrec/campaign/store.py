@@ -7,9 +7,10 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import json
 import math
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -33,12 +34,54 @@ ROW_COLUMNS = ("campaign", "group", "layout", "n_sleepers", "spacing", "length_m
                "t_err_first_pct")
 
 
+def extra_columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Keys of ``rows`` beyond :data:`ROW_COLUMNS` (a plugin's own metrics), in first-seen
+    order."""
+    known = set(ROW_COLUMNS)
+    extra: dict[str, None] = {}
+    for r in rows:
+        for k in r:
+            if k not in known:
+                extra.setdefault(k, None)
+    return list(extra)
+
+
+def column_type(values: Sequence[Any]):
+    """The Arrow type of an extra column, from its values: bool, int64, float64 (any float, or
+    ints mixed with floats), string (strings; lists and dicts as JSON)."""
+    import pyarrow as pa
+
+    present = [v for v in values if v is not None]
+    if not present:
+        return pa.null()  # takes the type of the other units' values when they are collected
+    if all(isinstance(v, (bool, np.bool_)) for v in present):
+        return pa.bool_()
+    if all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+                       for v in present):
+        return pa.int64()
+    if all(isinstance(v, (int, float, np.integer, np.floating))
+                       and not isinstance(v, (bool, np.bool_)) for v in present):
+        return pa.float64()
+    return pa.string()
+
+
+def _cell_text(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, str):
+        return v
+    if isinstance(v, (dict, list, tuple)):
+        return json.dumps(v, sort_keys=True, default=str)
+    return str(v)
+
+
 def _arrow_table(rows: list[dict[str, Any]]):
     import pyarrow as pa
 
-    cols: dict[str, list[Any]] = {c: [] for c in ROW_COLUMNS}
+    extra = extra_columns(rows)
+    cols: dict[str, list[Any]] = {c: [] for c in (*ROW_COLUMNS, *extra)}
     for r in rows:
-        for c in ROW_COLUMNS:
+        for c in cols:
             cols[c].append(r.get(c))
     types = {"campaign": pa.string(), "group": pa.string(), "layout": pa.string(),
              "vehicle": pa.string(), "phase": pa.string(), "analyzer": pa.string(),
@@ -55,6 +98,18 @@ def _arrow_table(rows: list[dict[str, Any]]):
             vals = [float("nan") if v is None else float(v) for v in vals]
         elif t == pa.string():
             vals = ["" if v is None else str(v) for v in vals]
+        arrays[c] = pa.array(vals, type=t)
+    for c in extra:  # a plugin's own metrics: typed from their values
+        t = column_type(cols[c])
+        vals = cols[c]
+        if t == pa.float64():
+            vals = [float("nan") if v is None else float(v) for v in vals]
+        elif t == pa.string():
+            vals = [_cell_text(v) for v in vals]
+        elif t == pa.int64():
+            vals = [None if v is None else int(v) for v in vals]
+        elif t == pa.bool_():
+            vals = [None if v is None else bool(v) for v in vals]
         arrays[c] = pa.array(vals, type=t)
     return pa.table(arrays)
 
@@ -79,8 +134,12 @@ def collect(plan: Plan, out: Path):
         if p.exists():
             tables.append(pq.read_table(p))
     # units finished by an older metrics version lack newer columns: filled with nulls
-    table = (pa.concat_tables(tables, promote_options="default") if tables
-             else _arrow_table([]))
+    # a plugin metric typed int in one unit and float in another: unified to float
+    try:
+        table = (pa.concat_tables(tables, promote_options="default") if tables
+                 else _arrow_table([]))
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        table = pa.concat_tables(tables, promote_options="permissive")
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="zstd")
     _atomic_bytes(out / "results.parquet", buf.getvalue())

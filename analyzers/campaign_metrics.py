@@ -1,4 +1,14 @@
-"""Per-passage metrics: errors of one analysis against the simulator's ground truth."""
+"""Campaign metrics of the built-in analyzers: per-passage errors against the simulator's truth.
+
+Each analyzer's ``campaign_metrics`` classmethod (the plugin contract,
+:meth:`railrec.analysis.Analyzer.campaign_metrics`) delegates here; the campaign
+(:mod:`railrec.campaign`) stores the returned ``{column: value}`` in its result row of the
+passage and analyzer. Definitions: ``docs/campaign.md`` ("Error definitions").
+
+- :func:`count_metrics` — speed and axle count (every analyzer whose summary has ``speed_mps``)
+- :func:`time_errors`, :func:`first_sleeper_errors` — crossing times (FDA)
+- :func:`wheel_load_metrics` — wheel loads, vehicle mass and CoG (WIM)
+"""
 
 from __future__ import annotations
 
@@ -7,14 +17,35 @@ from typing import Any, Mapping
 
 import numpy as np
 
+#: columns an axle counter fills in the campaign's count-only iterations
+COUNT_COLUMNS = ("status", "speed_est_mps", "speed_err_pct", "axle_count", "true_axle_count",
+                 "count_ok")
 
-def _rel_pct(est: float | None, true: float) -> float:
+
+def rel_pct(est: float | None, true: float) -> float:
+    """Signed relative error (est − true)/true in %; NaN when not available."""
     if est is None or not np.isfinite(est) or true == 0:
         return float("nan")
     return 100.0 * (float(est) - true) / true
 
 
-def _fda_time_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> tuple[float, float]:
+def count_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[str, Any]:
+    """Speed estimate and error (%), axle count against the truth; status ``no_train`` when the
+    summary has no speed."""
+    out: dict[str, Any] = {}
+    v = summary.get("speed_mps")
+    out["speed_est_mps"] = float("nan") if v is None else float(v)
+    out["speed_err_pct"] = rel_pct(v, float(truth["speed_mps"]))
+    n = summary.get("axle_count")
+    out["axle_count"] = -1 if n is None else int(n)
+    out["true_axle_count"] = int(truth.get("axle_count", -1))
+    out["count_ok"] = bool(n is not None and int(n) == int(truth.get("axle_count", -1)))
+    if v is None:
+        out["status"] = "no_train"
+    return out
+
+
+def time_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> tuple[float, float]:
     """(max over axles and sensors of |t̂−t|/t in %, the same in ms); NaN when counts differ."""
     est = summary.get("axle_times_s") or {}
     true = truth.get("axle_times_s") or {}
@@ -40,7 +71,7 @@ def first_sleeper(truth: Mapping[str, Any]) -> str | None:
     return min(times, key=lambda sid: min(times[sid])) if times else None
 
 
-def _fda_first_sleeper_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> str:
+def first_sleeper_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> str:
     """Per-axle |t̂−t|/t in % on the first sleeper (thesis eq. 3.2, Fig. 3.17), as a JSON list;
     "" when the axle counts differ (no axle-to-axle match)."""
     sid = first_sleeper(truth)
@@ -58,7 +89,18 @@ def _fda_first_sleeper_errors(summary: Mapping[str, Any], truth: Mapping[str, An
     return json.dumps(out)
 
 
-def _wim_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[str, Any]:
+def crossing_time_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[str, Any]:
+    """Speed/count metrics plus the crossing-time errors (FDA's row)."""
+    out = count_metrics(summary, truth)
+    out["t_err_max_pct"], out["t_err_max_ms"] = time_errors(summary, truth)
+    out["t_err_first_pct"] = first_sleeper_errors(summary, truth)
+    return out
+
+
+def wheel_load_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[str, Any]:
+    """e_max (%) over the wheels against the static wheel loads, the per-wheel signed errors
+    (JSON), the vehicle-mass error (%) and the CoG errors (m); status ``axle_mismatch`` when
+    the wheel counts differ."""
     out: dict[str, Any] = {"e_max_pct": float("nan"), "mass_err_pct": float("nan"),
                            "cog_x_err_m": float("nan"), "cog_y_err_m": float("nan"),
                            "wheel_err_pct": ""}
@@ -73,7 +115,7 @@ def _wim_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[s
             out["status"] = "axle_mismatch"
             out["error"] = f"{0 if e is None else len(e)} wheels estimated, {len(t or [])} true"
             break
-        errs[rail] = [_rel_pct(None if a is None else a * 1e3, b) for a, b in zip(e, t)]
+        errs[rail] = [rel_pct(None if a is None else a * 1e3, b) for a, b in zip(e, t)]
     if ok and errs:
         allv = np.abs(np.array(errs["left"] + errs["right"], dtype=float))
         out["e_max_pct"] = float(np.max(allv)) if np.all(np.isfinite(allv)) else float("nan")
@@ -81,7 +123,7 @@ def _wim_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[s
     tv = truth.get("vehicles") or []
     true_mass = sum(float(v.get("mass_t", 0.0)) for v in tv)
     if summary.get("total_mass_t") is not None and true_mass > 0:
-        out["mass_err_pct"] = _rel_pct(summary["total_mass_t"], true_mass)
+        out["mass_err_pct"] = rel_pct(summary["total_mass_t"], true_mass)
     ev = summary.get("vehicles") or []
     if ev and tv and len(ev) == len(tv):
         dx = [abs(float(a["cog_m"]["x"]) - float(b["cog_m"]["x"])) for a, b in zip(ev, tv)
@@ -92,4 +134,11 @@ def _wim_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[s
             out["cog_x_err_m"] = max(dx)
         if dy:
             out["cog_y_err_m"] = max(dy)
+    return out
+
+
+def weighing_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[str, Any]:
+    """WIM's row: speed/count metrics when its summary has a speed, then the wheel loads."""
+    out = count_metrics(summary, truth) if "speed_mps" in summary else {}
+    out.update(wheel_load_metrics(summary, truth))  # may set status "axle_mismatch"
     return out
