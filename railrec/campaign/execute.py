@@ -7,8 +7,10 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import json
 import math
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,12 +99,15 @@ def count_columns(analyzer: Any) -> tuple[str, ...]:
 
 
 def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy: Any,
-                      truth: Mapping[str, Any], count_only: bool) -> list[dict[str, Any]]:
+                      truth: Mapping[str, Any], count_only: bool,
+                      faulty: Sequence[str] | None = None) -> list[dict[str, Any]]:
     """Run the analyzers on one noisy passage; one metrics dict per analyzer (no base columns).
 
     The metrics are each analyzer's ``campaign_metrics(summary, estimates, truth)`` (plugin
     contract); in count-only iterations only the analyzers with ``campaign_count_columns`` run
-    and only those columns are kept."""
+    and only those columns are kept. With ``faulty`` (the ids of the sensors with injected
+    faults; ``[]``: a healthy passage of a robustness grid) every row also gets the
+    :func:`quality_columns`."""
     results: dict[str, Any] = {}
     rows = []
     for name in order:
@@ -115,6 +120,8 @@ def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy:
         missing = [r for r in a.requires if r not in results]
         if missing:
             row.update(status="failed", error=f"needs {', '.join(missing)} (failed)")
+            if faulty is not None:
+                row.update(quality_columns(None, faulty))
             rows.append(row)
             continue
         upstream = {r: results[r].stored() for r in a.requires}
@@ -124,6 +131,8 @@ def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy:
         except Exception as err:  # record, never stop the campaign
             row.update(status="failed", error=f"{type(err).__name__}: {err}"[:300],
                        time_ms=1e3 * (time.perf_counter() - t0))
+            if faulty is not None:
+                row.update(quality_columns(None, faulty))
             rows.append(row)
             continue
         row["time_ms"] = 1e3 * (time.perf_counter() - t0)
@@ -137,6 +146,8 @@ def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy:
         if count_only:
             metrics = {k: v for k, v in metrics.items() if k in keep}
         row.update(metrics)
+        if faulty is not None:
+            row.update(quality_columns(res.summary, faulty))
         rows.append(row)
     return rows
 
@@ -164,6 +175,12 @@ def _unit_rows(unit: Unit, campaign: str, cache: str) -> list[dict[str, Any]]:
         if n in wanted or any(n in analyzers[w].requires for w in wanted if w in analyzers):
             need.add(n)
     order = [n for n in order if n in need]
+    faulty: list[str] | None = None
+    faults: list[str] = []
+    if unit.robust:
+        base.update(fault=fault_label(unit.faults), acceleration_mps2=unit.sim.acceleration_mps2,
+                    profile=unit.sim.profile or "")
+        faults, faulty = resolve_faults(unit.faults, [s.sensor.id for s in clean.signals])
     rows = []
     for it in range(unit.it0, unit.it1):
         if unit.snr_db is None:
@@ -172,10 +189,56 @@ def _unit_rows(unit: Unit, campaign: str, cache: str) -> list[dict[str, Any]]:
         else:
             seed = _stable_seed(unit.sim.key, unit.snr_db, it) % (2**31 - 1)
             noisy = add_noise(clean, unit.snr_db, seed)
+        if faults:  # after the noise, as in the sensor chain (railrec.simulate.faults)
+            from railrec.simulate.faults import apply_faults
+
+            noisy = apply_faults(noisy, faults, seed)
         count_only = it >= unit.speed_iterations
-        for r in analyze_iteration(analyzers, order, noisy, truth, count_only):
+        for r in analyze_iteration(analyzers, order, noisy, truth, count_only, faulty):
             rows.append({**base, "it": it, "noise_seed": seed, **r})
     return rows
+
+
+def fault_label(faults: Sequence[str]) -> str:
+    """The ``fault`` column of a robust row: ``none`` or the specs joined by `` + ``."""
+    return " + ".join(faults) if faults else "none"
+
+
+def resolve_faults(faults: Sequence[str], sensor_ids: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Fault specs with ``S<n>`` (the n-th sensor of the layout, 1-based) replaced by the
+    sensor's id, and the ids of the faulty sensors."""
+    from railrec.simulate.faults import parse_fault
+
+    out, ids = [], []
+    for spec in faults:
+        kind, sensor, *rest = spec.split(":", 2)
+        sensor = sensor.strip()
+        if sensor not in sensor_ids and re.fullmatch(r"[Ss]\d+", sensor):
+            n = int(sensor[1:])
+            if not 1 <= n <= len(sensor_ids):
+                raise CampaignError(f"fault {spec!r}: the layout has {len(sensor_ids)} sensors")
+            sensor = sensor_ids[n - 1]
+        resolved = ":".join([kind, sensor, *rest])
+        out.append(resolved)
+        ids.append(parse_fault(resolved).sensor)
+    return out, ids
+
+
+def quality_columns(summary: Mapping[str, Any] | None, faulty: Sequence[str]) -> dict[str, Any]:
+    """The robustness columns of one analyzer's row from its ``summary["quality"]`` (SPEC.md
+    "Signal quality"; a missing quality counts as ``ok``): ``verdict``, ``flagged`` (verdict is
+    not ``ok``), ``reasons`` (JSON list) and, with faulty sensors, ``sensor_named`` (every
+    faulty sensor's use is not ``used``)."""
+    q = (summary or {}).get("quality") if summary is not None else None
+    q = q if isinstance(q, Mapping) else {}
+    verdict = str(q.get("verdict") or ("failed" if summary is None else "ok"))
+    sensors = q.get("sensors") if isinstance(q.get("sensors"), Mapping) else {}
+    named = None
+    if faulty:
+        named = all(isinstance(sensors.get(sid), Mapping)
+                    and sensors[sid].get("use", "used") != "used" for sid in faulty)
+    return {"verdict": verdict, "flagged": verdict != "ok",
+            "reasons": json.dumps(list(q.get("reasons") or [])), "sensor_named": named}
 
 
 def _run_unit(unit: Unit, campaign: str, cache: str, out_dir: str) -> tuple[str, float, int]:

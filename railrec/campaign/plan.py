@@ -22,6 +22,10 @@ METRICS_VERSION = 3
 COUNT_METRICS_VERSION = 2
 
 
+#: version of the robustness columns (fault, verdict, flagged, sensor_named...) of robust groups
+ROBUST_METRICS_VERSION = 1
+
+
 # ================================================================== planning
 def _digest(obj: Any, n: int = 16) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:n]
@@ -47,6 +51,8 @@ class SimTask:
     fs_hz: float
     kind: str
     seed: int
+    acceleration_mps2: float = 0.0
+    profile: str | None = None
 
     def kwargs(self) -> dict[str, Any]:
         kw: dict[str, Any] = dict(speed_mps=self.speed_mps, layout=self.layout.sim_spec, fs=self.fs_hz,
@@ -57,6 +63,10 @@ class SimTask:
         else:
             kw["vehicle"] = self.vehicle
             kw["carbody_mass_t"] = self.mass_t
+        if self.acceleration_mps2:
+            kw["acceleration_mps2"] = self.acceleration_mps2
+        if self.profile is not None:
+            kw["profile"] = self.profile
         return kw
 
     def cost_proxy(self) -> float:
@@ -77,6 +87,10 @@ class Unit:
     it1: int
     speed_iterations: int
     analyzers: tuple[str, ...]
+    #: sensor faults applied to every noisy passage of the unit (``()``: healthy)
+    faults: tuple[str, ...] = ()
+    #: rows carry the robustness columns (fault, acceleration, profile, quality)
+    robust: bool = False
 
     def cost_proxy(self) -> float:
         n_speed = max(0, min(self.it1, self.speed_iterations) - self.it0)
@@ -106,26 +120,46 @@ def plan_campaign(c: Campaign, fingerprint: Mapping[str, Any]) -> Plan:
                 for m in (g.masses_t if g.train is None else (None,)):
                     for fn in g.lowpass_hz:
                         for xb, yb in g.cog_offsets_m:
-                            sk = {"layout": lay.sleepers, "vehicle": g.vehicle, "train": g.train,
-                                  "speed": v, "mass": m, "fn": fn, "xb": xb, "yb": yb, "fs": g.fs_hz,
-                                  "kind": g.kind, "seed": c.seed}
-                            key = _digest(sk)
-                            sim = sims.setdefault(key, SimTask(key, lay, g.vehicle, g.train, v, m, fn,
-                                                               xb, yb, g.fs_hz, g.kind, c.seed))
-                            for snr in g.snrs_db:
-                                n = g.n_iter(snr)
-                                speed_it = 1 if snr is None else g.iterations
-                                for it0 in range(0, n, c.chunk):
-                                    it1 = min(n, it0 + c.chunk)
-                                    uk = _digest({"sim": key, "group": g.name, "snr": snr, "it": [it0, it1],
-                                                  "speed_it": speed_it, "an": g.analyzers,
-                                                  "fp": fingerprint, "seed": c.seed,
-                                                  "metrics": (METRICS_VERSION if it0 < speed_it
-                                                              else COUNT_METRICS_VERSION),
-                                                  "campaign": c.name}, 20)
-                                    units.append(Unit(uk, g.name, sim, snr, it0, it1, speed_it,
-                                                      tuple(g.analyzers)))
+                            for acc in g.accelerations_mps2:
+                                for prof in g.profiles:
+                                    _plan_cell(c, g, fingerprint, sims, units, lay, v, m, fn,
+                                               xb, yb, acc, prof)
     return Plan(c, sims, units, dict(fingerprint))
+
+
+def _plan_cell(c: Campaign, g: Any, fingerprint: Mapping[str, Any], sims: dict[str, SimTask],
+               units: list[Unit], lay: Layout, v: float, m: float | None, fn: float | None,
+               xb: float, yb: float, acc: float, prof: str | None) -> None:
+    """The simulation and the units of one grid cell (keys of cells without the vehicle-profile
+    and fault axes are those of earlier versions: their caches stay valid)."""
+    sk = {"layout": lay.sleepers, "vehicle": g.vehicle, "train": g.train,
+          "speed": v, "mass": m, "fn": fn, "xb": xb, "yb": yb, "fs": g.fs_hz,
+          "kind": g.kind, "seed": c.seed}
+    if acc:
+        sk["accel"] = acc
+    if prof is not None:
+        sk["profile"] = prof
+    key = _digest(sk)
+    sim = sims.setdefault(key, SimTask(key, lay, g.vehicle, g.train, v, m, fn,
+                                       xb, yb, g.fs_hz, g.kind, c.seed, acc, prof))
+    for faults in g.faults:
+        for snr in g.snrs_db:
+            n = g.n_iter(snr)
+            speed_it = 1 if snr is None else g.iterations
+            for it0 in range(0, n, c.chunk):
+                it1 = min(n, it0 + c.chunk)
+                uk_d = {"sim": key, "group": g.name, "snr": snr, "it": [it0, it1],
+                        "speed_it": speed_it, "an": g.analyzers,
+                        "fp": fingerprint, "seed": c.seed,
+                        "metrics": (METRICS_VERSION if it0 < speed_it
+                                    else COUNT_METRICS_VERSION),
+                        "campaign": c.name}
+                if g.robust:
+                    uk_d["faults"] = list(faults)
+                    uk_d["robust"] = ROBUST_METRICS_VERSION
+                uk = _digest(uk_d, 20)
+                units.append(Unit(uk, g.name, sim, snr, it0, it1, speed_it,
+                                  tuple(g.analyzers), tuple(faults), g.robust))
 
 
 def _all_names(c: Campaign) -> list[str]:

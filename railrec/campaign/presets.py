@@ -12,8 +12,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from railrec.campaign.spec import (_GROUP_KEYS, Campaign, CampaignError, campaign_from_dict,
-                                   load_campaign)
+from railrec.campaign.spec import Campaign, CampaignError, campaign_from_dict, load_campaign
 
 
 # =================================================================== presets
@@ -24,7 +23,7 @@ def _load_presets() -> dict[str, dict[str, Any]]:
 
 
 #: built-in presets: {name: campaign dict (the campaign-file form)}; ``sizes`` (optional) holds
-#: named variants: {size: {key: value}} overriding the top level and every group
+#: named variants: {size: {key: value}} overriding top-level keys (the groups' defaults)
 PRESETS: dict[str, dict[str, Any]] = _load_presets()
 
 
@@ -37,10 +36,7 @@ def preset_dict(name: str, size: str | None = None) -> dict[str, Any]:
     if size not in sizes:
         raise CampaignError(f"preset {name!r} has no size {size!r}"
                             + (f" (sizes: {', '.join(sizes)})" if sizes else " (it has no sizes)"))
-    over = sizes[size]
-    d.update(over)
-    for g in d.get("group", []):
-        g.update({k: v for k, v in over.items() if k in _GROUP_KEYS and k != "name"})
+    d.update(sizes[size])  # top-level keys: the defaults of the groups that do not set them
     return d
 
 

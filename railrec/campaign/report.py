@@ -28,6 +28,8 @@ from railrec.campaign.thesis import (BOUND_FACTOR, _beats, _fmt, _mark, _md_tabl
                                      score_summary_md, speed_verdict_section, time_verdict_section)
 from railrec.campaign.plots import _savefig, plot_speed, plot_wim
 from railrec.campaign.timing import _machine
+from railrec.campaign.robustness import (HEADER, conditions, is_robust, robustness_rows,
+                                         robustness_section)
 
 
 # =================================================================== outputs
@@ -48,6 +50,11 @@ class _Report:
                  timing: Mapping[str, Any] | None):
         self.plan, self.f, self.out, self.stats, self.timing = plan, f, out, stats, timing
         self.c = plan.campaign
+        self.full = f  # every row; self.f: the rows the thesis sections use
+        self.robust = is_robust(f)
+        if self.robust:  # the thesis sections see the healthy passages at constant speed only
+            cond = conditions(f)
+            self.f = Frame_view(f, np.array([c in ("", "healthy") for c in cond], dtype=bool))
         self.parts: list[str] = []
         self.plots: list[str] = []
         self.score: dict[str, Any] = {}
@@ -70,6 +77,8 @@ class _Report:
                 for sim in self.plan.sims.values():
                     if not (sims_dir / f"{sim.key}.npz").exists():
                         continue
+                    if sim.acceleration_mps2 or sim.profile is not None:
+                        continue  # the bound is of constant-speed passages
                     p = _load_clean(sim, str(sims_dir))
                     if not (p.truth or {}).get("speed_mps"):
                         continue
@@ -120,6 +129,8 @@ class _Report:
             body.append(self._wim_section())
         if self.timing:
             body.append(self._timing_section())
+        if self.robust:
+            body.append(self._robustness_section())
         rec = self._recommendation()
         summary = self._score_summary()
         self.add(summary, "", rec, "")
@@ -128,6 +139,11 @@ class _Report:
         if failures:
             self.add(failures)
         return "\n".join(self.parts).rstrip() + "\n"
+
+    def _robustness_section(self) -> str:
+        rows = robustness_rows(self.full)
+        self.write_csv("robustness", list(HEADER), rows)
+        return robustness_section(rows, _md_table)
 
     def _overview(self) -> str:
         s, f = self.stats, self.f

@@ -10,9 +10,10 @@ from typing import Any, Callable
 from railrec.errors import RailrecError
 from railrec.log import logger
 from railrec.campaign.spec import COUNTERS, Campaign, CampaignError
-from railrec.campaign.plan import _all_names, plan_campaign
+from railrec.campaign.plan import Plan, _all_names, plan_campaign
 from railrec.campaign.store import _atomic_bytes, _campaign_json, collect
-from railrec.campaign.execute import (RunStats, _DaskPool, _Inline, _as_completed, _init_worker,
+from railrec.campaign.execute import (RunStats, _DaskPool, _Inline, _as_completed, _default_backend,
+                                      _init_worker,
                                       _pool, _progress, _run_sim, _run_unit, estimate)
 from railrec.campaign.timing import measure_timings
 from railrec.campaign.report import write_outputs
@@ -64,6 +65,7 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
         raise CampaignError(f"analyzers: {err}") from None
     fp = pipe.fingerprint()
     plan = plan_campaign(campaign, fp)
+    plan = _supported(plan, backend, say)
     _atomic_bytes(out / "campaign.json", json.dumps(_campaign_json(campaign), indent=1).encode())
     stats = RunStats(sims_total=len(plan.sims), units_total=len(plan.units), jobs=jobs)
     t_start = time.perf_counter()
@@ -133,3 +135,25 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
                 logger.warning("timing comparison skipped: %s", err)
         write_outputs(plan, table, out, stats, timing)
     return stats
+
+
+def _supported(plan: Plan, backend: Any, say: Callable[[str], None]) -> Plan:
+    """The plan without the cells the simulator cannot run: speed profiles need a simulator
+    with a ``profile`` parameter (``railrec simulate --profile``). Dropped cells are named."""
+    import inspect
+
+    if not any(s.profile is not None for s in plan.sims.values()):
+        return plan
+    simulate = (backend or _default_backend())[0]
+    try:
+        ok = "profile" in inspect.signature(simulate).parameters
+    except (TypeError, ValueError):
+        ok = True
+    if ok:
+        return plan
+    drop = {k for k, s in plan.sims.items() if s.profile is not None}
+    say(f"campaign {plan.campaign.name}: this simulator has no speed profiles; skipping "
+        f"{len(drop)} simulations with a profile "
+        f"({', '.join(sorted({str(plan.sims[k].profile) for k in drop}))})")
+    return Plan(plan.campaign, {k: s for k, s in plan.sims.items() if k not in drop},
+                [u for u in plan.units if u.sim.key not in drop], plan.fingerprint)

@@ -95,6 +95,22 @@ class Group:
     analyzers: tuple[str, ...] = ("tda", "fda")
     fs_hz: float = 1000.0
     kind: str = "load_cell"
+    #: sensor faults applied after the noise (issue #15): each entry one set of fault specs
+    #: ``KIND:SENSOR[:PARAMS]`` (:mod:`railrec.simulate.faults`; SENSOR ``S<n>`` is the n-th
+    #: sensor of the layout), ``()`` the healthy passage
+    faults: tuple[tuple[str, ...], ...] = ((),)
+    #: constant accelerations in m/s² (negative: braking) of the simulated train
+    accelerations_mps2: tuple[float, ...] = (0.0,)
+    #: speed profiles (``stop-and-go[:KEY=V,...]`` or a speed table ``t_s:v_mps,...``; the
+    #: simulator's ``profile``), None: constant speed
+    profiles: tuple[str | None, ...] = (None,)
+
+    @property
+    def robust(self) -> bool:
+        """True when the group has a fault or vehicle-profile axis: its rows carry the fault,
+        acceleration, profile and quality columns."""
+        return (self.faults != ((),) or self.accelerations_mps2 != (0.0,)
+                or self.profiles != (None,))
 
     def n_iter(self, snr: float | None) -> int:
         if snr is None:
@@ -126,7 +142,7 @@ class Campaign:
 
 _GROUP_KEYS = {"name", "layouts", "vehicle", "train", "speeds_mps", "masses_t", "snr_db",
                "lowpass_hz", "cog_offsets_m", "iterations", "count_iterations", "analyzers",
-               "fs_hz", "kind"}
+               "fs_hz", "kind", "faults", "accelerations_mps2", "profiles"}
 
 
 _TOP_KEYS = _GROUP_KEYS | {"seed", "settings", "group", "chunk", "description", "recommendation",
@@ -215,7 +231,55 @@ def _group(d: Mapping[str, Any], defaults: Mapping[str, Any], where: str, name: 
         snrs_db=_floats(d.get("snr_db", ["none"]), f"{where}.snr_db", True),
         lowpass_hz=lp, cog_offsets_m=tuple((float(a), float(b)) for a, b in cog),
         iterations=d.get("iterations", 1), count_iterations=d.get("count_iterations", 0),
-        analyzers=tuple(ans), fs_hz=float(fs[0]), kind=d.get("kind", "load_cell"))
+        analyzers=tuple(ans), fs_hz=float(fs[0]), kind=d.get("kind", "load_cell"),
+        faults=_faults(d.get("faults", ["none"]), f"{where}.faults"),
+        accelerations_mps2=_floats(d.get("accelerations_mps2", [0.0]),
+                                   f"{where}.accelerations_mps2", False),  # type: ignore[arg-type]
+        profiles=_profiles(d.get("profiles", ["none"]), f"{where}.profiles"))
+
+
+def _faults(v: Any, where: str) -> tuple[tuple[str, ...], ...]:
+    """The fault axis: "none" (healthy), a fault spec, or a list of specs applied together."""
+    from railrec.errors import SimulationError
+    from railrec.simulate.faults import parse_fault
+
+    items = v if isinstance(v, list) else [v]
+    if not items:
+        raise CampaignError(f"{where}: empty list")
+    out: list[tuple[str, ...]] = []
+    for x in items:
+        if _none(x):
+            out.append(())
+            continue
+        specs = x if isinstance(x, list) else [x]
+        if not specs or not all(isinstance(s, str) and s.strip() for s in specs):
+            raise CampaignError(f"{where}: {x!r} is not a fault (\"none\", \"KIND:SENSOR[:PARAMS]\" "
+                                "or a list of them)")
+        for s in specs:
+            try:
+                parse_fault(s)
+            except SimulationError as err:
+                raise CampaignError(f"{where}: {err}") from None
+        out.append(tuple(s.strip() for s in specs))
+    if len(set(out)) != len(out):
+        raise CampaignError(f"{where}: duplicate entries")
+    return tuple(out)
+
+
+def _profiles(v: Any, where: str) -> tuple[str | None, ...]:
+    items = v if isinstance(v, list) else [v]
+    if not items:
+        raise CampaignError(f"{where}: empty list")
+    out: list[str | None] = []
+    for x in items:
+        if _none(x):
+            out.append(None)
+        elif isinstance(x, str):
+            out.append(x.strip())
+        else:
+            raise CampaignError(f"{where}: {x!r} is not a speed profile (\"stop-and-go[:K=V,...]\", "
+                                "a speed table \"t_s:v_mps,...\" or \"none\")")
+    return tuple(out)
 
 
 #: campaign and group names: letters, digits and ``_ . , + = @ ( ) -`` and spaces, starting with a

@@ -114,10 +114,15 @@ def _arrow_table(rows: list[dict[str, Any]]):
     return pa.table(arrays)
 
 
+#: group axes written to campaign.json only for groups that use them (older files unchanged)
+_ROBUST_AXES = ("faults", "accelerations_mps2", "profiles")
+
+
 def _campaign_json(c: Campaign) -> dict[str, Any]:
     return {"name": c.name, "description": c.description, "seed": c.seed, "chunk": c.chunk,
             "settings": c.settings, "source": c.source,
-            "groups": [{**{k: v for k, v in dataclasses.asdict(g).items() if k != "layouts"},
+            "groups": [{**{k: v for k, v in dataclasses.asdict(g).items() if k != "layouts"
+                           and (g.robust or k not in _ROBUST_AXES)},
                         "layouts": {lay.name: list(lay.sleepers) for lay in g.layouts}}
                        for g in c.groups]}
 

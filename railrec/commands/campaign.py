@@ -10,8 +10,9 @@ import typer
 
 def campaign(
     spec: Optional[str] = typer.Argument(
-        None, help="Campaign TOML file or preset name (quick, thesis-ch3, thesis-ch6).",
-        show_default=False),
+        None, help="Campaign TOML file or preset name (quick, thesis-ch3, thesis-ch6, "
+        "robustness); `campaign run SPEC` is the same.", show_default=False),
+    spec_after_run: Optional[str] = typer.Argument(None, hidden=True, show_default=False),
     output: Path = typer.Option(..., "--output", "-o", help="Output directory (resumable)."),
     preset: Optional[str] = typer.Option(None, "--preset", help="Preset name (instead of SPEC)."),
     jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes (>= 1)."),
@@ -21,6 +22,8 @@ def campaign(
         None, "--scheduler", help="Dask scheduler address (default: a LocalCluster of --jobs)."),
     estimate_only: bool = typer.Option(False, "--estimate", help="Print the estimated wall time "
                                        "and exit (runs one pilot cell)."),
+    size: Optional[str] = typer.Option(None, "--size", help="A preset's size variant, e.g. "
+                                       "small (robustness)."),
 ) -> None:
     """Simulate a grid of passages, re-noise them per Monte Carlo iteration, run the analyzers
     and write tidy results, thesis-style tables, plots and report.md into OUTPUT.
@@ -32,9 +35,13 @@ def campaign(
 
     n_jobs = check_jobs(jobs)
 
+    if spec_after_run is not None:
+        if spec != "run":
+            raise CampaignError(f"one campaign at a time: {spec!r} and {spec_after_run!r}")
+        spec = spec_after_run
     if (spec is None) == (preset is None):
         raise CampaignError("give a campaign file or preset name, or --preset NAME (not both)")
-    c = get_campaign(preset if preset is not None else spec)  # type: ignore[arg-type]
+    c = get_campaign(preset if preset is not None else spec, size)  # type: ignore[arg-type]
     if estimate_only:
         from railrec.analysis import Pipeline
         from railrec.campaign import _all_names, _init_worker, estimate, plan_campaign
