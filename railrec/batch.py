@@ -34,7 +34,7 @@ import os
 import sys
 import threading
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Literal, Mapping, Sequence
@@ -692,24 +692,17 @@ def _pipeline_key(names: Sequence[str] | None, settings: Mapping[str, Any] | Non
 
 
 def _watch_parent(parent_pid: int) -> None:
-    """Exit this worker when the batch process is gone (e.g. SIGKILLed).
+    """Exit this worker when the batch process is gone (:func:`railrec.executor.watch_parent`)."""
+    from railrec.executor import watch_parent
 
-    A write in progress is atomic (temp file + rename), so exiting at any moment is
-    safe; a leftover temp file is cleaned by the next batch.
-    """
-    ppid = os.getppid()
-    while True:
-        time.sleep(0.2)
-        if not _pid_alive(parent_pid) or os.getppid() != ppid:
-            os._exit(70)
+    watch_parent(parent_pid)
 
 
 def _init_worker(names: list[str] | None, settings: dict[str, dict[str, Any]] | None,
                  calibration: str | None, parent_pid: int) -> None:
     from railrec.analysis import Pipeline
 
-    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True,
-                     name="railrec-parent-watch").start()
+    _watch_parent(parent_pid)
     _WORKER["pipeline"] = Pipeline(names, settings, calibration)
 
 
@@ -751,9 +744,15 @@ def _process_group(pipe: "Pipeline", paths: list[str], force: bool) -> list[tupl
     return pairs
 
 
-def _worker_process(paths: list[str], force: bool) -> list[Any]:
+def worker_process(paths: list[str], force: bool) -> list[Any]:
+    """Pool task: process ``paths`` with this worker's ``Pipeline`` (built by the pool's
+    initializer :func:`init_worker`); (outcome, identity) pairs."""
     pipe = _WORKER["pipeline"]
     return _process_group(pipe, paths, force)
+
+
+#: TODO(merge): old private names, still imported by railrec/stream/recorder.py and tests
+_worker_process = worker_process
 
 
 def dask_process(paths: list[str], names: list[str] | None,
@@ -839,42 +838,36 @@ def _preload_modules(names: list[str] | None) -> list[str]:
     return list(dict.fromkeys(mods))
 
 
-def _pool_context(names: list[str] | None) -> Any:
-    """The multiprocessing context of the worker pool; starts its forkserver (Linux) now.
+def pool_context(names: list[str] | None) -> Any:
+    """The multiprocessing context of the worker pool; starts its forkserver (Linux) now
+    (:func:`railrec.executor.pool_context` with the preload list :func:`_preload_modules`).
 
     The forkserver is started without waiting for it: it imports and warms the preload
-    modules (:func:`_preload_modules`, ~1 s) while the caller goes on (discovery, up-to-date
-    checks, building its own ``Pipeline``). Calling it again is cheap (the server of this
-    process keeps running; its preload list is the first one set).
+    modules (~1 s) while the caller goes on (discovery, up-to-date checks, building its own
+    ``Pipeline``). Calling it again is cheap (the server of this process keeps running; its
+    preload list is the first one set). One BLAS thread per worker (set before the server
+    starts, which passes its environment on to every worker).
     """
-    import multiprocessing as mp
+    from railrec.executor import pool_context as _context
 
-    # one BLAS thread per worker: N workers x M BLAS threads on N cores only thrash
-    # (the WIM least-squares solve took 0.78 s instead of 15 ms that way); set before the
-    # forkserver starts, which passes its environment on to every worker
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    ctx = mp.get_context("forkserver" if sys.platform.startswith("linux") else "spawn")
-    if ctx.get_start_method() == "forkserver":
-        from multiprocessing import forkserver
+    return _context(_preload_modules(names), start="forkserver")
 
-        ctx.set_forkserver_preload(_preload_modules(names))
-        try:
-            forkserver.ensure_running()
-        except Exception as err:  # noqa: BLE001 - the pool starts it (or reports) later
-            logger.debug("cannot start the forkserver early: %s", err)
-    return ctx
+
+#: TODO(merge): old private name, still imported by railrec/stream/recorder.py and tests
+_pool_context = pool_context
 
 
 def _run_pool(paths: Sequence[str], jobs: int, names: list[str] | None,
               settings: dict[str, dict[str, Any]] | None, calibration: str | None,
               force: bool, on_outcome: Callable[[Any], None]) -> list[Any]:
-    ctx = _pool_context(names)
+    from railrec.executor import ProcessPool
+
+    ctx = pool_context(names)
     results: dict[str, Any] = {}
     chunks = _pool_chunks(paths, jobs)
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                             initargs=(names, settings, calibration, os.getpid())) as ex:
-        pending = {ex.submit(_worker_process, c, force): c for c in chunks}
+    with ProcessPool(jobs, ctx, initializer=_init_worker,
+                     initargs=(names, settings, calibration, os.getpid())) as ex:
+        pending = {ex.submit(worker_process, c, force): c for c in chunks}
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
@@ -899,14 +892,13 @@ def _run_dask(paths: Sequence[str], jobs: int, scheduler: str | None, names: lis
     except ImportError as err:  # pragma: no cover - dask is a dependency
         raise BatchError(f"--engine dask needs dask.distributed: {err}") from None
     from railrec.analysis import AnalyzeOutcome
-    from railrec.daskcluster import connect
+    from railrec.executor import DaskPool
 
     # a local cluster: mutual TLS on 127.0.0.1, no dashboard unless asked (docs/security.md)
-    with connect(scheduler, jobs, dashboard=dashboard) as client:
-        nworkers = max(1, len(client.scheduler_info().get("workers", {})) or jobs)
+    with DaskPool(jobs, scheduler, dashboard=dashboard) as pool:
+        nworkers = pool.n_workers(jobs)
         chunks = _chunks(paths, _chunk_size(len(paths), nworkers))
-        futs = client.map(dask_process, chunks, names=names, settings=settings,
-                          calibration=calibration, force=force, pure=False)
+        futs = [pool.submit(dask_process, c, names, settings, calibration, force) for c in chunks]
         by_future = dict(zip(futs, chunks))
         results: dict[str, Any] = {}
         for fut in as_completed(futs):
@@ -1043,7 +1035,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     if engine == "local" and jobs > 1 and len(paths) > 1:
         # start the pool's forkserver now: its imports and warm-up (~1 s) overlap with the
         # Pipeline built here and the up-to-date checks below
-        _pool_context(names)
+        pool_context(names)
     pipe = Pipeline(names, settings_d, calib)  # validates names and settings once, up front
     if caches:
         key = pipeline_key(pipe)

@@ -271,65 +271,32 @@ class RunStats:
     jobs: int = 1
 
 
-def _pool(jobs: int, names: Sequence[str], settings: Mapping[str, Any], backend: Any):
-    from concurrent.futures import ProcessPoolExecutor
-    import multiprocessing as mp
+def _init_pool_worker(parent_pid: int, names: Sequence[str], settings: Mapping[str, Any],
+                      backend: Any) -> None:
+    """Initializer of a local pool's workers: exit when the campaign process is gone, then
+    build the analyzers."""
+    from railrec.executor import watch_parent
 
-    ctx = mp.get_context("spawn") if os.name == "nt" else mp.get_context("fork")
-    return ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                               initargs=(tuple(names), dict(settings), backend))
-
-
-class _DaskPool:
-    """Campaign work on a Dask cluster: ``scheduler`` address, or a LocalCluster of ``jobs``
-    single-threaded worker processes bound to 127.0.0.1. Workers share the output directory
-    by path (shared filesystem), like the batch engine."""
-
-    def __init__(self, jobs: int, scheduler: str | None, names: Sequence[str],
-                 settings: Mapping[str, Any], backend: Any):
-        from railrec.daskcluster import connect
-
-        # a local cluster: mutual TLS on 127.0.0.1, no dashboard (docs/security.md)
-        self._stack = contextlib.ExitStack()
-        self.client = self._stack.enter_context(connect(scheduler, jobs))
-        # build the analyzers once in every worker (workers joining later are not initialised)
-        self.client.run(_init_worker, tuple(names), dict(settings), backend)
-        self.executor = self.client.get_executor(pure=False)
-
-    def submit(self, fn: Callable[..., Any], *args: Any):
-        return self.executor.submit(fn, *args)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self._stack.close()
+    watch_parent(parent_pid)
+    _init_worker(names, settings, backend)
 
 
-class _Inline:
-    """A serial stand-in for the process pool (jobs=1, tests)."""
+def make_pool(engine: str, jobs: int, scheduler: str | None, names: Sequence[str],
+              settings: Mapping[str, Any], backend: Any) -> Any:
+    """The pool of a campaign run (:mod:`railrec.executor`): in this process for one job, a
+    local process pool forked from this process (it has loaded and compiled the analyzers in
+    the pilot runs, the workers inherit them), or a Dask cluster; the analyzers are built
+    once in every worker."""
+    from railrec import executor
 
-    def __init__(self, names: Sequence[str], settings: Mapping[str, Any], backend: Any):
-        _init_worker(names, settings, backend)
-
-    def submit(self, fn: Callable[..., Any], *args: Any):
-        from concurrent.futures import Future
-
-        f: Future = Future()
-        try:
-            f.set_result(fn(*args))
-        except BaseException as err:  # noqa: BLE001 - forwarded to the caller
-            f.set_exception(err)
-        return f
-
-    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        pass
+    if engine == "dask":
+        return executor.DaskPool(jobs, scheduler, initializer=_init_worker,
+                                 initargs=(tuple(names), dict(settings), backend))
+    if jobs <= 1:
+        return executor.InlinePool(_init_worker, (names, settings, backend))
+    return executor.ProcessPool(jobs, executor.pool_context(start="fork"),
+                                initializer=_init_pool_worker,
+                                initargs=(os.getpid(), tuple(names), dict(settings), backend))
 
 
 def _progress(enabled: bool):
@@ -421,9 +388,3 @@ def estimate(plan: Plan, jobs: int, cache: Path, backend: Any = None,
     return total, {"pilot_sim_s": rate * pilots[-1].sim.cost_proxy(),
                    "pilot_iteration_s": t_iter[-1],
                    "analysis_s": analysis, "simulation_s": sims}
-
-
-def _as_completed(futs):
-    from concurrent.futures import as_completed
-
-    return as_completed(futs)

@@ -16,16 +16,17 @@ import numpy as np
 
 from railrec.log import logger
 from railrec.npzpassage import load_npz
-from railrec.campaign.spec import COUNTERS, THESIS_LAYOUTS
+from railrec.campaign.spec import THESIS_LAYOUTS
 from railrec.campaign.presets import get_campaign
 from railrec.campaign.plan import Plan, plan_campaign
 from railrec.campaign.store import (Frame, Frame_view, _atomic_bytes, _layout_sort_key,
                                     read_bounds_csv, speed_tables_from_csv, time_tables_from_csv)
 from railrec.campaign.execute import RunStats, _load_clean
 from railrec.campaign.tables import _cell_stats, count_tables, speed_tables, time_tables
-from railrec.campaign.thesis import (BOUND_FACTOR, _beats, _fmt, _mark, _md_table, _speed_refs,
-                                     _thesis_tab, _write_verdicts, load_reference,
-                                     score_summary_md, speed_verdict_section, time_verdict_section)
+from railrec.campaign.thesis import (BOUND_FACTOR, COUNTERS, CROSSING, TIMING_REFS, WEIGHING,
+                                     load_reference, score_summary_md, speed_verdict_section,
+                                     time_verdict_section, _beats, _fmt, _mark, _md_table,
+                                     _speed_refs, _thesis_tab, _write_verdicts)
 from railrec.campaign.plots import _savefig, plot_speed, plot_wim
 from railrec.campaign.timing import _machine
 from railrec.campaign.robustness import (HEADER, conditions, is_robust, robustness_rows,
@@ -125,7 +126,7 @@ class _Report:
             body.append(self._speed_section())
             body.append(self._time_section())
             body.append(self._count_section())
-        if f.n and (f["analyzer"] == "wim").any():
+        if f.n and (f["analyzer"] == WEIGHING).any():
             body.append(self._wim_section())
         if self.timing:
             body.append(self._timing_section())
@@ -205,10 +206,10 @@ class _Report:
 
     def _time_section(self) -> str:
         f = self.f
-        if not (f["analyzer"] == "fda").any():
+        if not (f["analyzer"] == CROSSING).any():
             return ""
         tts = {}
-        for snr in sorted({x for x in f.unique("snr_db", f.mask(analyzer="fda")) if math.isfinite(x)},
+        for snr in sorted({x for x in f.unique("snr_db", f.mask(analyzer=CROSSING)) if math.isfinite(x)},
                           reverse=True):
             tt = time_tables(f, snr)
             if not tt["E_mTimax"]:
@@ -267,7 +268,7 @@ class _Report:
     # ----------------------------------------------------------------- WIM
     def _wim_section(self) -> str:
         f = self.f
-        m = f.mask(analyzer="wim")
+        m = f.mask(analyzer=WEIGHING)
         lines = ["## Weigh-in-motion (thesis ch. 6)", "",
                  "e_max [%] (eq. 6.1) against the static wheel loads; mass error [%] of the vehicle; "
                  "CoG errors in mm. Noise-free records low-passed at f_n as in the thesis. "
@@ -279,7 +280,7 @@ class _Report:
                              f["lowpass_hz"][i], f["xb_m"][i], f["yb_m"][i], f["snr_db"][i],
                              f["e_max_pct"][i], f["mass_err_pct"][i], 1e3 * f["cog_x_err_m"][i],
                              1e3 * f["cog_y_err_m"][i], f["status"][i]])
-        self.write_csv("wim", ["group", "layout", "speed_mps", "mass_t", "lowpass_hz", "xb_m", "yb_m",
+        self.write_csv(WEIGHING, ["group", "layout", "speed_mps", "mass_t", "lowpass_hz", "xb_m", "yb_m",
                                "snr_db", "e_max_pct", "mass_err_pct", "cog_x_err_mm", "cog_y_err_mm",
                                "status"], rows_all)
         e = f["e_max_pct"][m].astype(float)
@@ -419,7 +420,7 @@ class _Report:
     # -------------------------------------------------------------- timing
     def _timing_section(self) -> str:
         t = self.timing or {}
-        ref = {an: {r["layout"]: r for r in load_reference(f"tab3_{n}")} for an, n in (("tda", 12), ("fda", 13))}
+        ref = {an: {r["layout"]: r for r in load_reference(TIMING_REFS[an])} for an in COUNTERS}
         rat = {r["task"]: (float(r["ratio_min"]), float(r["ratio_max"])) for r in load_reference("tab3_14")}
         rows = []
         ratios: dict[str, list[float]] = defaultdict(list)
@@ -433,7 +434,7 @@ class _Report:
                     ours = x.get(k, float("nan"))
                     cells.append(f"{_fmt(1e3 * ours, 2)}" + (f" / {1e3 * float(th[rk]):g}" if th else ""))
             for k in ("total_s", "crossing_times_speed_s", "detection_s"):
-                a, b = r.get("fda", {}).get(k), r.get("tda", {}).get(k)
+                a, b = r.get(COUNTERS[1], {}).get(k), r.get(COUNTERS[0], {}).get(k)
                 if a and b and math.isfinite(a) and math.isfinite(b) and b > 0:
                     ratios[k].append(a / b)
             rows.append(cells)
@@ -466,7 +467,7 @@ class _Report:
         lines = ["## Layout recommendation", ""]
         if not f.n:
             return "\n".join(lines + ["No results."])
-        lays = self.layouts(np.isin(f["analyzer"], list(COUNTERS)) | (f["analyzer"] == "wim"))
+        lays = self.layouts(np.isin(f["analyzer"], list(COUNTERS)) | (f["analyzer"] == WEIGHING))
         info = []
         for L_ in lays:
             lm = f["layout"] == L_
@@ -486,22 +487,22 @@ class _Report:
             cm = lm & np.isin(f["analyzer"], list(COUNTERS)) & np.isfinite(f["snr_db"].astype(float))
             row["count"] = 100.0 * float(np.mean(~f["count_ok"][cm].astype(bool))) if cm.any() else float("nan")
             row["wrong"] = int(np.sum(~f["count_ok"][cm].astype(bool))) if cm.any() else 0
-            wm = lm & (f["analyzer"] == "wim")
+            wm = lm & (f["analyzer"] == WEIGHING)
             e = f["e_max_pct"][wm].astype(float)
-            row["wim"] = float(np.nanmax(e)) if np.any(np.isfinite(e)) else float("nan")
+            row["weighing"] = float(np.nanmax(e)) if np.any(np.isfinite(e)) else float("nan")
             ok = True
-            for k, lim in (("speed", crit.speed_pct), ("wim", crit.wim_pct)):
+            for k, lim in (("speed", crit.speed_pct), ("weighing", crit.wim_pct)):
                 if math.isfinite(row[k]) and row[k] > lim:
                     ok = False
             if math.isfinite(row["count"]) and row["count"] > crit.count_pct:
                 ok = False
-            if wm.any() and not math.isfinite(row["wim"]):
+            if wm.any() and not math.isfinite(row["weighing"]):
                 ok = False
             row["ok"] = ok
             info.append(row)
         self.write_csv("layouts", ["layout", "n_sleepers", "length_m", "worst_speed_err_pct",
                                    "count_err_pct", "wrong_counts", "wim_e_max_pct", "meets_criteria"],
-                       [[r["layout"], r["n"], r["length"], r["speed"], r["count"], r["wrong"], r["wim"], r["ok"]]
+                       [[r["layout"], r["n"], r["length"], r["speed"], r["count"], r["wrong"], r["weighing"], r["ok"]]
                         for r in info])
         crit_txt = (f"worst max-over-masses speed error (E_Mv, any analyzer, SNR, speed) ≤ {crit.speed_pct:g} %, "
                     f"axle-count error rate ≤ {crit.count_pct:g} % and WIM e_max ≤ {crit.wim_pct:g} % "
@@ -513,7 +514,7 @@ class _Report:
             lines.append(f"**Recommended: {best['layout']}** ({best['n']} sleepers, {best['length']:.1f} m): "
                          f"the fewest sensors (then the shortest site) that meet the criteria: {crit_txt}. "
                          f"Its worst speed error is {_fmt(best['speed'])} %, axle-count error rate "
-                         f"{_fmt(best['count'], 2)} % ({best['wrong']} wrong), WIM e_max {_fmt(best['wim'])} %.")
+                         f"{_fmt(best['count'], 2)} % ({best['wrong']} wrong), WIM e_max {_fmt(best['weighing'])} %.")
             alt = [r for r in good[1:] if r["n"] == best["n"]]
             if alt:
                 lines.append(f"Same sensor count, also meeting the criteria: "
@@ -523,11 +524,11 @@ class _Report:
             ranked = sorted(info, key=lambda r: (r["wrong"], r["speed"] if math.isfinite(r["speed"]) else 1e9))
             if ranked:
                 lines.append(f"Closest: {ranked[0]['layout']} (worst speed error {_fmt(ranked[0]['speed'])} %, "
-                             f"{ranked[0]['wrong']} wrong counts, WIM e_max {_fmt(ranked[0]['wim'])} %).")
+                             f"{ranked[0]['wrong']} wrong counts, WIM e_max {_fmt(ranked[0]['weighing'])} %).")
         lines.append("The thesis recommends Layout 3 (two sleepers 1.8 m apart) for speed and detection "
                      "(§3.3.1) and Layout 7 (three sleepers, 1.8 m spacing) for WIM (§6.1.1).")
         rows = [[r["layout"], str(r["n"]), f"{r['length']:.1f}", _fmt(r["speed"]), _fmt(r["count"], 2),
-                 str(r["wrong"]), _fmt(r["wim"]), "yes" if r["ok"] else "no"] for r in info]
+                 str(r["wrong"]), _fmt(r["weighing"]), "yes" if r["ok"] else "no"] for r in info]
         lines += ["", _md_table(["layout", "sleepers", "length m", "worst speed err %", "count err %",
                                  "wrong counts", "WIM e_max %", "meets"], rows)]
         return "\n".join(lines)
@@ -565,7 +566,7 @@ class _Report:
         from matplotlib.ticker import MaxNLocator
 
         f = self.f
-        m = f.mask(analyzer="fda", phase="speed") & np.isfinite(f["snr_db"].astype(float))
+        m = f.mask(analyzer=CROSSING, phase="speed") & np.isfinite(f["snr_db"].astype(float))
         if not m.any():
             return []
         lays = self.layouts(m)
@@ -575,7 +576,7 @@ class _Report:
         m &= f["group"] == f["group"][np.flatnonzero(m)[0]]      # one group: at most its speeds
         tab37 = {(float(r["snr_db"]), float(r["speed_mps"])): float(r["value_pct"])
                  for r in load_reference("tab3_7") if r["metric"] == "E_mTimax"} if lay == "L6" else {}
-        tab = _thesis_tab("fda", snr)
+        tab = _thesis_tab(CROSSING, snr)
         spd = _speed_refs()[tab] if tab else {}
         first = f.cols.get("t_err_first_pct")
         fig, axs = plt.subplots(1, 2, figsize=(11, 4.0))
@@ -707,10 +708,10 @@ def refresh_report(out: str | Path) -> Path:
             with open(tables / "layouts.csv", newline="", encoding="utf-8") as fh:
                 info = {r["layout"]: (int(r["n_sleepers"]), float(r["length_m"])) for r in csv.DictReader(fh)}
         plot_speed(sts, bounds, out, info)
-    if (tables / "wim.csv").exists():
+    if (tables / f"{WEIGHING}.csv").exists():
         import pyarrow.csv as pcsv
 
-        wt = pcsv.read_csv(tables / "wim.csv")
+        wt = pcsv.read_csv(tables / f"{WEIGHING}.csv")
         f = Frame(wt)
         plot_wim(f, np.ones(f.n, bool), out)
     if rows:

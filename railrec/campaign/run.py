@@ -9,12 +9,12 @@ from typing import Any, Callable
 
 from railrec.errors import RailrecError
 from railrec.log import logger
-from railrec.campaign.spec import COUNTERS, Campaign, CampaignError
+from railrec.campaign.spec import Campaign, CampaignError
+from railrec.campaign.thesis import COUNTERS
 from railrec.campaign.plan import Plan, _all_names, plan_campaign
 from railrec.campaign.store import _atomic_bytes, _campaign_json, collect
-from railrec.campaign.execute import (RunStats, _DaskPool, _Inline, _as_completed, _default_backend,
-                                      _init_worker,
-                                      _pool, _progress, _run_sim, _run_unit, estimate)
+from railrec.campaign.execute import (RunStats, _default_backend, _init_worker, _progress, _run_sim,
+                                      _run_unit, estimate, make_pool)
 from railrec.campaign.timing import measure_timings
 from railrec.campaign.report import write_outputs
 
@@ -88,19 +88,14 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
                  and any(u.sim.key == s.key for u in todo_units)]
     if engine not in ("local", "dask"):
         raise CampaignError(f"engine={engine!r} must be 'local' or 'dask'")
-    if engine == "dask":
-        pool = _DaskPool(jobs, scheduler, names, campaign.settings, backend)
-    elif jobs <= 1:
-        pool = _Inline(names, campaign.settings, backend)
-    else:
-        pool = _pool(jobs, names, campaign.settings, backend)
+    pool = make_pool(engine, jobs, scheduler, names, campaign.settings, backend)
     failed_sims: set[str] = set()
     with pool, _progress(progress) as prog:
         if todo_sims:
             task = prog.add_task("simulate", total=len(todo_sims))
             futs = [pool.submit(_run_sim, s, str(cache / "sims"))
                     for s in sorted(todo_sims, key=lambda s: -s.cost_proxy())]
-            for f in _as_completed(futs):
+            for f in pool.as_completed(futs):
                 key, dt, err = f.result()
                 stats.sim_seconds += dt
                 if err:
@@ -114,7 +109,7 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
             task = prog.add_task("analyze", total=len(runnable))
             futs = [pool.submit(_run_unit, u, campaign.name, str(cache / "sims"), str(cache / "units"))
                     for u in sorted(runnable, key=lambda u: (u.sim.key, u.it0))]
-            for f in _as_completed(futs):
+            for f in pool.as_completed(futs):
                 _, dt, n = f.result()
                 stats.units_run += 1
                 stats.analysis_seconds += dt

@@ -8,6 +8,7 @@ import math
 import re
 import tomllib
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -16,8 +17,15 @@ import numpy as np
 from railrec.errors import RailrecError
 
 
-#: analyzers that count axles (they run for every count iteration)
-COUNTERS = ("tda", "fda")
+def _builtin() -> dict[str, Any]:
+    """``builtin.toml`` (package data): the built-in analyzers' names, as data."""
+    text = (resources.files("railrec.campaign") / "builtin.toml").read_text(encoding="utf-8")
+    return tomllib.loads(text)
+
+
+_BUILTIN = _builtin()
+#: a group's analyzers when the campaign file names none (builtin.toml)
+DEFAULT_ANALYZERS: tuple[str, ...] = tuple(_BUILTIN["default_analyzers"])
 
 
 #: default sleeper pitch of the thesis layouts, m
@@ -92,7 +100,7 @@ class Group:
     cog_offsets_m: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
     iterations: int = 1
     count_iterations: int = 0
-    analyzers: tuple[str, ...] = ("tda", "fda")
+    analyzers: tuple[str, ...] = DEFAULT_ANALYZERS
     fs_hz: float = 1000.0
     kind: str = "load_cell"
     #: sensor faults applied after the noise (issue #15): each entry one set of fault specs
@@ -202,7 +210,7 @@ def _group(d: Mapping[str, Any], defaults: Mapping[str, Any], where: str, name: 
     if not (isinstance(cog, list) and all(isinstance(c, list) and len(c) == 2 and all(
             isinstance(x, (int, float)) and not isinstance(x, bool) for x in c) for c in cog) and cog):
         raise CampaignError(f"{where}.cog_offsets_m: expected a list of [xb, yb] pairs in m")
-    ans = d.get("analyzers", ["tda", "fda"])
+    ans = d.get("analyzers", list(DEFAULT_ANALYZERS))
     if isinstance(ans, str):
         ans = [a.strip() for a in ans.split(",") if a.strip()]
     if not (isinstance(ans, list) and ans and all(isinstance(a, str) for a in ans)):
@@ -259,7 +267,7 @@ def _faults(v: Any, where: str) -> tuple[tuple[str, ...], ...]:
             try:
                 parse_fault(s)
             except SimulationError as err:
-                raise CampaignError(f"{where}: {err}") from None
+                raise CampaignError(f"{where}: {str(err).removeprefix('--fault ')}") from None
         out.append(tuple(s.strip() for s in specs))
     if len(set(out)) != len(out):
         raise CampaignError(f"{where}: duplicate entries")

@@ -10,6 +10,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from railrec.campaign.store import Frame, _finite_mean
+from railrec.campaign.thesis import CROSSING
 
 
 def speed_tables(f: Frame, analyzer: str, snr: float) -> dict[str, Any]:
@@ -62,7 +63,7 @@ def time_tables(f: Frame, snr: float) -> dict[str, Any]:
     the thesis definition on the first sleeper (eq. 3.2 + 3.6, NaN for rows written before
     metrics version 3). Also the worst error in ms and the passages left out (wrong count).
     """
-    m = f.mask(analyzer="fda", snr_db=snr, phase="speed")
+    m = f.mask(analyzer=CROSSING, snr_db=snr, phase="speed")
     out: dict[str, Any] = {"E_mTimax": {}, "E_MTimax_max": {}, "ms_max": {}, "excluded": {},
                            "E_mTimax_th": {}, "E_MTimax_th_max": {}}
     cells: dict[tuple[str, float], dict[float, list[tuple[float, float]]]] = defaultdict(

@@ -46,10 +46,32 @@ def reference_sources() -> dict[str, Any]:
     return json.loads((reference_dir() / "sources.json").read_text(encoding="utf-8"))
 
 
+def _table_number(t: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in t.split("."))
+
+
+def _refs() -> list[dict[str, Any]]:
+    src = reference_sources()
+    return sorted(({"file": k, **v} for k, v in src.items() if isinstance(v, dict) and "table" in v),
+                  key=lambda v: _table_number(v["table"]))
+
+
+#: The thesis comparison's analyzers come from the reference data (sources.json names each
+#: table's analyzer): the campaign code names none.
+_REFS = _refs()
 #: (thesis table, analyzer, SNR, metric) of the ch. 3 speed tables
-SPEED_REFS = (("3.4", "tda", 8.0, "E_mv"), ("3.5", "tda", 8.0, "E_Mv_max"), ("3.6", "tda", 4.0, "E_mv"),
-              ("3.8", "fda", 8.0, "E_mv"), ("3.9", "fda", 8.0, "E_Mv_max"), ("3.10", "fda", 4.0, "E_mv"),
-              ("3.11", "fda", 4.0, "E_Mv_max"))
+SPEED_REFS: tuple[tuple[str, str, float, str], ...] = tuple(
+    (r["table"], r["analyzer"], float(r["snr_db"]), r["metric"]) for r in _REFS
+    if r.get("metric") in ("E_mv", "E_Mv_max"))
+#: the axle counters the thesis compares (speed, count, computing time), in table order
+COUNTERS: tuple[str, ...] = tuple(dict.fromkeys(r[1] for r in SPEED_REFS))
+#: the analyzer whose crossing times Tab. 3.7 scores
+CROSSING: str = next(r["analyzer"] for r in _REFS if r["table"] == "3.7")
+#: the weigh-in-motion analyzer of ch. 6 (Tab. 6.2, 6.4, 6.5)
+WEIGHING: str = next(r["analyzer"] for r in _REFS if r["table"] == "6.2")
+#: reference table of each counter's computing time (Tab. 3.12, 3.13)
+TIMING_REFS: dict[str, str] = {r["analyzer"]: r["file"].removesuffix(".csv") for r in _REFS
+                               if r.get("metric") == "time" and r.get("analyzer")}
 
 
 #: SPEC.md "Targets": where the thesis shows less than this (%), the target is this
@@ -227,10 +249,10 @@ def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
                              _fmt(b, 3) if b else "–", _fmt(sig, 3) if sig else "–",
                              _ratio_txt(o_th if o_th is not None else float("nan"), b), v_th or "–",
                              _fmt(o_c, 3), _ratio_txt(o_c, b), v_c or "–"])
-                long_rows.append(["3.7", "fda", snr, metric + " thesis", "L6", v,
+                long_rows.append(["3.7", CROSSING, snr, metric + " thesis", "L6", v,
                                   o_th if o_th is not None else float("nan"), float("nan"), th, b,
                                   (o_th / b) if (b and o_th is not None) else float("nan"), v_th or ""])
-                long_rows.append(["3.7", "fda", snr, metric + " conservative", "L6", v, o_c,
+                long_rows.append(["3.7", CROSSING, snr, metric + " conservative", "L6", v, o_c,
                                   float("nan"), th, b, (o_c / b) if b else float("nan"), v_c or ""])
         caps = []
         if any(x is not None for x in vs["thesis"]):

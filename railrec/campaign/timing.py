@@ -9,7 +9,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from railrec.campaign.spec import COUNTERS, Campaign, parse_layout
+from railrec.campaign.spec import _BUILTIN, Campaign, parse_layout
+from railrec.campaign.thesis import COUNTERS
 from railrec.campaign.execute import _default_backend
 
 
@@ -56,9 +57,7 @@ def measure_timings(campaign: Campaign, layouts: Sequence[str] = ("L1", "L5", "L
 #: kernel functions whose time counts as "train detection" (axle counting) per analyzer;
 #: everything else in ``run`` is "crossing times & speed".
 TASK_FUNCTIONS: dict[str, tuple[str, ...]] = {
-    "tda": ("peaks_min_distance", "sliding_max"),
-    "fda": ("max_psd_db", "moving_average", "runs_above", "detect_peaks"),
-}
+    name: tuple(funcs) for name, funcs in _BUILTIN["timing_tasks"].items()}  # builtin.toml
 
 
 def _task_split(a: Any, passages: Sequence[Any], name: str, total: float) -> dict[str, float]:
