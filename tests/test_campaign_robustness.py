@@ -66,7 +66,7 @@ def test_metrics_come_from_the_plugin_and_become_typed_columns():
     assert healthy["sensor_named"] is None  # no faulty sensor to name
     assert faulty_row["verdict"] == "degraded" and faulty_row["flagged"]
     assert faulty_row["sensor_named"] is True
-    table = store._arrow_table(rows)
+    table = store.arrow_table(rows)
     import pyarrow as pa
 
     sch = table.schema
@@ -97,9 +97,9 @@ def test_metric_errors_of_a_plugin_are_recorded_not_raised():
 def test_extra_columns_of_different_units_are_unified(tmp_path):
     import pyarrow as pa
 
-    a = store._arrow_table([{"campaign": "x", "m": 1}, {"campaign": "x", "m": None}])
-    b = store._arrow_table([{"campaign": "x", "m": 2.5}])
-    c = store._arrow_table([{"campaign": "x", "m": None}])
+    a = store.arrow_table([{"campaign": "x", "m": 1}, {"campaign": "x", "m": None}])
+    b = store.arrow_table([{"campaign": "x", "m": 2.5}])
+    c = store.arrow_table([{"campaign": "x", "m": None}])
     assert a.schema.field("m").type == pa.int64() and c.schema.field("m").type == pa.null()
     t = pa.concat_tables([a, c], promote_options="default")
     assert t.column("m").to_pylist() == [1, None, None]
@@ -208,6 +208,8 @@ def test_profiles_are_skipped_when_the_simulator_has_none(tmp_path):
                        backend=BACKEND, echo=said.append, report=False)
     assert any("no speed profiles; skipping 1 simulations" in x for x in said)
     assert s.units_run == 1 and s.sims_total == 1
+    assert [e for e in s.sims_failed.values()] == [
+        "skipped: the simulator has no speed profiles (profile='stop-and-go:dwell=5')"]
 
 
 def test_process_pool_results_equal_inline(tmp_path):

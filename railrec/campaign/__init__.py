@@ -43,32 +43,60 @@ from __future__ import annotations
 
 from railrec.campaign.spec import (CH6_LAYOUT, DEFAULT_ANALYZERS, Campaign, CampaignError, Group,
                                    Layout, PITCH_M, Recommendation, SPEEDS_CH3, THESIS_LAYOUTS,
-                                   _GROUP_KEYS, _NAME, _TOP_KEYS, _file_part, _floats, _group,
+                                   _GROUP_KEYS, _NAME, _TOP_KEYS, file_part, _floats, _group,
                                    _none, campaign_from_dict, check_name, load_campaign,
                                    parse_layout)  # noqa: F401
 from railrec.campaign.presets import PRESETS, get_campaign, preset_dict  # noqa: F401
 from railrec.campaign.plan import (COUNT_METRICS_VERSION, METRICS_VERSION, Plan, SimTask, Unit,
-                                   _all_names, _digest, _stable_seed, _unit_size, plan_campaign)  # noqa: F401
-from railrec.campaign.store import (Frame, Frame_view, ROW_COLUMNS, _arrow_table, _atomic_bytes,
-                                    _campaign_json, _cell_of, _f, _finite_mean, _layout_sort_key,
+                                   all_names, _digest, stable_seed, unit_size, plan_campaign)  # noqa: F401
+from railrec.campaign.store import (Frame, Frame_view, ROW_COLUMNS, arrow_table, atomic_bytes,
+                                    campaign_json, _cell_of, _f, finite_mean, layout_sort_key,
                                     collect, read_bounds_csv, speed_tables_from_csv,
                                     time_tables_from_csv, write_bounds_csv)  # noqa: F401
-from railrec.campaign.execute import (RunStats, _W, _backend, _default_backend, _init_worker,
-                                      _load_clean, _progress, _run_sim, _run_unit, _unit_rows,
+from railrec.campaign.execute import (RunStats, WORKER, _backend, default_backend, init_worker,
+                                      load_clean, progress_bar, run_sim, run_unit, _unit_rows,
                                       analyze_iteration, count_columns, estimate, fault_label,
                                       make_pool, quality_columns, resolve_faults)  # noqa: F401
 from railrec.campaign.robustness import (conditions, robustness_rows,
                                          robustness_section)  # noqa: F401
-from railrec.campaign.tables import (_cell_stats, count_tables, speed_tables, thesis_time_error,
+from railrec.campaign.tables import (cell_stats, count_tables, speed_tables, thesis_time_error,
                                      time_tables)  # noqa: F401
 from railrec.campaign.thesis import (BOUND_FACTOR, COUNTERS, CROSSING, TIMING_REFS, WEIGHING,
-                                     SPEED_REFS, TARGET_FLOOR_PCT, VERDICTS, _beats,
-                                     _fmt, _mark, _md_table, _ratio_txt, _signed_txt, _speed_refs,
-                                     _tally, _thesis_tab, _write_verdicts, load_reference,
+                                     SPEED_REFS, TARGET_FLOOR_PCT, VERDICTS, beats,
+                                     fmt, mark, markdown_table, _ratio_txt, _signed_txt, speed_refs,
+                                     _tally, thesis_tab, write_verdicts, load_reference,
                                      reference_dir, reference_sources, score_summary_md,
                                      speed_verdict_section, time_verdict_section, verdict)  # noqa: F401
-from railrec.campaign.plots import _savefig, plot_speed, plot_wim  # noqa: F401
-from railrec.campaign.timing import TASK_FUNCTIONS, _machine, _task_split, measure_timings  # noqa: F401
+from railrec.campaign.plots import save_png, plot_speed, plot_wim  # noqa: F401
+from railrec.campaign.timing import TASK_FUNCTIONS, machine_info, _task_split, measure_timings  # noqa: F401
 from railrec.campaign.report import (DEFINITIONS, _Report, _sections, method_comparison,
                                      refresh_report, write_outputs)  # noqa: F401
 from railrec.campaign.run import run_campaign  # noqa: F401
+
+#: the names these helpers had before the package split (tests, bench/, other branches)
+_atomic_bytes = atomic_bytes
+_layout_sort_key = layout_sort_key
+_thesis_tab = thesis_tab
+_speed_refs = speed_refs
+_savefig = save_png
+_md_table = markdown_table
+_default_backend = default_backend
+_write_verdicts = write_verdicts
+_unit_size = unit_size
+_stable_seed = stable_seed
+_run_unit = run_unit
+_run_sim = run_sim
+_progress = progress_bar
+_mark = mark
+_machine = machine_info
+_load_clean = load_clean
+_init_worker = init_worker
+_fmt = fmt
+_finite_mean = finite_mean
+_file_part = file_part
+_cell_stats = cell_stats
+_campaign_json = campaign_json
+_beats = beats
+_arrow_table = arrow_table
+_all_names = all_names
+_W = WORKER

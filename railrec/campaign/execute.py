@@ -21,21 +21,21 @@ from railrec.errors import PassageFormatError, RailrecError
 from railrec.log import logger
 from railrec.npzpassage import load_npz, save_npz
 from railrec.campaign.spec import CampaignError
-from railrec.campaign.plan import Plan, SimTask, Unit, _stable_seed, _unit_size
-from railrec.campaign.store import _arrow_table, _atomic_bytes
+from railrec.campaign.plan import Plan, SimTask, Unit, stable_seed, unit_size
+from railrec.campaign.store import arrow_table, atomic_bytes
 
 
 # ================================================================= execution
-_W: dict[str, Any] = {}
+WORKER: dict[str, Any] = {}
 
 
-def _default_backend() -> tuple[Callable[..., Any], Callable[..., Any]]:
+def default_backend() -> tuple[Callable[..., Any], Callable[..., Any]]:
     from railrec.simulate import add_noise, simulate
 
     return simulate, add_noise
 
 
-def _init_worker(names: Sequence[str], settings: Mapping[str, Mapping[str, Any]],
+def init_worker(names: Sequence[str], settings: Mapping[str, Mapping[str, Any]],
                  backend: tuple[Callable[..., Any], Callable[..., Any]] | None = None) -> None:
     """Build the analyzers once per worker process."""
     import warnings
@@ -44,17 +44,17 @@ def _init_worker(names: Sequence[str], settings: Mapping[str, Mapping[str, Any]]
     from railrec.analysis import Pipeline
 
     pipe = Pipeline(list(names), settings) if names else None
-    _W["pipe"] = pipe
-    _W["backend"] = backend
-    _W["clean"] = (None, None)
+    WORKER["pipe"] = pipe
+    WORKER["backend"] = backend
+    WORKER["clean"] = (None, None)
 
 
 def _backend() -> tuple[Callable[..., Any], Callable[..., Any]]:
-    b = _W.get("backend")
-    return b if b is not None else _default_backend()
+    b = WORKER.get("backend")
+    return b if b is not None else default_backend()
 
 
-def _run_sim(sim: SimTask, cache: str) -> tuple[str, float, str | None]:
+def run_sim(sim: SimTask, cache: str) -> tuple[str, float, str | None]:
     """Simulate one noise-free passage into the cache; returns (key, seconds, error)."""
     path = Path(cache) / f"{sim.key}.npz"
     if path.exists():
@@ -71,10 +71,10 @@ def _run_sim(sim: SimTask, cache: str) -> tuple[str, float, str | None]:
     return sim.key, time.perf_counter() - t0, None
 
 
-def _load_clean(sim: SimTask, cache: str) -> Any:
+def load_clean(sim: SimTask, cache: str) -> Any:
     """The cached noise-free passage of ``sim``. The cache is data (``.npz``, no pickle),
     validated on load; a damaged or tampered file is simulated again."""
-    key, p = _W.get("clean", (None, None))
+    key, p = WORKER.get("clean", (None, None))
     if key == sim.key:
         return p
     path = Path(cache) / f"{sim.key}.npz"
@@ -84,11 +84,11 @@ def _load_clean(sim: SimTask, cache: str) -> Any:
         logger.warning("campaign cache: %s; simulating it again", err)
         with contextlib.suppress(OSError):
             path.unlink()
-        _, _, error = _run_sim(sim, cache)
+        _, _, error = run_sim(sim, cache)
         if error is not None:
             raise CampaignError(f"cannot re-simulate a damaged cache entry: {error}", path)
         p = load_npz(path)
-    _W["clean"] = (sim.key, p)
+    WORKER["clean"] = (sim.key, p)
     return p
 
 
@@ -153,9 +153,9 @@ def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy:
 
 
 def _unit_rows(unit: Unit, campaign: str, cache: str) -> list[dict[str, Any]]:
-    pipe = _W["pipe"]
+    pipe = WORKER["pipe"]
     order = [n for n in pipe.order]
-    clean = _load_clean(unit.sim, cache)
+    clean = load_clean(unit.sim, cache)
     truth = clean.truth or {}
     _, add_noise = _backend()
     lay = unit.sim.layout
@@ -187,7 +187,7 @@ def _unit_rows(unit: Unit, campaign: str, cache: str) -> list[dict[str, Any]]:
             seed = 0
             noisy = clean
         else:
-            seed = _stable_seed(unit.sim.key, unit.snr_db, it) % (2**31 - 1)
+            seed = stable_seed(unit.sim.key, unit.snr_db, it) % (2**31 - 1)
             noisy = add_noise(clean, unit.snr_db, seed)
         if faults:  # after the noise, as in the sensor chain (railrec.simulate.faults)
             from railrec.simulate.faults import apply_faults
@@ -241,16 +241,16 @@ def quality_columns(summary: Mapping[str, Any] | None, faulty: Sequence[str]) ->
             "reasons": json.dumps(list(q.get("reasons") or [])), "sensor_named": named}
 
 
-def _run_unit(unit: Unit, campaign: str, cache: str, out_dir: str) -> tuple[str, float, int]:
+def run_unit(unit: Unit, campaign: str, cache: str, out_dir: str) -> tuple[str, float, int]:
     import pyarrow.parquet as pq
 
     t0 = time.perf_counter()
     rows = _unit_rows(unit, campaign, cache)
-    table = _arrow_table(rows)
+    table = arrow_table(rows)
     path = Path(out_dir) / f"{unit.key}.parquet"
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="zstd")
-    _atomic_bytes(path, buf.getvalue())
+    atomic_bytes(path, buf.getvalue())
     return unit.key, time.perf_counter() - t0, len(rows)
 
 
@@ -278,7 +278,7 @@ def _init_pool_worker(parent_pid: int, names: Sequence[str], settings: Mapping[s
     from railrec.executor import watch_parent
 
     watch_parent(parent_pid)
-    _init_worker(names, settings, backend)
+    init_worker(names, settings, backend)
 
 
 def make_pool(engine: str, jobs: int, scheduler: str | None, names: Sequence[str],
@@ -290,16 +290,16 @@ def make_pool(engine: str, jobs: int, scheduler: str | None, names: Sequence[str
     from railrec import executor
 
     if engine == "dask":
-        return executor.DaskPool(jobs, scheduler, initializer=_init_worker,
+        return executor.DaskPool(jobs, scheduler, initializer=init_worker,
                                  initargs=(tuple(names), dict(settings), backend))
     if jobs <= 1:
-        return executor.InlinePool(_init_worker, (names, settings, backend))
+        return executor.InlinePool(init_worker, (names, settings, backend))
     return executor.ProcessPool(jobs, executor.pool_context(start="fork"),
                                 initializer=_init_pool_worker,
                                 initargs=(os.getpid(), tuple(names), dict(settings), backend))
 
 
-def _progress(enabled: bool):
+def progress_bar(enabled: bool):
     from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
                                TimeElapsedColumn, TimeRemainingColumn)
 
@@ -322,15 +322,15 @@ def estimate(plan: Plan, jobs: int, cache: Path, backend: Any = None,
     if not units:
         return 0.0, {}
     pending_sims = [s for s in plan.sims.values() if not (cache / "sims" / f"{s.key}.npz").exists()]
-    by_size = sorted(units, key=_unit_size)
+    by_size = sorted(units, key=unit_size)
     pilots: list[Unit] = []  # the smallest, the median and the largest unit (distinct sizes)
     for u in (by_size[0], by_size[len(by_size) // 2], by_size[-1]):
-        if not pilots or _unit_size(u) > 1.5 * _unit_size(pilots[-1]):
+        if not pilots or unit_size(u) > 1.5 * unit_size(pilots[-1]):
             pilots.append(u)
     # warm-up (JIT compilation, imports) on the cheapest other pending simulation (cached)
     pilot_keys = {pu.sim.key for pu in pilots}
     others = sorted((s for s in pending_sims if s.key not in pilot_keys), key=lambda s: s.cost_proxy())
-    _run_sim(others[0] if others else pilots[0].sim, str(cache / "sims"))
+    run_sim(others[0] if others else pilots[0].sim, str(cache / "sims"))
     t_sim_rate: list[float] = []
 
     def timed(u: "Unit") -> float:  # mean wall time of one _unit_rows call, >= 0.3 s of runs
@@ -346,7 +346,7 @@ def estimate(plan: Plan, jobs: int, cache: Path, backend: Any = None,
     fits: list[tuple[float, float, float, float]] = []  # (size, P1, C, weight of P1)
     for pu in pilots:
         was_pending = pu.sim in pending_sims and not (cache / "sims" / f"{pu.sim.key}.npz").exists()
-        _, t_sim, err = _run_sim(pu.sim, str(cache / "sims"))
+        _, t_sim, err = run_sim(pu.sim, str(cache / "sims"))
         if err:
             raise CampaignError(f"pilot simulation failed: {err}")
         if was_pending and t_sim > 0.0:
@@ -355,7 +355,7 @@ def estimate(plan: Plan, jobs: int, cache: Path, backend: Any = None,
         more = dataclasses.replace(one, it1=1 + pilot_iterations)
         _unit_rows(one, plan.campaign.name, str(cache / "sims"))  # warm-up
         p1, pk = timed(one), timed(more)
-        size = _unit_size(pu)
+        size = unit_size(pu)
         w1, wk = one.cost_proxy() / size, more.cost_proxy() / size
         fits.append((size, p1, max(pk - p1, 1e-6) / max(wk - w1, 1e-9), w1))
 
@@ -378,7 +378,7 @@ def estimate(plan: Plan, jobs: int, cache: Path, backend: Any = None,
     for u in plan.units:
         if u.key in done:
             continue
-        s = _unit_size(u)
+        s = unit_size(u)
         analysis += interp(1, s) + max(u.cost_proxy() / s - w1, 0.0) * interp(2, s)
     t_iter = [fits[-1][2] * w1]
     pending_sims = [s for s in pending_sims if not (cache / "sims" / f"{s.key}.npz").exists()]

@@ -31,7 +31,7 @@ def _digest(obj: Any, n: int = 16) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:n]
 
 
-def _stable_seed(*parts: Any) -> int:
+def stable_seed(*parts: Any) -> int:
     return int(hashlib.sha256(json.dumps(parts, default=str).encode()).hexdigest()[:12], 16)
 
 
@@ -162,7 +162,7 @@ def _plan_cell(c: Campaign, g: Any, fingerprint: Mapping[str, Any], sims: dict[s
                                   tuple(g.analyzers), tuple(faults), g.robust))
 
 
-def _all_names(c: Campaign) -> list[str]:
+def all_names(c: Campaign) -> list[str]:
     names: list[str] = []
     for g in c.groups:
         for a in g.analyzers:
@@ -171,6 +171,6 @@ def _all_names(c: Campaign) -> list[str]:
     return names
 
 
-def _unit_size(u: "Unit") -> float:
+def unit_size(u: "Unit") -> float:
     """Per-iteration size of a unit (record samples × sensor factor), see :meth:`Unit.cost_proxy`."""
     return u.sim.cost_proxy() * (1 + 0.5 * u.sim.layout.n_sleepers)

@@ -9,15 +9,15 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from railrec.campaign.spec import _file_part
-from railrec.campaign.store import Frame, _atomic_bytes, _layout_sort_key
-from railrec.campaign.thesis import BOUND_FACTOR, _speed_refs, _thesis_tab, load_reference
+from railrec.campaign.spec import file_part
+from railrec.campaign.store import Frame, atomic_bytes, layout_sort_key
+from railrec.campaign.thesis import BOUND_FACTOR, speed_refs, thesis_tab, load_reference
 
 
-def _savefig(fig: Any, path: Path, dpi: int = 90) -> None:
+def save_png(fig: Any, path: Path, dpi: int = 90) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
-    _atomic_bytes(path, buf.getvalue())
+    atomic_bytes(path, buf.getvalue())
 
 
 def plot_speed(sts: Mapping[tuple[str, float], Mapping[str, Any]],
@@ -29,14 +29,14 @@ def plot_speed(sts: Mapping[tuple[str, float], Mapping[str, Any]],
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    refs = _speed_refs()
+    refs = speed_refs()
     made = []
     for (an, snr), st in sts.items():
         if not st.get("E_mv"):
             continue
-        tab = _thesis_tab(an, snr)
+        tab = thesis_tab(an, snr)
         rmap = refs[tab] if tab else {}
-        lays = sorted({k[0] for k in st["E_mv"]}, key=_layout_sort_key)
+        lays = sorted({k[0] for k in st["E_mv"]}, key=layout_sort_key)
         ncol = min(4, len(lays))
         nrow = -(-len(lays) // ncol)
         fig, axs = plt.subplots(nrow, ncol, figsize=(3.1 * ncol, 2.35 * nrow + 0.6), squeeze=False,
@@ -85,7 +85,7 @@ def plot_speed(sts: Mapping[tuple[str, float], Mapping[str, Any]],
                      fontsize=9)
         fig.tight_layout(rect=(0, 0, 1, 1 - 0.6 / (2.35 * nrow + 0.6)))
         name = f"speed_vs_speed_{an}_snr{snr:g}.png"
-        _savefig(fig, out / name)
+        save_png(fig, out / name)
         plt.close(fig)
         made.append(name)
         # error vs number / spacing of sensors (Fig. 3.6 / 3.30): ours, thesis, bound
@@ -121,7 +121,7 @@ def plot_speed(sts: Mapping[tuple[str, float], Mapping[str, Any]],
                    loc="lower center", frameon=False)
         fig.tight_layout(rect=(0, 0.14, 1, 1))
         name = f"speed_vs_layout_{an}_snr{snr:g}.png"
-        _savefig(fig, out / name)
+        save_png(fig, out / name)
         plt.close(fig)
         made.append(name)
     return made
@@ -149,7 +149,7 @@ def plot_wim(f: Frame, m: np.ndarray, out: Path) -> list[str]:
         gm = m & (f["group"] == g) & (f["xb_m"] == 0) & (f["yb_m"] == 0)
         if not gm.any():
             continue
-        lays = sorted(f.unique("layout", gm), key=_layout_sort_key)
+        lays = sorted(f.unique("layout", gm), key=layout_sort_key)
         fig, ax = plt.subplots(figsize=(6.4, 4.0))
         shown: list[float] = []
         if len(lays) > 1:
@@ -211,8 +211,8 @@ def plot_wim(f: Frame, m: np.ndarray, out: Path) -> list[str]:
         else:
             ax.legend(fontsize=6.5, loc="best")
         fig.tight_layout()
-        name = f"wim_{_file_part(g)}.png"
-        _savefig(fig, out / name)
+        name = f"wim_{file_part(g)}.png"
+        save_png(fig, out / name)
         plt.close(fig)
         made.append(name)
     return made

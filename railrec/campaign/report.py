@@ -19,16 +19,16 @@ from railrec.npzpassage import load_npz
 from railrec.campaign.spec import THESIS_LAYOUTS
 from railrec.campaign.presets import get_campaign
 from railrec.campaign.plan import Plan, plan_campaign
-from railrec.campaign.store import (Frame, Frame_view, _atomic_bytes, _layout_sort_key,
+from railrec.campaign.store import (Frame, Frame_view, atomic_bytes, layout_sort_key,
                                     read_bounds_csv, speed_tables_from_csv, time_tables_from_csv)
-from railrec.campaign.execute import RunStats, _load_clean
-from railrec.campaign.tables import _cell_stats, count_tables, speed_tables, time_tables
+from railrec.campaign.execute import RunStats, load_clean
+from railrec.campaign.tables import cell_stats, count_tables, speed_tables, time_tables
 from railrec.campaign.thesis import (BOUND_FACTOR, COUNTERS, CROSSING, TIMING_REFS, WEIGHING,
                                      load_reference, score_summary_md, speed_verdict_section,
-                                     time_verdict_section, _beats, _fmt, _mark, _md_table,
-                                     _speed_refs, _thesis_tab, _write_verdicts)
-from railrec.campaign.plots import _savefig, plot_speed, plot_wim
-from railrec.campaign.timing import _machine
+                                     time_verdict_section, beats, fmt, mark, markdown_table,
+                                     speed_refs, thesis_tab, write_verdicts)
+from railrec.campaign.plots import save_png, plot_speed, plot_wim
+from railrec.campaign.timing import machine_info
 from railrec.campaign.robustness import (HEADER, conditions, is_robust, robustness_rows,
                                          robustness_section)
 
@@ -42,7 +42,7 @@ def write_outputs(plan: Plan, table: Any, out: Path, stats: RunStats | None = No
     rep = _Report(plan, f, out, stats, timing)
     text = rep.build()
     path = out / "report.md"
-    _atomic_bytes(path, text.encode("utf-8"))
+    atomic_bytes(path, text.encode("utf-8"))
     return path
 
 
@@ -80,7 +80,7 @@ class _Report:
                         continue
                     if sim.acceleration_mps2 or sim.profile is not None:
                         continue  # the bound is of constant-speed passages
-                    p = _load_clean(sim, str(sims_dir))
+                    p = load_clean(sim, str(sims_dir))
                     if not (p.truth or {}).get("speed_mps"):
                         continue
                     try:
@@ -106,10 +106,10 @@ class _Report:
         for r in rows:
             w.writerow(["" if (isinstance(x, float) and not math.isfinite(x)) else
                         (round(x, 6) if isinstance(x, float) else x) for x in r])
-        _atomic_bytes(self.out / "tables" / f"{name}.csv", fh.getvalue().encode("utf-8"))
+        atomic_bytes(self.out / "tables" / f"{name}.csv", fh.getvalue().encode("utf-8"))
 
     def layouts(self, m: np.ndarray | None = None) -> list[str]:
-        return sorted(self.f.unique("layout", m), key=_layout_sort_key)
+        return sorted(self.f.unique("layout", m), key=layout_sort_key)
 
     # --------------------------------------------------------------- build
     def build(self) -> str:
@@ -144,7 +144,7 @@ class _Report:
     def _robustness_section(self) -> str:
         rows = robustness_rows(self.full)
         self.write_csv("robustness", list(HEADER), rows)
-        return robustness_section(rows, _md_table)
+        return robustness_section(rows, markdown_table)
 
     def _overview(self) -> str:
         s, f = self.stats, self.f
@@ -159,7 +159,7 @@ class _Report:
                      ["simulations run / units run this run", f"{s.sims_run} / {s.units_run}"]]
             if s.estimate_seconds is not None:
                 rows.append(["estimated wall time at start", f"{s.estimate_seconds / 60:.2f} min"])
-        rows.append(["machine", _machine()])
+        rows.append(["machine", machine_info()])
         versions = ", ".join(f"{n} {d.get('version', '?')}" for n, d in
                              sorted(self.plan.fingerprint.items()) if isinstance(d, Mapping))
         if versions:
@@ -171,7 +171,7 @@ class _Report:
                          f"{len(g.cog_offsets_m)} CoG × {len(g.snrs_db)} SNR; iterations "
                          f"{g.iterations} (speed/times/WIM), {max(g.iterations, g.count_iterations)}"
                          f" (axle count); analyzers {', '.join(g.analyzers)}"])
-        lines.append(_md_table(["", ""], rows))
+        lines.append(markdown_table(["", ""], rows))
         lines += ["", "Files: `results.parquet` / `results.csv` (tidy, one row per cell, SNR, "
                   "iteration and analyzer), `tables/*.csv`, `*.png`."]
         return "\n".join(lines)
@@ -187,7 +187,7 @@ class _Report:
                 if not st["E_mv"]:
                     continue
                 sts[(an, snr)] = st
-                lays = sorted({k[0] for k in st["E_mv"]}, key=_layout_sort_key)
+                lays = sorted({k[0] for k in st["E_mv"]}, key=layout_sort_key)
                 speeds = sorted({k[1] for k in st["E_mv"]})
                 self.write_csv(f"speed_{an}_snr{snr:g}", ["layout", "speed_mps", "E_mv_pct",
                                                           "E_Mv_max_pct", "E_Mv_max_mass_t",
@@ -215,7 +215,7 @@ class _Report:
             if not tt["E_mTimax"]:
                 continue
             tts[snr] = tt
-            lays = sorted({k[0] for k in tt["E_mTimax"]}, key=_layout_sort_key)
+            lays = sorted({k[0] for k in tt["E_mTimax"]}, key=layout_sort_key)
             speeds = sorted({k[1] for k in tt["E_mTimax"]})
             nan2 = (float("nan"), float("nan"))
             self.write_csv(f"crossing_times_fda_snr{snr:g}", ["layout", "speed_mps", "E_mTimax_pct",
@@ -244,7 +244,7 @@ class _Report:
                 ct = count_tables(f, an, snr)
                 if not ct["E_N_max"]:
                     continue
-                lays = sorted({k[0] for k in ct["E_N_max"]}, key=_layout_sort_key)
+                lays = sorted({k[0] for k in ct["E_N_max"]}, key=layout_sort_key)
                 speeds = sorted({k[1] for k in ct["E_N_max"]})
                 self.write_csv(f"count_{an}_snr{snr:g}", ["layout", "speed_mps", "E_N_max_pct", "wrong",
                                                           "passages"],
@@ -254,13 +254,13 @@ class _Report:
                 zero = sum(1 for k in ct["wrong"] if ct["wrong"][k] == 0)
                 for L_ in lays:
                     rows.append([L_] + [("" if (L_, v) not in ct["n"] else
-                                         f"{_fmt(ct['E_N_max'][(L_, v)], 1)} ({ct['wrong'][(L_, v)]}/{ct['n'][(L_, v)]})"
+                                         f"{fmt(ct['E_N_max'][(L_, v)], 1)} ({ct['wrong'][(L_, v)]}/{ct['n'][(L_, v)]})"
                                          + ("" if ct["wrong"][(L_, v)] == 0 else " ❌"))
                                         for v in speeds])
                 n_pass = sum(ct["n"].values())
                 lines += ["", f"### {an.upper()}, SNR {snr:g} dB: {zero} of {len(ct['wrong'])} cells "
                           f"without a wrong count ({sum(ct['wrong'].values())} wrong of {n_pass} passages)",
-                          "", _md_table(["layout"] + [f"{v:g} m/s" for v in speeds], rows)]
+                          "", markdown_table(["layout"] + [f"{v:g} m/s" for v in speeds], rows)]
                 self.score[f"axle count {an.upper()} SNR {snr:g} dB (cells with 0 wrong)"] = \
                     [zero, len(ct["wrong"])]
         return "\n".join(lines) + "\n"
@@ -295,16 +295,16 @@ class _Report:
         if np.any(np.isfinite(e)):
             i = np.nonzero(m)[0][int(np.nanargmax(e))]
             worst = float(np.nanmax(e))
-            b = _beats(worst, 1.9)
-            lines += ["", f"Worst e_max over all WIM cells: **{_fmt(worst)} %** at V = "
+            b = beats(worst, 1.9)
+            lines += ["", f"Worst e_max over all WIM cells: **{fmt(worst)} %** at V = "
                       f"{f['speed_mps'][i]:g} m/s, M = {f['mass_t'][i]:g} t, f_n = "
-                      f"{f['lowpass_hz'][i]:g} Hz, {f['layout'][i]} — thesis 1.9 % {_mark(b)}; "
-                      f"target 0.5 % {_mark(worst <= 0.5)}.",
+                      f"{f['lowpass_hz'][i]:g} Hz, {f['layout'][i]} — thesis 1.9 % {mark(b)}; "
+                      f"target 0.5 % {mark(worst <= 0.5)}.",
                       f"Worst mass error (cells with an estimate): "
-                      f"{_fmt(float(np.nanmax(np.abs(f['mass_err_pct'][m][np.isfinite(e)]))), 3)} %; "
+                      f"{fmt(float(np.nanmax(np.abs(f['mass_err_pct'][m][np.isfinite(e)]))), 3)} %; "
                       f"worst CoG error x / y: "
-                      f"{_fmt(1e3 * float(np.nanmax(f['cog_x_err_m'][m])), 1)} / "
-                      f"{_fmt(1e3 * float(np.nanmax(f['cog_y_err_m'][m])), 1)} mm."]
+                      f"{fmt(1e3 * float(np.nanmax(f['cog_x_err_m'][m])), 1)} / "
+                      f"{fmt(1e3 * float(np.nanmax(f['cog_y_err_m'][m])), 1)} mm."]
             self.score["WIM worst e_max vs thesis 1.9 % (cells with an estimate)"] = [int(bool(b)), 1]
             self.score["WIM cells with a wheel-by-wheel estimate"] = [int(m.sum()) - int(miss.size),
                                                                       int(m.sum())]
@@ -328,12 +328,12 @@ class _Report:
                     r = [L_]
                     for v in speeds:
                         sel = gm & (f["layout"] == L_) & (f["speed_mps"] == v)
-                        r.append(_fmt(float(np.nanmax(f["e_max_pct"][sel])) if np.any(
+                        r.append(fmt(float(np.nanmax(f["e_max_pct"][sel])) if np.any(
                             np.isfinite(f["e_max_pct"][sel].astype(float))) else float("nan")))
                     rows.append(r)
                 lines += ["", f"### `{g}`: e_max [%] per layout × speed (max over masses; thesis "
                           "Fig. 6.4–6.7: < 1 % with two sleepers … < 0.6 % with five)", "",
-                          _md_table(["layout"] + [f"{v:g} m/s" for v in speeds], rows)]
+                          markdown_table(["layout"] + [f"{v:g} m/s" for v in speeds], rows)]
                 continue
             for fn in fns:
                 rows = []
@@ -343,10 +343,10 @@ class _Report:
                         sel = gm & (f["mass_t"] == M) & (f["speed_mps"] == v) & (
                             (f["lowpass_hz"] == fn) if math.isfinite(fn) else np.isnan(f["lowpass_hz"]))
                         vals = f["e_max_pct"][sel].astype(float)
-                        r.append(_fmt(float(np.nanmax(vals))) if np.any(np.isfinite(vals)) else "–")
+                        r.append(fmt(float(np.nanmax(vals))) if np.any(np.isfinite(vals)) else "–")
                     rows.append(r)
                 lines += ["", f"### `{g}`: e_max [%], f_n = {fn:g} Hz, layout {', '.join(lays)}", "",
-                          _md_table(["M \\ V"] + [f"{v:g} m/s" for v in speeds], rows)]
+                          markdown_table(["M \\ V"] + [f"{v:g} m/s" for v in speeds], rows)]
             lines += self._tab62(gm)
         self.plots += self._plot_wim(m)
         return "\n".join(lines) + "\n"
@@ -366,22 +366,22 @@ class _Report:
                 continue
             if not f["wheel_err_pct"][s2][0]:
                 total += 1
-                rows.append([f"{fn:g}", r["wheel"], "no estimate", r["error_pct"], _mark(False)])
+                rows.append([f"{fn:g}", r["wheel"], "no estimate", r["error_pct"], mark(False)])
                 continue
             we = json.loads(f["wheel_err_pct"][s2][0])
             k = int(r["axle"]) - 1
             if k >= len(we[r["rail"]]):
                 continue
             ours = abs(we[r["rail"]][k])
-            b = _beats(ours, float(r["error_pct"]))
+            b = beats(ours, float(r["error_pct"]))
             beat += bool(b)
             total += 1
-            rows.append([f"{fn:g}", r["wheel"], _fmt(ours, 3), r["error_pct"], _mark(b)])
+            rows.append([f"{fn:g}", r["wheel"], fmt(ours, 3), r["error_pct"], mark(b)])
         if not rows:
             return []
         self.score["Tab. 6.2 (WIM per wheel, V 40 m/s, M 50 t)"] = [beat, total]
         return ["", f"### Tab. 6.2: per-wheel error at V = 40 m/s, M = 50 t: **beaten in {beat} of "
-                f"{total}**", "", _md_table(["f_n Hz", "wheel", "ours |e| %", "thesis %", ""], rows)]
+                f"{total}**", "", markdown_table(["f_n Hz", "wheel", "ours |e| %", "thesis %", ""], rows)]
 
     def _cog_table(self, g: str, gm: np.ndarray, cogs: list[tuple[float, float]],
                    speeds: list[float]) -> list[str]:
@@ -401,13 +401,13 @@ class _Report:
                 ours = float(np.nanmax(e)) if np.any(np.isfinite(e)) else float("nan")
                 cx = 1e3 * float(np.nanmax(f["cog_x_err_m"][sel])) if sel.any() else float("nan")
                 cy = 1e3 * float(np.nanmax(f["cog_y_err_m"][sel])) if sel.any() else float("nan")
-                txt = f"{_fmt(ours)}"
+                txt = f"{fmt(ours)}"
                 if (off, v) in rmap:
-                    b = _beats(ours, rmap[(off, v)])
+                    b = beats(ours, rmap[(off, v)])
                     beat += bool(b)
                     total += 1
-                    txt += f" / {rmap[(off, v)]:g} {_mark(b)}"
-                txt += f"; CoG Δx {_fmt(cx, 1)} Δy {_fmt(cy, 1)} mm"
+                    txt += f" / {rmap[(off, v)]:g} {mark(b)}"
+                txt += f"; CoG Δx {fmt(cx, 1)} Δy {fmt(cy, 1)} mm"
                 r.append(txt)
             rows.append(r)
         tab = "6.5" if lateral else "6.4"
@@ -415,7 +415,7 @@ class _Report:
             self.score[f"Tab. {tab} (WIM e_max with CoG offsets)"] = [beat, total]
         return ["", f"### `{g}`: e_max [%] with car-body CoG offsets vs thesis Tab. {tab}"
                 + (f": **beaten in {beat} of {total}**" if total else ""), "",
-                _md_table(["offset"] + [f"{v:g} m/s" for v in speeds], rows)]
+                markdown_table(["offset"] + [f"{v:g} m/s" for v in speeds], rows)]
 
     # -------------------------------------------------------------- timing
     def _timing_section(self) -> str:
@@ -432,7 +432,7 @@ class _Report:
                 for k, rk in (("total_s", "total_s"), ("crossing_times_speed_s", "crossing_times_speed_s"),
                               ("detection_s", "detection_s")):
                     ours = x.get(k, float("nan"))
-                    cells.append(f"{_fmt(1e3 * ours, 2)}" + (f" / {1e3 * float(th[rk]):g}" if th else ""))
+                    cells.append(f"{fmt(1e3 * ours, 2)}" + (f" / {1e3 * float(th[rk]):g}" if th else ""))
             for k in ("total_s", "crossing_times_speed_s", "detection_s"):
                 a, b = r.get(COUNTERS[1], {}).get(k), r.get(COUNTERS[0], {}).get(k)
                 if a and b and math.isfinite(a) and math.isfinite(b) and b > 0:
@@ -444,7 +444,7 @@ class _Report:
                  f"{t.get('repeats', 0)} noisy repeats, on {t.get('machine', '?')}. Cells: **ours / "
                  "thesis** in ms (thesis: MATLAB on an i7-4700HQ). The per-task split comes from "
                  "profiling the analyzer's detection kernels; it is approximate.", "",
-                 _md_table(["layout (sleepers)", "TDA total", "TDA times & speed", "TDA detection",
+                 markdown_table(["layout (sleepers)", "TDA total", "TDA times & speed", "TDA detection",
                             "FDA total", "FDA times & speed", "FDA detection"], rows), ""]
         rrows = []
         for k, task in (("total_s", "total"), ("detection_s", "detection"),
@@ -452,7 +452,7 @@ class _Report:
             v = ratios.get(k, [])
             lo, hi = rat.get(task, (float("nan"), float("nan")))
             rrows.append([task, f"{min(v):.2f} ÷ {max(v):.2f}" if v else "–", f"{lo:g} ÷ {hi:g}"])
-        lines += ["Tab. 3.14 form: ratio FDA / TDA", "", _md_table(["task", "ours", "thesis"], rrows)]
+        lines += ["Tab. 3.14 form: ratio FDA / TDA", "", markdown_table(["task", "ours", "thesis"], rrows)]
         self.write_csv("timing", ["layout", "n_sleepers", "analyzer", "total_s", "crossing_times_speed_s",
                                   "detection_s"],
                        [[lay, r["n_sleepers"], an, r[an].get("total_s"), r[an].get("crossing_times_speed_s"),
@@ -513,8 +513,8 @@ class _Report:
             best = good[0]
             lines.append(f"**Recommended: {best['layout']}** ({best['n']} sleepers, {best['length']:.1f} m): "
                          f"the fewest sensors (then the shortest site) that meet the criteria: {crit_txt}. "
-                         f"Its worst speed error is {_fmt(best['speed'])} %, axle-count error rate "
-                         f"{_fmt(best['count'], 2)} % ({best['wrong']} wrong), WIM e_max {_fmt(best['weighing'])} %.")
+                         f"Its worst speed error is {fmt(best['speed'])} %, axle-count error rate "
+                         f"{fmt(best['count'], 2)} % ({best['wrong']} wrong), WIM e_max {fmt(best['weighing'])} %.")
             alt = [r for r in good[1:] if r["n"] == best["n"]]
             if alt:
                 lines.append(f"Same sensor count, also meeting the criteria: "
@@ -523,23 +523,23 @@ class _Report:
             lines.append(f"**No layout meets the criteria** ({crit_txt}).")
             ranked = sorted(info, key=lambda r: (r["wrong"], r["speed"] if math.isfinite(r["speed"]) else 1e9))
             if ranked:
-                lines.append(f"Closest: {ranked[0]['layout']} (worst speed error {_fmt(ranked[0]['speed'])} %, "
-                             f"{ranked[0]['wrong']} wrong counts, WIM e_max {_fmt(ranked[0]['weighing'])} %).")
+                lines.append(f"Closest: {ranked[0]['layout']} (worst speed error {fmt(ranked[0]['speed'])} %, "
+                             f"{ranked[0]['wrong']} wrong counts, WIM e_max {fmt(ranked[0]['weighing'])} %).")
         lines.append("The thesis recommends Layout 3 (two sleepers 1.8 m apart) for speed and detection "
                      "(§3.3.1) and Layout 7 (three sleepers, 1.8 m spacing) for WIM (§6.1.1).")
-        rows = [[r["layout"], str(r["n"]), f"{r['length']:.1f}", _fmt(r["speed"]), _fmt(r["count"], 2),
-                 str(r["wrong"]), _fmt(r["weighing"]), "yes" if r["ok"] else "no"] for r in info]
-        lines += ["", _md_table(["layout", "sleepers", "length m", "worst speed err %", "count err %",
+        rows = [[r["layout"], str(r["n"]), f"{r['length']:.1f}", fmt(r["speed"]), fmt(r["count"], 2),
+                 str(r["wrong"]), fmt(r["weighing"]), "yes" if r["ok"] else "no"] for r in info]
+        lines += ["", markdown_table(["layout", "sleepers", "length m", "worst speed err %", "count err %",
                                  "wrong counts", "WIM e_max %", "meets"], rows)]
         return "\n".join(lines)
 
     def _score_summary(self) -> str:
         if self.verdict_rows:
-            _write_verdicts(self.out, self.verdict_rows)
+            write_verdicts(self.out, self.verdict_rows)
         return score_summary_md(self.score, self.plots)
 
     def _failures(self) -> str:
-        f = self.f
+        f = self.full
         lines = []
         if self.stats and self.stats.sims_failed:
             lines += ["## Failed simulations", ""]
@@ -576,8 +576,8 @@ class _Report:
         m &= f["group"] == f["group"][np.flatnonzero(m)[0]]      # one group: at most its speeds
         tab37 = {(float(r["snr_db"]), float(r["speed_mps"])): float(r["value_pct"])
                  for r in load_reference("tab3_7") if r["metric"] == "E_mTimax"} if lay == "L6" else {}
-        tab = _thesis_tab(CROSSING, snr)
-        spd = _speed_refs()[tab] if tab else {}
+        tab = thesis_tab(CROSSING, snr)
+        spd = speed_refs()[tab] if tab else {}
         first = f.cols.get("t_err_first_pct")
         fig, axs = plt.subplots(1, 2, figsize=(11, 4.0))
         n_max = 1
@@ -650,7 +650,7 @@ class _Report:
                      f" thesis values {', '.join(refs) or '–'})", fontsize=10)
         fig.tight_layout()
         name = "convergence_fda.png"
-        _savefig(fig, self.out / name)
+        save_png(fig, self.out / name)
         plt.close(fig)
         return [name]
 
@@ -715,7 +715,7 @@ def refresh_report(out: str | Path) -> Path:
         f = Frame(wt)
         plot_wim(f, np.ones(f.n, bool), out)
     if rows:
-        _write_verdicts(out, rows)
+        write_verdicts(out, rows)
     plots = sorted(p.name for p in out.glob("*.png"))
     new = []
     for part in _sections(report.read_text(encoding="utf-8")):
@@ -729,7 +729,7 @@ def refresh_report(out: str | Path) -> Path:
         elif head.startswith("## Summary") and (speed_md or time_md):
             part = score_summary_md(score, plots) + "\n"
         new.append(part)
-    _atomic_bytes(report, "\n".join(new).encode("utf-8"))
+    atomic_bytes(report, "\n".join(new).encode("utf-8"))
     return report
 
 
@@ -773,14 +773,14 @@ def method_comparison(runs: Mapping[str, str | Path], campaign: str | Path, dest
                 if p.exists():
                     ref_tabs[(an, snr)] = speed_tables_from_csv(p)["E_mv"]
     labels = list(runs)
-    stats = {(lab, an, snr): _cell_stats(frames[lab], an, snr) for lab in labels for an in COUNTERS
+    stats = {(lab, an, snr): cell_stats(frames[lab], an, snr) for lab in labels for an in COUNTERS
              for snr in snrs}
     rows_csv = []
     lines = []
     for an in COUNTERS:
         for snr in snrs:
             cells = sorted({k for lab in labels for k in stats[(lab, an, snr)]},
-                           key=lambda k: (k[0], _layout_sort_key(k[1]), k[2]))
+                           key=lambda k: (k[0], layout_sort_key(k[1]), k[2]))
             for k in cells:
                 b = bounds.get((k[1], k[2]), {}).get(f"speed_{snr:g}", float("nan"))
                 for lab in labels:
@@ -796,7 +796,7 @@ def method_comparison(runs: Mapping[str, str | Path], campaign: str | Path, dest
     for r in rows_csv:
         w.writerow(["" if isinstance(x, float) and not math.isfinite(x) else
                     (round(x, 6) if isinstance(x, float) else x) for x in r])
-    _atomic_bytes(dest / "cells.csv", fh.getvalue().encode("utf-8"))
+    atomic_bytes(dest / "cells.csv", fh.getvalue().encode("utf-8"))
     groups = sorted({k[0] for st in stats.values() for k in st}, key=lambda g: (g != "nominal", g))
     for an in COUNTERS:
         lines += ["", f"## {an.upper()}", ""]
@@ -853,7 +853,7 @@ def method_comparison(runs: Mapping[str, str | Path], campaign: str | Path, dest
                                        and lab_i == len(labels) - 1 else "")
                         row.append(f"{np.mean(bs):.3f}" if bs and lab_i == 0 else "")
                         tab.append(row)
-            lines += [_md_table(hdr, tab), ""]
+            lines += [markdown_table(hdr, tab), ""]
             ax.axhline(1.0, color="0.3", lw=1, ls=":")
             ax.axhline(BOUND_FACTOR, color="0.3", lw=0.8, ls="-.")
             ax.set_yscale("log")
@@ -868,10 +868,10 @@ def method_comparison(runs: Mapping[str, str | Path], campaign: str | Path, dest
                      f"bound, median over the layouts (band 25–75 %; 0 drawn at 0.01); dotted: B, "
                      f"dash-dot: {BOUND_FACTOR} B", fontsize=9)
         fig.tight_layout()
-        _savefig(fig, dest / f"ratio_to_bound_{an}.png")
+        save_png(fig, dest / f"ratio_to_bound_{an}.png")
         plt.close(fig)
     path = dest / "report.md"
-    _atomic_bytes(path, (intro.rstrip() + "\n\n" + "\n".join(lines).lstrip("\n")).lstrip().encode("utf-8"))
+    atomic_bytes(path, (intro.rstrip() + "\n\n" + "\n".join(lines).lstrip("\n")).lstrip().encode("utf-8"))
     return path
 
 

@@ -11,10 +11,10 @@ from railrec.errors import RailrecError
 from railrec.log import logger
 from railrec.campaign.spec import Campaign, CampaignError
 from railrec.campaign.thesis import COUNTERS
-from railrec.campaign.plan import Plan, _all_names, plan_campaign
-from railrec.campaign.store import _atomic_bytes, _campaign_json, collect
-from railrec.campaign.execute import (RunStats, _default_backend, _init_worker, _progress, _run_sim,
-                                      _run_unit, estimate, make_pool)
+from railrec.campaign.plan import Plan, all_names, plan_campaign
+from railrec.campaign.store import atomic_bytes, campaign_json, collect
+from railrec.campaign.execute import (RunStats, default_backend, init_worker, progress_bar, run_sim,
+                                      run_unit, estimate, make_pool)
 from railrec.campaign.timing import measure_timings
 from railrec.campaign.report import write_outputs
 
@@ -58,18 +58,22 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
     cache = out / "cache"
     (cache / "sims").mkdir(parents=True, exist_ok=True)
     (cache / "units").mkdir(parents=True, exist_ok=True)
-    names = _all_names(campaign)
+    names = all_names(campaign)
     try:
         pipe = Pipeline(names, campaign.settings)
     except RailrecError as err:
         raise CampaignError(f"analyzers: {err}") from None
     fp = pipe.fingerprint()
     plan = plan_campaign(campaign, fp)
+    full_sims = plan.sims
     plan = _supported(plan, backend, say)
-    _atomic_bytes(out / "campaign.json", json.dumps(_campaign_json(campaign), indent=1).encode())
+    atomic_bytes(out / "campaign.json", json.dumps(campaign_json(campaign), indent=1).encode())
     stats = RunStats(sims_total=len(plan.sims), units_total=len(plan.units), jobs=jobs)
+    for k in full_sims.keys() - plan.sims.keys():  # named in the report's failed simulations
+        stats.sims_failed[k] = (f"skipped: the simulator has no speed profiles "
+                                f"(profile={full_sims[k].profile!r})")
     t_start = time.perf_counter()
-    _init_worker(names, campaign.settings, backend)
+    init_worker(names, campaign.settings, backend)
     done = {p.stem for p in (cache / "units").glob("*.parquet")}
     todo_units = [u for u in plan.units if u.key not in done]
     missing_before = {k for k in plan.sims if not (cache / "sims" / f"{k}.npz").exists()}
@@ -90,10 +94,10 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
         raise CampaignError(f"engine={engine!r} must be 'local' or 'dask'")
     pool = make_pool(engine, jobs, scheduler, names, campaign.settings, backend)
     failed_sims: set[str] = set()
-    with pool, _progress(progress) as prog:
+    with pool, progress_bar(progress) as prog:
         if todo_sims:
             task = prog.add_task("simulate", total=len(todo_sims))
-            futs = [pool.submit(_run_sim, s, str(cache / "sims"))
+            futs = [pool.submit(run_sim, s, str(cache / "sims"))
                     for s in sorted(todo_sims, key=lambda s: -s.cost_proxy())]
             for f in pool.as_completed(futs):
                 key, dt, err = f.result()
@@ -107,7 +111,7 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
         if runnable:
             total_cost = sum(u.cost_proxy() for u in runnable)
             task = prog.add_task("analyze", total=len(runnable))
-            futs = [pool.submit(_run_unit, u, campaign.name, str(cache / "sims"), str(cache / "units"))
+            futs = [pool.submit(run_unit, u, campaign.name, str(cache / "sims"), str(cache / "units"))
                     for u in sorted(runnable, key=lambda u: (u.sim.key, u.it0))]
             for f in pool.as_completed(futs):
                 _, dt, n = f.result()
@@ -139,7 +143,7 @@ def _supported(plan: Plan, backend: Any, say: Callable[[str], None]) -> Plan:
 
     if not any(s.profile is not None for s in plan.sims.values()):
         return plan
-    simulate = (backend or _default_backend())[0]
+    simulate = (backend or default_backend())[0]
     try:
         ok = "profile" in inspect.signature(simulate).parameters
     except (TypeError, ValueError):

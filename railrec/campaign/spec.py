@@ -23,9 +23,9 @@ def _builtin() -> dict[str, Any]:
     return tomllib.loads(text)
 
 
-_BUILTIN = _builtin()
+BUILTIN = _builtin()
 #: a group's analyzers when the campaign file names none (builtin.toml)
-DEFAULT_ANALYZERS: tuple[str, ...] = tuple(_BUILTIN["default_analyzers"])
+DEFAULT_ANALYZERS: tuple[str, ...] = tuple(BUILTIN["default_analyzers"])
 
 
 #: default sleeper pitch of the thesis layouts, m
@@ -305,7 +305,7 @@ def check_name(v: Any, where: str) -> str:
     return v
 
 
-def _file_part(name: str) -> str:
+def file_part(name: str) -> str:
     """``name`` as one safe file-name component (names from cached data are not trusted)."""
     s = re.sub(r"[^\w.,+=@()-]", "_", str(name)).lstrip(".")
     return s[:80] or "_"

@@ -18,7 +18,7 @@ from railrec.campaign.spec import Campaign
 from railrec.campaign.plan import Plan
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
+def atomic_bytes(path: Path, data: bytes) -> None:
     """Write a campaign output crash-safely (temp file, fsync, rename)."""
     from railrec.mcapio import atomic_output
 
@@ -75,7 +75,7 @@ def _cell_text(v: Any) -> str:
     return str(v)
 
 
-def _arrow_table(rows: list[dict[str, Any]]):
+def arrow_table(rows: list[dict[str, Any]]):
     import pyarrow as pa
 
     extra = extra_columns(rows)
@@ -118,7 +118,7 @@ def _arrow_table(rows: list[dict[str, Any]]):
 _ROBUST_AXES = ("faults", "accelerations_mps2", "profiles")
 
 
-def _campaign_json(c: Campaign) -> dict[str, Any]:
+def campaign_json(c: Campaign) -> dict[str, Any]:
     return {"name": c.name, "description": c.description, "seed": c.seed, "chunk": c.chunk,
             "settings": c.settings, "source": c.source,
             "groups": [{**{k: v for k, v in dataclasses.asdict(g).items() if k != "layouts"
@@ -142,15 +142,15 @@ def collect(plan: Plan, out: Path):
     # a plugin metric typed int in one unit and float in another: unified to float
     try:
         table = (pa.concat_tables(tables, promote_options="default") if tables
-                 else _arrow_table([]))
+                 else arrow_table([]))
     except (pa.ArrowInvalid, pa.ArrowTypeError):
         table = pa.concat_tables(tables, promote_options="permissive")
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="zstd")
-    _atomic_bytes(out / "results.parquet", buf.getvalue())
+    atomic_bytes(out / "results.parquet", buf.getvalue())
     buf = io.BytesIO()
     pcsv.write_csv(table, buf)
-    _atomic_bytes(out / "results.csv", buf.getvalue())
+    atomic_bytes(out / "results.csv", buf.getvalue())
     return table
 
 
@@ -187,11 +187,11 @@ class Frame:
             return vals
 
 
-def _layout_sort_key(name: str) -> tuple[int, str]:
+def layout_sort_key(name: str) -> tuple[int, str]:
     return (int(name[1:]), "") if name.startswith("L") and name[1:].isdigit() else (999, name)
 
 
-def _finite_mean(x: np.ndarray) -> float:
+def finite_mean(x: np.ndarray) -> float:
     x = np.asarray(x, float)
     x = x[np.isfinite(x)]
     return float(x.mean()) if x.size else float("nan")
@@ -221,12 +221,12 @@ def write_bounds_csv(path: Path, bounds: Mapping[tuple[str, float], Mapping[str,
     fh = io.StringIO(newline="")
     w = csv.writer(fh)
     w.writerow(["layout", "speed_mps"] + [f"{m}_{agg}" for m in metrics for agg in ("mean", "max")])
-    for cell in sorted(bounds, key=lambda c: (_layout_sort_key(c[0]), c[1])):
+    for cell in sorted(bounds, key=lambda c: (layout_sort_key(c[0]), c[1])):
         b = bounds[cell]
         w.writerow([cell[0], f"{cell[1]:g}"] + [
             "" if m not in b.get(agg, {}) else f"{b[agg][m]:.6g}"
             for m in metrics for agg in ("mean", "max")])
-    _atomic_bytes(Path(path), fh.getvalue().encode("utf-8"))
+    atomic_bytes(Path(path), fh.getvalue().encode("utf-8"))
 
 
 # ====================================================== reports from their tables

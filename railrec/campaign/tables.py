@@ -9,7 +9,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from railrec.campaign.store import Frame, _finite_mean
+from railrec.campaign.store import Frame, finite_mean
 from railrec.campaign.thesis import CROSSING
 
 
@@ -36,7 +36,7 @@ def speed_tables(f: Frame, analyzer: str, snr: float) -> dict[str, Any]:
             # a passage without a speed estimate counts as 100 % error (it is not silently dropped)
             absd = np.where(np.isfinite(a), np.abs(a), 100.0)
             means[M] = float(absd.mean())
-            signed.append(_finite_mean(a))
+            signed.append(finite_mean(a))
         out["E_mv"][key] = float(np.mean(list(means.values())))
         Mmax = max(means, key=lambda k: means[k])
         out["E_Mv_max"][key] = (means[Mmax], Mmax)
@@ -82,7 +82,7 @@ def time_tables(f: Frame, snr: float) -> dict[str, Any]:
         for M, lists in per_mass.items():
             n_ax = Counter(len(x) for x in lists).most_common(1)[0][0]
             th[M] = thesis_time_error([x for x in lists if len(x) == n_ax])
-        out["E_mTimax_th"][key] = _finite_mean(np.array(list(th.values())))
+        out["E_mTimax_th"][key] = finite_mean(np.array(list(th.values())))
         Mmax = max(th, key=lambda k: th[k])
         out["E_MTimax_th_max"][key] = (th[Mmax], Mmax)
     for key, per_mass in cells.items():
@@ -92,10 +92,10 @@ def time_tables(f: Frame, snr: float) -> dict[str, Any]:
         for M, es in per_mass.items():
             a = np.array([x for x, _ in es])
             excluded += int(np.sum(~np.isfinite(a)))
-            means[M] = _finite_mean(a)
+            means[M] = finite_mean(a)
             b = np.array([y for _, y in es])
             worst_ms = max(worst_ms, float(np.nanmax(b)) if np.any(np.isfinite(b)) else float("nan"))
-        out["E_mTimax"][key] = _finite_mean(np.array(list(means.values())))
+        out["E_mTimax"][key] = finite_mean(np.array(list(means.values())))
         fin = {k: v for k, v in means.items() if math.isfinite(v)}
         Mmax = max(fin, key=lambda k: fin[k]) if fin else next(iter(means))
         out["E_MTimax_max"][key] = (means[Mmax], Mmax)
@@ -121,7 +121,7 @@ def count_tables(f: Frame, analyzer: str, snr: float) -> dict[str, Any]:
 
 
 # ============================================== thesis method vs ours, same passages
-def _cell_stats(f: Frame, an: str, snr: float) -> dict[tuple[str, str, float], dict[str, float]]:
+def cell_stats(f: Frame, an: str, snr: float) -> dict[tuple[str, str, float], dict[str, float]]:
     """Per (group, layout, speed): MAE, signed mean, share exactly right, passages without a
     speed and wrong axle counts of one analyzer at one SNR."""
     m = f.mask(analyzer=an, snr_db=snr)

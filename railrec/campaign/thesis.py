@@ -13,16 +13,16 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from railrec.campaign.store import _atomic_bytes, _layout_sort_key
+from railrec.campaign.store import atomic_bytes, layout_sort_key
 
 
-def _md_table(header: list[str], rows: list[list[str]]) -> str:
+def markdown_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines)
 
 
-def _fmt(x: float, nd: int = 2) -> str:
+def fmt(x: float, nd: int = 2) -> str:
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "–"
     if abs(x) < 0.01 and x != 0:
@@ -78,13 +78,13 @@ TIMING_REFS: dict[str, str] = {r["analyzer"]: r["file"].removesuffix(".csv") for
 TARGET_FLOOR_PCT = 0.05
 
 
-def _beats(ours: float, theirs: float) -> bool | None:
+def beats(ours: float, theirs: float) -> bool | None:
     if ours is None or not math.isfinite(ours):
         return None
     return ours <= max(abs(theirs), TARGET_FLOOR_PCT) + 1e-12
 
 
-def _mark(b: bool | None) -> str:
+def mark(b: bool | None) -> str:
     return "–" if b is None else ("✅" if b else "❌")
 
 
@@ -118,7 +118,7 @@ def _tally(verdicts: Iterable[str | None]) -> dict[str, int]:
     return {k: c.get(k, 0) for k in VERDICTS}
 
 
-def _speed_refs() -> dict[str, dict[tuple[str, float], tuple[float, str | None]]]:
+def speed_refs() -> dict[str, dict[tuple[str, float], tuple[float, str | None]]]:
     return {tab: {(r["layout"], float(r["speed_mps"])): (float(r["value_pct"]), r.get("mass_t") or None)
                   for r in load_reference(f"tab{tab.replace('.', '_')}")}
             for tab, *_ in SPEED_REFS}
@@ -138,7 +138,7 @@ def speed_verdict_section(sts: Mapping[tuple[str, float], Mapping[str, Any]],
     """Markdown of the speed comparison (Tab. 3.4–3.6, 3.8–3.11) from :func:`speed_tables`
     outputs ``sts[(analyzer, snr)]``; adds the per-table tallies to ``score`` and one row per
     cell and table to ``long_rows`` (``tables/verdicts.csv``)."""
-    refs = _speed_refs()
+    refs = speed_refs()
     lines = ["## Speed (thesis Tab. 3.4–3.6, 3.8–3.11)", "",
              "Each cell: our mean absolute error (E_mv, or the worst mass' E_Mv) beside our signed "
              "mean, the thesis' value, the Cramér–Rao bound B of the cell (`bench/bench_bounds.py`: "
@@ -159,7 +159,7 @@ def speed_verdict_section(sts: Mapping[tuple[str, float], Mapping[str, Any]],
                 continue
             rmap = refs[tab]
             rows, vs, ratios = [], [], []
-            for cell in sorted(st["E_mv"], key=lambda c: (_layout_sort_key(c[0]), c[1])):
+            for cell in sorted(st["E_mv"], key=lambda c: (layout_sort_key(c[0]), c[1])):
                 if cell not in rmap:
                     continue
                 th, thm = rmap[cell]
@@ -174,10 +174,10 @@ def speed_verdict_section(sts: Mapping[tuple[str, float], Mapping[str, Any]],
                 vs.append(v)
                 if b and math.isfinite(o):
                     ratios.append(o / b)
-                ours_txt = _fmt(o, 3) + (f" (M={M:g})" if M is not None and math.isfinite(M) else "")
+                ours_txt = fmt(o, 3) + (f" (M={M:g})" if M is not None and math.isfinite(M) else "")
                 th_txt = f"{th:g}" + (f" (M={thm})" if thm else "")
                 rows.append([cell[0], f"{cell[1]:g}", ours_txt, _signed_txt(sg), th_txt,
-                             _fmt(b, 3) if b else "–", _ratio_txt(o, b), v or "–"])
+                             fmt(b, 3) if b else "–", _ratio_txt(o, b), v or "–"])
                 long_rows.append([tab, an, snr, metric, cell[0], cell[1], o, sg, th, b,
                                   (o / b) if b else float("nan"), v or ""])
             if not rows:
@@ -195,9 +195,9 @@ def speed_verdict_section(sts: Mapping[tuple[str, float], Mapping[str, Any]],
                       f"(5–95 %: {q[1]:.2f}–{q[2]:.2f})."]
             hdr = ["layout", "V m/s", "ours %", "ours signed %", "thesis %", "B %", "ours/B", "verdict"]
             if behind:
-                lines += ["", "Cells behind:", "", _md_table(hdr, behind)]
+                lines += ["", "Cells behind:", "", markdown_table(hdr, behind)]
             lines += ["", f"<details><summary>All {len(rows)} cells</summary>", "",
-                      _md_table(hdr, rows), "", "</details>"]
+                      markdown_table(hdr, rows), "", "</details>"]
     return "\n".join(lines) + "\n"
 
 
@@ -245,10 +245,10 @@ def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
                 vs["thesis"].append(v_th)
                 vs["conservative"].append(v_c)
                 rows.append([metric.replace("_max", " (max over masses)"), f"{v:g}",
-                             _fmt(o_th if o_th is not None else float("nan"), 3), f"{th:g}",
-                             _fmt(b, 3) if b else "–", _fmt(sig, 3) if sig else "–",
+                             fmt(o_th if o_th is not None else float("nan"), 3), f"{th:g}",
+                             fmt(b, 3) if b else "–", fmt(sig, 3) if sig else "–",
                              _ratio_txt(o_th if o_th is not None else float("nan"), b), v_th or "–",
-                             _fmt(o_c, 3), _ratio_txt(o_c, b), v_c or "–"])
+                             fmt(o_c, 3), _ratio_txt(o_c, b), v_c or "–"])
                 long_rows.append(["3.7", CROSSING, snr, metric + " thesis", "L6", v,
                                   o_th if o_th is not None else float("nan"), float("nan"), th, b,
                                   (o_th / b) if (b and o_th is not None) else float("nan"), v_th or ""])
@@ -269,11 +269,11 @@ def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
             caps.append(f"conservative definition: beats thesis {nb} of {len(cons)}")
         lines += ["", f"### SNR {snr:g} dB: " + "; ".join(caps)]
         if rows:
-            lines += ["", _md_table(["metric", "V m/s", "ours (thesis def.) %", "thesis %", "B %",
+            lines += ["", markdown_table(["metric", "V m/s", "ours (thesis def.) %", "thesis %", "B %",
                                      "B σ ms", "ours/B", "verdict", "ours (conservative) %",
                                      "ours/B", "verdict"], rows)]
         # every layout, no thesis counterpart
-        lays = sorted({k[0] for k in tt["E_mTimax"]}, key=_layout_sort_key)
+        lays = sorted({k[0] for k in tt["E_mTimax"]}, key=layout_sort_key)
         speeds = sorted({k[1] for k in tt["E_mTimax"]})
         grid = []
         for L_ in lays:
@@ -285,14 +285,14 @@ def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
                 for v in speeds:
                     val = tt[key].get((L_, v))
                     val = val[0] if isinstance(val, tuple) else val
-                    txt = "" if val is None else _fmt(val, 3 if key != "ms_max" else 2)
+                    txt = "" if val is None else fmt(val, 3 if key != "ms_max" else 2)
                     if key == "ms_max" and tt.get("excluded", {}).get((L_, v)):
                         txt += f" ({tt['excluded'][(L_, v)]} excl.)"
                     r.append(txt)
                 grid.append(r)
         lines += ["", f"<details><summary>Every layout, SNR {snr:g} dB (no thesis counterpart "
                   "outside L6)</summary>", "",
-                  _md_table(["layout", "metric"] + [f"{v:g} m/s" for v in speeds], grid), "",
+                  markdown_table(["layout", "metric"] + [f"{v:g} m/s" for v in speeds], grid), "",
                   "</details>"]
     return "\n".join(lines) + "\n"
 
@@ -313,21 +313,21 @@ def score_summary_md(score: Mapping[str, Any], plots: Sequence[str]) -> str:
                   "average).", ""]
         rows = [[k, str(v["cells"]), str(v["beats thesis"]), str(v["at the bound"]), str(v["behind"]),
                  f"{v['beats thesis'] + v['at the bound']} / {v['cells']}"] for k, v in ver.items()]
-        lines.append(_md_table(["comparison", "cells", "beats thesis", "at the bound (≤ "
+        lines.append(markdown_table(["comparison", "cells", "beats thesis", "at the bound (≤ "
                                 f"{BOUND_FACTOR}× B)", "behind", "target met"], rows))
     if other:
         rows = [[k, f"{b} / {n}"] for k, (b, n) in other.items()]
-        lines += ["", _md_table(["comparison", "met / cells"], rows)]
+        lines += ["", markdown_table(["comparison", "met / cells"], rows)]
     if plots:
         lines += ["", "Plots: " + ", ".join(f"[{p}]({p})" for p in plots)]
     return "\n".join(lines)
 
 
-def _thesis_tab(an: str, snr: float, metric: str = "E_mv") -> str | None:
+def thesis_tab(an: str, snr: float, metric: str = "E_mv") -> str | None:
     return next((t for t, a2, s2, m2 in SPEED_REFS if a2 == an and s2 == snr and m2 == metric), None)
 
 
-def _write_verdicts(out: Path, rows: list[list[Any]]) -> None:
+def write_verdicts(out: Path, rows: list[list[Any]]) -> None:
     fh = io.StringIO(newline="")
     w = csv.writer(fh)
     w.writerow(["table", "analyzer", "snr_db", "metric", "layout", "speed_mps", "ours_pct",
@@ -335,4 +335,4 @@ def _write_verdicts(out: Path, rows: list[list[Any]]) -> None:
     for r in rows:
         w.writerow(["" if (isinstance(x, float) and not math.isfinite(x)) or x is None else
                     (round(x, 6) if isinstance(x, float) else x) for x in r])
-    _atomic_bytes(out / "tables" / "verdicts.csv", fh.getvalue().encode("utf-8"))
+    atomic_bytes(out / "tables" / "verdicts.csv", fh.getvalue().encode("utf-8"))

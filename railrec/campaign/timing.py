@@ -9,9 +9,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from railrec.campaign.spec import _BUILTIN, Campaign, parse_layout
+from railrec.campaign.spec import BUILTIN, Campaign, parse_layout
 from railrec.campaign.thesis import COUNTERS
-from railrec.campaign.execute import _default_backend
+from railrec.campaign.execute import default_backend
 
 
 # ==================================================================== timing
@@ -27,11 +27,11 @@ def measure_timings(campaign: Campaign, layouts: Sequence[str] = ("L1", "L5", "L
     """
     from railrec.analysis import get_analyzer_class
 
-    simulate, add_noise = backend if backend is not None else _default_backend()
+    simulate, add_noise = backend if backend is not None else default_backend()
     s = campaign.settings
     ans = {n: get_analyzer_class(n).from_settings(s.get(n, {})) for n in COUNTERS}
     out: dict[str, Any] = {"speed_mps": speed_mps, "mass_t": mass_t, "snr_db": snr_db,
-                           "repeats": repeats, "layouts": {}, "machine": _machine()}
+                           "repeats": repeats, "layouts": {}, "machine": machine_info()}
     for lay in layouts:
         lo = parse_layout(lay, "timing")
         try:
@@ -57,7 +57,7 @@ def measure_timings(campaign: Campaign, layouts: Sequence[str] = ("L1", "L5", "L
 #: kernel functions whose time counts as "train detection" (axle counting) per analyzer;
 #: everything else in ``run`` is "crossing times & speed".
 TASK_FUNCTIONS: dict[str, tuple[str, ...]] = {
-    name: tuple(funcs) for name, funcs in _BUILTIN["timing_tasks"].items()}  # builtin.toml
+    name: tuple(funcs) for name, funcs in BUILTIN["timing_tasks"].items()}  # builtin.toml
 
 
 def _task_split(a: Any, passages: Sequence[Any], name: str, total: float) -> dict[str, float]:
@@ -84,7 +84,7 @@ def _task_split(a: Any, passages: Sequence[Any], name: str, total: float) -> dic
     return {"detection_s": total * share, "crossing_times_speed_s": total * (1 - share)}
 
 
-def _machine() -> str:
+def machine_info() -> str:
     import platform
 
     cpu = platform.processor() or platform.machine()

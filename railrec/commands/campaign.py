@@ -44,14 +44,14 @@ def campaign(
     c = get_campaign(preset if preset is not None else spec, size)  # type: ignore[arg-type]
     if estimate_only:
         from railrec.analysis import Pipeline
-        from railrec.campaign import _all_names, _init_worker, estimate, plan_campaign
+        from railrec.campaign import all_names, init_worker, estimate, plan_campaign
 
-        names = _all_names(c)
+        names = all_names(c)
         plan = plan_campaign(c, Pipeline(names, c.settings).fingerprint())
         cache = output / "cache"
         (cache / "sims").mkdir(parents=True, exist_ok=True)
         (cache / "units").mkdir(parents=True, exist_ok=True)
-        _init_worker(names, c.settings)
+        init_worker(names, c.settings)
         est, parts = estimate(plan, n_jobs, cache)
         typer.echo(f"{c.name}: {len(plan.sims)} simulations, {len(plan.units)} units; estimated "
                    f"wall time {est / 60:.1f} min on {n_jobs} job(s) (simulations "
