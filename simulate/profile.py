@@ -185,3 +185,106 @@ class InfluenceTable:
             tab = pl * self.lines[0] + pr * self.lines[1]  # (n_probes, n_grid)
             out[:, a:b] += tab[:, k] * (1.0 - w) + tab[:, k + 1] * w
         return out
+
+
+# -- speed profiles of single simulated passages (``railrec simulate --profile``) -----------
+
+#: defaults of the named ``stop-and-go`` profile (see :func:`parse_profile`)
+STOP_AND_GO_DEFAULTS = {"stop": 0.0, "dwell": 30.0, "decel": 1.0, "accel": 0.5, "leave": None}
+
+
+def _num(text: str, what: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise SimulationError(f"--profile: {what} {text!r} is not a number") from None
+    if not np.isfinite(v):
+        raise SimulationError(f"--profile: {what} {text!r} must be finite")
+    return v
+
+
+def profile_from_table(points: list[tuple[float, float]]) -> SpeedProfile:
+    """Piecewise-linear speed through ``(t_s, v_mps)`` points (t from the record start, the first
+    point at t = 0, times strictly increasing, speeds >= 0); constant after the last point."""
+    if not points:
+        raise SimulationError("--profile: empty speed table")
+    if points[0][0] != 0.0:
+        raise SimulationError(f"--profile: the speed table must start at t = 0 (got {points[0][0]:g} s)")
+    for t, v in points:
+        if v < 0:
+            raise SimulationError(f"--profile: speed {v:g} m/s at {t:g} s must be >= 0")
+    segs = []
+    for (t0, v0), (t1, v1) in zip(points, points[1:]):
+        if not t1 > t0:
+            raise SimulationError(f"--profile: times must increase ({t0:g} s, then {t1:g} s)")
+        segs.append((t1 - t0, (v1 - v0) / (t1 - t0)))
+    return SpeedProfile(points[0][1], tuple(segs))
+
+
+def parse_profile(text: str) -> dict:
+    """Parse ``--profile``: a speed table ``t_s:v_mps,...`` (``0:20,8:12,20:12``) or the named
+    profile ``stop-and-go[:key=value,...]`` with keys ``stop`` (m: where the middle of the train
+    comes to rest, from the middle of the layout along the direction of travel; default 0),
+    ``dwell`` (s standing, 30), ``decel`` (m/s² braking, 1), ``accel`` (m/s² pulling away, 0.5),
+    ``leave`` (m/s, final speed; default the passage ``--speed``).
+
+    Returns ``{"kind": "table", "points": [...]}`` or ``{"kind": "stop-and-go", **params}``
+    (resolved to a :class:`SpeedProfile` by :func:`stop_and_go_for`/:func:`profile_from_table`).
+    """
+    s = text.strip()
+    if s.lower().startswith("stop-and-go"):
+        rest = s[len("stop-and-go"):]
+        params = dict(STOP_AND_GO_DEFAULTS)
+        if rest:
+            if not rest.startswith(":"):
+                raise SimulationError(f"--profile {text!r}: parameters go after ':', "
+                                      "e.g. stop-and-go:dwell=60,decel=0.8")
+            for item in rest[1:].split(","):
+                key, sep, value = item.partition("=")
+                key = key.strip()
+                if not sep or key not in STOP_AND_GO_DEFAULTS:
+                    raise SimulationError(f"--profile {text!r}: {item!r} must be KEY=VALUE with KEY "
+                                          f"one of {', '.join(STOP_AND_GO_DEFAULTS)}")
+                params[key] = _num(value.strip(), key)
+        for key in ("decel", "accel"):
+            if not params[key] > 0:
+                raise SimulationError(f"--profile {text!r}: {key}={params[key]:g} must be > 0")
+        if params["dwell"] < 0:
+            raise SimulationError(f"--profile {text!r}: dwell={params['dwell']:g} must be >= 0")
+        if params["leave"] is not None and not params["leave"] > 0:
+            raise SimulationError(f"--profile {text!r}: leave={params['leave']:g} must be > 0")
+        return {"kind": "stop-and-go", **params}
+    points = []
+    for item in s.split(","):
+        t, sep, v = item.partition(":")
+        if not sep:
+            raise SimulationError(f"--profile {text!r}: {item!r} must be T_S:V_MPS "
+                                  "(a speed table 0:20,8:12) or a named profile stop-and-go")
+        points.append((_num(t.strip(), "time"), _num(v.strip(), "speed")))
+    profile_from_table(points)  # validate now (one-line error)
+    return {"kind": "table", "points": points}
+
+
+def stop_and_go_for(v0: float, stop_distance_m: float, *, dwell: float, decel: float,
+                    accel: float, leave: float) -> tuple[SpeedProfile, dict]:
+    """Profile from the record start (first axle at s = 0) that cruises at ``v0``, brakes at
+    ``decel`` to rest with the first axle at ``stop_distance_m``, stands ``dwell`` s and pulls
+    away at ``accel`` up to ``leave``. If the braking distance is longer than the distance to
+    the stop, the record starts while braking (speed ``sqrt(2 decel stop_distance_m)``)."""
+    if not stop_distance_m > 0:
+        raise SimulationError(f"--profile stop-and-go: the train would stop {-stop_distance_m:.1f} m "
+                              "before the record starts (move 'stop' along the direction of travel)")
+    brake = v0 * v0 / (2 * decel)
+    segs: list[tuple[float, float]] = []
+    if brake <= stop_distance_m:
+        v_start = v0
+        cruise = (stop_distance_m - brake) / v0
+        if cruise > 0:
+            segs.append((cruise, 0.0))
+    else:
+        v_start = float(np.sqrt(2 * decel * stop_distance_m))
+    segs += [(v_start / decel, -decel), (dwell, 0.0), (leave / accel, accel)]
+    prof = SpeedProfile(v_start, tuple(segs))
+    t_stop = prof.time_at(stop_distance_m - 1e-12)
+    return prof, {"v_start_mps": v_start, "stop_distance_m": stop_distance_m,
+                  "stop_time_s": [float(t_stop), float(t_stop + dwell)]}

@@ -218,7 +218,7 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
              acceleration_mps2: float = 0.0, irregularity: Any = None, flat: Any = None,
              seed: int = 0, track: Mapping[str, Any] | None = None, damping: str | None = None,
              margin_m: float = 10.0, progress: Callable[[float], None] | None = None,
-             start_time_ns: int | None = None) -> Passage:
+             start_time_ns: int | None = None, profile: Any = None) -> Passage:
     """Simulate one passage of a vehicle or train over a measurement station.
 
     Parameters
@@ -250,6 +250,15 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
         axle ``margin_m`` past the last (SPEC standard record)
     progress : callable, optional — called with the completed fraction (0…1)
     start_time_ns : int, optional — absolute start time; default ``START_TIME_NS + seed`` hours
+    profile : str, dict or SpeedProfile, optional — a time-varying speed (``--profile``): a speed
+        table ``"t_s:v_mps,..."`` (t from the record start), ``"stop-and-go[:key=value,...]"``
+        (:func:`railrec.simulate.profile.parse_profile`; ``speed_mps`` is the cruising speed) or a
+        :class:`~railrec.simulate.profile.SpeedProfile` (first axle at s = 0 at the record
+        start). Replaces ``speed_mps``/``acceleration_mps2`` as the motion. A profile of one
+        constant acceleration with the speed > 0 over the whole record runs on the dynamic
+        engine; any other (stops, several phases) on the quasi-static path of
+        :mod:`railrec.simulate.profile` (docs/simulator.md). The truth gains ``speed_profile``,
+        ``physics``, ``axle_crossing_speeds_mps`` and ``axle_speeds_mps``.
 
     Returns
     -------
@@ -290,7 +299,23 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
     axle_offsets = np.asarray(train_model.axle_offsets(), dtype=np.float64)
     n_axles = len(axle_offsets)
     travel = (xs_model.max() - xs_model.min()) + 2 * margin + float(axle_offsets[-1])
-    if accel < 0 and speed**2 + 2 * accel * travel <= 0:
+    prof_info: dict[str, Any] | None = None
+    if profile is not None:
+        prof, prof_info = _resolve_profile(profile, speed, axle_offsets,
+                                           float(xs_model.max() - xs_model.min()), margin, travel)
+        t_end = prof.time_at(travel)
+        if not math.isfinite(t_end):
+            raise SimulationError(f"--profile: the train stops before leaving the record "
+                                  f"({travel:.1f} m)")
+        ph = prof.phases
+        seg_acc = {round(p["a_mps2"], 12) for p in ph[:-1] if p["t_s"] < t_end} or {0.0}
+        dynamic = len(seg_acc) == 1 and prof.v0 > 0 and float(prof.speed(t_end)) > 0
+        speed, accel = float(prof.v0), float(ph[0]["a_mps2"]) if len(ph) > 1 else 0.0
+        if len(seg_acc) == 1 and seg_acc == {0.0}:
+            accel = 0.0
+        prof_info.update(physics="dynamic" if dynamic else "quasi_static", t_end_s=float(t_end))
+        prof_info["profile"] = prof
+    if prof_info is None and accel < 0 and speed**2 + 2 * accel * travel <= 0:
         raise SimulationError(f"with acceleration_mps2={accel} the train stops before leaving the "
                               f"record ({travel:.1f} m at {speed} m/s)")
 
@@ -314,7 +339,11 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
                                   margin_m=margin, irregularity=irr, wheel_flats=flats,
                                   progress=progress)
     try:
-        res = run_passage(tp, train_model, probes, speed, **kwargs)
+        if prof_info is not None and prof_info["physics"] == "quasi_static":
+            res = _run_quasi_static(tp, train_model, probes, prof_info["profile"], fs, direction,
+                                    margin, prof_info["t_end_s"], progress)
+        else:
+            res = run_passage(tp, train_model, probes, speed, **kwargs)
     except SimulationError:
         raise
     except ValueError as err:
@@ -333,6 +362,8 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
 
     truth = _truth(train_model, station, res, xs_model, offset, speed, direction, accel, seed,
                    lowpass_hz, pitch)
+    if prof_info is not None:
+        truth.update(_profile_truth(prof_info, station, res, axle_offsets, margin))
     sim_info = {
         "vehicle": None if train is not None else vehicle_label,
         "train": vehicle_label if train is not None else None,
@@ -351,6 +382,9 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
         "engine": _jsonable({k: v for k, v in (getattr(res, "info", {}) or {}).items()
                              if not str(k).startswith("wall_")}),
     }
+    if prof_info is not None:
+        sim_info["profile"] = _jsonable({k: v for k, v in prof_info.items() if k != "profile"})
+        sim_info["physics"] = prof_info["physics"]
     from railrec import __version__
 
     info = {"source": "simulated", "start_time_ns": t0_ns, "railrec_version": __version__,
@@ -421,6 +455,109 @@ def _truth(train, station: Station, res: Any, xs_model: np.ndarray, offset: floa
         "snr_db": None, "noise_seed": None, "lowpass_hz": lowpass_hz, "seed": seed,
         "gravity_mps2": g,
     }
+
+
+def _resolve_profile(profile: Any, speed: float, offsets: np.ndarray, span: float,
+                     margin: float, travel: float) -> tuple[Any, dict[str, Any]]:
+    """The :class:`SpeedProfile` of a ``profile`` argument (first axle at s = 0 at the record
+    start) and a JSON-able description."""
+    from railrec.simulate.profile import (SpeedProfile, parse_profile, profile_from_table,
+                                          stop_and_go_for)
+
+    if isinstance(profile, SpeedProfile):
+        return profile, {"spec": "SpeedProfile", "phases": profile.phases}
+    spec = parse_profile(profile) if isinstance(profile, str) else dict(profile)
+    if spec.get("kind") == "table":
+        prof = profile_from_table([(float(t), float(v)) for t, v in spec["points"]])
+        return prof, {"spec": profile if isinstance(profile, str) else "table",
+                      "phases": prof.phases}
+    if spec.get("kind") != "stop-and-go":
+        raise SimulationError(f"profile={profile!r} must be a speed table, stop-and-go or a "
+                              "SpeedProfile")
+    # the middle of the train comes to rest `stop` m past the middle of the layout
+    to_mid = margin + 0.5 * span + 0.5 * float(offsets[-1])
+    leave = speed if spec.get("leave") is None else float(spec["leave"])
+    prof, extra = stop_and_go_for(speed, to_mid + float(spec["stop"]), dwell=float(spec["dwell"]),
+                                  decel=float(spec["decel"]), accel=float(spec["accel"]),
+                                  leave=leave)
+    return prof, {"spec": profile if isinstance(profile, str) else "stop-and-go",
+                  "stop_and_go": {k: spec[k] for k in ("stop", "dwell", "decel", "accel")}
+                  | {"leave": leave, "cruise_mps": speed, **extra},
+                  "phases": prof.phases}
+
+
+def _run_quasi_static(tp: Any, train: Any, probes: list, prof: Any, fs: float, direction: int,
+                      margin: float, t_end: float, progress: Callable[[float], None] | None):
+    """Quasi-static passage along a speed profile (:class:`railrec.simulate.profile.InfluenceTable`
+    with the static wheel loads): the same result object as the dynamic engine."""
+    from railrec.simulate.engine import SimResult
+    from railrec.simulate.profile import InfluenceTable
+
+    d = float(direction)
+    offsets = np.asarray(train.axle_offsets(), dtype=np.float64)
+    loads = np.asarray(train.static_wheel_loads(), dtype=np.float64)
+    px = np.array([p.x_m for p in probes], float)
+    x_first = px.min() if d > 0 else px.max()
+    n_out = int(np.floor(t_end * fs + 1e-9)) + 1
+    t = np.arange(n_out) / fs
+    s = prof.position(t)
+    xf0 = x_first - d * margin
+    axle_x = xf0 + d * (s[None, :] - offsets[:, None])
+    table = InfluenceTable(tp, probes)
+    out = np.zeros((len(probes), n_out))
+    step = 200_000
+    for a in range(0, n_out, step):
+        b = min(n_out, a + step)
+        out[:, a:b] = table.response(axle_x[:, a:b], loads)
+        if progress is not None:
+            progress(b / n_out)
+    # crossing times: the first time each axle is over each probe
+    times = np.full((len(offsets), len(probes)), np.nan)
+    for i, off in enumerate(offsets):
+        for k, x in enumerate(px):
+            tt = prof.time_at(d * (x - xf0) + off)
+            if 0 <= tt <= t[-1] + 1e-12:
+                times[i, k] = tt
+    cf = np.repeat(loads[:, :, None], n_out, axis=2)
+    info = {"physics": "quasi_static", "fs_out": fs, "direction": direction,
+            "speed_mps": float(prof.v0), "influence_dx_m": table.dx,
+            "static_contact_force": loads, "rigid_static_wheel_loads": loads}
+    return SimResult(t, out, cf, axle_x, times, info)
+
+
+def _profile_truth(prof_info: dict[str, Any], station: Station, res: Any, offsets: np.ndarray,
+                   margin: float) -> dict[str, Any]:
+    """Truth keys of a passage with a speed profile: the profile (phases from the record start,
+    ``s_m`` of the first axle), the physics used, the speed of each axle at each sensor crossing
+    and ``axle_speeds_mps`` — each axle's speed when it is over the middle of the layout (the
+    point halfway between the outermost sensors), the quantity the analyzers' per-axle speeds
+    estimate; ``axle_stopped_on_layout`` marks axles that stand between the outermost sensors."""
+    prof = prof_info["profile"]
+    times = np.asarray(res.axle_times, dtype=np.float64)
+    cross = {}
+    for k, s in enumerate(station.sensors):
+        tk = times[:, k]
+        cross[s.id] = [float(v) if math.isfinite(t) else None
+                       for t, v in zip(tk, prof.speed(np.nan_to_num(tk)))]
+    xs = np.array([s.position_m for s in station.sensors])
+    span = float(xs.max() - xs.min())
+    mid, last = [], []
+    stopped = []
+    stops = [(p["t_s"], q["t_s"]) for p, q in zip(prof.phases, prof.phases[1:])
+             if p["v_mps"] == 0 and p["a_mps2"] == 0]
+    for off in offsets:
+        t_in = prof.time_at(margin + off)
+        t_mid = prof.time_at(margin + 0.5 * span + off)
+        t_out = prof.time_at(margin + span + off)
+        mid.append(float(prof.speed(t_mid)))
+        last.append(t_mid)
+        stopped.append(any(t_in < b and a < t_out for a, b in stops))
+    return {"physics": prof_info["physics"], "speed_profile": prof.phases,
+            "profile_spec": prof_info.get("spec"),
+            **({"stop_and_go": prof_info["stop_and_go"]} if "stop_and_go" in prof_info else {}),
+            "axle_crossing_speeds_mps": cross, "axle_speeds_mps": mid,
+            "axle_times_layout_middle_s": last, "axle_stopped_on_layout": stopped,
+            "stopped": bool(stops)}
 
 
 def _vehicle_mass_kg(v: Any) -> float:

@@ -81,6 +81,10 @@ def simulate_command(
     fault: Optional[list[str]] = typer.Option(
         None, "--fault", help="sensor fault KIND:SENSOR[:PARAMS], repeatable; KIND: dead, clip, "
         "spikes, hum, drift, gain, gap, skew (see `railrec.simulate.faults`)"),
+    profile: Optional[str] = typer.Option(
+        None, "--profile", help="time-varying speed: a table T_S:V_MPS,... (t from the record "
+        "start, e.g. 0:20,8:12) or stop-and-go[:stop=M,dwell=S,decel=A,accel=A,leave=V] "
+        "(--speed is the cruising speed); replaces --acceleration"),
     progress: Optional[bool] = typer.Option(None, "--progress/--no-progress",
                                             help="progress bar (default: on a terminal)"),
 ) -> None:
@@ -102,6 +106,13 @@ def simulate_command(
         lowpass_hz=lowpass, snr_db=snr, direction=direction, xb=xb, yb=yb,
         acceleration_mps2=acceleration, irregularity=irregularity, flat=flats, seed=seed,
         track=track_over, damping=damping, margin_m=margin)
+    if profile is not None:
+        from railrec.simulate.profile import parse_profile
+
+        if acceleration:
+            raise SimulationError("--profile and --acceleration exclude each other")
+        parse_profile(profile)  # one-line error before simulating
+        kwargs["profile"] = profile
     show = sys.stderr.isatty() if progress is None else progress
     if show:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -116,8 +127,10 @@ def simulate_command(
         passage = apply_faults(passage, faults, seed=seed)
     railrec.write(passage, output)
     truth = passage.truth or {}
+    how = f"{speed:g} m/s" if profile is None else \
+        f"speed profile {profile!r} ({truth.get('physics')})"
     typer.echo(f"{output}: {len(passage.signals)} signals, {passage.duration_s:.2f} s, "
-               f"{truth.get('axle_count')} axles at {speed:g} m/s")
+               f"{truth.get('axle_count')} axles at {how}")
 
 
 def register(app: typer.Typer) -> None:

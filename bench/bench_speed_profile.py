@@ -1,0 +1,220 @@
+"""Time-varying speed (issue 15): stop-and-go and strong braking/acceleration through TDA, FDA, WIM.
+
+Grid (``--grid small|full``):
+
+* stop-and-go (``railrec simulate --profile stop-and-go``, quasi-static physics): layouts
+  L3, L7, L13 × vehicles ``wagon_2axle``, ``manchester`` (4 axles), ``chapter4`` (12 axles) ×
+  where the train stands (its middle over the layout middle; an axle standing exactly on the
+  middle sensor of the layout) × cruising speeds × SNR × seeds; ``--dwell`` s standing.
+* ±1 m/s² (``--profile 0:v,T:v±T``, one constant acceleration: dynamic engine): the same
+  layouts and vehicles, speeds at the record start 5, 10, 20, 40 m/s (braking cases in which
+  the train would stop before its last axle leaves the record are left out and counted).
+
+Per passage: TDA and FDA axle counts against the truth (a count is *wrong* when it differs; it
+is *flagged* when the analyzer's verdict is not ``ok``), FDA's per-axle speeds against the true
+speed of each axle over the middle of the layout (``truth["axle_speeds_mps"]``; axles standing
+between the outermost sensors are reported separately), WIM's wheel loads against the static
+wheel loads or the ``not_weighable`` flag.
+
+Usage::
+
+    nice -n 10 python bench/bench_speed_profile.py --grid small      # ~2 min
+    nice -n 10 python bench/bench_speed_profile.py --grid full       # ~15 min
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+VEHICLES = {"2-axle": dict(vehicle="wagon_2axle"), "4-axle": dict(vehicle="manchester"),
+            "chapter4": dict(train="chapter4")}
+
+
+def _train_offsets(spec: dict) -> np.ndarray:
+    from railrec.simulate.catalog import load_train, load_vehicle
+    from railrec.simulate.params import TrainModel
+
+    tm = load_train(spec["train"]) if "train" in spec else TrainModel([load_vehicle(spec["vehicle"])], [])
+    return np.asarray(tm.axle_offsets(), float)
+
+
+def stop_on_sensor(spec: dict, layout: str, axle: int | None = None) -> float:
+    """``stop`` parameter that makes ``axle`` (1-based; default the one nearest the middle of
+    the train) stand exactly over the middle sensor position of ``layout``."""
+    from railrec.simulate.layouts import layout_station
+
+    st = layout_station(layout, "load_cell")
+    xs = np.unique(np.round([s.position_m for s in st.sensors], 9))
+    offs = _train_offsets(spec)
+    k = int(np.argmin(np.abs(offs - 0.5 * offs[-1]))) if axle is None else axle - 1
+    x_sensor = xs[len(xs) // 2] - xs[0]
+    span = xs[-1] - xs[0]
+    # the train's middle rests at `stop` past the layout middle; axle k is offs[k] behind axle 1
+    return float(x_sensor - 0.5 * span - 0.5 * offs[-1] + offs[k])
+
+
+def accel_profile(v0: float, a: float, spec: dict, layout: str, margin: float = 10.0) -> str | None:
+    """Speed table of one constant acceleration over the whole record, or None if braking at
+    ``a`` stops the train before its last axle leaves the record."""
+    from railrec.simulate.layouts import layout_station
+
+    st = layout_station(layout, "load_cell")
+    xs = [s.position_m for s in st.sensors]
+    travel = max(xs) - min(xs) + 2 * margin + float(_train_offsets(spec)[-1])
+    disc = v0 * v0 + 2 * a * travel
+    if disc <= 0.25:   # below 0.5 m/s at the end: a stop, not a braking case
+        return None
+    t_end = (np.sqrt(disc) - v0) / a + 1.0
+    if a < 0:
+        t_end = min(t_end, v0 / -a * 0.999)
+    return f"0:{v0:g},{t_end:.6f}:{v0 + a * t_end:.6f}"
+
+
+def cases(grid: str, dwell: float) -> list[dict]:
+    out = []
+    layouts = ("L3", "L7", "L13")
+    if grid == "small":
+        snrs, seeds, cruise = (20.0,), (1,), (10.0,)
+        speeds = (5.0, 10.0, 20.0, 40.0)
+    else:
+        snrs, seeds, cruise = (20.0, 8.0), (1, 2, 3), (6.0, 12.0)
+        speeds = (5.0, 10.0, 15.0, 20.0, 30.0, 40.0)
+    for lay in layouts:
+        for vname, spec in VEHICLES.items():
+            for snr in snrs:
+                for seed in seeds:
+                    for v in cruise:
+                        for where in ("middle", "axle_on_sensor"):
+                            stop = 0.0 if where == "middle" else stop_on_sensor(spec, lay)
+                            out.append(dict(group="stop-and-go", layout=lay, vehicle=vname,
+                                            snr=snr, seed=seed, speed=v, where=where,
+                                            profile=f"stop-and-go:stop={stop:.6f},dwell={dwell:g},"
+                                                    f"decel=1,accel=0.8", spec=spec))
+                    for v in speeds:
+                        for a in (-1.0, 1.0):
+                            prof = accel_profile(v, a, spec, lay)
+                            out.append(dict(group=f"{a:+g} m/s2", layout=lay, vehicle=vname,
+                                            snr=snr, seed=seed, speed=v, profile=prof, spec=spec))
+    return out
+
+
+def run_case(c: dict, pipeline) -> dict:
+    from railrec.simulate import simulate
+
+    t0 = time.perf_counter()
+    p = simulate(layout=c["layout"], speed_mps=c["speed"], snr_db=c["snr"], seed=c["seed"],
+                 profile=c["profile"], **c["spec"])
+    t_sim = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    errors: dict = {}
+    res = pipeline.run_passage(p, errors=errors)
+    t_an = time.perf_counter() - t0
+    tr = p.truth
+    n = tr["axle_count"]
+    row = dict(c, n_axles=n, t_sim=t_sim, t_an=t_an, errors=errors, physics=tr["physics"])
+    for a in ("tda", "fda"):
+        r = res.get(a)
+        row[f"{a}_count"] = None if r is None else r.summary.get("axle_count")
+        row[f"{a}_verdict"] = None if r is None else (r.verdict or ("ok" if not r.quality else "degraded"))
+        row[f"{a}_quality"] = [] if r is None else list(r.quality)
+    f = res.get("fda")
+    true_v = np.asarray(tr["axle_speeds_mps"], float)
+    stood = np.asarray(tr["axle_stopped_on_layout"], bool)
+    row["speed_err"] = []
+    row["speed_err_stood"] = []
+    if f is not None and f.summary.get("axle_count") == n:
+        est = np.array([np.nan if v is None else v for v in f.summary["axle_speeds_mps"]], float)
+        rel = np.abs(est - true_v) / true_v
+        row["speed_err"] = rel[~stood].tolist()
+        row["speed_err_stood"] = rel[stood].tolist()
+    w = res.get("wim")
+    row["wim_flagged"] = None
+    row["wim_err"] = None
+    if w is not None:
+        flags = w.summary.get("flags") or []
+        row["wim_flagged"] = "not_weighable" in flags or "not_weighable" in (w.quality or [])
+        wl = w.summary.get("wheel_loads_kN") or {}
+        if wl.get("left") and len(wl["left"]) == n:
+            est = np.array([wl["left"], wl["right"]], float) * 1e3
+            ref = np.array([tr["static_wheel_loads_N"]["left"], tr["static_wheel_loads_N"]["right"]])
+            row["wim_err"] = float(np.max(np.abs(est - ref) / ref))
+    return row
+
+
+def table(rows: list[dict]) -> str:
+    out = ["| group | layout | vehicle | passages | TDA wrong (flagged) | FDA wrong (flagged) | "
+           "per-axle speed err max / p99 % | stood axles: err max % | WIM err max % (unflagged) "
+           "| WIM not_weighable |", "|" + "---|" * 10]
+    keys = sorted({(r["group"], r["layout"], r["vehicle"]) for r in rows})
+    for g, lay, veh in keys:
+        rr = [r for r in rows if (r["group"], r["layout"], r["vehicle"]) == (g, lay, veh)]
+        run = [r for r in rr if r.get("profile") is not None]
+        if not run:
+            continue
+        def wrong(a):
+            w = [r for r in run if r[f"{a}_count"] != r["n_axles"]]
+            fl = [r for r in w if r[f"{a}_verdict"] not in (None, "ok")]
+            return f"{len(w)} ({len(fl)})"
+        e = np.array([x for r in run for x in r["speed_err"]], float)
+        es = np.array([x for r in run for x in r["speed_err_stood"]], float)
+        unfl = [r["wim_err"] for r in run if r["wim_flagged"] is False and r["wim_err"] is not None]
+        nflag = sum(1 for r in run if r["wim_flagged"])
+        out.append(f"| {g} | {lay} | {veh} | {len(run)} | {wrong('tda')} | {wrong('fda')} | "
+                   + (f"{100 * np.nanmax(e):.2f} / {100 * np.nanpercentile(e, 99):.2f}" if e.size else "–")
+                   + " | " + (f"{100 * np.nanmax(es):.1f} ({es.size})" if es.size else "–")
+                   + " | " + (f"{100 * max(unfl):.2f} ({len(unfl)})" if unfl else "– (0)")
+                   + f" | {nflag}/{len(run)} |")
+    skipped = [r for r in rows if r.get("profile") is None]
+    out.append("")
+    out.append(f"left out (braking stops the train before it leaves the record): {len(skipped)} cases")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--grid", choices=("small", "full"), default="small")
+    ap.add_argument("--dwell", type=float, default=30.0, help="s standing in stop-and-go")
+    ap.add_argument("--only", default=None, help="group filter: stop, accel")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    args = ap.parse_args()
+    from railrec.analysis import Pipeline
+
+    pipe = Pipeline(["tda", "fda", "wim"])
+    rows = []
+    t0 = time.perf_counter()
+    todo = cases(args.grid, args.dwell)
+    if args.only == "stop":
+        todo = [c for c in todo if c["group"] == "stop-and-go"]
+    elif args.only == "accel":
+        todo = [c for c in todo if c["group"] != "stop-and-go"]
+    for c in todo:
+        if c["profile"] is None:
+            rows.append(dict(c))
+            continue
+        r = run_case(c, pipe)
+        rows.append(r)
+        if args.verbose:
+            print(f"{c['group']:>12} {c['layout']:>4} {c['vehicle']:>8} v={c['speed']:g} "
+                  f"snr={c['snr']:g} {c.get('where', '')}: tda {r['tda_count']} {r['tda_verdict']} "
+                  f"{r['tda_quality']} fda {r['fda_count']} {r['fda_verdict']} {r['fda_quality']}"
+                  f" /{r['n_axles']} v_err max "
+                  f"{100 * max(r['speed_err'] or [np.nan]):.2f} % wim "
+                  f"{'flag' if r['wim_flagged'] else r['wim_err']} (sim {r['t_sim']:.1f} s, "
+                  f"analysis {r['t_an']:.1f} s) {r['errors'] or ''}", flush=True)
+    print(table(rows))
+    print(f"\n{len(rows)} cases in {time.perf_counter() - t0:.0f} s; load average "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
+if __name__ == "__main__":
+    main()
