@@ -393,6 +393,10 @@ class FDAConfig:
         return cls(**base)
 
 
+#: per-axle speeds spanning more than this fraction of their median: ``speed_varies`` (1.5)
+SPEED_VARIES_FRACTION = 0.05
+
+
 @dataclass
 class _Group:
     x: float
@@ -475,6 +479,7 @@ class FDA(Analyzer):
         AnalyzerResult — estimates and the ``fda`` report section (see module docstring)
         """
         cfg = self.config
+        self._profile = None
         sigs = [s for s in passage.signals if s.sensor.kind in self.kinds]
         if not sigs:
             raise AnalyzerError(f"fda: passage has no signal of kinds {self.kinds}")
@@ -615,11 +620,20 @@ class FDA(Analyzer):
             if T2 is not None:
                 T = T2
                 kin = self._kinematics(T, xs, distinct)
-        if cfg.crossing_times == "fit" and kin.get("T_fit") is not None:
+        # 6b. time-varying speed (1.5): a speed profile where one motion does not describe it
+        self._profile = prof = self._speed_profile(T, xs, kin) if distinct else None
+        if prof is not None and prof["replace"]:
+            kin = dict(kin, axle_speeds=prof["axle_speeds"], speed=prof["speed"])
+            if prof["spacing"] is not None:
+                kin["spacing"] = prof["spacing"]
+        if cfg.crossing_times == "fit" and kin.get("T_fit") is not None and \
+                not (prof is not None and prof["stopped"]):
             ok = np.isfinite(kin["T_fit"])
             T = np.where(ok, kin["T_fit"], T)
             self._time_info["method"] = str(self._time_info["method"]) + "+fit"
         T = T + t_off
+        if prof is not None:
+            prof["t_c"] = prof["t_c"] + t_off
         return self._result(T, kin, groups, curves)
 
     # ------------------------------------------------------------------ steps
@@ -1044,6 +1058,62 @@ class FDA(Analyzer):
             out["T_fit"] = tau[:, None] + p * np.asarray(xs, float)[None, :]
         return out
 
+    def _speed_profile(self, T: np.ndarray, xs: np.ndarray, kin: dict[str, Any]
+                       ) -> dict[str, Any] | None:
+        """Time-varying speed (1.5): None when one speed (or one constant acceleration) holds.
+
+        The per-axle speeds over the layout (measured times, each axle alone) decide: the speed
+        *varies* when they span more than ``speed_varies_pct`` of their median; a *stop* is
+        found by :func:`~railrec.analyzers.fda_kernels.stop_analysis`. Then each axle's speed is
+        its speed over the middle of the layout
+        (:func:`~railrec.analyzers.fda_kernels.axle_middle_speeds`), the profile is the
+        (time, speed) points of the axles, and with a stop the spacing comes from that profile
+        and the crossing times are the measured ones (no single motion fits them).
+        """
+        v = np.asarray(kin["axle_speeds"], float)
+        if kin["direction"] is None or T.shape[0] < 1 or not np.isfinite(v).any():
+            return None
+        vv = v[np.isfinite(v)]
+        med = float(np.median(vv))
+        spread = float((vv.max() - vv.min()) / med) if med > 0 else 0.0
+        t_c, v_c = K.axle_middle_speeds(T, xs)
+        st = K.stop_analysis(t_c, v_c)
+        stopped = bool(st["stops"]) or bool(st["stood"].any())
+        if spread <= SPEED_VARIES_FRACTION and not stopped:
+            return None
+        n_pos = len(np.unique(np.round(xs, 9)))
+        # two positions: the chord is what the per-axle fit already gives (kept bit for bit)
+        speeds = np.where(np.isfinite(v_c), v_c, v) if n_pos >= 3 else v
+        spacing = None
+        if stopped:
+            spacing = K.profile_spacing(t_c, v_c, st["stood"], st["stops"])
+        moving = ~st["stood"] & np.isfinite(speeds)
+        speed = float(np.mean(speeds[moving])) if stopped and moving.any() else kin["speed"]
+        return {"replace": n_pos >= 3 or stopped, "stopped": stopped, "spread": spread,
+                "axle_speeds": speeds, "speed": speed, "spacing": spacing, "t_c": t_c,
+                "stood": st["stood"], "stops": st["interval_s"]}
+
+    def _profile_outputs(self, est: dict[str, Any], summary: dict[str, Any]) -> list[str]:
+        """Add the speed profile to estimates and summary; the quality reasons."""
+        prof = getattr(self, "_profile", None)
+        if prof is None:
+            return []
+        v = np.asarray(prof["axle_speeds"], float)
+        ok = np.isfinite(prof["t_c"]) & np.isfinite(v) & ~prof["stood"]
+        order = np.argsort(prof["t_c"][ok])
+        t_s = prof["t_c"][ok][order]
+        v_s = v[ok][order]
+        sp = {"t_s": _nan_list(t_s), "v_mps": _nan_list(v_s),
+              "axles": [int(i) + 1 for i in np.flatnonzero(ok)[order]],
+              "stopped_axles": [int(i) + 1 for i in np.flatnonzero(prof["stood"])],
+              "stops_between_s": [list(map(float, ab)) for ab in prof["stops"]],
+              "speed_spread": round(prof["spread"], 6)}
+        est["speed_profile"] = sp
+        est["speed_profile/t_s"] = np.asarray(t_s, float)
+        est["speed_profile/v_mps"] = np.asarray(v_s, float)
+        summary["speed_profile"] = sp
+        return ["speed_varies"] + (["stopped"] if prof["stopped"] else [])
+
     # ------------------------------------------------------------------ results
     def _curves_estimates(self, curves, groups) -> dict[str, Any]:
         est: dict[str, Any] = {}
@@ -1100,4 +1170,5 @@ class FDA(Analyzer):
                    "axle_times_s": times, "axle_speeds_mps": _nan_list(kin["axle_speeds"]),
                    "axle_spacing_m": _nan_list(kin["spacing"]), "vehicles": veh,
                    "acceleration_mps2": kin["accel"]}
-        return AnalyzerResult(estimates=est, summary=summary)
+        quality = self._profile_outputs(est, summary)
+        return AnalyzerResult(estimates=est, summary=summary, quality=quality)

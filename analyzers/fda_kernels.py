@@ -1522,3 +1522,104 @@ def accelerating_times(T: np.ndarray, x: np.ndarray, direction: int, v0: float, 
         if abs(a) < 1e-12:
             return (y - b[:, None]) / v0
         return (-v0 + np.sign(v0) * np.sqrt(np.where(disc >= 0, disc, np.nan))) / a
+
+
+# ---------------------------------------------------------------- time-varying speed (1.5)
+
+def axle_middle_speeds(T: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each axle's speed and time over the middle of the layout, from its own crossing times.
+
+    The middle is ``x_c = (min x + max x) / 2``. With three or more distinct positions a
+    parabola ``T_ij = t_i + p_i (x_j - x_c) + c_i (x_j - x_c)²`` is fitted to the axle's times
+    (any smooth speed: the slowness at ``x_c`` is ``p_i``; on a layout symmetric about its
+    middle the curvature does not change ``p_i``'s variance); with two positions the chord
+    (exact for constant acceleration up to ``a² h² / v⁴``).
+
+    Parameters
+    ----------
+    T : ndarray (n_axles, n_positions) — crossing times in s (NaN = missing)
+    x : ndarray (n_positions,) — positions in m
+
+    Returns
+    -------
+    (t_c, v_c) : ndarrays (n_axles,) — time in s at which each axle is over ``x_c`` and its
+    speed there in m/s (NaN when fewer than two distinct positions have a time)
+    """
+    T = np.asarray(T, float)
+    x = np.asarray(x, float)
+    xc = 0.5 * (x.min() + x.max())
+    na = T.shape[0]
+    t_c = np.full(na, np.nan)
+    v_c = np.full(na, np.nan)
+    for i in range(na):
+        ok = np.isfinite(T[i])
+        u = x[ok] - xc
+        if len(np.unique(np.round(u, 9))) < 2:
+            continue
+        deg = 2 if len(np.unique(np.round(u, 9))) >= 3 else 1
+        coef = np.polyfit(u, T[i, ok], deg)
+        p, t0 = coef[-2], coef[-1]
+        if p != 0 and np.isfinite(p):
+            t_c[i] = t0
+            v_c[i] = 1.0 / abs(p)
+    return t_c, v_c
+
+
+def stop_analysis(t_c: np.ndarray, v_c: np.ndarray, *, max_gap_m: float = 30.0,
+                  stand_ratio: float = 0.25) -> dict:
+    """Where a train stood: between which axles the speed must have reached zero.
+
+    Consecutive axles (in time) more than ``max_gap_m`` apart by the trapezoid of their speeds
+    (``(v_i + v_k) / 2 · (t_k - t_i)``; no train has a larger gap between consecutive axles)
+    had a stop between them; an axle whose own speed over the layout is below ``stand_ratio``
+    of its neighbours' stood between the outermost sensors.
+
+    Returns ``{"stood": bool array (n_axles,), "stops": [(i, k), ...] (axle indices, 0-based,
+    of the moving axles before/after each stop), "interval_s": [(t_i, t_k), ...]}``.
+    """
+    na = len(t_c)
+    good = np.isfinite(t_c) & np.isfinite(v_c)
+    stood = np.zeros(na, bool)
+    idx = [int(i) for i in np.argsort(np.where(good, t_c, np.inf)) if good[i]]
+    for n, i in enumerate(idx):
+        nb = [v_c[idx[m]] for m in (n - 1, n + 1) if 0 <= m < len(idx)]
+        if nb and v_c[i] < stand_ratio * float(np.median(nb)):
+            stood[i] = True
+    moving = [i for i in idx if not stood[i]]
+    stops, spans = [], []
+    for a, b in zip(moving, moving[1:]):
+        between = any(stood[m] for m in idx if t_c[a] < t_c[m] < t_c[b])
+        if between or 0.5 * (v_c[a] + v_c[b]) * (t_c[b] - t_c[a]) > max_gap_m:
+            stops.append((a, b))
+            spans.append((float(t_c[a]), float(t_c[b])))
+    return {"stood": stood, "stops": stops, "interval_s": spans}
+
+
+def profile_spacing(t_c: np.ndarray, v_c: np.ndarray, stood: np.ndarray,
+                    stops: list[tuple[int, int]]) -> np.ndarray:
+    """Distance between consecutive axles (n_axles - 1,) from a speed profile through the axles'
+    (time, speed) points at the layout middle: the trapezoid between two moving axles (exact for
+    constant acceleration); across a stop, braking to rest at the deceleration of the points
+    before it and starting at the acceleration of the points after it (NaN where one side has
+    fewer than two points, and next to an axle that stood on the layout)."""
+    na = len(t_c)
+    out = np.full(max(na - 1, 0), np.nan)
+    stop_after = {a: b for a, b in stops}
+    mov = [i for i in range(na) if np.isfinite(t_c[i]) and not stood[i]]
+    for i in range(na - 1):
+        a, b = i, i + 1
+        if stood[a] or stood[b] or not (np.isfinite(t_c[a]) and np.isfinite(t_c[b])):
+            continue
+        if stop_after.get(a) == b:
+            before = [m for m in mov if t_c[m] <= t_c[a]][-2:]
+            after = [m for m in mov if t_c[m] >= t_c[b]][:2]
+            if len(before) < 2 or len(after) < 2:
+                continue
+            dec = (v_c[before[1]] - v_c[before[0]]) / (t_c[before[1]] - t_c[before[0]])
+            acc = (v_c[after[1]] - v_c[after[0]]) / (t_c[after[1]] - t_c[after[0]])
+            if not (dec < 0 < acc):
+                continue
+            out[i] = v_c[a] ** 2 / (2 * -dec) + v_c[b] ** 2 / (2 * acc)
+        else:
+            out[i] = 0.5 * (v_c[a] + v_c[b]) * abs(t_c[b] - t_c[a])
+    return out

@@ -235,6 +235,9 @@ class WIM(Analyzer):
             if not np.isfinite(v) or v == 0:
                 raise AnalyzerError(f"wim: fda gave no {key.split('_')[0]} for this passage "
                                     "(WIM needs sensors at two or more distinct positions)")
+        why = not_weighable_reason(fda.get("speed_profile") or summary.get("speed_profile"))
+        if why is not None:
+            return _not_weighable_result(why)
         prep = self.prepare(passage, fda)
         sol, kin, basis = self.solve(prep)
         return self.results(prep, sol, kin, basis, fda)
@@ -554,6 +557,48 @@ def _empty_result() -> AnalyzerResult:
     summary = {"wheel_loads_kN": {"left": [], "right": []}, "axle_loads_kN": [],
                "total_mass_t": None, "vehicles": [], "flags": [], "condition_number": None}
     return AnalyzerResult(estimates=est, summary=summary)
+
+
+#: largest deviation of FDA's per-axle speeds from one constant acceleration (fraction of the
+#: speed) that WIM's motion model (constant acceleration) is trusted with
+PROFILE_TOLERANCE = 0.02
+
+
+def not_weighable_reason(profile: Mapping[str, Any] | None) -> str | None:
+    """Why a passage with a time-varying speed cannot be weighed, or None.
+
+    WIM places every axle's basis function along a motion of constant acceleration fitted to
+    FDA's crossing times. That holds for braking and accelerating trains (FDA's speed profile
+    lies on one line), not for a train that stood on the site or whose speed profile bends:
+    FDA's ``speed_profile`` (time, speed points of the axles) decides.
+    """
+    if not profile:
+        return None
+    if profile.get("stopped_axles") or profile.get("stops_between_s"):
+        return "the train stopped on the site (speed profile with a stop)"
+    t = np.asarray(profile.get("t_s") or [], float)
+    v = np.asarray(profile.get("v_mps") or [], float)
+    ok = np.isfinite(t) & np.isfinite(v)
+    t, v = t[ok], v[ok]
+    if len(t) >= 3 and np.ptp(t) > 0:
+        coef = np.polyfit(t, v, 1)
+        dev = float(np.max(np.abs(np.polyval(coef, t) - v) / np.maximum(v, 1e-9)))
+        if dev > PROFILE_TOLERANCE:
+            return (f"the speed does not follow one constant acceleration (per-axle speeds "
+                    f"{100 * dev:.1f} % off the best line, limit {100 * PROFILE_TOLERANCE:g} %)")
+    return None
+
+
+def _not_weighable_result(why: str) -> AnalyzerResult:
+    """A passage WIM refuses to weigh: no loads, the ``not_weighable`` flag and reason."""
+    res = _empty_result()
+    flag = {"code": "not_weighable", "message": why}
+    res.estimates["flags"] = [flag]
+    res.summary["flags"] = ["not_weighable"]
+    res.summary["not_weighable"] = why
+    res.quality = ["not_weighable"]
+    res.verdict = "failed"
+    return res
 
 
 def _axle_speeds(kin: K.Kinematics, u: float) -> np.ndarray:
