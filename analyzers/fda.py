@@ -395,6 +395,8 @@ class FDAConfig:
 
 #: per-axle speeds spanning more than this fraction of their median: ``speed_varies`` (1.5)
 SPEED_VARIES_FRACTION = 0.05
+#: ... more than this fraction (or a stop): axles found per position, not on the aligned mean
+PER_POSITION_SPREAD = 0.15
 
 
 @dataclass
@@ -480,6 +482,7 @@ class FDA(Analyzer):
         """
         cfg = self.config
         self._profile = None
+        self._raw = None
         sigs = [s for s in passage.signals if s.sensor.kind in self.kinds]
         if not sigs:
             raise AnalyzerError(f"fda: passage has no signal of kinds {self.kinds}")
@@ -518,6 +521,7 @@ class FDA(Analyzer):
             raise AnalyzerError(f"fda: signal {bad.sensor.id!r} contains NaN or inf")
         xs = np.array([g.x for g in groups])
         X_raw = X
+        self._raw = (X_raw, fs, t_off)
         self._time_info = {"method": cfg.refine}
 
         # 2. normalisation
@@ -622,12 +626,28 @@ class FDA(Analyzer):
                 kin = self._kinematics(T, xs, distinct)
         # 6b. time-varying speed (1.5): a speed profile where one motion does not describe it
         self._profile = prof = self._speed_profile(T, xs, kin) if distinct else None
+        per_position = False
+        if prof is not None and aligned and npos > 1 and \
+                (prof["stopped"] or prof["spread"] > PER_POSITION_SPREAD):
+            # one delay per position does not hold: axles found on each position's own curve,
+            # matched by order (kept when every position sees the same number of axles)
+            Bf = B if B is not None else K.max_psd_db(pc, Xd)
+            Tp = self._cross_per_position(C, cfg.threshold_db, hop_d, Bf, pc.hop, Lc, Xd, fsd)
+            if Tp.shape[0] >= 1 and np.isfinite(Tp).all():
+                Tp = Tp + t_dec
+                if cfg.refine == "signal" and q > 1:
+                    Tp = self._polish_full_rate(X, Tp, Lc_full, pc.hop * q, fs)
+                T = Tp[np.argsort(_nanmean(Tp, axis=1))]
+                kin = self._kinematics(T, xs, distinct)
+                self._time_info = {"method": f"{cfg.refine}:per_position", "fallback": None}
+                per_position = True
+                self._profile = prof = self._speed_profile(T, xs, kin)
         if prof is not None and prof["replace"]:
             kin = dict(kin, axle_speeds=prof["axle_speeds"], speed=prof["speed"])
             if prof["spacing"] is not None:
                 kin["spacing"] = prof["spacing"]
-        if cfg.crossing_times == "fit" and kin.get("T_fit") is not None and \
-                not (prof is not None and prof["stopped"]):
+        if cfg.crossing_times == "fit" and kin.get("T_fit") is not None and not per_position \
+                and not (prof is not None and prof["stopped"]):
             ok = np.isfinite(kin["T_fit"])
             T = np.where(ok, kin["T_fit"], T)
             self._time_info["method"] = str(self._time_info["method"]) + "+fit"
@@ -1082,16 +1102,55 @@ class FDA(Analyzer):
         if spread <= SPEED_VARIES_FRACTION and not stopped:
             return None
         n_pos = len(np.unique(np.round(xs, 9)))
-        # two positions: the chord is what the per-axle fit already gives (kept bit for bit)
-        speeds = np.where(np.isfinite(v_c), v_c, v) if n_pos >= 3 else v
+        if n_pos == 2:   # chord speeds -> speed over the middle with the profile's acceleration
+            t_c, v_c = K.chord_to_middle(T, xs, t_c, v_c, st["stood"], st["stops"])
+        speeds = np.where(np.isfinite(v_c), v_c, v)
         spacing = None
         if stopped:
             spacing = K.profile_spacing(t_c, v_c, st["stood"], st["stops"])
         moving = ~st["stood"] & np.isfinite(speeds)
         speed = float(np.mean(speeds[moving])) if stopped and moving.any() else kin["speed"]
-        return {"replace": n_pos >= 3 or stopped, "stopped": stopped, "spread": spread,
+        return {"replace": True, "stopped": stopped, "spread": spread,
                 "axle_speeds": speeds, "speed": speed, "spacing": spacing, "t_c": t_c,
                 "stood": st["stood"], "stops": st["interval_s"]}
+
+    def _speed_quality(self, est: dict[str, Any], summary: dict[str, Any], curves,
+                       na: int) -> tuple[list[str], str | None]:
+        """Quality of a passage with a time-varying speed (1.5): reasons and verdict.
+
+        ``speed_varies`` (and ``stopped``) from the speed profile; ``stopped`` also when the
+        train stood loaded on the site (:func:`tda_kernels.standing_intervals`). The count is
+        ``uncertain`` when the speed varies and the positions' own curves do not each show
+        ``na`` axles (the delay-aligned count assumes one delay per position), or when the train
+        stood but the profile found no stop; otherwise ``degraded``.
+        """
+        from railrec.analyzers.tda_kernels import standing_intervals
+
+        prof = getattr(self, "_profile", None)
+        raw = getattr(self, "_raw", None)
+        stands = []
+        if raw is not None and (prof is not None or na <= 2) and raw[0].shape[1] >= 16:
+            stands = standing_intervals(raw[0], raw[1])
+        if prof is None and not stands:
+            return [], None
+        quality = self._profile_outputs(est, summary) if prof is not None else ["speed_varies"]
+        verdict = "degraded"
+        if stands:
+            est["standing_s"] = [[a + raw[2], b + raw[2]] for a, b in stands]
+            summary["standing_s"] = [[round(a + raw[2], 3), round(b + raw[2], 3)] for a, b in stands]
+            if "stopped" not in quality:
+                quality.append("stopped")
+                verdict = "uncertain"
+        if curves is not None and np.ndim(curves["C"]) == 2 and curves["C"].shape[0] > 1:
+            C = curves["C"]
+            counts = [len(K.detect_peaks(C[j], C[j].max() + self.config.threshold_db,
+                                         self.config.peak_prominence_db)[1])
+                      for j in range(C.shape[0])]
+            est["position_axle_counts"] = counts
+            if any(c != na for c in counts):
+                verdict = "uncertain"
+                summary["position_axle_counts"] = counts
+        return quality, verdict
 
     def _profile_outputs(self, est: dict[str, Any], summary: dict[str, Any]) -> list[str]:
         """Add the speed profile to estimates and summary; the quality reasons."""
@@ -1170,5 +1229,5 @@ class FDA(Analyzer):
                    "axle_times_s": times, "axle_speeds_mps": _nan_list(kin["axle_speeds"]),
                    "axle_spacing_m": _nan_list(kin["spacing"]), "vehicles": veh,
                    "acceleration_mps2": kin["accel"]}
-        quality = self._profile_outputs(est, summary)
-        return AnalyzerResult(estimates=est, summary=summary, quality=quality)
+        quality, verdict = self._speed_quality(est, summary, curves, na)
+        return AnalyzerResult(estimates=est, summary=summary, quality=quality, verdict=verdict)

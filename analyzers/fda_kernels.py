@@ -1623,3 +1623,42 @@ def profile_spacing(t_c: np.ndarray, v_c: np.ndarray, stood: np.ndarray,
         else:
             out[i] = 0.5 * (v_c[a] + v_c[b]) * abs(t_c[b] - t_c[a])
     return out
+
+
+def chord_to_middle(T: np.ndarray, x: np.ndarray, t_c: np.ndarray, v_c: np.ndarray,
+                    stood: np.ndarray, stops: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """Two positions: from each axle's chord speed (the speed at the time midpoint of its two
+    crossings) to its speed over the middle of the layout, with the acceleration ``a`` of the
+    profile at that axle (slope of the neighbouring axles' chord speeds over time, not across a
+    stop): ``v_mid = sqrt((v̄ - a Δt / 2)² + a D)`` (exact for constant acceleration)."""
+    T = np.asarray(T, float)
+    D = float(np.max(x) - np.min(x))
+    na = len(t_c)
+    t_out, v_out = t_c.copy(), v_c.copy()
+    seg = np.zeros(na, int)                      # profile segment of each axle (split at stops)
+    order = np.argsort(np.where(np.isfinite(t_c), t_c, np.inf))
+    cuts = {b for _, b in stops}
+    s = 0
+    for i in order:
+        if i in cuts:
+            s += 1
+        seg[i] = s
+    for i in range(na):
+        if stood[i] or not np.isfinite(v_c[i]):
+            continue
+        nb = [k for k in order if seg[k] == seg[i] and not stood[k] and np.isfinite(v_c[k])]
+        pos = nb.index(i)
+        near = nb[max(0, pos - 2): pos + 3]
+        if len(near) < 2:
+            continue
+        a = float(np.polyfit(t_c[near], v_c[near], 1)[0])
+        ok = np.isfinite(T[i])
+        dt = float(np.ptp(T[i, ok]))
+        v1 = v_c[i] - 0.5 * a * dt
+        disc = v1 * v1 + a * D
+        if disc <= 0 or v1 <= 0:
+            continue
+        vm = float(np.sqrt(disc))
+        v_out[i] = vm
+        t_out[i] = float(np.min(T[i, ok]) + ((vm - v1) / a if a != 0 else 0.5 * D / v1))
+    return t_out, v_out

@@ -228,4 +228,65 @@ class TDA(Analyzer):
         }
         logger.debug("tda: v=%s dir=%s axles=%d coherence=%.3f stack_snr=%.1f",
                      res.speed_mps, res.direction, res.axle_count, res.coherence, res.stack_snr)
-        return AnalyzerResult(estimates=est, summary=summary)
+        quality, verdict = speed_check(inp, res, est, summary)
+        return AnalyzerResult(estimates=est, summary=summary, quality=quality, verdict=verdict)
+
+
+#: speed change between the first and the second half of the axles (fraction of their mean)
+#: above which TDA says ``speed_varies`` (verdict ``degraded``) and above which its
+#: constant-speed stack is not trusted with the axle count (verdict ``uncertain``)
+SPEED_VARIES_FRACTION = 0.05
+SPEED_UNTRUSTED_FRACTION = 0.25
+
+
+def speed_check(inp: TDAInput, res: Any, est: dict[str, Any], summary: dict[str, Any]
+                ) -> tuple[list[str], str | None]:
+    """Does the constant speed TDA assumes hold? (time-varying speed, issue 15)
+
+    * ``stopped``: the train stood loaded on the site (:func:`tda_kernels.standing_intervals`);
+      the correlations and the delay-and-sum stack then mix the standing load into every lag,
+      so neither the speed nor the axle count (0 when the stack failed) is trusted: verdict
+      ``uncertain``.
+    * ``speed_varies``: the speed from the outermost positions' delay over the first half of
+      the axles and over the second half differ by more than ``SPEED_VARIES_FRACTION``
+      (``degraded``), or by more than ``SPEED_UNTRUSTED_FRACTION`` (``uncertain``).
+
+    Adds ``speed_halves_mps`` / ``standing_s`` to estimates and summary only when it flags.
+    """
+    from railrec.analyzers.tda_kernels import segment_speed, standing_intervals
+
+    fs = inp.fs
+    quality: list[str] = []
+    verdict = None
+    stands = standing_intervals(inp.x, fs) if inp.x.shape[1] >= 16 else []
+    if stands:
+        quality += ["speed_varies", "stopped"]
+        verdict = "uncertain"
+        est["standing_s"] = [[a + inp.t_offset_s, b + inp.t_offset_s] for a, b in stands]
+        summary["standing_s"] = [[round(a + inp.t_offset_s, 3), round(b + inp.t_offset_s, 3)]
+                                 for a, b in stands]
+    times = np.sort(np.asarray(res.axle_times_s, float)) if res.present else np.zeros(0)
+    D = float(inp.positions_m[-1] - inp.positions_m[0])
+    if len(times) >= 2 and D > 0 and res.speed_mps:
+        n = inp.x.shape[1]
+        max_lag = int(min(n // 2, 4 * D / float(res.speed_mps) * fs))
+        half = len(times) // 2
+        w = int(0.5 * fs * max(np.median(np.diff(times)), D / float(res.speed_mps)))
+        halves = []
+        for seg in (times[:half], times[half:]):
+            a = int(seg[0] * fs) - w
+            b = int(seg[-1] * fs) + w
+            halves.append(segment_speed(inp.x[0], inp.x[-1], fs, D, a, b, max_lag))
+        v1, v2 = halves
+        if np.isfinite(v1) and np.isfinite(v2) and v1 + v2 > 0:
+            spread = abs(v2 - v1) / (0.5 * (v1 + v2))
+            if spread > SPEED_VARIES_FRACTION:
+                if "speed_varies" not in quality:
+                    quality.append("speed_varies")
+                if spread > SPEED_UNTRUSTED_FRACTION:
+                    verdict = "uncertain"
+                elif verdict is None:
+                    verdict = "degraded"
+                est["speed_halves_mps"] = np.array([v1, v2])
+                summary["speed_halves_mps"] = [round(float(v1), 6), round(float(v2), 6)]
+    return quality, verdict

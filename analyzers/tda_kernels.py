@@ -1046,3 +1046,80 @@ def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
         val = c[k][lagk % m] / np.sqrt(max(e[ii[k]] * e[jj[k]], 1e-300))
         res.xcorr_curves.append(decimate_curve(lagk * r / fs, val, p.max_curve_points))
     return res
+
+
+# ---------------------------------------------------------------- time-varying speed
+
+def standing_intervals(x: np.ndarray, fs: float, *, block_s: float = 0.25, min_s: float = 2.0,
+                       still_sigma: float = 6.0, load_fraction: float = 0.1) -> list[tuple[float, float]]:
+    """Intervals (s from the first sample) in which a train stands loaded on the site.
+
+    ``x`` (n_positions, n) are the signals. Per row, the white-noise level comes from the first
+    differences (robust); the record is cut into blocks of ``block_s``; a block is *still* when
+    no row's block mean moves from the previous block by more than ``still_sigma`` standard
+    errors of a block mean plus 1 % of the row's range, and *loaded* when some row's block mean
+    stands more than ``load_fraction`` of its range (and ``still_sigma`` noise levels) away from
+    the row's idle level (median of the first and last 5 % of the record). A run of still, loaded
+    blocks of at least ``min_s`` is an interval in which the train stood (a moving axle changes a
+    sensor's signal by far more within a block at any speed above a few cm/s).
+    """
+    x = np.asarray(x, float)
+    npos, n = x.shape
+    nb = max(1, int(round(block_s * fs)))
+    m = n // nb
+    if m < 4 or m * block_s < min_s:
+        return []
+    sigma = 1.4826 * median_last(np.abs(np.diff(x, axis=1))) / np.sqrt(2.0)
+    blocks = x[:, :m * nb].reshape(npos, m, nb).mean(axis=2)
+    rng = x.max(axis=1) - x.min(axis=1)
+    edge = max(1, n // 20)
+    idle = np.median(np.concatenate([x[:, :edge], x[:, -edge:]], axis=1), axis=1)
+    se = sigma / np.sqrt(nb)
+    step = np.abs(np.diff(blocks, axis=1))
+    still = np.all(step <= still_sigma * se[:, None] * np.sqrt(2.0) + 0.01 * rng[:, None], axis=0)
+    still = np.concatenate([[False], still])
+    dev = np.abs(blocks - idle[:, None])
+    loaded = np.any((dev > load_fraction * rng[:, None]) & (dev > still_sigma * sigma[:, None]),
+                    axis=0)
+    ok = still & loaded
+    out = []
+    k = 0
+    need = int(np.ceil(min_s / block_s))
+    while k < m:
+        if ok[k]:
+            j = k
+            while j < m and ok[j]:
+                j += 1
+            if j - k >= need:
+                out.append(((k - 1) * nb / fs if k > 0 else 0.0, j * nb / fs))
+            k = j
+        else:
+            k += 1
+    return out
+
+
+def segment_speed(x_a: np.ndarray, x_b: np.ndarray, fs: float, distance_m: float, a: int, b: int,
+                  max_lag: int) -> float:
+    """Speed (m/s) from the delay of the segment ``[a, b)`` of ``x_a`` found in ``x_b`` (lags
+    of either sign up to ``max_lag`` samples; baseline = the segment median; parabolic sub-sample
+    peak). NaN when the segment is empty or the correlation has no interior peak."""
+    a, b = max(0, a), min(len(x_a), b)
+    if b - a < 8:
+        return float("nan")
+    seg = x_a[a:b] - np.median(x_a[a:b])
+    lo, hi = max(0, a - max_lag), min(len(x_b), b + max_lag)
+    other = x_b[lo:hi] - np.median(x_b[lo:hi])
+    L = len(seg)
+    if len(other) < L + 2:
+        return float("nan")
+    c = np.correlate(other, seg, mode="valid")       # lag k: other[k:k+L] against seg
+    k = int(np.argmax(c))
+    if k == 0 or k == len(c) - 1:
+        return float("nan")
+    y0, y1, y2 = c[k - 1], c[k], c[k + 1]
+    den = y0 - 2 * y1 + y2
+    frac = 0.5 * (y0 - y2) / den if den != 0 else 0.0
+    lag = (lo + k + frac) - a
+    if lag == 0:
+        return float("nan")
+    return abs(distance_m * fs / lag)

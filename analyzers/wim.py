@@ -236,6 +236,11 @@ class WIM(Analyzer):
                 raise AnalyzerError(f"wim: fda gave no {key.split('_')[0]} for this passage "
                                     "(WIM needs sensors at two or more distinct positions)")
         why = not_weighable_reason(fda.get("speed_profile") or summary.get("speed_profile"))
+        if why is None and summary.get("standing_s"):
+            why = "the train stood on the site (fda standing_s)"
+        if why is None and summary.get("position_axle_counts"):
+            why = ("the axle count is uncertain with this speed profile (fda positions see "
+                   f"{summary['position_axle_counts']} axles)")
         if why is not None:
             return _not_weighable_result(why)
         prep = self.prepare(passage, fda)
