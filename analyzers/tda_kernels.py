@@ -1112,7 +1112,12 @@ def segment_speed(x_a: np.ndarray, x_b: np.ndarray, fs: float, distance_m: float
     L = len(seg)
     if len(other) < L + 2:
         return float("nan")
-    c = np.correlate(other, seg, mode="valid")       # lag k: other[k:k+L] against seg
+    # lag k: other[k:k+L] against seg ("valid" correlation, by FFT)
+    import scipy.fft
+
+    nfft = scipy.fft.next_fast_len(len(other) + L)
+    c = scipy.fft.irfft(scipy.fft.rfft(other, nfft) * np.conj(scipy.fft.rfft(seg, nfft)), nfft)
+    c = c[:len(other) - L + 1]
     k = int(np.argmax(c))
     if k == 0 or k == len(c) - 1:
         return float("nan")

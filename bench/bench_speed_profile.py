@@ -146,7 +146,13 @@ def run_case(c: dict, pipeline) -> dict:
         wl = w.summary.get("wheel_loads_kN") or {}
         if wl.get("left") and len(wl["left"]) == n:
             est = np.array([wl["left"], wl["right"]], float) * 1e3
-            ref = np.array([tr["static_wheel_loads_N"]["left"], tr["static_wheel_loads_N"]["right"]])
+            # the loads the wheels exert while over the sensors (dynamic engine: mean contact
+            # force over the zone, with the load transfer of the acceleration; else static)
+            dyn = tr["dynamic_wheel_loads_N"]
+            ref = np.array([dyn["left"]["mean"], dyn["right"]["mean"]], float)
+            if not np.isfinite(ref).all():
+                ref = np.array([tr["static_wheel_loads_N"]["left"],
+                                tr["static_wheel_loads_N"]["right"]])
             row["wim_err"] = float(np.max(np.abs(est - ref) / ref))
     return row
 
