@@ -1122,7 +1122,8 @@ class FDA(Analyzer):
         train stood loaded on the site (:func:`tda_kernels.standing_intervals`). The count is
         ``uncertain`` when the speed varies and the positions' own curves do not each show
         ``na`` axles (the delay-aligned count assumes one delay per position), or when the train
-        stood but the profile found no stop; otherwise ``degraded``.
+        stood loaded on the sensors (an axle standing on or next to a sensor); otherwise
+        ``degraded``.
         """
         from railrec.analyzers.tda_kernels import standing_intervals
 
@@ -1140,7 +1141,9 @@ class FDA(Analyzer):
             summary["standing_s"] = [[round(a + raw[2], 3), round(b + raw[2], 3)] for a, b in stands]
             if "stopped" not in quality:
                 quality.append("stopped")
-                verdict = "uncertain"
+            # axles standing on (or next to) sensors: their pulses are plateaus that neither
+            # the spectrogram nor the order matching separates reliably (measured: wrong counts)
+            verdict = "uncertain"
         if curves is not None and np.ndim(curves["C"]) == 2 and curves["C"].shape[0] > 1:
             C = curves["C"]
             counts = [len(K.detect_peaks(C[j], C[j].max() + self.config.threshold_db,

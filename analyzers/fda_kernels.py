@@ -1529,11 +1529,12 @@ def accelerating_times(T: np.ndarray, x: np.ndarray, direction: int, v0: float, 
 def axle_middle_speeds(T: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each axle's speed and time over the middle of the layout, from its own crossing times.
 
-    The middle is ``x_c = (min x + max x) / 2``. With three or more distinct positions a
-    parabola ``T_ij = t_i + p_i (x_j - x_c) + c_i (x_j - x_c)²`` is fitted to the axle's times
-    (any smooth speed: the slowness at ``x_c`` is ``p_i``; on a layout symmetric about its
-    middle the curvature does not change ``p_i``'s variance); with two positions the chord
-    (exact for constant acceleration up to ``a² h² / v⁴``).
+    The middle is ``x_c = (min x + max x) / 2``. With three or more distinct positions the
+    axle's own constant-acceleration motion ``x = c0 + c1 tau + c2 tau²`` is fitted to its
+    crossings (exact for constant acceleration, also when the axle nearly stops on the layout,
+    where ``t(x)`` bends like a square root); its speed where it reaches ``x_c``. With two
+    positions the chord (the speed at the time midpoint; exact for constant acceleration up to
+    ``a² h² / v⁴``, see :func:`chord_to_middle`).
 
     Parameters
     ----------
@@ -1556,12 +1557,29 @@ def axle_middle_speeds(T: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.nda
         u = x[ok] - xc
         if len(np.unique(np.round(u, 9))) < 2:
             continue
-        deg = 2 if len(np.unique(np.round(u, 9))) >= 3 else 1
-        coef = np.polyfit(u, T[i, ok], deg)
+        coef = np.polyfit(u, T[i, ok], 1)
         p, t0 = coef[-2], coef[-1]
-        if p != 0 and np.isfinite(p):
-            t_c[i] = t0
-            v_c[i] = 1.0 / abs(p)
+        if not (p != 0 and np.isfinite(p)):
+            continue
+        t_c[i] = t0
+        v_c[i] = 1.0 / abs(p)
+        if len(np.unique(np.round(u, 9))) >= 3:
+            # constant acceleration of this axle: u = c0 + c1 tau + c2 tau² (tau = t - t0),
+            # exact also when the axle nearly stops on the layout (t(x) is then far from a line)
+            tau = T[i, ok] - t0
+            c2, c1, c0 = np.polyfit(tau, u, 2)
+            if c2 != 0:
+                disc = c1 * c1 - 4 * c2 * c0
+                if disc < 0:
+                    continue
+                r = np.array([(-c1 + np.sqrt(disc)) / (2 * c2), (-c1 - np.sqrt(disc)) / (2 * c2)])
+                tc = float(r[np.argmin(np.abs(r))])
+            else:
+                tc = -c0 / c1 if c1 != 0 else 0.0
+            vc = abs(c1 + 2 * c2 * tc)
+            if np.isfinite(vc) and vc > 0:
+                t_c[i] = t0 + tc
+                v_c[i] = vc
     return t_c, v_c
 
 
