@@ -637,11 +637,17 @@ class FDA(Analyzer):
                 Tp = Tp + t_dec
                 if cfg.refine == "signal" and q > 1:
                     Tp = self._polish_full_rate(X, Tp, Lc_full, pc.hop * q, fs)
-                T = Tp[np.argsort(_nanmean(Tp, axis=1))]
-                kin = self._kinematics(T, xs, distinct)
-                self._time_info = {"method": f"{cfg.refine}:per_position", "fallback": None}
-                per_position = True
-                self._profile = prof = self._speed_profile(T, xs, kin)
+                Tp = Tp[np.argsort(_nanmean(Tp, axis=1))]
+                # the aligned (model-refined) times stand when they are the same axles
+                gap = np.diff(np.sort(T, axis=0), axis=0)
+                tol = 0.3 * float(np.nanmin(gap)) if gap.size else np.inf
+                same = Tp.shape == T.shape and bool(np.all(np.abs(Tp - T) <= tol))
+                if not same:
+                    T = Tp
+                    kin = self._kinematics(T, xs, distinct)
+                    self._time_info = {"method": f"{cfg.refine}:per_position", "fallback": None}
+                    per_position = True
+                    self._profile = prof = self._speed_profile(T, xs, kin)
         if prof is not None and prof["replace"]:
             kin = dict(kin, axle_speeds=prof["axle_speeds"], speed=prof["speed"])
             if prof["spacing"] is not None:

@@ -192,7 +192,15 @@ def main() -> None:
     ap.add_argument("--dwell", type=float, default=30.0, help="s standing in stop-and-go")
     ap.add_argument("--only", default=None, help="group filter: stop, accel")
     ap.add_argument("-v", "--verbose", action="store_true")
+    ap.add_argument("--jsonl", default=None, help="append every case's row to this file")
+    ap.add_argument("--table", default=None, help="print the table of a --jsonl file and exit")
     args = ap.parse_args()
+    if args.table:
+        import json
+
+        rows = [json.loads(line) for line in open(args.table) if line.strip()]
+        print(table(rows))
+        return
     from railrec.analysis import Pipeline
 
     pipe = Pipeline(["tda", "fda", "wim"])
@@ -206,9 +214,19 @@ def main() -> None:
     for c in todo:
         if c["profile"] is None:
             rows.append(dict(c))
+            if args.jsonl:
+                import json
+
+                with open(args.jsonl, "a") as fh:
+                    fh.write(json.dumps({k: v for k, v in c.items() if k != "spec"}) + "\n")
             continue
         r = run_case(c, pipe)
         rows.append(r)
+        if args.jsonl:
+            import json
+
+            with open(args.jsonl, "a") as fh:
+                fh.write(json.dumps({k: v for k, v in r.items() if k != "spec"}, default=str) + "\n")
         if args.verbose:
             print(f"{c['group']:>12} {c['layout']:>4} {c['vehicle']:>8} v={c['speed']:g} "
                   f"snr={c['snr']:g} {c.get('where', '')}: tda {r['tda_count']} {r['tda_verdict']} "
