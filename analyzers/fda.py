@@ -70,6 +70,18 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    pairs of ``dS_jk / dT_ijk``. Constant acceleration is fitted (``dir x_j = c + v0 t + a t²/2 −
    d_i``) and used when ``|a| > accel_sigma`` standard errors. Axle spacing from the fitted axle
    offsets; direction from the sign of the slowness.
+6b. **Time-varying speed** (issue 15; constant-speed passages unchanged). When the per-axle
+   speeds span more than ``SPEED_VARIES_FRACTION`` (5 %) of their median or a stop shows
+   (:func:`~railrec.analyzers.fda_kernels.stop_analysis`), each axle's speed is its speed over
+   the middle of the layout (:func:`~railrec.analyzers.fda_kernels.axle_middle_speeds`,
+   :func:`~railrec.analyzers.fda_kernels.chord_to_middle`), the estimate ``speed_profile``
+   lists the (time, speed) points, and with a stop the spacing comes from the profile
+   (:func:`~railrec.analyzers.fda_kernels.profile_spacing`) and the measured crossing times are
+   reported. Beyond ``PER_POSITION_SPREAD`` (15 %) or with a stop the axles are also found on
+   each position's own curve and matched by order; those times replace the aligned ones when
+   they are other axles. Quality reasons ``speed_varies``/``stopped``; verdict ``degraded``,
+   ``uncertain`` when the positions' own counts disagree (``position_axle_counts``) or a train
+   stood loaded on the sensors (``standing_s``, :func:`railrec.analyzers.tda_kernels.standing_intervals`).
 7. **Vehicles.** Axles closer than ``bogie_max_m`` form bogies (or bogie blocks), and bogies are
    paired into vehicles by dynamic programming on the gap pattern
    (:func:`~railrec.analyzers.fda_kernels.group_vehicles`).
@@ -98,6 +110,12 @@ Estimates (``AnalyzerResult.estimates``; names are channel suffixes under ``/est
                         ``resolve``, with ``+fit`` when motion-fitted (v1.3)
 ``crossing_time_model`` JSON — details: method, fallback reason (or null), basis digest,
                         decimation, iterations, worst residual ratio, lowpass_hz
+``speed_profile``       JSON (only when the speed varies) — ``t_s``, ``v_mps`` (axles over the
+                        layout middle, in time order), ``axles``, ``stopped_axles``,
+                        ``stops_between_s``, ``speed_spread``; also ``speed_profile/t_s``,
+                        ``speed_profile/v_mps`` arrays and the same key in the summary
+``standing_s``, ``position_axle_counts`` — JSON, only when a train stood loaded on the sensors /
+                        the speed varies (see 6b)
 ``summary``             the ``fda`` section of the JSON report (SPEC.md): speed_mps, direction,
                         axle_count, axle_times_s {id: [...]}, axle_speeds_mps, axle_spacing_m,
                         vehicles, plus acceleration_mps2
@@ -1102,6 +1120,9 @@ class FDA(Analyzer):
         vv = v[np.isfinite(v)]
         med = float(np.median(vv))
         spread = float((vv.max() - vv.min()) / med) if med > 0 else 0.0
+        if spread <= SPEED_VARIES_FRACTION and \
+                not K.stop_analysis(_nanmean(T, axis=1), v)["stops"]:
+            return None      # one speed (the common case: nothing more to compute)
         t_c, v_c = K.axle_middle_speeds(T, xs)
         st = K.stop_analysis(t_c, v_c)
         stopped = bool(st["stops"]) or bool(st["stood"].any())
