@@ -70,6 +70,18 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    pairs of ``dS_jk / dT_ijk``. Constant acceleration is fitted (``dir x_j = c + v0 t + a t²/2 −
    d_i``) and used when ``|a| > accel_sigma`` standard errors. Axle spacing from the fitted axle
    offsets; direction from the sign of the slowness.
+6b. **Time-varying speed** (issue 15; constant-speed passages unchanged). When the per-axle
+   speeds span more than ``SPEED_VARIES_FRACTION`` (5 %) of their median or a stop shows
+   (:func:`~railrec.analyzers.fda_kernels.stop_analysis`), each axle's speed is its speed over
+   the middle of the layout (:func:`~railrec.analyzers.fda_kernels.axle_middle_speeds`,
+   :func:`~railrec.analyzers.fda_kernels.chord_to_middle`), the estimate ``speed_profile``
+   lists the (time, speed) points, and with a stop the spacing comes from the profile
+   (:func:`~railrec.analyzers.fda_kernels.profile_spacing`) and the measured crossing times are
+   reported. Beyond ``PER_POSITION_SPREAD`` (15 %) or with a stop the axles are also found on
+   each position's own curve and matched by order; those times replace the aligned ones when
+   they are other axles. Quality reasons ``speed_varies``/``stopped``; verdict ``degraded``,
+   ``uncertain`` when the positions' own counts disagree (``position_axle_counts``) or a train
+   stood loaded on the sensors (``standing_s``, :func:`railrec.analyzers.tda_kernels.standing_intervals`).
 7. **Vehicles.** Axles closer than ``bogie_max_m`` form bogies (or bogie blocks), and bogies are
    paired into vehicles by dynamic programming on the gap pattern
    (:func:`~railrec.analyzers.fda_kernels.group_vehicles`).
@@ -98,6 +110,12 @@ Estimates (``AnalyzerResult.estimates``; names are channel suffixes under ``/est
                         ``resolve``, with ``+fit`` when motion-fitted (v1.3)
 ``crossing_time_model`` JSON — details: method, fallback reason (or null), basis digest,
                         decimation, iterations, worst residual ratio, lowpass_hz
+``speed_profile``       JSON (only when the speed varies) — ``t_s``, ``v_mps`` (axles over the
+                        layout middle, in time order), ``axles``, ``stopped_axles``,
+                        ``stops_between_s``, ``speed_spread``; also ``speed_profile/t_s``,
+                        ``speed_profile/v_mps`` arrays and the same key in the summary
+``standing_s``, ``position_axle_counts`` — JSON, only when a train stood loaded on the sensors /
+                        the speed varies (see 6b)
 ``summary``             the ``fda`` section of the JSON report (SPEC.md): speed_mps, direction,
                         axle_count, axle_times_s {id: [...]}, axle_speeds_mps, axle_spacing_m,
                         vehicles, plus acceleration_mps2
@@ -393,6 +411,12 @@ class FDAConfig:
         return cls(**base)
 
 
+#: per-axle speeds spanning more than this fraction of their median: ``speed_varies`` (1.5)
+SPEED_VARIES_FRACTION = 0.05
+#: ... more than this fraction (or a stop): axles found per position, not on the aligned mean
+PER_POSITION_SPREAD = 0.15
+
+
 @dataclass
 class _Group:
     x: float
@@ -534,6 +558,8 @@ class FDA(Analyzer):
         AnalyzerResult — estimates and the ``fda`` report section (see module docstring)
         """
         cfg = self.config
+        self._profile = None
+        self._raw = None
         sigs = [s for s in passage.signals if s.sensor.kind in self.kinds]
         if not sigs:
             raise AnalyzerError(f"fda: passage has no signal of kinds {self.kinds}")
@@ -572,6 +598,7 @@ class FDA(Analyzer):
             raise AnalyzerError(f"fda: signal {bad.sensor.id!r} contains NaN or inf")
         xs = np.array([g.x for g in groups])
         X_raw = X
+        self._raw = (X_raw, fs, t_off)
         self._time_info = {"method": cfg.refine}
 
         # 2. normalisation
@@ -674,11 +701,42 @@ class FDA(Analyzer):
             if T2 is not None:
                 T = T2
                 kin = self._kinematics(T, xs, distinct)
-        if cfg.crossing_times == "fit" and kin.get("T_fit") is not None:
+        # 6b. time-varying speed (1.5): a speed profile where one motion does not describe it
+        self._profile = prof = self._speed_profile(T, xs, kin) if distinct else None
+        per_position = False
+        if prof is not None and aligned and npos > 1 and \
+                (prof["stopped"] or prof["spread"] > PER_POSITION_SPREAD):
+            # one delay per position does not hold: axles found on each position's own curve,
+            # matched by order (kept when every position sees the same number of axles)
+            Bf = B if B is not None else K.max_psd_db(pc, Xd)
+            Tp = self._cross_per_position(C, cfg.threshold_db, hop_d, Bf, pc.hop, Lc, Xd, fsd)
+            if Tp.shape[0] >= 1 and np.isfinite(Tp).all():
+                Tp = Tp + t_dec
+                if cfg.refine == "signal" and q > 1:
+                    Tp = self._polish_full_rate(X, Tp, Lc_full, pc.hop * q, fs)
+                Tp = Tp[np.argsort(_nanmean(Tp, axis=1))]
+                # the aligned (model-refined) times stand when they are the same axles
+                gap = np.diff(np.sort(T, axis=0), axis=0)
+                tol = 0.3 * float(np.nanmin(gap)) if gap.size else np.inf
+                same = Tp.shape == T.shape and bool(np.all(np.abs(Tp - T) <= tol))
+                if not same:
+                    T = Tp
+                    kin = self._kinematics(T, xs, distinct)
+                    self._time_info = {"method": f"{cfg.refine}:per_position", "fallback": None}
+                    per_position = True
+                    self._profile = prof = self._speed_profile(T, xs, kin)
+        if prof is not None and prof["replace"]:
+            kin = dict(kin, axle_speeds=prof["axle_speeds"], speed=prof["speed"])
+            if prof["spacing"] is not None:
+                kin["spacing"] = prof["spacing"]
+        if cfg.crossing_times == "fit" and kin.get("T_fit") is not None and not per_position \
+                and not (prof is not None and prof["stopped"]):
             ok = np.isfinite(kin["T_fit"])
             T = np.where(ok, kin["T_fit"], T)
             self._time_info["method"] = str(self._time_info["method"]) + "+fit"
         T = T + t_off
+        if prof is not None:
+            prof["t_c"] = prof["t_c"] + t_off
         return self._result(T, kin, groups, curves)
 
     # ------------------------------------------------------------------ steps
@@ -1103,6 +1161,107 @@ class FDA(Analyzer):
             out["T_fit"] = tau[:, None] + p * np.asarray(xs, float)[None, :]
         return out
 
+    def _speed_profile(self, T: np.ndarray, xs: np.ndarray, kin: dict[str, Any]
+                       ) -> dict[str, Any] | None:
+        """Time-varying speed (1.5): None when one speed (or one constant acceleration) holds.
+
+        The per-axle speeds over the layout (measured times, each axle alone) decide: the speed
+        *varies* when they span more than ``speed_varies_pct`` of their median; a *stop* is
+        found by :func:`~railrec.analyzers.fda_kernels.stop_analysis`. Then each axle's speed is
+        its speed over the middle of the layout
+        (:func:`~railrec.analyzers.fda_kernels.axle_middle_speeds`), the profile is the
+        (time, speed) points of the axles, and with a stop the spacing comes from that profile
+        and the crossing times are the measured ones (no single motion fits them).
+        """
+        v = np.asarray(kin["axle_speeds"], float)
+        if kin["direction"] is None or T.shape[0] < 1 or not np.isfinite(v).any():
+            return None
+        vv = v[np.isfinite(v)]
+        med = float(np.median(vv))
+        spread = float((vv.max() - vv.min()) / med) if med > 0 else 0.0
+        if spread <= SPEED_VARIES_FRACTION and \
+                not K.stop_analysis(_nanmean(T, axis=1), v)["stops"]:
+            return None      # one speed (the common case: nothing more to compute)
+        t_c, v_c = K.axle_middle_speeds(T, xs)
+        st = K.stop_analysis(t_c, v_c)
+        stopped = bool(st["stops"]) or bool(st["stood"].any())
+        if spread <= SPEED_VARIES_FRACTION and not stopped:
+            return None
+        n_pos = len(np.unique(np.round(xs, 9)))
+        if n_pos == 2:   # chord speeds -> speed over the middle with the profile's acceleration
+            t_c, v_c = K.chord_to_middle(T, xs, t_c, v_c, st["stood"], st["stops"])
+        speeds = np.where(np.isfinite(v_c), v_c, v)
+        spacing = None
+        if stopped:
+            spacing = K.profile_spacing(t_c, v_c, st["stood"], st["stops"])
+        moving = ~st["stood"] & np.isfinite(speeds)
+        speed = float(np.mean(speeds[moving])) if stopped and moving.any() else kin["speed"]
+        return {"replace": True, "stopped": stopped, "spread": spread,
+                "axle_speeds": speeds, "speed": speed, "spacing": spacing, "t_c": t_c,
+                "stood": st["stood"], "stops": st["interval_s"]}
+
+    def _speed_quality(self, est: dict[str, Any], summary: dict[str, Any], curves,
+                       na: int) -> tuple[list[str], str | None]:
+        """Quality of a passage with a time-varying speed (1.5): reasons and verdict.
+
+        ``speed_varies`` (and ``stopped``) from the speed profile; ``stopped`` also when the
+        train stood loaded on the site (:func:`tda_kernels.standing_intervals`). The count is
+        ``uncertain`` when the speed varies and the positions' own curves do not each show
+        ``na`` axles (the delay-aligned count assumes one delay per position), or when the train
+        stood loaded on the sensors (an axle standing on or next to a sensor); otherwise
+        ``degraded``.
+        """
+        from railrec.analyzers.tda_kernels import standing_intervals
+
+        prof = getattr(self, "_profile", None)
+        raw = getattr(self, "_raw", None)
+        stands = []
+        if raw is not None and (prof is not None or na <= 2) and raw[0].shape[1] >= 16:
+            stands = standing_intervals(raw[0], raw[1])
+        if prof is None and not stands:
+            return [], None
+        quality = self._profile_outputs(est, summary) if prof is not None else ["speed_varies"]
+        verdict = "degraded"
+        if stands:
+            est["standing_s"] = [[a + raw[2], b + raw[2]] for a, b in stands]
+            summary["standing_s"] = [[round(a + raw[2], 3), round(b + raw[2], 3)] for a, b in stands]
+            if "stopped" not in quality:
+                quality.append("stopped")
+            # axles standing on (or next to) sensors: their pulses are plateaus that neither
+            # the spectrogram nor the order matching separates reliably (measured: wrong counts)
+            verdict = "uncertain"
+        if curves is not None and np.ndim(curves["C"]) == 2 and curves["C"].shape[0] > 1:
+            C = curves["C"]
+            counts = [len(K.detect_peaks(C[j], C[j].max() + self.config.threshold_db,
+                                         self.config.peak_prominence_db)[1])
+                      for j in range(C.shape[0])]
+            est["position_axle_counts"] = counts
+            if any(c != na for c in counts):
+                verdict = "uncertain"
+                summary["position_axle_counts"] = counts
+        return quality, verdict
+
+    def _profile_outputs(self, est: dict[str, Any], summary: dict[str, Any]) -> list[str]:
+        """Add the speed profile to estimates and summary; the quality reasons."""
+        prof = getattr(self, "_profile", None)
+        if prof is None:
+            return []
+        v = np.asarray(prof["axle_speeds"], float)
+        ok = np.isfinite(prof["t_c"]) & np.isfinite(v) & ~prof["stood"]
+        order = np.argsort(prof["t_c"][ok])
+        t_s = prof["t_c"][ok][order]
+        v_s = v[ok][order]
+        sp = {"t_s": _nan_list(t_s), "v_mps": _nan_list(v_s),
+              "axles": [int(i) + 1 for i in np.flatnonzero(ok)[order]],
+              "stopped_axles": [int(i) + 1 for i in np.flatnonzero(prof["stood"])],
+              "stops_between_s": [list(map(float, ab)) for ab in prof["stops"]],
+              "speed_spread": round(prof["spread"], 6)}
+        est["speed_profile"] = sp
+        est["speed_profile/t_s"] = np.asarray(t_s, float)
+        est["speed_profile/v_mps"] = np.asarray(v_s, float)
+        summary["speed_profile"] = sp
+        return ["speed_varies"] + (["stopped"] if prof["stopped"] else [])
+
     # ------------------------------------------------------------------ results
     def _curves_estimates(self, curves, groups) -> dict[str, Any]:
         est: dict[str, Any] = {}
@@ -1159,4 +1318,5 @@ class FDA(Analyzer):
                    "axle_times_s": times, "axle_speeds_mps": _nan_list(kin["axle_speeds"]),
                    "axle_spacing_m": _nan_list(kin["spacing"]), "vehicles": veh,
                    "acceleration_mps2": kin["accel"]}
-        return AnalyzerResult(estimates=est, summary=summary)
+        quality, verdict = self._speed_quality(est, summary, curves, na)
+        return AnalyzerResult(estimates=est, summary=summary, quality=quality, verdict=verdict)

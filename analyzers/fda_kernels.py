@@ -1522,3 +1522,161 @@ def accelerating_times(T: np.ndarray, x: np.ndarray, direction: int, v0: float, 
         if abs(a) < 1e-12:
             return (y - b[:, None]) / v0
         return (-v0 + np.sign(v0) * np.sqrt(np.where(disc >= 0, disc, np.nan))) / a
+
+
+# ---------------------------------------------------------------- time-varying speed (1.5)
+
+def axle_middle_speeds(T: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each axle's speed and time over the middle of the layout, from its own crossing times.
+
+    The middle is ``x_c = (min x + max x) / 2``. With three or more distinct positions the
+    axle's own constant-acceleration motion ``x = c0 + c1 tau + c2 tau²`` is fitted to its
+    crossings (exact for constant acceleration, also when the axle nearly stops on the layout,
+    where ``t(x)`` bends like a square root); its speed where it reaches ``x_c``. With two
+    positions the chord (the speed at the time midpoint; exact for constant acceleration up to
+    ``a² h² / v⁴``, see :func:`chord_to_middle`).
+
+    Parameters
+    ----------
+    T : ndarray (n_axles, n_positions) — crossing times in s (NaN = missing)
+    x : ndarray (n_positions,) — positions in m
+
+    Returns
+    -------
+    (t_c, v_c) : ndarrays (n_axles,) — time in s at which each axle is over ``x_c`` and its
+    speed there in m/s (NaN when fewer than two distinct positions have a time)
+    """
+    T = np.asarray(T, float)
+    x = np.asarray(x, float)
+    xc = 0.5 * (x.min() + x.max())
+    na = T.shape[0]
+    t_c = np.full(na, np.nan)
+    v_c = np.full(na, np.nan)
+    for i in range(na):
+        ok = np.isfinite(T[i])
+        u = x[ok] - xc
+        if len(np.unique(np.round(u, 9))) < 2:
+            continue
+        coef = np.polyfit(u, T[i, ok], 1)
+        p, t0 = coef[-2], coef[-1]
+        if not (p != 0 and np.isfinite(p)):
+            continue
+        t_c[i] = t0
+        v_c[i] = 1.0 / abs(p)
+        if len(np.unique(np.round(u, 9))) >= 3:
+            # constant acceleration of this axle: u = c0 + c1 tau + c2 tau² (tau = t - t0),
+            # exact also when the axle nearly stops on the layout (t(x) is then far from a line)
+            tau = T[i, ok] - t0
+            c2, c1, c0 = np.polyfit(tau, u, 2)
+            if c2 != 0:
+                disc = c1 * c1 - 4 * c2 * c0
+                if disc < 0:
+                    continue
+                r = np.array([(-c1 + np.sqrt(disc)) / (2 * c2), (-c1 - np.sqrt(disc)) / (2 * c2)])
+                tc = float(r[np.argmin(np.abs(r))])
+            else:
+                tc = -c0 / c1 if c1 != 0 else 0.0
+            vc = abs(c1 + 2 * c2 * tc)
+            if np.isfinite(vc) and vc > 0:
+                t_c[i] = t0 + tc
+                v_c[i] = vc
+    return t_c, v_c
+
+
+def stop_analysis(t_c: np.ndarray, v_c: np.ndarray, *, max_gap_m: float = 30.0,
+                  stand_ratio: float = 0.25) -> dict:
+    """Where a train stood: between which axles the speed must have reached zero.
+
+    Consecutive axles (in time) more than ``max_gap_m`` apart by the trapezoid of their speeds
+    (``(v_i + v_k) / 2 · (t_k - t_i)``; no train has a larger gap between consecutive axles)
+    had a stop between them; an axle whose own speed over the layout is below ``stand_ratio``
+    of its neighbours' stood between the outermost sensors.
+
+    Returns ``{"stood": bool array (n_axles,), "stops": [(i, k), ...] (axle indices, 0-based,
+    of the moving axles before/after each stop), "interval_s": [(t_i, t_k), ...]}``.
+    """
+    na = len(t_c)
+    good = np.isfinite(t_c) & np.isfinite(v_c)
+    stood = np.zeros(na, bool)
+    idx = [int(i) for i in np.argsort(np.where(good, t_c, np.inf)) if good[i]]
+    for n, i in enumerate(idx):
+        nb = [v_c[idx[m]] for m in (n - 1, n + 1) if 0 <= m < len(idx)]
+        if nb and v_c[i] < stand_ratio * float(np.median(nb)):
+            stood[i] = True
+    moving = [i for i in idx if not stood[i]]
+    stops, spans = [], []
+    for a, b in zip(moving, moving[1:]):
+        between = any(stood[m] for m in idx if t_c[a] < t_c[m] < t_c[b])
+        if between or 0.5 * (v_c[a] + v_c[b]) * (t_c[b] - t_c[a]) > max_gap_m:
+            stops.append((a, b))
+            spans.append((float(t_c[a]), float(t_c[b])))
+    return {"stood": stood, "stops": stops, "interval_s": spans}
+
+
+def profile_spacing(t_c: np.ndarray, v_c: np.ndarray, stood: np.ndarray,
+                    stops: list[tuple[int, int]]) -> np.ndarray:
+    """Distance between consecutive axles (n_axles - 1,) from a speed profile through the axles'
+    (time, speed) points at the layout middle: the trapezoid between two moving axles (exact for
+    constant acceleration); across a stop, braking to rest at the deceleration of the points
+    before it and starting at the acceleration of the points after it (NaN where one side has
+    fewer than two points, and next to an axle that stood on the layout)."""
+    na = len(t_c)
+    out = np.full(max(na - 1, 0), np.nan)
+    stop_after = {a: b for a, b in stops}
+    mov = [i for i in range(na) if np.isfinite(t_c[i]) and not stood[i]]
+    for i in range(na - 1):
+        a, b = i, i + 1
+        if stood[a] or stood[b] or not (np.isfinite(t_c[a]) and np.isfinite(t_c[b])):
+            continue
+        if stop_after.get(a) == b:
+            before = [m for m in mov if t_c[m] <= t_c[a]][-2:]
+            after = [m for m in mov if t_c[m] >= t_c[b]][:2]
+            if len(before) < 2 or len(after) < 2:
+                continue
+            dec = (v_c[before[1]] - v_c[before[0]]) / (t_c[before[1]] - t_c[before[0]])
+            acc = (v_c[after[1]] - v_c[after[0]]) / (t_c[after[1]] - t_c[after[0]])
+            if not (dec < 0 < acc):
+                continue
+            out[i] = v_c[a] ** 2 / (2 * -dec) + v_c[b] ** 2 / (2 * acc)
+        else:
+            out[i] = 0.5 * (v_c[a] + v_c[b]) * abs(t_c[b] - t_c[a])
+    return out
+
+
+def chord_to_middle(T: np.ndarray, x: np.ndarray, t_c: np.ndarray, v_c: np.ndarray,
+                    stood: np.ndarray, stops: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """Two positions: from each axle's chord speed (the speed at the time midpoint of its two
+    crossings) to its speed over the middle of the layout, with the acceleration ``a`` of the
+    profile at that axle (slope of the neighbouring axles' chord speeds over time, not across a
+    stop): ``v_mid = sqrt((v̄ - a Δt / 2)² + a D)`` (exact for constant acceleration)."""
+    T = np.asarray(T, float)
+    D = float(np.max(x) - np.min(x))
+    na = len(t_c)
+    t_out, v_out = t_c.copy(), v_c.copy()
+    seg = np.zeros(na, int)                      # profile segment of each axle (split at stops)
+    order = np.argsort(np.where(np.isfinite(t_c), t_c, np.inf))
+    cuts = {b for _, b in stops}
+    s = 0
+    for i in order:
+        if i in cuts:
+            s += 1
+        seg[i] = s
+    for i in range(na):
+        if stood[i] or not np.isfinite(v_c[i]):
+            continue
+        nb = [k for k in order if seg[k] == seg[i] and not stood[k] and np.isfinite(v_c[k])]
+        pos = nb.index(i)
+        near = nb[max(0, pos - 2): pos + 3]
+        if len(near) < 2:
+            continue
+        a = float(np.polyfit(t_c[near], v_c[near], 1)[0])
+        ok = np.isfinite(T[i])
+        dt = float(np.ptp(T[i, ok]))
+        v1 = v_c[i] - 0.5 * a * dt
+        disc = v1 * v1 + a * D
+        if disc <= 0 or v1 <= 0:
+            continue
+        vm = float(np.sqrt(disc))
+        v_out[i] = vm
+        t_out[i] = float(np.min(T[i, ok]) + ((vm - v1) / a if a != 0 else 0.5 * D / v1))
+    return t_out, v_out
