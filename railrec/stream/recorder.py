@@ -148,7 +148,14 @@ class _PassageWriter:
         self.channels = channels
         self.fs = fs
         self.t0_ns = t0_ns
+        # the partial file starts at ``start_index``; the passage at ``first`` (>= it: a partial
+        # opened at the trigger, before the entry speed fixes the start, holds the longest
+        # pre-margin; see fix())
         self.start_index = start_index
+        self.first = start_index
+        self.fixed = True
+        self.trigger = -1
+        self.tap_end = start_index  # stream index up to which the partial file holds samples
         self.path = path
         self.partial = Path(str(path) + PARTIAL_SUFFIX)
         self.source = source
@@ -195,19 +202,49 @@ class _PassageWriter:
                            "incomplete": bool(incomplete)},
                 "recording": dict(self.extra, recorder_version=RECORDER_VERSION)}
 
-    def add(self, data: np.ndarray) -> None:
+    def add(self, first: int, data: np.ndarray) -> None:
+        """Samples of the passage (the segmenter's ``Data``), from stream index ``first``."""
         d = data.astype(np.float32)
         self.parts.append(d)
-        self.pending.append(d)
         self.n += d.shape[1]
+        self.tap(first, d)
+
+    def tap(self, first: int, data: np.ndarray) -> None:
+        """Samples received from index ``first`` on, written to the partial file beyond what it
+        holds (the open passage is streamed to disk before the segmenter has decided them)."""
+        end = first + data.shape[1]
+        if end <= self.tap_end:
+            return
+        if first > self.tap_end:  # not expected (gaps come as add_gap): keep the times true
+            self._stream(np.full((len(self.channels), first - self.tap_end), np.nan, np.float32))
+        self._stream(data[:, max(0, self.tap_end - first):].astype(np.float32, copy=False))
+
+    def _stream(self, d: np.ndarray) -> None:
+        self.pending.append(d)
         self.pending_n += d.shape[1]
+        self.tap_end += d.shape[1]
         while self.pending_n >= self.chunk_n:
             self._write_chunk(self.chunk_n)
 
     def add_gap(self, index: int, missing: int) -> None:
         self.gaps.append([int(index), int(missing)])
-        self.add(np.full((len(self.channels), missing), np.nan, dtype=np.float32))
+        self.add(index, np.full((len(self.channels), missing), np.nan, dtype=np.float32))
 
+    def fix(self, first: int, path: Path, extra: dict[str, Any]) -> None:
+        """The segmenter fixed the passage start: the final file is ``path`` from ``first``; the
+        partial file is renamed to ``path.partial`` (it keeps its earlier first samples: a
+        passage recovered from it starts there and is named after its first sample)."""
+        self.first = first
+        self.fixed = True
+        self.extra = extra
+        partial = Path(str(path) + PARTIAL_SUFFIX)
+        if partial != self.partial:
+            os.rename(self.partial, partial)
+            _fsync_dir(partial.parent)
+            if partial.parent != self.partial.parent:
+                _fsync_dir(self.partial.parent)
+            self.partial = partial
+        self.path = path
     def _write_chunk(self, n: int) -> None:
         from railrec.schema import encode_sample_block
 
@@ -231,10 +268,12 @@ class _PassageWriter:
 
     def passage(self, incomplete: bool = False) -> Passage:
         data = np.concatenate(self.parts, axis=1) if self.parts else np.zeros((len(self.channels), 0), np.float32)
-        sigs = [Signal(sensor=self.sensors[r], fs=self.fs, t0_ns=self.start_ns,
+        start_ns = self.t0_ns + int(round(self.first * 1e9 / self.fs))
+        sigs = [Signal(sensor=self.sensors[r], fs=self.fs, t0_ns=start_ns,
                        samples=data[r].astype(np.float64)) for r in self.rows]
         info = self._info(incomplete)
-        info["start_time_ns"] = self.start_ns
+        info["stream"]["first_index"] = int(self.first)
+        info["start_time_ns"] = start_ns
         return Passage(station=self.station, signals=sigs, info=info)
 
     def finish(self, extra: dict[str, Any], incomplete: bool, compression: str) -> Path:
@@ -311,6 +350,15 @@ def recover(archive: str | Path, station: str | None = None, *,
         p.info.pop("duration_s", None)
         p.info.pop("railrec_version", None)
         p.info.pop("format_version", None)
+        # named after its first sample (a partial opened at the trigger holds the longest
+        # pre-margin, so it may start before the name the passage would have had)
+        start_ns = p.signals[0].t0_ns if p.signals else None
+        if start_ns is not None:
+            day, name = passage_name(p.station.name, int(start_ns))
+            if name != final.name:
+                d = part.parent.parent / day
+                d.mkdir(parents=True, exist_ok=True)
+                final = _unique(d / name)
         write_passage(p, final, compression=compression)
         os.unlink(part)
         _fsync_dir(part.parent)
@@ -425,7 +473,8 @@ class _Status:
             self.mode = "tty" if sys.stderr.isatty() else "log"
         self.live = None
         self.last = 0.0
-        self.interval = 0.25 if self.mode == "tty" else 10.0
+        self.interval = 0.25 if self.mode == "tty" else 60.0
+        self.last_key: tuple | None = None
 
     def __enter__(self):
         if self.mode == "tty":
@@ -443,9 +492,14 @@ class _Status:
 
     def update(self, d: dict[str, Any], force: bool = False) -> None:
         now = time.monotonic()
-        if not force and now - self.last < self.interval:
+        # log lines: every 60 s, or when the trains, passages or passage state change (a
+        # terminal's status line is redrawn every 0.25 s)
+        key = (d.get("trains"), d.get("passages"), d.get("in_passage"))
+        changed = self.mode == "log" and key != self.last_key
+        if not force and not changed and now - self.last < self.interval:
             return
         self.last = now
+        self.last_key = key
         text = (f"trains {d['trains']}  passages {d['passages']}  queue {d['queue']}  "
                 f"lag {d['lag_s']:.1f} s  {d['speed']:.1f}x real time  "
                 f"{'IN PASSAGE' if d['in_passage'] else 'idle'}")
@@ -725,7 +779,7 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
         nonlocal writer, hdr, trains
         for e in events:
             if isinstance(e, Data):
-                writer.add(e.data)
+                writer.add(e.first_index, e.data)
             elif isinstance(e, Idle):
                 if idle is not None:
                     idle.add(hdr, e.first_index, e.data)
@@ -736,7 +790,11 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                 day, name = passage_name(st.name, start_ns)
                 d = archive / st.name / day
                 d.mkdir(parents=True, exist_ok=True)
-                path = _unique(d / name)
+                early = writer is not None and not writer.fixed
+                if early and (e.part != 1 or writer.trigger != e.trigger_index):
+                    writer.discard()  # not expected: the early partial was of another trigger
+                    writer, early = None, False
+                path = d / name if early and writer.path == d / name else _unique(d / name)
                 extra = {"trigger_index": int(e.trigger_index),
                          "trigger_time_ns": hdr[2] + int(round(e.trigger_index * 1e9 / hdr[1])),
                          "part": e.part, "stream_t0_ns": int(hdr[2]), "fs": float(hdr[1]),
@@ -748,8 +806,11 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                     det = seg.detector_state()
                     if det is not None:
                         saved_det["detector"] = det
-                writer = _PassageWriter(st, hdr[0], hdr[1], hdr[2], e.start_index, path, desc,
-                                        extra, chunk_s, fsync_s, compression)
+                if early:  # the partial file opened at the trigger becomes this passage's
+                    writer.fix(e.start_index, path, extra)
+                else:
+                    writer = _PassageWriter(st, hdr[0], hdr[1], hdr[2], e.start_index, path,
+                                            desc, extra, chunk_s, fsync_s, compression)
                 save_state(e.start_index)
             elif isinstance(e, Gap):
                 summary.gaps.append([e.index, e.missing])
@@ -759,8 +820,11 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                     writer.add_gap(e.index, e.missing)
             elif isinstance(e, Close):
                 # cut before its quiet end (stream end, signal, long gap, stream change): the
-                # passage may miss the end of its standard record
-                inc = e.reason not in ("quiet", "max_duration")
+                # passage may miss the end of its standard record (not if it holds the
+                # pre-margin's distance after its last activity: a --skip-idle replay's
+                # passages end with an index gap right after their quiet end)
+                inc = e.reason not in ("quiet", "max_duration") and \
+                    not e.info.get("post_margin_held", False)
                 extra = {"end_reason": e.reason, "end_index": e.end_index,
                          "speed_estimate_mps": e.info.get("speed_in_mps"),
                          "speed_out_mps": e.info.get("speed_out_mps"),
@@ -787,6 +851,42 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                 hdr = (e.channels, e.fs, e.t0_ns)
                 logger.info("stream: %d channels at %g Hz from index %d", len(e.channels), e.fs,
                             e.first_index)
+
+    def stream_open_passage() -> None:
+        """Write what the recorder holds of the open passage to its partial file now, before
+        the segmenter decides it: from the trigger on, with the longest pre-margin (the entry
+        speed that fixes the start is not known yet), so that a SIGKILL loses at most the last
+        chunk (<= chunk_s) of it. The final file is still built from the segmenter's Data."""
+        nonlocal writer
+        if not seg.in_passage:
+            if writer is not None and not writer.fixed:  # a trigger rejected as no train
+                writer.discard()
+                writer = None
+            return
+        if writer is not None and not writer.fixed and writer.trigger != seg.trigger_index:
+            writer.discard()
+            writer = None
+        if writer is None:
+            p0 = seg.provisional_start()
+            start_ns = hdr[2] + int(round(p0 * 1e9 / hdr[1]))
+            day, name = passage_name(st.name, start_ns)
+            d = archive / st.name / day
+            d.mkdir(parents=True, exist_ok=True)
+            trig = seg.trigger_index
+            extra = {"trigger_index": int(trig),
+                     "trigger_time_ns": hdr[2] + int(round(trig * 1e9 / hdr[1])),
+                     "part": 1, "stream_t0_ns": int(hdr[2]), "fs": float(hdr[1]),
+                     "channels": list(hdr[0])}
+            det = seg.detector_state()  # the baseline before the train, for a restart in it
+            if det is not None:
+                saved_det["detector"] = det
+            writer = _PassageWriter(st, hdr[0], hdr[1], hdr[2], p0, _unique(d / name), desc,
+                                    extra, chunk_s, fsync_s, compression)
+            writer.fixed = False
+            writer.trigger = trig
+        first, data = seg.received(writer.tap_end)
+        if data.shape[1]:
+            writer.tap(first, data)
 
     prev_parts: dict[int, dict[str, str]] = {}
     last_state = [time.monotonic()]
@@ -818,6 +918,7 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                         stop["why"] = stop["why"] or "duration"
                         break
                     handle(seg.feed(block))
+                    stream_open_passage()
                     summary.stream_seconds += block.n / block.fs
                     last_index = block.end_index
                     ana.poll()

@@ -242,6 +242,7 @@ class Segmenter:
         self.span = float(self.pos_x.max() - self.pos_x.min()) if len(self.pos_x) > 1 else 0.0
         self.floor = np.array([NOISE_FLOOR.get(by_id[c].si_unit, 0.0) for c in self.channels])
         self.baseline: np.ndarray | None = None
+        self.stale = False  # the baseline is older than a long gap
         self.noise = np.zeros(C)
         prior = self._prior
         if prior is not None and tuple(prior[0]) == self.channels:
@@ -370,6 +371,25 @@ class Segmenter:
     def in_passage(self) -> bool:
         return self.state == "active"
 
+    @property
+    def trigger_index(self) -> int:
+        """Trigger of the open (or not yet fixed) passage; -1 when idle."""
+        return self.trigger if self.state == "active" else -1
+
+    def provisional_start(self) -> int:
+        """While a passage is open: its start if fixed, else the earliest start its entry speed
+        can give (the pre-margin at ``v_min``); the passage will start at or after it."""
+        if self.start >= 0:
+            return self.start
+        return max(self.emitted, self.prev_end, self.trigger - self._pre_samples(self.cfg.v_min_mps))
+
+    def received(self, i0: int) -> tuple[int, np.ndarray]:
+        """``(first, samples)``: the samples received but not yet emitted from index ``i0`` on
+        (``ring[max(i0, first unemitted), newest]``), for a recorder that streams the open
+        passage to disk before its samples are decided (crash safety)."""
+        a = min(max(i0, self.ring.first), self.ring.end)
+        return a, self.ring.get(a, self.ring.end)
+
     # -- internals -------------------------------------------------------------
     def _flush_detector(self, out: list) -> None:
         """Process the samples not yet seen by the detector (a partial step)."""
@@ -400,6 +420,7 @@ class Segmenter:
                 self._close(at, "gap", out)
             self._emit(out, final=True)
             out.append(Gap(at, missing, False))
+            self.stale = self.stale or missing > self.cfg.baseline_tau_s * self.fs
             self.prev_end = new_first
             self.prev_is_passage = False
         self.ring.reset(new_first)
@@ -458,6 +479,11 @@ class Segmenter:
             self.emitted = end
             self.ring.drop(end)
         v_out = self._pair_speed(self.last)
+        # cut before its quiet end (gap, stream end, stop): does it still hold the end of its
+        # standard record, i.e. at least the pre-margin's distance after the last activity?
+        v_end = self._clip_v(min(x for x in (self._pair_speed(self.onset), v_out, self.cfg.v_max_mps)
+                                 if x is not None))
+        held = end - max(self.last_any, self.trigger + self.W) >= self._pre_samples(v_end)
         info = {"trigger_index": int(self.trigger), "start_index": int(self.start),
                 "end_index": int(end), "last_activity_index": int(self.last_any),
                 "speed_in_mps": None if self.v_in is None else round(float(self.v_in), 3),
@@ -466,6 +492,7 @@ class Segmenter:
                 "positions_triggered": int((self.onset >= 0).sum()),
                 "gaps": [list(g) for g in self.gaps], "part": self.part,
                 "pre_margin_short": bool(self.pre_short) and self.part == 1,
+                "post_margin_held": bool(held) or reason in ("quiet", "max_duration"),
                 "first_part": self.first_part if self.first_part is not None else self.pid}
         out.append(Close(self.pid, end, reason, info))
         self.stats["passages"] += 1
@@ -496,6 +523,12 @@ class Segmenter:
             self.baseline = np.median(M, axis=1)
             mad = np.median(np.abs(M - self.baseline[:, None]), axis=1) * 1.4826
             self.noise = np.maximum(mad, self.floor)
+        elif self.stale:
+            # after a long gap the baseline has drifted away: take it again from the first
+            # step (its median: robust to a train in less than half of it; a --skip-idle
+            # replay's passages start with >= 15 m / v + 0.25 s of quiet), keep the noise scale
+            self.baseline = np.median(M, axis=1)
+        self.stale = False
         z = np.abs(M - self.baseline[:, None]) / self.noise[:, None]
         P = len(self.pos_x)
         if P == 1:

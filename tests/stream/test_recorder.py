@@ -201,6 +201,50 @@ def test_sigkill_loses_at_most_a_second_and_restart_recovers(slow, tmp_path):
     assert s.passages and read_passage(s.passages[0], signals=False).info["stream"]["first_index"] == end
 
 
+@pytest.fixture(scope="module")
+def late(tmp_path_factory):
+    """A 2 m/s train arriving after 20 s of quiet: the whole pre-margin is in the stream."""
+    tmp = tmp_path_factory.mktemp("late")
+    st = station()
+    data, truth = kinematic_stream(st, [Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=2.0,
+                                              arrive_s=20)], 45, fs=FS, noise=300, seed=7)
+    return tmp, st, write_stream(tmp, st, data), truth
+
+
+def test_sigkill_before_the_passage_start_is_fixed_loses_at_most_a_chunk(late, tmp_path):
+    """The partial file opens at the trigger (with the longest pre-margin) and is streamed
+    before the segmenter fixes the start: a kill in that phase loses <= one chunk (0.5 s)."""
+    tmp, st, csv, truth = late
+    ref = record(f"file:{csv}", st, tmp_path / "ref", status="off",
+                 source_options={"start_time": START_ISO})
+    ref_first = read_passage(ref.passages[0], signals=False).info["stream"]["first_index"]
+    arch = tmp_path / "arch"
+    proc = _start_realtime(tmp, csv, arch)
+    _wait_partial(arch, proc, min_bytes=1)
+    time.sleep(0.8)  # the 3.6 m site takes 1.8 s at 2 m/s: the start is not fixed yet
+    proc.send_signal(signal.SIGKILL)
+    t_kill = time.time()
+    proc.wait()
+    received = (t_kill - _stream_start_wall(arch)) * FS  # upper bound of what it had received
+    s = record(f"file:{csv}", st, arch, status="off", source_options={"start_time": START_ISO})
+    assert len(s.recovered) == 1 and not list(arch.rglob("*" + PARTIAL_SUFFIX))
+    rec = read_passage(s.recovered[0])
+    stream = rec.info["stream"]
+    # killed before the start was fixed: the recovered part holds the longest pre-margin
+    assert stream["first_index"] < ref_first
+    assert Path(s.recovered[0]).name == passage_name(st.name, rec.signals[0].t0_ns)[1]
+    end = stream["first_index"] + stream["n_samples"]
+    lost_s = (received - end) / FS
+    print(f"SIGKILL before the start is fixed: {lost_s:.3f} s lost (upper bound)")
+    assert lost_s <= 0.5 + 0.05 + 0.3  # chunk + a block + log/wall slack
+    channels, fs, t0, src = source_data(csv, st)
+    i0 = stream["first_index"]
+    for sig in rec.signals:
+        r = channels.index(sig.sensor.id)
+        assert np.array_equal(sig.samples, src[r, i0:end].astype(np.float32).astype(np.float64))
+    assert s.skipped_samples == end
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_sigterm_finishes_the_passage_and_exits_0(slow, tmp_path, sig):
     tmp, st, csv, truth = slow
