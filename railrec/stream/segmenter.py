@@ -77,6 +77,8 @@ class SegmenterConfig:
     stationary_sigma: float = 8.0
     rebase_fraction: float = 0.1
     rebase_sigma: float = 10.0
+    noise_rise_min: float = 1.25
+    noise_rise_max: float = 4.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -243,6 +245,7 @@ class Segmenter:
         self.floor = np.array([NOISE_FLOOR.get(by_id[c].si_unit, 0.0) for c in self.channels])
         self.baseline: np.ndarray | None = None
         self.stale = False  # the baseline is older than a long gap
+        self.rough: np.ndarray | None = None  # idle roughness per channel (_roughness)
         self.noise = np.zeros(C)
         prior = self._prior
         if prior is not None and tuple(prior[0]) == self.channels:
@@ -275,6 +278,7 @@ class Segmenter:
         C = len(self.channels)
         self.peak = np.zeros(C)
         self.still = np.zeros(C, dtype=np.int64)
+        self.noise0: np.ndarray | None = None  # noise scale when the passage opened
 
     # -- margins ---------------------------------------------------------------
     def _clip_v(self, v: float | None) -> float:
@@ -495,6 +499,10 @@ class Segmenter:
                 "post_margin_held": bool(held) or reason in ("quiet", "max_duration"),
                 "first_part": self.first_part if self.first_part is not None else self.pid}
         out.append(Close(self.pid, end, reason, info))
+        if self.noise0 is not None and self.rough is not None:
+            # the noise scale went up under the train: the roughness reference goes with it
+            k = np.where(self.noise0 > 0, self.noise / np.where(self.noise0 > 0, self.noise0, 1.0), 1.0)
+            self.rough = self.rough * k
         self.stats["passages"] += 1
         self.prev_end = end
         self.prev_is_passage = True
@@ -555,10 +563,12 @@ class Segmenter:
                 self.start = -1
             # active from window k
             k = self._active(k, nW, wstart, on, off, off_any, out)
+        H = self._roughness(X, nW)
         if self.state == "active":
             self._rebase(M, z)
+            self._track_noise(H)
         else:
-            self._update_baseline(M, z)
+            self._update_baseline(M, z, H)
         if self.state == "active":
             self._advance_active_tail(i0 + nW * W, i1, out)
 
@@ -675,7 +685,38 @@ class Segmenter:
             self.baseline[re] = med[re]
             self.still[re] = 0
 
-    def _update_baseline(self, M: np.ndarray, z: np.ndarray) -> None:
+    def _roughness(self, X: np.ndarray, nW: int) -> np.ndarray:
+        """Per window and channel: mean |second difference| of the samples. A train's load is
+        smooth at the sample scale (an axle takes >= 10 ms to cross a sensor's influence),
+        so this measures the noise level even under a train."""
+        W = self.W
+        n = nW * W
+        if W < 3 or n < 3:
+            return np.zeros((X.shape[0], nW))
+        x = X[:, :n]
+        d = np.empty_like(x)
+        d[:, 1:-1] = np.abs(x[:, 2:] - 2.0 * x[:, 1:-1] + x[:, :-2])
+        d[:, 0] = d[:, 1]
+        d[:, -1] = d[:, -2]
+        return d.reshape(X.shape[0], nW, W).mean(axis=2)
+
+    def _track_noise(self, H: np.ndarray) -> None:
+        """During a passage: scale each channel's noise by how much its roughness rose since
+        the passage opened (up only, at most ``noise_rise_max``), so that a noise level rising
+        under a long or standing train does not hold the passage open."""
+        if self.rough is None or self.cfg.noise_rise_max <= 1.0:
+            return
+        if self.noise0 is None:
+            self.noise0 = self.noise.copy()
+        if self.proc - self.trigger < self.cfg.stationary_s * self.fs:
+            return  # short passages: nothing to follow (the roughness under a train reads ~10 % high)
+        ok = self.rough > 0
+        r = np.ones_like(self.noise)
+        r[ok] = np.median(H[ok], axis=1) / self.rough[ok]
+        r = np.where(r >= self.cfg.noise_rise_min, r, 1.0)
+        self.noise = self.noise0 * np.clip(r, 1.0, self.cfg.noise_rise_max)
+
+    def _update_baseline(self, M: np.ndarray, z: np.ndarray, H: np.ndarray | None = None) -> None:
         """Idle: move each channel's baseline towards the median of its quiet windows, and its
         noise scale towards their median absolute deviation (vectorised masked medians)."""
         cfg = self.cfg
@@ -699,3 +740,12 @@ class Segmenter:
             b = np.minimum(1.0, nq * dt / cfg.noise_tau_s)
             self.noise = np.where(good, np.maximum(self.floor, self.noise + b * (mad - self.noise)),
                                   self.noise)
+            if H is not None:
+                Hs = np.sort(np.where(quiet, H, np.inf), axis=1)
+                hmed = 0.5 * (Hs[rows, lo] + Hs[rows, hi])
+                if self.rough is None:
+                    self.rough = np.where(good, hmed, 0.0)
+                else:
+                    self.rough = np.where(good, np.where(self.rough > 0, self.rough
+                                                         + b * (hmed - self.rough), hmed),
+                                          self.rough)

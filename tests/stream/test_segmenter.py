@@ -347,3 +347,23 @@ def test_stop_with_no_axle_near_the_sensors():
     data, truth = kinematic_stream(st, tr, 200, fs=1000.0, noise=800, seed=2)
     _, ev = run(st, blocks(data, st, 1000.0))
     assert len(passages(ev)) == 1
+
+
+def test_noise_rising_under_an_open_passage_does_not_hold_it_open():
+    """The site's noise rises 11 dB (x3.5) in 20 s while a slow train is on the site (the 24 h
+    simulated day's merges): the passage still ends after the train, the next train is its own
+    passage. Without tracking the noise inside the passage (noise_rise_max=1) it never ends."""
+    st = station()
+    trains = [Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=1.5, arrive_s=30),
+              Train(speed=20, arrive_s=150)]
+    data, truth = kinematic_stream(st, trains, 200, fs=FS, noise=0, seed=5)
+    t = np.arange(data.shape[1]) / FS
+    sigma = 300.0 * np.clip(1 + (t - 40) / 20 * 2.5, 1, 3.5)
+    data += np.random.default_rng(9).standard_normal(data.shape) * sigma
+    seg, ev = run(st, blocks(data, st, FS, size=1000))
+    ps = passages(ev)
+    match(ps, truth)
+    assert len(ps) == 2 and all(c.reason == "quiet" for _s, _e, c, _o in ps)
+    check_accounting(ev, data)
+    seg, ev = run(st, blocks(data, st, FS, size=1000), {"noise_rise_max": 1.0})
+    assert len(passages(ev)) == 1  # the failure this guards against
