@@ -124,6 +124,11 @@ def main() -> None:
     ap.add_argument("--keep", help="archive directory to keep (default: a temp dir)")
     ap.add_argument("--channels", type=int, default=12, help="even number: 2 per sleeper")
     ap.add_argument("--fs", type=float, default=2000.0)
+    ap.add_argument("--with", dest="with_", default=None,
+                    help="analyzers per passage, e.g. tda,fda,wim (worker processes)")
+    ap.add_argument("--jobs", type=int, default=2, help="analysis workers (with --with)")
+    ap.add_argument("--warm", action="store_true",
+                    help="with --with: record 0.02 h first (WIM basis cache, worker start-up)")
     a = ap.parse_args()
     global FS, SLEEPERS
     FS = a.fs
@@ -131,8 +136,16 @@ def main() -> None:
     from railrec.stream.recorder import record
 
     st = bench_station()
+    names = [n for n in (a.with_ or "").split(",") if n] or None
+    if names and a.warm:
+        with tempfile.TemporaryDirectory() as tmp:
+            w = record(BenchSource(st, 0.02, 20.0, seed=9), st, Path(tmp) / "arch",
+                       status="off", analyzers=names, jobs=a.jobs)
+            print(f"warm-up: {len(w.passages)} passages, {w.analyzed} analyzed, "
+                  f"{w.seconds:.1f} s", file=sys.stderr)
     src = BenchSource(st, a.hours, a.headway)
     rss = []
+    cpu_tree = _TreeCPU() if names else None
 
     def on_passage(path, info):
         rss.append(rss_mb())
@@ -142,9 +155,11 @@ def main() -> None:
         rss0 = rss_mb()
         t = time.perf_counter()
         c = time.process_time()
-        s = record(src, st, arch, status="off", on_passage=on_passage, log_file=True)
+        s = record(src, st, arch, status="off", on_passage=on_passage, log_file=True,
+                   analyzers=names, jobs=a.jobs)
         wall = time.perf_counter() - t
         cpu = time.process_time() - c
+        workers_cpu = cpu_tree.stop() if cpu_tree is not None else 0.0
         size = sum(f.stat().st_size for f in arch.rglob("*.mcap"))
     rec_s = wall - src.gen_s
     stream_s = src.n / FS
@@ -161,7 +176,63 @@ def main() -> None:
            "rss_mb_at_10_50_100pct_of_passages": [round(v, 1) for v in q],
            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3, 1),
            "loadavg": os.getloadavg()}
+    if names:
+        # analysis included: wall from the first block to the last estimate (record() waits
+        # for the queued analyses); CPU of this process plus every worker process
+        total = cpu + workers_cpu
+        out.update({"analyzers": names, "jobs": a.jobs, "analyzed": s.analyzed,
+                    "analysis_failed": s.analysis_failed,
+                    "x_real_time_wall_incl_analysis": round(stream_s / wall, 1),
+                    "workers_cpu_s": round(workers_cpu, 1), "total_cpu_s": round(total, 1),
+                    "x_real_time_on_2_cores_by_cpu": round(2 * stream_s / total, 1)})
     print(json.dumps(out))
+
+
+class _TreeCPU:
+    """CPU seconds of this process's descendants (analysis workers under the forkserver),
+    sampled from /proc every 0.2 s (the workers are not our direct children, so
+    RUSAGE_CHILDREN does not see them)."""
+
+    def __init__(self):
+        import threading
+
+        self.seen: dict[int, float] = {}
+        self.me = os.getpid()
+        self.tick = os.sysconf("SC_CLK_TCK")
+        self._stop = threading.Event()
+        self.th = threading.Thread(target=self._run, daemon=True)
+        self.th.start()
+
+    def _sample(self) -> None:
+        parent = {}
+        cpu = {}
+        for d in os.listdir("/proc"):
+            if not d.isdigit():
+                continue
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            parent[int(d)] = int(fields[1])
+            cpu[int(d)] = (int(fields[11]) + int(fields[12])) / self.tick
+        for pid in cpu:
+            p, k = pid, 0
+            while p in parent and p != self.me and k < 20:
+                p, k = parent[p], k + 1
+            if p == self.me and pid != self.me:
+                self.seen[pid] = max(self.seen.get(pid, 0.0), cpu[pid])
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._sample()
+            time.sleep(0.2)
+
+    def stop(self) -> float:
+        self._sample()
+        self._stop.set()
+        self.th.join()
+        return sum(self.seen.values())
 
 
 if __name__ == "__main__" and "--latency" not in sys.argv:

@@ -695,6 +695,7 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             summary.recovered.append(str(final))
     state = _read_state(state_path) if resume else {}
     resume_at: dict[str, Any] = dict(state) if state.get("source") == desc else {}
+    cut_part: tuple | None = None  # (end, part, name, first part name) of the latest recovered
     if resume:
         # a recovered partial passage of this stream moves the resume point to its end
         from railrec.mcapio import read_passage
@@ -711,6 +712,9 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             ident = {"channels": list(r.get("channels", [])), "fs": float(r["fs"]),
                      "t0_ns": int(r["stream_t0_ns"])}
             end = int(s["first_index"]) + int(s["n_samples"])
+            if str(f) in summary.recovered and (cut_part is None or end > cut_part[0]):
+                cut_part = (end, int(r.get("part") or 1), Path(f).name,
+                            r.get("first_part") or Path(f).name)
             if resume_at and all(resume_at.get(k) == v for k, v in ident.items()):
                 resume_at["index"] = max(int(resume_at.get("index", 0)), end)
             elif not resume_at or end > int(resume_at.get("index", 0)):
@@ -721,6 +725,11 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             with contextlib.suppress(RailrecError, OSError):
                 _write_state(state_path, resume_at)
     seg = Segmenter(st, cfg)
+    resumed_parts: dict[str, str] = {}
+    if cut_part is not None and int(resume_at.get("index", -1)) == cut_part[0]:
+        # the stream goes on where a passage was cut by the crash: its next part opens at once
+        seg.continue_passage(cut_part[0], cut_part[1] + 1)
+        resumed_parts = {"first": cut_part[3], "last": cut_part[2]}
     saved_det: dict[str, Any] = {}
     if resume and isinstance(state.get("detector"), dict) and state.get("source") == desc:
         det = state["detector"]
@@ -800,8 +809,10 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
                          "part": e.part, "stream_t0_ns": int(hdr[2]), "fs": float(hdr[1]),
                          "channels": list(hdr[0])}
                 if e.part > 1:
-                    extra["first_part"] = prev_parts.get(e.passage, {}).get("first")
-                    extra["previous_part"] = prev_parts.get(e.passage, {}).get("last")
+                    links = prev_parts.get(e.passage) or dict(resumed_parts)
+                    resumed_parts.clear()  # the crash-cut passage's next part is the first
+                    extra["first_part"] = links.get("first")
+                    extra["previous_part"] = links.get("last")
                 if e.part == 1:  # the baseline before the train, for a restart inside it
                     det = seg.detector_state()
                     if det is not None:

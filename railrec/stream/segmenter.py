@@ -219,6 +219,7 @@ class Segmenter:
         self.cfg = config if isinstance(config, SegmenterConfig) else SegmenterConfig.from_mapping(config)
         self._stream: tuple | None = None
         self._prior: tuple | None = None
+        self._continue: tuple[int, int] | None = None
         self._next_passage = 1
         self.stats = {"passages": 0, "rejected": 0, "gaps": 0, "samples": 0, "idle_samples": 0,
                       "passage_samples": 0}
@@ -261,6 +262,18 @@ class Segmenter:
         self.prev_is_passage = False
         self._reset_passage()
         out.append(StreamStart(self.channels, self.fs, self.t0_ns, block.first_index))
+        cont, self._continue = self._continue, None
+        if cont is not None and 0 <= block.first_index - cont[0] <= cfg.max_fill_s * self.fs:
+            # a restart after a passage was cut by a crash: its next part opens at once
+            # (unknown speed: the post-margin of v_min, so the rest of the train is held)
+            self.state = "active"
+            self.trigger = self.start = self.last_any = block.first_index
+            self.v_hint = cfg.v_min_mps
+            self.pid = self._next_passage
+            self._next_passage += 1
+            self.part, self.first_part = cont[1], self.pid
+            self.prev_is_passage = True
+            out.append(Open(self.pid, self.start, self.trigger, self.part, self.first_part))
 
     def _reset_passage(self) -> None:
         P = len(self.pos_x)
@@ -274,6 +287,7 @@ class Segmenter:
         self.last_any = -1
         self.gaps: list[list[int]] = []
         self.v_in = None
+        self.v_hint: float | None = None  # speed to assume while no pair of positions gave one
         self.pre_short = False
         C = len(self.channels)
         self.peak = np.zeros(C)
@@ -319,6 +333,12 @@ class Segmenter:
         return 1 if np.polyfit(x, t.astype(float), 1)[0] > 0 else -1
 
     # -- public API ------------------------------------------------------------
+    def continue_passage(self, index: int, part: int) -> None:
+        """The stream resumes at ``index`` in the middle of a passage (a recorder restarted
+        after a crash; its first part was recovered): open part ``part`` at the first sample
+        (if the stream resumes within ``max_fill_s`` of ``index``)."""
+        self._continue = (int(index), int(part))
+
     def set_prior(self, channels, baseline, noise) -> None:
         """Start the next stream with this baseline and noise scale (a recorder resuming in
         the middle of a train must not take the train for the baseline)."""
@@ -594,8 +614,11 @@ class Segmenter:
         if self.state != "active":
             return False
         cfg = self.cfg
-        v = self._clip_v(min(x for x in (self._pair_speed(self.onset), self._pair_speed(self.last),
-                                          cfg.v_max_mps) if x is not None))
+        known = [x for x in (self._pair_speed(self.onset), self._pair_speed(self.last))
+                 if x is not None]
+        if not known and self.v_hint is not None:
+            known = [self.v_hint]
+        v = self._clip_v(min(known + [cfg.v_max_mps]))
         end = max(self.last_any, self.trigger + self.W) + self._post_samples(v)
         if now >= end:
             self._resume = end
@@ -611,12 +634,12 @@ class Segmenter:
             first = self.first_part if self.first_part is not None else self.pid
             part, pid = self.part, self.pid
             keep = (self.onset, self.last, self.last_any, self.trigger, self.v_in, self.peak,
-                    self.still)
+                    self.still, self.v_hint)
             self._close(cut, "max_duration", out)
             # the train goes on: a new part starts at the cut, same detector state
             self.state = "active"
             (self.onset, self.last, self.last_any, self.trigger, self.v_in, self.peak,
-             self.still) = keep
+             self.still, self.v_hint) = keep
             self.first_part, self.part, self.pid = first, part + 1, pid
             self.start = cut
             out.append(Open(self.pid, cut, self.trigger, self.part, first))

@@ -199,6 +199,10 @@ def test_sigkill_loses_at_most_a_second_and_restart_recovers(slow, tmp_path):
     # recording resumed right after the recovered part, to the end of the file
     assert s.skipped_samples == end
     assert s.passages and read_passage(s.passages[0], signals=False).info["stream"]["first_index"] == end
+    # the passage cut by the kill goes on as its next part, linked to the recovered one
+    nxt = read_passage(s.passages[0], signals=False).info["recording"]
+    assert nxt["part"] == 2 and nxt["previous_part"] == Path(s.recovered[0]).name
+    assert nxt["first_part"] == Path(s.recovered[0]).name
 
 
 @pytest.fixture(scope="module")
