@@ -83,9 +83,11 @@ def coverage(a_passages, b_passages) -> list[dict]:
         # runs of missing samples: one per interruption (a kill inside this passage)
         miss = np.concatenate([[0], (~held).astype(np.int8), [0]])
         edges = np.diff(miss)
-        runs = (np.nonzero(edges == -1)[0] - np.nonzero(edges == 1)[0]).tolist()
+        s0, s1 = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+        runs = (s1 - s0).tolist()
         out.append({"path": str(ra.path), "first": ra.first, "end": ra.end,
-                    "lost": int((~held).sum()), "runs": runs, "different": different})
+                    "lost": int((~held).sum()), "runs": runs, "different": different,
+                    "spans": [(ra.first + int(a), ra.first + int(b)) for a, b in zip(s0, s1)]})
     return out
 
 
@@ -104,7 +106,7 @@ def main() -> None:
     a = ap.parse_args()
     if a.analyze:
         pa, pb = archive_passages(a.workdir / "A"), archive_passages(a.workdir / "B")
-        report(pa, pb, [], {}, {"kills": None})
+        report(pa, pb, [], {}, {"kills": None}, a.workdir / "recorder.log")
         return
 
     from railrec.simulate.layouts import layout_station
@@ -175,10 +177,21 @@ def main() -> None:
     pb = archive_passages(arch_b)
     report(pa, pb, snapshots, final, {"kills": len(kill_walls), "resend_s": a.resend,
                                        "wall_s": round(wall, 1),
-                                       "loadavg": la, "replay_exit": player.returncode})
+                                       "loadavg": la, "replay_exit": player.returncode},
+           work / "recorder.log")
 
 
-def report(pa, pb, snapshots, final, summary) -> None:
+def _restarts(log: Path | None) -> set[int]:
+    """Stream indices at which a recorder's data began (after each (re)start; recorder.log)."""
+    import re
+
+    if log is None or not log.exists():
+        return set()
+    return {int(m.group(1)) for m in re.finditer(r"stream: \d+ channels at \S+ Hz from index (\d+)",
+                                                 log.read_text(errors="replace"))}
+
+
+def report(pa, pb, snapshots, final, summary, log: Path | None = None) -> None:
     incomplete = {str(r.path) for r in pb if r.incomplete}
     lost_files, changed_finished, changed_recovered = [], [], []
     for snap in snapshots:
@@ -191,6 +204,23 @@ def report(pa, pb, snapshots, final, summary) -> None:
     lost = [c for c in cov if c["lost"]]
     runs = [r for c in cov for r in c["runs"]]
     max_run = max(runs, default=0)
+    # a run of missing samples is a kill's if it ends where a restarted recorder's data began
+    # or starts where a recovered (crash-cut) passage of B ends; the others are B's segmenter
+    # deciding otherwise on the same samples (after an index gap of --skip-idle its detector
+    # has no idle stream to learn from: a passage end a little earlier or later)
+    from railrec.mcapio import read_passage
+
+    rec_ends = set()
+    for r in pb:
+        if r.incomplete and (read_passage(r.path, signals=False).info.get("recording") or {}).get(
+                "end_reason") == "recovered":
+            rec_ends.add(r.end)
+    starts = _restarts(log)
+    kill_runs, seg_runs = [], []
+    for c in cov:
+        for r0, r1 in c["spans"]:
+            (kill_runs if (r1 in starts or r0 in rec_ends) else seg_runs).append(r1 - r0)
+    max_kill = max(kill_runs, default=0)
     different = sum(c["different"] for c in cov)
     print(f"B: {len(pb)} passages ({len(incomplete)} flagged incomplete)")
     print(f"finished passages lost: {len(set(lost_files))}, changed: {len(set(changed_finished))} "
@@ -198,6 +228,10 @@ def report(pa, pb, snapshots, final, summary) -> None:
     print(f"A passages with samples missing in B: {len(lost)}; {len(runs)} interruptions; "
           f"most lost at one interruption: {max_run} samples = {max_run / FS:.3f} s; total lost "
           f"{sum(runs) / FS:.3f} s; samples differing: {different}")
+    print(f"  at a kill: {len(kill_runs)} runs, most {max_kill / FS:.3f} s, total "
+          f"{sum(kill_runs) / FS:.3f} s; segmentation differences (B's detector, no kill): "
+          f"{len(seg_runs)} runs, most {max(seg_runs, default=0) / FS:.3f} s, total "
+          f"{sum(seg_runs) / FS:.3f} s")
     for c in lost[:25]:
         print(f"  {Path(c['path']).name} [{c['first']}, {c['end']}): lost "
               + ", ".join(f"{r / FS:.3f} s" for r in c["runs"]))
@@ -207,6 +241,10 @@ def report(pa, pb, snapshots, final, summary) -> None:
                     "finished_changed": len(set(changed_finished)),
                     "passages_with_loss": len(lost), "interruptions": len(runs),
                     "max_lost_per_interruption_s": max_run / FS, "total_lost_s": sum(runs) / FS,
+                    "kill_runs": len(kill_runs), "max_lost_at_a_kill_s": max_kill / FS,
+                    "lost_at_kills_s": sum(kill_runs) / FS,
+                    "segmentation_runs": len(seg_runs),
+                    "max_segmentation_difference_s": max(seg_runs, default=0) / FS,
                     "samples_different": different})
     print(json.dumps(summary))
 
