@@ -128,7 +128,8 @@ def main() -> None:
                     help="analyzers per passage, e.g. tda,fda,wim (worker processes)")
     ap.add_argument("--jobs", type=int, default=2, help="analysis workers (with --with)")
     ap.add_argument("--warm", action="store_true",
-                    help="with --with: record 0.02 h first (WIM basis cache, worker start-up)")
+                    help="with --with: record 0.05 h (1 train) first (WIM basis cache, "
+                    "worker start-up)")
     a = ap.parse_args()
     global FS, SLEEPERS
     FS = a.fs
@@ -139,7 +140,7 @@ def main() -> None:
     names = [n for n in (a.with_ or "").split(",") if n] or None
     if names and a.warm:
         with tempfile.TemporaryDirectory() as tmp:
-            w = record(BenchSource(st, 0.02, 20.0, seed=9), st, Path(tmp) / "arch",
+            w = record(BenchSource(st, 0.05, 5.0, seed=9), st, Path(tmp) / "arch",
                        status="off", analyzers=names, jobs=a.jobs)
             print(f"warm-up: {len(w.passages)} passages, {w.analyzed} analyzed, "
                   f"{w.seconds:.1f} s", file=sys.stderr)

@@ -120,7 +120,8 @@ def main() -> None:
     for d in (arch_a, arch_b):
         if d.exists():
             shutil.rmtree(d)
-    env = {**os.environ, "RERUN_ANALYTICS": "0"}
+    # a loaded machine starts a recorder in > 10 s: the replay's first connect waits longer
+    env = {**os.environ, "RERUN_ANALYTICS": "0", "RAILREC_CONNECT_TIMEOUT_S": "120"}
     spec = (f"sim:?seed={a.seed}&rate=max&duration={a.hours * 3600:g}&headway=120&gap=30"
             f"&start={START}")
     res = subprocess.run([_exe(), "record", spec, "--station", str(st_file), "-o", str(arch_a)],
