@@ -506,3 +506,25 @@ def test_import_split_is_record_of_the_file(day, tmp_path):
                           str(tmp / "station.toml"), "--split", "--resample", "-o", str(arch)],
                          capture_output=True, text=True, timeout=600)
     assert bad.returncode != 0 and "--resample does not go with --split" in bad.stderr
+
+
+def test_status_log_lines_every_60_s_or_on_change(caplog):
+    """Log mode (no terminal): a status line when trains/passages/state change, else every
+    60 s (the recorder calls update() after every block: it used to log every 10 s)."""
+    import logging
+
+    from railrec.stream.recorder import _Status
+
+    s = _Status("log")
+    d = {"trains": 0, "passages": 0, "queue": 0, "lag_s": 0.0, "speed": 1.0, "in_passage": False}
+    with caplog.at_level(logging.INFO, logger="railrec"):
+        for k in range(200):
+            s.update(dict(d, speed=float(k)))
+        for k in range(200):
+            s.update(dict(d, trains=1, in_passage=True, lag_s=k / 10))
+        s.last -= 61.0  # a minute later, nothing changed: one line
+        s.update(dict(d, trains=1, in_passage=True))
+        s.update(dict(d, trains=1, in_passage=True))
+    lines = [r.getMessage() for r in caplog.records if "status:" in r.getMessage()]
+    assert len(lines) == 3, lines
+    assert "IN PASSAGE" in lines[1] and "trains 1" in lines[2]

@@ -367,3 +367,26 @@ def test_noise_rising_under_an_open_passage_does_not_hold_it_open():
     check_accounting(ev, data)
     seg, ev = run(st, blocks(data, st, FS, size=1000), {"noise_rise_max": 1.0})
     assert len(passages(ev)) == 1  # the failure this guards against
+
+
+def test_passages_separated_by_index_gaps_are_whole_and_not_held_open(mix):
+    """A --skip-idle replay sends only the passages, idle time as index gaps: each passage then
+    ends with a gap right after its quiet end. They are not flagged as cut short
+    (post_margin_held), and the baseline is taken again after each long gap (drift moved it:
+    the old baseline held passages open to the next gap)."""
+    st, data, truth = mix
+    ps = passages(run(st, blocks(data, st, FS, size=1234))[1])
+    ch = tuple(s.id for s in st.sensors)
+    pieces = []
+    for s, e, *_ in ps:  # only the passages, at their stream indices, in 0.1 s frames
+        pieces += [Block(ch, FS, T0_NS, a, data[:, a:min(a + 200, e)]) for a in range(s, e, 200)]
+    _, ev = run(st, pieces)
+    ps2 = passages(ev)
+    assert len(ps2) == len(ps)
+    match(ps2, truth)  # one passage per train, each standard record held
+    for (s, e, *_), (s2, e2, c, _o) in zip(ps, ps2):
+        assert s2 == s and e - 2 * FS <= e2 <= e, ((s, e), (s2, e2))  # ends in its own piece
+    # the last one is cut by the end of the stream (its detector saw activity 8.6 s later than
+    # the first run's in its tail, so it is not known to be whole); the others are
+    assert all(c.info["post_margin_held"] for _s, _e, c, _o in ps2[:-1])
+    assert ps2[-1][2].reason == "end"
