@@ -77,6 +77,8 @@ class SegmenterConfig:
     stationary_sigma: float = 8.0
     rebase_fraction: float = 0.1
     rebase_sigma: float = 10.0
+    noise_rise_min: float = 1.25
+    noise_rise_max: float = 4.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -217,6 +219,7 @@ class Segmenter:
         self.cfg = config if isinstance(config, SegmenterConfig) else SegmenterConfig.from_mapping(config)
         self._stream: tuple | None = None
         self._prior: tuple | None = None
+        self._continue: tuple[int, int] | None = None
         self._next_passage = 1
         self.stats = {"passages": 0, "rejected": 0, "gaps": 0, "samples": 0, "idle_samples": 0,
                       "passage_samples": 0}
@@ -242,6 +245,8 @@ class Segmenter:
         self.span = float(self.pos_x.max() - self.pos_x.min()) if len(self.pos_x) > 1 else 0.0
         self.floor = np.array([NOISE_FLOOR.get(by_id[c].si_unit, 0.0) for c in self.channels])
         self.baseline: np.ndarray | None = None
+        self.stale = False  # the baseline is older than a long gap
+        self.rough: np.ndarray | None = None  # idle roughness per channel (_roughness)
         self.noise = np.zeros(C)
         prior = self._prior
         if prior is not None and tuple(prior[0]) == self.channels:
@@ -257,6 +262,18 @@ class Segmenter:
         self.prev_is_passage = False
         self._reset_passage()
         out.append(StreamStart(self.channels, self.fs, self.t0_ns, block.first_index))
+        cont, self._continue = self._continue, None
+        if cont is not None and 0 <= block.first_index - cont[0] <= cfg.max_fill_s * self.fs:
+            # a restart after a passage was cut by a crash: its next part opens at once
+            # (unknown speed: the post-margin of v_min, so the rest of the train is held)
+            self.state = "active"
+            self.trigger = self.start = self.last_any = block.first_index
+            self.v_hint = cfg.v_min_mps
+            self.pid = self._next_passage
+            self._next_passage += 1
+            self.part, self.first_part = cont[1], self.pid
+            self.prev_is_passage = True
+            out.append(Open(self.pid, self.start, self.trigger, self.part, self.first_part))
 
     def _reset_passage(self) -> None:
         P = len(self.pos_x)
@@ -270,10 +287,12 @@ class Segmenter:
         self.last_any = -1
         self.gaps: list[list[int]] = []
         self.v_in = None
+        self.v_hint: float | None = None  # speed to assume while no pair of positions gave one
         self.pre_short = False
         C = len(self.channels)
         self.peak = np.zeros(C)
         self.still = np.zeros(C, dtype=np.int64)
+        self.noise0: np.ndarray | None = None  # noise scale when the passage opened
 
     # -- margins ---------------------------------------------------------------
     def _clip_v(self, v: float | None) -> float:
@@ -314,6 +333,12 @@ class Segmenter:
         return 1 if np.polyfit(x, t.astype(float), 1)[0] > 0 else -1
 
     # -- public API ------------------------------------------------------------
+    def continue_passage(self, index: int, part: int) -> None:
+        """The stream resumes at ``index`` in the middle of a passage (a recorder restarted
+        after a crash; its first part was recovered): open part ``part`` at the first sample
+        (if the stream resumes within ``max_fill_s`` of ``index``)."""
+        self._continue = (int(index), int(part))
+
     def set_prior(self, channels, baseline, noise) -> None:
         """Start the next stream with this baseline and noise scale (a recorder resuming in
         the middle of a train must not take the train for the baseline)."""
@@ -370,6 +395,25 @@ class Segmenter:
     def in_passage(self) -> bool:
         return self.state == "active"
 
+    @property
+    def trigger_index(self) -> int:
+        """Trigger of the open (or not yet fixed) passage; -1 when idle."""
+        return self.trigger if self.state == "active" else -1
+
+    def provisional_start(self) -> int:
+        """While a passage is open: its start if fixed, else the earliest start its entry speed
+        can give (the pre-margin at ``v_min``); the passage will start at or after it."""
+        if self.start >= 0:
+            return self.start
+        return max(self.emitted, self.prev_end, self.trigger - self._pre_samples(self.cfg.v_min_mps))
+
+    def received(self, i0: int) -> tuple[int, np.ndarray]:
+        """``(first, samples)``: the samples received but not yet emitted from index ``i0`` on
+        (``ring[max(i0, first unemitted), newest]``), for a recorder that streams the open
+        passage to disk before its samples are decided (crash safety)."""
+        a = min(max(i0, self.ring.first), self.ring.end)
+        return a, self.ring.get(a, self.ring.end)
+
     # -- internals -------------------------------------------------------------
     def _flush_detector(self, out: list) -> None:
         """Process the samples not yet seen by the detector (a partial step)."""
@@ -400,6 +444,7 @@ class Segmenter:
                 self._close(at, "gap", out)
             self._emit(out, final=True)
             out.append(Gap(at, missing, False))
+            self.stale = self.stale or missing > self.cfg.baseline_tau_s * self.fs
             self.prev_end = new_first
             self.prev_is_passage = False
         self.ring.reset(new_first)
@@ -458,6 +503,11 @@ class Segmenter:
             self.emitted = end
             self.ring.drop(end)
         v_out = self._pair_speed(self.last)
+        # cut before its quiet end (gap, stream end, stop): does it still hold the end of its
+        # standard record, i.e. at least the pre-margin's distance after the last activity?
+        v_end = self._clip_v(min(x for x in (self._pair_speed(self.onset), v_out, self.cfg.v_max_mps)
+                                 if x is not None))
+        held = end - max(self.last_any, self.trigger + self.W) >= self._pre_samples(v_end)
         info = {"trigger_index": int(self.trigger), "start_index": int(self.start),
                 "end_index": int(end), "last_activity_index": int(self.last_any),
                 "speed_in_mps": None if self.v_in is None else round(float(self.v_in), 3),
@@ -466,8 +516,13 @@ class Segmenter:
                 "positions_triggered": int((self.onset >= 0).sum()),
                 "gaps": [list(g) for g in self.gaps], "part": self.part,
                 "pre_margin_short": bool(self.pre_short) and self.part == 1,
+                "post_margin_held": bool(held) or reason in ("quiet", "max_duration"),
                 "first_part": self.first_part if self.first_part is not None else self.pid}
         out.append(Close(self.pid, end, reason, info))
+        if self.noise0 is not None and self.rough is not None:
+            # the noise scale went up under the train: the roughness reference goes with it
+            k = np.where(self.noise0 > 0, self.noise / np.where(self.noise0 > 0, self.noise0, 1.0), 1.0)
+            self.rough = self.rough * k
         self.stats["passages"] += 1
         self.prev_end = end
         self.prev_is_passage = True
@@ -496,6 +551,12 @@ class Segmenter:
             self.baseline = np.median(M, axis=1)
             mad = np.median(np.abs(M - self.baseline[:, None]), axis=1) * 1.4826
             self.noise = np.maximum(mad, self.floor)
+        elif self.stale:
+            # after a long gap the baseline has drifted away: take it again from the first
+            # step (its median: robust to a train in less than half of it; a --skip-idle
+            # replay's passages start with >= 15 m / v + 0.25 s of quiet), keep the noise scale
+            self.baseline = np.median(M, axis=1)
+        self.stale = False
         z = np.abs(M - self.baseline[:, None]) / self.noise[:, None]
         P = len(self.pos_x)
         if P == 1:
@@ -522,10 +583,12 @@ class Segmenter:
                 self.start = -1
             # active from window k
             k = self._active(k, nW, wstart, on, off, off_any, out)
+        H = self._roughness(X, nW)
         if self.state == "active":
             self._rebase(M, z)
+            self._track_noise(H)
         else:
-            self._update_baseline(M, z)
+            self._update_baseline(M, z, H)
         if self.state == "active":
             self._advance_active_tail(i0 + nW * W, i1, out)
 
@@ -551,8 +614,11 @@ class Segmenter:
         if self.state != "active":
             return False
         cfg = self.cfg
-        v = self._clip_v(min(x for x in (self._pair_speed(self.onset), self._pair_speed(self.last),
-                                          cfg.v_max_mps) if x is not None))
+        known = [x for x in (self._pair_speed(self.onset), self._pair_speed(self.last))
+                 if x is not None]
+        if not known and self.v_hint is not None:
+            known = [self.v_hint]
+        v = self._clip_v(min(known + [cfg.v_max_mps]))
         end = max(self.last_any, self.trigger + self.W) + self._post_samples(v)
         if now >= end:
             self._resume = end
@@ -568,12 +634,12 @@ class Segmenter:
             first = self.first_part if self.first_part is not None else self.pid
             part, pid = self.part, self.pid
             keep = (self.onset, self.last, self.last_any, self.trigger, self.v_in, self.peak,
-                    self.still)
+                    self.still, self.v_hint)
             self._close(cut, "max_duration", out)
             # the train goes on: a new part starts at the cut, same detector state
             self.state = "active"
             (self.onset, self.last, self.last_any, self.trigger, self.v_in, self.peak,
-             self.still) = keep
+             self.still, self.v_hint) = keep
             self.first_part, self.part, self.pid = first, part + 1, pid
             self.start = cut
             out.append(Open(self.pid, cut, self.trigger, self.part, first))
@@ -642,7 +708,38 @@ class Segmenter:
             self.baseline[re] = med[re]
             self.still[re] = 0
 
-    def _update_baseline(self, M: np.ndarray, z: np.ndarray) -> None:
+    def _roughness(self, X: np.ndarray, nW: int) -> np.ndarray:
+        """Per window and channel: mean |second difference| of the samples. A train's load is
+        smooth at the sample scale (an axle takes >= 10 ms to cross a sensor's influence),
+        so this measures the noise level even under a train."""
+        W = self.W
+        n = nW * W
+        if W < 3 or n < 3:
+            return np.zeros((X.shape[0], nW))
+        x = X[:, :n]
+        d = np.empty_like(x)
+        d[:, 1:-1] = np.abs(x[:, 2:] - 2.0 * x[:, 1:-1] + x[:, :-2])
+        d[:, 0] = d[:, 1]
+        d[:, -1] = d[:, -2]
+        return d.reshape(X.shape[0], nW, W).mean(axis=2)
+
+    def _track_noise(self, H: np.ndarray) -> None:
+        """During a passage: scale each channel's noise by how much its roughness rose since
+        the passage opened (up only, at most ``noise_rise_max``), so that a noise level rising
+        under a long or standing train does not hold the passage open."""
+        if self.rough is None or self.cfg.noise_rise_max <= 1.0:
+            return
+        if self.noise0 is None:
+            self.noise0 = self.noise.copy()
+        if self.proc - self.trigger < self.cfg.stationary_s * self.fs:
+            return  # short passages: nothing to follow (the roughness under a train reads ~10 % high)
+        ok = self.rough > 0
+        r = np.ones_like(self.noise)
+        r[ok] = np.median(H[ok], axis=1) / self.rough[ok]
+        r = np.where(r >= self.cfg.noise_rise_min, r, 1.0)
+        self.noise = self.noise0 * np.clip(r, 1.0, self.cfg.noise_rise_max)
+
+    def _update_baseline(self, M: np.ndarray, z: np.ndarray, H: np.ndarray | None = None) -> None:
         """Idle: move each channel's baseline towards the median of its quiet windows, and its
         noise scale towards their median absolute deviation (vectorised masked medians)."""
         cfg = self.cfg
@@ -666,3 +763,12 @@ class Segmenter:
             b = np.minimum(1.0, nq * dt / cfg.noise_tau_s)
             self.noise = np.where(good, np.maximum(self.floor, self.noise + b * (mad - self.noise)),
                                   self.noise)
+            if H is not None:
+                Hs = np.sort(np.where(quiet, H, np.inf), axis=1)
+                hmed = 0.5 * (Hs[rows, lo] + Hs[rows, hi])
+                if self.rough is None:
+                    self.rough = np.where(good, hmed, 0.0)
+                else:
+                    self.rough = np.where(good, np.where(self.rough > 0, self.rough
+                                                         + b * (hmed - self.rough), hmed),
+                                          self.rough)

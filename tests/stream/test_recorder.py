@@ -199,6 +199,54 @@ def test_sigkill_loses_at_most_a_second_and_restart_recovers(slow, tmp_path):
     # recording resumed right after the recovered part, to the end of the file
     assert s.skipped_samples == end
     assert s.passages and read_passage(s.passages[0], signals=False).info["stream"]["first_index"] == end
+    # the passage cut by the kill goes on as its next part, linked to the recovered one
+    nxt = read_passage(s.passages[0], signals=False).info["recording"]
+    assert nxt["part"] == 2 and nxt["previous_part"] == Path(s.recovered[0]).name
+    assert nxt["first_part"] == Path(s.recovered[0]).name
+
+
+@pytest.fixture(scope="module")
+def late(tmp_path_factory):
+    """A 2 m/s train arriving after 20 s of quiet: the whole pre-margin is in the stream."""
+    tmp = tmp_path_factory.mktemp("late")
+    st = station()
+    data, truth = kinematic_stream(st, [Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=2.0,
+                                              arrive_s=20)], 45, fs=FS, noise=300, seed=7)
+    return tmp, st, write_stream(tmp, st, data), truth
+
+
+def test_sigkill_before_the_passage_start_is_fixed_loses_at_most_a_chunk(late, tmp_path):
+    """The partial file opens at the trigger (with the longest pre-margin) and is streamed
+    before the segmenter fixes the start: a kill in that phase loses <= one chunk (0.5 s)."""
+    tmp, st, csv, truth = late
+    ref = record(f"file:{csv}", st, tmp_path / "ref", status="off",
+                 source_options={"start_time": START_ISO})
+    ref_first = read_passage(ref.passages[0], signals=False).info["stream"]["first_index"]
+    arch = tmp_path / "arch"
+    proc = _start_realtime(tmp, csv, arch)
+    _wait_partial(arch, proc, min_bytes=1)
+    time.sleep(0.8)  # the 3.6 m site takes 1.8 s at 2 m/s: the start is not fixed yet
+    proc.send_signal(signal.SIGKILL)
+    t_kill = time.time()
+    proc.wait()
+    received = (t_kill - _stream_start_wall(arch)) * FS  # upper bound of what it had received
+    s = record(f"file:{csv}", st, arch, status="off", source_options={"start_time": START_ISO})
+    assert len(s.recovered) == 1 and not list(arch.rglob("*" + PARTIAL_SUFFIX))
+    rec = read_passage(s.recovered[0])
+    stream = rec.info["stream"]
+    # killed before the start was fixed: the recovered part holds the longest pre-margin
+    assert stream["first_index"] < ref_first
+    assert Path(s.recovered[0]).name == passage_name(st.name, rec.signals[0].t0_ns)[1]
+    end = stream["first_index"] + stream["n_samples"]
+    lost_s = (received - end) / FS
+    print(f"SIGKILL before the start is fixed: {lost_s:.3f} s lost (upper bound)")
+    assert lost_s <= 0.5 + 0.05 + 0.3  # chunk + a block + log/wall slack
+    channels, fs, t0, src = source_data(csv, st)
+    i0 = stream["first_index"]
+    for sig in rec.signals:
+        r = channels.index(sig.sensor.id)
+        assert np.array_equal(sig.samples, src[r, i0:end].astype(np.float32).astype(np.float64))
+    assert s.skipped_samples == end
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
@@ -458,3 +506,25 @@ def test_import_split_is_record_of_the_file(day, tmp_path):
                           str(tmp / "station.toml"), "--split", "--resample", "-o", str(arch)],
                          capture_output=True, text=True, timeout=600)
     assert bad.returncode != 0 and "--resample does not go with --split" in bad.stderr
+
+
+def test_status_log_lines_every_60_s_or_on_change(caplog):
+    """Log mode (no terminal): a status line when trains/passages/state change, else every
+    60 s (the recorder calls update() after every block: it used to log every 10 s)."""
+    import logging
+
+    from railrec.stream.recorder import _Status
+
+    s = _Status("log")
+    d = {"trains": 0, "passages": 0, "queue": 0, "lag_s": 0.0, "speed": 1.0, "in_passage": False}
+    with caplog.at_level(logging.INFO, logger="railrec"):
+        for k in range(200):
+            s.update(dict(d, speed=float(k)))
+        for k in range(200):
+            s.update(dict(d, trains=1, in_passage=True, lag_s=k / 10))
+        s.last -= 61.0  # a minute later, nothing changed: one line
+        s.update(dict(d, trains=1, in_passage=True))
+        s.update(dict(d, trains=1, in_passage=True))
+    lines = [r.getMessage() for r in caplog.records if "status:" in r.getMessage()]
+    assert len(lines) == 3, lines
+    assert "IN PASSAGE" in lines[1] and "trains 1" in lines[2]
