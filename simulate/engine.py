@@ -312,9 +312,9 @@ def run_passage(track: TrackParams, train: TrainModel, probes: list[Probe], spee
         the last axle ``margin_m`` past the last probe (in the direction of travel), in m
     irregularity : (x m, z_left m, z_right m), optional — vertical rail-top profile (positive =
         rail surface higher), linearly interpolated
-    wheel_flats : list of (axle index, "left"/"right", flat length m) — rounded (haversine)
-        flats of depth l²/(16 R); the first impact happens with the wheel over the middle of the
-        probes, then once per wheel revolution
+    wheel_flats : list of (axle index, "left"/"right", flat length m[, impact x m]) — rounded
+        (haversine) flats of depth l²/(16 R); an impact happens with the wheel over ``impact x``
+        (default: the middle of the probes), then once per wheel revolution (2πR) before and after
     dt : float, optional — integration step in s (rounded so 1/fs_out is a multiple)
     progress : callable, optional — called with the completed fraction (0..1)
 
@@ -368,14 +368,16 @@ def run_passage(track: TrackParams, train: TrainModel, probes: list[Probe], spee
     flat_circ = 2 * np.pi * veh.wheel_radius
     flat_min = None
     x_mid = 0.5 * (px.min() + px.max())
-    for ax_i, rail, length in wheel_flats:
+    for item in wheel_flats:
+        ax_i, rail, length = item[:3]
+        x_imp = float(item[3]) if len(item) > 3 and item[3] is not None else x_mid
         if not (0 <= int(ax_i) < n_ax) or rail not in ("left", "right") or not length > 0:
             raise SimulationError(f"wheel flat {(ax_i, rail, length)!r}: need (axle 0..{n_ax-1}, "
                                   "'left'|'right', length > 0)")
         j = 2 * int(ax_i) + (0 if rail == "left" else 1)
         flat_len[j] = float(length)
         flat_depth[j] = float(length) ** 2 / (16 * veh.wheel_radius[j])
-        flat_s0[j] = d * (x_mid - xa_rec0[int(ax_i)])  # rolled distance at the first impact
+        flat_s0[j] = d * (x_imp - xa_rec0[int(ax_i)])  # rolled distance at an impact
         flat_min = float(length) if flat_min is None else min(flat_min, float(length))
     # irregularity
     if irregularity is not None:

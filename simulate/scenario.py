@@ -171,14 +171,16 @@ def _model_offset(station: Station, pitch: float, length: float, clearance: floa
 def _flats(flat: Any, n_axles: int) -> list[tuple[int, str, float]]:
     if flat is None:
         return []
-    items = [flat] if (isinstance(flat, (tuple, list)) and len(flat) == 3
+    items = [flat] if (isinstance(flat, (tuple, list)) and len(flat) in (3, 4)
                        and isinstance(flat[1], str)) else list(flat)
     out = []
     for item in items:
         try:
-            axle, rail, length = item
+            axle, rail, length, *rest = item
         except (TypeError, ValueError):
             raise SimulationError(f"flat={item!r} must be (axle, rail, length_m)") from None
+        if len(rest) > 1:
+            raise SimulationError(f"flat={item!r} must be (axle, rail, length_m[, impact_x_m])")
         if isinstance(axle, bool) or not isinstance(axle, (int, np.integer)) or not 1 <= axle <= n_axles:
             raise SimulationError(
                 f"flat axle={axle!r} must be an axle number 1..{n_axles} (order of passage)")
@@ -187,7 +189,40 @@ def _flats(flat: Any, n_axles: int) -> list[tuple[int, str, float]]:
         length = _finite("flat length_m", length, positive=True)
         if length > 0.2:
             raise SimulationError(f"flat length_m={length} is longer than 0.2 m (give the length in m)")
-        out.append((int(axle) - 1, rail, length))
+        if rest and rest[0] is not None:
+            out.append((int(axle) - 1, rail, length, _finite("flat impact_x_m", rest[0])))
+        else:
+            out.append((int(axle) - 1, rail, length))
+    return out
+
+
+def _flat_truth(train, flats: list[tuple], res: Any, offset: float) -> list[dict[str, Any]]:
+    """Ground truth of the wheel flats: per flat wheel its length, depth, circumference and the
+    impacts inside the record (station x in m where the flat's middle touches the rail, time in s
+    from the first sample)."""
+    axle_vehicle = []
+    for v, rng_ in zip(train.vehicles, train.vehicle_axle_ranges()):
+        axle_vehicle += [v] * (int(rng_[1]) - int(rng_[0]))
+    out = []
+    for item in flats:
+        ax_i, rail, length = item[:3]
+        radius = float(axle_vehicle[ax_i].wheelset.wheel_radius)
+        circ = 2 * np.pi * radius
+        x_imp = float(item[3])  # model coordinates
+        xa = np.asarray(res.axle_x[ax_i], dtype=np.float64)
+        t = np.asarray(res.t, dtype=np.float64)
+        lo, hi = float(xa.min()), float(xa.max())
+        k0, k1 = int(np.ceil((lo - x_imp) / circ)), int(np.floor((hi - x_imp) / circ))
+        impacts = []
+        for k in range(k0, k1 + 1):
+            xi = x_imp + k * circ
+            order = np.argsort(xa)
+            ti = float(np.interp(xi, xa[order], t[order]))
+            impacts.append({"x_m": round(xi - offset, 9), "t_s": round(ti, 9)})
+        impacts.sort(key=lambda d: d["t_s"])
+        out.append({"axle": int(ax_i) + 1, "rail": rail, "length_m": float(length),
+                    "depth_m": float(length) ** 2 / (16 * radius),
+                    "circumference_m": float(circ), "impacts": impacts})
     return out
 
 
@@ -241,8 +276,11 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
     acceleration_mps2 : float — constant acceleration in m/s² (negative: braking)
     irregularity : str or tuple, optional — ``"ore-low"``/``"ore-high"`` (seeded by ``seed``) or
         ``(x_m, z_left_m, z_right_m)`` arrays in station coordinates
-    flat : tuple or list of tuples, optional — wheel flats ``(axle, rail, length_m)``, axle
-        numbered in order of passage (1-based), rail ``left``/``right``
+    flat : tuple or list of tuples, optional — wheel flats ``(axle, rail, length_m)`` or
+        ``(axle, rail, length_m, impact_x_m)``, axle numbered in order of passage (1-based), rail
+        ``left``/``right``; the flat hits the rail with the wheel over ``impact_x_m`` (station
+        coordinates; default the middle of the sensors) and every wheel circumference 2πR before
+        and after (``truth["wheel_flats"]`` lists the impacts inside the record)
     seed : int — seed of irregularity and noise (independent streams); also sets the start time
     track : mapping, optional — TrackParams overrides (applied after the station's ``track`` table)
     damping : str, optional — ``"physical"`` (default of TrackParams) or ``"thesis"``
@@ -309,6 +347,10 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
     reach = float(axle_offsets[-1]) + margin + 50.0
     irr, irr_label = _irregularity(irregularity, -reach, length + reach, seed, offset)
     flats = _flats(flat, n_axles)
+    x_probe_mid = 0.5 * (min(p.x_m for p in probes) + max(p.x_m for p in probes))
+    # the engine's default impact position is the middle of the probes: made explicit here
+    flats = [(a, r, ln, x_probe_mid if not rest else rest[0] + offset)
+             for a, r, ln, *rest in flats]
 
     kwargs: dict[str, Any] = dict(fs_out=fs, direction=direction, acceleration_mps2=accel,
                                   margin_m=margin, irregularity=irr, wheel_flats=flats,
@@ -333,6 +375,8 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
 
     truth = _truth(train_model, station, res, xs_model, offset, speed, direction, accel, seed,
                    lowpass_hz, pitch)
+    if flats:  # only passages with a flat carry the key (the others stay byte-identical)
+        truth["wheel_flats"] = _flat_truth(train_model, flats, res, offset)
     sim_info = {
         "vehicle": None if train is not None else vehicle_label,
         "train": vehicle_label if train is not None else None,

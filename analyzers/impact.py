@@ -1,0 +1,396 @@
+"""Wheel impact analyzer plugin ``impact`` (WILD: wheel impact load detection).
+
+Inputs: the passage's signals (load cells, strain gauges, FBGs; both rails), the FDA axle
+crossing times per sensor, speed and direction, and WIM's static wheel loads. Built only on the
+public plugin contract (:class:`railrec.analysis.Analyzer`), as a third-party plugin would be.
+
+Per wheel (axles numbered as everywhere else, rails ``left``/``right``): the peak dynamic load
+(kN), the dynamic factor (peak / WIM's static load), an impact flag against configurable limits,
+and — where two or more instrumented sleepers of the wheel's rail lie within one wheel
+circumference — the repetition distance of the impacts and an estimate of the flat length.
+Method, limits, validation: docs/impact.md. Kernels: :mod:`railrec.analyzers.impact_kernels`.
+
+Estimates (``/estimates/impact/...``): ``dynamic_factor/left|right``, ``peak_N/left|right``,
+``flag/left|right`` (0/1), ``flat_length_m/left|right`` and ``repetition_m/left|right`` (NaN:
+none), ``impacts`` (JSON: per flagged wheel the station positions of the impacts seen),
+``sensor_gains`` (JSON: sensor id -> signal units per N), ``limits`` (JSON).
+The summary is the ``impact`` section of the report (SPEC.md "Wheel impact").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, ClassVar, Mapping
+
+import numpy as np
+
+from railrec.analysis import Analyzer, AnalyzerResult, CatalogColumn
+from railrec.analyzers import impact_kernels as K
+from railrec.errors import AnalyzerError
+
+USABLE_KINDS = ("load_cell", "strain_gauge", "fbg")
+RAILS = ("left", "right")
+
+#: flat length power law L = a (DF - 1)^b v^c (m, m/s), fitted on the simulator's flats
+#: (bench/bench_impact.py --fit, calibration seeds disjoint from the benchmark's; docs/impact.md)
+LENGTH_MODEL = (0.0326, 0.55, 0.0)
+
+
+@dataclass(frozen=True)
+class ImpactConfig:
+    """Configuration of the wheel impact analyzer.
+
+    Parameters
+    ----------
+    dynamic_factor_limit : float — flag a wheel whose dynamic factor (peak / static load)
+        exceeds it (> 1)
+    peak_limit_kN : float or None — flag a wheel whose peak dynamic load exceeds it (kN);
+        None = off. Default 400 kN: the AAR's 90 kip condemning limit for wheel impact loads
+    window_m : float — at most this much travel either side of a wheel's crossing time is that
+        wheel's window at a sensor (m; also at most half the distance to the next axle)
+    one_wheel_per_axle : bool — flag at most one wheel per axle, the one with the larger factor
+        (the rigid wheelset carries a flat's impact to the other rail too)
+    event_fraction : float — a sensor places an impact of a flagged wheel when its dynamic
+        increment is at least this fraction of the wheel's largest (0..1)
+    merge_m : float — impacts placed closer than this are one impact (m)
+    wheel_diameter_m : float — nominal wheel diameter (m): its circumference decides whether
+        two instrumented sleepers lie within one revolution when no repetition is measured
+    wheel_diameter_range_m : tuple — plausible wheel diameters (m) for the repetition distance
+    length_model : tuple — (a, b, c) of the flat length law ``L = a (DF − 1)^b v^c`` (m, m/s)
+    """
+
+    dynamic_factor_limit: float = 2.0
+    peak_limit_kN: float | None = 400.0
+    window_m: float = 0.75
+    one_wheel_per_axle: bool = True
+    event_fraction: float = 0.5
+    merge_m: float = 0.4
+    wheel_diameter_m: float = 0.92
+    wheel_diameter_range_m: tuple[float, float] = (0.6, 1.3)
+    length_model: tuple[float, float, float] = LENGTH_MODEL
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dynamic_factor_limit) and self.dynamic_factor_limit > 1.0):
+            raise ValueError(f"dynamic_factor_limit={self.dynamic_factor_limit!r} must be > 1")
+        if self.peak_limit_kN is not None and not (math.isfinite(self.peak_limit_kN)
+                                                   and self.peak_limit_kN > 0):
+            raise ValueError(f"peak_limit_kN={self.peak_limit_kN!r} must be > 0 (or none)")
+        for name in ("window_m", "merge_m", "wheel_diameter_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}={v!r} must be > 0")
+        if not 0.0 < self.event_fraction <= 1.0:
+            raise ValueError(f"event_fraction={self.event_fraction!r} must be in (0, 1]")
+        lo, hi = self.wheel_diameter_range_m
+        if not (0 < lo < hi and math.isfinite(hi)):
+            raise ValueError(f"wheel_diameter_range_m={self.wheel_diameter_range_m!r} must be "
+                             "0 < low < high")
+        if len(self.length_model) != 3 or not all(math.isfinite(v) for v in self.length_model) \
+                or not self.length_model[0] > 0:
+            raise ValueError(f"length_model={self.length_model!r} must be three numbers, a > 0")
+
+
+_WHEEL_SCHEMA = {
+    "type": "object",
+    "required": ["axle", "rail", "peak_kN", "dynamic_factor", "flag", "flat_length_mm"],
+    "properties": {
+        "axle": {"type": "integer", "minimum": 1},
+        "rail": {"enum": list(RAILS)},
+        "peak_kN": {"type": ["number", "null"]},
+        "dynamic_factor": {"type": ["number", "null"]},
+        "flag": {"type": "boolean"},
+        "flat_length_mm": {"type": ["number", "null"], "minimum": 0},
+    },
+    "additionalProperties": False,
+}
+
+
+class Impact(Analyzer):
+    """Wheel impact load detection: peak dynamic load, dynamic factor, flags, flat length."""
+
+    name = "impact"
+    version = "1.0.0"
+    requires = ("fda", "wim")
+    kinds = USABLE_KINDS
+    Config = ImpactConfig
+
+    report_schema: ClassVar[Mapping[str, Any]] = {
+        "type": "object",
+        "required": ["wheels"],
+        "properties": {"wheels": {"type": "array", "items": _WHEEL_SCHEMA}},
+    }
+    catalog_columns: ClassVar[Mapping[str, CatalogColumn]] = {
+        "max_dynamic_factor": CatalogColumn("REAL", 0, None,
+                                            "largest wheel dynamic factor (peak / static load)"),
+        "impact_flags": CatalogColumn("INTEGER", 0, None,
+                                      "number of wheels flagged for impact loads"),
+    }
+
+    # ------------------------------------------------------------------ applicability
+    def applicable(self, passage: Any) -> bool:
+        """Sensors it can use on both rails, at two or more positions (FDA and WIM need them)."""
+        sens = [s.sensor for s in passage.signals if s.sensor.kind in self.kinds]
+        rails = {s.rail for s in sens}
+        return {"left", "right"} <= rails and len({round(s.position_m, 6) for s in sens}) >= 2
+
+    # ------------------------------------------------------------------ run
+    def run(self, passage: Any, upstream: Mapping[str, Mapping[str, Any]]) -> AnalyzerResult:
+        c = self.config
+        fda, wim = upstream.get("fda"), upstream.get("wim")
+        if fda is None or wim is None:
+            raise AnalyzerError("impact needs the fda and wim estimates")
+        W = np.stack([np.asarray(wim.get(f"wheel_loads_N/{r}", []), dtype=np.float64).ravel()
+                      for r in RAILS])
+        n_ax = W.shape[1]
+        if n_ax == 0:
+            return _empty_result(c)
+        fsum = fda.get("summary") or {}
+        speed = abs(_scalar(fda.get("speed_mps", fsum.get("speed_mps"))))
+        direction = int(np.sign(_scalar(fda.get("direction", fsum.get("direction", 1))))) or 1
+        if not (np.isfinite(speed) and speed > 0):
+            raise AnalyzerError("impact: fda gave no speed for this passage")
+        sigs = [s for s in passage.signals if s.sensor.kind in self.kinds
+                and s.sensor.rail in RAILS]
+        if not sigs:
+            raise AnalyzerError("impact: no load cell, strain gauge or FBG signal on a rail")
+        t_first = min(s.t0_ns for s in passage.signals)
+        ts = [(s.t0_ns - t_first) / 1e9 + np.arange(len(s.samples)) / s.fs for s in sigs]
+        ys = [np.asarray(s.samples, dtype=np.float64) for s in sigs]
+        T = np.full((len(sigs), n_ax), np.nan)
+        for k, s in enumerate(sigs):
+            at = fda.get(f"axle_times_s/{s.sensor.id}")
+            if at is None:
+                at = (fsum.get("axle_times_s") or {}).get(s.sensor.id)
+            if at is None:
+                continue
+            at = np.asarray([np.nan if v is None else v for v in np.ravel(at)], dtype=np.float64)
+            m = min(len(at), n_ax)
+            T[k, :m] = at[:m]
+        if not np.isfinite(T).any():
+            raise AnalyzerError("impact: fda estimates hold no axle crossing times")
+        axle_x = _axle_positions(wim, T, speed, n_ax)
+        half = K.half_widths_s(axle_x, speed, c.window_m)
+        rail_idx = np.array([RAILS.index(s.sensor.rail) for s in sigs])
+        polarity = np.array([_polarity(y, t, T[k]) for k, (y, t) in enumerate(zip(ys, ts))])
+        wp = _window_peaks(ys, ts, T, half, polarity)
+        static = W[rail_idx]  # (n_sensors, n_axles): the wheel of each sensor's rail
+        gains = K.sensor_gains(wp.peak, static)
+        df = K.dynamic_factors(wp.peak, gains, static)
+        factor = K.wheel_factors(df, rail_idx)
+        peak_N = factor * W
+        flags = K.flag_wheels(factor, peak_N / 1e3, c.dynamic_factor_limit, c.peak_limit_kN,
+                              c.one_wheel_per_axle)
+        x_sensor = np.array([s.sensor.position_m for s in sigs], dtype=np.float64)
+        lo, hi = (math.pi * d for d in c.wheel_diameter_range_m)
+        length = np.full((2, n_ax), np.nan)
+        rep = np.full((2, n_ax), np.nan)
+        impacts = []
+        for r in (0, 1):
+            rows = rail_idx == r
+            xr = np.unique(np.round(x_sensor[rows], 6))
+            for i in range(n_ax):
+                if not flags[r, i]:
+                    continue
+                pos = K.impact_positions(df[rows, i], wp.time_s[rows, i], T[rows, i],
+                                         x_sensor[rows], direction, speed, c.event_fraction,
+                                         c.merge_m)
+                d_rep = K.repetition_distance(pos, (lo, hi))
+                circ = d_rep if d_rep is not None else math.pi * c.wheel_diameter_m
+                impacts.append({"axle": i + 1, "rail": RAILS[r],
+                                "x_m": [round(float(v), 4) for v in pos]})
+                if d_rep is not None:
+                    rep[r, i] = d_rep
+                if len(xr) >= 2 and float(np.min(np.diff(xr))) <= circ:
+                    est = K.flat_length_m(float(factor[r, i]), speed, c.length_model)
+                    if est is not None:
+                        length[r, i] = est
+        wheels = []
+        for i in range(n_ax):
+            for r in (0, 1):
+                wheels.append({
+                    "axle": i + 1, "rail": RAILS[r],
+                    "peak_kN": _round(peak_N[r, i] / 1e3, 3),
+                    "dynamic_factor": _round(factor[r, i], 4),
+                    "flag": bool(flags[r, i]),
+                    "flat_length_mm": _round(length[r, i] * 1e3, 1),
+                })
+        estimates: dict[str, Any] = {}
+        for r, name in enumerate(RAILS):
+            estimates[f"dynamic_factor/{name}"] = factor[r].copy()
+            estimates[f"peak_N/{name}"] = peak_N[r].copy()
+            estimates[f"flag/{name}"] = flags[r].astype(np.int64)
+            estimates[f"flat_length_m/{name}"] = length[r].copy()
+            estimates[f"repetition_m/{name}"] = rep[r].copy()
+        estimates["impacts"] = impacts
+        estimates["sensor_gains"] = {s.sensor.id: _round(g, 9) for s, g in zip(sigs, gains)}
+        estimates["limits"] = _limits(c)
+        quality = [] if np.isfinite(factor).all() else ["wheel_not_seen"]
+        return AnalyzerResult(estimates=estimates, summary={"wheels": wheels}, quality=quality)
+
+    # ------------------------------------------------------------------ owned outputs
+    @classmethod
+    def report_lines(cls, section: Mapping[str, Any]) -> list[str]:
+        wheels = list(section.get("wheels") or [])
+        if not wheels:
+            return ["impact: no wheels"]
+        flagged = [w for w in wheels if w.get("flag")]
+        dfs = [w["dynamic_factor"] for w in wheels if w.get("dynamic_factor") is not None]
+        head = (f"impact: {len(wheels)} wheels, max dynamic factor "
+                f"{max(dfs):.2f}" if dfs else f"impact: {len(wheels)} wheels")
+        lines = [head + (f", {len(flagged)} flagged" if flagged else ", none flagged")]
+        for w in flagged:
+            flat = w.get("flat_length_mm")
+            lines.append(f"  axle {w['axle']} {w['rail']}: peak {w['peak_kN']:.1f} kN, "
+                         f"dynamic factor {w['dynamic_factor']:.2f}"
+                         + (f", flat ~{flat:.0f} mm" if flat is not None else ""))
+        return lines
+
+    @classmethod
+    def catalog_values(cls, summary: Mapping[str, Any]) -> dict[str, Any]:
+        wheels = list(summary.get("wheels") or [])
+        dfs = [w["dynamic_factor"] for w in wheels if w.get("dynamic_factor") is not None]
+        return {"max_dynamic_factor": max(dfs) if dfs else None,
+                "impact_flags": sum(1 for w in wheels if w.get("flag")) if wheels else None}
+
+    @classmethod
+    def campaign_metrics(cls, summary: Mapping[str, Any], estimates: Mapping[str, Any],
+                         truth: Mapping[str, Any]) -> dict[str, Any]:
+        """Detection against the simulator's flats: a flat wheel counts as detected only when
+        that wheel (axle and rail) is flagged; every other flagged wheel is a false flag."""
+        return score(summary, truth)
+
+    @classmethod
+    def viewer_panels(cls, panel: Any, estimates: Mapping[str, Any]) -> list[Any]:
+        """A bar chart of the dynamic factor per wheel (axle 1 left, axle 1 right, ...) with
+        the limit as a second series, and a text line naming the flagged wheels."""
+        summary = estimates.get("summary") or {}
+        wheels = list(summary.get("wheels") or [])
+        if not wheels:
+            return []
+        import rerun as rr  # the viewer's dependency; only when a recording is made
+        import rerun.blueprint as rrb
+
+        limit = float((estimates.get("limits") or {}).get("dynamic_factor_limit", 2.0))
+        dfs = np.array([np.nan if w.get("dynamic_factor") is None else w["dynamic_factor"]
+                        for w in wheels], dtype=np.float64)
+        base = _panel_path(panel, "impact")
+        _panel_log(panel, f"{base}/dynamic_factor", rr.BarChart(np.nan_to_num(dfs)))
+        _panel_log(panel, f"{base}/limit", rr.BarChart(np.full(len(dfs), limit)))
+        flagged = [f"axle {w['axle']} {w['rail']}" for w in wheels if w.get("flag")]
+        text = (f"dynamic factor per wheel (axle 1 left, axle 1 right, ...); limit {limit:g}; "
+                + ("flagged: " + ", ".join(flagged) if flagged else "no wheel flagged"))
+        _panel_log(panel, f"{base}/text", rr.TextDocument(text))
+        return [rrb.BarChartView(origin=f"{base}/dynamic_factor", name="impact: dynamic factor"),
+                rrb.BarChartView(origin=f"{base}/limit", name="impact: limit"),
+                rrb.TextDocumentView(origin=f"{base}/text", name="impact")]
+
+
+# --------------------------------------------------------------------------- scoring
+def score(summary: Mapping[str, Any], truth: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Per-passage detection figures against ``truth["wheel_flats"]`` (absent: no flat)."""
+    wheels = list((summary or {}).get("wheels") or [])
+    flats = list(((truth or {}).get("wheel_flats")) or [])
+    bad = {(int(f["axle"]), f["rail"]): f for f in flats}
+    detected, false_flags, errors = 0, 0, []
+    flagged = {(int(w["axle"]), w["rail"]): w for w in wheels if w.get("flag")}
+    for key, f in bad.items():
+        w = flagged.get(key)
+        if w is not None:
+            detected += 1
+            if w.get("flat_length_mm") is not None:
+                true_mm = 1e3 * float(f["length_m"])
+                errors.append((w["flat_length_mm"] - true_mm) / true_mm)
+    false_flags = sum(1 for key in flagged if key not in bad)
+    healthy = sum(1 for w in wheels if (int(w["axle"]), w["rail"]) not in bad)
+    return {"impact_flat_wheels": len(bad), "impact_detected": detected,
+            "impact_healthy_wheels": healthy, "impact_false_flags": false_flags,
+            "impact_flat_length_rel_error": float(np.mean(errors)) if errors else None}
+
+
+# --------------------------------------------------------------------------- helpers
+def _window_peaks(ys, ts, T, half, polarity) -> K.WindowPeaks:
+    peak = np.full(T.shape, np.nan)
+    when = np.full(T.shape, np.nan)
+    for k in range(T.shape[0]):
+        wp = K.window_peaks(ys[k][None, :], ts[k], T[k:k + 1], half, polarity[k:k + 1])
+        peak[k], when[k] = wp.peak[0], wp.time_s[0]
+    return K.WindowPeaks(peak, when)
+
+
+def _polarity(y: np.ndarray, t: np.ndarray, T_row: np.ndarray) -> float:
+    """Sign of a wheel load in the signal: the median sample at the crossing times."""
+    ok = np.isfinite(T_row)
+    if not ok.any() or len(t) == 0:
+        return 1.0
+    idx = np.clip(np.searchsorted(t, T_row[ok]), 0, len(t) - 1)
+    v = np.nanmedian(y[idx]) if np.isfinite(y[idx]).any() else 0.0
+    return -1.0 if v < 0 else 1.0
+
+
+def _axle_positions(wim: Mapping[str, Any], T: np.ndarray, speed: float, n_ax: int) -> np.ndarray:
+    """Axle positions behind axle 1 (m): WIM's refined kinematics, else crossing times × speed."""
+    kin = ((wim.get("basis") or {}).get("kinematics") or {}) if isinstance(wim.get("basis"), dict) else {}
+    x = kin.get("axle_positions_m")
+    if x is not None and len(x) == n_ax:
+        return np.asarray(x, dtype=np.float64)
+    d = T - T[:, :1]
+    with np.errstate(invalid="ignore"):
+        med = np.nanmedian(d, axis=0) if np.isfinite(d).any() else np.zeros(n_ax)
+    return np.nan_to_num(med) * speed
+
+
+def _limits(c: ImpactConfig) -> dict[str, Any]:
+    return {"dynamic_factor_limit": c.dynamic_factor_limit, "peak_limit_kN": c.peak_limit_kN}
+
+
+def _empty_result(c: ImpactConfig) -> AnalyzerResult:
+    z = np.zeros(0)
+    est: dict[str, Any] = {}
+    for r in RAILS:
+        for k in ("dynamic_factor", "peak_N", "flat_length_m", "repetition_m"):
+            est[f"{k}/{r}"] = z.copy()
+        est[f"flag/{r}"] = np.zeros(0, np.int64)
+    est.update({"impacts": [], "sensor_gains": {}, "limits": _limits(c)})
+    return AnalyzerResult(estimates=est, summary={"wheels": []})
+
+
+def _scalar(v: Any) -> float:
+    if v is None:
+        return float("nan")
+    a = np.asarray(v, dtype=np.float64).ravel()
+    return float(a[0]) if a.size else float("nan")
+
+
+def _round(v: float, nd: int) -> float | None:
+    v = float(v)
+    return round(v, nd) if math.isfinite(v) else None
+
+
+def _panel_path(panel: Any, name: str) -> str:
+    """The entity path of this analyzer's results under the viewer's passage (PanelContext)."""
+    for attr in ("entity", "path"):
+        f = getattr(panel, attr, None)
+        if callable(f):
+            return str(f(name))
+    root = getattr(panel, "root", None) or getattr(panel, "prefix", None)
+    return f"{root.rstrip('/')}/{name}" if isinstance(root, str) else f"/{name}"
+
+
+def _panel_log(panel: Any, path: str, archetype: Any) -> None:
+    log = getattr(panel, "log", None)
+    if callable(log):
+        log(path, archetype, static=True) if _accepts_static(log) else log(path, archetype)
+        return
+    import rerun as rr
+
+    rr.log(path, archetype, static=True, recording=getattr(panel, "recording", None))
+
+
+def _accepts_static(f: Any) -> bool:
+    import inspect
+
+    try:
+        return "static" in inspect.signature(f).parameters
+    except (TypeError, ValueError):
+        return False

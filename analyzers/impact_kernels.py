@@ -1,0 +1,198 @@
+"""Pure numpy kernels of the wheel impact analyzer (``impact``): no passage, no I/O.
+
+The measurement model (docs/impact.md): a sensor under (or on) one rail sees a wheel of its rail
+mostly while that wheel is near it. Its largest sample while wheel ``i`` is the wheel nearest
+to it (a window of ``± half_width`` of travel around the wheel's crossing time) is the wheel's
+load there times the sensor's gain. The gain is calibrated on the passage itself: the median,
+over the wheels of the sensor's rail, of window peak / static wheel load (WIM). A healthy wheel
+then reads a dynamic factor near 1 at every sensor; a flat wheel reads its impact at the sensors
+near where the flat hits the rail.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class WindowPeaks:
+    """Window peaks of every sensor for every axle.
+
+    peak : (n_sensors, n_axles) — largest signed sample in the window (NaN: no window)
+    time_s : (n_sensors, n_axles) — time of that sample (s, passage time)
+    """
+
+    peak: np.ndarray
+    time_s: np.ndarray
+
+
+def half_widths_s(axle_positions_m: np.ndarray, speed_mps: float, max_half_width_m: float) -> np.ndarray:
+    """Half-width (s) of each axle's window: half the distance to the nearest other axle, at
+    most ``max_half_width_m``, divided by the speed."""
+    x = np.asarray(axle_positions_m, dtype=np.float64)
+    n = len(x)
+    hw = np.full(n, float(max_half_width_m))
+    if n > 1:
+        d = np.abs(x[:, None] - x[None, :])
+        d[np.arange(n), np.arange(n)] = np.inf
+        hw = np.minimum(hw, 0.5 * d.min(axis=1))
+    return hw / max(float(speed_mps), 1e-9)
+
+
+def window_peaks(X: np.ndarray, t: np.ndarray, T: np.ndarray, half_s: np.ndarray,
+                 polarity: np.ndarray) -> WindowPeaks:
+    """Largest ``polarity * X[k]`` sample within ``T[k, i] ± half_s[i]``.
+
+    X : (n_sensors, n) signals; t : (n,) sample times (s, increasing, uniform);
+    T : (n_sensors, n_axles) crossing times (NaN: unknown); half_s : (n_axles,);
+    polarity : (n_sensors,) ±1 (the sign a wheel load has in the signal)
+    """
+    n_s, n_ax = T.shape
+    peak = np.full((n_s, n_ax), np.nan)
+    when = np.full((n_s, n_ax), np.nan)
+    if len(t) == 0:
+        return WindowPeaks(peak, when)
+    for k in range(n_s):
+        y = polarity[k] * X[k]
+        for i in range(n_ax):
+            ti = T[k, i]
+            if not np.isfinite(ti):
+                continue
+            a = int(np.searchsorted(t, ti - half_s[i], side="left"))
+            b = int(np.searchsorted(t, ti + half_s[i], side="right"))
+            if b - a < 1:
+                continue
+            seg = y[a:b]
+            if not np.isfinite(seg).any():
+                continue
+            j = int(np.nanargmax(seg))
+            peak[k, i] = seg[j]
+            when[k, i] = t[a + j]
+    return WindowPeaks(peak, when)
+
+
+def sensor_gains(peak: np.ndarray, static_N: np.ndarray) -> np.ndarray:
+    """Gain of each sensor (signal units per N of wheel load): median over the axles of
+    ``peak / static`` (the passage calibrates itself: a flat wheel is one of several).
+
+    peak : (n_sensors, n_axles); static_N : (n_sensors, n_axles) static load of the wheel of the
+    sensor's rail. Sensors with fewer than ``min(3, n_axles)`` usable axles get the median gain
+    of the others (NaN if none).
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = peak / static_N
+    r[~np.isfinite(r) | (static_N <= 0)] = np.nan
+    n_ok = np.sum(np.isfinite(r), axis=1)
+    need = min(3, peak.shape[1])
+    g = np.full(peak.shape[0], np.nan)
+    good = n_ok >= max(need, 1)
+    if good.any():
+        g[good] = np.nanmedian(r[good], axis=1)
+    if (~good).any():
+        pool = r[np.isfinite(r)]
+        if pool.size:
+            g[~good] = np.median(pool)
+    g[~(g > 0)] = np.nan
+    return g
+
+
+def dynamic_factors(peak: np.ndarray, gains: np.ndarray, static_N: np.ndarray) -> np.ndarray:
+    """Per sensor and axle: window peak / (gain · static load)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return peak / (gains[:, None] * static_N)
+
+
+def wheel_factors(df: np.ndarray, sensor_rail: np.ndarray) -> np.ndarray:
+    """(2, n_axles) dynamic factor of each wheel (row 0 left, 1 right): the largest over the
+    sensors of its rail (NaN where no sensor saw it)."""
+    out = np.full((2, df.shape[1]), np.nan)
+    for r in (0, 1):
+        rows = df[sensor_rail == r]
+        if rows.size:
+            with np.errstate(invalid="ignore"):
+                ok = np.isfinite(rows).any(axis=0)
+                out[r, ok] = np.nanmax(rows[:, ok], axis=0)
+    return out
+
+
+def flag_wheels(factor: np.ndarray, peak_kN: np.ndarray, factor_limit: float,
+                peak_limit_kN: float | None, one_per_axle: bool) -> np.ndarray:
+    """(2, n_axles) bool: dynamic factor above ``factor_limit`` or peak above ``peak_limit_kN``.
+
+    With ``one_per_axle`` only the wheel of each axle with the larger dynamic factor can be
+    flagged: a wheelset is rigid, so the impact of a flat on one wheel loads the other wheel's
+    rail too (docs/impact.md), and the damaged wheel is the one with the larger factor.
+    """
+    with np.errstate(invalid="ignore"):
+        over = factor > factor_limit
+        if peak_limit_kN is not None:
+            over |= peak_kN > peak_limit_kN
+    over &= np.isfinite(factor)
+    if one_per_axle and factor.shape[1]:
+        f = np.where(np.isfinite(factor), factor, -np.inf)
+        left_wins = f[0] >= f[1]
+        over[0] &= left_wins
+        over[1] &= ~left_wins
+    return over
+
+
+def impact_positions(df_col: np.ndarray, when_col: np.ndarray, T_col: np.ndarray,
+                     x_sensor: np.ndarray, direction: int, speed_mps: float,
+                     fraction: float, merge_m: float) -> np.ndarray:
+    """Station positions (m, increasing) of the impacts of one wheel seen by the sensors of its
+    rail: sensors whose dynamic increment is at least ``fraction`` of the wheel's largest one
+    place an impact where the wheel was at the sensor's peak (``x_k + direction · v · (t_peak −
+    T_k)``); impacts closer than ``merge_m`` merge (the strongest sensor's position is kept)."""
+    ok = np.isfinite(df_col) & np.isfinite(when_col) & np.isfinite(T_col)
+    if not ok.any():
+        return np.zeros(0)
+    inc = df_col - 1.0
+    top = np.nanmax(np.where(ok, inc, -np.inf))
+    if not top > 0:
+        return np.zeros(0)
+    sel = ok & (inc >= fraction * top)
+    x = x_sensor[sel] + direction * speed_mps * (when_col[sel] - T_col[sel])
+    w = inc[sel]
+    order = np.argsort(x)
+    x, w = x[order], w[order]
+    out: list[float] = []
+    start = 0
+    for j in range(1, len(x) + 1):  # clusters: neighbours closer than merge_m
+        if j == len(x) or x[j] - x[j - 1] > merge_m:
+            c = start + int(np.argmax(w[start:j]))
+            out.append(float(x[c]))
+            start = j
+    return np.asarray(out)
+
+
+def repetition_distance(positions_m: np.ndarray, circumference_range_m: tuple[float, float]) -> float | None:
+    """Distance between successive impacts of one wheel (m): the mean of the gaps between
+    neighbouring impacts that lie within the plausible wheel circumferences; gaps of two or three
+    circumferences (an impact between instrumented sleepers was missed) count divided by 2 or 3
+    when that lands in the range and no single gap is available. None: fewer than two impacts."""
+    p = np.sort(np.asarray(positions_m, dtype=np.float64))
+    if len(p) < 2:
+        return None
+    lo, hi = circumference_range_m
+    gaps = np.diff(p)
+    single = gaps[(gaps >= lo) & (gaps <= hi)]
+    if single.size:
+        return float(single.mean())
+    for m in (2, 3):
+        g = gaps / m
+        multi = g[(g >= lo) & (g <= hi)]
+        if multi.size:
+            return float(multi.mean())
+    return None
+
+
+def flat_length_m(factor: float, speed_mps: float, coef: tuple[float, float, float]) -> float | None:
+    """Flat length (m) from a wheel's dynamic factor and the speed with the power law
+    ``L = a · (factor − 1)^b · v^c`` (``coef = (a, b, c)``, L in m, v in m/s; fitted to the
+    simulator, docs/impact.md). None when the factor is not above 1."""
+    a, b, c = coef
+    if not (np.isfinite(factor) and factor > 1.0 and speed_mps > 0):
+        return None
+    return float(a * (factor - 1.0) ** b * speed_mps ** c)

@@ -1,0 +1,301 @@
+"""Wheel impact analyzer validation (docs/impact.md): simulator flats × speeds × layouts ×
+irregularity × seeds through the real chain fda -> wim -> impact.
+
+Each (flat, speed, irregularity, seed) is simulated once with load cells under every sleeper
+56..72 on both rails (the union of the thesis layouts L1..L16); every layout is then the subset
+of its sleepers' signals (the physics of one sensor does not depend on which others exist), with
+white noise added per layout passage. The flat wheel (axle 2 or 3, left or right) and the place
+where the flat hits the rail (uniform over one wheel circumference) are drawn per seed.
+
+    python bench/bench_impact.py            # default grid, one seed (about 10 min on one core)
+    python bench/bench_impact.py --full     # more flats, speeds and 3 seeds
+    python bench/bench_impact.py --fit      # fit the flat-length law on calibration seeds
+                                            # (disjoint from the benchmark's) and print it
+
+WIM runs with ``refine_timing=false`` here (0.2 s instead of 2 s a passage): the dynamic factor
+is a ratio to the passage's own median wheel, so WIM's absolute accuracy cancels out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+SLEEPERS = list(range(56, 73))
+CIRC = math.pi * 0.92
+
+
+def simulate_case(flat_mm, speed, irr, seed):
+    from railrec.simulate.scenario import simulate
+
+    rng = np.random.default_rng([seed, int(flat_mm), int(speed * 10), hash(str(irr)) % 997])
+    axle = int(rng.integers(2, 4))
+    rail = ("left", "right")[int(rng.integers(0, 2))]
+    x_imp = (64 - 1) * 0.6 + float(rng.uniform(-0.5, 0.5)) * CIRC
+    flat = (axle, rail, flat_mm / 1e3, x_imp) if flat_mm > 0 else None
+    p = simulate("manchester", speed_mps=float(speed), layout=SLEEPERS, irregularity=irr,
+                 flat=flat, seed=seed)
+    return p, (axle, rail, x_imp)
+
+
+def layout_passage(p, layout, snr_db, seed):
+    from railrec.passage import Passage
+    from railrec.simulate.layouts import layout_station
+    from railrec.simulate.scenario import add_noise
+
+    st = layout_station(layout)
+    ids = {s.id for s in st.sensors}
+    sig = [s for s in p.signals if s.sensor.id in ids]
+    truth = copy.deepcopy(p.truth)
+    truth["axle_times_s"] = {k: v for k, v in truth["axle_times_s"].items() if k in ids}
+    q = Passage(station=st, signals=sig, info=copy.deepcopy(p.info), truth=truth)
+    return add_noise(q, snr_db, seed) if snr_db is not None else q
+
+
+def run(grid, seeds, snr_db, layouts, out_rows, log=print):
+    from railrec.analysis import Pipeline
+
+    pipe = Pipeline(["impact"], settings={"wim": {"refine_timing": "false"}})
+    n_cases = len(grid["flats"]) * len(grid["speeds"]) * len(grid["irr"]) * len(seeds)
+    done = 0
+    t0 = time.perf_counter()
+    for seed in seeds:
+        for irr in grid["irr"]:
+            for speed in grid["speeds"]:
+                for flat_mm in grid["flats"]:
+                    p, (axle, rail, x_imp) = simulate_case(flat_mm, speed, irr, seed)
+                    cf = p.truth["dynamic_wheel_loads_N"]
+                    st = p.truth["static_wheel_loads_N"]
+                    true_df = {r: (np.array(cf[r]["max"], float) / np.array(st[r], float)).tolist()
+                               for r in ("left", "right")}
+                    for li, lay in enumerate(layouts):
+                        q = layout_passage(p, lay, snr_db, seed * 100 + li)
+                        errors: dict[str, str] = {}
+                        pipe.run_passage(q, errors=errors)
+                        row = {"flat_mm": flat_mm, "speed": speed, "irr": irr or "none",
+                               "seed": seed, "layout": lay, "axle": axle if flat_mm else None,
+                               "rail": rail if flat_mm else None, "x_imp": x_imp,
+                               "true_df": true_df, "error": "; ".join(errors.values()) or None}
+                        if "impact" in q.estimates:
+                            row["wheels"] = q.estimates["impact"]["summary"]["wheels"]
+                        out_rows.append(row)
+                    done += 1
+                    el = time.perf_counter() - t0
+                    log(f"[{done}/{n_cases}] flat {flat_mm} mm, {speed} m/s, {irr}, seed {seed}: "
+                        f"{el:.0f} s elapsed, ~{el / done * (n_cases - done):.0f} s left")
+
+
+# ------------------------------------------------------------------------- scoring
+N_SLEEPERS = {f"L{i}": n for i, n in zip(range(1, 17), [2] * 4 + [3] * 4 + [4] * 4 + [5] * 4)}
+
+
+def reflag(wheels, limit, peak_limit_kN=400.0):
+    """Flags of the summary recomputed for another dynamic-factor limit (same rule as the
+    analyzer: one wheel per axle, the larger factor)."""
+    by_axle = {}
+    for w in wheels:
+        by_axle.setdefault(w["axle"], {})[w["rail"]] = w
+    out = set()
+    for ax, d in by_axle.items():
+        f = {r: (d[r]["dynamic_factor"] if r in d and d[r]["dynamic_factor"] is not None else -1)
+             for r in ("left", "right")}
+        r = "left" if f["left"] >= f["right"] else "right"
+        w = d.get(r)
+        if w is None or w["dynamic_factor"] is None:
+            continue
+        if w["dynamic_factor"] > limit or (peak_limit_kN and w["peak_kN"] > peak_limit_kN):
+            out.add((ax, r))
+    return out
+
+
+def summarize(rows, limit=2.0):
+    def det(sel):
+        n = k = 0
+        for r in sel:
+            if r["flat_mm"] == 0:
+                continue
+            n += 1
+            if "wheels" in r and (r["axle"], r["rail"]) in reflag(r["wheels"], limit):
+                k += 1
+        return k, n
+
+    def false_flags(sel):
+        n = k = 0
+        for r in sel:
+            if "wheels" not in r:
+                continue
+            flags = reflag(r["wheels"], limit)
+            for w in r["wheels"]:
+                key = (w["axle"], w["rail"])
+                if r["flat_mm"] and key == (r["axle"], r["rail"]):
+                    continue
+                n += 1
+                k += key in flags
+        return k, n
+
+    return det, false_flags
+
+
+def pct(k, n):
+    return f"{100 * k / n:.1f} % ({k}/{n})" if n else "-"
+
+
+def report(rows, limit_sweep=(1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
+    lines = []
+    det, ff = summarize(rows, 2.0)
+    flats = sorted({r["flat_mm"] for r in rows if r["flat_mm"]})
+    speeds = sorted({r["speed"] for r in rows})
+    failed = [r for r in rows if "wheels" not in r]
+    lines.append(f"passages analysed: {len(rows)} ({len(failed)} without an impact result: "
+                 f"{sorted({(r['error'] or '')[:60] for r in failed})[:3]})")
+    for limit in (2.0,):
+        det, ff = summarize(rows, limit)
+        lines.append(f"\n### Detection rate (right axle AND rail), dynamic_factor_limit={limit}, "
+                     "layouts with >= 3 sleepers (L5-L16)\n")
+        lines.append("| flat | " + " | ".join(f"{v} m/s" for v in speeds) + " |")
+        lines.append("|---|" + "---|" * len(speeds))
+        for f in flats:
+            cells = [pct(*det([r for r in rows if r["flat_mm"] == f and r["speed"] == v
+                                and N_SLEEPERS[r["layout"]] >= 3])) for v in speeds]
+            lines.append(f"| {f} mm | " + " | ".join(cells) + " |")
+    lines.append("\n### Detection by layout (flats >= 30 mm, >= 10 m/s), limit 2.0\n")
+    lines.append("| layout | sleepers | detected | flagged the partner wheel (other rail) |")
+    lines.append("|---|---|---|---|")
+    for lay in sorted({r["layout"] for r in rows}, key=lambda s: int(s[1:])):
+        sel = [r for r in rows if r["layout"] == lay and r["flat_mm"] >= 30 and r["speed"] >= 10]
+        k, n = det(sel)
+        wrong = sum(1 for r in sel if "wheels" in r and
+                    (r["axle"], "left" if r["rail"] == "right" else "right") in reflag(r["wheels"], 2.0))
+        lines.append(f"| {lay} | {N_SLEEPERS[lay]} | {pct(k, n)} | {pct(wrong, n)} |")
+    lines.append("\n### False flags on healthy wheels (every wheel that is not the flat one), limit 2.0\n")
+    lines.append("| irregularity | false flags |")
+    lines.append("|---|---|")
+    for irr in sorted({r["irr"] for r in rows}):
+        lines.append(f"| {irr} | {pct(*ff([r for r in rows if r['irr'] == irr]))} |")
+    lines.append("\n### Limit sweep: detection (>= 30 mm, >= 10 m/s, >= 3 sleepers) vs false flags "
+                 "(ore-high)\n")
+    lines.append("| dynamic_factor_limit | detection | false flags ore-high | false flags all |")
+    lines.append("|---|---|---|---|")
+    for limit in limit_sweep:
+        det, ff = summarize(rows, limit)
+        sel = [r for r in rows if r["flat_mm"] >= 30 and r["speed"] >= 10
+               and N_SLEEPERS[r["layout"]] >= 3]
+        lines.append(f"| {limit} | {pct(*det(sel))} | "
+                     f"{pct(*ff([r for r in rows if r['irr'] == 'ore-high']))} | {pct(*ff(rows))} |")
+    # what a perfect contact-force measurement would give (the simulator's contact forces)
+    lines.append("\n### Upper bound: the simulator's own wheel-rail contact force "
+                 "(true peak / static over the instrumented zone of L16)\n")
+    lines.append("| flat | " + " | ".join(f"{v} m/s" for v in speeds) + " |")
+    lines.append("|---|" + "---|" * len(speeds))
+    seen = {}
+    for r in rows:
+        if r["flat_mm"] and r["layout"] == rows[0]["layout"]:
+            seen.setdefault((r["flat_mm"], r["speed"]), []).append(
+                (r["true_df"][r["rail"]][r["axle"] - 1],
+                 r["true_df"]["left" if r["rail"] == "right" else "right"][r["axle"] - 1]))
+    for f in flats:
+        cells = []
+        for v in speeds:
+            vals = seen.get((f, v), [])
+            cells.append(" ".join(f"{a:.2f}/{b:.2f}" for a, b in vals) or "-")
+        lines.append(f"| {f} mm | " + " | ".join(cells) + " |")
+    lines.append("(flat wheel / its partner on the other rail, per seed and irregularity)")
+    # flat length
+    errs = []
+    for r in rows:
+        if not r["flat_mm"] or "wheels" not in r:
+            continue
+        for w in r["wheels"]:
+            if (w["axle"], w["rail"]) == (r["axle"], r["rail"]) and w["flag"] and \
+                    w["flat_length_mm"] is not None:
+                errs.append((r["flat_mm"], r["speed"], (w["flat_length_mm"] - r["flat_mm"]) / r["flat_mm"]))
+    lines.append("\n### Flat length error of detected flats (estimate / true − 1)\n")
+    lines.append("| flat | n | median abs error | within 20 % |")
+    lines.append("|---|---|---|---|")
+    for f in flats:
+        e = np.array([x[2] for x in errs if x[0] == f])
+        if e.size:
+            lines.append(f"| {f} mm | {e.size} | {100 * np.median(np.abs(e)):.0f} % | "
+                         f"{pct(int(np.sum(np.abs(e) <= 0.2)), e.size)} |")
+    e = np.array([x[2] for x in errs])
+    if e.size:
+        lines.append(f"| all | {e.size} | {100 * np.median(np.abs(e)):.0f} % | "
+                     f"{pct(int(np.sum(np.abs(e) <= 0.2)), e.size)} |")
+    return "\n".join(lines)
+
+
+def fit_length(rows):
+    """Least squares of log L = log a + b log(DF − 1) + c log v over the flat wheels' own
+    dynamic factor (every layout); prints (a, b, c)."""
+    X, y = [], []
+    for r in rows:
+        if not r["flat_mm"] or "wheels" not in r:
+            continue
+        for w in r["wheels"]:
+            if (w["axle"], w["rail"]) == (r["axle"], r["rail"]) and w["dynamic_factor"] and \
+                    w["dynamic_factor"] > 1.05:
+                X.append([1.0, math.log(w["dynamic_factor"] - 1), math.log(r["speed"])])
+                y.append(math.log(r["flat_mm"] / 1e3))
+    X, y = np.array(X), np.array(y)
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    res = y - X @ coef
+    c_free = (math.exp(coef[0]), coef[1], coef[2])
+    coef2, *_ = np.linalg.lstsq(X[:, :2], y, rcond=None)
+    res2 = y - X[:, :2] @ coef2
+    return {"n": len(y), "with_speed": c_free, "rms_log_with_speed": float(np.sqrt(np.mean(res ** 2))),
+            "without_speed": (math.exp(coef2[0]), coef2[1], 0.0),
+            "rms_log_without_speed": float(np.sqrt(np.mean(res2 ** 2)))}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--full", action="store_true", help="more flats and speeds, 3 seeds")
+    ap.add_argument("--fit", action="store_true", help="fit the flat-length law on calibration seeds")
+    ap.add_argument("--seeds", type=int, default=None, help="number of seeds")
+    ap.add_argument("--snr", type=float, default=20.0, help="SNR in dB per signal (default 20)")
+    ap.add_argument("--layouts", default=",".join(f"L{i}" for i in range(1, 17)))
+    ap.add_argument("--json", default=None, help="write every row to this JSON file")
+    ap.add_argument("--from-json", default=None, help="only re-score rows of an earlier run")
+    a = ap.parse_args(argv)
+    if a.from_json:
+        rows = json.loads(Path(a.from_json).read_text())
+    else:
+        if a.full:
+            grid = {"flats": [0, 10, 20, 30, 40, 60, 80, 100], "speeds": [5, 10, 15, 20, 30, 40],
+                    "irr": [None, "ore-low", "ore-high"]}
+            n_seeds = a.seeds or 3
+        else:
+            grid = {"flats": [0, 10, 30, 50, 100], "speeds": [5, 10, 20, 40],
+                    "irr": [None, "ore-low", "ore-high"]}
+            n_seeds = a.seeds or 1
+        base = 1000 if a.fit else 0  # calibration seeds are disjoint from the benchmark's
+        if a.fit:
+            grid = {"flats": [20, 30, 50, 75, 100], "speeds": [10, 20, 30, 40],
+                    "irr": ["ore-low", "ore-high"]}
+        rows = []
+        t0 = time.perf_counter()
+        run(grid, list(range(base, base + n_seeds)), a.snr, a.layouts.split(","), rows,
+            log=lambda s: print(s, file=sys.stderr, flush=True))
+        print(f"wall {time.perf_counter() - t0:.0f} s; load average "
+              f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
+        if a.json:
+            Path(a.json).write_text(json.dumps(rows))
+    if a.fit:
+        print(json.dumps(fit_length(rows), indent=1))
+        return
+    print(report(rows))
+    print(f"\nload average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
+if __name__ == "__main__":
+    main()
