@@ -34,7 +34,7 @@ RAILS = ("left", "right")
 
 #: flat length power law L = a (DF - 1)^b v^c (m, m/s), fitted on the simulator's flats
 #: (bench/bench_impact.py --fit, calibration seeds disjoint from the benchmark's; docs/impact.md)
-LENGTH_MODEL = (0.0326, 0.55, 0.0)
+LENGTH_MODEL = (0.0321, 0.423, 0.197)
 
 
 @dataclass(frozen=True)
@@ -49,10 +49,12 @@ class ImpactConfig:
         None = off. Default 400 kN: the AAR's 90 kip condemning limit for wheel impact loads
     window_m : float — at most this much travel either side of a wheel's crossing time is that
         wheel's window at a sensor (m; also at most half the distance to the next axle)
-    one_wheel_per_axle : bool — flag at most one wheel per axle, the one with the larger factor
-        (the rigid wheelset carries a flat's impact to the other rail too)
+    one_wheel_per_axle : bool — flag at most one wheel per axle when either is over a limit: the
+        wheel whose rail peaks first at the sleepers of the largest increments (the rigid
+        wheelset carries a flat's impact to the other rail a few ms later, docs/impact.md)
     event_fraction : float — a sensor places an impact of a flagged wheel when its dynamic
-        increment is at least this fraction of the wheel's largest (0..1)
+        increment is at least this fraction of the wheel's largest (0..1); the same fraction
+        selects the sleepers that vote for the rail
     merge_m : float — impacts placed closer than this are one impact (m)
     wheel_diameter_m : float — nominal wheel diameter (m): its circumference decides whether
         two instrumented sleepers lie within one revolution when no repetition is measured
@@ -179,9 +181,13 @@ class Impact(Analyzer):
         df = K.dynamic_factors(wp.peak, gains, static)
         factor = K.wheel_factors(df, rail_idx)
         peak_N = factor * W
-        flags = K.flag_wheels(factor, peak_N / 1e3, c.dynamic_factor_limit, c.peak_limit_kN,
-                              c.one_wheel_per_axle)
         x_sensor = np.array([s.sensor.position_m for s in sigs], dtype=np.float64)
+        rail = None
+        if c.one_wheel_per_axle:
+            rail = K.impact_rail(df, wp.time_s, _rail_pairs(x_sensor, rail_idx), factor,
+                                 c.event_fraction)
+        flags = K.flag_wheels(factor, peak_N / 1e3, c.dynamic_factor_limit, c.peak_limit_kN,
+                              rail)
         lo, hi = (math.pi * d for d in c.wheel_diameter_range_m)
         length = np.full((2, n_ax), np.nan)
         rep = np.full((2, n_ax), np.nan)
@@ -316,6 +322,16 @@ def _window_peaks(ys, ts, T, half, polarity) -> K.WindowPeaks:
         wp = K.window_peaks(ys[k][None, :], ts[k], T[k:k + 1], half, polarity[k:k + 1])
         peak[k], when[k] = wp.peak[0], wp.time_s[0]
     return K.WindowPeaks(peak, when)
+
+
+def _rail_pairs(x: np.ndarray, rail_idx: np.ndarray) -> list[tuple[int, int]]:
+    """(left row, right row) of every sensor position instrumented on both rails."""
+    pairs = []
+    for k in np.flatnonzero(rail_idx == 0):
+        m = np.flatnonzero((rail_idx == 1) & (np.abs(x - x[k]) < 1e-6))
+        if m.size:
+            pairs.append((int(k), int(m[0])))
+    return pairs
 
 
 def _polarity(y: np.ndarray, t: np.ndarray, T_row: np.ndarray) -> float:

@@ -69,8 +69,18 @@ def window_peaks(X: np.ndarray, t: np.ndarray, T: np.ndarray, half_s: np.ndarray
                 continue
             j = int(np.nanargmax(seg))
             peak[k, i] = seg[j]
-            when[k, i] = t[a + j]
+            when[k, i] = t[a + j] + _parabolic_offset(seg, j) * (t[1] - t[0] if len(t) > 1 else 0.0)
     return WindowPeaks(peak, when)
+
+
+def _parabolic_offset(seg: np.ndarray, j: int) -> float:
+    """Sub-sample position (in samples, within ±0.5) of a maximum from its two neighbours."""
+    if 0 < j < len(seg) - 1:
+        a, b, c = seg[j - 1], seg[j], seg[j + 1]
+        den = a - 2 * b + c
+        if np.isfinite(den) and den < 0:
+            return float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+    return 0.0
 
 
 def sensor_gains(peak: np.ndarray, static_N: np.ndarray) -> np.ndarray:
@@ -117,24 +127,61 @@ def wheel_factors(df: np.ndarray, sensor_rail: np.ndarray) -> np.ndarray:
     return out
 
 
+def impact_rail(df: np.ndarray, when: np.ndarray, pairs: list[tuple[int, int]],
+                factor: np.ndarray, fraction: float = 0.5) -> np.ndarray:
+    """(n_axles,) rail of each axle's largest dynamic event: 0 left, 1 right.
+
+    A wheelset is rigid: a flat on one wheel drops and hits that wheel first, and the other
+    wheel follows a few milliseconds later, often with as large a peak under its sleeper
+    (docs/impact.md). So at every instrumented sleeper with both rails (``pairs`` of sensor rows
+    (left, right)) whose summed increment is at least ``fraction`` of the largest, the rail whose
+    peak comes first gets a vote weighted by the increment. A tie (or no pair) falls back to the
+    rail with the larger dynamic factor (``factor``, (2, n_axles)).
+    """
+    n_ax = df.shape[1]
+    f = np.where(np.isfinite(factor), factor, -np.inf)
+    rail = np.where(f[0] >= f[1], 0, 1)
+    if not pairs:
+        return rail
+    li = np.array([p[0] for p in pairs])
+    ri = np.array([p[1] for p in pairs])
+    with np.errstate(invalid="ignore"):
+        inc = np.clip(df[li] - 1.0, 0, None) + np.clip(df[ri] - 1.0, 0, None)
+        lead = np.sign(when[ri] - when[li])  # > 0: the left rail peaks first
+    for i in range(n_ax):
+        ok = np.isfinite(inc[:, i]) & np.isfinite(lead[:, i])
+        if not ok.any():
+            continue
+        top = inc[ok, i].max()
+        if not top > 0:
+            continue
+        sel = ok & (inc[:, i] >= fraction * top)
+        vote = float(np.sum(inc[sel, i] * lead[sel, i]))
+        if vote > 0:
+            rail[i] = 0
+        elif vote < 0:
+            rail[i] = 1
+    return rail
+
+
 def flag_wheels(factor: np.ndarray, peak_kN: np.ndarray, factor_limit: float,
-                peak_limit_kN: float | None, one_per_axle: bool) -> np.ndarray:
+                peak_limit_kN: float | None, rail: np.ndarray | None = None) -> np.ndarray:
     """(2, n_axles) bool: dynamic factor above ``factor_limit`` or peak above ``peak_limit_kN``.
 
-    With ``one_per_axle`` only the wheel of each axle with the larger dynamic factor can be
-    flagged: a wheelset is rigid, so the impact of a flat on one wheel loads the other wheel's
-    rail too (docs/impact.md), and the damaged wheel is the one with the larger factor.
+    With ``rail`` ((n_axles,) 0/1, see :func:`impact_rail`) at most one wheel per axle is
+    flagged, the one on that rail, when either wheel of the axle is over a limit: the rigid
+    wheelset carries a flat's impact to the other rail too (docs/impact.md).
     """
     with np.errstate(invalid="ignore"):
         over = factor > factor_limit
         if peak_limit_kN is not None:
             over |= peak_kN > peak_limit_kN
     over &= np.isfinite(factor)
-    if one_per_axle and factor.shape[1]:
-        f = np.where(np.isfinite(factor), factor, -np.inf)
-        left_wins = f[0] >= f[1]
-        over[0] &= left_wins
-        over[1] &= ~left_wins
+    if rail is not None and factor.shape[1]:
+        axle = over.any(axis=0)
+        over = np.zeros_like(over)
+        cols = np.flatnonzero(axle)
+        over[np.asarray(rail)[cols], cols] = True
     return over
 
 

@@ -194,7 +194,7 @@ def report(rows, limit_sweep=(1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
                      f"{pct(*ff([r for r in rows if r['irr'] == 'ore-high']))} | {pct(*ff(rows))} |")
     # what a perfect contact-force measurement would give (the simulator's contact forces)
     lines.append("\n### Upper bound: the simulator's own wheel-rail contact force "
-                 "(true peak / static over the instrumented zone of L16)\n")
+                 "(true peak / static while the axle is over sleepers 56-72)\n")
     lines.append("| flat | " + " | ".join(f"{v} m/s" for v in speeds) + " |")
     lines.append("|---|" + "---|" * len(speeds))
     seen = {}

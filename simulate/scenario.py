@@ -171,7 +171,7 @@ def _model_offset(station: Station, pitch: float, length: float, clearance: floa
 def _flats(flat: Any, n_axles: int) -> list[tuple[int, str, float]]:
     if flat is None:
         return []
-    items = [flat] if (isinstance(flat, (tuple, list)) and len(flat) in (3, 4)
+    items = [flat] if (isinstance(flat, (tuple, list)) and len(flat) >= 2
                        and isinstance(flat[1], str)) else list(flat)
     out = []
     for item in items:

@@ -1,0 +1,261 @@
+"""Wheel impact analyzer (``impact``): kernels, the simulator's flats, the plugin end to end
+(in memory and through the CLI), its report/catalog/campaign/viewer hooks."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from railrec.analysis import Pipeline, get_analyzer_class, make_config
+from railrec.analyzers import impact_kernels as K
+from railrec.analyzers.impact import Impact, score
+from railrec.errors import ConfigError, SimulationError
+from railrec.simulate.scenario import simulate
+
+X64 = 63 * 0.6  # sleeper 64 (station coordinates)
+
+
+# ------------------------------------------------------------------------- kernels
+def test_half_widths_follow_the_nearest_axle_and_the_cap():
+    hw = K.half_widths_s(np.array([0.0, 2.56, 19.0, 21.56]), 10.0, 0.75)
+    assert np.allclose(hw, 0.075)
+    hw = K.half_widths_s(np.array([0.0, 1.0, 10.0]), 10.0, 0.75)
+    assert np.allclose(hw, [0.05, 0.05, 0.075])
+
+
+def test_window_peaks_take_the_largest_sample_of_each_window():
+    t = np.arange(1000) / 1000.0
+    y = np.zeros(1000)
+    y[100], y[300], y[500] = 5.0, 7.0, 99.0  # 500 lies outside both windows
+    T = np.array([[0.1, 0.3]])
+    wp = K.window_peaks(y[None], t, T, np.array([0.05, 0.05]), np.array([1.0]))
+    assert wp.peak.tolist() == [[5.0, 7.0]]
+    assert np.allclose(wp.time_s, [[0.1, 0.3]])
+    wp = K.window_peaks(-y[None], t, T, np.array([0.05, 0.05]), np.array([-1.0]))
+    assert wp.peak.tolist() == [[5.0, 7.0]]  # polarity: a load is negative in this signal
+    T = np.array([[np.nan, 0.3]])
+    assert np.isnan(K.window_peaks(y[None], t, T, np.array([0.05, 0.05]), np.array([1.0])).peak[0, 0])
+
+
+def test_gains_are_robust_to_one_impact_and_dynamic_factor_is_relative():
+    static = np.full((1, 4), 50e3)
+    peak = np.array([[26e3, 27e3, 80e3, 26.5e3]])  # wheel 3 hits hard
+    g = K.sensor_gains(peak, static)
+    assert g[0] == pytest.approx(26.75e3 / 50e3)
+    df = K.dynamic_factors(peak, g, static)
+    assert df[0, 2] == pytest.approx(80 / 26.75)
+    assert abs(df[0, 0] - 1) < 0.03
+
+
+def test_flags_one_wheel_per_axle_and_peak_limit():
+    f = np.array([[2.5, 1.0, 2.2], [2.1, 1.1, 2.6]])
+    peak = f * 50.0
+    both = K.flag_wheels(f, peak, 2.0, None)
+    assert both.tolist() == [[True, False, True], [True, False, True]]
+    one = K.flag_wheels(f, peak, 2.0, None, rail=np.array([0, 0, 0]))
+    assert one.tolist() == [[True, False, True], [False, False, False]]
+    kn = K.flag_wheels(np.array([[1.5], [1.0]]), np.array([[450.0], [300.0]]), 2.0, 400.0,
+                       np.array([1]))
+    assert kn.tolist() == [[False], [True]]
+
+
+def test_rail_is_the_one_that_peaks_first():
+    # two sleepers (rows 0/1 left/right at x0, rows 2/3 at x1), one axle
+    df = np.array([[1.8], [2.1], [1.5], [1.6]])
+    when = np.array([[1.000], [1.002], [1.0005], [1.003]])  # left leads at both sleepers
+    factor = np.array([[1.8], [2.1]])
+    assert K.impact_rail(df, when, [(0, 1), (2, 3)], factor).tolist() == [0]
+    when_r = np.array([[1.002], [1.000], [1.003], [1.001]])
+    assert K.impact_rail(df, when_r, [(0, 1), (2, 3)], factor).tolist() == [1]
+    assert K.impact_rail(df, when, [], factor).tolist() == [1]  # no pair: larger factor
+    same = np.array([[1.0], [1.0], [1.0], [1.0]])
+    assert K.impact_rail(df, same, [(0, 1), (2, 3)], factor).tolist() == [1]  # tie
+
+
+def test_impact_positions_repetition_and_length_law():
+    # impacts 2.89 m apart seen by sensors at 0, 0.6 (same impact) and 2.9
+    df = np.array([2.0, 1.8, 2.2, 1.02])
+    T = np.array([1.0, 1.06, 1.29, 1.5])
+    when = np.array([1.01, 1.01, 1.30, 1.5])
+    x = np.array([0.0, 0.6, 2.9, 5.0])
+    pos = K.impact_positions(df, when, T, x, 1, 10.0, 0.5, 0.4)
+    assert np.allclose(pos, [0.1, 3.0])
+    assert K.repetition_distance(pos, (2.2, 3.5)) == pytest.approx(2.9)
+    assert K.repetition_distance(np.array([0.0, 5.8]), (2.2, 3.5)) == pytest.approx(2.9)
+    assert K.repetition_distance(np.array([0.0]), (2.2, 3.5)) is None
+    assert K.flat_length_m(2.0, 20.0, (0.03, 0.5, 0.0)) == pytest.approx(0.03)
+    assert K.flat_length_m(0.9, 20.0, (0.03, 0.5, 0.0)) is None
+
+
+# ------------------------------------------------------------------------- simulator
+def test_flat_is_physical_depth_and_one_impact_per_revolution():
+    from railrec.simulate.catalog import load_vehicle
+    from railrec.simulate.engine import Probe, run_passage
+    from railrec.simulate.params import TrackParams, TrainModel
+
+    veh = load_vehicle("manchester")
+    radius = veh.wheelset.wheel_radius
+    circ = 2 * math.pi * radius
+    x0 = 60 * 0.6
+    v = 20.0
+    res = run_passage(TrackParams(), TrainModel([veh], []), [Probe("pad_force", x0, "left")],
+                      v, margin_m=4.0, wheel_flats=[(0, "left", 0.05, x0)])
+    smooth = run_passage(TrackParams(), TrainModel([veh], []),
+                         [Probe("pad_force", x0, "left")], v, margin_m=4.0)
+    f = res.contact_force[0, 0]
+    f0 = smooth.contact_force[0, 0]
+    # the contact force departs from the smooth run only around the places x0 + k·2πR
+    xa = res.axle_x[0]
+    hit = np.abs(f - f0) > 0.2 * np.abs(f0).max()
+    phase = (xa[hit] - x0 + 0.5 * circ) % circ - 0.5 * circ
+    assert hit.sum() > 3 and np.all(np.abs(phase) < 0.35)
+    k = np.round((xa[hit] - x0) / circ)
+    assert len(np.unique(k)) >= 2  # at least two revolutions inside the record
+    # depth l²/(16R): the truth reports it, and a flat twice as long hits harder
+    p = simulate(speed_mps=20.0, layout="L5", flat=(1, "left", 0.05, X64), seed=0)
+    (wf,) = p.truth["wheel_flats"]
+    assert wf["depth_m"] == pytest.approx(0.05 ** 2 / (16 * radius))
+    assert wf["circumference_m"] == pytest.approx(circ)
+    xs = [i["x_m"] for i in wf["impacts"]]
+    assert np.allclose(np.diff(xs), circ) and np.isclose(xs, X64).any()
+    healthy = simulate(speed_mps=20.0, layout="L5", seed=0)
+    assert "wheel_flats" not in healthy.truth  # unchanged when there is no flat
+
+
+def test_flat_position_errors_are_one_line():
+    with pytest.raises(SimulationError, match="impact_x_m"):
+        simulate(speed_mps=20.0, layout="L5", flat=(1, "left", 0.05, float("nan")))
+    with pytest.raises(SimulationError, match=r"impact_x_m\]"):
+        simulate(speed_mps=20.0, layout="L5", flat=(1, "left", 0.05, 1.0, 2.0))
+    from railrec.commands.simulate import parse_flat
+
+    assert parse_flat("2:left:60mm:37.8") == (2, "left", pytest.approx(0.06), 37.8)
+    assert parse_flat("2:r:0.04") == (2, "right", 0.04)
+    with pytest.raises(SimulationError, match="AXLE:RAIL:LENGTH"):
+        parse_flat("2:left:60mm:here")
+
+
+# ------------------------------------------------------------------------- analyzer
+@pytest.fixture(scope="module")
+def flat_passage():
+    p = simulate(speed_mps=20.0, layout="L13", flat=(2, "left", 0.06, X64),
+                 irregularity="ore-high", snr_db=20.0, seed=3)
+    Pipeline(["impact"]).run_passage(p)
+    return p
+
+
+def test_flat_wheel_is_flagged_and_no_other(flat_passage):
+    import jsonschema
+
+    sec = flat_passage.estimates["impact"]["summary"]
+    jsonschema.validate(sec, Impact.report_schema)
+    wheels = sec["wheels"]
+    assert [(w["axle"], w["rail"]) for w in wheels] == [
+        (a, r) for a in (1, 2, 3, 4) for r in ("left", "right")]
+    flagged = [(w["axle"], w["rail"]) for w in wheels if w["flag"]]
+    assert flagged == [(2, "left")]
+    w = wheels[2]
+    static_kN = flat_passage.estimates["wim"]["summary"]["wheel_loads_kN"]["left"][1]
+    # the axle is over the limit (the partner wheel's sleeper peak may be the larger one)
+    assert max(w["dynamic_factor"], wheels[3]["dynamic_factor"]) > 2.0
+    assert w["dynamic_factor"] > 1.5
+    assert w["peak_kN"] == pytest.approx(w["dynamic_factor"] * static_kN, rel=1e-3)
+    assert w["flat_length_mm"] is not None and 20 < w["flat_length_mm"] < 180
+    for o in wheels:
+        if (o["axle"], o["rail"]) not in ((2, "left"), (2, "right")):
+            assert 0.85 < o["dynamic_factor"] < 1.3
+    m = score(sec, flat_passage.truth)
+    assert m["impact_detected"] == 1 and m["impact_false_flags"] == 0
+    assert m["impact_healthy_wheels"] == 7
+    assert Impact.campaign_metrics(sec, flat_passage.estimates["impact"], flat_passage.truth) == m
+    est = flat_passage.estimates["impact"]
+    assert est["flag/left"].tolist() == [0, 1, 0, 0]
+    assert len(est["impacts"]) == 1 and est["impacts"][0]["axle"] == 2
+
+
+def test_healthy_passage_on_rough_track_has_no_flag():
+    p = simulate(speed_mps=40.0, layout="L16", irregularity="ore-high", snr_db=20.0, seed=4)
+    Pipeline(["impact"]).run_passage(p)
+    sec = p.estimates["impact"]["summary"]
+    assert not any(w["flag"] for w in sec["wheels"])
+    dfs = [w["dynamic_factor"] for w in sec["wheels"]]
+    assert all(0.8 < d < 1.4 for d in dfs)
+    assert score(sec, p.truth) == {"impact_flat_wheels": 0, "impact_detected": 0,
+                                   "impact_healthy_wheels": 8, "impact_false_flags": 0,
+                                   "impact_flat_length_rel_error": None}
+    # a lower limit is a configuration, not code: it flags the roughest wheel
+    top = max(dfs)
+    low = Pipeline(["impact"], settings={"impact": {"dynamic_factor_limit": str(top - 1e-3)}})
+    q = copy.deepcopy(p)
+    low.run_passage(q, names=["impact"])  # fda and wim estimates are already there
+    assert sum(w["flag"] for w in q.estimates["impact"]["summary"]["wheels"]) == 1
+
+
+def test_hooks_report_catalog(flat_passage):
+    sec = flat_passage.estimates["impact"]["summary"]
+    lines = Impact.report_lines(sec)
+    assert lines[0].startswith("impact: 8 wheels, max dynamic factor") and "1 flagged" in lines[0]
+    assert lines[1].startswith("  axle 2 left: peak")
+    vals = Impact.catalog_values(sec)
+    assert set(vals) == set(Impact.catalog_columns)
+    assert vals["impact_flags"] == 1
+    assert vals["max_dynamic_factor"] == max(w["dynamic_factor"] for w in sec["wheels"])
+    assert Impact.catalog_values({"wheels": []}) == {"max_dynamic_factor": None,
+                                                      "impact_flags": None}
+
+
+def test_viewer_panel_logs_a_bar_chart(flat_passage, tmp_path):
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    rec = rr.RecordingStream("railrec-test-impact")
+    out = tmp_path / "impact.rrd"
+    rec.save(out)
+
+    class Panel:  # the minimal PanelContext the hook needs: an entity root and a recording
+        root = "/passage/results"
+        recording = rec
+
+    views = Impact.viewer_panels(Panel(), flat_passage.estimates["impact"])
+    rec.flush()
+    assert [type(v) for v in views] == [rrb.BarChartView, rrb.BarChartView, rrb.TextDocumentView]
+    assert out.stat().st_size > 0
+    assert Impact.viewer_panels(Panel(), {"summary": {"wheels": []}}) == []
+
+
+def test_config_validation_and_applicability():
+    with pytest.raises(ConfigError, match="dynamic_factor_limit"):
+        make_config(Impact, {"dynamic_factor_limit": "0.5"})
+    with pytest.raises(ConfigError, match="event_fraction"):
+        make_config(Impact, {"event_fraction": "2"})
+    assert make_config(Impact, {"peak_limit_kN": "none"}).peak_limit_kN is None
+    assert get_analyzer_class("impact") is Impact
+    one_rail = simulate(speed_mps=20.0, layout="L5", seed=1)
+    one_rail.signals = [s for s in one_rail.signals if s.sensor.rail == "left"]
+    assert not Impact().applicable(one_rail)
+    assert Impact().applicable(simulate(speed_mps=20.0, layout="L5", seed=1))
+
+
+def test_cli_default_analyze_runs_impact(tmp_path):
+    p = tmp_path / "p.mcap"
+    subprocess.run([sys.executable, "-m", "railrec.cli", "simulate", "--speed", "20",
+                    "--layout", "L13", "--seed", "3", "--snr", "20", "--flat", "2:left:60mm:37.8",
+                    "-o", str(p)], check=True, capture_output=True)
+    r = subprocess.run([sys.executable, "-m", "railrec.cli", "analyze", str(p)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rep = subprocess.run([sys.executable, "-m", "railrec.cli", "report", str(p), "--json"],
+                         capture_output=True, text=True, check=True)
+    sec = json.loads(rep.stdout)["impact"]
+    assert [(w["axle"], w["rail"]) for w in sec["wheels"] if w["flag"]] == [(2, "left")]
+    bad = subprocess.run([sys.executable, "-m", "railrec.cli", "analyze", str(p), "--with",
+                          "impact", "--set", "impact.dynamic_factor_limit=1"],
+                         capture_output=True, text=True)
+    assert bad.returncode != 0 and "dynamic_factor_limit" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1
