@@ -11,7 +11,8 @@ circumference — the repetition distance of the impacts and an estimate of the 
 Method, limits, validation: docs/impact.md. Kernels: :mod:`railrec.analyzers.impact_kernels`.
 
 Estimates (``/estimates/impact/...``): ``dynamic_factor/left|right``, ``peak_N/left|right``,
-``flag/left|right`` (0/1), ``flat_length_m/left|right`` and ``repetition_m/left|right`` (NaN:
+``flag/left|right`` (0/1), ``impact_rail`` (per axle, 0 left / 1 right: the rail an impact of
+that axle is attributed to), ``flat_length_m/left|right`` and ``repetition_m/left|right`` (NaN:
 none), ``impacts`` (JSON: per flagged wheel the station positions of the impacts seen),
 ``sensor_gains`` (JSON: sensor id -> signal units per N), ``limits`` (JSON).
 The summary is the ``impact`` section of the report (SPEC.md "Wheel impact").
@@ -228,6 +229,8 @@ class Impact(Analyzer):
             estimates[f"flag/{name}"] = flags[r].astype(np.int64)
             estimates[f"flat_length_m/{name}"] = length[r].copy()
             estimates[f"repetition_m/{name}"] = rep[r].copy()
+        if rail is not None:
+            estimates["impact_rail"] = rail.astype(np.int64)  # per axle: 0 left, 1 right
         estimates["impacts"] = impacts
         estimates["sensor_gains"] = {s.sensor.id: _round(g, 9) for s, g in zip(sigs, gains)}
         estimates["limits"] = _limits(c)

@@ -88,6 +88,9 @@ def run(grid, seeds, snr_db, layouts, out_rows, log=print):
                                "true_df": true_df, "error": "; ".join(errors.values()) or None}
                         if "impact" in q.estimates:
                             row["wheels"] = q.estimates["impact"]["summary"]["wheels"]
+                            ir = q.estimates["impact"].get("impact_rail")
+                            row["impact_rail"] = None if ir is None else \
+                                ["left" if v == 0 else "right" for v in np.asarray(ir).tolist()]
                         out_rows.append(row)
                     done += 1
                     el = time.perf_counter() - t0
@@ -99,22 +102,20 @@ def run(grid, seeds, snr_db, layouts, out_rows, log=print):
 N_SLEEPERS = {f"L{i}": n for i, n in zip(range(1, 17), [2] * 4 + [3] * 4 + [4] * 4 + [5] * 4)}
 
 
-def reflag(wheels, limit, peak_limit_kN=400.0):
-    """Flags of the summary recomputed for another dynamic-factor limit (same rule as the
-    analyzer: one wheel per axle, the larger factor)."""
+def reflag(row, limit, peak_limit_kN=400.0):
+    """Flags of a row's summary recomputed for another dynamic-factor limit (the analyzer's
+    rule: when either wheel of an axle is over a limit, the wheel on the axle's impact rail)."""
     by_axle = {}
-    for w in wheels:
+    for w in row["wheels"]:
         by_axle.setdefault(w["axle"], {})[w["rail"]] = w
+    rails = row.get("impact_rail")
     out = set()
     for ax, d in by_axle.items():
-        f = {r: (d[r]["dynamic_factor"] if r in d and d[r]["dynamic_factor"] is not None else -1)
-             for r in ("left", "right")}
-        r = "left" if f["left"] >= f["right"] else "right"
-        w = d.get(r)
-        if w is None or w["dynamic_factor"] is None:
-            continue
-        if w["dynamic_factor"] > limit or (peak_limit_kN and w["peak_kN"] > peak_limit_kN):
-            out.add((ax, r))
+        over = any(w["dynamic_factor"] is not None and (
+            w["dynamic_factor"] > limit or (peak_limit_kN and w["peak_kN"] > peak_limit_kN))
+            for w in d.values())
+        if over:
+            out.add((ax, rails[ax - 1]))
     return out
 
 
@@ -125,7 +126,7 @@ def summarize(rows, limit=2.0):
             if r["flat_mm"] == 0:
                 continue
             n += 1
-            if "wheels" in r and (r["axle"], r["rail"]) in reflag(r["wheels"], limit):
+            if "wheels" in r and (r["axle"], r["rail"]) in reflag(r, limit):
                 k += 1
         return k, n
 
@@ -134,7 +135,7 @@ def summarize(rows, limit=2.0):
         for r in sel:
             if "wheels" not in r:
                 continue
-            flags = reflag(r["wheels"], limit)
+            flags = reflag(r, limit)
             for w in r["wheels"]:
                 key = (w["axle"], w["rail"])
                 if r["flat_mm"] and key == (r["axle"], r["rail"]):
@@ -158,6 +159,10 @@ def report(rows, limit_sweep=(1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
     failed = [r for r in rows if "wheels" not in r]
     lines.append(f"passages analysed: {len(rows)} ({len(failed)} without an impact result: "
                  f"{sorted({(r['error'] or '')[:60] for r in failed})[:3]})")
+    mismatch = sum(1 for r in rows if "wheels" in r and reflag(r, 2.0) != {
+        (w["axle"], w["rail"]) for w in r["wheels"] if w["flag"]})
+    lines.append(f"self-check: re-scored flags at the default limit differ from the analyzer's "
+                 f"in {mismatch} passages")
     for limit in (2.0,):
         det, ff = summarize(rows, limit)
         lines.append(f"\n### Detection rate (right axle AND rail), dynamic_factor_limit={limit}, "
@@ -175,7 +180,7 @@ def report(rows, limit_sweep=(1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
         sel = [r for r in rows if r["layout"] == lay and r["flat_mm"] >= 30 and r["speed"] >= 10]
         k, n = det(sel)
         wrong = sum(1 for r in sel if "wheels" in r and
-                    (r["axle"], "left" if r["rail"] == "right" else "right") in reflag(r["wheels"], 2.0))
+                    (r["axle"], "left" if r["rail"] == "right" else "right") in reflag(r, 2.0))
         lines.append(f"| {lay} | {N_SLEEPERS[lay]} | {pct(k, n)} | {pct(wrong, n)} |")
     lines.append("\n### False flags on healthy wheels (every wheel that is not the flat one), limit 2.0\n")
     lines.append("| irregularity | false flags |")
