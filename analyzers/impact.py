@@ -271,28 +271,30 @@ class Impact(Analyzer):
 
     @classmethod
     def viewer_panels(cls, panel: Any, estimates: Mapping[str, Any]) -> list[Any]:
-        """A bar chart of the dynamic factor per wheel (axle 1 left, axle 1 right, ...) with
-        the limit as a second series, and a text line naming the flagged wheels."""
-        summary = estimates.get("summary") or {}
-        wheels = list(summary.get("wheels") or [])
+        """A bar chart of the dynamic factor per wheel (at axle − 0.2 left, axle + 0.2 right;
+        flagged wheels in their own series) beside bars at the limit, and a log line naming
+        the flagged wheels. ``panel`` is a ``railrec.viewer.PanelContext``."""
+        summary = (estimates or {}).get("summary") or {}
+        wheels = [w for w in (summary.get("wheels") or []) if w.get("dynamic_factor") is not None]
         if not wheels:
             return []
-        import rerun as rr  # the viewer's dependency; only when a recording is made
-        import rerun.blueprint as rrb
-
         limit = float((estimates.get("limits") or {}).get("dynamic_factor_limit", 2.0))
-        dfs = np.array([np.nan if w.get("dynamic_factor") is None else w["dynamic_factor"]
-                        for w in wheels], dtype=np.float64)
-        base = _panel_path(panel, "impact")
-        _panel_log(panel, f"{base}/dynamic_factor", rr.BarChart(np.nan_to_num(dfs)))
-        _panel_log(panel, f"{base}/limit", rr.BarChart(np.full(len(dfs), limit)))
-        flagged = [f"axle {w['axle']} {w['rail']}" for w in wheels if w.get("flag")]
-        text = (f"dynamic factor per wheel (axle 1 left, axle 1 right, ...); limit {limit:g}; "
-                + ("flagged: " + ", ".join(flagged) if flagged else "no wheel flagged"))
-        _panel_log(panel, f"{base}/text", rr.TextDocument(text))
-        return [rrb.BarChartView(origin=f"{base}/dynamic_factor", name="impact: dynamic factor"),
-                rrb.BarChartView(origin=f"{base}/limit", name="impact: limit"),
-                rrb.TextDocumentView(origin=f"{base}/text", name="impact")]
+        x = np.array([w["axle"] + (-0.2 if w["rail"] == "left" else 0.2) for w in wheels])
+        df = np.array([w["dynamic_factor"] for w in wheels], dtype=np.float64)
+        flag = np.array([bool(w.get("flag")) for w in wheels])
+        base = f"{panel.root}/impact"
+        panel.bars(f"{base}/limit", np.full(len(x), limit), x, 0.38, (150, 150, 150, 90))
+        if (~flag).any():
+            panel.bars(f"{base}/dynamic_factor", df[~flag], x[~flag], 0.3, panel.EST_COLOR)
+        if flag.any():
+            panel.bars(f"{base}/flagged", df[flag], x[flag], 0.3, (230, 60, 40, 255))
+        names = [f"axle {w['axle']} {w['rail']} ({w['dynamic_factor']:.2f})"
+                 for w in wheels if w.get("flag")]
+        panel.log_line(f"impact: limit {limit:g}; " + ("flagged " + ", ".join(names) if names
+                                                       else "no wheel flagged"),
+                       level="WARN" if names else "INFO", after_panels=True)
+        view = panel.rrb.BarChartView(origin=base, name="impact: dynamic factor per wheel")
+        return [panel.column(view, share=1.0)]
 
 
 # --------------------------------------------------------------------------- scoring
@@ -384,32 +386,3 @@ def _scalar(v: Any) -> float:
 def _round(v: float, nd: int) -> float | None:
     v = float(v)
     return round(v, nd) if math.isfinite(v) else None
-
-
-def _panel_path(panel: Any, name: str) -> str:
-    """The entity path of this analyzer's results under the viewer's passage (PanelContext)."""
-    for attr in ("entity", "path"):
-        f = getattr(panel, attr, None)
-        if callable(f):
-            return str(f(name))
-    root = getattr(panel, "root", None) or getattr(panel, "prefix", None)
-    return f"{root.rstrip('/')}/{name}" if isinstance(root, str) else f"/{name}"
-
-
-def _panel_log(panel: Any, path: str, archetype: Any) -> None:
-    log = getattr(panel, "log", None)
-    if callable(log):
-        log(path, archetype, static=True) if _accepts_static(log) else log(path, archetype)
-        return
-    import rerun as rr
-
-    rr.log(path, archetype, static=True, recording=getattr(panel, "recording", None))
-
-
-def _accepts_static(f: Any) -> bool:
-    import inspect
-
-    try:
-        return "static" in inspect.signature(f).parameters
-    except (TypeError, ValueError):
-        return False

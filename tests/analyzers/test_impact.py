@@ -210,6 +210,32 @@ def test_hooks_report_catalog(flat_passage):
                                                       "impact_flags": None}
 
 
+class _Panel:
+    """The part of ``railrec.viewer.PanelContext`` (contract branch) the hook uses, over a real
+    rerun recording: ``root``, ``rr``/``rrb``, ``EST_COLOR``, ``bars``, ``log_line``, ``column``."""
+
+    EST_COLOR = (30, 120, 220, 255)
+
+    def __init__(self, rec):
+        import rerun as rr
+        import rerun.blueprint as rrb
+
+        self.rr, self.rrb, self.rec, self.root = rr, rrb, rec, "/passage"
+        self.lines, self.shares = [], {}
+
+    def bars(self, entity, values, x, width, color):
+        self.rec.log(entity, self.rr.BarChart(values, abscissa=x,
+                                              widths=np.full(len(values), width), color=color),
+                     static=True)
+
+    def log_line(self, msg, level="INFO", t=0.0, after_panels=False):
+        self.lines.append((level, msg))
+
+    def column(self, view, share=2.0):
+        self.shares[id(view)] = share
+        return view
+
+
 def test_viewer_panel_logs_a_bar_chart(flat_passage, tmp_path):
     import rerun as rr
     import rerun.blueprint as rrb
@@ -217,16 +243,13 @@ def test_viewer_panel_logs_a_bar_chart(flat_passage, tmp_path):
     rec = rr.RecordingStream("railrec-test-impact")
     out = tmp_path / "impact.rrd"
     rec.save(out)
-
-    class Panel:  # the minimal PanelContext the hook needs: an entity root and a recording
-        root = "/passage/results"
-        recording = rec
-
-    views = Impact.viewer_panels(Panel(), flat_passage.estimates["impact"])
+    panel = _Panel(rec)
+    views = Impact.viewer_panels(panel, flat_passage.estimates["impact"])
     rec.flush()
-    assert [type(v) for v in views] == [rrb.BarChartView, rrb.BarChartView, rrb.TextDocumentView]
+    assert [type(v) for v in views] == [rrb.BarChartView]
+    assert panel.lines == [("WARN", panel.lines[0][1])] and "axle 2 left" in panel.lines[0][1]
     assert out.stat().st_size > 0
-    assert Impact.viewer_panels(Panel(), {"summary": {"wheels": []}}) == []
+    assert Impact.viewer_panels(panel, {}) == []
 
 
 def test_config_validation_and_applicability():
