@@ -371,9 +371,8 @@ def test_curves_are_short_and_named():
 
 def test_summary_matches_report_schema():
     jsonschema = pytest.importorskip("jsonschema")
-    import json
-    from importlib.resources import files
-    schema = json.loads(files("railrec.schemas").joinpath("report.schema.json").read_text())
+    from railrec.report import report_schema  # the core schema + the analyzers' fragments
+    schema = report_schema()
     sub = schema["properties"]["tda"]
     for p in (synthetic_passage(speed=20.0, snr_db=8, seed=1),):
         jsonschema.validate(TDA().run(p, {}).summary, sub)
