@@ -27,7 +27,9 @@ Tables
     ``catalog_values`` (railrec.analysis.CatalogColumn): per column the analyzer with the
     highest priority that has a value; ``speed_source``/``axle_source`` name it. A column
     an installed analyzer declares that is not listed here is added to the table (ALTER
-    TABLE ... ADD COLUMN, after ``indexed_ns``) when the catalog is opened for writing.
+    TABLE ... ADD COLUMN, after ``indexed_ns``) when the catalog is opened for writing; the
+    rows indexed before are then marked stale (``mtime_ns`` -1) and read again by the next
+    build of their files.
 ``estimates`` — scalar estimates of every analyzer version ever indexed:
     path, analyzer, version, config_digest, input_digest, created_ns, key, value,
     current (1 if the file holds this version now). Rows of older versions stay
@@ -370,8 +372,8 @@ def connect(catalog: str | Path, *, readonly: bool = False) -> sqlite3.Connectio
         added = [c for c in plugin_columns() if c not in have]
         for col in added:  # a new plugin's columns (a catalog from before opens the same way)
             con.execute(f'ALTER TABLE passages ADD COLUMN "{col}" {plugin_columns()[col]}')
-        if added and have:  # the rows already indexed lack them: the next build reads all
-            con.execute("INSERT OR REPLACE INTO meta VALUES ('reindex', '1')")
+        if added and have:  # rows indexed before lack them: stale, the next build of their
+            con.execute("UPDATE passages SET mtime_ns = -1")  # files reads them again
         con.execute("INSERT OR REPLACE INTO meta VALUES ('catalog_version', ?)",
                     (CATALOG_VERSION,))
         con.commit()
@@ -451,9 +453,6 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
     con = connect(catalog)
     try:
         known = {p: (s, m) for p, s, m in con.execute("SELECT path, size, mtime_ns FROM passages")}
-        reindex = con.execute("SELECT 1 FROM meta WHERE key = 'reindex'").fetchone()
-        if reindex:
-            full = True  # columns were added since these rows were indexed
         todo = [p for p, sm in files.items() if full or known.get(p) != sm]
         report.unchanged = report.files - len(todo)
         if prune:
@@ -503,8 +502,6 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
                 on_file(p, status)
             if (i + 1) % commit_every == 0:
                 con.commit()
-        if reindex:  # every row read again: done
-            con.execute("DELETE FROM meta WHERE key = 'reindex'")
         con.commit()
     except sqlite3.DatabaseError as err:  # full disk, I/O error: say so, leave no empty catalog
         with contextlib.suppress(sqlite3.Error):
