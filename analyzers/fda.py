@@ -70,8 +70,9 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    pairs of ``dS_jk / dT_ijk``. Constant acceleration is fitted (``dir x_j = c + v0 t + a t²/2 −
    d_i``) and used when ``|a| > accel_sigma`` standard errors. Axle spacing from the fitted axle
    offsets; direction from the sign of the slowness.
-6b. **Time-varying speed** (issue 15; constant-speed passages unchanged). When the per-axle
-   speeds span more than ``SPEED_VARIES_FRACTION`` (5 %) of their median or a stop shows
+6b. **Time-varying speed** (issue 15; constant-speed passages unchanged). When the fitted
+   (significant) acceleration changes the speed by more than ``SPEED_VARIES_FRACTION`` (5 %)
+   over the passage or a stop shows
    (:func:`~railrec.analyzers.fda_kernels.stop_analysis`), each axle's speed is its speed over
    the middle of the layout (:func:`~railrec.analyzers.fda_kernels.axle_middle_speeds`,
    :func:`~railrec.analyzers.fda_kernels.chord_to_middle`), the estimate ``speed_profile``
@@ -411,7 +412,8 @@ class FDAConfig:
         return cls(**base)
 
 
-#: per-axle speeds spanning more than this fraction of their median: ``speed_varies`` (1.5)
+#: speed change over the passage (significant fitted acceleration x duration / speed) above
+#: which FDA reports a speed profile and ``speed_varies`` (1.5)
 SPEED_VARIES_FRACTION = 0.05
 #: ... more than this fraction (or a stop): axles found per position, not on the aligned mean
 PER_POSITION_SPREAD = 0.15
@@ -1106,9 +1108,9 @@ class FDA(Analyzer):
                        ) -> dict[str, Any] | None:
         """Time-varying speed (1.5): None when one speed (or one constant acceleration) holds.
 
-        The per-axle speeds over the layout (measured times, each axle alone) decide: the speed
-        *varies* when they span more than ``speed_varies_pct`` of their median; a *stop* is
-        found by :func:`~railrec.analyzers.fda_kernels.stop_analysis`. Then each axle's speed is
+        The speed *varies* when the significant constant acceleration of the kinematics changes
+        it by more than ``SPEED_VARIES_FRACTION`` over the passage (the per-axle speeds alone
+        scatter by several % at 8 dB on short layouts); a *stop* is found by :func:`~railrec.analyzers.fda_kernels.stop_analysis`. Then each axle's speed is
         its speed over the middle of the layout
         (:func:`~railrec.analyzers.fda_kernels.axle_middle_speeds`), the profile is the
         (time, speed) points of the axles, and with a stop the spacing comes from that profile
@@ -1117,11 +1119,15 @@ class FDA(Analyzer):
         v = np.asarray(kin["axle_speeds"], float)
         if kin["direction"] is None or T.shape[0] < 1 or not np.isfinite(v).any():
             return None
-        vv = v[np.isfinite(v)]
-        med = float(np.median(vv))
-        spread = float((vv.max() - vv.min()) / med) if med > 0 else 0.0
-        if spread <= SPEED_VARIES_FRACTION and \
-                not K.stop_analysis(_nanmean(T, axis=1), v)["stops"]:
+        # the speed change over the passage by the fitted (significant, accel_sigma) constant
+        # acceleration: per-axle speeds alone scatter by several % at SNR 8 dB on short layouts
+        tm = _nanmean(T, axis=1)
+        ok_t = np.isfinite(tm)
+        dur = float(np.ptp(tm[ok_t])) if ok_t.any() else 0.0
+        speed = float(kin["speed"] or 0.0)
+        spread = abs(float(kin["accel"] or 0.0)) * dur / speed if speed > 0 else 0.0
+        st0 = K.stop_analysis(tm, v)
+        if spread <= SPEED_VARIES_FRACTION and not st0["stops"] and not st0["stood"].any():
             return None      # one speed (the common case: nothing more to compute)
         t_c, v_c = K.axle_middle_speeds(T, xs)
         st = K.stop_analysis(t_c, v_c)
