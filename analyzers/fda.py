@@ -1135,9 +1135,15 @@ class FDA(Analyzer):
         if spread <= SPEED_VARIES_FRACTION and not stopped:
             return None
         n_pos = len(np.unique(np.round(xs, 9)))
-        if n_pos == 2:   # chord speeds -> speed over the middle with the profile's acceleration
+        if n_pos == 2 and (stopped or spread > PER_POSITION_SPREAD):
+            # chord speeds -> speed over the middle with the profile's acceleration (the chord's
+            # error a² h² / v⁴ matters only near a stop: 1e-5 % at 15 m/s and -0.8 m/s²)
             t_c, v_c = K.chord_to_middle(T, xs, t_c, v_c, st["stood"], st["stops"])
-        speeds = np.where(np.isfinite(v_c), v_c, v)
+            speeds = np.where(np.isfinite(v_c), v_c, v)
+        elif n_pos == 2:
+            speeds = v       # the chord: the per-axle slowness fit already gives it, bit for bit
+        else:
+            speeds = np.where(np.isfinite(v_c), v_c, v)
         spacing = None
         if stopped:
             spacing = K.profile_spacing(t_c, v_c, st["stood"], st["stops"])
