@@ -151,7 +151,7 @@ def pct(k, n):
     return f"{100 * k / n:.1f} % ({k}/{n})" if n else "-"
 
 
-def report(rows, limit_sweep=(1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
+def report(rows, limit_sweep=(1.15, 1.2, 1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
     lines = []
     det, ff = summarize(rows, 2.0)
     flats = sorted({r["flat_mm"] for r in rows if r["flat_mm"]})
@@ -163,7 +163,7 @@ def report(rows, limit_sweep=(1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
         (w["axle"], w["rail"]) for w in r["wheels"] if w["flag"]})
     lines.append(f"self-check: re-scored flags at the default limit differ from the analyzer's "
                  f"in {mismatch} passages")
-    for limit in (2.0,):
+    for limit in (2.0, 1.3):
         det, ff = summarize(rows, limit)
         lines.append(f"\n### Detection rate (right axle AND rail), dynamic_factor_limit={limit}, "
                      "layouts with >= 3 sleepers (L5-L16)\n")
@@ -173,20 +173,39 @@ def report(rows, limit_sweep=(1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
             cells = [pct(*det([r for r in rows if r["flat_mm"] == f and r["speed"] == v
                                 and N_SLEEPERS[r["layout"]] >= 3])) for v in speeds]
             lines.append(f"| {f} mm | " + " | ".join(cells) + " |")
-    lines.append("\n### Detection by layout (flats >= 30 mm, >= 10 m/s), limit 2.0\n")
-    lines.append("| layout | sleepers | detected | flagged the partner wheel (other rail) |")
-    lines.append("|---|---|---|---|")
+    lines.append("\n### Detection by layout (flats >= 30 mm, >= 10 m/s)\n")
+    lines.append("| layout | sleepers | detected, limit 2.0 | partner wheel flagged instead, 2.0 | "
+                 "detected, limit 1.3 | partner wheel flagged instead, 1.3 |")
+    lines.append("|---|---|---|---|---|---|")
     for lay in sorted({r["layout"] for r in rows}, key=lambda s: int(s[1:])):
         sel = [r for r in rows if r["layout"] == lay and r["flat_mm"] >= 30 and r["speed"] >= 10]
-        k, n = det(sel)
-        wrong = sum(1 for r in sel if "wheels" in r and
-                    (r["axle"], "left" if r["rail"] == "right" else "right") in reflag(r, 2.0))
-        lines.append(f"| {lay} | {N_SLEEPERS[lay]} | {pct(k, n)} | {pct(wrong, n)} |")
-    lines.append("\n### False flags on healthy wheels (every wheel that is not the flat one), limit 2.0\n")
-    lines.append("| irregularity | false flags |")
-    lines.append("|---|---|")
+        cells = []
+        for limit in (2.0, 1.3):
+            det, _ = summarize(rows, limit)
+            k, n = det(sel)
+            wrong = sum(1 for r in sel if "wheels" in r and
+                        (r["axle"], "left" if r["rail"] == "right" else "right") in reflag(r, limit))
+            cells += [pct(k, n), pct(wrong, n)]
+        lines.append(f"| {lay} | {N_SLEEPERS[lay]} | " + " | ".join(cells) + " |")
+    lines.append("\n### False flags on healthy wheels (every wheel that is not the flat one)\n")
+    lines.append("| irregularity | limit | all healthy wheels | of which the flat wheel's partner | "
+                 "wheels of other axles and of healthy passages |")
+    lines.append("|---|---|---|---|---|")
     for irr in sorted({r["irr"] for r in rows}):
-        lines.append(f"| {irr} | {pct(*ff([r for r in rows if r['irr'] == irr]))} |")
+        sel = [r for r in rows if r["irr"] == irr]
+        for limit in (2.0, 1.3):
+            _, ff = summarize(rows, limit)
+            k, n = ff(sel)
+            partner = sum(1 for r in sel if r["flat_mm"] and "wheels" in r and
+                          (r["axle"], "left" if r["rail"] == "right" else "right") in reflag(r, limit))
+            n_part = sum(1 for r in sel if r["flat_mm"] and "wheels" in r)
+            lines.append(f"| {irr} | {limit} | {pct(k, n)} | {pct(partner, n_part)} | "
+                         f"{pct(k - partner, n - n_part)} |")
+    healthy = [w["dynamic_factor"] for r in rows if not r["flat_mm"] and "wheels" in r
+               for w in r["wheels"] if w["dynamic_factor"] is not None]
+    if healthy:
+        lines.append(f"\nlargest dynamic factor of any wheel in a passage without a flat: "
+                     f"{max(healthy):.3f} (n = {len(healthy)} wheels)")
     lines.append("\n### Limit sweep: detection (>= 30 mm, >= 10 m/s, >= 3 sleepers) vs false flags "
                  "(ore-high)\n")
     lines.append("| dynamic_factor_limit | detection | false flags ore-high | false flags all |")
