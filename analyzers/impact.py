@@ -234,7 +234,7 @@ class Impact(Analyzer):
         estimates["impacts"] = impacts
         estimates["sensor_gains"] = {s.sensor.id: _round(g, 9) for s, g in zip(sigs, gains)}
         estimates["limits"] = _limits(c)
-        quality = [] if np.isfinite(factor).all() else ["wheel_not_seen"]
+        quality = [] if np.isfinite(factor).all() else ["few_sensors"]  # a wheel no sensor saw
         return AnalyzerResult(estimates=estimates, summary={"wheels": wheels}, quality=quality)
 
     # ------------------------------------------------------------------ owned outputs
