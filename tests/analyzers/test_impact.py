@@ -282,3 +282,17 @@ def test_cli_default_analyze_runs_impact(tmp_path):
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "dynamic_factor_limit" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_repetition_distance_is_the_circumference_on_a_long_layout():
+    """L16 spans 9.6 m: two impacts of a 100 mm flat are seen, 2πR = 2.89 m apart."""
+    p = simulate(speed_mps=20.0, layout="L16", flat=(2, "left", 0.1, 37.5),
+                 irregularity="ore-low", snr_db=20.0, seed=7)
+    Pipeline(["impact"], settings={"wim": {"refine_timing": "false"}}).run_passage(p)
+    est = p.estimates["impact"]
+    circ = p.truth["wheel_flats"][0]["circumference_m"]
+    assert est["repetition_m/left"][1] == pytest.approx(circ, rel=0.01)
+    assert np.isnan(est["repetition_m/left"][[0, 2, 3]]).all()
+    true_x = [i["x_m"] for i in p.truth["wheel_flats"][0]["impacts"]]
+    for x in est["impacts"][0]["x_m"]:
+        assert min(abs(x - t) for t in true_x) < 0.05
