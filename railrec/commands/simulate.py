@@ -21,12 +21,14 @@ from railrec.errors import SimulationError
 
 def parse_flat(text: str) -> tuple:
     """Parse ``AXLE:RAIL:LENGTH[:X]`` (``3:left:0.05``, ``3:left:50mm`` or ``3:left:50mm:38.2``)
-    into (axle, rail, length_m) or (axle, rail, length_m, impact_x_m)."""
+    into (axle, rail, length_m) or (axle, rail, length_m, x_m): X is the station position in m
+    where the flat hits the rail."""
     m = re.fullmatch(r"\s*(\d+)\s*:\s*(left|right|l|r)\s*:\s*([0-9.eE+-]+)\s*(mm|m)?\s*"
                      r"(?::\s*([0-9.eE+-]+)\s*)?", text)
     if not m:
         raise SimulationError(f"--flat {text!r} must be AXLE:RAIL:LENGTH[:X], e.g. 1:left:0.05 or "
-                              "1:left:50mm or 1:left:50mm:38.2 (X: station position in m of an impact)")
+                              "1:left:50mm or 1:left:50mm:38.2 (X: station position in m where "
+                              "the flat hits the rail)")
     axle, rail, value, unit, x_text = m.groups()
     rail = {"l": "left", "r": "right"}.get(rail, rail)
     try:
@@ -82,7 +84,7 @@ def simulate_command(
     yb: Optional[float] = typer.Option(None, "--yb", help="car-body CoG offset in m towards the left rail"),
     acceleration: float = typer.Option(0.0, "--acceleration", help="constant acceleration in m/s^2"),
     irregularity: Optional[str] = typer.Option(None, "--irregularity", help="ore-low | ore-high"),
-    flat: Optional[list[str]] = typer.Option(None, "--flat", help="wheel flat AXLE:RAIL:LENGTH[:X] (m, or 50mm; X: station m of an impact)"),
+    flat: Optional[list[str]] = typer.Option(None, "--flat", help="wheel flat AXLE:RAIL:LENGTH[:X] (m, or 50mm; X: station m where the flat hits the rail)"),
     track: Optional[list[str]] = typer.Option(None, "--track", help="track parameter override KEY=VALUE"),
     damping: Optional[str] = typer.Option(None, "--damping", help="physical | thesis"),
     margin: float = typer.Option(10.0, "--margin", help="record margin in m before/after the sensors"),
