@@ -734,7 +734,7 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
     if resume and isinstance(state.get("detector"), dict) and state.get("source") == desc:
         det = state["detector"]
         with contextlib.suppress(Exception):
-            seg.set_prior(det["channels"], det["baseline"], det["noise"])
+            seg.set_prior(det["channels"], det["baseline"], det["noise"], det.get("index"))
             saved_det["detector"] = det
     live = None
     if view:

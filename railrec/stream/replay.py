@@ -224,17 +224,24 @@ class _Link:
                                   f"({err.strerror or err})") from None
             logger.warning("receiver tcp://%s:%d went away (%s); reconnecting for up to %g s",
                            self.host, self.port, err.strerror or err, self.reconnect_s)
-        self.sock.close()
-        self.sock = _connect(self.host, self.port, self.reconnect_s)
-        self.connections += 1
-        self.reconnects += 1
-        try:
-            # what the old receiver may not have kept: the receiver drops what it has
-            self.sock.sendall(self.header + b"".join(f for f, _ in self._recent) + data)
-            self._keep(data, n)
-        except OSError as err:
-            raise ReplayError(f"receiver tcp://{self.host}:{self.port} closed the connection "
-                              f"again ({err.strerror or err})") from None
+        deadline = time.monotonic() + self.reconnect_s
+        while True:  # a receiver restarted and killed again at once: reconnect again
+            self.sock.close()
+            self.sock = _connect(self.host, self.port, max(0.1, deadline - time.monotonic()))
+            self.connections += 1
+            self.reconnects += 1
+            try:
+                # what the old receiver may not have kept: the receiver drops what it has
+                self.sock.sendall(self.header + b"".join(f for f, _ in self._recent) + data)
+                self._keep(data, n)
+                return
+            except OSError as err:
+                if time.monotonic() > deadline or not isinstance(
+                        err, (BrokenPipeError, ConnectionResetError, ConnectionAbortedError)):
+                    raise ReplayError(f"receiver tcp://{self.host}:{self.port} closed the "
+                                      f"connection again ({err.strerror or err})") from None
+                logger.warning("receiver tcp://%s:%d went away again (%s); reconnecting",
+                               self.host, self.port, err.strerror or err)
 
     def close(self, end: bytes | None) -> None:
         if self.sock is None:
@@ -340,6 +347,9 @@ def _connect(host: str, port: int, timeout_s: float) -> socket.socket:
             s = socket.create_connection((host, port), timeout=timeout_s)
             s.settimeout(None)
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            # a small send buffer: frames the kernel accepted for a receiver that then died
+            # are lost (or, with resend_s, must fit in the retransmit buffer)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 64 * 1024)
             return s
         except ConnectionRefusedError:
             if time.monotonic() > end:

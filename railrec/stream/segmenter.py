@@ -245,13 +245,18 @@ class Segmenter:
         self.span = float(self.pos_x.max() - self.pos_x.min()) if len(self.pos_x) > 1 else 0.0
         self.floor = np.array([NOISE_FLOOR.get(by_id[c].si_unit, 0.0) for c in self.channels])
         self.baseline: np.ndarray | None = None
-        self.stale = False  # the baseline is older than a long gap
+        self.stale = False  # the baseline is older than a long gap (set below for a prior)
         self.rough: np.ndarray | None = None  # idle roughness per channel (_roughness)
         self.noise = np.zeros(C)
         prior = self._prior
         if prior is not None and tuple(prior[0]) == self.channels:
             self.baseline = np.array(prior[1], float)
             self.noise = np.maximum(np.array(prior[2], float), self.floor)
+            # saved long before this block (a restart after idle time was skipped): the
+            # baseline has drifted; take it again unless the stream resumes inside a passage
+            at = prior[3] if len(prior) > 3 else None
+            self.stale = (at is not None and self._continue is None
+                          and block.first_index - at > cfg.baseline_tau_s * self.fs)
         pre_max = self._pre_samples(cfg.v_min_mps)
         self.ring = _Ring(C, pre_max + int((self.span / cfg.v_min_mps + 2) * self.fs) + 4 * self.S)
         self.ring.reset(block.first_index)
@@ -339,17 +344,20 @@ class Segmenter:
         (if the stream resumes within ``max_fill_s`` of ``index``)."""
         self._continue = (int(index), int(part))
 
-    def set_prior(self, channels, baseline, noise) -> None:
+    def set_prior(self, channels, baseline, noise, index: int | None = None) -> None:
         """Start the next stream with this baseline and noise scale (a recorder resuming in
-        the middle of a train must not take the train for the baseline)."""
-        self._prior = (tuple(channels), list(baseline), list(noise))
+        the middle of a train must not take the train for the baseline); ``index``: the
+        stream index they are from (a stream resuming more than ``baseline_tau_s`` later
+        outside a passage takes its baseline again)."""
+        self._prior = (tuple(channels), list(baseline), list(noise),
+                       None if index is None else int(index))
 
     def detector_state(self) -> dict[str, Any] | None:
         """Baseline and noise scale per channel (JSON-able), None before the first step."""
         if self._stream is None or self.baseline is None:
             return None
         return {"channels": list(self.channels), "baseline": [float(v) for v in self.baseline],
-                "noise": [float(v) for v in self.noise]}
+                "noise": [float(v) for v in self.noise], "index": int(self.proc)}
 
     def feed(self, block: Block) -> list:
         """Add a block; return the events it completes."""

@@ -46,6 +46,7 @@ from railrec.stream.protocol import Decoder, End, Frame, ProtocolError
 from railrec.stream.source import Block, Source, StreamHeader
 
 _RECV = 1 << 20
+RCVBUF = 64 * 1024  # bytes asked for (Linux doubles it)
 _LOCAL_NAMES = {"", "localhost", "127.0.0.1"}
 
 
@@ -129,6 +130,10 @@ class TcpSource(Source):
         family, _, _, _, addr = infos[0]
         srv = socket.socket(family, socket.SOCK_STREAM)
         srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # a small receive buffer (inherited by the accepted connection): what the kernel has
+        # taken from the sender but the recorder has not read is lost when the recorder dies
+        # (loopback autotuning grows it to MBs: ~1 min of 12 channels at 2 kHz in a kill test)
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
         try:
             srv.bind(addr)
         except OSError as err:
