@@ -110,7 +110,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any, ClassVar, Literal, get_args
 
 import numpy as np
-import scipy.fft
+from railrec.analyzers import _fft  # numpy FFT, scipy.fft bits, no scipy import (#17)
 
 from railrec.analyzers import fda_kernels as K
 from railrec.analyzers.tda_kernels import _clip, median_last
@@ -528,7 +528,7 @@ class FDA(Analyzer):
             lag_lo = int(d / cfg.max_speed_mps * fs)
             lag_hi = int(math.ceil(d / cfg.min_speed_mps * fs))
             L = K.xcorr_fft_len(n, lag_hi)
-            A, Bs = scipy.fft.rfft(X[[0, -1]], L, axis=-1)
+            A, Bs = _fft.rfft(X[[0, -1]], L, axis=-1)
             lag, _ = K.xcorr_lag_spectra(A, Bs, L, n, lag_lo, lag_hi)
             if lag == 0:
                 lag = 1.0
@@ -540,7 +540,7 @@ class FDA(Analyzer):
             v0, dir0 = cfg.default_speed_mps, 0
             delays = np.zeros(npos)
             L = n
-            S = np.abs(scipy.fft.rfft(X[0])) ** 2
+            S = np.abs(_fft.rfft(X[0])) ** 2
         self._v0 = v0
 
         # 3b. decimation: speed-dependent factor from the record bandwidth and Tab. 2.4
@@ -550,7 +550,7 @@ class FDA(Analyzer):
             Ld_full = max(Ld_full, int(round(cfg.detect_window_m / v0 * fs)))
         q = 1
         if cfg.decimate == "auto":
-            bw = K.power_bandwidth_hz(S, scipy.fft.rfftfreq(L, 1.0 / fs))
+            bw = K.power_bandwidth_hz(S, _fft.rfftfreq(L, 1.0 / fs))
             q = K.decimation_factor(bw, fs, Lc_full, cfg.decimate_oversample,
                                     cfg.decimate_min_window)
         self._q = q

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.fft
+from railrec.analyzers import _fft  # numpy FFT, scipy.fft bits, no scipy import (#17)
 
 from railrec.analyzers.tda_kernels import _clip, median_last
 
@@ -116,7 +116,7 @@ class STFTPlan:
         self.hop, self.fs, self.mfft = hop, fs, mfft
         self.m_num = len(win)
         self.m_num_mid = self.m_num // 2
-        self.f = scipy.fft.rfftfreq(self.mfft, 1 / self.fs)
+        self.f = _fft.rfftfreq(self.mfft, 1 / self.fs)
         self._scipy = None
 
     def __getattr__(self, name: str):
@@ -229,7 +229,7 @@ def max_psd_db(stft: STFTPlan, X: np.ndarray, fmax_hz: float | None = None,
     st = Xp.strides
     frames = np.lib.stride_tricks.as_strided(Xp, X.shape[:-1] + (p1, L),
                                              st[:-1] + (st[-1] * hop, st[-1]), writeable=False)
-    S = np.abs(scipy.fft.rfft(frames * stft.win, n=stft.mfft, axis=-1))
+    S = np.abs(_fft.rfft(frames * stft.win, n=stft.mfft, axis=-1))
     np.square(S, out=S)                                   # = ** 2
     if density:
         scale = np.full(S.shape[-1], 2.0 / (stft.fs * float(np.sum(stft.win ** 2))))
@@ -273,7 +273,7 @@ def max_psd_db_at(stft: STFTPlan, X: np.ndarray, rows: np.ndarray, slices: np.nd
         frames = X[rows.ravel()[:, None], k]
     else:
         frames = np.where(inside, X[rows.ravel()[:, None], _clip(k, 0, n - 1)], 0.0)
-    S = np.abs(scipy.fft.rfft(frames * stft.win, n=stft.mfft, axis=-1)) ** 2
+    S = np.abs(_fft.rfft(frames * stft.win, n=stft.mfft, axis=-1)) ** 2
     return (10.0 * np.log10(S.max(axis=-1) + _TINY)).reshape(rows.shape)
 
 
@@ -549,12 +549,12 @@ def xcorr_lag(a: np.ndarray, b: np.ndarray, lag_lo: int, lag_hi: int) -> tuple[f
     """
     n = len(a)
     L = xcorr_fft_len(n, lag_hi)
-    return xcorr_lag_spectra(scipy.fft.rfft(a, L), scipy.fft.rfft(b, L), L, n, lag_lo, lag_hi)
+    return xcorr_lag_spectra(_fft.rfft(a, L), _fft.rfft(b, L), L, n, lag_lo, lag_hi)
 
 
 def xcorr_fft_len(n: int, lag_hi: int) -> int:
     """FFT length for a linear (not circular) correlation of two n-sample signals up to lag_hi."""
-    return scipy.fft.next_fast_len(n + int(min(lag_hi, n - 1)) + 1, real=True)
+    return _fft.next_fast_len(n + int(min(lag_hi, n - 1)) + 1, real=True)
 
 
 def xcorr_lag_spectra(A: np.ndarray, B: np.ndarray, L: int, n: int, lag_lo: int, lag_hi: int
@@ -567,7 +567,7 @@ def xcorr_lag_spectra(A: np.ndarray, B: np.ndarray, L: int, n: int, lag_lo: int,
     """
     lag_hi = int(min(lag_hi, n - 1))
     lag_lo = int(min(lag_lo, lag_hi))
-    r = scipy.fft.irfft(np.conj(A) * B, L)
+    r = _fft.irfft(np.conj(A) * B, L)
     # rk[i] = r[k % L] at lag k = i - lag_hi (k = -lag_hi..lag_hi), -inf where |k| < lag_lo
     if lag_hi < L:
         rk = np.concatenate([r[L - lag_hi:], r[:lag_hi + 1]])
@@ -796,8 +796,8 @@ def signal_bandwidth_hz(x: np.ndarray, fs: float, q: float = 0.99) -> float:
     """
     x = np.asarray(x, float)
     x = x - median_last(x.reshape(-1))
-    S = np.abs(scipy.fft.rfft(x)) ** 2
-    return power_bandwidth_hz(S, scipy.fft.rfftfreq(len(x), 1.0 / fs), q)
+    S = np.abs(_fft.rfft(x)) ** 2
+    return power_bandwidth_hz(S, _fft.rfftfreq(len(x), 1.0 / fs), q)
 
 
 def power_bandwidth_hz(S: np.ndarray, f: np.ndarray, q: float = 0.99) -> float:

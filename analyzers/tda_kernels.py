@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 from typing import Literal, get_args
 
 import numpy as np
-from scipy import fft as sfft
+from railrec.analyzers import _fft as sfft  # numpy FFT, scipy.fft bits, no scipy import (#17)
 
 try:  # the ufunc behind np.clip, without np.clip's Python wrapper (same computation)
     from numpy._core.umath import clip as _clip

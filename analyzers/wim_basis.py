@@ -427,14 +427,20 @@ def shared_cache(cache_dir: str | Path | None) -> BasisCache:
 
 
 def simulator_available() -> bool:
-    """True when the simulator exposes the functions bases are built from."""
+    """True when the simulator modules bases are built from are installed.
+
+    Looked up, not imported: importing ``railrec.simulate.engine`` (scipy.linalg, scipy.sparse)
+    costs ~0.25 s of every warm analysis whose bases come from the cache (#17); the functions
+    are imported where a basis is built.
+    """
+    import importlib.util
+
     try:
-        from railrec.simulate.response import influence_lines, single_load_response  # noqa: F401
-        from railrec.simulate.engine import Probe  # noqa: F401
-        from railrec.simulate.params import TrackParams  # noqa: F401
-    except ImportError:
+        return all(importlib.util.find_spec(m) is not None for m in
+                   ("railrec.simulate.response", "railrec.simulate.engine",
+                    "railrec.simulate.params"))
+    except ImportError:  # the parent package itself cannot be imported
         return False
-    return True
 
 
 @dataclass(frozen=True)
