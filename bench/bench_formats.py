@@ -178,19 +178,27 @@ def railrec_read(path: Path, station) -> int:
     return sum(b.data.size for b in iter_blocks(path, station, block_samples=65536))
 
 
+# The peak RSS of a child is measured by a small fresh interpreter between the bench and the
+# command: Python spawns children with vfork + exec, and Linux then charges the *parent's* peak
+# RSS (VmHWM) to the child's ru_maxrss (fs/exec.c records the old mm's high-water mark). The
+# bench's own peak (asammdf holds the whole MDF4 file while writing it: ~1.7 GB for 60 min)
+# was reported as the import's "first-run RSS" until this wrapper (floor: its own ~30 MB).
+_RSS_PROBE = ("import os, subprocess, sys\n"
+              "p = subprocess.Popen(sys.argv[1:])\n"
+              "_, status, ru = os.wait4(p.pid, 0)\n"
+              "print(f'\\nRSS_KB {ru.ru_maxrss}', flush=True)\n"
+              "sys.exit(os.waitstatus_to_exitcode(status))\n")
+
+
 def timed_subprocess(args: list[str]) -> tuple[float, float, str]:
-    """(seconds, peak RSS in MB, stderr) of a child process."""
+    """(seconds, peak RSS in MB, stderr) of a child process (RSS measured by _RSS_PROBE)."""
     t = time.perf_counter()
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    _, status, ru = os.wait4(p.pid, 0)
+    p = subprocess.run([sys.executable, "-c", _RSS_PROBE, *args], capture_output=True, text=True)
     dt = time.perf_counter() - t
-    err = p.stderr.read().decode()
-    p.stdout.close()
-    p.stderr.close()
-    p.returncode = os.waitstatus_to_exitcode(status)
     if p.returncode:
-        raise SystemExit(f"{' '.join(args)} failed: {err}")
-    return dt, ru.ru_maxrss / 1024, err
+        raise SystemExit(f"{' '.join(args)} failed: {p.stderr}")
+    rss_kb = int(p.stdout.rsplit("RSS_KB", 1)[1])
+    return dt, rss_kb / 1024, p.stderr
 
 
 def railrec_cmd() -> list[str]:
