@@ -6,7 +6,7 @@ cache keys), so none may change:
 
 - :func:`json_digest` — sha256 of ``json.dumps(obj, sort_keys=True, default=str)``: cache
   and request keys (campaign simulation keys: 16 hex, batch pipeline and request keys: 32,
-  WIM response-basis cache: all 64);
+  the weighing response-basis cache: all 64);
 - :func:`config_digest` — sha256 of the compact sorted JSON of a configuration, 12 hex (the
   catalog's ``config_digest`` column);
 - :func:`key_digest` — sha256 of NUL-separated compact sorted JSON parts, 32 hex: the

@@ -32,7 +32,7 @@ BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"
 
 
 def one_blas_thread() -> None:
-    """One BLAS thread per worker: N workers × M BLAS threads on N cores only thrash (the WIM
+    """One BLAS thread per worker: N workers × M BLAS threads on N cores only thrash (the weighing
     least-squares solve took 0.78 s instead of 15 ms that way). Set before a forkserver starts
     (it passes its environment on to every worker); existing settings are kept."""
     for var in BLAS_THREAD_VARS:

@@ -6,7 +6,7 @@ campaign files, calibration and known-loads files) reports a bad entry as one li
     FILE: KEY: what is wrong (expected ...)
 
 ``FILE`` is the error's path (:class:`~railrec.errors.RailrecError` puts it first; absent for
-command-line options), ``KEY`` names the entry as the user wrote it (``fda.threshold_db``,
+command-line options), ``KEY`` names the entry as the user wrote it (``ANALYZER.PARAM``,
 ``sensor 's64l': key 'kind'``), the value is quoted (``'laser' is not valid``) and the
 parenthesis says what would be accepted.
 
