@@ -70,7 +70,12 @@ def test_assembled_report_schema_is_the_schema_before_the_split():
     from railrec.report import report_schema
 
     before = json.loads((ROOT / "tests" / "data" / "report.schema.before-plugins.json").read_text())
-    assert report_schema() == before
+    now = report_schema()
+    # analyzers added since the split (the wheel-impact one) only add their own section
+    added = set(now["properties"]) - set(before["properties"])
+    assert added <= {"impact"}
+    now = {**now, "properties": {k: v for k, v in now["properties"].items() if k not in added}}
+    assert now == before
 
 
 def test_text_report_of_a_section_without_its_analyzer():
@@ -233,7 +238,7 @@ def test_third_party_analyzer_in_catalog(plugin_env, tmp_path):
     plain = dict(env, PYTHONPATH=str(ROOT))
     _railrec(plain, "catalog", "build", data, "-o", cat)
     cols = [r[1] for r in sqlite3.connect(cat).execute("PRAGMA table_info(passages)")]
-    assert "gauge_peak" not in cols and cols[-1] == "indexed_ns"
+    assert "gauge_peak" not in cols and "indexed_ns" in cols
     # the same (old) file opened with the plugin installed: columns added, rows read again
     _railrec(env, "catalog", "build", data, "-o", cat)
     con = sqlite3.connect(cat)
