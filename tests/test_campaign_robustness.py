@@ -249,3 +249,21 @@ def test_one_executor_module():
         f = pool.submit(math.sqrt, -1.0)
         with pytest.raises(ValueError):
             f.result()
+
+
+def test_cli_run_alias_and_size_errors(tmp_path):
+    import subprocess
+    import sys
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-c", "from railrec.cli import main; main()",
+                               "campaign", *args, "-o", str(tmp_path / "o"), "--no-progress"],
+                              capture_output=True, text=True, timeout=300)
+
+    r = cli("run", "quick", "--size", "small")
+    assert r.returncode == 1 and "preset 'quick' has no size 'small'" in r.stderr
+    r = cli("a.toml", "b.toml")
+    assert r.returncode == 1 and "one campaign at a time" in r.stderr
+    r = cli("run", "robustness", "--size", "tiny")
+    assert r.returncode == 1 and "sizes: small" in r.stderr
+    assert not (tmp_path / "o").exists()  # nothing written for a bad request

@@ -71,7 +71,7 @@ from railrec.campaign.plots import save_png, plot_speed, plot_wim  # noqa: F401
 from railrec.campaign.timing import TASK_FUNCTIONS, machine_info, _task_split, measure_timings  # noqa: F401
 from railrec.campaign.report import (DEFINITIONS, _Report, _sections, method_comparison,
                                      refresh_report, write_outputs)  # noqa: F401
-from railrec.campaign.run import run_campaign  # noqa: F401
+from railrec.campaign.run import run_campaign, supported_plan  # noqa: F401
 
 #: the names these helpers had before the package split (tests, bench/, other branches)
 _atomic_bytes = atomic_bytes

@@ -66,7 +66,7 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
     fp = pipe.fingerprint()
     plan = plan_campaign(campaign, fp)
     full_sims = plan.sims
-    plan = _supported(plan, backend, say)
+    plan = supported_plan(plan, backend, say)
     atomic_bytes(out / "campaign.json", json.dumps(campaign_json(campaign), indent=1).encode())
     stats = RunStats(sims_total=len(plan.sims), units_total=len(plan.units), jobs=jobs)
     for k in full_sims.keys() - plan.sims.keys():  # named in the report's failed simulations
@@ -136,7 +136,7 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
     return stats
 
 
-def _supported(plan: Plan, backend: Any, say: Callable[[str], None]) -> Plan:
+def supported_plan(plan: Plan, backend: Any, say: Callable[[str], None]) -> Plan:
     """The plan without the cells the simulator cannot run: speed profiles need a simulator
     with a ``profile`` parameter (``railrec simulate --profile``). Dropped cells are named."""
     import inspect

@@ -44,10 +44,12 @@ def campaign(
     c = get_campaign(preset if preset is not None else spec, size)  # type: ignore[arg-type]
     if estimate_only:
         from railrec.analysis import Pipeline
-        from railrec.campaign import all_names, init_worker, estimate, plan_campaign
+        from railrec.campaign import (all_names, estimate, init_worker, plan_campaign,
+                                      supported_plan)
 
         names = all_names(c)
-        plan = plan_campaign(c, Pipeline(names, c.settings).fingerprint())
+        plan = supported_plan(plan_campaign(c, Pipeline(names, c.settings).fingerprint()), None,
+                              typer.echo)
         cache = output / "cache"
         (cache / "sims").mkdir(parents=True, exist_ok=True)
         (cache / "units").mkdir(parents=True, exist_ok=True)
