@@ -25,9 +25,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = ("tda", "fda", "wim", "impact")
 ALLOWED = {"railrec/builtin.py"}  # the built-in plugin registration data
-EXCLUDED = (  # TODO(merge): campaign-pkg splits railrec/campaign.py and removes its names
-    "railrec/campaign.py", "railrec/campaign/", "railrec/campaign_reference/",
-)
+# Not yet name-free (issue #16, open): the campaign's code takes its analyzers from data
+# (presets.toml, builtin.toml, campaign_reference/sources.json), but its report prose (the thesis
+# comparison of Tab. 3.x / 6.x is about the thesis's analyzers), the plot and table names and the
+# campaign-file criterion key ``wim_pct`` still name them.
+EXCLUDED = ("railrec/campaign/", "railrec/campaign_reference/")
 _WORD = re.compile(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+|[0-9]+")
 
 
@@ -252,8 +254,6 @@ def test_third_party_analyzer_in_catalog(plugin_env, tmp_path):
     assert rows == [{"gauge_peak": pytest.approx(plugin_env["peak"])}]
 
 
-@pytest.mark.xfail(strict=False, reason="campaign-pkg: railrec.campaign does not call "
-                   "Analyzer.campaign_metrics yet (it names its metrics itself)")
 def test_third_party_analyzer_in_campaign(plugin_env, tmp_path):
     env = plugin_env["env"]
     (tmp_path / "c.toml").write_text('name = "g"\nlayouts = ["L1"]\nspeeds_mps = [20]\n'
