@@ -417,6 +417,9 @@ class FDAConfig:
 SPEED_VARIES_FRACTION = 0.05
 #: ... more than this fraction (or a stop): axles found per position, not on the aligned mean
 PER_POSITION_SPREAD = 0.15
+#: speed change between the first and second half of the axles (outermost positions' delays)
+#: that the kinematics did not see: the count is not trusted (verdict ``uncertain``)
+HALVES_UNTRUSTED_FRACTION = 0.25
 
 
 @dataclass
@@ -1172,6 +1175,14 @@ class FDA(Analyzer):
         if raw is not None and (prof is not None or na <= 2) and raw[0].shape[1] >= 16:
             stands = standing_intervals(raw[0], raw[1])
         if prof is None and not stands:
+            # the speed may still vary so much that the detection merged axles and the
+            # kinematics see none of it: the outermost positions' delay over the first and the
+            # second half of the axles (independent of the axle association) decides
+            change = self._halves_change(T_axles=getattr(self, "_T_final", None))
+            if change is not None and change > HALVES_UNTRUSTED_FRACTION:
+                est["speed_halves_change"] = change
+                summary["speed_halves_change"] = round(change, 6)
+                return ["speed_varies"], "uncertain"
             return [], None
         quality = self._profile_outputs(est, summary) if prof is not None else ["speed_varies"]
         verdict = "degraded"
@@ -1193,6 +1204,32 @@ class FDA(Analyzer):
                 verdict = "uncertain"
                 summary["position_axle_counts"] = counts
         return quality, verdict
+
+    def _halves_change(self, T_axles: np.ndarray | None) -> float | None:
+        """Relative speed change between the first and the second half of the axles, from the
+        outermost positions' signals (:func:`tda_kernels.segment_speed`), or None."""
+        from railrec.analyzers.tda_kernels import segment_speed
+
+        raw = getattr(self, "_raw", None)
+        xs = getattr(self, "_xs", None)
+        if raw is None or T_axles is None or xs is None or T_axles.shape[0] < 2 or len(xs) < 2:
+            return None
+        X, fs, t_off = raw
+        D = float(xs[-1] - xs[0])
+        tm = np.sort(_nanmean(T_axles, axis=1) - t_off)
+        if D <= 0 or not np.isfinite(tm).all():
+            return None
+        v_mean = float(getattr(self, "_v0", 0.0) or 0.0)
+        if not v_mean > 0:
+            return None
+        max_lag = int(min(X.shape[1] // 2, 4 * D / v_mean * fs))
+        w = int(0.5 * fs * max(float(np.median(np.diff(tm))), D / v_mean))
+        half = len(tm) // 2
+        v = [segment_speed(X[0], X[-1], fs, D, int(seg[0] * fs) - w, int(seg[-1] * fs) + w, max_lag)
+             for seg in (tm[:half], tm[half:])]
+        if not (np.isfinite(v).all() and v[0] + v[1] > 0):
+            return None
+        return float(abs(v[1] - v[0]) / (0.5 * (v[0] + v[1])))
 
     def _profile_outputs(self, est: dict[str, Any], summary: dict[str, Any]) -> list[str]:
         """Add the speed profile to estimates and summary; the quality reasons."""
@@ -1248,6 +1285,8 @@ class FDA(Analyzer):
 
     def _result(self, T: np.ndarray, kin: dict[str, Any], groups: list[_Group], curves) -> AnalyzerResult:
         na = T.shape[0]
+        self._T_final = T
+        self._xs = np.array([g.x for g in groups])
         est: dict[str, Any] = {}
         times: dict[str, list] = {}
         for j, g in enumerate(groups):

@@ -238,6 +238,9 @@ class WIM(Analyzer):
         why = not_weighable_reason(fda.get("speed_profile") or summary.get("speed_profile"))
         if why is None and summary.get("standing_s"):
             why = "the train stood on the site (fda standing_s)"
+        if why is None and summary.get("speed_halves_change"):
+            why = (f"the speed changed by {100 * float(summary['speed_halves_change']):.0f} % "
+                   "over the passage and fda's axle count is uncertain")
         if why is None and summary.get("position_axle_counts"):
             why = ("the axle count is uncertain with this speed profile (fda positions see "
                    f"{summary['position_axle_counts']} axles)")
