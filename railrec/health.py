@@ -1,0 +1,691 @@
+"""Signal health: check every sensor of a passage before the analyzers see it (docs/health.md).
+
+``assess(passage) -> Health`` runs pure numpy checks on every signal — non-finite samples
+(``gap``), flat or lifeless channels (``dead``), saturation plateaus (``clipped``), impulsive
+outliers (``spikes``), 50/60 Hz lines (``hum``), baseline drift (``drift``) and disagreement
+with the neighbours of the same kind in amplitude (``gain_mismatch``) and arrival time
+(``timing_skew``) — and decides per sensor ``use`` = ``used`` | ``repaired`` | ``excluded``
+with reasons from the vocabulary of SPEC.md "Signal quality" and the numbers behind them
+(``evidence``). ``Health.apply(passage)`` returns the passage the analyzers should see: repaired
+samples, excluded signals left out, every other Signal object the very same (a clean passage
+is returned unchanged, so clean passages give bit-identical analyzer inputs).
+
+:func:`compose_quality` turns the health decisions plus an analyzer's own reasons into the
+``quality`` object of its report section; :data:`VERDICT_RULES` is the one table of rules.
+Nothing here knows an analyzer by name.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Iterable, Mapping
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from railrec.passage import Passage, Signal
+
+#: version of the health stage (enters the provenance record)
+VERSION = "1.0.0"
+
+#: SPEC.md "Signal quality": the reasons, in the order they are listed
+REASONS = ("dead", "clipped", "spikes", "hum", "drift", "gap", "gain_mismatch", "timing_skew",
+           "few_sensors", "speed_varies", "stopped", "marginal_peak", "analyzers_disagree",
+           "not_weighable")
+VERDICTS = ("ok", "degraded", "uncertain", "failed")
+USES = ("used", "repaired", "excluded")
+
+#: The verdict rules (docs/health.md has the same table). The worst verdict that applies wins
+#: (failed > uncertain > degraded > ok).
+VERDICT_RULES: tuple[tuple[str, str], ...] = (
+    ("failed", "the analyzer imposes it (verdict 'failed': no speed, no estimate)"),
+    ("uncertain", "reason marginal_peak or analyzers_disagree (the axle count is not certain)"),
+    ("degraded", "a sensor of the analyzer's kinds repaired or excluded, or kept with a reason; "
+                 "or reason few_sensors, speed_varies, stopped, not_weighable"),
+    ("ok", "none of the above"),
+)
+_UNCERTAIN = frozenset({"marginal_peak", "analyzers_disagree"})
+
+
+@dataclass(frozen=True)
+class HealthConfig:
+    """Thresholds of the checks (each explained in docs/health.md)."""
+
+    #: dead: smoothed activity below this fraction of the median of the other sensors
+    dead_ratio: float = 0.1
+    #: clipped: a plateau of at least this many equal samples at the record's extreme
+    clip_run: int = 3
+    #: clipped but kept (with the reason) when the plateaus hold at most this many samples
+    clip_few: int = 4
+    #: spikes: residual above ``spike_k`` noise sigmas plus ``spike_shape`` × local level
+    spike_k: float = 8.0
+    spike_shape: float = 1.0
+    #: ... with a partner (same sleeper, other rail): its residual subtracted, this × level
+    spike_pair_shape: float = 0.25
+    #: more flagged samples than this fraction: the sensor is excluded, not repaired
+    spike_max_fraction: float = 0.02
+    #: hum: a line with at least this share of the signal power ...
+    hum_share: float = 0.003
+    #: ... and this many times the power of the spectrum beside it
+    hum_contrast: float = 30.0
+    #: ... and this many times the power white noise of the record's sigma puts into a line
+    hum_noise: float = 25.0
+    #: ... and the same phase in the three thirds of the record (hum is stationary)
+    hum_coherence: float = 0.8
+    hum_freqs_hz: tuple[float, ...] = (50.0, 60.0)
+    hum_harmonics: int = 5
+    #: drift: baseline change start -> end above this fraction of the range (and 6 sigma)
+    drift_ratio: float = 0.04
+    #: gap: non-finite runs up to this long (s) are interpolated, longer ones exclude
+    gap_repair_s: float = 0.05
+    gap_max_fraction: float = 0.02
+    #: gain: rms ratio to the neighbours off by more than this (and 5 sigma)
+    gain_ratio: float = 0.025
+    #: sigma multiple of the gain test (the rms ratio's noise: sigma / (rms sqrt(n)))
+    gain_k: float = 4.5
+    #: timing: lag to the sensor on the other rail at the same sleeper above this (s, and 5 sigma)
+    skew_s: float = 0.0005
+    skew_search_s: float = 0.008
+    skew_k: float = 5.0
+    #: smoothing window for amplitude comparisons (s)
+    smooth_s: float = 0.005
+    #: edge share of the record used for baselines
+    edge: float = 0.05
+    #: sigma multiple of the noise-derived thresholds (gain, drift, skew)
+    k_sigma: float = 6.0
+
+
+DEFAULT = HealthConfig()
+
+
+@dataclass
+class SensorHealth:
+    """The decision for one sensor: ``use``, ``reasons`` (SPEC vocabulary), ``evidence``."""
+
+    id: str
+    kind: str
+    use: str = "used"
+    reasons: list[str] = field(default_factory=list)
+    evidence: dict[str, float] = field(default_factory=dict)
+
+    def add(self, reason: str, use: str, **evidence: float) -> None:
+        if reason not in self.reasons:
+            self.reasons.append(reason)
+        if USES.index(use) > USES.index(self.use):
+            self.use = use
+        self.evidence.update({k: _round(v) for k, v in evidence.items()})
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"use": self.use, "reasons": list(self.reasons), "evidence": dict(self.evidence)}
+
+
+def _round(v: float) -> float:
+    v = float(v)
+    return float(f"{v:.4g}") if math.isfinite(v) else v
+
+
+@dataclass
+class Health:
+    """Health decisions of one passage (``sensors`` in station order) and the repaired samples."""
+
+    sensors: dict[str, SensorHealth]
+    repaired: dict[str, np.ndarray] = field(default_factory=dict)
+    version: str = VERSION
+
+    @property
+    def clean(self) -> bool:
+        """True if every sensor is used as recorded with no reason."""
+        return all(h.use == "used" and not h.reasons for h in self.sensors.values())
+
+    def excluded(self) -> list[str]:
+        return [i for i, h in self.sensors.items() if h.use == "excluded"]
+
+    def apply(self, passage: "Passage") -> "Passage":
+        """The passage the analyzers see: repaired samples, excluded signals left out.
+
+        Shallow: signals without a repair are the same objects; a clean passage is returned
+        as is. The view shares station, info, truth, estimates and provenance.
+        """
+        if not self.repaired and not self.excluded():
+            return passage
+        from railrec.passage import Passage, Signal
+
+        out: list[Signal] = []
+        for s in passage.signals:
+            h = self.sensors.get(s.sensor.id)
+            if h is not None and h.use == "excluded":
+                continue
+            if s.sensor.id in self.repaired:
+                s = Signal(sensor=s.sensor, fs=s.fs, t0_ns=s.t0_ns,
+                           samples=self.repaired[s.sensor.id])
+            out.append(s)
+        view = Passage.__new__(Passage)
+        view.station, view.signals, view.info = passage.station, out, passage.info
+        view.truth, view.estimates, view.provenance = (passage.truth, passage.estimates,
+                                                       passage.provenance)
+        return view
+
+    def record(self, kinds: Iterable[str] | None = None) -> dict[str, Any]:
+        """The provenance record: version and per-sensor decisions with evidence."""
+        ks = None if kinds is None else set(kinds)
+        return {"version": self.version,
+                "sensors": {i: h.as_dict() for i, h in self.sensors.items()
+                            if ks is None or h.kind in ks}}
+
+
+# ============================================================ quality composition
+def worst(verdicts: Iterable[str | None]) -> str | None:
+    vs = [v for v in verdicts if v in VERDICTS]
+    return max(vs, key=VERDICTS.index) if vs else None
+
+
+def _ordered(reasons: Iterable[str]) -> list[str]:
+    rs = list(dict.fromkeys(reasons))
+    return sorted(rs, key=lambda r: (REASONS.index(r) if r in REASONS else len(REASONS), r))
+
+
+def compose_quality(health: Health | None, kinds: Iterable[str], reasons: Iterable[str] = (),
+                    verdict: str | None = None) -> dict[str, Any]:
+    """The ``quality`` object of an analyzer's report section (SPEC.md "Signal quality").
+
+    ``health``: the passage's decisions (None: no health stage); ``kinds``: the sensor kinds the
+    analyzer uses (only their sensors are listed); ``reasons``/``verdict``: the analyzer's own
+    (``AnalyzerResult.quality`` / ``.verdict``). Rules: :data:`VERDICT_RULES`.
+    """
+    ks = set(kinds)
+    sensors: dict[str, Any] = {}
+    sensor_reasons: list[str] = []
+    touched = False
+    if health is not None:
+        for sid, h in health.sensors.items():
+            if h.kind not in ks:
+                continue
+            sensors[sid] = {"use": h.use, "reasons": list(h.reasons)}
+            sensor_reasons += h.reasons
+            touched |= h.use != "used" or bool(h.reasons)
+    own = [r for r in reasons if r != "failed"]
+    all_reasons = _ordered([*sensor_reasons, *own])
+    v = "ok"
+    if touched or any(r not in _UNCERTAIN for r in own):
+        v = "degraded"
+    if any(r in _UNCERTAIN for r in own):
+        v = "uncertain"
+    if verdict == "failed" or "failed" in reasons:
+        v = "failed"
+    elif verdict in VERDICTS:
+        v = worst([v, verdict])
+    return {"verdict": v, "reasons": all_reasons, "sensors": sensors}
+
+
+def mark_disagreement(summaries: Mapping[str, Mapping[str, Any]], key: str = "axle_count"
+                      ) -> list[str]:
+    """Names of the summaries that report ``key`` when they do not all agree (generic: no
+    analyzer names). Their ``quality`` gets ``analyzers_disagree`` (verdict at least
+    ``uncertain``); returns the names marked."""
+    vals = {n: s.get(key) for n, s in summaries.items()
+            if isinstance(s, Mapping) and isinstance(s.get(key), (int, float))
+            and not isinstance(s.get(key), bool)}
+    if len(set(vals.values())) < 2:
+        return []
+    for n in vals:
+        q = summaries[n].get("quality")
+        if isinstance(q, dict):
+            q["reasons"] = _ordered([*q.get("reasons", []), "analyzers_disagree"])
+            q["verdict"] = worst([q.get("verdict", "ok"), "uncertain"])
+    return sorted(vals)
+
+
+def report_lines(report: Mapping[str, Any]) -> list[str]:
+    """Text-report lines: one per analyzer section with a ``quality`` object (verdict, reasons,
+    excluded and repaired sensors)."""
+    lines = []
+    for name in sorted(report):
+        sec = report[name]
+        q = sec.get("quality") if isinstance(sec, Mapping) else None
+        if not isinstance(q, Mapping):
+            continue
+        text = f"  {name} quality: {q.get('verdict')}"
+        if q.get("reasons"):
+            text += f" ({', '.join(map(str, q['reasons']))})"
+        sens = q.get("sensors") or {}
+        for use in ("excluded", "repaired"):
+            ids = [i for i, s in sens.items() if isinstance(s, Mapping) and s.get("use") == use]
+            if ids:
+                text += f"; {use} " + ", ".join(
+                    f"{i} [{', '.join(map(str, sens[i].get('reasons', [])))}]" for i in ids)
+        lines.append(text)
+    return lines
+
+
+def verdict_of(summaries: Mapping[str, Any]) -> str | None:
+    """The worst verdict over a passage's analyzer summaries (None: none has a quality)."""
+    return worst(s.get("quality", {}).get("verdict") for s in summaries.values()
+                 if isinstance(s, Mapping) and isinstance(s.get("quality"), Mapping))
+
+
+# ===================================================================== kernels
+def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Start indices and lengths of the True runs of a 1-D boolean mask."""
+    d = np.diff(np.concatenate(([0], mask.view(np.int8), [0])))
+    starts = np.flatnonzero(d == 1)
+    return starts, np.flatnonzero(d == -1) - starts
+
+
+def _interp_fill(x: np.ndarray, bad: np.ndarray) -> np.ndarray:
+    """``x`` with the ``bad`` samples replaced by linear interpolation of the good ones."""
+    y = x.copy()
+    good = ~bad
+    if good.sum() == 0:
+        y[:] = 0.0
+        return y
+    idx = np.arange(len(x))
+    y[bad] = np.interp(idx[bad], idx[good], x[good])
+    return y
+
+
+def _noise_sigma(X: np.ndarray) -> np.ndarray:
+    """Per-row white-noise sigma from the median absolute first difference (robust: the
+    signal's smooth parts hardly move the median)."""
+    d = np.abs(np.diff(X, axis=1))
+    return np.median(d, axis=1) / (0.6745 * math.sqrt(2.0))
+
+
+def _smooth(X: np.ndarray, w: int) -> np.ndarray:
+    """Boxcar moving mean of ``w`` samples along rows (valid part)."""
+    if w <= 1:
+        return X
+    c = np.cumsum(X, axis=1)
+    out = c[:, w - 1:].copy()
+    out[:, 1:] -= c[:, :-w]
+    return out / w
+
+
+_BASIS_CACHE: dict[tuple, tuple] = {}
+
+
+def _hum_basis(n: int, fs: float, cfg: HealthConfig) -> tuple:
+    """Hann-weighted cos/sin columns at the hum lines and at reference frequencies beside them
+    (cached per record length and rate)."""
+    key = (n, fs, cfg.hum_freqs_hz, cfg.hum_harmonics)
+    hit = _BASIS_CACHE.get(key)
+    if hit is not None:
+        return hit
+    T = n / fs
+    lines = sorted({k * f for f in cfg.hum_freqs_hz for k in range(1, cfg.hum_harmonics + 1)
+                    if k * f < 0.45 * fs and k * f > 8.0 / T})
+    offs = np.array([-7.0, -4.0, 4.0, 7.0]) / T
+    freqs = [f for f in lines] + [f + o for f in lines for o in offs]
+    t = np.arange(n) / fs
+    w = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(n) / max(n - 1, 1))
+    F = np.asarray(freqs)
+    ph = 2 * np.pi * np.outer(t, F)
+    B = np.concatenate([np.cos(ph) * w[:, None], np.sin(ph) * w[:, None]], axis=1)
+    scale = 2.0 / w.sum()
+    if len(_BASIS_CACHE) > 64:
+        _BASIS_CACHE.clear()
+    hit = _BASIS_CACHE[key] = (np.asarray(lines), B, scale)
+    return hit
+
+
+def _phase_coherence(x: np.ndarray, fs: float, f: float, parts: int = 3) -> float:
+    """|sum A_k|^2 / (parts · sum |A_k|^2) of the complex amplitudes A_k at ``f`` in ``parts``
+    equal pieces of the record (absolute phase): 1 for a stationary line, ~1/parts for a line
+    that only the whole record's structure makes."""
+    n = len(x) // parts
+    if n < 8:
+        return 0.0
+    t = np.arange(n * parts) / fs
+    w = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(n) / (n - 1))
+    xs = (x[:n * parts] * np.exp(-2j * np.pi * f * t)).reshape(parts, n)
+    segs = x[:n * parts].reshape(parts, n)
+    A = (xs - segs.mean(axis=1, keepdims=True) * np.exp(-2j * np.pi * f * t).reshape(parts, n)) @ w
+    den = parts * float(np.sum(np.abs(A) ** 2))
+    return float(abs(A.sum()) ** 2 / den) if den > 0 else 0.0
+
+
+def _lag_xcorr(a: np.ndarray, b: np.ndarray, L: int) -> tuple[float, float]:
+    """Lag (samples, sub-sample by parabola) of the peak of sum a[i] b[i - lag], |lag| <= L,
+    and the peak's normalised value. Positive: ``a`` lags ``b``."""
+    n = len(a)
+    if n <= 2 * L + 4:
+        return 0.0, 0.0
+    core = a[L:n - L]
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    W = sliding_window_view(b, n - 2 * L)          # rows: b shifted by 0..2L
+    c = W @ core                                   # c[j]: lag = L - j
+    c = c[::-1]                                    # index k -> lag k - L
+    k = int(np.argmax(c))
+    norm = math.sqrt(float(core @ core) * float(b[L:n - L] @ b[L:n - L])) or 1.0
+    frac = 0.0
+    if 0 < k < 2 * L:
+        y0, y1, y2 = c[k - 1], c[k], c[k + 1]
+        den = y0 - 2 * y1 + y2
+        if den < 0:
+            frac = 0.5 * (y0 - y2) / den
+    return k - L + frac, float(c[k]) / norm
+
+
+def _arrival_lag(a: np.ndarray, b: np.ndarray) -> float:
+    """Full-range lag (samples) of ``a`` behind ``b`` by FFT cross-correlation (sub-sample)."""
+    n = len(a)
+    m = 1 << int(math.ceil(math.log2(2 * n)))
+    c = np.fft.irfft(np.fft.rfft(a, m) * np.conj(np.fft.rfft(b, m)), m)
+    c = np.concatenate((c[-(n - 1):], c[:n]))      # lags -(n-1)..(n-1)
+    k = int(np.argmax(c))
+    frac = 0.0
+    if 0 < k < len(c) - 1:
+        y0, y1, y2 = c[k - 1], c[k], c[k + 1]
+        den = y0 - 2 * y1 + y2
+        if den < 0:
+            frac = 0.5 * (y0 - y2) / den
+    return k - (n - 1) + frac
+
+
+# ====================================================================== assess
+def assess(passage: "Passage", config: HealthConfig | None = None) -> Health:
+    """Check every signal of ``passage``; see the module docstring. Pure (the passage is not
+    modified)."""
+    cfg = config or DEFAULT
+    sensors = {s.sensor.id: SensorHealth(s.sensor.id, s.sensor.kind) for s in passage.signals}
+    health = Health(sensors)
+    groups: dict[tuple, list["Signal"]] = {}
+    for s in passage.signals:
+        groups.setdefault((s.sensor.kind, s.fs, len(s.samples)), []).append(s)
+    for (kind, fs, n), sigs in groups.items():
+        if n < 16:
+            continue
+        _assess_group(sigs, fs, cfg, health)
+    return health
+
+
+def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: Health) -> None:
+    m, n = len(sigs), len(sigs[0].samples)
+    ids = [s.sensor.id for s in sigs]
+    H = [health.sensors[i] for i in ids]
+    # a fresh array (np.stack copies; one signal: copied before its first repair)
+    X = np.stack([s.samples for s in sigs]) if m > 1 else sigs[0].samples[None, :]
+    owned = [m > 1]
+
+    def writable() -> np.ndarray:
+        nonlocal X
+        if not owned[0]:
+            X = X.copy()
+            owned[0] = True
+        return X
+
+    changed = np.zeros(m, bool)
+    # ---------------------------------------------------------------- gaps (non-finite)
+    finite = np.isfinite(X)
+    if not finite.all():
+        writable()
+        for r in np.flatnonzero(~finite.all(axis=1)):
+            bad = ~finite[r]
+            starts, lens = _runs(bad)
+            longest = int(lens.max())
+            frac = float(bad.mean())
+            if longest > cfg.gap_repair_s * fs or frac > cfg.gap_max_fraction:
+                H[r].add("gap", "excluded", gap_longest_s=longest / fs, gap_fraction=frac)
+            else:
+                H[r].add("gap", "repaired", gap_longest_s=longest / fs, gap_fraction=frac)
+            X[r] = _interp_fill(X[r], bad)
+            changed[r] = True
+    # ---------------------------------------------------------------- one-sensor statistics
+    sigma = _noise_sigma(X)
+    e = max(int(cfg.edge * n), 8)
+    b0 = np.median(X[:, :e], axis=1)
+    b1 = np.median(X[:, -e:], axis=1)
+    mx, mn = X.max(axis=1), X.min(axis=1)
+    rng = mx - mn
+    alive = np.ones(m, bool)
+    for r in range(m):
+        if rng[r] == 0:
+            H[r].add("dead", "excluded", range=0.0)
+            alive[r] = False
+    # ---------------------------------------------------------------- clipping
+    for r in np.flatnonzero(alive):
+        for ext, sign in ((mx[r], 1.0), (mn[r], -1.0)):
+            base = 0.5 * (b0[r] + b1[r])
+            if abs(ext - base) < 0.25 * rng[r]:
+                continue
+            at = X[r] == ext
+            cnt = int(at.sum())
+            if cnt < cfg.clip_run:
+                continue
+            starts, lens = _runs(at)
+            if lens.max() < cfg.clip_run:
+                continue
+            plateau = int(lens[lens >= 2].sum())
+            level = (ext - base) / max(abs(mx[r] - base), abs(mn[r] - base))
+            if plateau <= cfg.clip_few and (lens >= cfg.clip_run).sum() == 1:
+                H[r].add("clipped", "used", clip_samples=plateau, clip_level=level)
+            else:
+                H[r].add("clipped", "excluded", clip_samples=plateau, clip_level=level)
+                alive[r] = False
+    # ---------------------------------------------------------------- spikes
+    rails = [s.sensor.rail for s in sigs]
+    pos = np.array([s.sensor.position_m for s in sigs])
+    partner = [next((j for j in range(m) if j != r and rails[j] != rails[r]
+                     and abs(pos[j] - pos[r]) < 1e-3), None) for r in range(m)]
+    if n > 8:
+        a, c, b = X[:, :-6], X[:, 3:-3], X[:, 6:]
+        med = np.maximum(np.minimum(a, c), np.minimum(np.maximum(a, c), b))
+        resid = c - med                                    # 0 where x is locally monotone
+        base = (0.5 * (b0 + b1))[:, None]
+        level = np.abs(med - base)
+        thr = cfg.spike_k * sigma[:, None] + cfg.spike_shape * level
+        cand = np.abs(resid) > cfg.spike_k * sigma[:, None] + cfg.spike_pair_shape * level
+        if cand.any():
+            scale = np.sqrt(np.mean((X - base) ** 2, axis=1))
+            scale = np.where(scale > 0, scale, 1.0)
+            for r in np.flatnonzero(cand.any(axis=1) & alive):
+                q = partner[r]
+                if q is None or not alive[q]:
+                    out_r = np.abs(resid[r]) > thr[r]       # no partner: the signal's own shape
+                else:
+                    # the same sleeper on the other rail sees the same waveform: a spike is
+                    # what this sensor has and its partner has not
+                    k = scale[r] / scale[q]
+                    diff = resid[r] - k * resid[q]
+                    t2 = cfg.spike_k * math.hypot(sigma[r], k * sigma[q]) \
+                        + cfg.spike_pair_shape * level[r]
+                    out_r = cand[r] & (np.abs(diff) > t2) & \
+                        (np.abs(resid[r]) > 2.0 * k * np.abs(resid[q]))
+                if not out_r.any():
+                    continue
+                bad = np.zeros(n, bool)
+                bad[3:-3] = out_r
+                bad[1:] |= bad[:-1].copy()
+                bad[:-1] |= bad[1:].copy()
+                starts, lens = _runs(out_r)
+                frac = float(bad.mean())
+                ev = dict(spike_count=len(starts), spike_fraction=frac,
+                          spike_max_sigma=float(np.max(np.abs(resid[r][out_r]))
+                                                / max(sigma[r], 1e-300)))
+                if frac > cfg.spike_max_fraction:
+                    H[r].add("spikes", "excluded", **ev)
+                    alive[r] = False
+                else:
+                    H[r].add("spikes", "repaired", **ev)
+                    writable()[r] = _interp_fill(X[r], bad)
+                    changed[r] = True
+            if changed.any():
+                sigma = _noise_sigma(X)
+                mx, mn = X.max(axis=1), X.min(axis=1)
+                rng = mx - mn
+    # ---------------------------------------------------------------- hum
+    lines, B, scale = _hum_basis(n, fs, cfg)
+    if len(lines):
+        Xc = X - X.mean(axis=1, keepdims=True)
+        P = np.mean(Xc * Xc, axis=1)
+        C = Xc @ B
+        nf = B.shape[1] // 2
+        amp2 = (C[:, :nf] ** 2 + C[:, nf:] ** 2) * scale * scale   # amplitude^2
+        L = len(lines)
+        line_p = amp2[:, :L] / 2
+        ref_p = np.median(amp2[:, L:].reshape(m, L, 4), axis=2) / 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            share = line_p / np.where(P > 0, P, np.inf)[:, None]
+            contrast = line_p / np.maximum(ref_p, 1e-300)
+        # white noise puts 3 sigma^2 / n into a line's power (Hann): a line must stand
+        # ``hum_noise`` times above that
+        floor = cfg.hum_noise * 3.0 * sigma ** 2 / n
+        hit = (share > cfg.hum_share) & (contrast > cfg.hum_contrast) & (line_p > floor[:, None])
+        for r, li in zip(*np.nonzero(hit)):
+            coh = _phase_coherence(X[r], fs, float(lines[li]))
+            if coh < cfg.hum_coherence:
+                hit[r, li] = False
+        for r in np.flatnonzero(hit.any(axis=1) & alive):
+            fl = lines[hit[r]]
+            writable()
+            t = np.arange(n) / fs
+            ph = 2 * np.pi * np.outer(t, fl)
+            A = np.concatenate([np.cos(ph), np.sin(ph), np.ones((n, 1))], axis=1)
+            coef, *_ = np.linalg.lstsq(A, X[r], rcond=None)
+            hum = A[:, :-1] @ coef[:-1]
+            p_hum = float(np.mean(hum * hum))
+            H[r].add("hum", "repaired", hum_hz=float(fl[np.argmax(share[r][hit[r]])]),
+                     hum_share=p_hum / P[r] if P[r] > 0 else float("inf"),
+                     hum_lines=int(len(fl)))
+            X[r] = X[r] - hum
+            changed[r] = True
+        if hit.any():
+            sigma = _noise_sigma(X)
+            mx, mn = X.max(axis=1), X.min(axis=1)
+            rng = mx - mn
+            b0 = np.median(X[:, :e], axis=1)
+            b1 = np.median(X[:, -e:], axis=1)
+    # ---------------------------------------------------------------- drift
+    drift = (b1 - b0) / np.where(rng > 0, rng, 1.0)
+    sig_d = 1.2533 * sigma * math.sqrt(2.0 / e) / np.where(rng > 0, rng, 1.0)
+    for r in np.flatnonzero(alive):
+        others = [drift[j] for j in range(m) if j != r and alive[j]]
+        excess = drift[r] - (float(np.median(others)) if others else 0.0)
+        if abs(excess) > max(cfg.drift_ratio, cfg.k_sigma * sig_d[r]):
+            tc0, tc1 = (e - 1) / 2, n - 1 - (e - 1) / 2
+            ramp = b0[r] + (b1[r] - b0[r]) * (np.arange(n) - tc0) / (tc1 - tc0)
+            writable()[r] = X[r] - ramp
+            changed[r] = True
+            H[r].add("drift", "repaired", drift_ratio=float(drift[r]), drift_excess=excess)
+    # ---------------------------------------------------------------- neighbours: dead, gain
+    w = max(int(round(cfg.smooth_s * fs)), 1)
+    base = (0.5 * (b0 + b1))[:, None]
+    if changed.any():
+        b0c = np.median(X[:, :e], axis=1)
+        b1c = np.median(X[:, -e:], axis=1)
+        base = (0.5 * (b0c + b1c))[:, None]
+    S = _smooth(X - base, w)
+    act = np.sqrt(np.mean(S * S, axis=1))
+    # relative standard error of an rms estimate from the noise projected on the signal
+    sig_act = sigma / np.maximum(act, 1e-300) / math.sqrt(n)
+    if m > 1:
+        for r in np.flatnonzero(alive):
+            others = [act[j] for j in range(m) if j != r and alive[j]]
+            if not others:
+                continue
+            ref = float(np.median(others))
+            ratio = act[r] / ref if ref > 0 else 1.0
+            # lifeless: far below the others, or no more than its own smoothed noise while
+            # the others carry a signal well above theirs
+            noise_only = act[r] < 2.0 * sigma[r] / math.sqrt(w) and \
+                ref > 5.0 * float(np.median([sigma[j] for j in range(m) if j != r and alive[j]])) \
+                / math.sqrt(w)
+            if ratio < cfg.dead_ratio or noise_only:
+                H[r].add("dead", "excluded", activity_ratio=ratio)
+                alive[r] = False
+        while True:  # the worst gain outlier first, then the others again without it
+            worst_r, worst_x, worst_ev = None, 1.0, {}
+            for r in np.flatnonzero(alive):
+                same = [j for j in range(m) if j != r and alive[j] and rails[j] == rails[r]]
+                pool = same if len(same) >= 2 else [j for j in range(m) if j != r and alive[j]]
+                if len(pool) < 2:
+                    continue
+                ref = float(np.median(act[pool]))
+                ratio = act[r] / ref
+                sig_r = math.hypot(sig_act[r], float(np.median(sig_act[pool])))
+                x = abs(ratio - 1.0) / max(cfg.gain_ratio, cfg.gain_k * sig_r)
+                if x > worst_x:
+                    worst_r, worst_x, worst_ev = r, x, dict(gain_ratio=ratio, gain_sigma=sig_r)
+            if worst_r is None:
+                break
+            H[worst_r].add("gain_mismatch", "excluded", **worst_ev)
+            alive[worst_r] = False
+    # ---------------------------------------------------------------- neighbours: timing
+    L = max(int(math.ceil(cfg.skew_search_s * fs)), 2)
+    pairs = [(i, j) for i in range(m) for j in range(i + 1, m)
+             if alive[i] and alive[j] and abs(pos[i] - pos[j]) < 1e-3 and rails[i] != rails[j]]
+    skewed: list[tuple[int, int, float, float]] = []
+    if pairs:
+        # compare arrivals in the signal's own band: smooth over half its time scale
+        # (rms(s) / rms(s') in samples; a slow train's pulses are long)
+        dS = np.diff(S, axis=1)
+        ds2 = np.mean(dS * dS, axis=1) - 2.0 * (sigma / w) ** 2
+        tau = np.sqrt(np.mean(S * S, axis=1) / np.maximum(ds2, 1e-300))
+        w2 = int(min(max(w, 0.5 * float(np.median(tau[alive]))), max(n // 8, 1)))
+        S2 = _smooth(X - base, w2) if w2 > w else S
+    for i, j in pairs:
+        a, b = S2[i], S2[j]
+        lag, rho = _lag_xcorr(a, b, L)
+        # lag precision (samples): noise of both over the energy of the signal's derivative
+        # (derivative energy from the smoothed signal: its noise is w2^2 times smaller)
+        d = np.diff(S2[i])
+        energy = max(float(d @ d) - 2.0 * len(d) * (sigma[i] / w2) ** 2, 1e-300)
+        sig_lag = math.hypot(sigma[i], sigma[j]) / math.sqrt(energy)
+        if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs) and rho > 0.5:
+            skewed.append((i, j, lag / fs, sig_lag / fs))
+    if skewed:
+        _resolve_skew(skewed, S, pos, rails, alive, H, fs)
+    for r in np.flatnonzero(changed):
+        if H[r].use == "repaired":
+            health.repaired[ids[r]] = np.ascontiguousarray(X[r]).copy()
+
+
+def _resolve_skew(skewed, S, pos, rails, alive, H, fs) -> None:
+    """Name the skewed sensor of each left/right pair that disagrees: the one whose rail's
+    arrival times (vs position) stop lying on a straight line; ambiguous with fewer than three
+    sleepers (both sensors keep their data and carry ``timing_skew``)."""
+    for i, j, lag_s, sig in skewed:
+        misfit = {}
+        for r in (i, j):
+            rail = [k for k in range(len(rails)) if rails[k] == rails[r] and alive[k]]
+            xs = np.array([pos[k] for k in rail])
+            if len(set(np.round(xs, 3))) < 3:
+                misfit = {}
+                break
+            ref = rail[int(np.argmin(xs))]
+            t = np.array([_arrival_lag(S[k], S[ref]) / fs for k in rail])
+            coef = np.polyfit(xs, t, 1)
+            res = t - np.polyval(coef, xs)
+            misfit[r] = float(np.sqrt(np.mean(res * res)))
+        if misfit and max(misfit.values()) > 3 * min(misfit.values()):
+            bad = max(misfit, key=misfit.get)
+            other = j if bad == i else i
+            H[bad].add("timing_skew", "excluded", skew_s=lag_s if bad == i else -lag_s,
+                       skew_sigma_s=sig, line_misfit_s=misfit[bad],
+                       other_rail_misfit_s=misfit[other])
+            alive[bad] = False
+        else:
+            H[i].add("timing_skew", "used", skew_s=lag_s, skew_sigma_s=sig)
+            H[j].add("timing_skew", "used", skew_s=-lag_s, skew_sigma_s=sig)
+
+
+# ================================================================ passage cache
+def passage_health(passage: "Passage", config: HealthConfig | None = None) -> Health:
+    """``assess(passage)`` computed once per passage and set of signals (cached on the
+    passage object; a changed signal list or a replaced Signal recomputes it)."""
+    key = tuple(passage.signals)
+    hit = passage.__dict__.get("_railrec_health")
+    if hit is not None and len(hit[0]) == len(key) and all(a is b for a, b in zip(hit[0], key)) \
+            and hit[1] is (config or DEFAULT) and all(
+                a.samples is b for a, b in zip(key, hit[3])):
+        return hit[2]
+    h = assess(passage, config)
+    passage.__dict__["_railrec_health"] = (key, config or DEFAULT, h,
+                                           tuple(s.samples for s in key))
+    return h
+
+
+__all__ = ["DEFAULT", "Health", "HealthConfig", "REASONS", "SensorHealth", "VERDICTS",
+           "VERDICT_RULES", "assess", "compose_quality", "mark_disagreement", "passage_health",
+           "report_lines", "verdict_of", "worst"]
