@@ -512,6 +512,10 @@ class FDA(Analyzer):
                        if not np.all(np.isfinite(sigs[k].samples[offs[k]: offs[k] + n])))
             raise AnalyzerError(f"fda: signal {bad.sensor.id!r} contains NaN or inf")
         xs = np.array([g.x for g in groups])
+        from railrec.health import few_sensors
+
+        self._quality = ["few_sensors"] if few_sensors(passage, {g.kind for g in groups}, xs) \
+            else []
         X_raw = X
         self._time_info = {"method": cfg.refine}
 
@@ -1073,7 +1077,8 @@ class FDA(Analyzer):
         summary = {"speed_mps": None, "direction": None, "axle_count": 0,
                    "axle_times_s": {sid: [] for sid in ids}, "axle_speeds_mps": [],
                    "axle_spacing_m": [], "vehicles": [], "acceleration_mps2": None}
-        return AnalyzerResult(estimates=est, summary=summary)
+        return AnalyzerResult(estimates=est, summary=summary,
+                              quality=list(getattr(self, "_quality", [])), verdict="failed")
 
     def _result(self, T: np.ndarray, kin: dict[str, Any], groups: list[_Group], curves) -> AnalyzerResult:
         na = T.shape[0]
@@ -1100,4 +1105,6 @@ class FDA(Analyzer):
                    "axle_times_s": times, "axle_speeds_mps": _nan_list(kin["axle_speeds"]),
                    "axle_spacing_m": _nan_list(kin["spacing"]), "vehicles": veh,
                    "acceleration_mps2": kin["accel"]}
-        return AnalyzerResult(estimates=est, summary=summary)
+        return AnalyzerResult(estimates=est, summary=summary,
+                              quality=list(getattr(self, "_quality", [])),
+                              verdict=None if kin["speed"] is not None and na else "failed")

@@ -228,4 +228,12 @@ class TDA(Analyzer):
         }
         logger.debug("tda: v=%s dir=%s axles=%d coherence=%.3f stack_snr=%.1f",
                      res.speed_mps, res.direction, res.axle_count, res.coherence, res.stack_snr)
-        return AnalyzerResult(estimates=est, summary=summary)
+        from railrec.health import MARGIN_SIGMA, few_sensors
+
+        quality = []
+        if few_sensors(passage, [inp.kind], inp.positions_m):
+            quality.append("few_sensors")
+        if self.config.count_method == "stack" and res.count_margin_sigma < MARGIN_SIGMA:
+            quality.append("marginal_peak")
+        return AnalyzerResult(estimates=est, summary=summary, quality=quality,
+                              verdict="failed" if res.speed_mps is None else None)

@@ -798,6 +798,9 @@ class TDAResult:
     xcorr_curves: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
     thesis_count: int = 0
     stack_count: int = 0
+    #: the smallest height above its threshold of an accepted axle pulse, in noise sigmas of
+    #: the stack (inf: no pulse); the analyzer calls a count within 3 sigma marginal
+    count_margin_sigma: float = float("inf")
 
 
 def _pairs(n_pos: int, max_span: int) -> list[tuple[int, int]]:
@@ -1022,6 +1025,8 @@ def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
         yp1 = stack[np.minimum(idx + 1, n_r - 1)]
         res.axle_times_s = (idx + parabolic_offset(ym1, stack[idx], yp1)) * r / fs
     res.stack_count = int(idx.size)
+    if idx.size and sig_stack > 0:
+        res.count_margin_sigma = float(np.min(stack[idx] - thr[idx])) / sig_stack
 
     # normalised autocorrelation of the reference (first) position, positive lags (thesis)
     X0 = X[0, :kb]

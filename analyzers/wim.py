@@ -228,7 +228,9 @@ class WIM(Analyzer):
             raise AnalyzerError("wim needs the fda estimates")
         summary = fda.get("summary") or {}
         if int(_scalar(summary.get("axle_count", fda.get("axle_count", -1)))) == 0:
-            return _empty_result()  # a record without a train
+            res = _empty_result()  # a record without a train: no loads to report
+            res.verdict = "failed"
+            return res
         for key in ("direction", "speed_mps"):
             value = fda.get(key)
             v = _scalar(summary.get(key) if value is None else value)
@@ -237,7 +239,13 @@ class WIM(Analyzer):
                                     "(WIM needs sensors at two or more distinct positions)")
         prep = self.prepare(passage, fda)
         sol, kin, basis = self.solve(prep)
-        return self.results(prep, sol, kin, basis, fda)
+        res = self.results(prep, sol, kin, basis, fda)
+        from railrec.health import few_sensors
+
+        used = [s.sensor.position_m for s in passage.signals if s.sensor.kind in USABLE_KINDS]
+        if few_sensors(passage, USABLE_KINDS, used):
+            res.quality.append("few_sensors")
+        return res
 
     def prepare(self, passage: Passage, fda: Mapping[str, Any]) -> dict[str, Any]:
         """Gather signals, geometry and FDA timing into plain arrays."""

@@ -48,6 +48,9 @@ class AnalyzerResult:
     quality: list[str] = field(default_factory=list)
     #: a verdict the analyzer imposes (``"failed"`` when it could not estimate; None: derived)
     verdict: str | None = None
+    #: set by :func:`run_analyzer`: the signal-health decisions (with evidence) of the sensors
+    #: of this analyzer's kinds, stored as ``provenance[name]["health"]``
+    health: dict[str, Any] | None = None
 
     def stored(self) -> dict[str, Any]:
         """Estimates as stored in the file (summary included)."""
@@ -336,8 +339,28 @@ def run_analyzer(analyzer: Analyzer, passage: Passage,
                  upstream: Mapping[str, Mapping[str, Any]]) -> AnalyzerResult:
     """Run one analyzer on a passage: the one call every application uses (pipeline,
     campaign), so that what surrounds ``run`` (the signal-health stage, the quality verdict)
-    is the same everywhere."""
-    return analyzer.run(passage, upstream)
+    is the same everywhere.
+
+    The signal health (:func:`railrec.health.passage_health`, computed once per passage) gives
+    the passage the analyzer sees (repaired samples, excluded sensors left out; a clean passage
+    unchanged); the result's ``summary["quality"]`` combines those decisions with the
+    analyzer's own ``quality`` reasons and ``verdict`` (docs/health.md), and ``result.health``
+    holds the decisions for the provenance.
+    """
+    from railrec import health as H
+
+    h = H.passage_health(passage)
+    view = h.apply(passage)
+    if view is not passage and not analyzer.applicable(view):
+        bad = ", ".join(f"{i} ({', '.join(x.reasons)})" for i, x in h.sensors.items()
+                        if x.use == "excluded" and x.kind in analyzer.kinds)
+        raise AnalyzerError(f"analyzer {analyzer.name!r}: every sensor it can use was excluded "
+                            f"by the signal-health stage: {bad}")
+    res = analyzer.run(view, upstream)
+    if isinstance(res, AnalyzerResult) and isinstance(res.summary, dict):
+        res.summary["quality"] = H.compose_quality(h, analyzer.kinds, res.quality, res.verdict)
+        res.health = h.record(analyzer.kinds)
+    return res
 
 
 # ================================================================== pipeline
@@ -479,6 +502,11 @@ class Pipeline:
                 results[n] = self._run_one(passage, n, raw_digest)
             except RailrecError as err:
                 errors[n] = str(err)
+        if results:  # analyzers that report an axle count and disagree: uncertain
+            from railrec.health import mark_disagreement
+
+            mark_disagreement({k: e.get("summary") for k, e in passage.estimates.items()},
+                              mark=list(results))
         return results
 
     def _run_one(self, passage: Passage, n: str, raw_digest: str) -> AnalyzerResult:
@@ -508,11 +536,13 @@ class Pipeline:
 
         prov = {"analyzer": n, "version": a.version, "config": a.config_dict(),
                 "input_digest": input_digest,
-                "output_digest": _output_digest(input_digest, stored),
+                "output_digest": _output_digest(input_digest, _digested(stored, res.health)),
                 "railrec_version": __version__, "created_ns": time.time_ns(),
                 "seconds": round(dt, 6)}
         if self.calibration_digest and "calibration" in a.config_dict():
             prov["calibration_digest"] = self.calibration_digest
+        if res.health is not None:
+            prov["health"] = res.health
         passage.estimates[n] = stored
         passage.provenance[n] = prov
         logger.debug("%s: %.2f ms", n, dt * 1e3)
@@ -624,6 +654,23 @@ def _group_process(pipe: "Pipeline", paths, force: bool) -> list[AnalyzeOutcome]
 
 
 _SHAPE_TEXT: dict[tuple, bytes] = {}
+
+
+def _digested(stored: Mapping[str, Any], health: Mapping[str, Any] | None) -> Mapping[str, Any]:
+    """What the output digest covers: the estimates and the summary without its ``quality``
+    object, plus the signal-health decisions when they changed the analyzer's input (so a
+    clean passage keeps the digest it had before the health stage existed)."""
+    summary = stored.get("summary")
+    if not (isinstance(summary, dict) and "quality" in summary) and not health:
+        return stored
+    out = dict(stored)
+    if isinstance(summary, dict):
+        out["summary"] = {k: v for k, v in summary.items() if k != "quality"}
+    touched = {i: [d.get("use"), d.get("reasons")] for i, d in
+               (health or {}).get("sensors", {}).items() if d.get("use") != "used"}
+    if touched:
+        out["\0health"] = touched
+    return out
 
 
 def _output_digest(input_digest: str, stored: Mapping[str, Any]) -> str:

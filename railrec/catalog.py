@@ -22,7 +22,8 @@ Tables
     speed_mps, speed_source, direction, axle_count, axle_source,
     vehicle_count, total_mass_t, max_wheel_load_kN, flags (JSON list),
     analyzers (JSON {name: version}), error (why the file is unreadable, else NULL),
-    indexed_ns.
+    indexed_ns, verdict (worst quality verdict over the analyzers: ok, degraded, uncertain,
+    failed; NULL before the health stage).
     Headline values come from the best available analyzer: fda > tda for
     speed, direction and axles; wim for masses and wheel loads.
 ``estimates`` — scalar estimates of every analyzer version ever indexed:
@@ -78,7 +79,8 @@ CREATE TABLE IF NOT EXISTS passages (
     flags TEXT,
     analyzers TEXT,
     error TEXT,
-    indexed_ns INTEGER
+    indexed_ns INTEGER,
+    verdict TEXT
 );
 CREATE INDEX IF NOT EXISTS passages_start ON passages (start_time_ns);
 CREATE INDEX IF NOT EXISTS passages_station ON passages (station);
@@ -101,7 +103,7 @@ PASSAGE_COLUMNS: tuple[str, ...] = (
     "path", "size", "mtime_ns", "station", "source", "start_time", "start_time_ns",
     "duration_s", "sensors", "n_sensors", "speed_mps", "speed_source", "direction",
     "axle_count", "axle_source", "vehicle_count", "total_mass_t", "max_wheel_load_kN",
-    "flags", "analyzers", "error", "indexed_ns")
+    "flags", "analyzers", "error", "indexed_ns", "verdict")
 
 #: Old vs new value of one estimate per passage (parameters :analyzer, :key, :old, :new).
 COMPARE_SQL = """
@@ -248,7 +250,16 @@ def passage_row(passage: Any, path: str, size: int, mtime_ns: int) -> dict[str, 
         "max_wheel_load_kN": _max_wheel_load(wim),
         "flags": json.dumps(_flags(passage)), "analyzers": json.dumps(versions, sort_keys=True),
         "error": None, "indexed_ns": time.time_ns(),
+        "verdict": _verdict(passage),
     }
+
+
+def _verdict(passage: Any) -> str | None:
+    """Worst quality verdict over the passage's analyzers (SPEC "Signal quality")."""
+    from railrec.health import verdict_of
+
+    return verdict_of({n: e.get("summary") for n, e in passage.estimates.items()
+                       if isinstance(e, Mapping)})
 
 
 def estimate_rows(passage: Any, path: str) -> list[tuple[Any, ...]]:
@@ -327,6 +338,8 @@ def connect(catalog: str | Path, *, readonly: bool = False) -> sqlite3.Connectio
         con = sqlite3.connect(catalog)
         _refuse_symlink(catalog)  # swapped in while SQLite opened it
         con.executescript(SCHEMA)
+        if "verdict" not in {r[1] for r in con.execute("PRAGMA table_info(passages)")}:
+            con.execute("ALTER TABLE passages ADD COLUMN verdict TEXT")  # catalogs before it
         con.execute("INSERT OR REPLACE INTO meta VALUES ('catalog_version', ?)",
                     (CATALOG_VERSION,))
         con.commit()

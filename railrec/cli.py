@@ -193,6 +193,9 @@ def _format_report(rep: dict) -> str:
         lines.append(f"  {name}: {json.dumps(rep[name])}")
     if not set(rep) - {"file", "duration_s", "sensors"}:
         lines.append(f"  no estimates yet: run `railrec analyze {rep['file']}` first")
+    from railrec.health import report_lines as quality_lines
+
+    lines += quality_lines(rep)
     return "\n".join(lines)
 
 

@@ -64,7 +64,7 @@ class HealthConfig:
     #: ... with a partner (same sleeper, other rail): its residual subtracted, this × level
     spike_pair_shape: float = 0.25
     #: more flagged samples than this fraction: the sensor is excluded, not repaired
-    spike_max_fraction: float = 0.02
+    spike_max_fraction: float = 0.08
     #: hum: a line with at least this share of the signal power ...
     hum_share: float = 0.003
     #: ... and this many times the power of the spectrum beside it
@@ -120,9 +120,9 @@ class SensorHealth:
         return {"use": self.use, "reasons": list(self.reasons), "evidence": dict(self.evidence)}
 
 
-def _round(v: float) -> float:
+def _round(v: float) -> float | None:
     v = float(v)
-    return float(f"{v:.4g}") if math.isfinite(v) else v
+    return float(f"{v:.4g}") if math.isfinite(v) else None
 
 
 @dataclass
@@ -218,22 +218,37 @@ def compose_quality(health: Health | None, kinds: Iterable[str], reasons: Iterab
     return {"verdict": v, "reasons": all_reasons, "sensors": sensors}
 
 
-def mark_disagreement(summaries: Mapping[str, Mapping[str, Any]], key: str = "axle_count"
-                      ) -> list[str]:
-    """Names of the summaries that report ``key`` when they do not all agree (generic: no
-    analyzer names). Their ``quality`` gets ``analyzers_disagree`` (verdict at least
-    ``uncertain``); returns the names marked."""
+def mark_disagreement(summaries: Mapping[str, Any], key: str = "axle_count",
+                      mark: Iterable[str] | None = None) -> list[str]:
+    """When the summaries that report ``key`` do not all agree (generic: no analyzer names),
+    the ``quality`` of each of them (of those in ``mark``, default all) gets
+    ``analyzers_disagree`` and a verdict of at least ``uncertain``; returns the names marked."""
     vals = {n: s.get(key) for n, s in summaries.items()
             if isinstance(s, Mapping) and isinstance(s.get(key), (int, float))
             and not isinstance(s.get(key), bool)}
     if len(set(vals.values())) < 2:
         return []
-    for n in vals:
+    names = [n for n in vals if mark is None or n in set(mark)]
+    for n in names:
         q = summaries[n].get("quality")
         if isinstance(q, dict):
             q["reasons"] = _ordered([*q.get("reasons", []), "analyzers_disagree"])
             q["verdict"] = worst([q.get("verdict", "ok"), "uncertain"])
-    return sorted(vals)
+    return sorted(names)
+
+
+#: an axle peak closer than this many noise sigmas to its detection threshold is marginal
+MARGIN_SIGMA = 3.0
+
+
+def few_sensors(passage: "Passage", kinds: Iterable[str], positions_m: Iterable[float]) -> bool:
+    """True if an analyzer ran on fewer sensors of ``kinds`` than the station has (some were
+    excluded), or on one sleeper position only (``positions_m``: the positions it used)."""
+    ks = set(kinds)
+    have = sum(1 for s in passage.signals if s.sensor.kind in ks)
+    layout = sum(1 for s in passage.station.sensors if s.kind in ks)
+    n_pos = len({round(float(x), 3) for x in positions_m})
+    return have < layout or n_pos <= 1
 
 
 def report_lines(report: Mapping[str, Any]) -> list[str]:
@@ -490,8 +505,14 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                     diff = resid[r] - k * resid[q]
                     t2 = cfg.spike_k * math.hypot(sigma[r], k * sigma[q]) \
                         + cfg.spike_pair_shape * level[r]
-                    out_r = cand[r] & (np.abs(diff) > t2) & \
-                        (np.abs(resid[r]) > 2.0 * k * np.abs(resid[q]))
+                    # (the partner's largest residual within +-3 samples: a timing skew
+                    # between the two shifts the sharp parts of a fast train)
+                    rq = np.abs(resid[q])
+                    near = rq.copy()
+                    for d in (1, 2, 3):
+                        np.maximum(near[d:], rq[:-d], out=near[d:])
+                        np.maximum(near[:-d], rq[d:], out=near[:-d])
+                    out_r = cand[r] & (np.abs(diff) > t2) & (np.abs(resid[r]) > 2.0 * k * near)
                 if not out_r.any():
                     continue
                 bad = np.zeros(n, bool)
@@ -537,7 +558,12 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             if coh < cfg.hum_coherence:
                 hit[r, li] = False
         for r in np.flatnonzero(hit.any(axis=1) & alive):
-            fl = lines[hit[r]]
+            # remove every harmonic of the mains frequency whose lines were found (a line
+            # the train's own spectrum hides is still there)
+            fams = [f for f in cfg.hum_freqs_hz
+                    if any(abs(x / f - round(x / f)) < 1e-9 for x in lines[hit[r]])]
+            fl = np.array([x for x in lines if any(abs(x / f - round(x / f)) < 1e-9
+                                                    for f in fams)])
             writable()
             t = np.arange(n) / fs
             ph = 2 * np.pi * np.outer(t, fl)
@@ -545,7 +571,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             coef, *_ = np.linalg.lstsq(A, X[r], rcond=None)
             hum = A[:, :-1] @ coef[:-1]
             p_hum = float(np.mean(hum * hum))
-            H[r].add("hum", "repaired", hum_hz=float(fl[np.argmax(share[r][hit[r]])]),
+            H[r].add("hum", "repaired", hum_hz=float(lines[hit[r]][np.argmax(share[r][hit[r]])]),
                      hum_share=p_hum / P[r] if P[r] > 0 else float("inf"),
                      hum_lines=int(len(fl)))
             X[r] = X[r] - hum
