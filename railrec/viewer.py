@@ -537,6 +537,7 @@ class _Exporter:
         self._fda(p, root, layout, truth)
         self._tda(p, root, layout, truth)
         self._wim(p, root, layout, truth)
+        self._health_log(p, root)
         self._report(p, root, title)
         self.flush_log(root)
         return layout
@@ -749,6 +750,15 @@ class _Exporter:
             if truth.get("speed_mps") is not None:
                 msg += f"; truth {float(truth['speed_mps']):.3f} m/s"
             self.log_line(root, msg)
+
+    def _health_log(self, p: Passage, root: str) -> None:
+        """The signal-health decisions and quality verdicts (docs/health.md) in the log."""
+        from railrec.health import report_lines
+
+        rep = {n: e.get("summary") for n, e in p.estimates.items() if isinstance(e, Mapping)}
+        for line in report_lines(rep):
+            ok = line.split("quality: ", 1)[-1].startswith("ok")
+            self.log_line(root, line.strip(), level="INFO" if ok else "WARN")
 
     def log_line(self, root: str, msg: str, level: str = "INFO", t: float = 0.0) -> None:
         self._log.append((t, msg, level))

@@ -98,11 +98,14 @@ def test_big_gap_excludes_and_two_sleeper_skew_is_ambiguous():
 
 
 # ------------------------------------------------------------------ healthy passages stay ok
-HEALTHY = [dict(layout=lay, speed_mps=v, kind=k)
-           for lay in ("L1", "L3", "L7", "L13") for v in (5.0, 80.0)
-           for k in ("load_cell", "strain_gauge", "fbg")] + \
-          [dict(layout="L7", speed_mps=25.0, train="chapter4", fs=2500.0),
+HEALTHY = [dict(layout="L1", speed_mps=5.0, kind="load_cell"),
+           dict(layout="L3", speed_mps=80.0, kind="strain_gauge"),
+           dict(layout="L7", speed_mps=80.0, kind="fbg"),
+           dict(layout="L13", speed_mps=5.0, kind="fbg"),
+           dict(layout="L13", speed_mps=80.0, kind="load_cell"),
+           dict(layout="L7", speed_mps=25.0, train="chapter4", fs=2500.0),
            dict(layout="L3", speed_mps=15.0, acceleration_mps2=-0.8)]
+# (the bench runs the full grid: bench/bench_health.py, >= 500 healthy passages)
 
 
 @pytest.mark.parametrize("kw", HEALTHY, ids=lambda kw: "-".join(str(v) for v in kw.values()))
