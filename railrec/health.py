@@ -18,6 +18,7 @@ Nothing here knows an analyzer by name.
 from __future__ import annotations
 
 import math
+import statistics
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Iterable, Mapping
 
@@ -337,9 +338,16 @@ def _hum_basis(n: int, fs: float, cfg: HealthConfig) -> tuple:
     ph = 2 * np.pi * np.outer(t, F)
     B = np.concatenate([np.cos(ph) * w[:, None], np.sin(ph) * w[:, None]], axis=1)
     scale = 2.0 / w.sum()
+    nl, nf = len(lines), len(freqs)
+    # the lines' columns (cos, sin) for every passage; the reference columns per line (4 cos,
+    # 4 sin) only for the rare candidate lines
+    BL = np.ascontiguousarray(np.concatenate([B[:, :nl], B[:, nf:nf + nl]], axis=1))
+    refs = [np.ascontiguousarray(np.concatenate(
+        [B[:, nl + 4 * i: nl + 4 * i + 4], B[:, nf + nl + 4 * i: nf + nl + 4 * i + 4]], axis=1))
+        for i in range(nl)]
     if len(_BASIS_CACHE) > 64:
         _BASIS_CACHE.clear()
-    hit = _BASIS_CACHE[key] = (np.asarray(lines), B, scale)
+    hit = _BASIS_CACHE[key] = (np.asarray(lines), BL, BL.sum(axis=0), refs, scale)
     return hit
 
 
@@ -366,10 +374,7 @@ def _lag_xcorr(a: np.ndarray, b: np.ndarray, L: int) -> tuple[float, float]:
     if n <= 2 * L + 4:
         return 0.0, 0.0
     core = a[L:n - L]
-    from numpy.lib.stride_tricks import sliding_window_view
-
-    W = sliding_window_view(b, n - 2 * L)          # rows: b shifted by 0..2L
-    c = W @ core                                   # c[j]: lag = L - j
+    c = np.correlate(b, core, mode="valid")       # c[j] = sum b[j + i] core[i]: lag L - j
     c = c[::-1]                                    # index k -> lag k - L
     k = int(np.argmax(c))
     norm = math.sqrt(float(core @ core) * float(b[L:n - L] @ b[L:n - L])) or 1.0
@@ -459,7 +464,8 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             H[r].add("dead", "excluded", range=0.0)
             alive[r] = False
     # ---------------------------------------------------------------- clipping
-    for r in np.flatnonzero(alive):
+    n_at = np.maximum((X == mx[:, None]).sum(axis=1), (X == mn[:, None]).sum(axis=1))
+    for r in np.flatnonzero(alive & (n_at >= cfg.clip_run)):
         for ext, sign in ((mx[r], 1.0), (mn[r], -1.0)):
             base = 0.5 * (b0[r] + b1[r])
             if abs(ext - base) < 0.25 * rng[r]:
@@ -536,23 +542,24 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                 mx, mn = X.max(axis=1), X.min(axis=1)
                 rng = mx - mn
     # ---------------------------------------------------------------- hum
-    lines, B, scale = _hum_basis(n, fs, cfg)
+    lines, BL, colsum, refs, scale = _hum_basis(n, fs, cfg)
     if len(lines):
-        Xc = X - X.mean(axis=1, keepdims=True)
-        P = np.mean(Xc * Xc, axis=1)
-        C = Xc @ B
-        nf = B.shape[1] // 2
-        amp2 = (C[:, :nf] ** 2 + C[:, nf:] ** 2) * scale * scale   # amplitude^2
+        mean = X.mean(axis=1)
+        P = np.einsum("ij,ij->i", X, X) / n - mean * mean
+        C = X @ BL - mean[:, None] * colsum[None, :]
         L = len(lines)
-        line_p = amp2[:, :L] / 2
-        ref_p = np.median(amp2[:, L:].reshape(m, L, 4), axis=2) / 2
+        line_p = (C[:, :L] ** 2 + C[:, L:] ** 2) * (scale * scale / 2)   # amplitude^2 / 2
         with np.errstate(divide="ignore", invalid="ignore"):
             share = line_p / np.where(P > 0, P, np.inf)[:, None]
-            contrast = line_p / np.maximum(ref_p, 1e-300)
         # white noise puts 3 sigma^2 / n into a line's power (Hann): a line must stand
         # ``hum_noise`` times above that
         floor = cfg.hum_noise * 3.0 * sigma ** 2 / n
-        hit = (share > cfg.hum_share) & (contrast > cfg.hum_contrast) & (line_p > floor[:, None])
+        hit = (share > cfg.hum_share) & (line_p > floor[:, None])
+        for r, li in zip(*np.nonzero(hit)):  # ... and above the spectrum beside it
+            cr = (X[r] - mean[r]) @ refs[li]
+            ref_p = float(np.median(cr[:4] ** 2 + cr[4:] ** 2)) * (scale * scale / 2)
+            if line_p[r, li] <= cfg.hum_contrast * max(ref_p, 1e-300):
+                hit[r, li] = False
         for r, li in zip(*np.nonzero(hit)):
             coh = _phase_coherence(X[r], fs, float(lines[li]))
             if coh < cfg.hum_coherence:
@@ -585,9 +592,10 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     # ---------------------------------------------------------------- drift
     drift = (b1 - b0) / np.where(rng > 0, rng, 1.0)
     sig_d = 1.2533 * sigma * math.sqrt(2.0 / e) / np.where(rng > 0, rng, 1.0)
+    dl = drift.tolist()
     for r in np.flatnonzero(alive):
-        others = [drift[j] for j in range(m) if j != r and alive[j]]
-        excess = drift[r] - (float(np.median(others)) if others else 0.0)
+        others = [dl[j] for j in range(m) if j != r and alive[j]]
+        excess = dl[r] - (statistics.median(others) if others else 0.0)
         if abs(excess) > max(cfg.drift_ratio, cfg.k_sigma * sig_d[r]):
             tc0, tc1 = (e - 1) / 2, n - 1 - (e - 1) / 2
             ramp = b0[r] + (b1[r] - b0[r]) * (np.arange(n) - tc0) / (tc1 - tc0)
@@ -606,16 +614,17 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     # relative standard error of an rms estimate from the noise projected on the signal
     sig_act = sigma / np.maximum(act, 1e-300) / math.sqrt(n)
     if m > 1:
+        al, sl, sal = act.tolist(), sigma.tolist(), sig_act.tolist()
         for r in np.flatnonzero(alive):
-            others = [act[j] for j in range(m) if j != r and alive[j]]
+            others = [al[j] for j in range(m) if j != r and alive[j]]
             if not others:
                 continue
-            ref = float(np.median(others))
-            ratio = act[r] / ref if ref > 0 else 1.0
+            ref = statistics.median(others)
+            ratio = al[r] / ref if ref > 0 else 1.0
             # lifeless: far below the others, or no more than its own smoothed noise while
             # the others carry a signal well above theirs
-            noise_only = act[r] < 2.0 * sigma[r] / math.sqrt(w) and \
-                ref > 5.0 * float(np.median([sigma[j] for j in range(m) if j != r and alive[j]])) \
+            noise_only = al[r] < 2.0 * sl[r] / math.sqrt(w) and \
+                ref > 5.0 * statistics.median([sl[j] for j in range(m) if j != r and alive[j]]) \
                 / math.sqrt(w)
             if ratio < cfg.dead_ratio or noise_only:
                 H[r].add("dead", "excluded", activity_ratio=ratio)
@@ -627,9 +636,12 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                 pool = same if len(same) >= 2 else [j for j in range(m) if j != r and alive[j]]
                 if len(pool) < 2:
                     continue
-                ref = float(np.median(act[pool]))
-                ratio = act[r] / ref
-                sig_r = math.hypot(sig_act[r], float(np.median(sig_act[pool])))
+                ref = statistics.median([al[j] for j in pool])
+                ratio = al[r] / ref if ref > 0 else 1.0
+                sig_r = math.hypot(sal[r], statistics.median([sal[j] for j in pool]))
+                if len(pool) >= 3:  # the scatter of the neighbours themselves (physics, noise)
+                    dev = [abs(al[j] / ref - 1.0) for j in pool]
+                    sig_r = max(sig_r, 1.4826 * statistics.median(dev))
                 x = abs(ratio - 1.0) / max(cfg.gain_ratio, cfg.gain_k * sig_r)
                 if x > worst_x:
                     worst_r, worst_x, worst_ev = r, x, dict(gain_ratio=ratio, gain_sigma=sig_r)

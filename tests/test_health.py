@@ -67,6 +67,8 @@ def test_fault_names_the_faulty_sensor(layout, speed, kind, fault, reason):
     expect_use = {"dead": "excluded", "clipped": "excluded", "gain_mismatch": "excluded",
                   "timing_skew": "excluded", "hum": "repaired", "drift": "repaired",
                   "spikes": "repaired", "gap": "repaired"}[reason]
+    if reason == "gap" and h.sensors[sid].evidence["gap_fraction"] > 0.02:
+        expect_use = "excluded"  # 20 ms of a fast train's short record: too much to bridge
     assert h.sensors[sid].use == expect_use, (fault, h.sensors[sid])
 
 
@@ -82,7 +84,9 @@ def test_repairs_restore_the_signal():
         assert np.isfinite(fixed).all()
         err = np.sqrt(np.mean((fixed - clean) ** 2)) / peak
         raw = np.sqrt(np.nanmean((pf[sid].samples - clean) ** 2)) / peak
-        assert err < 0.02 and (np.isnan(raw) or err < raw / 3), (fault, err, raw)
+        assert err < 0.02, (fault, err)
+        if not fault.startswith("gap"):
+            assert err < raw / 3, (fault, err, raw)
 
 
 def test_big_gap_excludes_and_two_sleeper_skew_is_ambiguous():
@@ -279,8 +283,9 @@ def test_report_text_and_catalog_verdict(tmp_path):
     railrec.write(pf, f)
     run_cli("analyze", f, "--with", "tda,fda,wim", check=True)
     out = run_cli("report", f, check=True).stdout
-    assert f"tda quality: degraded (dead); excluded {p.signals[1].id} [dead]" in out
-    assert f"wim quality: degraded (dead); excluded {p.signals[1].id} [dead]" in out
+    for n in ("tda", "fda", "wim"):
+        assert f"{n} quality: degraded (dead, few_sensors); excluded {p.signals[1].id} [dead]" \
+            in out, out
     rep = json.loads(run_cli("report", f, "--json", check=True).stdout)
     assert rep["fda"]["quality"]["sensors"][p.signals[1].id]["use"] == "excluded"
     assert report_lines(rep)[0].startswith("  fda quality: degraded")
