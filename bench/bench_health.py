@@ -43,6 +43,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--faults", action="store_true")
     ap.add_argument("--seeds", type=int, default=4)
+    ap.add_argument("--pipeline", type=int, default=0, metavar="N",
+                    help="also run tda,fda,wim on N healthy noisy passages and count verdicts")
     args = ap.parse_args()
 
     from railrec.health import assess
@@ -101,6 +103,34 @@ def main() -> None:
         tf.append(time.perf_counter() - t)
     print(f"cost with a hum and a spiky sensor (detect + repair): median "
           f"{1e3 * statistics.median(tf):.3f} ms wall; {_load()}")
+
+    if args.pipeline:
+        from collections import Counter
+
+        from railrec.analysis import Pipeline
+
+        pipe = Pipeline(["tda", "fda", "wim"])
+        verdicts, worse = Counter(), []
+        k = 0
+        while k < args.pipeline:
+            for c, p0 in bases:
+                if k >= args.pipeline:
+                    break
+                p = add_noise(p0, (20.0, 8.0)[k % 2], 5000 + k)
+                k += 1
+                errors: dict = {}
+                pipe.run_passage(p, errors=errors)
+                for n in ("tda", "fda", "wim"):
+                    q = p.estimates.get(n, {}).get("summary", {}).get("quality")
+                    v = q["verdict"] if q else f"error: {errors.get(n, '?')[:60]}"
+                    verdicts[(n, v)] += 1
+                    if v != "ok" and len(worse) < 12:
+                        worse.append((c, n, v, q and q["reasons"]))
+        print(f"pipeline verdicts on {k} healthy noisy passages (20/8 dB alternating): "
+              + ", ".join(f"{n} {v}: {c}" for (n, v), c in sorted(verdicts.items())))
+        for w in worse:
+            print("  not ok:", w)
+        print(f"  {_load()}")
 
     if not args.faults:
         return
