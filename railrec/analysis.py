@@ -503,10 +503,14 @@ class Pipeline:
             except RailrecError as err:
                 errors[n] = str(err)
         if results:  # analyzers that report an axle count and disagree: uncertain
-            from railrec.health import mark_disagreement
+            from railrec.health import inherit_uncertainty, mark_disagreement
 
             mark_disagreement({k: e.get("summary") for k, e in passage.estimates.items()},
                               mark=list(results))
+            for n in [k for k in self.order if k in results]:  # WIM on an uncertain count
+                inherit_uncertainty(passage.estimates[n].get("summary"),
+                                    [passage.estimates.get(r, {}).get("summary")
+                                     for r in self.analyzers[n].requires])
         return results
 
     def _run_one(self, passage: Passage, n: str, raw_digest: str) -> AnalyzerResult:

@@ -41,7 +41,8 @@ USES = ("used", "repaired", "excluded")
 #: (failed > uncertain > degraded > ok).
 VERDICT_RULES: tuple[tuple[str, str], ...] = (
     ("failed", "the analyzer imposes it (verdict 'failed': no speed, no estimate)"),
-    ("uncertain", "reason marginal_peak or analyzers_disagree (the axle count is not certain)"),
+    ("uncertain", "reason marginal_peak or analyzers_disagree (the axle count is not certain), "
+                  "also inherited from a required analyzer (WIM on FDA's count)"),
     ("degraded", "a sensor of the analyzer's kinds repaired or excluded, or kept with a reason; "
                  "or reason few_sensors, speed_varies, stopped, not_weighable"),
     ("ok", "none of the above"),
@@ -236,6 +237,22 @@ def mark_disagreement(summaries: Mapping[str, Any], key: str = "axle_count",
             q["reasons"] = _ordered([*q.get("reasons", []), "analyzers_disagree"])
             q["verdict"] = worst([q.get("verdict", "ok"), "uncertain"])
     return sorted(names)
+
+
+def inherit_uncertainty(summary: Any, upstream: Iterable[Any]) -> bool:
+    """An analyzer built on an uncertain axle count is uncertain too: the ``marginal_peak`` /
+    ``analyzers_disagree`` reasons of the summaries it required (``upstream``) are added to
+    its ``quality`` (verdict at least ``uncertain``). True if anything was added."""
+    q = summary.get("quality") if isinstance(summary, dict) else None
+    if not isinstance(q, dict):
+        return False
+    got = [r for u in upstream if isinstance(u, Mapping) and isinstance(u.get("quality"), Mapping)
+           for r in u["quality"].get("reasons", []) if r in _UNCERTAIN]
+    if not got:
+        return False
+    q["reasons"] = _ordered([*q.get("reasons", []), *got])
+    q["verdict"] = worst([q.get("verdict", "ok"), "uncertain"])
+    return True
 
 
 #: an axle peak closer than this many noise sigmas to its detection threshold is marginal
@@ -725,5 +742,6 @@ def passage_health(passage: "Passage", config: HealthConfig | None = None) -> He
 
 
 __all__ = ["DEFAULT", "Health", "HealthConfig", "REASONS", "SensorHealth", "VERDICTS",
-           "VERDICT_RULES", "assess", "compose_quality", "mark_disagreement", "passage_health",
+           "VERDICT_RULES", "assess", "compose_quality", "inherit_uncertainty",
+           "mark_disagreement", "passage_health",
            "report_lines", "verdict_of", "worst"]

@@ -134,7 +134,9 @@ def test_third_party_plugin_runs_and_replaces(with_plugin, synthetic, tmp_path):
 
     q = railrec.read(p)
     assert q.provenance["peak"]["config"] == {"gain": 4.0}
-    assert report(p)["peak"] == {"max_kN": q.estimates["peak"]["summary"]["max_kN"]}
+    assert report(p)["peak"] == {"max_kN": q.estimates["peak"]["summary"]["max_kN"],
+                                 "quality": q.estimates["peak"]["summary"]["quality"]}
+    assert report(p)["peak"]["quality"]["verdict"] == "ok"  # signal health (docs/health.md)
 
 
 def test_plugin_config_validation(with_plugin):
@@ -209,4 +211,4 @@ def test_partial_failure_keeps_successful_estimates(synthetic, tmp_path, monkeyp
     assert out.status == "failed" and out.ran == ["fine"]
     assert "broken: " in out.error and "boom" in out.error and "needs: skipped" in out.error
     q = railrec.read(p)
-    assert set(q.estimates) == {"fine"} and q.estimates["fine"]["summary"] == {"n": 4}
+    assert set(q.estimates) == {"fine"} and q.estimates["fine"]["summary"]["n"] == 4

@@ -180,6 +180,14 @@ def test_disagreement_marks_axle_counts():
     assert s["c"]["quality"]["verdict"] == "ok"
     assert mark_disagreement({"a": {"axle_count": 4}, "b": {"axle_count": 4}}) == []
     assert verdict_of(s) == "uncertain"
+    from railrec.health import inherit_uncertainty
+
+    w = {"quality": {"verdict": "degraded", "reasons": ["dead"], "sensors": {}}}
+    assert inherit_uncertainty(w, [s["a"], None]) and w["quality"]["verdict"] == "uncertain"
+    assert w["quality"]["reasons"] == ["dead", "analyzers_disagree"]
+    ok = {"quality": {"verdict": "ok", "reasons": [], "sensors": {}}}
+    assert not inherit_uncertainty(ok, [{"quality": qb | {"reasons": ["dead"]}}])
+    assert ok["quality"]["verdict"] == "ok"
 
 
 # ------------------------------------------------------------------ pipeline and analyzers
