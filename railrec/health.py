@@ -320,18 +320,23 @@ def _interp_fill(x: np.ndarray, bad: np.ndarray) -> np.ndarray:
 def _noise_sigma(X: np.ndarray) -> np.ndarray:
     """Per-row white-noise sigma from the median absolute first difference (robust: the
     signal's smooth parts hardly move the median)."""
-    d = np.abs(np.diff(X, axis=1))
-    return np.median(d, axis=1) / (0.6745 * math.sqrt(2.0))
+    d = np.diff(X, axis=1)
+    np.abs(d, out=d)
+    k = d.shape[1] // 2                      # (the upper median: one partition, no mean)
+    return np.partition(d, k, axis=1)[:, k] / (0.6745 * math.sqrt(2.0))
 
 
-def _smooth(X: np.ndarray, w: int) -> np.ndarray:
-    """Boxcar moving mean of ``w`` samples along rows (valid part)."""
+def _smooth(X: np.ndarray, w: int, c: np.ndarray | None = None) -> np.ndarray:
+    """Boxcar moving mean of ``w`` samples along rows (valid part); ``c``: the rows' cumsum
+    if already computed."""
     if w <= 1:
         return X
-    c = np.cumsum(X, axis=1)
+    if c is None:
+        c = np.cumsum(X, axis=1)
     out = c[:, w - 1:].copy()
     out[:, 1:] -= c[:, :-w]
-    return out / w
+    out *= 1.0 / w
+    return out
 
 
 _BASIS_CACHE: dict[tuple, tuple] = {}
@@ -508,19 +513,25 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                      and abs(pos[j] - pos[r]) < 1e-3), None) for r in range(m)]
     if n > 8:
         a, c, b = X[:, :-6], X[:, 3:-3], X[:, 6:]
-        med = np.maximum(np.minimum(a, c), np.minimum(np.maximum(a, c), b))
+        lo, hi = np.minimum(a, c), np.maximum(a, c)
+        np.minimum(hi, b, out=hi)
+        med = np.maximum(lo, hi, out=lo)                   # median of the three
         resid = c - med                                    # 0 where x is locally monotone
         base = (0.5 * (b0 + b1))[:, None]
-        level = np.abs(med - base)
-        thr = cfg.spike_k * sigma[:, None] + cfg.spike_shape * level
-        cand = np.abs(resid) > cfg.spike_k * sigma[:, None] + cfg.spike_pair_shape * level
+        level = med - base
+        np.abs(level, out=level)
+        ksig = cfg.spike_k * sigma[:, None]
+        t = level * cfg.spike_pair_shape
+        t += ksig
+        cand = np.abs(resid) > t
         if cand.any():
             scale = np.sqrt(np.mean((X - base) ** 2, axis=1))
             scale = np.where(scale > 0, scale, 1.0)
             for r in np.flatnonzero(cand.any(axis=1) & alive):
                 q = partner[r]
                 if q is None or not alive[q]:
-                    out_r = np.abs(resid[r]) > thr[r]       # no partner: the signal's own shape
+                    # no partner: the signal's own shape
+                    out_r = np.abs(resid[r]) > ksig[r] + cfg.spike_shape * level[r]
                 else:
                     # the same sleeper on the other rail sees the same waveform: a spike is
                     # what this sensor has and its partner has not
@@ -626,7 +637,9 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         b0c = np.median(X[:, :e], axis=1)
         b1c = np.median(X[:, -e:], axis=1)
         base = (0.5 * (b0c + b1c))[:, None]
-    S = _smooth(X - base, w)
+    D = X - base
+    csum = np.cumsum(D, axis=1)
+    S = _smooth(D, w, csum)
     act = np.sqrt(np.mean(S * S, axis=1))
     # relative standard error of an rms estimate from the noise projected on the signal
     sig_act = sigma / np.maximum(act, 1e-300) / math.sqrt(n)
@@ -678,7 +691,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         ds2 = np.mean(dS * dS, axis=1) - 2.0 * (sigma / w) ** 2
         tau = np.sqrt(np.mean(S * S, axis=1) / np.maximum(ds2, 1e-300))
         w2 = int(min(max(w, 0.5 * float(np.median(tau[alive]))), max(n // 8, 1)))
-        S2 = _smooth(X - base, w2) if w2 > w else S
+        S2 = _smooth(D, w2, csum) if w2 > w else S
     for i, j in pairs:
         a, b = S2[i], S2[j]
         lag, rho = _lag_xcorr(a, b, L)
