@@ -602,6 +602,10 @@ class FDA(Analyzer):
                        if not np.all(np.isfinite(sigs[k].samples[offs[k]: offs[k] + n])))
             raise AnalyzerError(f"fda: signal {bad.sensor.id!r} contains NaN or inf")
         xs = np.array([g.x for g in groups])
+        from railrec.health import few_sensors
+
+        self._quality = ["few_sensors"] if few_sensors(passage, {g.kind for g in groups}, xs) \
+            else []
         X_raw = X
         self._raw = (X_raw, fs, t_off)
         self._time_info = {"method": cfg.refine}
@@ -1340,7 +1344,8 @@ class FDA(Analyzer):
         summary = {"speed_mps": None, "direction": None, "axle_count": 0,
                    "axle_times_s": {sid: [] for sid in ids}, "axle_speeds_mps": [],
                    "axle_spacing_m": [], "vehicles": [], "acceleration_mps2": None}
-        return AnalyzerResult(estimates=est, summary=summary)
+        return AnalyzerResult(estimates=est, summary=summary,
+                              quality=list(getattr(self, "_quality", [])), verdict="failed")
 
     def _result(self, T: np.ndarray, kin: dict[str, Any], groups: list[_Group], curves) -> AnalyzerResult:
         na = T.shape[0]
@@ -1370,4 +1375,9 @@ class FDA(Analyzer):
                    "axle_spacing_m": _nan_list(kin["spacing"]), "vehicles": veh,
                    "acceleration_mps2": kin["accel"]}
         quality, verdict = self._speed_quality(est, summary, curves, na)
+        from railrec.health import worst  # lazy: health is only needed once a passage ran
+
+        quality = list(getattr(self, "_quality", [])) + [q for q in quality
+                                                         if q not in getattr(self, "_quality", [])]
+        verdict = worst([verdict, None if kin["speed"] is not None and na else "failed"])
         return AnalyzerResult(estimates=est, summary=summary, quality=quality, verdict=verdict)

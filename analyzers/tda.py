@@ -276,7 +276,14 @@ class TDA(Analyzer):
         }
         logger.debug("tda: v=%s dir=%s axles=%d coherence=%.3f stack_snr=%.1f",
                      res.speed_mps, res.direction, res.axle_count, res.coherence, res.stack_snr)
+        from railrec.health import MARGIN_SIGMA, few_sensors, worst
+
         quality, verdict = speed_check(inp, res, est, summary)
+        if few_sensors(passage, [inp.kind], inp.positions_m):
+            quality.append("few_sensors")
+        if self.config.count_method == "stack" and res.count_margin_sigma < MARGIN_SIGMA:
+            quality.append("marginal_peak")
+        verdict = worst([verdict, "failed" if res.speed_mps is None else None])
         return AnalyzerResult(estimates=est, summary=summary, quality=quality, verdict=verdict)
 
 

@@ -22,7 +22,8 @@ Tables
     speed_mps, speed_source, direction, axle_count, axle_source,
     vehicle_count, total_mass_t, max_wheel_load_kN, flags (JSON list),
     analyzers (JSON {name: version}), error (why the file is unreadable, else NULL),
-    indexed_ns.
+    indexed_ns, verdict (worst quality verdict over the analyzers: ok, degraded, uncertain,
+    failed; NULL before the health stage).
     Headline values come from the installed analyzers' ``catalog_columns`` and
     ``catalog_values`` (railrec.analysis.CatalogColumn): per column the analyzer with the
     highest priority that has a value; ``speed_source``/``axle_source`` name it. A column
@@ -83,7 +84,8 @@ CREATE TABLE IF NOT EXISTS passages (
     flags TEXT,
     analyzers TEXT,
     error TEXT,
-    indexed_ns INTEGER
+    indexed_ns INTEGER,
+    verdict TEXT
 );
 CREATE INDEX IF NOT EXISTS passages_start ON passages (start_time_ns);
 CREATE INDEX IF NOT EXISTS passages_station ON passages (station);
@@ -106,7 +108,7 @@ PASSAGE_COLUMNS: tuple[str, ...] = (
     "path", "size", "mtime_ns", "station", "source", "start_time", "start_time_ns",
     "duration_s", "sensors", "n_sensors", "speed_mps", "speed_source", "direction",
     "axle_count", "axle_source", "vehicle_count", "total_mass_t", "max_wheel_load_kN",
-    "flags", "analyzers", "error", "indexed_ns")
+    "flags", "analyzers", "error", "indexed_ns", "verdict")
 
 #: Old vs new value of one estimate per passage (parameters :analyzer, :key, :old, :new).
 COMPARE_SQL = """
@@ -280,6 +282,7 @@ def passage_row(passage: Any, path: str, size: int, mtime_ns: int) -> dict[str, 
         "duration_s": _num(duration), "sensors": json.dumps(sensors), "n_sensors": len(sensors),
         "flags": json.dumps(_flags(passage)), "analyzers": json.dumps(versions, sort_keys=True),
         "error": None, "indexed_ns": time.time_ns(),
+        "verdict": _verdict(passage),
     }
     for col in PASSAGE_COLUMNS:
         row.setdefault(col, None)
@@ -290,6 +293,14 @@ def passage_row(passage: Any, path: str, size: int, mtime_ns: int) -> dict[str, 
             if spec.source_column:
                 row[spec.source_column] = src if row[col] is not None else None
     return {c: row[c] for c in (*PASSAGE_COLUMNS, *(k for k in row if k not in PASSAGE_COLUMNS))}
+
+
+def _verdict(passage: Any) -> str | None:
+    """Worst quality verdict over the passage's analyzers (SPEC "Signal quality")."""
+    from railrec.health import verdict_of
+
+    return verdict_of({n: e.get("summary") for n, e in passage.estimates.items()
+                       if isinstance(e, Mapping)})
 
 
 def estimate_rows(passage: Any, path: str) -> list[tuple[Any, ...]]:
@@ -374,6 +385,8 @@ def connect(catalog: str | Path, *, readonly: bool = False) -> sqlite3.Connectio
             con.execute(f'ALTER TABLE passages ADD COLUMN "{col}" {plugin_columns()[col]}')
         if added and have:  # rows indexed before lack them: stale, the next build of their
             con.execute("UPDATE passages SET mtime_ns = -1")  # files reads them again
+        if "verdict" not in {r[1] for r in con.execute("PRAGMA table_info(passages)")}:
+            con.execute("ALTER TABLE passages ADD COLUMN verdict TEXT")  # catalogs before it
         con.execute("INSERT OR REPLACE INTO meta VALUES ('catalog_version', ?)",
                     (CATALOG_VERSION,))
         con.commit()

@@ -168,7 +168,9 @@ def _printable_lines(text: str) -> str:
 def _format_report(rep: dict) -> str:
     from railrec.report import report_lines
 
-    return "\n".join(report_lines(rep))
+    from railrec.health import report_lines as quality_lines  # lazy: as the report
+
+    return "\n".join(report_lines(rep) + quality_lines(rep))
 
 
 @app.command("analyze")

@@ -48,6 +48,9 @@ def report_schema() -> dict[str, Any]:
     for name, cls in classes().items():
         if cls.report_schema is not None and name not in props:
             props[name] = copy.deepcopy(dict(cls.report_schema))
+    for sec in props.values():  # every analyzer section carries the quality verdict (health)
+        if isinstance(sec, dict) and sec.get("type") == "object":
+            sec.setdefault("properties", {}).setdefault("quality", {"$ref": "#/$defs/quality"})
     return schema
 
 

@@ -648,6 +648,7 @@ class _Exporter:
                 continue
             layout["columns"] += [(v, panel._shares.get(id(v), 2.0)) for v in views]
         layout["results"] = list(panel._results)
+        self._health_log(p, root)
         self._report(p, root, title, panel._late)
         self.flush_log(root)
         return layout
@@ -723,6 +724,15 @@ class _Exporter:
         )
         return ((t_left - 1.1 * pad, t_right + pad / 4), (-(f_top + df / 2) - 0.05 * f_top,
                                                           0.12 * f_top))
+
+    def _health_log(self, p: Passage, root: str) -> None:
+        """The signal-health decisions and quality verdicts (docs/health.md) in the log."""
+        from railrec.health import report_lines
+
+        rep = {n: e.get("summary") for n, e in p.estimates.items() if isinstance(e, Mapping)}
+        for line in report_lines(rep):
+            ok = line.split("quality: ", 1)[-1].startswith("ok")
+            self.log_line(root, line.strip(), level="INFO" if ok else "WARN")
 
     def log_line(self, root: str, msg: str, level: str = "INFO", t: float = 0.0) -> None:
         self._log.append((t, msg, level))

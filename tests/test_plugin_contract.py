@@ -77,6 +77,12 @@ def test_assembled_report_schema_is_the_schema_before_the_split():
     added = set(now["properties"]) - set(before["properties"])
     assert added <= {"impact"}
     now = {**now, "properties": {k: v for k, v in now["properties"].items() if k not in added}}
+    # the signal-health stage (issue #15) added the quality object to every analyzer section
+    for k in ("quality", "quality_reason"):
+        assert now["$defs"].pop(k)
+    for name, sec in now["properties"].items():
+        if name not in ("file", "duration_s", "sensors"):
+            assert sec["properties"].pop("quality") == {"$ref": "#/$defs/quality"}
     assert now == before
 
 
