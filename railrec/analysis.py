@@ -294,7 +294,7 @@ def run_analyzer(analyzer: Analyzer, passage: Passage,
     analyzer's own ``quality`` reasons and ``verdict`` (docs/health.md), and ``result.health``
     holds the decisions for the provenance.
     """
-    from railrec import health as H
+    from railrec import health as H  # lazy: numpy-backed; light commands start without it
 
     h = H.passage_health(passage)
     view = h.apply(passage)
@@ -437,11 +437,11 @@ class Pipeline:
             except RailrecError as err:
                 errors[n] = str(err)
         if results:  # analyzers that report an axle count and disagree: uncertain
-            from railrec.health import inherit_uncertainty, mark_disagreement
+            from railrec.health import inherit_uncertainty, mark_disagreement  # lazy: as above
 
             mark_disagreement({k: e.get("summary") for k, e in passage.estimates.items()},
                               mark=list(results))
-            for n in [k for k in self.order if k in results]:  # WIM on an uncertain count
+            for n in [k for k in self.order if k in results]:  # e.g. the weighing on an uncertain count
                 inherit_uncertainty(passage.estimates[n].get("summary"),
                                     [passage.estimates.get(r, {}).get("summary")
                                      for r in self.analyzers[n].requires])

@@ -42,7 +42,7 @@ USES = ("used", "repaired", "excluded")
 VERDICT_RULES: tuple[tuple[str, str], ...] = (
     ("failed", "the analyzer imposes it (verdict 'failed': no speed, no estimate)"),
     ("uncertain", "reason marginal_peak or analyzers_disagree (the axle count is not certain), "
-                  "also inherited from a required analyzer (WIM on FDA's count)"),
+                  "also inherited from a required analyzer (e.g. the weighing on the axle detector's count)"),
     ("degraded", "a sensor of the analyzer's kinds repaired or excluded, or kept with a reason; "
                  "or reason few_sensors, speed_varies, stopped, not_weighable"),
     ("ok", "none of the above"),
@@ -151,7 +151,7 @@ class Health:
         """
         if not self.repaired and not self.excluded():
             return passage
-        from railrec.passage import Passage, Signal
+        from railrec.passage import Passage, Signal  # lazy: only a faulty passage needs a copy
 
         out: list[Signal] = []
         for s in passage.signals:

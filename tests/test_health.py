@@ -9,7 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from railrec.analysis import AnalyzerResult, Pipeline, _digested, _output_digest, run_analyzer
+from railrec.analysis import AnalyzerResult, Pipeline, _digested, run_analyzer
+from railrec.digest import output_digest as _output_digest
 from railrec.health import (REASONS, VERDICTS, assess, compose_quality, mark_disagreement,
                             passage_health, report_lines, verdict_of)
 from railrec.simulate.faults import apply_faults

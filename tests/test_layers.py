@@ -32,13 +32,14 @@ PACKAGES = {"railrec": ROOT / "railrec", "railrec.analyzers": ROOT / "analyzers"
 CORE = ("railrec", "railrec._version", "railrec.errors", "railrec.log", "railrec.files",
         "railrec.digest", "railrec.options", "railrec.jsonutil", "railrec.schema",
         "railrec.safety", "railrec.station", "railrec.passage", "railrec.mcapio",
-        "railrec.npzpassage", "railrec.repair", "railrec.analysis")
+        "railrec.npzpassage", "railrec.repair", "railrec.analysis", "railrec.health")
 PLUGINS = ("railrec.analyzers", "railrec.simulate")
 APPLICATIONS = ("railrec.cli", "railrec.commands", "railrec.batch", "railrec.catalog",
                 "railrec.campaign", "railrec.campaign_reference", "railrec.viewer",
                 "railrec.stream", "railrec.report", "railrec.demo", "railrec.formats",
                 "railrec.csvimport", "railrec.daskcluster", "railrec.bounds", "railrec._warm",
-                "railrec.paths")
+                "railrec.paths", "railrec._forkserver", "railrec.builtin", "railrec.executor",
+                "railrec.plugins")
 
 #: (importer, imported): a lower layer importing a higher one, with the reason it is allowed
 UPWARD_ALLOWED = {
@@ -72,8 +73,13 @@ PRIVATE_ALLOWED = {
     ("railrec.stream.recorder", "railrec.batch._init_worker"),
     ("railrec.stream.recorder", "railrec.batch._pool_context"),
     ("railrec.stream.recorder", "railrec.batch._worker_process"),
-    ("railrec.commands.campaign", "railrec.campaign._all_names"),
-    ("railrec.commands.campaign", "railrec.campaign._init_worker"),
+    # TODO: the campaign package re-exports the old private names of campaign.py that tests
+    # and bench still import
+    *(("railrec.campaign", f"railrec.campaign.{m}") for m in (
+        "spec._GROUP_KEYS", "spec._NAME", "spec._TOP_KEYS", "spec._floats", "spec._group",
+        "spec._none", "plan._digest", "store._cell_of", "store._f", "execute._backend",
+        "execute._unit_rows", "thesis._ratio_txt", "thesis._signed_txt", "thesis._tally",
+        "timing._task_split", "report._Report", "report._sections")),
     # TODO(merge): viewer (branch contract)
     ("railrec.stream.live", "railrec.viewer._Exporter"),
     ("railrec.stream.live", "railrec.viewer._safe"),
@@ -81,7 +87,7 @@ PRIVATE_ALLOWED = {
     ("railrec.analyzers.fda", "railrec.analyzers.tda_kernels._clip"),
     ("railrec.analyzers.fda_kernels", "railrec.analyzers.tda_kernels._clip"),
     ("railrec.analyzers.fda_kernels", "railrec.simulate._kernel"),
-    ("railrec._warm", "railrec.analyzers.fda_kernels._gn_kernel"),
+    ("railrec.analyzers.fda_warm", "railrec.analyzers.fda_kernels._gn_kernel"),
     ("railrec.analyzers.fda", "railrec.analyzers.fda_kernels._fit_windows"),
     ("railrec.formats.csvfile", "railrec.csvimport._NUMBER"),
     ("railrec.simulate.response", "railrec.simulate.engine._axle_vectors"),

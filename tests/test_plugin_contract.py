@@ -195,6 +195,8 @@ def test_third_party_analyzer_in_report(plugin_env):
     _railrec(env, "analyze", f, "--with", "gauge")
     rep = json.loads(_railrec(env, "report", "--json", f))
     n = plugin_env["n"]
+    quality = rep["gauge"].pop("quality")  # the core adds the verdict to every section
+    assert quality["verdict"] == "ok" and set(quality["sensors"]) == set(rep["sensors"])
     assert rep["gauge"] == {"peak_abs": pytest.approx(plugin_env["peak"]), "n_signals": n}
     # the assembled schema (computed where the plugin is installed) holds its fragment
     code = "import json; from railrec.report import report_schema; print(json.dumps(report_schema()))"
