@@ -420,6 +420,9 @@ PER_POSITION_SPREAD = 0.15
 #: speed change between the first and second half of the axles (outermost positions' delays)
 #: that the kinematics did not see: the count is not trusted (verdict ``uncertain``)
 HALVES_UNTRUSTED_FRACTION = 0.25
+#: per-axle speeds spreading by more than this fraction of their median, unexplained by the
+#: fitted motion: the count is not trusted (verdict ``uncertain``)
+AXLE_SPREAD_UNTRUSTED = 0.20
 
 
 @dataclass
@@ -1183,6 +1186,21 @@ class FDA(Analyzer):
                 est["speed_halves_change"] = change
                 summary["speed_halves_change"] = round(change, 6)
                 return ["speed_varies"], "uncertain"
+            # per-axle speeds spread far more than noise (5 % at 8 dB on L5) while the fitted
+            # motion explains less than half of it: the axles do not fit one motion (an axle
+            # merged or missed at a strongly varying speed)
+            v = np.asarray(est.get("axle_speeds_mps", []), float)
+            v = v[np.isfinite(v)]
+            T_f = getattr(self, "_T_final", None)
+            if len(v) >= 3 and T_f is not None and est.get("speed_mps"):
+                sp = float(np.ptp(v) / np.median(v))
+                tm = _nanmean(T_f, axis=1)
+                dur = float(np.ptp(tm[np.isfinite(tm)])) if np.isfinite(tm).any() else 0.0
+                explained = abs(float(est.get("acceleration_mps2") or 0.0)) * dur / float(est["speed_mps"])
+                if sp > AXLE_SPREAD_UNTRUSTED and explained < 0.5 * sp:
+                    est["axle_speed_spread"] = sp
+                    summary["axle_speed_spread"] = round(sp, 6)
+                    return ["speed_varies"], "uncertain"
             return [], None
         quality = self._profile_outputs(est, summary) if prof is not None else ["speed_varies"]
         verdict = "degraded"

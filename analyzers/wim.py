@@ -241,6 +241,9 @@ class WIM(Analyzer):
         if why is None and summary.get("speed_halves_change"):
             why = (f"the speed changed by {100 * float(summary['speed_halves_change']):.0f} % "
                    "over the passage and fda's axle count is uncertain")
+        if why is None and summary.get("axle_speed_spread"):
+            why = ("fda's per-axle speeds do not fit one motion (spread "
+                   f"{100 * float(summary['axle_speed_spread']):.0f} %): the axle count is uncertain")
         if why is None and summary.get("position_axle_counts"):
             why = ("the axle count is uncertain with this speed profile (fda positions see "
                    f"{summary['position_axle_counts']} axles)")

@@ -159,7 +159,7 @@ def run_case(c: dict, pipeline) -> dict:
 
 def table(rows: list[dict]) -> str:
     out = ["| group | layout | vehicle | passages | TDA wrong (flagged) | FDA wrong (flagged) | "
-           "per-axle speed err max / p99 % | stood axles: err max % | WIM err max % (unflagged) "
+           "per-axle speed err max / p99 % (FDA not uncertain) | stood axles: err max % | WIM err max % (unflagged) "
            "| WIM not_weighable |", "|" + "---|" * 10]
     keys = sorted({(r["group"], r["layout"], r["vehicle"]) for r in rows})
     for g, lay, veh in keys:
@@ -171,8 +171,10 @@ def table(rows: list[dict]) -> str:
             w = [r for r in run if r[f"{a}_count"] != r["n_axles"]]
             fl = [r for r in w if r[f"{a}_verdict"] not in (None, "ok")]
             return f"{len(w)} ({len(fl)})"
-        e = np.array([x for r in run for x in r["speed_err"]], float)
-        es = np.array([x for r in run for x in r["speed_err_stood"]], float)
+        # per-axle speeds: passages with the right count that FDA does not call uncertain
+        sure = [r for r in run if r["fda_verdict"] != "uncertain"]
+        e = np.array([x for r in sure for x in r["speed_err"]], float)
+        es = np.array([x for r in sure for x in r["speed_err_stood"]], float)
         unfl = [r["wim_err"] for r in run if r["wim_flagged"] is False and r["wim_err"] is not None]
         nflag = sum(1 for r in run if r["wim_flagged"])
         out.append(f"| {g} | {lay} | {veh} | {len(run)} | {wrong('tda')} | {wrong('fda')} | "
