@@ -236,7 +236,7 @@ class TDA(Analyzer):
 #: above which TDA says ``speed_varies`` (verdict ``degraded``) and above which its
 #: constant-speed stack is not trusted with the axle count (verdict ``uncertain``)
 SPEED_VARIES_FRACTION = 0.05
-SPEED_UNTRUSTED_FRACTION = 0.25
+SPEED_UNTRUSTED_FRACTION = 0.10
 
 
 def speed_check(inp: TDAInput, res: Any, est: dict[str, Any], summary: dict[str, Any]
