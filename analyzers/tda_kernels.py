@@ -1118,10 +1118,8 @@ def segment_speed(x_a: np.ndarray, x_b: np.ndarray, fs: float, distance_m: float
     if len(other) < L + 2:
         return float("nan")
     # lag k: other[k:k+L] against seg ("valid" correlation, by FFT)
-    import scipy.fft
-
-    nfft = scipy.fft.next_fast_len(len(other) + L)
-    c = scipy.fft.irfft(scipy.fft.rfft(other, nfft) * np.conj(scipy.fft.rfft(seg, nfft)), nfft)
+    nfft = sfft.next_fast_len(len(other) + L)
+    c = sfft.irfft(sfft.rfft(other, nfft) * np.conj(sfft.rfft(seg, nfft)), nfft)
     c = c[:len(other) - L + 1]
     k = int(np.argmax(c))
     if k == 0 or k == len(c) - 1:

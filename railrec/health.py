@@ -659,20 +659,50 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             if ratio < cfg.dead_ratio or noise_only:
                 H[r].add("dead", "excluded", activity_ratio=ratio)
                 alive[r] = False
+        def gain_ratio(r: int) -> tuple[float, float] | None:
+            """(rms ratio to the neighbours, its sigma), None without two neighbours."""
+            same = [j for j in range(m) if j != r and alive[j] and rails[j] == rails[r]]
+            pool = same if len(same) >= 2 else [j for j in range(m) if j != r and alive[j]]
+            if len(pool) < 2:
+                return None
+            ref = statistics.median([al[j] for j in pool])
+            ratio = al[r] / ref if ref > 0 else 1.0
+            sig_r = math.hypot(sal[r], statistics.median([sal[j] for j in pool]))
+            if len(pool) >= 3:  # the scatter of the neighbours themselves (physics, noise)
+                dev = [abs(al[j] / ref - 1.0) for j in pool]
+                sig_r = max(sig_r, 1.4826 * statistics.median(dev))
+            return ratio, sig_r
+
         while True:  # the worst gain outlier first, then the others again without it
             worst_r, worst_x, worst_ev = None, 1.0, {}
             for r in np.flatnonzero(alive):
-                same = [j for j in range(m) if j != r and alive[j] and rails[j] == rails[r]]
-                pool = same if len(same) >= 2 else [j for j in range(m) if j != r and alive[j]]
-                if len(pool) < 2:
+                g = gain_ratio(r)
+                if g is None:
                     continue
-                ref = statistics.median([al[j] for j in pool])
-                ratio = al[r] / ref if ref > 0 else 1.0
-                sig_r = math.hypot(sal[r], statistics.median([sal[j] for j in pool]))
-                if len(pool) >= 3:  # the scatter of the neighbours themselves (physics, noise)
-                    dev = [abs(al[j] / ref - 1.0) for j in pool]
-                    sig_r = max(sig_r, 1.4826 * statistics.median(dev))
+                ratio, sig_r = g
                 x = abs(ratio - 1.0) / max(cfg.gain_ratio, cfg.gain_k * sig_r)
+                # a gain error is one channel's: when the sensor at the same sleeper on the
+                # other rail is off by as much, the train did it (a slower passage over that
+                # sleeper, an axle standing on it), not the amplifier
+                partner = [j for j in range(m) if j != r and alive[j] and rails[j] != rails[r]
+                           and abs(pos[j] - pos[r]) < 1e-3]
+                if x > 1.0 and partner:
+                    p = partner[0]
+                    # the rail-to-rail ratio at this sleeper against the same ratio at the
+                    # other sleepers (the train's motion and a lateral offset cancel in it)
+                    pairs_q = [al[a] / al[b] for a in range(m) for b in range(m)
+                               if a != r and alive[a] and alive[b] and rails[a] == rails[r]
+                               and rails[b] == rails[p] and abs(pos[a] - pos[b]) < 1e-3
+                               and al[b] > 0]
+                    if pairs_q and al[p] > 0:
+                        ref_q = statistics.median(pairs_q)
+                        sig_q = math.hypot(sal[r], sal[p])
+                        if len(pairs_q) >= 3:
+                            sig_q = max(sig_q, 1.4826 * statistics.median(
+                                [abs(q / ref_q - 1.0) for q in pairs_q]))
+                        if abs(al[r] / al[p] / ref_q - 1.0) <= \
+                                max(cfg.gain_ratio, cfg.gain_k * sig_q):
+                            x = 0.0
                 if x > worst_x:
                     worst_r, worst_x, worst_ev = r, x, dict(gain_ratio=ratio, gain_sigma=sig_r)
             if worst_r is None:
