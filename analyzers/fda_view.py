@@ -23,18 +23,7 @@ import numpy as np
 from railrec.log import logger
 
 
-def _arr(v: Any) -> np.ndarray:
-    return np.asarray(v, dtype=float).ravel()
-
-
-def _finite(v: Any) -> float | None:
-    if v is None:
-        return None
-    try:
-        a = np.asarray(v, dtype=float).ravel()
-    except (TypeError, ValueError):
-        return None
-    return float(a[0]) if a.size and np.isfinite(a[0]) else None
+from railrec.analyzers._view_util import arr as _arr, finite as _finite
 
 
 def axle_times(fda: Mapping[str, Any], sensor_id: str) -> np.ndarray | None:

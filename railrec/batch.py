@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Literal, Mapping, Sequence
 
+from railrec.executor import pid_alive
 from railrec.errors import RailrecError
 from railrec.log import logger
 
@@ -112,18 +113,6 @@ def discover(root: str | Path) -> list[str]:
     return list(iter_passage_files(root))
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    except OverflowError:
-        return False
-    return True
-
-
 def _lock_free(path: str) -> bool:
     """True if nobody holds the ``flock`` of ``path`` right now (False if held or unreadable)."""
     try:
@@ -168,7 +157,7 @@ def stale_temp_files(root: str | Path, now: float | None = None) -> list[str]:
                 else (None, None)
             if age > TMP_MAX_AGE_S:
                 out.append(full)
-            elif pid is not None and not _pid_alive(pid) and target is not None:
+            elif pid is not None and not pid_alive(pid) and target is not None:
                 tpath = os.path.join(d, target)
                 if not os.path.exists(tpath) or _lock_free(tpath):
                     out.append(full)

@@ -54,6 +54,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+from railrec.digest import config_digest  # one definition (railrec.digest); catalog.config_digest stays importable
 from railrec.errors import RailrecError
 from railrec.files import keep_identity_of, rewrite_target
 from railrec.log import logger
@@ -203,17 +204,6 @@ def _scalars(summary: Mapping[str, Any]) -> dict[str, float]:
     if mw is not None:
         out["max_wheel_load_kN"] = mw
     return out
-
-
-def config_digest(config: Any) -> str:
-    """Short digest of an analyzer configuration (JSON, sorted keys)."""
-    if isinstance(config, str):
-        try:
-            config = json.loads(config)
-        except json.JSONDecodeError:
-            pass
-    text = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 #: SQLite types a plugin column may have

@@ -69,7 +69,8 @@ def pool_context(preload: Sequence[str] | None = None, start: str = "forkserver"
     return ctx
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """True if a process with this pid exists (also when it is not ours to signal)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -84,7 +85,7 @@ def _pid_alive(pid: int) -> bool:
 def _watch(parent_pid: int, ppid: int) -> None:
     while True:
         time.sleep(0.2)
-        if not _pid_alive(parent_pid) or os.getppid() != ppid:
+        if not pid_alive(parent_pid) or os.getppid() != ppid:
             os._exit(70)
 
 

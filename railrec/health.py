@@ -682,12 +682,13 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                 ratio, sig_r = g
                 x = abs(ratio - 1.0) / max(cfg.gain_ratio, cfg.gain_k * sig_r)
                 # a gain error is one channel's: when the sensor at the same sleeper on the
-                # other rail is off by as much, the train did it (a slower passage over that
-                # sleeper, an axle standing on it), not the amplifier
+                # other rail is off too, and by as much, the train did it (a slower passage
+                # over that sleeper, an axle standing on it), not the amplifier
                 partner = [j for j in range(m) if j != r and alive[j] and rails[j] != rails[r]
                            and abs(pos[j] - pos[r]) < 1e-3]
-                if x > 1.0 and partner:
-                    p = partner[0]
+                gp = gain_ratio(partner[0]) if x > 1.0 and partner else None
+                if gp is not None and abs(gp[0] - 1.0) > max(cfg.gain_ratio, cfg.gain_k * gp[1]):
+                    p = partner[0]  # both rails at this sleeper are off the others
                     # the rail-to-rail ratio at this sleeper against the same ratio at the
                     # other sleepers (the train's motion and a lateral offset cancel in it)
                     pairs_q = [al[a] / al[b] for a in range(m) for b in range(m)
