@@ -740,8 +740,6 @@ def worker_process(paths: list[str], force: bool) -> list[Any]:
     return _process_group(pipe, paths, force)
 
 
-#: TODO(merge): old private names, still imported by railrec/stream/recorder.py and tests
-_worker_process = worker_process
 
 
 def dask_process(paths: list[str], names: list[str] | None,
@@ -848,8 +846,6 @@ def pool_context(names: list[str] | None) -> Any:
     return _context(_preload_modules(names), start="forkserver")
 
 
-#: TODO(merge): old private name, still imported by railrec/stream/recorder.py and tests
-_pool_context = pool_context
 
 
 def _run_pool(paths: Sequence[str], jobs: int, names: list[str] | None,

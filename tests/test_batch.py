@@ -430,9 +430,9 @@ def probe():
 
 
 if __name__ == "__main__":
-    from railrec.batch import _pool_context
+    from railrec.batch import pool_context
 
-    ctx = _pool_context(sys.argv[1].split(","))
+    ctx = pool_context(sys.argv[1].split(","))
     with ProcessPoolExecutor(max_workers=2, mp_context=ctx) as ex:
         print(sorted({f.result() for f in [ex.submit(probe) for _ in range(4)]}))
 '''

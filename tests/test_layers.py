@@ -59,20 +59,8 @@ UPWARD_ALLOWED = {
 
 #: (importer, "module.name"): imports of another module's private name that still exist
 PRIVATE_ALLOWED = {
-    # TODO(merge): other branches still use the old private names of railrec.mcapio; the
-    # public names exist (McapWriter, passage_metadata, station_metadata, railrec_version)
-    ("railrec.formats._writer", "railrec.mcapio._Writer"),
-    ("railrec.formats._writer", "railrec.mcapio._passage_metadata"),
-    ("railrec.formats._writer", "railrec.mcapio._railrec_version"),
-    ("railrec.formats._writer", "railrec.mcapio._station_metadata"),
-    ("railrec.stream.recorder", "railrec.mcapio._Writer"),
-    ("railrec.stream.recorder", "railrec.mcapio._passage_metadata"),
-    ("railrec.stream.recorder", "railrec.mcapio._railrec_version"),
-    ("railrec.stream.recorder", "railrec.mcapio._station_metadata"),
-    # TODO(merge): batch/campaign executor (branch campaign-pkg)
+    # TODO: the recorder's analysis workers start with the batch's worker initialiser
     ("railrec.stream.recorder", "railrec.batch._init_worker"),
-    ("railrec.stream.recorder", "railrec.batch._pool_context"),
-    ("railrec.stream.recorder", "railrec.batch._worker_process"),
     # TODO: the campaign package re-exports the old private names of campaign.py that tests
     # and bench still import
     *(("railrec.campaign", f"railrec.campaign.{m}") for m in (

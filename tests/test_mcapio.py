@@ -271,11 +271,7 @@ OLD_NAMES = ["MAX_TIME_NS", "META_PASSAGE", "META_STATION", "SENSOR_TOPIC", "TMP
              "ESTIMATE_TOPIC", "MAGIC", "PROFILE", "MAX_CHUNK_BYTES", "append_estimates",
              "atomic_output", "channel_topics", "commit_deferred", "discard_deferred",
              "file_lock", "raw_digest", "raw_message_bytes", "read_file", "read_passage",
-             "replace_many", "write_passage",
-             # TODO(merge): private aliases of McapWriter, Scan, scan_mcap, passage_from_scan,
-             # passage_metadata, station_metadata, railrec_version
-             "_Writer", "_Scan", "_scan", "_passage_from_scan", "_passage_metadata",
-             "_station_metadata", "_railrec_version"]
+             "replace_many", "write_passage"]
 
 
 def test_the_package_keeps_every_name_and_one_definition_of_each():
@@ -288,8 +284,8 @@ def test_the_package_keeps_every_name_and_one_definition_of_each():
     # re-exports, not copies
     assert mcapio.atomic_output is files.atomic_output and mcapio.file_lock is files.file_lock
     assert mcapio.raw_digest is digest.raw_digest
-    assert mcapio._Writer is records.McapWriter and mcapio._scan is records.scan_mcap
-    assert mcapio._passage_metadata is passages.passage_metadata
+    assert mcapio.McapWriter is records.McapWriter and mcapio.scan_mcap is records.scan_mcap
+    assert mcapio.passage_metadata is passages.passage_metadata
 
 
 def test_write_signals_is_the_raw_part_of_write_passage(tmp_path, passage):

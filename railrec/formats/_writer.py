@@ -20,10 +20,10 @@ from railrec.mcapio import (
     META_PASSAGE,
     META_STATION,
     SENSOR_TOPIC,
-    _passage_metadata,
-    _railrec_version,
-    _station_metadata,
-    _Writer,
+    passage_metadata,
+    railrec_version,
+    station_metadata,
+    McapWriter,
     atomic_output,
 )
 from railrec.passage import Passage, Signal
@@ -60,10 +60,10 @@ def write_passage_chunks(path: str | Path, station: Station, info: Mapping[str, 
                                               for s in station.sensors], info=dict(info))
     shell.info.setdefault("duration_s", n / fs)
     with atomic_output(path) as f:
-        w = _Writer(f, compression=compression)
-        w.start(f"railrec {_railrec_version()}")
-        w.add_metadata(META_PASSAGE, _passage_metadata(shell))
-        w.add_metadata(META_STATION, _station_metadata(station))
+        w = McapWriter(f, compression=compression)
+        w.start(f"railrec {railrec_version()}")
+        w.add_metadata(META_PASSAGE, passage_metadata(shell))
+        w.add_metadata(META_STATION, station_metadata(station))
         w.add_schema(Schema(id=1, name=SAMPLE_BLOCK, encoding="protobuf",
                             data=descriptor_set_bytes()))
         units = []

@@ -54,16 +54,6 @@ from railrec.mcapio.records import (
     scan_mcap,
 )
 
-# TODO(merge): old private names, kept while other branches still import them (formats/_writer,
-# stream/recorder, analysis, tests/adversarial/test_io_rewrite); remove once they use the
-# public names above.
-_Writer = McapWriter
-_Scan = Scan
-_scan = scan_mcap
-_passage_from_scan = passage_from_scan
-_passage_metadata = passage_metadata
-_station_metadata = station_metadata
-_railrec_version = railrec_version
 
 __all__ = [
     "ESTIMATE_TOPIC", "FORMAT_MAJOR", "FORMAT_NAME", "FORMAT_VERSION", "MAGIC", "MAX_CHUNK_BYTES",

@@ -133,9 +133,9 @@ class _PassageWriter:
     def __init__(self, station: Station, channels: tuple[str, ...], fs: float, t0_ns: int,
                  start_index: int, path: Path, source: str, extra: dict[str, Any],
                  chunk_s: float, fsync_s: float, compression: str):
-        from railrec.mcapio import SENSOR_TOPIC, _Writer, _railrec_version, _station_metadata
+        from railrec.mcapio import SENSOR_TOPIC, McapWriter, railrec_version, station_metadata
         from mcap.records import Channel, Schema
-        from railrec.mcapio import META_PASSAGE, META_STATION, _passage_metadata
+        from railrec.mcapio import META_PASSAGE, META_STATION, passage_metadata
         from railrec.schema import SAMPLE_BLOCK, descriptor_set_bytes
 
         if len(channels) < len(station.sensors):  # a stream of some of the sensors
@@ -173,12 +173,12 @@ class _PassageWriter:
         self.sensors = [by_id[c] for c in channels]
         self.start_ns = t0_ns + int(round(start_index * 1e9 / fs))
         self._f = open(self.partial, "xb")
-        self._w = _Writer(self._f, compression=compression, chunk_size=1 << 62)
-        self._w.start(f"railrec {_railrec_version()}")
+        self._w = McapWriter(self._f, compression=compression, chunk_size=1 << 62)
+        self._w.start(f"railrec {railrec_version()}")
         probe = Passage(station=station, signals=[], info=self._info(incomplete=True))
         probe.info["start_time_ns"] = self.start_ns
-        self._w.add_metadata(META_PASSAGE, _passage_metadata(probe))
-        self._w.add_metadata(META_STATION, _station_metadata(station))
+        self._w.add_metadata(META_PASSAGE, passage_metadata(probe))
+        self._w.add_metadata(META_STATION, station_metadata(station))
         self._w.add_schema(Schema(id=1, name=SAMPLE_BLOCK, encoding="protobuf",
                                   data=descriptor_set_bytes()))
         order = {s.id: i for i, s in enumerate(station.sensors)}
@@ -399,10 +399,10 @@ class _Analysis:
         from concurrent.futures import ProcessPoolExecutor
 
         from railrec.analysis import Pipeline
-        from railrec.batch import _pool_context
+        from railrec.batch import pool_context
 
         Pipeline(self.names, self.settings, self.calibration)  # validate now, fail early
-        ctx = _pool_context(self.names)
+        ctx = pool_context(self.names)
         self.ex = ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx,
                                       initializer=_init_analysis_worker,
                                       initargs=(self.names, self.settings, self.calibration,
@@ -412,9 +412,9 @@ class _Analysis:
         if self.ex is None:
             self._catalog(path)
             return
-        from railrec.batch import _worker_process
+        from railrec.batch import worker_process
 
-        fut = self.ex.submit(_worker_process, [str(path)], False)
+        fut = self.ex.submit(worker_process, [str(path)], False)
         fut.path = str(path)  # type: ignore[attr-defined]
         self.futures.add(fut)
         fut.add_done_callback(self._done)

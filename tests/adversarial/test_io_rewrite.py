@@ -176,11 +176,11 @@ def test_batch_does_not_bring_back_files_deleted_while_locked(tmp_path):
 def test_deleted_while_locked_in_process(tmp_path):
     """The library check itself: ``expect`` from the lock, compared before the rename."""
     from railrec.files import FileGoneError
-    from railrec.mcapio import _scan, file_lock, read_file, replace_many
+    from railrec.mcapio import file_lock, read_file, replace_many, scan_mcap
 
     p = make_passage(tmp_path / "p.mcap")
     with file_lock(p) as held:
-        scan = _scan(p, read_file(p))
+        scan = scan_mcap(p, read_file(p))
         p.unlink()
         with pytest.raises(FileGoneError, match="gone"):
             replace_many(p, {"x": ({"v": 1.0}, {"version": "1"})}, lock=False, scan=scan,
@@ -188,7 +188,7 @@ def test_deleted_while_locked_in_process(tmp_path):
     assert not p.exists()
     q = make_passage(tmp_path / "q.mcap")
     with file_lock(q) as held:
-        scan = _scan(q, read_file(q))
+        scan = scan_mcap(q, read_file(q))
         os.replace(make_passage(tmp_path / "other.mcap"), q)  # replaced by another file
         with pytest.raises(FileGoneError):
             replace_many(q, {"x": ({"v": 1.0}, {"version": "1"})}, lock=False, scan=scan,
