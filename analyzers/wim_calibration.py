@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import logging
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -43,6 +42,8 @@ import numpy as np
 
 from railrec.digest import bytes_digest
 from railrec.errors import ConfigError
+from railrec.options import (check_bool, check_choice, check_keys, check_number, check_string,
+                             check_table, fail, read_toml)
 
 logger = logging.getLogger("railrec")
 
@@ -141,42 +142,26 @@ def load_calibration(path: str | Path) -> Calibration:
     ConfigError — missing/unreadable file, invalid TOML, unknown key or bad value (names the key)
     """
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as err:
-        raise ConfigError(f"cannot read calibration file: {err.strerror}", p) from None
-    try:
-        doc = tomllib.loads(data.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"invalid calibration TOML: {err}", p) from None
-    for k in doc:
-        if k not in _TOP_KEYS:
-            raise ConfigError(f"unknown key {k!r} (allowed: {', '.join(_TOP_KEYS)})", p)
-    if doc.get("format") != FORMAT:
-        raise ConfigError(f"key 'format' must be {FORMAT!r}, got {doc.get('format')!r}", p)
-    if doc.get("version") != VERSION:
-        raise ConfigError(f"key 'version' = {doc.get('version')!r} is not supported (expected {VERSION})", p)
-    track = doc.get("track", {})
-    if not isinstance(track, dict):
-        raise ConfigError("key 'track' must be a table", p)
+    doc, data = read_toml(p, "calibration file")
+    check_keys(doc, _TOP_KEYS, path=p)
+    check_choice(doc.get("format"), "format", (FORMAT,), path=p)
+    check_choice(doc.get("version"), "version", (VERSION,), path=p)
+    track = check_table(doc.get("track", {}), "track", path=p)
     try:
         from railrec.simulate.params import TRACK_PARAMETER_NAMES
     except ImportError:  # pragma: no cover - simulator always installed with railrec
         TRACK_PARAMETER_NAMES = None
     for k, v in track.items():
         if TRACK_PARAMETER_NAMES is not None and k not in TRACK_PARAMETER_NAMES:
-            raise ConfigError(f"track: unknown key {k!r}", p)
+            check_keys(track, TRACK_PARAMETER_NAMES, where="track", path=p)
         if isinstance(v, bool) or not isinstance(v, (int, float, str)):
-            raise ConfigError(f"track: key {k!r} must be a number, got {v!r}", p)
-    gains = doc.get("gain", {})
-    if not isinstance(gains, dict):
-        raise ConfigError("key 'gain' must be a table", p)
+            fail(f"track.{k}", f"{v!r} is not a number", "a number", path=p)
+    gains = check_table(doc.get("gain", {}), "gain", path=p)
     for k, v in gains.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 and math.isfinite(v)):
-            raise ConfigError(f"gain: key {k!r} must be a positive number, got {v!r}", p)
+        check_number(v, f"gain.{k}", lo=0.0, path=p)
     station = doc.get("station")
-    if station is not None and not isinstance(station, str):
-        raise ConfigError("key 'station' must be a string", p)
+    if station is not None:
+        check_string(station, "station", path=p)
     return Calibration(station=station, track=dict(track), gains={k: float(v) for k, v in gains.items()},
                        fit=dict(doc.get("fit", {})), digest=file_digest(data))
 
@@ -207,53 +192,38 @@ def load_known(path: str | Path) -> tuple[list[Reference], dict[str, Any]]:
     (references, options)
     """
     p = Path(path)
-    try:
-        doc = tomllib.loads(p.read_bytes().decode("utf-8"))
-    except OSError as err:
-        raise ConfigError(f"cannot read known-loads file: {err.strerror}", p) from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"invalid TOML: {err}", p) from None
-    allowed = ("reference", "parameters", "gains")
-    for k in doc:
-        if k not in allowed:
-            raise ConfigError(f"unknown key {k!r} (allowed: {', '.join(allowed)})", p)
+    doc, _ = read_toml(p, "known-loads file")
+    check_keys(doc, ("reference", "parameters", "gains"), required=("reference",), path=p)
     refs_raw = doc.get("reference")
     if not isinstance(refs_raw, list) or not refs_raw:
-        raise ConfigError("needs at least one [[reference]] table", p)
+        fail("reference", f"{refs_raw!r} is not valid", "at least one [[reference]] table", path=p)
     refs = []
     for i, r in enumerate(refs_raw, start=1):
         where = f"reference #{i}"
-        if not isinstance(r, dict):
-            raise ConfigError(f"{where} must be a table", p)
-        for k in r:
-            if k not in ("file", "left_kN", "right_kN"):
-                raise ConfigError(f"{where}: unknown key {k!r} (allowed: file, left_kN, right_kN)", p)
-        for k in ("file", "left_kN", "right_kN"):
-            if k not in r:
-                raise ConfigError(f"{where}: missing key {k!r}", p)
-        if not isinstance(r["file"], str) or not r["file"]:
-            raise ConfigError(f"{where}: key 'file' must be a path string", p)
+        check_table(r, where, path=p)
+        check_keys(r, ("file", "left_kN", "right_kN"), required=("file", "left_kN", "right_kN"),
+                   where=where, path=p)
+        check_string(r["file"], f"{where}: key 'file'", expected="a path", nonempty=True, path=p)
         arrs = []
         for k in ("left_kN", "right_kN"):
             v = r[k]
             if not isinstance(v, list) or not v or not all(
                     isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
                     and x > 0 for x in v):
-                raise ConfigError(f"{where}: key {k!r} must be a non-empty list of positive kN", p)
+                fail(f"{where}: key {k!r}", f"{v!r} is not valid", "a non-empty list of positive kN",
+                     path=p)
             arrs.append(np.asarray(v, float) * 1e3)
         if len(arrs[0]) != len(arrs[1]):
-            raise ConfigError(f"{where}: left_kN and right_kN have different lengths", p)
+            fail(where, "left_kN and right_kN have different lengths", path=p)
         refs.append(Reference(file=(p.parent / r["file"]), left_N=arrs[0], right_N=arrs[1]))
     opts: dict[str, Any] = {}
     if "parameters" in doc:
         par = doc["parameters"]
         if not isinstance(par, list) or not all(isinstance(x, str) for x in par):
-            raise ConfigError("key 'parameters' must be a list of track parameter names", p)
+            fail("parameters", f"{par!r} is not valid", "a list of track parameter names", path=p)
         opts["parameters"] = tuple(par)
     if "gains" in doc:
-        if not isinstance(doc["gains"], bool):
-            raise ConfigError("key 'gains' must be true or false", p)
-        opts["gains"] = doc["gains"]
+        opts["gains"] = check_bool(doc["gains"], "gains", path=p)
     return refs, opts
 
 

@@ -10,6 +10,13 @@ command-line options), ``KEY`` names the entry as the user wrote it (``ANALYZER.
 ``sensor 's64l': key 'kind'``), the value is quoted (``'laser' is not valid``) and the
 parenthesis says what would be accepted.
 
+Files: :func:`read_toml` (``cannot read <what>: ...`` / ``invalid TOML: ...``), then the
+checks below on its tables (:func:`check_keys`, :func:`check_table`, :func:`check_number`,
+:func:`check_int`, :func:`check_bool`, :func:`check_string`, :func:`check_choice`); dataclass
+configurations (``--set``, ``--trigger``) go through :func:`coerce` / :func:`check_fields`.
+Used by station files, analyzer configurations, campaign files, calibration and known-loads
+files and the recorder's trigger configuration.
+
 The helpers raise the caller's error class (``error=StationError``, ...; default
 :class:`~railrec.errors.ConfigError`) with the caller's ``path``. :func:`coerce` converts a
 value (a parsed ``--set`` string or a TOML value) to a typed dataclass field (``int``,
@@ -20,9 +27,11 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 import types
 import typing
 from pathlib import Path
+from dataclasses import fields, is_dataclass
 from typing import Any, Iterable, Literal, Mapping, NoReturn, get_args, get_origin
 
 from railrec.errors import ConfigError, RailrecError
@@ -73,6 +82,74 @@ def check_number(value: Any, key: str, *, lo: float | None = None, hi: float | N
         fail(key, f"{value!r} is out of range", f"a number in ({lo_text}, {hi_text})",
              error=error, path=path)
     return float(value)
+
+
+def check_int(value: Any, key: str, *, at_least: int | None = None,
+              error: ErrorType = ConfigError, path: str | Path | None = None) -> int:
+    """An integer (not a bool, not a float), optionally ``>= at_least``."""
+    expected = "an integer" + ("" if at_least is None else f" ≥ {at_least}")
+    if isinstance(value, bool) or not isinstance(value, int):
+        fail(key, f"{value!r} is not an integer", expected, error=error, path=path)
+    if at_least is not None and value < at_least:
+        fail(key, f"{value!r} is out of range", expected, error=error, path=path)
+    return value
+
+
+def check_at_least(value: Any, key: str, at_least: float, *, error: ErrorType = ConfigError,
+                   path: str | Path | None = None) -> float:
+    """A finite number ``>= at_least`` (a closed bound; :func:`check_number` is open)."""
+    v = check_number(value, key, error=error, path=path)
+    if not v >= at_least:
+        fail(key, f"{value!r} is out of range", f"a number ≥ {at_least:g}", error=error,
+             path=path)
+    return v
+
+
+def check_bool(value: Any, key: str, *, error: ErrorType = ConfigError,
+               path: str | Path | None = None) -> bool:
+    """``true`` or ``false``."""
+    if not isinstance(value, bool):
+        fail(key, f"{value!r} is not a boolean", "true or false", error=error, path=path)
+    return value
+
+
+def check_string(value: Any, key: str, *, expected: str = "a string", nonempty: bool = False,
+                 error: ErrorType = ConfigError, path: str | Path | None = None) -> str:
+    """A string (``nonempty``: not empty)."""
+    if not isinstance(value, str) or (nonempty and not value):
+        fail(key, f"{value!r} is not valid", expected, error=error, path=path)
+    return value
+
+
+def check_table(value: Any, key: str, *, error: ErrorType = ConfigError,
+                path: str | Path | None = None) -> dict:
+    """A TOML table (a dict)."""
+    if not isinstance(value, dict):
+        fail(key, f"{value!r} is not a table", "a table", error=error, path=path)
+    return value
+
+
+def check_fields(obj: Any, where: str, *, error: ErrorType = ConfigError,
+                 path: str | Path | None = None) -> None:
+    """Every field of the dataclass ``obj`` is a finite number (``where.field``)."""
+    assert is_dataclass(obj)
+    for f in fields(obj):
+        check_number(getattr(obj, f.name), f"{where}.{f.name}" if where else f.name,
+                     error=error, path=path)
+
+
+def read_toml(path: str | Path, what: str, *, error: ErrorType = ConfigError) -> tuple[dict, bytes]:
+    """The parsed TOML document of ``path`` and its bytes; ``cannot read <what>: <reason>`` or
+    ``invalid TOML: <reason>`` (both naming the file) otherwise."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as err:
+        fail("", f"cannot read {what}: {err.strerror}", error=error, path=p)
+    try:
+        return tomllib.loads(data.decode("utf-8")), data
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        fail("", f"invalid TOML: {err}", error=error, path=p)
 
 
 def check_choice(value: Any, key: str, choices: Iterable[Any], *, error: ErrorType = ConfigError,
@@ -181,5 +258,6 @@ def coerce(value: Any, tp: Any, key: str, *, error: ErrorType = ConfigError,
     return value
 
 
-__all__ = ["check_choice", "check_keys", "check_number", "coerce", "fail", "literal_text",
-           "message", "one_of", "parse_value"]
+__all__ = ["check_at_least", "check_bool", "check_choice", "check_fields", "check_int",
+           "check_keys", "check_number", "check_string", "check_table", "coerce", "fail",
+           "literal_text", "message", "one_of", "parse_value", "read_toml"]

@@ -80,10 +80,21 @@ def test_campaign_file_parses_layouts_and_defaults(tmp_path):
 @pytest.mark.parametrize("text, match", [
     ('layouts = ["L1"]\nspeeds = [1]\n', r"c\.toml: unknown key 'speeds'"),
     ('layouts = ["L99"]\n', r"c\.toml: .*unknown layout 'L99'"),
-    ('layouts = ["L1"]\nspeeds_mps = [-3]\n', r"speeds_mps: speeds must be > 0"),
-    ('layouts = ["L1"]\niterations = 0\n', r"iterations: 0 must be an integer"),
+    ('layouts = ["L1"]\nspeeds_mps = [-3]\n',
+     r"c\.toml: campaign\.speeds_mps: -3\.0 is out of range \(expected speeds > 0\)"),
+    ('layouts = ["L1"]\niterations = 0\n',
+     r"c\.toml: campaign\.iterations: 0 is out of range \(expected an integer ≥ 1\)"),
     ('layouts = ["L1"]\nsnr_db = ["loud"]\n', r"snr_db: 'loud' is not a number"),
-    ('speeds_mps = [10]\n', r"missing key 'layouts'"),
+    ('speeds_mps = [10]\n', r"c\.toml: campaign: missing required key 'layouts'"),
+    ('layouts = ["L1"]\n[recommendation]\nwim = 1\n',
+     r"c\.toml: recommendation: unknown key 'wim' \(expected one of speed_pct, count_pct, "),
+    ('layouts = ["L1"]\n[recommendation]\nspeed_pct = "low"\n',
+     r"c\.toml: recommendation\.speed_pct: 'low' is not a number"),
+    ('layouts = ["L1"]\n[recommendation]\nwim_pct = 1\nweighing_pct = 2\n',
+     r"recommendation\.weighing_pct: the same criterion as 'weighing_pct'"),
+    ('layouts = ["L1"]\nseed = -1\n', r"c\.toml: seed: -1 is out of range"),
+    ('layouts = ["L1"]\nchunk = 1.5\n', r"c\.toml: chunk: 1\.5 is not an integer"),
+    ('layouts = ["L1"]\nsettings = 3\n', r"c\.toml: settings: 3 is not a table"),
     ('layouts = [1', r"invalid TOML"),
     ('[[group]]\nlayouts = ["L1"]\nfoo = 1\n', r"group\[0\]: unknown key 'foo'"),
 ])
@@ -92,6 +103,17 @@ def test_campaign_file_errors_name_file_and_key(tmp_path, text, match):
     f.write_text(text)
     with pytest.raises(C.CampaignError, match=match):
         C.load_campaign(f)
+
+
+def test_recommendation_keys_and_the_older_name(tmp_path):
+    """``weighing_pct`` is the criterion's name; ``wim_pct`` (campaign files written before the
+    campaign code became name-free) is still read as the same criterion."""
+    f = tmp_path / "c.toml"
+    f.write_text('layouts = ["L1"]\n[recommendation]\nspeed_pct = 0.4\nwim_pct = 0.7\n')
+    rec = C.load_campaign(f).recommendation
+    assert (rec.speed_pct, rec.count_pct, rec.weighing_pct) == (0.4, 0.0, 0.7)
+    f.write_text('layouts = ["L1"]\n[recommendation]\nweighing_pct = 0.3\n')
+    assert C.load_campaign(f).recommendation.weighing_pct == 0.3
 
 
 def test_presets_have_the_thesis_grids():

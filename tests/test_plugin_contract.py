@@ -25,11 +25,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = ("tda", "fda", "wim", "impact")
 ALLOWED = {"railrec/builtin.py"}  # the built-in plugin registration data
-# Not yet name-free (issue #16, open): the campaign's code takes its analyzers from data
-# (presets.toml, builtin.toml, campaign_reference/sources.json), but its report prose (the thesis
-# comparison of Tab. 3.x / 6.x is about the thesis's analyzers), the plot and table names and the
-# campaign-file criterion key ``wim_pct`` still name them.
-EXCLUDED = ("railrec/campaign/", "railrec/campaign_reference/")
+# The campaign takes the thesis's analyzers from data (presets.toml, builtin.toml,
+# campaign_reference/sources.json and analyzers.json): its prose, plot and table names are made
+# from them. TODO(merge): robustness.py (branch robust3) still writes the weighing column's name;
+# remove this entry when that branch is merged (apply the same labels as campaign/report.py).
+EXCLUDED = ("railrec/campaign/robustness.py",)
 _WORD = re.compile(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+|[0-9]+")
 
 

@@ -13,7 +13,7 @@ Work plan (what makes the full presets affordable):
 2. each Monte Carlo iteration re-noises the cached passage (:func:`railrec.simulate.add_noise`,
    seeded from the cell key, so results are reproducible and independent of the grid order)
    and runs only the analyzers the metrics need: all requested analyzers for the first
-   ``iterations`` (speed / crossing times / WIM), only the axle counters (tda, fda) for the
+   ``iterations`` (speed / crossing times / weighing), only the axle counters for the
    remaining ``count_iterations``;
 3. analyzer objects are built once per worker process; units of work (one cell, one SNR, a
    chunk of iterations) run in parallel (``jobs``) and each finished unit is kept as one small
@@ -36,7 +36,7 @@ Error definitions (thesis eq. 3.1–3.7, 6.1; all in %):
   axles *and* sensors, then the Monte Carlo mean — at least as large.
 - ``E_N = N_wrong / N_iter`` — share of passages whose axle count differs from the truth (eq. 3.5).
 - ``e_max = max_i max(|e_Ri|, |e_Li|)`` with ``e = (N̂ − N) / N`` against the static wheel
-  loads (eq. 6.1); the vehicle-mass error and the CoG errors (m) come from the WIM summary.
+  loads (eq. 6.1); the vehicle-mass error and the CoG errors (m) come from the weigh-in-motion summary.
 """
 
 from __future__ import annotations
@@ -62,12 +62,13 @@ from railrec.campaign.robustness import (conditions, robustness_rows,
 from railrec.campaign.tables import (cell_stats, count_tables, speed_tables, thesis_time_error,
                                      time_tables)  # noqa: F401
 from railrec.campaign.thesis import (BOUND_FACTOR, COUNTERS, CROSSING, TIMING_REFS, WEIGHING,
+                                     COUNTER_LABELS, CROSSING_LABEL, WEIGHING_LABEL,
                                      SPEED_REFS, TARGET_FLOOR_PCT, VERDICTS, beats,
                                      fmt, mark, markdown_table, _ratio_txt, _signed_txt, speed_refs,
                                      _tally, thesis_tab, write_verdicts, load_reference,
                                      reference_dir, reference_sources, score_summary_md,
                                      speed_verdict_section, time_verdict_section, verdict)  # noqa: F401
-from railrec.campaign.plots import save_png, plot_speed, plot_wim  # noqa: F401
+from railrec.campaign.plots import save_png, plot_speed, plot_weighing  # noqa: F401
 from railrec.campaign.timing import TASK_FUNCTIONS, machine_info, _task_split, measure_timings  # noqa: F401
 from railrec.campaign.report import (DEFINITIONS, _Report, _sections, method_comparison,
                                      refresh_report, write_outputs)  # noqa: F401

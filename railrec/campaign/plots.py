@@ -1,4 +1,4 @@
-"""Plots of a campaign (error vs speed, layouts, WIM e_max)."""
+"""Plots of a campaign (error vs speed, layouts, weigh-in-motion e_max)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import numpy as np
 
 from railrec.campaign.spec import file_part
 from railrec.campaign.store import Frame, atomic_bytes, layout_sort_key
-from railrec.campaign.thesis import BOUND_FACTOR, speed_refs, thesis_tab, load_reference
+from railrec.campaign.thesis import (BOUND_FACTOR, WEIGHING, WEIGHING_LABEL, speed_refs,
+                                     thesis_tab, load_reference)
 
 
 def save_png(fig: Any, path: Path, dpi: int = 90) -> None:
@@ -127,8 +128,8 @@ def plot_speed(sts: Mapping[tuple[str, float], Mapping[str, Any]],
     return made
 
 
-def plot_wim(f: Frame, m: np.ndarray, out: Path) -> list[str]:
-    """WIM e_max vs speed per group (cf. thesis Fig. 6.3–6.7), with the thesis' values (Tab. 6.2
+def plot_weighing(f: Frame, m: np.ndarray, out: Path) -> list[str]:
+    """Weigh-in-motion (:data:`WEIGHING`) e_max vs speed per group (cf. thesis Fig. 6.3–6.7), with the thesis' values (Tab. 6.2
     worst wheel at 40 m/s, 50 t; Tab. 6.4/6.5 without CoG offset) and the 0.5 % target, on a
     log axis that always spans ours, the thesis and the target (one cell is still readable)."""
     import matplotlib
@@ -160,7 +161,7 @@ def plot_wim(f: Frame, m: np.ndarray, out: Path) -> list[str]:
                 ax.plot(vs, ys, "o-", color=plt.cm.viridis(i / max(1, len(lays) - 1)), ms=3,
                         lw=1, label=L_)
                 shown += ys
-            ax.set_title(f"WIM e_max vs speed per layout (`{g}`; cf. Fig. 6.4–6.7)", fontsize=10)
+            ax.set_title(f"{WEIGHING_LABEL} e_max vs speed per layout (`{g}`; cf. Fig. 6.4–6.7)", fontsize=10)
         else:
             cog = bool(np.any(f["xb_m"][m & (f["group"] == g)] != 0)
                        or np.any(f["yb_m"][m & (f["group"] == g)] != 0))
@@ -193,7 +194,7 @@ def plot_wim(f: Frame, m: np.ndarray, out: Path) -> list[str]:
                     ax.plot([v for v, _ in tv], [t for _, t in tv], "s--", color="C1", mfc="white",
                             label=f"thesis Tab. {'6.5' if lateral else '6.4'} (no offset)")
                     shown += [t for _, t in tv]
-            ax.set_title(f"WIM e_max vs speed (`{g}`; cf. Fig. 6.3)"
+            ax.set_title(f"{WEIGHING_LABEL} e_max vs speed (`{g}`; cf. Fig. 6.3)"
                          + ("" if cog or not tab62 else "; ★ thesis Tab. 6.2: worst wheel at "
                             "40 m/s, 50 t"), fontsize=9)
         ax.axhline(0.5, color="C3", lw=1, ls="-.", label="target 0.5 %")
@@ -211,7 +212,7 @@ def plot_wim(f: Frame, m: np.ndarray, out: Path) -> list[str]:
         else:
             ax.legend(fontsize=6.5, loc="best")
         fig.tight_layout()
-        name = f"wim_{file_part(g)}.png"
+        name = f"{WEIGHING}_{file_part(g)}.png"
         save_png(fig, out / name)
         plt.close(fig)
         made.append(name)

@@ -24,10 +24,11 @@ from railrec.campaign.store import (Frame, Frame_view, atomic_bytes, layout_sort
 from railrec.campaign.execute import RunStats, load_clean
 from railrec.campaign.tables import cell_stats, count_tables, speed_tables, time_tables
 from railrec.campaign.thesis import (BOUND_FACTOR, COUNTERS, CROSSING, TIMING_REFS, WEIGHING,
+                                     COUNTER_LABELS, CROSSING_LABEL, WEIGHING_LABEL,
                                      load_reference, score_summary_md, speed_verdict_section,
                                      time_verdict_section, beats, fmt, mark, markdown_table,
                                      speed_refs, thesis_tab, write_verdicts)
-from railrec.campaign.plots import save_png, plot_speed, plot_wim
+from railrec.campaign.plots import save_png, plot_speed, plot_weighing
 from railrec.campaign.timing import machine_info
 from railrec.campaign.robustness import (HEADER, conditions, is_robust, robustness_rows,
                                          robustness_section)
@@ -127,7 +128,7 @@ class _Report:
             body.append(self._time_section())
             body.append(self._count_section())
         if f.n and (f["analyzer"] == WEIGHING).any():
-            body.append(self._wim_section())
+            body.append(self._weighing_section())
         if self.timing:
             body.append(self._timing_section())
         if self.robust:
@@ -169,7 +170,7 @@ class _Report:
                          f"{len(g.layouts)} layouts × {len(g.speeds_mps)} speeds × "
                          f"{len(g.masses_t)} masses × {len(g.lowpass_hz)} f_n × "
                          f"{len(g.cog_offsets_m)} CoG × {len(g.snrs_db)} SNR; iterations "
-                         f"{g.iterations} (speed/times/WIM), {max(g.iterations, g.count_iterations)}"
+                         f"{g.iterations} (speed/times/{WEIGHING_LABEL}), {max(g.iterations, g.count_iterations)}"
                          f" (axle count); analyzers {', '.join(g.analyzers)}"])
         lines.append(markdown_table(["", ""], rows))
         lines += ["", "Files: `results.parquet` / `results.csv` (tidy, one row per cell, SNR, "
@@ -218,7 +219,7 @@ class _Report:
             lays = sorted({k[0] for k in tt["E_mTimax"]}, key=layout_sort_key)
             speeds = sorted({k[1] for k in tt["E_mTimax"]})
             nan2 = (float("nan"), float("nan"))
-            self.write_csv(f"crossing_times_fda_snr{snr:g}", ["layout", "speed_mps", "E_mTimax_pct",
+            self.write_csv(f"crossing_times_{CROSSING}_snr{snr:g}", ["layout", "speed_mps", "E_mTimax_pct",
                                                               "E_MTimax_max_pct", "mass_t", "max_abs_ms",
                                                               "excluded_wrong_count", "E_mTimax_thesis_pct",
                                                               "E_MTimax_thesis_max_pct", "thesis_mass_t"],
@@ -234,8 +235,9 @@ class _Report:
         f = self.f
         lines = ["## Axle counting (thesis eq. 3.5, Fig. 3.14–3.16, 3.38–3.43)", "",
                  "E_N [%] = wrong counts / passages, worst mass per cell; the cell shows "
-                 "`E_N (wrong/passages)`. The thesis gives figures, not tables: TDA (SNR 8 dB) "
-                 "counts wrongly above 60 m/s on every layout; FDA fails at 70/80 m/s (8 dB) and "
+                 "`E_N (wrong/passages)`. The thesis gives figures, not tables: "
+                 f"{COUNTER_LABELS[0]} (SNR 8 dB) counts wrongly above 60 m/s on every layout; "
+                 f"{COUNTER_LABELS[1]} fails at 70/80 m/s (8 dB) and "
                  "60/80 m/s (4 dB) on two-sleeper layouts, above 60 m/s on layouts 5–10 and never on "
                  "layouts 11–16. Target: zero wrong counts at SNR 4 dB for every layout."]
         for an in COUNTERS:
@@ -265,8 +267,8 @@ class _Report:
                     [zero, len(ct["wrong"])]
         return "\n".join(lines) + "\n"
 
-    # ----------------------------------------------------------------- WIM
-    def _wim_section(self) -> str:
+    # ------------------------------------------------------- weigh-in-motion
+    def _weighing_section(self) -> str:
         f = self.f
         m = f.mask(analyzer=WEIGHING)
         lines = ["## Weigh-in-motion (thesis ch. 6)", "",
@@ -286,8 +288,8 @@ class _Report:
         e = f["e_max_pct"][m].astype(float)
         miss = np.nonzero(m)[0][~np.isfinite(e)]
         if miss.size:
-            lines += ["", f"**{miss.size} WIM cell(s) without a wheel-by-wheel estimate** (the axle "
-                      "count upstream was wrong or WIM failed); they count as not beaten:"]
+            lines += ["", f"**{miss.size} {WEIGHING_LABEL} cell(s) without a wheel-by-wheel estimate** (the axle "
+                      f"count upstream was wrong or {WEIGHING_LABEL} failed); they count as not beaten:"]
             for i in miss[:12]:
                 lines.append(f"- `{f['group'][i]}` {f['layout'][i]}, V = {f['speed_mps'][i]:g} m/s, "
                              f"M = {f['mass_t'][i]:g} t, f_n = {f['lowpass_hz'][i]:g} Hz: "
@@ -296,7 +298,7 @@ class _Report:
             i = np.nonzero(m)[0][int(np.nanargmax(e))]
             worst = float(np.nanmax(e))
             b = beats(worst, 1.9)
-            lines += ["", f"Worst e_max over all WIM cells: **{fmt(worst)} %** at V = "
+            lines += ["", f"Worst e_max over all {WEIGHING_LABEL} cells: **{fmt(worst)} %** at V = "
                       f"{f['speed_mps'][i]:g} m/s, M = {f['mass_t'][i]:g} t, f_n = "
                       f"{f['lowpass_hz'][i]:g} Hz, {f['layout'][i]} — thesis 1.9 % {mark(b)}; "
                       f"target 0.5 % {mark(worst <= 0.5)}.",
@@ -305,11 +307,11 @@ class _Report:
                       f"worst CoG error x / y: "
                       f"{fmt(1e3 * float(np.nanmax(f['cog_x_err_m'][m])), 1)} / "
                       f"{fmt(1e3 * float(np.nanmax(f['cog_y_err_m'][m])), 1)} mm."]
-            self.score["WIM worst e_max vs thesis 1.9 % (cells with an estimate)"] = [int(bool(b)), 1]
-            self.score["WIM cells with a wheel-by-wheel estimate"] = [int(m.sum()) - int(miss.size),
+            self.score[f"{WEIGHING_LABEL} worst e_max vs thesis 1.9 % (cells with an estimate)"] = [int(bool(b)), 1]
+            self.score[f"{WEIGHING_LABEL} cells with a wheel-by-wheel estimate"] = [int(m.sum()) - int(miss.size),
                                                                       int(m.sum())]
         else:
-            lines += ["", "**No WIM estimate succeeded** (see failures below)."]
+            lines += ["", f"**No {WEIGHING_LABEL} estimate succeeded** (see failures below)."]
         # e_max per V × M for each f_n (main grid = group with >1 f_n, or any)
         groups = list(dict.fromkeys(f["group"][m].tolist()))
         for g in groups:
@@ -348,7 +350,7 @@ class _Report:
                 lines += ["", f"### `{g}`: e_max [%], f_n = {fn:g} Hz, layout {', '.join(lays)}", "",
                           markdown_table(["M \\ V"] + [f"{v:g} m/s" for v in speeds], rows)]
             lines += self._tab62(gm)
-        self.plots += self._plot_wim(m)
+        self.plots += self._plot_weighing(m)
         return "\n".join(lines) + "\n"
 
     def _tab62(self, gm: np.ndarray) -> list[str]:
@@ -379,7 +381,7 @@ class _Report:
             rows.append([f"{fn:g}", r["wheel"], fmt(ours, 3), r["error_pct"], mark(b)])
         if not rows:
             return []
-        self.score["Tab. 6.2 (WIM per wheel, V 40 m/s, M 50 t)"] = [beat, total]
+        self.score[f"Tab. 6.2 ({WEIGHING_LABEL} per wheel, V 40 m/s, M 50 t)"] = [beat, total]
         return ["", f"### Tab. 6.2: per-wheel error at V = 40 m/s, M = 50 t: **beaten in {beat} of "
                 f"{total}**", "", markdown_table(["f_n Hz", "wheel", "ours |e| %", "thesis %", ""], rows)]
 
@@ -412,7 +414,7 @@ class _Report:
             rows.append(r)
         tab = "6.5" if lateral else "6.4"
         if total:
-            self.score[f"Tab. {tab} (WIM e_max with CoG offsets)"] = [beat, total]
+            self.score[f"Tab. {tab} ({WEIGHING_LABEL} e_max with CoG offsets)"] = [beat, total]
         return ["", f"### `{g}`: e_max [%] with car-body CoG offsets vs thesis Tab. {tab}"
                 + (f": **beaten in {beat} of {total}**" if total else ""), "",
                 markdown_table(["offset"] + [f"{v:g} m/s" for v in speeds], rows)]
@@ -438,21 +440,22 @@ class _Report:
                 if a and b and math.isfinite(a) and math.isfinite(b) and b > 0:
                     ratios[k].append(a / b)
             rows.append(cells)
-        lines = ["## Computing time: TDA vs FDA (thesis Tab. 3.12–3.14)", "",
+        lines = [f"## Computing time: {COUNTER_LABELS[0]} vs {COUNTER_LABELS[1]} (thesis Tab. 3.12–3.14)", "",
                  f"One Manchester-wagon passage, V = {t.get('speed_mps', 0):g} m/s, M = "
                  f"{t.get('mass_t', 0):g} t, SNR {t.get('snr_db', 0):g} dB, median of "
                  f"{t.get('repeats', 0)} noisy repeats, on {t.get('machine', '?')}. Cells: **ours / "
                  "thesis** in ms (thesis: MATLAB on an i7-4700HQ). The per-task split comes from "
                  "profiling the analyzer's detection kernels; it is approximate.", "",
-                 markdown_table(["layout (sleepers)", "TDA total", "TDA times & speed", "TDA detection",
-                            "FDA total", "FDA times & speed", "FDA detection"], rows), ""]
+                 markdown_table(["layout (sleepers)"] + [f"{lab} {col}" for lab in COUNTER_LABELS for col in
+                                                      ("total", "times & speed", "detection")],
+                                rows), ""]
         rrows = []
         for k, task in (("total_s", "total"), ("detection_s", "detection"),
                         ("crossing_times_speed_s", "crossing_times_speed")):
             v = ratios.get(k, [])
             lo, hi = rat.get(task, (float("nan"), float("nan")))
             rrows.append([task, f"{min(v):.2f} ÷ {max(v):.2f}" if v else "–", f"{lo:g} ÷ {hi:g}"])
-        lines += ["Tab. 3.14 form: ratio FDA / TDA", "", markdown_table(["task", "ours", "thesis"], rrows)]
+        lines += [f"Tab. 3.14 form: ratio {COUNTER_LABELS[1]} / {COUNTER_LABELS[0]}", "", markdown_table(["task", "ours", "thesis"], rrows)]
         self.write_csv("timing", ["layout", "n_sleepers", "analyzer", "total_s", "crossing_times_speed_s",
                                   "detection_s"],
                        [[lay, r["n_sleepers"], an, r[an].get("total_s"), r[an].get("crossing_times_speed_s"),
@@ -491,7 +494,7 @@ class _Report:
             e = f["e_max_pct"][wm].astype(float)
             row["weighing"] = float(np.nanmax(e)) if np.any(np.isfinite(e)) else float("nan")
             ok = True
-            for k, lim in (("speed", crit.speed_pct), ("weighing", crit.wim_pct)):
+            for k, lim in (("speed", crit.speed_pct), ("weighing", crit.weighing_pct)):
                 if math.isfinite(row[k]) and row[k] > lim:
                     ok = False
             if math.isfinite(row["count"]) and row["count"] > crit.count_pct:
@@ -501,11 +504,11 @@ class _Report:
             row["ok"] = ok
             info.append(row)
         self.write_csv("layouts", ["layout", "n_sleepers", "length_m", "worst_speed_err_pct",
-                                   "count_err_pct", "wrong_counts", "wim_e_max_pct", "meets_criteria"],
+                                   "count_err_pct", "wrong_counts", f"{WEIGHING}_e_max_pct", "meets_criteria"],
                        [[r["layout"], r["n"], r["length"], r["speed"], r["count"], r["wrong"], r["weighing"], r["ok"]]
                         for r in info])
         crit_txt = (f"worst max-over-masses speed error (E_Mv, any analyzer, SNR, speed) ≤ {crit.speed_pct:g} %, "
-                    f"axle-count error rate ≤ {crit.count_pct:g} % and WIM e_max ≤ {crit.wim_pct:g} % "
+                    f"axle-count error rate ≤ {crit.count_pct:g} % and {WEIGHING_LABEL} e_max ≤ {crit.weighing_pct:g} % "
                     "(where measured)")
         good = sorted([r for r in info if r["ok"]], key=lambda r: (r["n"], r["length"],
                                                                    r["speed"] if math.isfinite(r["speed"]) else 0))
@@ -514,7 +517,8 @@ class _Report:
             lines.append(f"**Recommended: {best['layout']}** ({best['n']} sleepers, {best['length']:.1f} m): "
                          f"the fewest sensors (then the shortest site) that meet the criteria: {crit_txt}. "
                          f"Its worst speed error is {fmt(best['speed'])} %, axle-count error rate "
-                         f"{fmt(best['count'], 2)} % ({best['wrong']} wrong), WIM e_max {fmt(best['weighing'])} %.")
+                         f"{fmt(best['count'], 2)} % ({best['wrong']} wrong), {WEIGHING_LABEL} e_max "
+                         f"{fmt(best['weighing'])} %.")
             alt = [r for r in good[1:] if r["n"] == best["n"]]
             if alt:
                 lines.append(f"Same sensor count, also meeting the criteria: "
@@ -524,13 +528,14 @@ class _Report:
             ranked = sorted(info, key=lambda r: (r["wrong"], r["speed"] if math.isfinite(r["speed"]) else 1e9))
             if ranked:
                 lines.append(f"Closest: {ranked[0]['layout']} (worst speed error {fmt(ranked[0]['speed'])} %, "
-                             f"{ranked[0]['wrong']} wrong counts, WIM e_max {fmt(ranked[0]['weighing'])} %).")
+                             f"{ranked[0]['wrong']} wrong counts, {WEIGHING_LABEL} e_max "
+                             f"{fmt(ranked[0]['weighing'])} %).")
         lines.append("The thesis recommends Layout 3 (two sleepers 1.8 m apart) for speed and detection "
-                     "(§3.3.1) and Layout 7 (three sleepers, 1.8 m spacing) for WIM (§6.1.1).")
+                     f"(§3.3.1) and Layout 7 (three sleepers, 1.8 m spacing) for {WEIGHING_LABEL} (§6.1.1).")
         rows = [[r["layout"], str(r["n"]), f"{r['length']:.1f}", fmt(r["speed"]), fmt(r["count"], 2),
                  str(r["wrong"]), fmt(r["weighing"]), "yes" if r["ok"] else "no"] for r in info]
         lines += ["", markdown_table(["layout", "sleepers", "length m", "worst speed err %", "count err %",
-                                 "wrong counts", "WIM e_max %", "meets"], rows)]
+                                 "wrong counts", f"{WEIGHING_LABEL} e_max %", "meets"], rows)]
         return "\n".join(lines)
 
     def _score_summary(self) -> str:
@@ -646,16 +651,16 @@ class _Report:
         refs = ["Tab. 3.7"] if tab37 else []
         if tab:
             refs.append(f"Tab. {tab}")
-        fig.suptitle(f"FDA Monte Carlo convergence, {lay}, SNR {snr:g} dB (cf. thesis Fig. 3.21/3.24;"
+        fig.suptitle(f"{CROSSING_LABEL} Monte Carlo convergence, {lay}, SNR {snr:g} dB (cf. thesis Fig. 3.21/3.24;"
                      f" thesis values {', '.join(refs) or '–'})", fontsize=10)
         fig.tight_layout()
-        name = "convergence_fda.png"
+        name = f"convergence_{CROSSING}.png"
         save_png(fig, self.out / name)
         plt.close(fig)
         return [name]
 
-    def _plot_wim(self, m: np.ndarray) -> list[str]:
-        return plot_wim(self.f, m, self.out)
+    def _plot_weighing(self, m: np.ndarray) -> list[str]:
+        return plot_weighing(self.f, m, self.out)
 
 
 def _sections(text: str) -> list[str]:
@@ -676,7 +681,7 @@ def refresh_report(out: str | Path) -> Path:
     rows are not kept, e.g. the 67-min thesis-ch3 run): the error definitions, the speed and
     crossing-time sections with the bound and the verdict of every cell (bounds from
     ``tables/bounds.csv``, written by ``bench/bench_bounds.py``), the summary, ``tables/
-    verdicts.csv`` and the plots that the tables determine (speed, WIM). Other sections and
+    verdicts.csv`` and the plots that the tables determine (speed, weighing). Other sections and
     the convergence plot (it needs the result rows) are kept as they are."""
     out = Path(out)
     tables = out / "tables"
@@ -688,8 +693,8 @@ def refresh_report(out: str | Path) -> Path:
             p = tables / f"speed_{an}_snr{snr:g}.csv"
             if p.exists():
                 sts[(an, snr)] = speed_tables_from_csv(p)
-    tts = {snr: time_tables_from_csv(tables / f"crossing_times_fda_snr{snr:g}.csv")
-           for snr in (8.0, 4.0) if (tables / f"crossing_times_fda_snr{snr:g}.csv").exists()}
+    tts = {snr: time_tables_from_csv(tables / f"crossing_times_{CROSSING}_snr{snr:g}.csv")
+           for snr in (8.0, 4.0) if (tables / f"crossing_times_{CROSSING}_snr{snr:g}.csv").exists()}
     score: dict[str, Any] = {}
     rows: list[list[Any]] = []
     speed_md = speed_verdict_section(sts, bounds, score, rows) if sts else None
@@ -713,7 +718,7 @@ def refresh_report(out: str | Path) -> Path:
 
         wt = pcsv.read_csv(tables / f"{WEIGHING}.csv")
         f = Frame(wt)
-        plot_wim(f, np.ones(f.n, bool), out)
+        plot_weighing(f, np.ones(f.n, bool), out)
     if rows:
         write_verdicts(out, rows)
     plots = sorted(p.name for p in out.glob("*.png"))
@@ -724,7 +729,7 @@ def refresh_report(out: str | Path) -> Path:
             part = DEFINITIONS + "\n"
         elif head.startswith("## Speed (") and speed_md:
             part = speed_md
-        elif head.startswith("## FDA crossing times") and time_md:
+        elif head.startswith(f"## {CROSSING_LABEL} crossing times") and time_md:
             part = time_md
         elif head.startswith("## Summary") and (speed_md or time_md):
             part = score_summary_md(score, plots) + "\n"

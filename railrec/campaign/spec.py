@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
@@ -15,6 +15,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from railrec.errors import RailrecError
+from railrec.options import (check_int, check_keys, check_number, check_string, check_table, fail,
+                             read_toml)
 
 
 def _builtin() -> dict[str, Any]:
@@ -26,6 +28,8 @@ def _builtin() -> dict[str, Any]:
 BUILTIN = _builtin()
 #: a group's analyzers when the campaign file names none (builtin.toml)
 DEFAULT_ANALYZERS: tuple[str, ...] = tuple(BUILTIN["default_analyzers"])
+#: older names of ``[recommendation]`` keys still accepted in campaign files (builtin.toml)
+RECOMMENDATION_ALIASES: dict[str, str] = dict(BUILTIN.get("recommendation_aliases", {}))
 
 
 #: default sleeper pitch of the thesis layouts, m
@@ -85,7 +89,7 @@ class Group:
     speeds_mps : m/s; masses_t : car-body masses in t (None: the vehicle's own);
     snrs_db : dB (None: noise-free, one iteration); lowpass_hz : f_n in Hz (None: no filter);
     cog_offsets_m : (xb, yb) car-body CoG offsets in m; iterations : Monte Carlo iterations for
-    speed, crossing times and WIM; count_iterations : iterations for the axle count (≥ iterations
+    speed, crossing times and weighing; count_iterations : iterations for the axle count (≥ iterations
     means extra count-only iterations).
     """
 
@@ -128,11 +132,12 @@ class Group:
 
 @dataclass(frozen=True)
 class Recommendation:
-    """Criteria of the layout recommendation (all in %)."""
+    """Criteria of the layout recommendation (all in %): the worst max-over-masses speed error,
+    the axle-count error rate, the weigh-in-motion e_max (the thesis' weighing analyzer)."""
 
     speed_pct: float = 0.5
     count_pct: float = 0.0
-    wim_pct: float = 0.5
+    weighing_pct: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -170,9 +175,10 @@ def _floats(v: Any, where: str, allow_none: bool) -> tuple[float | None, ...]:
         elif isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x):
             out.append(float(x))
         else:
-            raise CampaignError(f"{where}: {x!r} is not a number" + (" or \"none\"" if allow_none else ""))
+            fail(where, f"{x!r} is not a number", 'a number or "none"' if allow_none else "a number",
+                 error=CampaignError)
     if not out:
-        raise CampaignError(f"{where}: empty list")
+        fail(where, "empty list", "at least one value", error=CampaignError)
     return tuple(out)
 
 
@@ -181,58 +187,57 @@ def parse_layout(v: Any, where: str) -> Layout:
     if isinstance(v, str):
         key = v.strip().upper()
         if key not in THESIS_LAYOUTS:
-            raise CampaignError(f"{where}: unknown layout {v!r} (L1…L16 or a list of sleeper ids)")
+            fail(where, f"unknown layout {v!r}", "L1…L16 or a list of sleeper ids", error=CampaignError)
         from railrec.simulate.layouts import LAYOUTS
 
         return Layout(key, tuple(LAYOUTS[key]))
     if isinstance(v, list) and len(v) >= 1 and all(isinstance(x, int) and not isinstance(x, bool)
                                                    and x >= 1 for x in v):
         if len(set(v)) != len(v):
-            raise CampaignError(f"{where}: duplicate sleeper ids in {v!r}")
+            fail(where, f"duplicate sleeper ids in {v!r}", error=CampaignError)
         s = tuple(sorted(v))
         return Layout("S" + "-".join(str(x) for x in s), s)
-    raise CampaignError(f"{where}: {v!r} is not a layout (L1…L16 or a list of sleeper ids ≥ 1)")
+    fail(where, f"{v!r} is not a layout", "L1…L16 or a list of sleeper ids ≥ 1", error=CampaignError)
 
 
 def _group(d: Mapping[str, Any], defaults: Mapping[str, Any], where: str, name: str) -> Group:
     d = {**defaults, **d}
-    for k in d:
-        if k not in _GROUP_KEYS:
-            raise CampaignError(f"{where}: unknown key {k!r} (known: {', '.join(sorted(_GROUP_KEYS))})")
-    if "layouts" not in d:
-        raise CampaignError(f"{where}: missing key 'layouts'")
+    check_keys(d, sorted(_GROUP_KEYS), required=("layouts",), where=where, error=CampaignError)
     lays = d["layouts"] if isinstance(d["layouts"], list) and (
         not d["layouts"] or not isinstance(d["layouts"][0], int)) else [d["layouts"]]
     layouts = tuple(parse_layout(x, f"{where}.layouts") for x in lays)
     if not layouts:
-        raise CampaignError(f"{where}.layouts: empty list")
+        fail(f"{where}.layouts", "empty list", "at least one layout", error=CampaignError)
     cog = d.get("cog_offsets_m", [[0.0, 0.0]])
     if not (isinstance(cog, list) and all(isinstance(c, list) and len(c) == 2 and all(
             isinstance(x, (int, float)) and not isinstance(x, bool) for x in c) for c in cog) and cog):
-        raise CampaignError(f"{where}.cog_offsets_m: expected a list of [xb, yb] pairs in m")
+        fail(f"{where}.cog_offsets_m", f"{cog!r} is not valid", "a list of [xb, yb] pairs in m",
+             error=CampaignError)
     ans = d.get("analyzers", list(DEFAULT_ANALYZERS))
     if isinstance(ans, str):
         ans = [a.strip() for a in ans.split(",") if a.strip()]
     if not (isinstance(ans, list) and ans and all(isinstance(a, str) for a in ans)):
-        raise CampaignError(f"{where}.analyzers: expected a list of analyzer names")
+        fail(f"{where}.analyzers", f"{ans!r} is not valid", "a list of analyzer names",
+             error=CampaignError)
     for key in ("iterations", "count_iterations"):
-        v = d.get(key, 1 if key == "iterations" else 0)
-        if not isinstance(v, int) or isinstance(v, bool) or v < (1 if key == "iterations" else 0):
-            raise CampaignError(f"{where}.{key}: {v!r} must be an integer ≥ "
-                                f"{1 if key == 'iterations' else 0}")
+        check_int(d.get(key, 1 if key == "iterations" else 0), f"{where}.{key}",
+                  at_least=1 if key == "iterations" else 0, error=CampaignError)
     for key in ("vehicle", "train", "kind"):
-        if key in d and not isinstance(d[key], str):
-            raise CampaignError(f"{where}.{key}: {d[key]!r} must be a string")
+        if key in d:
+            check_string(d[key], f"{where}.{key}", error=CampaignError)
     fs = _floats(d.get("fs_hz", 1000.0), f"{where}.fs_hz", False)
     speeds = _floats(d.get("speeds_mps", [20.0]), f"{where}.speeds_mps", False)
     if any(v <= 0 for v in speeds):  # type: ignore[operator]
-        raise CampaignError(f"{where}.speeds_mps: speeds must be > 0")
+        fail(f"{where}.speeds_mps", f"{min(speeds)!r} is out of range", "speeds > 0",  # type: ignore[type-var]
+             error=CampaignError)
     masses = _floats(d.get("masses_t", ["none"]), f"{where}.masses_t", True)
     if any(m is not None and m <= 0 for m in masses):
-        raise CampaignError(f"{where}.masses_t: masses must be > 0")
+        fail(f"{where}.masses_t", f"{min(m for m in masses if m is not None)!r} is out of range",
+             "masses > 0", error=CampaignError)
     lp = _floats(d.get("lowpass_hz", ["none"]), f"{where}.lowpass_hz", True)
     if any(f is not None and (f <= 0 or f >= fs[0] / 2) for f in lp):  # type: ignore[operator]
-        raise CampaignError(f"{where}.lowpass_hz: f_n must be in (0, fs/2)")
+        fail(f"{where}.lowpass_hz", f"{[f for f in lp if f is not None]!r} is out of range",
+             "f_n in (0, fs/2)", error=CampaignError)
     return Group(
         name=name, layouts=layouts, vehicle=d.get("vehicle", "manchester"), train=d.get("train"),
         speeds_mps=speeds, masses_t=masses,  # type: ignore[arg-type]
@@ -253,7 +258,7 @@ def _faults(v: Any, where: str) -> tuple[tuple[str, ...], ...]:
 
     items = v if isinstance(v, list) else [v]
     if not items:
-        raise CampaignError(f"{where}: empty list")
+        fail(where, "empty list", "at least one entry", error=CampaignError)
     out: list[tuple[str, ...]] = []
     for x in items:
         if _none(x):
@@ -261,8 +266,8 @@ def _faults(v: Any, where: str) -> tuple[tuple[str, ...], ...]:
             continue
         specs = x if isinstance(x, list) else [x]
         if not specs or not all(isinstance(s, str) and s.strip() for s in specs):
-            raise CampaignError(f"{where}: {x!r} is not a fault (\"none\", \"KIND:SENSOR[:PARAMS]\" "
-                                "or a list of them)")
+            fail(where, f"{x!r} is not a fault", '"none", "KIND:SENSOR[:PARAMS]" or a list of them',
+                 error=CampaignError)
         for s in specs:
             try:
                 parse_fault(s)
@@ -270,14 +275,14 @@ def _faults(v: Any, where: str) -> tuple[tuple[str, ...], ...]:
                 raise CampaignError(f"{where}: {str(err).removeprefix('--fault ')}") from None
         out.append(tuple(s.strip() for s in specs))
     if len(set(out)) != len(out):
-        raise CampaignError(f"{where}: duplicate entries")
+        fail(where, "duplicate entries", error=CampaignError)
     return tuple(out)
 
 
 def _profiles(v: Any, where: str) -> tuple[str | None, ...]:
     items = v if isinstance(v, list) else [v]
     if not items:
-        raise CampaignError(f"{where}: empty list")
+        fail(where, "empty list", "at least one entry", error=CampaignError)
     out: list[str | None] = []
     for x in items:
         if _none(x):
@@ -285,8 +290,9 @@ def _profiles(v: Any, where: str) -> tuple[str | None, ...]:
         elif isinstance(x, str):
             out.append(x.strip())
         else:
-            raise CampaignError(f"{where}: {x!r} is not a speed profile (\"stop-and-go[:K=V,...]\", "
-                                "a speed table \"t_s:v_mps,...\" or \"none\")")
+            fail(where, f"{x!r} is not a speed profile",
+                 '"stop-and-go[:K=V,...]", a speed table "t_s:v_mps,..." or "none"',
+                 error=CampaignError)
     return tuple(out)
 
 
@@ -297,11 +303,11 @@ _NAME = re.compile(r"[^\W_][\w .,+=@()-]{0,79}")
 
 def check_name(v: Any, where: str) -> str:
     """A campaign or group name, or a :class:`CampaignError` (checked before any work: names
-    become parts of output file names, e.g. ``wim_<group>.png``)."""
+    become parts of output file names, e.g. ``<analyzer>_<group>.png``)."""
     if not isinstance(v, str) or not _NAME.fullmatch(v) or v != v.strip():
-        raise CampaignError(f"{where}: {v!r} is not a valid name (letters, digits, spaces and "
-                            "_ . , + = @ ( ) -, starting with a letter or digit, at most 80 "
-                            "characters; no '/', no control characters)")
+        fail(where, f"{v!r} is not a valid name", "letters, digits, spaces and "
+             "_ . , + = @ ( ) -, starting with a letter or digit, at most 80 "
+             "characters; no '/', no control characters", error=CampaignError)
     return v
 
 
@@ -318,44 +324,46 @@ def campaign_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> Campaign
     ------
     CampaignError — unknown key, bad value (the message names the file and key).
     """
-    for k in d:
-        if k not in _TOP_KEYS:
-            raise CampaignError(f"unknown key {k!r} (known: {', '.join(sorted(_TOP_KEYS))})", source)
+    check_keys(d, sorted(_TOP_KEYS), error=CampaignError, path=source)
     name = d.get("name", Path(source).stem if source not in ("<dict>", "preset") else "campaign")
     defaults = {k: v for k, v in d.items() if k in _GROUP_KEYS and k != "name"}
     try:
         check_name(name, "name")
         if "group" in d:
             if not isinstance(d["group"], list) or not d["group"]:
-                raise CampaignError("group: expected [[group]] tables")
+                fail("group", f"{d['group']!r} is not valid", "[[group]] tables", error=CampaignError)
             names = []
             groups = []
             for i, g in enumerate(d["group"]):
                 if not isinstance(g, dict):
-                    raise CampaignError(f"group[{i}]: expected a [[group]] table")
+                    fail(f"group[{i}]", f"{g!r} is not a table", "a [[group]] table",
+                         error=CampaignError)
                 gname = check_name(g.get("name", f"group{i + 1}"), f"group[{i}].name")
                 if gname in names:
-                    raise CampaignError(f"group[{i}].name: duplicate group name {gname!r}")
+                    fail(f"group[{i}].name", f"duplicate group name {gname!r}", error=CampaignError)
                 names.append(gname)
                 groups.append(_group({k: v for k, v in g.items() if k != "name"}, defaults,
                                      f"group[{i}]", gname))
         else:
             groups = [_group({}, defaults, "campaign", "main")]
         settings = d.get("settings", {})
-        if not isinstance(settings, dict) or not all(isinstance(v, dict) for v in settings.values()):
-            raise CampaignError("settings: expected [settings.<analyzer>] tables")
-        rec = d.get("recommendation", {})
-        try:
-            recommendation = Recommendation(**{k: float(v) for k, v in rec.items()})
-        except TypeError:
-            raise CampaignError(f"recommendation: unknown key in {sorted(rec)} "
-                                "(known: speed_pct, count_pct, wim_pct)") from None
-        seed = d.get("seed", 1)
-        chunk = d.get("chunk", 100)
-        if not isinstance(seed, int) or seed < 0:
-            raise CampaignError(f"seed: {seed!r} must be an integer ≥ 0")
-        if not isinstance(chunk, int) or chunk < 1:
-            raise CampaignError(f"chunk: {chunk!r} must be an integer ≥ 1")
+        check_table(settings, "settings", error=CampaignError)
+        for an, v in settings.items():
+            check_table(v, f"settings.{an}", error=CampaignError)
+        rec = check_table(d.get("recommendation", {}), "recommendation", error=CampaignError)
+        known = [f.name for f in fields(Recommendation)]
+        check_keys(rec, known + sorted(RECOMMENDATION_ALIASES), where="recommendation",
+                   error=CampaignError)
+        crit: dict[str, float] = {}
+        for k, v in rec.items():
+            criterion = RECOMMENDATION_ALIASES.get(k, k)
+            if criterion in crit:
+                fail(f"recommendation.{k}", f"the same criterion as {criterion!r}", "one of the two",
+                     error=CampaignError)
+            crit[criterion] = check_number(v, f"recommendation.{k}", error=CampaignError)
+        recommendation = Recommendation(**crit)
+        seed = check_int(d.get("seed", 1), "seed", at_least=0, error=CampaignError)
+        chunk = check_int(d.get("chunk", 100), "chunk", at_least=1, error=CampaignError)
     except CampaignError as err:
         if err.path is None and source not in ("<dict>",):
             raise CampaignError(err.message, source) from None
@@ -368,10 +376,5 @@ def campaign_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> Campaign
 def load_campaign(path: str | Path) -> Campaign:
     """Read a campaign TOML file."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise CampaignError(f"cannot read campaign file: {err.strerror}", p) from None
-    except tomllib.TOMLDecodeError as err:
-        raise CampaignError(f"invalid TOML: {err}", p) from None
+    data, _ = read_toml(p, "campaign file", error=CampaignError)
     return campaign_from_dict(data, str(p))

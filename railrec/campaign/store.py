@@ -251,7 +251,7 @@ def speed_tables_from_csv(path: Path) -> dict[str, Any]:
 
 
 def time_tables_from_csv(path: Path) -> dict[str, Any]:
-    """:func:`time_tables`' dict read back from ``tables/crossing_times_fda_snr<S>.csv``."""
+    """:func:`time_tables`' dict read back from ``tables/crossing_times_<analyzer>_snr<S>.csv``."""
     out: dict[str, Any] = {"E_mTimax": {}, "E_MTimax_max": {}, "ms_max": {}, "excluded": {},
                            "E_mTimax_th": {}, "E_MTimax_th_max": {}}
     with open(path, newline="", encoding="utf-8") as fh:

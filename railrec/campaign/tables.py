@@ -56,7 +56,7 @@ def thesis_time_error(per_axle: Sequence[Sequence[float]]) -> float:
 
 
 def time_tables(f: Frame, snr: float) -> dict[str, Any]:
-    """FDA crossing times per layout × speed, in %.
+    """Crossing times (of :data:`CROSSING`) per layout × speed, in %.
 
     ``E_mTimax`` / ``E_MTimax_max`` (with its mass): conservative, the per-passage maximum over
     axles and sensors, then Monte Carlo and mass means. ``E_mTimax_th`` / ``E_MTimax_th_max``:

@@ -72,6 +72,10 @@ WEIGHING: str = next(r["analyzer"] for r in _REFS if r["table"] == "6.2")
 #: reference table of each counter's computing time (Tab. 3.12, 3.13)
 TIMING_REFS: dict[str, str] = {r["analyzer"]: r["file"].removesuffix(".csv") for r in _REFS
                                if r.get("metric") == "time" and r.get("analyzer")}
+#: how the report writes an analyzer's name in prose and headings (``name.upper()``)
+COUNTER_LABELS: tuple[str, ...] = tuple(a.upper() for a in COUNTERS)
+CROSSING_LABEL: str = CROSSING.upper()
+WEIGHING_LABEL: str = WEIGHING.upper()
 
 
 #: SPEC.md "Targets": where the thesis shows less than this (%), the target is this
@@ -204,11 +208,11 @@ def speed_verdict_section(sts: Mapping[tuple[str, float], Mapping[str, Any]],
 def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
                          bounds: Mapping[tuple[str, float], Mapping[str, Mapping[str, float]]],
                          score: dict[str, dict[str, int]], long_rows: list[list[Any]]) -> str:
-    """Markdown of the FDA crossing-time comparison (Tab. 3.7, L6) from :func:`time_tables`
+    """Markdown of the crossing-time comparison (of :data:`CROSSING`; Tab. 3.7, L6) from :func:`time_tables`
     outputs ``tts[snr]``, and a grid of every layout's values (no thesis counterpart)."""
     ref = load_reference("tab3_7")
     rmap = {(float(r["snr_db"]), r["metric"], float(r["speed_mps"])): float(r["value_pct"]) for r in ref}
-    lines = ["## FDA crossing times (thesis Tab. 3.7, Layout 6)", "",
+    lines = [f"## {CROSSING_LABEL} crossing times (thesis Tab. 3.7, Layout 6)", "",
              "Two definitions (see the error definitions): *thesis* = eq. 3.2 + 3.6 on the first "
              "sleeper (Monte Carlo mean per axle, then the worst axle), the one Tab. 3.7 uses; "
              "*conservative* = the maximum over axles and sensors per passage before the Monte "
@@ -258,13 +262,13 @@ def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
         if any(x is not None for x in vs["thesis"]):
             t = _tally(vs["thesis"])
             n = sum(t.values())
-            score[f"Tab. 3.7 (FDA crossing times L6, SNR {snr:g} dB, thesis definition)"] = {**t, "cells": n}
+            score[f"Tab. 3.7 ({CROSSING_LABEL} crossing times L6, SNR {snr:g} dB, thesis definition)"] = {**t, "cells": n}
             caps.append(f"thesis definition: beats thesis {t['beats thesis']}, at the bound "
                         f"{t['at the bound']}, behind {t['behind']} of {n}")
         cons = [x for x in vs["conservative"] if x is not None]
         if cons:
             nb = sum(x == "beats thesis" for x in cons)
-            score[f"Tab. 3.7 (FDA crossing times L6, SNR {snr:g} dB, conservative definition; no "
+            score[f"Tab. 3.7 ({CROSSING_LABEL} crossing times L6, SNR {snr:g} dB, conservative definition; no "
                   f"bound of its own)"] = [nb, len(cons)]
             caps.append(f"conservative definition: beats thesis {nb} of {len(cons)}")
         lines += ["", f"### SNR {snr:g} dB: " + "; ".join(caps)]

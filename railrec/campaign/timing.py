@@ -18,7 +18,7 @@ from railrec.campaign.execute import default_backend
 def measure_timings(campaign: Campaign, layouts: Sequence[str] = ("L1", "L5", "L9", "L13"),
                     speed_mps: float = 20.0, mass_t: float = 30.0, snr_db: float = 8.0,
                     repeats: int = 20, backend: Any = None) -> dict[str, Any]:
-    """TDA vs FDA time per passage on this machine, in the form of thesis Tab. 3.12–3.14.
+    """The axle counters' (:data:`COUNTERS`) time per passage on this machine, in the form of thesis Tab. 3.12–3.14.
 
     One Manchester-wagon passage per layout (2–5 sleepers), re-noised ``repeats`` times; each
     analyzer is timed on the same noisy passages (median of the repeats, s). Per task: the

@@ -6,6 +6,7 @@ L = open(THESIS, encoding="utf-8").read().split("\n")
 SPEEDS = [2,10,20,30,40,50,60,70,80]
 import os
 out = os.path.dirname(os.path.abspath(__file__)) + "/"
+AN = json.load(open(out + "analyzers.json", encoding="utf-8"))  # the analyzer of each table (data)
 sources = {}
 def num(s):
     return float(s.strip())
@@ -34,9 +35,10 @@ def cap_index(prefix):
     for k, s in enumerate(L):
         if s.startswith(prefix): return k
     raise KeyError(prefix)
-specs = [("3.4","tda","E_mv",8,False),("3.5","tda","E_Mv_max",8,True),("3.6","tda","E_mv",4,False),
-         ("3.8","fda","E_mv",8,False),("3.9","fda","E_Mv_max",8,True),("3.10","fda","E_mv",4,False),
-         ("3.11","fda","E_Mv_max",4,True)]
+specs = [(tab, AN[tab], metric, snr, wm) for tab, metric, snr, wm in (
+    ("3.4","E_mv",8,False),("3.5","E_Mv_max",8,True),("3.6","E_mv",4,False),
+    ("3.8","E_mv",8,False),("3.9","E_Mv_max",8,True),("3.10","E_mv",4,False),
+    ("3.11","E_Mv_max",4,True))]
 for tab, an, metric, snr, wm in specs:
     k = cap_index(f"Table {tab}:")
     rows, a, b = grid(k+1, wm)
@@ -47,7 +49,7 @@ for tab, an, metric, snr, wm in specs:
             w.writerow([f"L{lay}", v, x] + ([int(m)] if wm else []) + [ln])
     sources[fn] = {"table": tab, "caption": L[k].split(":",1)[1].strip(), "analyzer": an, "metric": metric,
                    "snr_db": snr, "thesis_lines": [k+1, b], "unit": "%"}
-# Tab 3.7: layout 6 FDA crossing times
+# Tab 3.7: layout 6 crossing times
 k = cap_index("Table 3.7:")
 rows = []
 blk = 0
@@ -69,10 +71,10 @@ assert len(rows) == 36, len(rows)
 with open(out+"tab3_7.csv","w",newline="") as f:
     w = csv.writer(f); w.writerow(["layout","snr_db","metric","speed_mps","value_pct","mass_t","thesis_line"])
     for r in rows: w.writerow(["" if x is None else x for x in r])
-sources["tab3_7.csv"] = {"table":"3.7","caption":L[k].split(":",1)[1].strip(),"analyzer":"fda",
+sources["tab3_7.csv"] = {"table":"3.7","caption":L[k].split(":",1)[1].strip(),"analyzer":AN["3.7"],
    "metric":"E_mTimax / E_MTimax_max","thesis_lines":[k+1, rows[-1][-1]+1],"unit":"%"}
 # Tab 3.12/3.13 timings
-for tab, an in (("3.12","tda"),("3.13","fda")):
+for tab, an in (("3.12",AN["3.12"]),("3.13",AN["3.13"])):
     k = cap_index(f"Table {tab}:"); rows=[]
     for i in range(k+1, k+8):
         m = re.match(r"Layout(\d+) \((\d)\)\t([\d.]+)\t([\d.]+)\t([\d.]+)", L[i])
@@ -87,14 +89,14 @@ for tab, an in (("3.12","tda"),("3.13","fda")):
 k = cap_index("Table 3.14:")
 rows=[]
 for i in range(k+1,k+8):
-    m = re.match(r".*T_\{(alg|axle|TiV)_\{FDA\}\}.*\t\(([\d.]+) ÷ ([\d.]+)\)", L[i])
+    m = re.match(r".*T_\{(alg|axle|TiV)_\{" + AN["3.14"][0].upper() + r"\}\}.*\t\(([\d.]+) ÷ ([\d.]+)\)", L[i])
     if m: rows.append((m.group(1), float(m.group(2)), float(m.group(3)), i+1))
 assert len(rows)==3, rows
 with open(out+"tab3_14.csv","w",newline="") as f:
     w=csv.writer(f); w.writerow(["task","ratio_min","ratio_max","thesis_line"])
     names={"alg":"total","axle":"detection","TiV":"crossing_times_speed"}
     for r in rows: w.writerow([names[r[0]],r[1],r[2],r[3]])
-sources["tab3_14.csv"]={"table":"3.14","caption":L[k].split(":",1)[1].strip(),"metric":"time ratio FDA/TDA",
+sources["tab3_14.csv"]={"table":"3.14","caption":L[k].split(":",1)[1].strip(),"metric":"time ratio " + "/".join(a.upper() for a in AN["3.14"]),
    "thesis_lines":[k+1,rows[-1][-1]],"unit":"1","notes":"T_alg: whole algorithm, T_axle: train detection, T_TiV: crossing times & speed"}
 # Tab 6.2
 k = cap_index("Table 6.2:"); rows=[]; wheel=None
@@ -109,7 +111,7 @@ with open(out+"tab6_2.csv","w",newline="") as f:
     w=csv.writer(f); w.writerow(["lowpass_hz","wheel","rail","axle","estimate_kN","error_pct","thesis_line"])
     for fn_, wh, kn, e, ln in rows:
         w.writerow([fn_, wh, "right" if wh[0]=="R" else "left", int(wh[1]), kn, e, ln])
-sources["tab6_2.csv"]={"table":"6.2","caption":L[k].split(":",1)[1].strip(),"analyzer":"wim","metric":"e (per wheel)",
+sources["tab6_2.csv"]={"table":"6.2","caption":L[k].split(":",1)[1].strip(),"analyzer":AN["6.2"],"metric":"e (per wheel)",
   "speed_mps":40,"mass_t":50,"thesis_lines":[k+1,rows[-1][-1]],"unit":"kN / %",
   "notes":"errors printed without sign; thesis layout of ch. 6: sleepers at x = 33, 34.2, 38.4 m (sleepers 56, 58, 65)"}
 for tab, key in (("6.4","xb_m"),("6.5","yb_m")):
@@ -124,7 +126,7 @@ for tab, key in (("6.4","xb_m"),("6.5","yb_m")):
     with open(out+fn,"w",newline="") as f:
         w=csv.writer(f); w.writerow([key,"speed_mps","e_max_pct","thesis_line"])
         for r in rows: w.writerow(r)
-    sources[fn]={"table":tab,"caption":L[k].split(":",1)[1].strip(),"analyzer":"wim","metric":"e_max","mass_t":10,
+    sources[fn]={"table":tab,"caption":L[k].split(":",1)[1].strip(),"analyzer":AN[tab],"metric":"e_max","mass_t":10,
        "lowpass_hz":20,"thesis_lines":[k+1,rows[-1][-1]],"unit":"%"}
 sources["_about"] = {"source": "reference/thesis.txt (the thesis text shipped with the project spec); "
    "thesis_lines are 1-based line numbers in that file (the text has no page numbers)",

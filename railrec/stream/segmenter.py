@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from railrec.errors import ConfigError
+from railrec.options import check_fields, check_keys, fail
 from railrec.station import Station
 from railrec.stream.source import Block
 
@@ -81,32 +82,30 @@ class SegmenterConfig:
     noise_rise_max: float = 4.0
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-                raise ConfigError(f"trigger.{f.name}={v!r} must be a finite number")
+        check_fields(self, "trigger")
         for name in ("window_s", "step_s", "on_sigma", "off_sigma", "baseline_tau_s", "noise_tau_s",
                      "standard_m", "margin_factor", "v_min_mps", "v_max_mps", "max_duration_s"):
             if not getattr(self, name) > 0:
-                raise ConfigError(f"trigger.{name}={getattr(self, name)!r} must be > 0")
+                fail(f"trigger.{name}", f"{getattr(self, name)!r} is out of range", "a number > 0")
         if self.off_sigma > self.on_sigma:
-            raise ConfigError(f"trigger.off_sigma={self.off_sigma} must be <= on_sigma={self.on_sigma}")
+            fail("trigger.off_sigma", f"{self.off_sigma!r} is above on_sigma={self.on_sigma!r}",
+                 "off_sigma <= on_sigma")
         if self.v_min_mps >= self.v_max_mps:
-            raise ConfigError("trigger.v_min_mps must be < v_max_mps")
+            fail("trigger.v_min_mps", f"{self.v_min_mps!r} is not below v_max_mps={self.v_max_mps!r}",
+                 "v_min_mps < v_max_mps")
         if self.step_s < self.window_s:
-            raise ConfigError("trigger.step_s must be >= window_s")
+            fail("trigger.step_s", f"{self.step_s!r} is below window_s={self.window_s!r}",
+                 "step_s >= window_s")
         if self.pad_s < 0 or self.max_fill_s < 0 or self.max_axle_gap_m < 0:
-            raise ConfigError("trigger.pad_s, max_fill_s and max_axle_gap_m must be >= 0")
+            fail("trigger.pad_s, max_fill_s, max_axle_gap_m", "a negative value", "numbers >= 0")
         if self.min_positions < 1:
-            raise ConfigError("trigger.min_positions must be >= 1")
+            fail("trigger.min_positions", f"{self.min_positions!r} is out of range", "an integer >= 1")
 
     @classmethod
     def from_mapping(cls, d: dict[str, Any] | None) -> "SegmenterConfig":
         d = dict(d or {})
         known = {f.name for f in fields(cls)}
-        bad = sorted(set(d) - known)
-        if bad:
-            raise ConfigError(f"unknown trigger setting {bad[0]!r}; known: {', '.join(sorted(known))}")
+        check_keys(d, sorted(known), where="trigger")
         return cls(**d)
 
 

@@ -362,7 +362,7 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown key 'bogus'"):
         load_calibration(path)
     path.write_text('format = "railrec-wim-calibration"\nversion = 1\n[gain]\ns64l = -1\n')
-    with pytest.raises(ConfigError, match="gain: key 's64l'"):
+    with pytest.raises(ConfigError, match=r"gain\.s64l: -1 is out of range"):
         load_calibration(path)
     with pytest.raises(ConfigError, match="cannot read"):
         load_calibration(tmp_path / "nope.toml")

@@ -220,7 +220,7 @@ def test_stream_change_closes_the_passage():
 
 def test_bad_input():
     st = station()
-    with pytest.raises(ConfigError, match="unknown trigger setting"):
+    with pytest.raises(ConfigError, match="trigger: unknown key .nope."):
         Segmenter(st, {"nope": 1})
     with pytest.raises(ConfigError, match="off_sigma"):
         SegmenterConfig(on_sigma=4, off_sigma=5)
