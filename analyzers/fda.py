@@ -132,7 +132,7 @@ import numpy as np
 from railrec.analyzers import _fft  # numpy FFT, scipy.fft bits, no scipy import (#17)
 
 from railrec.analyzers import fda_kernels as K
-from railrec.analyzers.tda_kernels import _clip, median_last
+from railrec.analyzers.tda_kernels import clip as _clip, median_last
 from railrec.errors import AnalyzerError
 from railrec.log import logger
 
@@ -893,7 +893,7 @@ class FDA(Analyzer):
             rss_ratio.extend((fi["rss"] / np.where(fi["rss0"] > 0, fi["rss0"], 1.0)).tolist())
             nw = fi.get("window_samples")
             if nw is None:
-                nw = K._fit_windows(Yb, t0, q / fs, T0, V, cfg.model_halfwidth_m)[0].shape[1]
+                nw = K.fit_windows(Yb, t0, q / fs, T0, V, cfg.model_halfwidth_m)[0].shape[1]
             var_row = np.tile(noise_var, len(cls))
             ms = fi["rss"] / nw                                   # residual mean square per row
             c2 = ms / np.maximum(var_row, 1e-30)

@@ -17,7 +17,7 @@ import math
 import numpy as np
 from railrec.analyzers import _fft  # numpy FFT, scipy.fft bits, no scipy import (#17)
 
-from railrec.analyzers.tda_kernels import _clip, median_last
+from railrec.analyzers.tda_kernels import clip as _clip, median_last
 
 # scipy.signal is not imported here: importing it pulls in scipy.stats, optimize, interpolate
 # and spatial (~1 s of start-up per process). The few pieces FDA needs on its default path are
@@ -1381,10 +1381,10 @@ def kernels_to_compile() -> list[str]:
         return []
     out = ["FDA's crossing-time fit"]
     try:
-        from railrec.simulate import _kernel as sim_kernel  # type: ignore[import-not-found]
+        from railrec.simulate.kernels import dispatchers  # type: ignore[import-not-found]
     except ImportError:
         return out
-    disp = [v for v in vars(sim_kernel).values() if hasattr(v, "py_func") and hasattr(v, "_cache")]
+    disp = dispatchers()
     if not all(_numba_cached(d) for d in disp):
         out.append("the simulator's time loop")
     return out
@@ -1680,3 +1680,7 @@ def chord_to_middle(T: np.ndarray, x: np.ndarray, t_c: np.ndarray, v_c: np.ndarr
         v_out[i] = vm
         t_out[i] = float(np.min(T[i, ok]) + ((vm - v1) / a if a != 0 else 0.5 * D / v1))
     return t_out, v_out
+
+#: public names of FDA's numba kernel loader and window fit (fda.py, fda_warm.py)
+gn_kernel = _gn_kernel
+fit_windows = _fit_windows

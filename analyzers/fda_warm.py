@@ -16,7 +16,7 @@ def warm_kernel() -> bool:
 
     from railrec.analyzers import fda_kernels as K
 
-    kernel = K._gn_kernel()
+    kernel = K.gn_kernel()
     if kernel is None:  # numba unavailable: the numpy fallback has nothing to warm
         return False
     dxi, hw = 0.01, 1.0

@@ -1131,3 +1131,6 @@ def segment_speed(x_a: np.ndarray, x_b: np.ndarray, fs: float, distance_m: float
     if lag == 0:
         return float("nan")
     return abs(distance_m * fs / lag)
+
+#: numpy's clip ufunc without the Python wrapper (shared with FDA)
+clip = _clip

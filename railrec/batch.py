@@ -1126,3 +1126,6 @@ def known_bad_line(result: BatchResult) -> str | None:
 __all__ = ["BatchError", "BatchResult", "ENGINES", "Progress", "clean_temp_files", "discover",
            "dask_process", "iter_passage_files", "known_bad_line", "run_batch",
            "stale_temp_files", "summary_table"]
+
+#: public name of the worker initialiser (the recorder's analysis workers start with it)
+init_worker = _init_worker

@@ -254,3 +254,6 @@ def write_csv(passage: Passage, path: str | Path) -> None:
     np.savetxt(buf, arr, delimiter=",", fmt="%.9g")
     with atomic_output(path) as f:
         f.write(buf.getvalue().encode())
+
+#: a number cell of the CSV import (also the formats' CSV reader)
+NUMBER = _NUMBER

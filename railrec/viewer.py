@@ -1118,3 +1118,7 @@ def spawn_viewer(path: Path, env: dict[str, str] | None = None) -> None:
             why = next((ln for ln in reversed(lines) if ln.startswith("Error")),
                        lines[-1] if lines else f"exit code {rc}")
             raise ViewerError(f"the rerun viewer failed: {why[:300]}", path)
+
+#: public names of the exporter and the entity-name helper (the live view of `railrec record`)
+Exporter = _Exporter
+safe = _safe

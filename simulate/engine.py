@@ -545,3 +545,8 @@ def _integrate(c: dict, n_steps: int, ut, dinv, md, cd, q, v, a, prescribed, f_p
                    out_pr, out_f, out_x, stats)
         if progress is not None:
             progress(float(bounds[i + 1]) / max(n_steps, 1))
+
+#: public names of the model's building blocks (the influence tables of simulate/response.py)
+axle_vectors = _axle_vectors
+integrate = _integrate
+sparse_probes = _sparse_probes

@@ -18,9 +18,9 @@ from typing import Literal
 import numpy as np
 
 from railrec.errors import SimulationError
-from railrec.simulate.engine import (Probe, TrackSolver, _axle_vectors, _integrate,
-                                     _sparse_probes, choose_dt, probe_rows, RUN_IN_M,
-                                     strain_corrections)
+from railrec.simulate.engine import (Probe, TrackSolver, axle_vectors as _axle_vectors,
+                                     integrate as _integrate, sparse_probes as _sparse_probes,
+                                     choose_dt, probe_rows, RUN_IN_M, strain_corrections)
 from railrec.simulate.params import TrackParams
 from railrec.simulate.track import TrackModel, build_track, load_moment_correction
 

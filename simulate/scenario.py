@@ -656,3 +656,8 @@ def add_noise(passage: Passage, snr_db: float | None, seed: int = 0) -> Passage:
 
 #: alias of :func:`add_noise` (re-noise a noise-free passage with another seed or SNR).
 renoise = add_noise
+
+#: public names of the scenario helpers (the stream's `sim` source)
+PROBE_KIND = _PROBE_KIND
+model_offset = _model_offset
+resolve_track = _resolve_track

@@ -53,38 +53,14 @@ UPWARD_ALLOWED = {
     ("railrec.analyzers.wim_basis", "railrec.simulate.response"): "WIM bases: influence lines",
     ("railrec.analyzers.wim_calibration", "railrec.simulate.params"):
         "a calibration fits the track parameters of the model",
-    ("railrec.analyzers.fda_kernels", "railrec.simulate._kernel"):
-        "TODO(merge): FDA borrows the simulator's numba helper module; give it a public home",
+    ("railrec.analyzers.fda_kernels", "railrec.simulate.kernels"):
+        "FDA's compile notice names the simulator's time loop (its templates come from the model)",
 }
 
 #: (importer, "module.name"): imports of another module's private name that still exist
-PRIVATE_ALLOWED = {
-    # TODO: the recorder's analysis workers start with the batch's worker initialiser
-    ("railrec.stream.recorder", "railrec.batch._init_worker"),
-    # TODO: the campaign package re-exports the old private names of campaign.py that tests
-    # and bench still import
-    *(("railrec.campaign", f"railrec.campaign.{m}") for m in (
-        "spec._GROUP_KEYS", "spec._NAME", "spec._TOP_KEYS", "spec._floats", "spec._group",
-        "spec._none", "plan._digest", "store._cell_of", "store._f", "execute._backend",
-        "execute._unit_rows", "thesis._ratio_txt", "thesis._signed_txt", "thesis._tally",
-        "timing._task_split", "report._Report", "report._sections")),
-    # TODO(merge): viewer (branch contract)
-    ("railrec.stream.live", "railrec.viewer._Exporter"),
-    ("railrec.stream.live", "railrec.viewer._safe"),
-    # TODO(merge): analyzers, simulator and formats helpers shared across modules
-    ("railrec.analyzers.fda", "railrec.analyzers.tda_kernels._clip"),
-    ("railrec.analyzers.fda_kernels", "railrec.analyzers.tda_kernels._clip"),
-    ("railrec.analyzers.fda_kernels", "railrec.simulate._kernel"),
-    ("railrec.analyzers.fda_warm", "railrec.analyzers.fda_kernels._gn_kernel"),
-    ("railrec.analyzers.fda", "railrec.analyzers.fda_kernels._fit_windows"),
-    ("railrec.formats.csvfile", "railrec.csvimport._NUMBER"),
-    ("railrec.simulate.response", "railrec.simulate.engine._axle_vectors"),
-    ("railrec.simulate.response", "railrec.simulate.engine._integrate"),
-    ("railrec.simulate.response", "railrec.simulate.engine._sparse_probes"),
-    ("railrec.stream.sources.sim", "railrec.simulate.scenario._PROBE_KIND"),
-    ("railrec.stream.sources.sim", "railrec.simulate.scenario._model_offset"),
-    ("railrec.stream.sources.sim", "railrec.simulate.scenario._resolve_track"),
-}
+#: none left: shared helpers have public names (the old private names stay beside them in
+#: batch, viewer, csvimport, tda/fda kernels, simulate.engine/scenario for other branches)
+PRIVATE_ALLOWED: set[tuple[str, str]] = set()
 
 #: packages only the tests use: never imported by runtime code, never runtime dependencies
 TEST_ONLY = {"jsonschema": "jsonschema", "mcap_protobuf": "mcap-protobuf-support",

@@ -43,18 +43,17 @@ from __future__ import annotations
 
 from railrec.campaign.spec import (CH6_LAYOUT, DEFAULT_ANALYZERS, Campaign, CampaignError, Group,
                                    Layout, PITCH_M, Recommendation, SPEEDS_CH3, THESIS_LAYOUTS,
-                                   _GROUP_KEYS, _NAME, _TOP_KEYS, file_part, _floats, _group,
-                                   _none, campaign_from_dict, check_name, load_campaign,
+                                   file_part, campaign_from_dict, check_name, load_campaign,
                                    parse_layout)  # noqa: F401
 from railrec.campaign.presets import PRESETS, get_campaign, preset_dict  # noqa: F401
 from railrec.campaign.plan import (COUNT_METRICS_VERSION, METRICS_VERSION, Plan, SimTask, Unit,
-                                   all_names, _digest, stable_seed, unit_size, plan_campaign)  # noqa: F401
+                                   all_names, stable_seed, unit_size, plan_campaign)  # noqa: F401
 from railrec.campaign.store import (Frame, Frame_view, ROW_COLUMNS, arrow_table, atomic_bytes,
-                                    campaign_json, _cell_of, _f, finite_mean, layout_sort_key,
+                                    campaign_json, finite_mean, layout_sort_key,
                                     collect, read_bounds_csv, speed_tables_from_csv,
                                     time_tables_from_csv, write_bounds_csv)  # noqa: F401
-from railrec.campaign.execute import (RunStats, WORKER, _backend, default_backend, init_worker,
-                                      load_clean, progress_bar, run_sim, run_unit, _unit_rows,
+from railrec.campaign.execute import (RunStats, WORKER, default_backend, init_worker,
+                                      load_clean, progress_bar, run_sim, run_unit,
                                       analyze_iteration, count_columns, estimate, fault_label,
                                       make_pool, quality_columns, resolve_faults)  # noqa: F401
 from railrec.campaign.robustness import (conditions, robustness_rows,
@@ -64,13 +63,13 @@ from railrec.campaign.tables import (cell_stats, count_tables, speed_tables, the
 from railrec.campaign.thesis import (BOUND_FACTOR, COUNTERS, CROSSING, TIMING_REFS, WEIGHING,
                                      COUNTER_LABELS, CROSSING_LABEL, WEIGHING_LABEL,
                                      SPEED_REFS, TARGET_FLOOR_PCT, VERDICTS, beats,
-                                     fmt, mark, markdown_table, _ratio_txt, _signed_txt, speed_refs,
-                                     _tally, thesis_tab, write_verdicts, load_reference,
+                                     fmt, mark, markdown_table, speed_refs,
+                                     thesis_tab, write_verdicts, load_reference,
                                      reference_dir, reference_sources, score_summary_md,
                                      speed_verdict_section, time_verdict_section, verdict)  # noqa: F401
 from railrec.campaign.plots import save_png, plot_speed, plot_weighing  # noqa: F401
-from railrec.campaign.timing import TASK_FUNCTIONS, machine_info, _task_split, measure_timings  # noqa: F401
-from railrec.campaign.report import (DEFINITIONS, _Report, _sections, method_comparison,
+from railrec.campaign.timing import TASK_FUNCTIONS, machine_info, measure_timings  # noqa: F401
+from railrec.campaign.report import (DEFINITIONS, method_comparison,
                                      refresh_report, write_outputs)  # noqa: F401
 from railrec.campaign.run import run_campaign, supported_plan  # noqa: F401
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from railrec.csvimport import _NUMBER
+from railrec.csvimport import NUMBER as _NUMBER
 from railrec.formats.base import ChannelInfo, FormatReader
 
 TIME_COLUMN = "time_s"

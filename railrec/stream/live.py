@@ -24,7 +24,7 @@ class LiveView:
     def __init__(self, connect: str | None = None):
         import rerun as rr
 
-        from railrec.viewer import _Exporter
+        from railrec.viewer import Exporter as _Exporter
 
         self.rec = rr.RecordingStream("railrec-record", recording_id=uuid.uuid4().hex)
         if connect:
@@ -38,7 +38,7 @@ class LiveView:
     def passage(self, path: str | Path) -> None:
         """Log one passage file (signals and whatever estimates it holds)."""
         from railrec.mcapio import read_passage
-        from railrec.viewer import _safe
+        from railrec.viewer import safe as _safe
 
         try:
             p = read_passage(path)

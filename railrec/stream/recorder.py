@@ -371,7 +371,7 @@ def recover(archive: str | Path, station: str | None = None, *,
 def _init_analysis_worker(*args: Any) -> None:
     """Worker set-up: a Ctrl-C at the terminal reaches the whole process group; the recorder
     decides (it finishes the queued analyses), so workers ignore SIGINT."""
-    from railrec.batch import _init_worker
+    from railrec.batch import init_worker as _init_worker
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _init_worker(*args)

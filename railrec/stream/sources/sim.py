@@ -188,7 +188,8 @@ class SimSource(Source):
     def _setup(self) -> None:
         from railrec.simulate.engine import Probe
         from railrec.simulate.profile import InfluenceTable
-        from railrec.simulate.scenario import _PROBE_KIND, _model_offset, _resolve_track
+        from railrec.simulate.scenario import (PROBE_KIND as _PROBE_KIND, model_offset as _model_offset,
+                                               resolve_track as _resolve_track)
 
         st = self.station
         tp = _resolve_track(st, None, None)
