@@ -274,6 +274,17 @@ class FDAConfig:
         pools the independent noise of all positions; needs two distinct positions) or
         "measured" (each position's own estimate, thesis). Axle speeds always come from the
         measured times.
+    min_load_db : float or None — load check of the model-based crossing times (1.4.1): with the
+        station model in use, an axle candidate whose fitted load (the model's amplitude at its
+        step-5 times, mean over positions) is below this fraction of the strongest axle's
+        (dB, amplitude ratio) is not an axle: it is the track's response to its neighbours
+        (the trailing lobe of the rail bending at strain gauges and FBG, which the max PSD
+        sees at about -20 dB at 50-80 m/s). None disables it.
+    marginal_db : float or None — quality reason ``marginal_peak`` (verdict ``uncertain``): the
+        count rests on a marginal peak when a decision on an axle candidate lies within this
+        margin (dB) of its threshold: a maximum of the aligned detection curve within it of
+        the height threshold or of ``peak_prominence_db`` (accepted or rejected), a candidate
+        within it of the sign check's or the load check's ratio. None disables it.
     """
 
     threshold_db: float = -24.0
@@ -322,6 +333,8 @@ class FDAConfig:
     model_cache_dir: str | None = None
     crossing_times: CrossingTimes = "fit"
     threshold_ref: ThresholdRef = "peak"
+    min_load_db: float | None = -24.0
+    marginal_db: float | None = 1.0
 
     def __post_init__(self) -> None:
         _check_choice("refine", self.refine, Refine)
@@ -374,6 +387,10 @@ class FDAConfig:
         if self.amplitude_margin_db is not None and not self.amplitude_margin_db >= 0:
             raise AnalyzerError(f"fda: amplitude_margin_db={self.amplitude_margin_db!r} must be "
                                 ">= 0 or None")
+        if self.marginal_db is not None and not self.marginal_db > 0:
+            raise AnalyzerError(f"fda: marginal_db={self.marginal_db!r} must be > 0 or None")
+        if self.min_load_db is not None and not self.min_load_db < 0:
+            raise AnalyzerError(f"fda: min_load_db={self.min_load_db!r} must be < 0 or None")
         if self.fmax_hz is not None and not self.fmax_hz > 0:
             raise AnalyzerError(f"fda: fmax_hz={self.fmax_hz!r} must be > 0 or None")
         try:
@@ -524,7 +541,8 @@ class FDA(Analyzer):
 
     #: configuration fields added after 1.4.0 that leave the configuration digest (provenance,
     #: campaign unit keys) unchanged while they keep their default: existing files stay up to date
-    _DIGEST_NEUTRAL: ClassVar[dict[str, Any]] = {"threshold_ref": "peak"}
+    _DIGEST_NEUTRAL: ClassVar[dict[str, Any]] = {"threshold_ref": "peak", "min_load_db": -24.0,
+                                                 "marginal_db": 1.0}
 
     def config_dict(self) -> dict[str, Any]:
         d = super().config_dict()
@@ -568,6 +586,7 @@ class FDA(Analyzer):
         cfg = self.config
         self._profile = None
         self._raw = None
+        self._marginal: list[str] = []
         sigs = [s for s in passage.signals if s.sensor.kind in self.kinds]
         if not sigs:
             raise AnalyzerError(f"fda: passage has no signal of kinds {self.kinds}")
@@ -912,6 +931,39 @@ class FDA(Analyzer):
                         basis=digest, residual_chi2=float(np.max(chi2)))
             logger.debug("fda: %s", info["fallback"])
             return None
+        if cfg.min_load_db is not None and T.shape[0] >= 2:
+            # load check (1.4.1): every axle must carry load. The loads of the candidates at
+            # their step-5 times (linear fit of the same model, no time iterations): a candidate
+            # whose load is below min_load_db (amplitude ratio) of the strongest axle's is the
+            # track's own response to its neighbours (the trailing lobe of rail bending at strain
+            # gauges / FBG stands at -20 dB in the max PSD at 50-80 m/s), not an axle
+            loads = np.zeros(T.shape[0])
+            for size in sorted({len(c) for c in clusters}):
+                cls = [c for c in clusters if len(c) == size]
+                T0 = np.concatenate([T[c] for c in cls], axis=1)
+                V = np.repeat(v_ax[np.stack(cls)].T, npos, axis=1)
+                _, fl = K.fit_crossing_times(np.tile(Y, (len(cls), 1)), t0, q / fs, T0, V, xi0,
+                                             dxi, G, dG, cfg.model_halfwidth_m, iterations=0,
+                                             template_rows=np.tile(np.arange(npos), len(cls)))
+                for k, c in enumerate(cls):
+                    loads[c] = fl["amplitudes"][:, k * npos:(k + 1) * npos].mean(axis=1)
+            top = float(loads.max())
+            keep = loads >= 10.0 ** (cfg.min_load_db / 20.0) * top
+            if cfg.marginal_db is not None and top > 0:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    d = 20.0 * np.log10(np.maximum(loads, 0.0) / top) - cfg.min_load_db
+                for i in np.flatnonzero(np.abs(d) < cfg.marginal_db):
+                    self._marginal.append(f"axle {i + 1}: load {d[i]:+.2f} dB from the load check")
+            if top > 0 and not keep.all():
+                logger.debug("fda: %d candidate(s) without load rejected (loads %s)",
+                             int((~keep).sum()), np.round(loads / top, 3).tolist())
+                kin_k = dict(kin, axle_speeds=np.asarray(kin["axle_speeds"], float)[keep])
+                out = self._model_times(passage, sigs, groups, X_raw, fs, T[keep], kin_k, t_a0)
+                self._time_info["rejected_no_load"] = int((~keep).sum()) \
+                    + int(self._time_info.get("rejected_no_load", 0))
+                if out is None:     # the model without them does not fit: step-5 times, kept
+                    out = T[keep]
+                return out
         info.update(method=f"model:{cfg.model_basis}", basis=digest, decimation=q,
                     iterations=its, residual_ratio=float(np.max(rss_ratio)) if rss_ratio else 1.0,
                     residual_rms=float(np.max(rel_rms)) if rel_rms else 0.0,
@@ -1050,7 +1102,14 @@ class FDA(Analyzer):
         then it is evaluated only on the searched slices (:func:`K.max_psd_db_at`).
         """
         hop_c = pc.hop
-        peaks, _, _ = K.detect_peaks(comb, thr, self.config.peak_prominence_db)
+        cfg = self.config
+        peaks, _, _ = K.detect_peaks(comb, thr, cfg.peak_prominence_db)
+        if cfg.marginal_db is not None:
+            pk, above, prom = K.peak_decisions(comb, thr, cfg.peak_prominence_db, cfg.marginal_db)
+            near = K.marginal_decisions(above, prom, cfg.peak_prominence_db, cfg.marginal_db)
+            for i in np.flatnonzero(near):
+                self._marginal.append(f"curve max at {pk[i] * hop_d:.3f} s: {above[i]:+.2f} dB "
+                                      f"from the threshold, prominence {prom[i]:.2f} dB")
         if len(peaks) == 0:
             return np.zeros((0, X.shape[0]))
         Tref = peaks * hop_d
@@ -1091,6 +1150,12 @@ class FDA(Analyzer):
             amp = F[np.arange(npos)[None, :], idx].mean(axis=1)
             thr_rel = thr - float(comb.max())
             keep = amp > 10.0 ** ((thr_rel - margin) / 20.0) * amp.max()
+            if cfg.marginal_db is not None and amp.max() > 0:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    d = 20.0 * np.log10(np.maximum(amp, 0.0) / amp.max()) - (thr_rel - margin)
+                for i in np.flatnonzero(np.abs(d) < cfg.marginal_db):
+                    self._marginal.append(f"candidate at {Tref[i]:.3f} s: sign check "
+                                          f"{d[i]:+.2f} dB from its ratio")
             if not keep.all():
                 logger.debug("fda: %d candidate(s) rejected by sign/amplitude", int((~keep).sum()))
             T = T[keep]
@@ -1393,6 +1458,9 @@ class FDA(Analyzer):
                    "axle_spacing_m": _nan_list(kin["spacing"]), "vehicles": veh,
                    "acceleration_mps2": kin["accel"]}
         quality, verdict = self._speed_quality(est, summary, curves, na)
+        if getattr(self, "_marginal", None):
+            logger.debug("fda: marginal_peak: %s", "; ".join(self._marginal))
+            quality = quality + ["marginal_peak"]
         from railrec.health import worst  # lazy: health is only needed once a passage ran
 
         quality = list(getattr(self, "_quality", [])) + [q for q in quality

@@ -360,6 +360,60 @@ def detect_peaks(c: np.ndarray, threshold: float, prominence: float | None
     return peaks.astype(int), st.astype(int), sp.astype(int)
 
 
+def peak_decisions(c: np.ndarray, threshold: float, prominence: float | None,
+                   margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every local maximum of a curve that comes within ``margin`` of being an axle (marginal_peak).
+
+    The local maxima of :func:`detect_peaks` (edges count: the curve is padded with -inf) whose
+    height is at least ``threshold - margin``, with their height above the threshold and their
+    topographic prominence (as :func:`find_peaks_prominent` computes it; ``inf`` for the highest).
+
+    Parameters
+    ----------
+    c : ndarray (n,) — curve (dB)
+    threshold : float — height threshold of the detection, same unit
+    prominence : float or None — prominence threshold (None: the thesis rule, one axle per run;
+        the prominences are then not tested and returned as ``inf``)
+    margin : float — how far below the height threshold maxima are still reported, same unit
+
+    Returns
+    -------
+    (peak, above, prom) — indices into c, height minus threshold, prominence
+    """
+    x = np.concatenate([[-np.inf], np.asarray(c, float), [-np.inf]])
+    n = len(x)
+    mid = x[1:-1]
+    # local maxima as find_peaks_prominent (flat tops: the middle, rounded down)
+    pk = find_peaks_prominent(x, threshold - margin, 0.0) if prominence is not None else \
+        np.flatnonzero((mid > x[:-2]) & (mid >= x[2:]) & (mid >= threshold - margin)) + 1
+    prom = np.full(len(pk), np.inf)
+    if prominence is not None:
+        for j, p in enumerate(pk.tolist()):
+            xp_ = x[p]
+            stop_l = np.flatnonzero(~(x[:p] <= xp_))
+            lo = stop_l[-1] + 1 if len(stop_l) else 0
+            stop_r = np.flatnonzero(~(x[p + 1:] <= xp_))
+            hi = p + 1 + stop_r[0] if len(stop_r) else n
+            prom[j] = xp_ - max(x[lo:p + 1].min(), x[p:hi].min())
+    return pk - 1, x[pk] - threshold, prom
+
+
+def marginal_decisions(above: np.ndarray, prom: np.ndarray, prominence: float | None,
+                       margin: float) -> np.ndarray:
+    """Which maxima of :func:`peak_decisions` make the count rest on a marginal peak.
+
+    An accepted maximum (height >= threshold, prominence >= ``prominence``) within ``margin`` of
+    either threshold, or a rejected one that misses them by less than ``margin``: a change of
+    the curve by ``margin`` (same unit, e.g. dB) would change the axle count. Returns a bool
+    array over the maxima.
+    """
+    p = -np.inf if prominence is None else float(prominence)
+    acc = (above >= 0) & (prom >= p)
+    near = (above < margin) | (prom - p < margin)
+    could = (above >= -margin) & (prom >= p - margin)
+    return np.where(acc, near, could)
+
+
 def triangle_filter(X: np.ndarray, m: int) -> np.ndarray:
     """Triangular smoothing (boxcar of m convolved with itself, length 2m-1, unit gain), 'same' size.
 
