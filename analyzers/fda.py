@@ -587,6 +587,8 @@ class FDA(Analyzer):
         self._profile = None
         self._raw = None
         self._marginal: list[str] = []
+        self._marg_acc: list[tuple[float, str]] = []     # accepted marginal maxima (time, why)
+        self._marg_rej: list[tuple[np.ndarray, str]] = []  # rejected ones (times per position)
         sigs = [s for s in passage.signals if s.sensor.kind in self.kinds]
         if not sigs:
             raise AnalyzerError(f"fda: passage has no signal of kinds {self.kinds}")
@@ -964,6 +966,22 @@ class FDA(Analyzer):
                 if out is None:     # the model without them does not fit: step-5 times, kept
                     out = T[keep]
                 return out
+        if self._marg_rej and cfg.min_load_db is not None and T.shape[0] >= 1:
+            # rejected marginal maxima: would the load check keep them? (loads of the axles and
+            # those candidates together, at fixed times; only for the quality reason)
+            Tc = np.vstack([T, np.stack([r for r, _ in self._marg_rej])])
+            order = np.argsort(Tc[:, 0])
+            vc = np.concatenate([v_ax, np.full(len(self._marg_rej), float(np.median(v_ax)))])
+            lc = np.zeros(len(Tc))
+            for cl in K.axle_clusters(Tc[order], vc[order], cfg.model_halfwidth_m):
+                rows_c = order[cl]
+                _, fl = K.fit_crossing_times(Y, t0, q / fs, Tc[rows_c], vc[rows_c], xi0, dxi, G,
+                                             dG, cfg.model_halfwidth_m, iterations=0)
+                lc[rows_c] = fl["amplitudes"].mean(axis=1)
+            top = float(lc[:T.shape[0]].max())
+            lim = 10.0 ** ((cfg.min_load_db - (cfg.marginal_db or 0.0)) / 20.0) * top
+            self._marg_rej = [m for m, ld in zip(self._marg_rej, lc[T.shape[0]:])
+                              if top > 0 and ld >= lim]
         info.update(method=f"model:{cfg.model_basis}", basis=digest, decimation=q,
                     iterations=its, residual_ratio=float(np.max(rss_ratio)) if rss_ratio else 1.0,
                     residual_rms=float(np.max(rel_rms)) if rel_rms else 0.0,
@@ -1104,12 +1122,18 @@ class FDA(Analyzer):
         hop_c = pc.hop
         cfg = self.config
         peaks, _, _ = K.detect_peaks(comb, thr, cfg.peak_prominence_db)
+        near_t = np.zeros(0)
         if cfg.marginal_db is not None:
+            # maxima of the curve within marginal_db of a decision (accepted or rejected); they
+            # make the count marginal only if the later checks (sign, load) would keep them
             pk, above, prom = K.peak_decisions(comb, thr, cfg.peak_prominence_db, cfg.marginal_db)
             near = K.marginal_decisions(above, prom, cfg.peak_prominence_db, cfg.marginal_db)
-            for i in np.flatnonzero(near):
-                self._marginal.append(f"curve max at {pk[i] * hop_d:.3f} s: {above[i]:+.2f} dB "
-                                      f"from the threshold, prominence {prom[i]:.2f} dB")
+            near_t = pk[near] * hop_d
+            near_acc = above[near] >= 0
+            near_acc &= prom[near] >= (cfg.peak_prominence_db or -np.inf)
+            near_desc = [f"curve max at {pk[i] * hop_d:.3f} s {above[i]:+.2f} dB from the "
+                         f"threshold, prominence {prom[i]:.2f} dB" for i in np.flatnonzero(near)]
+            self._marg_tol = max(Lc / fs, 1.5 * hop_d)
         if len(peaks) == 0:
             return np.zeros((0, X.shape[0]))
         Tref = peaks * hop_d
@@ -1134,7 +1158,8 @@ class FDA(Analyzer):
         rr = np.broadcast_to(rows[:, None], sl.shape)
         vals = K.max_psd_db_at(pc, X, rr, sl) if B is None else B[rr, sl]
         pidx = lo + np.argmax(np.where(valid, vals, -np.inf), axis=1)
-        self._prepare_F(X, Lc, fs, need=self.config.amplitude_margin_db is not None)
+        self._prepare_F(X, Lc, fs, need=self.config.amplitude_margin_db is not None
+                        or cfg.marginal_db is not None)
         T = self._refine(B, hop_c, Lc, X, rows, pidx, fs).reshape(na, npos)
         margin = self.config.amplitude_margin_db
         if margin is not None and na > 0:
@@ -1159,6 +1184,24 @@ class FDA(Analyzer):
             if not keep.all():
                 logger.debug("fda: %d candidate(s) rejected by sign/amplitude", int((~keep).sum()))
             T = T[keep]
+        if len(near_t):
+            # the curve's marginal maxima that pass the sign check: accepted ones are marginal
+            # if they are still axles at the end (_result), rejected ones if the load check
+            # (when the model is used) would not reject them either (_model_times)
+            F = self._F
+            cn = near_t[:, None] + delays[None, :]
+            idx = _clip(np.rint(cn * fs).astype(int), 0, F.shape[1] - 1)
+            a_n = F[np.arange(npos)[None, :], idx].mean(axis=1)
+            ok = np.ones(len(near_t), bool)
+            if margin is not None:
+                ref = F[np.arange(npos)[None, :],
+                        _clip(np.rint(c * fs).astype(int), 0, F.shape[1] - 1)].mean(axis=1).max()
+                ok = a_n > 10.0 ** ((thr - float(comb.max()) - margin) / 20.0) * ref
+            for i in np.flatnonzero(ok):
+                if near_acc[i]:
+                    self._marg_acc.append((float(near_t[i]), near_desc[i]))
+                else:
+                    self._marg_rej.append((cn[i], near_desc[i]))
         return T
 
     def _cross_per_position(self, C, thr_db, hop_d, B, hop_c, Lc, X, fs,
@@ -1458,8 +1501,14 @@ class FDA(Analyzer):
                    "axle_spacing_m": _nan_list(kin["spacing"]), "vehicles": veh,
                    "acceleration_mps2": kin["accel"]}
         quality, verdict = self._speed_quality(est, summary, curves, na)
-        if getattr(self, "_marginal", None):
-            logger.debug("fda: marginal_peak: %s", "; ".join(self._marginal))
+        marg = list(getattr(self, "_marginal", []))
+        if na and getattr(self, "_marg_acc", None):
+            t_axles = T[:, 0] - self._raw[2] if self._raw is not None else T[:, 0]
+            marg += [why for t, why in self._marg_acc
+                     if np.any(np.abs(t_axles - t) <= self._marg_tol)]
+        marg += [why for _, why in getattr(self, "_marg_rej", [])]
+        if marg:
+            logger.debug("fda: marginal_peak: %s", "; ".join(marg))
             quality = quality + ["marginal_peak"]
         from railrec.health import worst  # lazy: health is only needed once a passage ran
 

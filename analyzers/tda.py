@@ -68,11 +68,23 @@ class TDAConfig(TDAParams):
     """
 
     kind: KindChoice = "auto"
+    #: quality reason ``marginal_peak`` (verdict ``uncertain``, ``count_method="stack"``): an
+    #: accepted axle pulse of the delay-and-sum stack less than this many noise sigmas of the
+    #: stack above its threshold (noise of that size could remove it); None disables it
+    marginal_sigma: float | None = 3.0
+    #: ... also when the count changes with the threshold lowered by this many noise sigmas (a
+    #: rejected pulse that misses it by less); None (default): not tested. Noise maxima of the
+    #: stack reach the 6-sigma floor often: 3 sigma flagged 5 of 40 healthy passages
+    miss_sigma: float | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.kind not in get_args(KindChoice):
             raise ValueError(f"kind={self.kind!r} must be one of {get_args(KindChoice)}")
+        for name in ("marginal_sigma", "miss_sigma"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"{name}={v!r} must be > 0 or None")
 
     @classmethod
     def thesis(cls, **overrides: Any) -> "TDAConfig":
@@ -226,6 +238,17 @@ class TDA(Analyzer):
 
         return count_metrics(summary, truth)
 
+    #: configuration fields added after 1.2.0 that leave the configuration digest (provenance)
+    #: unchanged while they keep their default
+    _DIGEST_NEUTRAL: dict[str, Any] = {"marginal_sigma": 3.0, "miss_sigma": None}
+
+    def config_dict(self) -> dict[str, Any]:
+        d = super().config_dict()
+        for k, default in self._DIGEST_NEUTRAL.items():
+            if d.get(k, default) == default:
+                d.pop(k, None)
+        return d
+
     def __init__(self, config: TDAConfig | None = None, **overrides: Any):
         super().__init__(config, **overrides)
         self._params = self.config.params()
@@ -276,12 +299,15 @@ class TDA(Analyzer):
         }
         logger.debug("tda: v=%s dir=%s axles=%d coherence=%.3f stack_snr=%.1f",
                      res.speed_mps, res.direction, res.axle_count, res.coherence, res.stack_snr)
-        from railrec.health import MARGIN_SIGMA, few_sensors, worst
+        from railrec.health import few_sensors, worst
 
         quality, verdict = speed_check(inp, res, est, summary)
         if few_sensors(passage, [inp.kind], inp.positions_m):
             quality.append("few_sensors")
-        if self.config.count_method == "stack" and res.count_margin_sigma < MARGIN_SIGMA:
+        ms, miss = self.config.marginal_sigma, self.config.miss_sigma
+        if self.config.count_method == "stack" and res.present and (
+                (ms is not None and res.count_margin_sigma < ms)
+                or (miss is not None and res.near_miss_count(miss) != res.stack_count)):
             quality.append("marginal_peak")
         verdict = worst([verdict, "failed" if res.speed_mps is None else None])
         return AnalyzerResult(estimates=est, summary=summary, quality=quality, verdict=verdict)

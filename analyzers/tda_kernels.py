@@ -46,7 +46,7 @@ Pipeline of :func:`tda_core` (one call per passage)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 from railrec.analyzers import _fft as sfft  # numpy FFT, scipy.fft bits, no scipy import (#17)
@@ -801,6 +801,18 @@ class TDAResult:
     #: the smallest height above its threshold of an accepted axle pulse, in noise sigmas of
     #: the stack (inf: no pulse); the analyzer calls a count within 3 sigma marginal
     count_margin_sigma: float = float("inf")
+    #: (stack, threshold, min_sep, sigma, prominence test) of the axle count, or None
+    stack_decision: Any = None
+
+    def near_miss_count(self, margin_sigma: float) -> int:
+        """Axle pulses of the stack with the threshold lowered by ``margin_sigma`` noise sigmas
+        (the same height, prominence and spacing rules); equals ``stack_count`` when no
+        rejected pulse misses its threshold by less than that."""
+        if self.stack_decision is None:
+            return self.stack_count
+        stack, thr, min_sep, sig, prom = self.stack_decision
+        low = thr - margin_sigma * sig
+        return int(peaks_min_distance(stack, low, min_sep, prominence=low if prom else None).size)
 
 
 def _pairs(n_pos: int, max_span: int) -> list[tuple[int, int]]:
@@ -1025,6 +1037,9 @@ def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
         yp1 = stack[np.minimum(idx + 1, n_r - 1)]
         res.axle_times_s = (idx + parabolic_offset(ym1, stack[idx], yp1)) * r / fs
     res.stack_count = int(idx.size)
+    # what the count was decided on (marginal_peak of the analyzer: the count at a threshold
+    # lowered by a margin of noise sigmas); not an estimate
+    res.stack_decision = (stack, thr, min_sep, sig_stack, p.axle_peak_test == "prominence")
     if idx.size and sig_stack > 0:
         res.count_margin_sigma = float(np.min(stack[idx] - thr[idx])) / sig_stack
 

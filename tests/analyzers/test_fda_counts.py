@@ -61,3 +61,82 @@ def test_min_load_db_default_leaves_the_config_digest():
     d = FDA().config_dict()
     assert "min_load_db" not in d
     assert FDA(min_load_db=-30.0).config_dict()["min_load_db"] == -30.0
+
+
+# ----------------------------------------------------------------------------- marginal_peak
+def _curve(heights, width=3.0, n=400):
+    import numpy as np
+
+    x = np.arange(n, dtype=float)
+    c = np.full(n, -40.0)
+    for pos, h in heights:
+        c = np.maximum(c, h - ((x - pos) / width) ** 2)
+    return c
+
+
+def test_peak_decisions_marginal_heights_and_prominences():
+    import numpy as np
+    from railrec.analyzers import fda_kernels as K
+
+    thr, prom, m = -24.0, 3.0, 1.0
+    # clear axle, accepted 0.5 dB above threshold, rejected 0.5 dB below, far below
+    c = _curve([(50, 0.0), (150, -23.5), (250, -24.5), (350, -30.0)])
+    pk, above, pr = K.peak_decisions(c, thr, prom, m)
+    near = K.marginal_decisions(above, pr, prom, m)
+    assert pk.tolist() == [50, 150, 250]                 # -30 dB is not within the margin
+    assert near.tolist() == [False, True, True]
+    peaks, _, _ = K.detect_peaks(c, thr, prom)
+    assert peaks.tolist() == [50, 150]                   # the accepted ones are detect_peaks'
+    # a second peak 0.5 dB lower whose dip is 2.9 dB (rejected, marginal) or 6 dB (accepted)
+    for dip, acc, marg in [(2.9, False, True), (6.0, True, False), (1.0, False, False)]:
+        c = np.full(200, -40.0)
+        c[94:107] = -0.5 - dip
+        c[95], c[105] = 0.0, -0.5
+        pk, above, pr = K.peak_decisions(c, thr, prom, m)
+        near = K.marginal_decisions(above, pr, prom, m)
+        assert pk.tolist() == [95, 105]
+        assert abs(pr[1] - dip) < 1e-9
+        assert bool(pr[1] >= prom) == acc
+        assert bool(near[1]) == marg
+        assert not near[0]
+
+
+def test_marginal_peak_flags_the_chapter4_l13_accelerating_miss():
+    """Task 2: the chapter-4 train on L13 accelerating at +1 m/s2 from 40 m/s: FDA misses one
+    of 12 axles (the last bogie's dip is 2.98 dB, the prominence threshold 3 dB); the count
+    rests on that marginal peak: quality marginal_peak, verdict uncertain."""
+    import sys
+    from pathlib import Path
+
+    sim = pytest.importorskip("railrec.simulate")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from bench_speed_profile import accel_profile
+    from railrec.analysis import run_analyzer
+
+    spec = dict(train="chapter4")
+    p = sim.simulate(layout="L13", speed_mps=40.0, snr_db=20.0, seed=1,
+                     profile=accel_profile(40.0, 1.0, spec, "L13"), **spec)
+    r = FDA().run(p, {})
+    assert r.summary["axle_count"] != p.truth["axle_count"]     # still wrong: now flagged
+    assert "marginal_peak" in r.quality
+    assert "marginal_peak" not in FDA(marginal_db=None).run(p, {}).quality
+    res = run_analyzer(FDA(), p, {})
+    assert res.summary["quality"]["verdict"] == "uncertain"
+
+
+def test_healthy_passages_not_marginal():
+    sim = pytest.importorskip("railrec.simulate")
+    fda = FDA()
+    for kind, layout, v in [("load_cell", "L5", 20.0), ("strain_gauge", "L7", 60.0)]:
+        clean = sim.simulate(kind=kind, layout=layout, speed_mps=v, seed=3)
+        for snr, seed in [(None, 0), (20.0, 1), (8.0, 2)]:
+            p = clean if snr is None else sim.add_noise(clean, snr, seed)
+            r = fda.run(p, {})
+            assert r.summary["axle_count"] == 4
+            assert "marginal_peak" not in r.quality, (kind, layout, v, snr)
+
+
+def test_marginal_db_validated():
+    with pytest.raises(AnalyzerError, match="marginal_db"):
+        FDA(marginal_db=0.0)
+    assert "marginal_db" not in FDA().config_dict()

@@ -1,0 +1,44 @@
+"""TDA ``marginal_peak``: the margin is the analyzer's configuration (``marginal_sigma``,
+``miss_sigma``), SPEC "Signal quality"."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from railrec.analyzers.tda import TDA
+from railrec.analyzers.tda_kernels import TDAResult
+
+
+def test_near_miss_count_lowers_the_threshold():
+    x = np.zeros(300)
+    x[50], x[150], x[250] = 10.0, 5.5, 3.0           # thresholds 6 (sigma 1): one axle misses
+    r = TDAResult(present=True, speed_mps=10.0, direction=1, axle_count=1, stack_count=1)
+    r.stack_decision = (x, np.full(300, 6.0), 10.0, 1.0, True)
+    assert r.near_miss_count(0.4) == 1                # 5.5 misses 6 by 0.5 sigma
+    assert r.near_miss_count(0.6) == 2
+    assert r.near_miss_count(3.5) == 3
+    assert TDAResult(present=False, speed_mps=None, direction=None, axle_count=0
+                     ).near_miss_count(3.0) == 0
+
+
+def test_marginal_sigma_is_the_configured_margin():
+    sim = pytest.importorskip("railrec.simulate")
+    p = sim.add_noise(sim.simulate(layout="L5", speed_mps=20.0, seed=2), 14.0, 3)
+    ok = TDA().run(p, {})
+    assert ok.summary["axle_count"] == 4 and "marginal_peak" not in ok.quality
+    # every accepted pulse lies within 10^4 noise sigmas of its threshold
+    assert "marginal_peak" in TDA(marginal_sigma=1e4).run(p, {}).quality
+    assert "marginal_peak" not in TDA(marginal_sigma=None).run(p, {}).quality
+    # the rejected side: the count changes with the threshold lowered to (almost) zero
+    assert "marginal_peak" in TDA(miss_sigma=1e4).run(p, {}).quality
+
+
+def test_marginal_config_validated_and_digest_neutral():
+    with pytest.raises(ValueError, match="marginal_sigma"):
+        TDA(marginal_sigma=0.0)
+    with pytest.raises(ValueError, match="miss_sigma"):
+        TDA(miss_sigma=-1.0)
+    d = TDA().config_dict()
+    assert "marginal_sigma" not in d and "miss_sigma" not in d
+    assert TDA(marginal_sigma=2.0).config_dict()["marginal_sigma"] == 2.0
