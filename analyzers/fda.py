@@ -65,6 +65,20 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    **Motion-fitted times** (``crossing_times="fit"``, v1.3): the reported time of axle i at
    position j is the fitted motion's (``tau_i + p x_j``, or constant acceleration), which pools
    the independent noise of all positions; axle speeds use the measured times.
+   **Load check** (``min_load_db``, issue #15): with the model in use, the candidates' loads
+   (the model's amplitudes at the step-5 times, no time iterations) are compared; a candidate
+   below ``min_load_db`` (-24 dB, amplitude ratio) of the strongest axle's is dropped and the
+   model refitted without it (``crossing_time_model["rejected_no_load"]``). Root cause it
+   removes: a strain gauge / FBG pulse at 40-80 m/s and 1 kHz is 4-6 samples wide, the Taylor
+   windows (Tab. 2.4, >= 0.8 m) 11-23, so the max PSD of the axle is diluted while the wide,
+   low trailing lobe of the rail bending ~2.5 m behind the second axle of a bogie (-25 dB in
+   amplitude) fills its window: at -20 dB it passed the -24 dB threshold and the sign check
+   (it is positive) and the 4-axle wagon had 6 axles. Its fitted load is ~0 (< 1 %).
+   **marginal_peak** (``marginal_db``): the count is ``uncertain`` when a maximum of the aligned
+   detection curve lies within ``marginal_db`` of the height or prominence threshold and the
+   later checks would keep it (accepted: still an axle at the end; rejected: passes the sign
+   check and, with the model, is not far below the load check), or a candidate lies within
+   it of the sign check's or the load check's ratio.
 6. **Speed, acceleration, spacing.** ``speed_method="lsq"`` (default): one slowness fitted to all
    crossing times, ``T[i, j] = tau_i + p x_j``; ``"pairs"``: eq. 2.5, mean over axles and sensor
    pairs of ``dS_jk / dT_ijk``. Constant acceleration is fitted (``dir x_j = c + v0 t + a t²/2 −

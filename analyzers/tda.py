@@ -240,7 +240,8 @@ class TDA(Analyzer):
 
     #: configuration fields added after 1.2.0 that leave the configuration digest (provenance)
     #: unchanged while they keep their default
-    _DIGEST_NEUTRAL: dict[str, Any] = {"marginal_sigma": 3.0, "miss_sigma": None}
+    _DIGEST_NEUTRAL: dict[str, Any] = {"marginal_sigma": 3.0, "miss_sigma": None,
+                                       "all_positions_test": True}
 
     def config_dict(self) -> dict[str, Any]:
         d = super().config_dict()

@@ -707,6 +707,10 @@ class TDAParams:
     autocorr_threshold : threshold of the normalised autocorrelation peaks (thesis 0.12)
     axle_sigma : axle peaks must exceed this many noise σ of the stack
     axle_rel_threshold : ... and this fraction of the largest peak within ``section_m``
+    all_positions_test : an axle pulse must also exceed its threshold (``axle_sigma`` of that
+        stack's noise, ``axle_rel_threshold`` of the local maximum) in the stack without the
+        position that contributes most to it (issue #15: a fault on one sensor, e.g. spikes,
+        is in one position only); False: not tested (TDA <= 1.2.0)
     axle_peak_test : ``prominence`` = the peak must also rise by that threshold above the
         valley separating it from any higher part of the stack (rejects noise bumps on the
         flank of a strong pulse); ``height`` = height only (version 1.1.0)
@@ -736,6 +740,7 @@ class TDAParams:
     axle_sigma: float = 6.0
     axle_rel_threshold: float = 0.12
     axle_peak_test: AxlePeakTest = "prominence"
+    all_positions_test: bool = True
     presence_sigma: float = 8.0
     min_coherence: float = 0.5
     min_axle_spacing_m: float = 1.2
@@ -1032,6 +1037,19 @@ def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
     # threshold thanks to the pulse, not to an axle of its own
     idx = peaks_min_distance(stack, thr, min_sep,
                              prominence=thr if p.axle_peak_test == "prominence" else None)
+    if p.all_positions_test and n_pos >= 2 and idx.size:
+        # an axle passes every position: the pulse must stand above its threshold in the stack
+        # of the other positions too (without the position that contributes most to it). A
+        # spike or another fault on one sensor sits in one position only (issue #15: spikes
+        # the health stage left in a sensor were counted as axles at 80 m/s)
+        Yp = sfft.irfft(X[:, :kb] * phase * w, m, axis=-1)[:, :n_r] * (m / nfft)
+        Yi = Yp[:, idx]                                         # (n_pos, n_axles)
+        top = np.argmax(Yi, axis=0)
+        loo = (Yi.sum(axis=0) - Yi[top, np.arange(idx.size)]) / (n_pos - 1)
+        sig2 = sig ** 2
+        sig_loo = np.sqrt(sig2.sum() - sig2[top]) / (n_pos - 1) * np.sqrt(gain)
+        thr_loo = np.maximum(p.axle_sigma * sig_loo, p.axle_rel_threshold * local[idx])
+        idx = idx[loo >= thr_loo]
     if idx.size:
         ym1 = stack[np.maximum(idx - 1, 0)]
         yp1 = stack[np.minimum(idx + 1, n_r - 1)]
