@@ -383,9 +383,16 @@ def peak_decisions(c: np.ndarray, threshold: float, prominence: float | None,
     x = np.concatenate([[-np.inf], np.asarray(c, float), [-np.inf]])
     n = len(x)
     mid = x[1:-1]
-    # local maxima as find_peaks_prominent (flat tops: the middle, rounded down)
-    pk = find_peaks_prominent(x, threshold - margin, 0.0) if prominence is not None else \
-        np.flatnonzero((mid > x[:-2]) & (mid >= x[2:]) & (mid >= threshold - margin)) + 1
+    # local maxima as find_peaks_prominent (flat tops: the middle, rounded down), searched only
+    # from the rising samples at least threshold - margin high (few; no loop over the curve)
+    peaks = []
+    for i in (np.flatnonzero((mid > x[:-2]) & (mid >= threshold - margin)) + 1).tolist():
+        j = i + 1
+        while j < n - 1 and x[j] == x[i]:
+            j += 1
+        if x[j] < x[i]:
+            peaks.append((i + j - 1) // 2)
+    pk = np.array(peaks, dtype=np.intp)
     prom = np.full(len(pk), np.inf)
     if prominence is not None:
         for j, p in enumerate(pk.tolist()):

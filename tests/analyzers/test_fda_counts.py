@@ -140,3 +140,19 @@ def test_marginal_db_validated():
     with pytest.raises(AnalyzerError, match="marginal_db"):
         FDA(marginal_db=0.0)
     assert "marginal_db" not in FDA().config_dict()
+
+
+def test_peak_decisions_agree_with_detect_peaks():
+    """The maxima and prominences behind marginal_peak are detect_peaks' (plateaus included)."""
+    import numpy as np
+    from railrec.analyzers import fda_kernels as K
+
+    rng = np.random.default_rng(0)
+    for t in range(200):
+        c = np.round(rng.normal(size=200).cumsum(), 1) if t % 2 else rng.normal(size=200)
+        thr, m, prom = float(np.percentile(c, 60)), 0.5, 0.3
+        pk, above, pr = K.peak_decisions(c, thr, prom, m)
+        ref = K.find_peaks_prominent(np.concatenate([[-np.inf], c, [-np.inf]]), thr - m, 0.0) - 1
+        assert pk.tolist() == ref.tolist()
+        acc = pk[(above >= 0) & (pr >= prom)]
+        assert acc.tolist() == K.detect_peaks(c, thr, prom)[0].tolist()
