@@ -72,7 +72,8 @@ def main() -> None:
                       f"{' '.join(bad)}", flush=True)
     print(f"total: {n} passages, wrong counts before {tot_old}, after {tot_new}; "
           f"FDA verdicts after {dict(verdicts)}")
-    print(f"FDA CPU per passage: before {1e3 * t_old / n:.1f} ms, after {1e3 * t_new / n:.1f} ms")
+    # (no timing here: the old variant runs first and builds the shared basis caches; see
+    # bench/bench_fda.py and the interleaved A/B in docs/detection.md)
 
 
 if __name__ == "__main__":
