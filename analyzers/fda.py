@@ -65,6 +65,20 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    **Motion-fitted times** (``crossing_times="fit"``, v1.3): the reported time of axle i at
    position j is the fitted motion's (``tau_i + p x_j``, or constant acceleration), which pools
    the independent noise of all positions; axle speeds use the measured times.
+   **Load check** (``min_load_db``, issue #15): with the model in use, the candidates' loads
+   (the model's amplitudes at the step-5 times, no time iterations) are compared; a candidate
+   below ``min_load_db`` (-24 dB, amplitude ratio) of the strongest axle's is dropped and the
+   model refitted without it (``crossing_time_model["rejected_no_load"]``). Root cause it
+   removes: a strain gauge / FBG pulse at 40-80 m/s and 1 kHz is 4-6 samples wide, the Taylor
+   windows (Tab. 2.4, >= 0.8 m) 11-23, so the max PSD of the axle is diluted while the wide,
+   low trailing lobe of the rail bending ~2.5 m behind the second axle of a bogie (-25 dB in
+   amplitude) fills its window: at -20 dB it passed the -24 dB threshold and the sign check
+   (it is positive) and the 4-axle wagon had 6 axles. Its fitted load is ~0 (< 1 %).
+   **marginal_peak** (``marginal_db``): the count is ``uncertain`` when a maximum of the aligned
+   detection curve lies within ``marginal_db`` of the height or prominence threshold and the
+   later checks would keep it (accepted: still an axle at the end; rejected: passes the sign
+   check and, with the model, is not far below the load check), or a candidate lies within
+   it of the sign check's or the load check's ratio.
 6. **Speed, acceleration, spacing.** ``speed_method="lsq"`` (default): one slowness fitted to all
    crossing times, ``T[i, j] = tau_i + p x_j``; ``"pairs"``: eq. 2.5, mean over axles and sensor
    pairs of ``dS_jk / dT_ijk``. Constant acceleration is fitted (``dir x_j = c + v0 t + a t²/2 −
@@ -274,6 +288,17 @@ class FDAConfig:
         pools the independent noise of all positions; needs two distinct positions) or
         "measured" (each position's own estimate, thesis). Axle speeds always come from the
         measured times.
+    min_load_db : float or None — load check of the model-based crossing times (1.4.1): with the
+        station model in use, an axle candidate whose fitted load (the model's amplitude at its
+        step-5 times, mean over positions) is below this fraction of the strongest axle's
+        (dB, amplitude ratio) is not an axle: it is the track's response to its neighbours
+        (the trailing lobe of the rail bending at strain gauges and FBG, which the max PSD
+        sees at about -20 dB at 50-80 m/s). None disables it.
+    marginal_db : float or None — quality reason ``marginal_peak`` (verdict ``uncertain``): the
+        count rests on a marginal peak when a decision on an axle candidate lies within this
+        margin (dB) of its threshold: a maximum of the aligned detection curve within it of
+        the height threshold or of ``peak_prominence_db`` (accepted or rejected), a candidate
+        within it of the sign check's or the load check's ratio. None disables it.
     """
 
     threshold_db: float = -24.0
@@ -322,6 +347,8 @@ class FDAConfig:
     model_cache_dir: str | None = None
     crossing_times: CrossingTimes = "fit"
     threshold_ref: ThresholdRef = "peak"
+    min_load_db: float | None = -24.0
+    marginal_db: float | None = 1.0
 
     def __post_init__(self) -> None:
         _check_choice("refine", self.refine, Refine)
@@ -374,6 +401,10 @@ class FDAConfig:
         if self.amplitude_margin_db is not None and not self.amplitude_margin_db >= 0:
             raise AnalyzerError(f"fda: amplitude_margin_db={self.amplitude_margin_db!r} must be "
                                 ">= 0 or None")
+        if self.marginal_db is not None and not self.marginal_db > 0:
+            raise AnalyzerError(f"fda: marginal_db={self.marginal_db!r} must be > 0 or None")
+        if self.min_load_db is not None and not self.min_load_db < 0:
+            raise AnalyzerError(f"fda: min_load_db={self.min_load_db!r} must be < 0 or None")
         if self.fmax_hz is not None and not self.fmax_hz > 0:
             raise AnalyzerError(f"fda: fmax_hz={self.fmax_hz!r} must be > 0 or None")
         try:
@@ -524,7 +555,8 @@ class FDA(Analyzer):
 
     #: configuration fields added after 1.4.0 that leave the configuration digest (provenance,
     #: campaign unit keys) unchanged while they keep their default: existing files stay up to date
-    _DIGEST_NEUTRAL: ClassVar[dict[str, Any]] = {"threshold_ref": "peak"}
+    _DIGEST_NEUTRAL: ClassVar[dict[str, Any]] = {"threshold_ref": "peak", "min_load_db": -24.0,
+                                                 "marginal_db": 1.0}
 
     def config_dict(self) -> dict[str, Any]:
         d = super().config_dict()
@@ -568,6 +600,9 @@ class FDA(Analyzer):
         cfg = self.config
         self._profile = None
         self._raw = None
+        self._marginal: list[str] = []
+        self._marg_acc: list[tuple[float, str]] = []     # accepted marginal maxima (time, why)
+        self._marg_rej: list[tuple[np.ndarray, str]] = []  # rejected ones (times per position)
         sigs = [s for s in passage.signals if s.sensor.kind in self.kinds]
         if not sigs:
             raise AnalyzerError(f"fda: passage has no signal of kinds {self.kinds}")
@@ -912,6 +947,55 @@ class FDA(Analyzer):
                         basis=digest, residual_chi2=float(np.max(chi2)))
             logger.debug("fda: %s", info["fallback"])
             return None
+        if cfg.min_load_db is not None and T.shape[0] >= 2:
+            # load check (1.4.1): every axle must carry load. The loads of the candidates at
+            # their step-5 times (linear fit of the same model, no time iterations): a candidate
+            # whose load is below min_load_db (amplitude ratio) of the strongest axle's is the
+            # track's own response to its neighbours (the trailing lobe of rail bending at strain
+            # gauges / FBG stands at -20 dB in the max PSD at 50-80 m/s), not an axle
+            loads = np.zeros(T.shape[0])
+            for size in sorted({len(c) for c in clusters}):
+                cls = [c for c in clusters if len(c) == size]
+                T0 = np.concatenate([T[c] for c in cls], axis=1)
+                V = np.repeat(v_ax[np.stack(cls)].T, npos, axis=1)
+                _, fl = K.fit_crossing_times(np.tile(Y, (len(cls), 1)), t0, q / fs, T0, V, xi0,
+                                             dxi, G, dG, cfg.model_halfwidth_m, iterations=0,
+                                             template_rows=np.tile(np.arange(npos), len(cls)))
+                for k, c in enumerate(cls):
+                    loads[c] = fl["amplitudes"][:, k * npos:(k + 1) * npos].mean(axis=1)
+            top = float(loads.max())
+            keep = loads >= 10.0 ** (cfg.min_load_db / 20.0) * top
+            if cfg.marginal_db is not None and top > 0:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    d = 20.0 * np.log10(np.maximum(loads, 0.0) / top) - cfg.min_load_db
+                for i in np.flatnonzero(np.abs(d) < cfg.marginal_db):
+                    self._marginal.append(f"axle {i + 1}: load {d[i]:+.2f} dB from the load check")
+            if top > 0 and not keep.all():
+                logger.debug("fda: %d candidate(s) without load rejected (loads %s)",
+                             int((~keep).sum()), np.round(loads / top, 3).tolist())
+                kin_k = dict(kin, axle_speeds=np.asarray(kin["axle_speeds"], float)[keep])
+                out = self._model_times(passage, sigs, groups, X_raw, fs, T[keep], kin_k, t_a0)
+                self._time_info["rejected_no_load"] = int((~keep).sum()) \
+                    + int(self._time_info.get("rejected_no_load", 0))
+                if out is None:     # the model without them does not fit: step-5 times, kept
+                    out = T[keep]
+                return out
+        if self._marg_rej and cfg.min_load_db is not None and T.shape[0] >= 1:
+            # rejected marginal maxima: would the load check keep them? (loads of the axles and
+            # those candidates together, at fixed times; only for the quality reason)
+            Tc = np.vstack([T, np.stack([r for r, _ in self._marg_rej])])
+            order = np.argsort(Tc[:, 0])
+            vc = np.concatenate([v_ax, np.full(len(self._marg_rej), float(np.median(v_ax)))])
+            lc = np.zeros(len(Tc))
+            for cl in K.axle_clusters(Tc[order], vc[order], cfg.model_halfwidth_m):
+                rows_c = order[cl]
+                _, fl = K.fit_crossing_times(Y, t0, q / fs, Tc[rows_c], vc[rows_c], xi0, dxi, G,
+                                             dG, cfg.model_halfwidth_m, iterations=0)
+                lc[rows_c] = fl["amplitudes"].mean(axis=1)
+            top = float(lc[:T.shape[0]].max())
+            lim = 10.0 ** ((cfg.min_load_db - (cfg.marginal_db or 0.0)) / 20.0) * top
+            self._marg_rej = [m for m, ld in zip(self._marg_rej, lc[T.shape[0]:])
+                              if top > 0 and ld >= lim]
         info.update(method=f"model:{cfg.model_basis}", basis=digest, decimation=q,
                     iterations=its, residual_ratio=float(np.max(rss_ratio)) if rss_ratio else 1.0,
                     residual_rms=float(np.max(rel_rms)) if rel_rms else 0.0,
@@ -1050,7 +1134,20 @@ class FDA(Analyzer):
         then it is evaluated only on the searched slices (:func:`K.max_psd_db_at`).
         """
         hop_c = pc.hop
-        peaks, _, _ = K.detect_peaks(comb, thr, self.config.peak_prominence_db)
+        cfg = self.config
+        peaks, _, _ = K.detect_peaks(comb, thr, cfg.peak_prominence_db)
+        near_t = np.zeros(0)
+        if cfg.marginal_db is not None:
+            # maxima of the curve within marginal_db of a decision (accepted or rejected); they
+            # make the count marginal only if the later checks (sign, load) would keep them
+            pk, above, prom = K.peak_decisions(comb, thr, cfg.peak_prominence_db, cfg.marginal_db)
+            near = K.marginal_decisions(above, prom, cfg.peak_prominence_db, cfg.marginal_db)
+            near_t = pk[near] * hop_d
+            near_acc = above[near] >= 0
+            near_acc &= prom[near] >= (cfg.peak_prominence_db or -np.inf)
+            near_desc = [f"curve max at {pk[i] * hop_d:.3f} s {above[i]:+.2f} dB from the "
+                         f"threshold, prominence {prom[i]:.2f} dB" for i in np.flatnonzero(near)]
+            self._marg_tol = max(Lc / fs, 1.5 * hop_d)
         if len(peaks) == 0:
             return np.zeros((0, X.shape[0]))
         Tref = peaks * hop_d
@@ -1075,7 +1172,8 @@ class FDA(Analyzer):
         rr = np.broadcast_to(rows[:, None], sl.shape)
         vals = K.max_psd_db_at(pc, X, rr, sl) if B is None else B[rr, sl]
         pidx = lo + np.argmax(np.where(valid, vals, -np.inf), axis=1)
-        self._prepare_F(X, Lc, fs, need=self.config.amplitude_margin_db is not None)
+        self._prepare_F(X, Lc, fs, need=self.config.amplitude_margin_db is not None
+                        or cfg.marginal_db is not None)
         T = self._refine(B, hop_c, Lc, X, rows, pidx, fs).reshape(na, npos)
         margin = self.config.amplitude_margin_db
         if margin is not None and na > 0:
@@ -1091,9 +1189,33 @@ class FDA(Analyzer):
             amp = F[np.arange(npos)[None, :], idx].mean(axis=1)
             thr_rel = thr - float(comb.max())
             keep = amp > 10.0 ** ((thr_rel - margin) / 20.0) * amp.max()
+            if cfg.marginal_db is not None and amp.max() > 0:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    d = 20.0 * np.log10(np.maximum(amp, 0.0) / amp.max()) - (thr_rel - margin)
+                for i in np.flatnonzero(np.abs(d) < cfg.marginal_db):
+                    self._marginal.append(f"candidate at {Tref[i]:.3f} s: sign check "
+                                          f"{d[i]:+.2f} dB from its ratio")
             if not keep.all():
                 logger.debug("fda: %d candidate(s) rejected by sign/amplitude", int((~keep).sum()))
             T = T[keep]
+        if len(near_t):
+            # the curve's marginal maxima that pass the sign check: accepted ones are marginal
+            # if they are still axles at the end (_result), rejected ones if the load check
+            # (when the model is used) would not reject them either (_model_times)
+            F = self._F
+            cn = near_t[:, None] + delays[None, :]
+            idx = _clip(np.rint(cn * fs).astype(int), 0, F.shape[1] - 1)
+            a_n = F[np.arange(npos)[None, :], idx].mean(axis=1)
+            ok = np.ones(len(near_t), bool)
+            if margin is not None:
+                ref = F[np.arange(npos)[None, :],
+                        _clip(np.rint(c * fs).astype(int), 0, F.shape[1] - 1)].mean(axis=1).max()
+                ok = a_n > 10.0 ** ((thr - float(comb.max()) - margin) / 20.0) * ref
+            for i in np.flatnonzero(ok):
+                if near_acc[i]:
+                    self._marg_acc.append((float(near_t[i]), near_desc[i]))
+                else:
+                    self._marg_rej.append((cn[i], near_desc[i]))
         return T
 
     def _cross_per_position(self, C, thr_db, hop_d, B, hop_c, Lc, X, fs,
@@ -1393,6 +1515,15 @@ class FDA(Analyzer):
                    "axle_spacing_m": _nan_list(kin["spacing"]), "vehicles": veh,
                    "acceleration_mps2": kin["accel"]}
         quality, verdict = self._speed_quality(est, summary, curves, na)
+        marg = list(getattr(self, "_marginal", []))
+        if na and getattr(self, "_marg_acc", None):
+            t_axles = T[:, 0] - self._raw[2] if self._raw is not None else T[:, 0]
+            marg += [why for t, why in self._marg_acc
+                     if np.any(np.abs(t_axles - t) <= self._marg_tol)]
+        marg += [why for _, why in getattr(self, "_marg_rej", [])]
+        if marg:
+            logger.debug("fda: marginal_peak: %s", "; ".join(marg))
+            quality = quality + ["marginal_peak"]
         from railrec.health import worst  # lazy: health is only needed once a passage ran
 
         quality = list(getattr(self, "_quality", [])) + [q for q in quality
