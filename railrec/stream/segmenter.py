@@ -52,6 +52,12 @@ from railrec.stream.source import Block
 
 #: Smallest noise scale per SI unit (noise-free simulations would otherwise divide by ~0).
 NOISE_FLOOR = {"N": 10.0, "strain": 1e-9, "m": 1e-15}
+#: Smallest relative drop from entry to exit speed taken as braking (the pair speeds of
+#: window times of a train at constant speed differ by less; see ``Segmenter._stopping``).
+STOP_DROP = 0.1
+#: Largest deceleration taken as braking (m/s^2; trains brake at <= ~1.5, emergency ~2.5):
+#: a faster drop between the entry and exit speeds is their estimation noise.
+STOP_DECEL_MAX = 5.0
 
 
 @dataclass
@@ -79,6 +85,7 @@ class SegmenterConfig:
     rebase_sigma: float = 10.0
     noise_rise_min: float = 1.25
     noise_rise_max: float = 4.0
+    stand_sigma: float = 3.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -97,6 +104,8 @@ class SegmenterConfig:
             raise ConfigError("trigger.step_s must be >= window_s")
         if self.pad_s < 0 or self.max_fill_s < 0 or self.max_axle_gap_m < 0:
             raise ConfigError("trigger.pad_s, max_fill_s and max_axle_gap_m must be >= 0")
+        if self.stand_sigma < 0:
+            raise ConfigError("trigger.stand_sigma must be >= 0 (0: no standing hold)")
         if self.min_positions < 1:
             raise ConfigError("trigger.min_positions must be >= 1")
 
@@ -289,6 +298,7 @@ class Segmenter:
         self.start = -1  # fixed start index, -1 while not yet fixed
         self.onset = np.full(P, -1, dtype=np.int64)  # first window start > on, per position
         self.last = np.full(P, -1, dtype=np.int64)  # last window end > off, per position
+        self.last_on = np.full(P, -1, dtype=np.int64)  # last window end > on, per position
         self.last_any = -1
         self.gaps: list[list[int]] = []
         self.v_in = None
@@ -298,6 +308,10 @@ class Segmenter:
         self.peak = np.zeros(C)
         self.still = np.zeros(C, dtype=np.int64)
         self.noise0: np.ndarray | None = None  # noise scale when the passage opened
+        # a train that may stand on the site (``_standing_watch``)
+        self.stop_pred = False  # latched: it slowed down to stop within max_axle_gap_m
+        self.stop_at = -1  # index at which stop_pred was latched
+        self.load: np.ndarray | None = None  # its static load per channel (signed), largest seen
 
     # -- margins ---------------------------------------------------------------
     def _clip_v(self, v: float | None) -> float:
@@ -593,6 +607,7 @@ class Segmenter:
             k = self._active(k, nW, wstart, on, off, off_any, out)
         H = self._roughness(X, nW)
         if self.state == "active":
+            self._standing_watch(M, z)
             self._rebase(M, z)
             self._track_noise(H)
         else:
@@ -628,7 +643,10 @@ class Segmenter:
             known = [self.v_hint]
         v = self._clip_v(min(known + [cfg.v_max_mps]))
         end = max(self.last_any, self.trigger + self.W) + self._post_samples(v)
+        if now >= end and self.stop_pred and self.load is not None and self.start >= 0:
+            end = now + 1  # a train standing on the site (its static load is there): held open
         if now >= end:
+            end = max(end, self.emitted)  # held open past its quiet end (a standing train left)
             self._resume = end
             if self.start < 0:
                 if (self.onset >= 0).sum() < min(cfg.min_positions, len(self.pos_x)):
@@ -641,13 +659,13 @@ class Segmenter:
             cut = self.start + int(cfg.max_duration_s * self.fs)
             first = self.first_part if self.first_part is not None else self.pid
             part, pid = self.part, self.pid
-            keep = (self.onset, self.last, self.last_any, self.trigger, self.v_in, self.peak,
-                    self.still, self.v_hint)
+            keep = (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in, self.peak,
+                    self.still, self.v_hint, self.stop_pred, self.stop_at, self.load)
             self._close(cut, "max_duration", out)
             # the train goes on: a new part starts at the cut, same detector state
             self.state = "active"
-            (self.onset, self.last, self.last_any, self.trigger, self.v_in, self.peak,
-             self.still, self.v_hint) = keep
+            (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in, self.peak,
+             self.still, self.v_hint, self.stop_pred, self.stop_at, self.load) = keep
             self.first_part, self.part, self.pid = first, part + 1, pid
             self.start = cut
             out.append(Open(self.pid, cut, self.trigger, self.part, first))
@@ -698,7 +716,78 @@ class Segmenter:
         has_off = offw.any(axis=1)
         last_off = hi - 1 - offw[:, ::-1].argmax(axis=1)
         self.last[has_off] = wstart[last_off[has_off]] + W
+        last_on = hi - 1 - onw[:, ::-1].argmax(axis=1)
+        self.last_on[has_on] = wstart[last_on[has_on]] + W
         self.last_any = max(self.last_any, int(wstart[seg[-1]] + W))
+    def _stopping(self) -> bool:
+        """With the site quiet: did the train slow down from its entry speed (first axle: the
+        onset times) to its exit speed (last axle group: the ends of activity above
+        ``on_sigma``) so that, decelerating on like this, it stops before covering
+        ``max_axle_gap_m``? Then its next bogie may stand off the site (unseen) instead of
+        arriving within the post-margin. Only speeds every pair of positions agrees on, a drop
+        beyond their window quantisation and a deceleration a train can have count."""
+        if self.cfg.stand_sigma <= 0:
+            return False
+        v0, v1 = self._consistent_speed(self.onset), self._consistent_speed(self.last_on)
+        if v0 is None or v1 is None:
+            return False
+        res = (v0 * v0 + v1 * v1) * (self.W / self.fs) / max(self.span, 1e-9)
+        if not v0 - v1 > STOP_DROP * v0 + res:
+            return False
+        t0 = float(self.onset.mean())
+        t1 = float(self.last_on.mean())
+        if t1 <= t0:
+            return False
+        a = (v0 - v1) / ((t1 - t0) / self.fs)
+        return a <= STOP_DECEL_MAX and v1 * v1 / (2.0 * a) < self.cfg.max_axle_gap_m
+
+    def _consistent_speed(self, t: np.ndarray) -> float | None:
+        """The pair speed of times ``t`` at every position, if all pairs agree within 1.5x and
+        the order is one direction of travel; else None."""
+        if (t < 0).any() or len(t) < 2:
+            return None
+        x, tt = self.pos_x, t.astype(float)
+        dx = x[:, None] - x[None, :]
+        dt = tt[:, None] - tt[None, :]
+        m = np.triu(np.ones(dx.shape, bool), 1)
+        if not ((dt[m] > 0).all() or (dt[m] < 0).all()):
+            return None
+        v = np.abs(dx[m]) / (np.abs(dt[m]) / self.fs + self.W / self.fs)
+        return float(v.min()) if v.max() <= 1.5 * v.min() else None
+
+    def _standing_watch(self, M: np.ndarray, z: np.ndarray) -> None:
+        """During a passage, per step: latch ``stop_pred`` when, with the site quiet, the train
+        is found to stop within the axle gap (``_stopping``); then follow its static load (a
+        channel at least ``stand_sigma`` off its baseline, which is not re-learnt meanwhile:
+        ``_rebase``). The latch is released when an axle rolls onto a sensor again (a window at
+        half the channel's peak in this passage, or ``on_sigma``), when no static load has shown
+        within ``stationary_s``, or when the load falls to half its largest value (the train
+        backed off, or it was drift). While a load is latched the passage is held open
+        (``_check_close``); ``max_duration_s`` still cuts it into linked parts."""
+        cfg = self.cfg
+        if cfg.stand_sigma <= 0:
+            return
+        if not self.stop_pred:
+            quiet = self.proc - int(self.last_on.max()) >= self.W
+            if quiet and self._stopping():
+                self.stop_pred, self.stop_at, self.load = True, self.proc, None
+            return
+        if (z.max(axis=1) >= np.maximum(cfg.on_sigma, 0.5 * self.peak)).any():
+            self.stop_pred, self.load = False, None  # moving again
+            return
+        static = np.median(M, axis=1) - self.baseline
+        big = np.abs(static) >= cfg.stand_sigma * self.noise
+        if self.load is None:
+            if big.any():
+                self.load = np.where(big, static, 0.0)
+            elif self.proc - self.stop_at >= cfg.stationary_s * self.fs:
+                self.stop_pred = False  # nothing standing to be seen
+            return
+        same = np.sign(static) == np.sign(self.load)
+        grow = big & same & (np.abs(static) > np.abs(self.load))
+        self.load = np.where(grow | (big & (self.load == 0)), static, self.load)
+        if not ((self.load != 0) & same & (np.abs(static) >= 0.5 * np.abs(self.load))).any():
+            self.stop_pred, self.load = False, None  # the load has gone
 
     def _rebase(self, M: np.ndarray, z: np.ndarray) -> None:
         """During a passage: re-baseline a channel that has been still for ``stationary_s`` at
@@ -710,6 +799,8 @@ class Segmenter:
         self.still = np.where(still, self.still + M.shape[1] * self.W, 0)
         med = np.median(M, axis=1)
         dev = np.abs(med - self.baseline) / self.noise
+        if self.stop_pred:
+            return  # a train may stand on the site: its static load is not drift
         re = ((self.still >= cfg.stationary_s * self.fs) & (dev >= 1.0)
               & (dev < np.maximum(cfg.rebase_fraction * self.peak, cfg.rebase_sigma)))
         if re.any():

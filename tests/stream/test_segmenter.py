@@ -336,8 +336,6 @@ def test_random_traffic_long():
     check_accounting(ev, data)
 
 
-@pytest.mark.xfail(strict=True, reason="known limitation: a train standing with no axle near any "
-                   "sensor (a bogie gap over the site) for longer than the post-margin is split")
 def test_stop_with_no_axle_near_the_sensors():
     st = station((60, 63, 66))
     # 80-axle freight train braking from 2.3 m/s: it stands 55 s with the 10.2 m gap between
