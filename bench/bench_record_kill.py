@@ -13,6 +13,15 @@
    - the passage in progress is recovered with <= 1 s lost: for every passage of A, the
      samples no passage of B holds (B's samples compared with A's bit for bit);
    - recording resumes: every passage of A that starts after the last kill is complete in B.
+4. Decomposition of each loss at a kill (a run of A's samples that B lacks, ending where the
+   restarted recorder's data began): the replay logs, per reconnect, the first index of the
+   frame that failed and the bytes still unacknowledged in its send buffer after the last
+   frame that went through (``TIOCOUTQ``), and how long it waited for the new recorder. The
+   run is split into: the sender's send buffer (those bytes), and the receiver's side (what
+   its kernel had accepted — receive buffer, a read not yet decoded — and the recorder's
+   memory: the unflushed chunk of the partial file when the kill cut a passage B had opened
+   (the run starts at a recovered passage's end), or the pre-trigger ring when B had not
+   triggered yet).
 
 Usage::
 
@@ -97,16 +106,17 @@ def main() -> None:
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--rate", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=3)
-    ap.add_argument("--resend", type=float, default=0.0,
-                    help="re-send the last S seconds after a reconnect (send_tcp(resend_s=S); "
-                    "needs a replay CLI with --resend, which is not exposed: see docs/replay.md)")
+    ap.add_argument("--resend", default="auto",
+                    help="replay --resend: auto (its default), or seconds (0: nothing re-sent)")
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--analyze", action="store_true",
                     help="only score an earlier run's WORKDIR/A and WORKDIR/B")
     a = ap.parse_args()
     if a.analyze:
         pa, pb = archive_passages(a.workdir / "A"), archive_passages(a.workdir / "B")
-        report(pa, pb, [], {}, {"kills": None}, a.workdir / "recorder.log")
+        rl = a.workdir / "replay.log"
+        report(pa, pb, [], {}, {"kills": None}, a.workdir / "recorder.log",
+               reconnects(rl.read_text(errors="replace") if rl.exists() else ""))
         return
 
     from railrec.simulate.layouts import layout_station
@@ -141,8 +151,7 @@ def main() -> None:
     t0 = time.monotonic()
     player = subprocess.Popen([_exe(), "replay", str(arch_a), "--rate", f"{a.rate:g}",
                                "--skip-idle", "--to", f"tcp://127.0.0.1:{port}",
-                               "--reconnect", "120"] + (["--resend", f"{a.resend:g}"]
-                                                        if a.resend else []),
+                               "--reconnect", "120", "--resend", str(a.resend)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     rng = random.Random(a.seed)
     moments = sorted(rng.uniform(0.05, 0.95) * play_s for _ in range(a.kills))
@@ -176,10 +185,11 @@ def main() -> None:
 
     final = file_digests(arch_b)
     pb = archive_passages(arch_b)
-    report(pa, pb, snapshots, final, {"kills": len(kill_walls), "resend_s": a.resend,
+    (work / "replay.log").write_text(err)
+    report(pa, pb, snapshots, final, {"kills": len(kill_walls), "resend": a.resend,
                                        "wall_s": round(wall, 1),
                                        "loadavg": la, "replay_exit": player.returncode},
-           work / "recorder.log")
+           work / "recorder.log", reconnects(err))
 
 
 def _restarts(log: Path | None) -> set[int]:
@@ -192,7 +202,20 @@ def _restarts(log: Path | None) -> set[int]:
                                                  log.read_text(errors="replace"))}
 
 
-def report(pa, pb, snapshots, final, summary, log: Path | None = None) -> None:
+def reconnects(replay_stderr: str) -> list[dict]:
+    """The replay's reconnect lines: wait, failed frame index, unacknowledged send buffer."""
+    import re
+
+    pat = re.compile(r"back after ([\d.]+) s: frame at index (-?\d+) failed, (\d+) bytes "
+                     r"\((\d+) samples per channel\) were unacknowledged in the send buffer; "
+                     r"sending again from index (-?\d+)")
+    return [{"wait_s": float(m.group(1)), "failed_index": int(m.group(2)),
+             "unacked_bytes": int(m.group(3)), "unacked_samples": int(m.group(4)),
+             "resent_from": int(m.group(5))} for m in pat.finditer(replay_stderr)]
+
+
+def report(pa, pb, snapshots, final, summary, log: Path | None = None,
+           recon: list[dict] | None = None) -> None:
     incomplete = {str(r.path) for r in pb if r.incomplete}
     lost_files, changed_finished, changed_recovered = [], [], []
     for snap in snapshots:
@@ -217,10 +240,21 @@ def report(pa, pb, snapshots, final, summary, log: Path | None = None) -> None:
                 "end_reason") == "recovered":
             rec_ends.add(r.end)
     starts = _restarts(log)
-    kill_runs, seg_runs = [], []
+    kill_runs, seg_runs, parts = [], [], []
+    by_failed = {e["failed_index"]: e for e in (recon or [])}
     for c in cov:
         for r0, r1 in c["spans"]:
-            (kill_runs if (r1 in starts or r0 in rec_ends) else seg_runs).append(r1 - r0)
+            kill = r1 in starts or r0 in rec_ends
+            (kill_runs if kill else seg_runs).append(r1 - r0)
+            if kill:
+                ev = by_failed.get(r1)
+                snd = min(r1 - r0, ev["unacked_samples"]) if ev else None
+                parts.append({"run_s": (r1 - r0) / FS, "sender_buffer_s":
+                              None if snd is None else snd / FS,
+                              "receiver_side_s": None if snd is None else (r1 - r0 - snd) / FS,
+                              "receiver_memory": "partial's unflushed chunk" if r0 in rec_ends
+                              else "pre-trigger ring (no partial yet)",
+                              "reconnect_wait_s": ev["wait_s"] if ev else None})
     max_kill = max(kill_runs, default=0)
     different = sum(c["different"] for c in cov)
     print(f"B: {len(pb)} passages ({len(incomplete)} flagged incomplete)")
@@ -233,6 +267,16 @@ def report(pa, pb, snapshots, final, summary, log: Path | None = None) -> None:
           f"{sum(kill_runs) / FS:.3f} s; segmentation differences (B's detector, no kill): "
           f"{len(seg_runs)} runs, most {max(seg_runs, default=0) / FS:.3f} s, total "
           f"{sum(seg_runs) / FS:.3f} s")
+    waits = [e["wait_s"] for e in (recon or [])]
+    resent = [e["failed_index"] - e["resent_from"] for e in (recon or [])]
+    print(f"replay reconnects: {len(recon or [])}; waited {min(waits, default=0):.2f}-"
+          f"{max(waits, default=0):.2f} s for the restarted recorder (the sender waits: no loss);"
+          f" unacknowledged in its send buffer at the failure: up to "
+          f"{max((e['unacked_samples'] for e in recon or []), default=0) / FS:.3f} s; "
+          f"re-sent {min(resent, default=0) / FS:.2f}-{max(resent, default=0) / FS:.2f} s")
+    for q in parts:
+        print("  loss at a kill: " + ", ".join(
+            f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in q.items()))
     for c in lost[:25]:
         print(f"  {Path(c['path']).name} [{c['first']}, {c['end']}): lost "
               + ", ".join(f"{r / FS:.3f} s" for r in c["runs"]))
@@ -246,7 +290,10 @@ def report(pa, pb, snapshots, final, summary, log: Path | None = None) -> None:
                     "lost_at_kills_s": sum(kill_runs) / FS,
                     "segmentation_runs": len(seg_runs),
                     "max_segmentation_difference_s": max(seg_runs, default=0) / FS,
-                    "samples_different": different})
+                    "samples_different": different, "loss_parts": parts,
+                    "reconnects": len(recon or []),
+                    "max_unacked_at_failure_s": max((e["unacked_samples"] for e in recon or []),
+                                                    default=0) / FS})
     print(json.dumps(summary))
 
 

@@ -23,9 +23,10 @@ def replay(
     reconnect: float = typer.Option(
         30.0, "--reconnect", help="With --to tcp://: wait up to S seconds for a receiver that "
         "went away, then go on (0: fail at once)."),
-    resend: float = typer.Option(
-        0.0, "--resend", help="With --to tcp://: after a reconnect, send the last S seconds "
-        "again first (a gateway's retransmit buffer; the recorder drops what it already has)."),
+    resend: str = typer.Option(
+        "auto", "--resend", help="With --to tcp://: after a reconnect, send the last S seconds "
+        "again first (a gateway's retransmit buffer; the recorder drops what it already has); "
+        "auto: what the socket buffers and a recorder's memory may hold; 0: nothing."),
     frame: Optional[float] = typer.Option(
         None, "--frame", help="With --to tcp://: seconds of samples per frame (default 0.1 s; "
         "with --rate max 65536 samples)."),
@@ -45,7 +46,7 @@ def replay(
     if to.startswith("tcp:"):
         host, port = rp.parse_tcp_target(to)
         s = rp.send_tcp(items, host, port, rate=r, skip_idle=skip_idle, frame_s=frame,
-                        reconnect_s=reconnect, resend_s=resend,
+                        reconnect_s=reconnect, resend_s=rp.parse_resend(resend),
                         on_passage=lambda it: logger.info("sent %s", it.path))
         typer.echo(f"{to}: {s.passages} passage(s), {s.samples} samples per channel in "
                    f"{s.frames} frames over {s.connections} connection(s) "

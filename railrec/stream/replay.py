@@ -22,7 +22,7 @@ import collections
 import math
 import socket
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Sequence
@@ -168,6 +168,35 @@ class Pacer:
 
 
 
+#: ``resend_s="auto"``: what a railrec recorder may hold in memory only when it dies (the
+#: pre-trigger ring of the longest pre-margin, 15 m / 1 m/s + 0.25 s, and one 0.5 s chunk of
+#: the partial file), re-sent on top of what the two sockets' buffers can hold.
+AUTO_RESEND_S = 16.0
+
+
+def resend_samples(resend_s: float | str, fs: float, channels: int, sndbuf: int) -> int:
+    """Samples per channel to keep for re-sending after a reconnect. ``"auto"``: the bytes
+    of the send buffer, of a receive buffer as large (the receiver's, unknown: a railrec
+    recorder asks for the same 64 KB) and of one more read the receiver may hold undecoded,
+    at 4 bytes per value, plus ``AUTO_RESEND_S`` of samples; a number: that many seconds."""
+    if resend_s == "auto":
+        return int(math.ceil(3 * sndbuf / (4 * max(1, channels)) + AUTO_RESEND_S * fs))
+    return int(math.ceil(max(0.0, float(resend_s)) * fs))
+
+
+def parse_resend(value: str | float) -> float | str:
+    """``--resend``: ``auto`` or seconds >= 0."""
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        return "auto"
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ReplayError(f"--resend {value!r} must be 'auto' or seconds >= 0") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise ReplayError(f"--resend {value!r} must be 'auto' or seconds >= 0")
+    return v
+
+
 @dataclass
 class SendSummary:
     passages: int = 0
@@ -176,6 +205,11 @@ class SendSummary:
     connections: int = 0
     reconnects: int = 0
     seconds: float = 0.0
+    #: per reconnect: {"failed_index" (first index of the frame that failed), "unacked_bytes"
+    #: and "unacked_samples" (in the send buffer after the last frame that went through, not
+    #: yet acknowledged by the receiver's kernel), "wait_s" (until connected again),
+    #: "resent_from" (first index sent again)}
+    resends: list = field(default_factory=list)
 
 
 class _Link:
@@ -192,13 +226,31 @@ class _Link:
         self.connections = 0
         self.reconnects = 0
         self.resend_n = resend_n  # samples per channel kept for re-sending after a reconnect
-        self._recent: collections.deque = collections.deque()  # (frame bytes, n)
+        self._recent: collections.deque = collections.deque()  # (frame bytes, n, index)
         self._recent_n = 0
+        self.channels = 1
+        self.unacked = 0  # bytes in the send queue after the last frame that went through
+        self.events: list[dict] = []
 
-    def _keep(self, data: bytes, n: int) -> None:
+    def sndbuf(self) -> int:
+        """The send buffer the kernel gave (bytes)."""
+        return int(self.sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF)) if self.sock else 0
+
+    def _outq(self) -> int:
+        try:
+            import fcntl  # lazy: POSIX only
+            import struct
+            import termios
+            buf = fcntl.ioctl(self.sock.fileno(), termios.TIOCOUTQ, b"\0\0\0\0")
+            return int(struct.unpack("i", buf)[0])
+        except (ImportError, OSError, AttributeError):
+            return 0
+
+    def _keep(self, data: bytes, n: int, index: int) -> None:
+        self.unacked = self._outq()
         if self.resend_n <= 0 or n <= 0:
             return
-        self._recent.append((data, n))
+        self._recent.append((data, n, index))
         self._recent_n += n
         while self._recent and self._recent_n - self._recent[0][1] >= self.resend_n:
             self._recent_n -= self._recent.popleft()[1]
@@ -212,11 +264,12 @@ class _Link:
         self.connections += 1
         self.sock.sendall(header)
 
-    def send(self, data: bytes, n: int = 0) -> None:
-        """Send a frame of ``n`` samples per channel (kept for re-sending after a reconnect)."""
+    def send(self, data: bytes, n: int = 0, index: int = -1) -> None:
+        """Send a frame of ``n`` samples per channel from stream ``index`` (kept for re-sending
+        after a reconnect)."""
         try:
             self.sock.sendall(data)
-            self._keep(data, n)
+            self._keep(data, n, index)
             return
         except (BrokenPipeError, ConnectionResetError, ConnectionAbortedError) as err:
             if self.reconnect_s <= 0:
@@ -224,16 +277,27 @@ class _Link:
                                   f"({err.strerror or err})") from None
             logger.warning("receiver tcp://%s:%d went away (%s); reconnecting for up to %g s",
                            self.host, self.port, err.strerror or err, self.reconnect_s)
-        deadline = time.monotonic() + self.reconnect_s
+        t_fail = time.monotonic()
+        deadline = t_fail + self.reconnect_s
+        unacked = self.unacked
         while True:  # a receiver restarted and killed again at once: reconnect again
             self.sock.close()
             self.sock = _connect(self.host, self.port, max(0.1, deadline - time.monotonic()))
             self.connections += 1
             self.reconnects += 1
+            ev = {"failed_index": int(index), "unacked_bytes": int(unacked),
+                  "unacked_samples": int(unacked // (4 * self.channels)),
+                  "wait_s": round(time.monotonic() - t_fail, 3),
+                  "resent_from": int(self._recent[0][2]) if self._recent else int(index)}
+            self.events.append(ev)
+            logger.warning("receiver tcp://%s:%d back after %.2f s: frame at index %d failed, "
+                        "%d bytes (%d samples per channel) were unacknowledged in the send "
+                        "buffer; sending again from index %d", self.host, self.port,
+                        ev["wait_s"], index, unacked, ev["unacked_samples"], ev["resent_from"])
             try:
                 # what the old receiver may not have kept: the receiver drops what it has
-                self.sock.sendall(self.header + b"".join(f for f, _ in self._recent) + data)
-                self._keep(data, n)
+                self.sock.sendall(self.header + b"".join(f for f, _n, _i in self._recent) + data)
+                self._keep(data, n, index)
                 return
             except OSError as err:
                 if time.monotonic() > deadline or not isinstance(
@@ -259,7 +323,7 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
              skip_idle: bool = False, frame_s: float | None = None,
              on_passage: Callable[[Item], None] | None = None,
              connect_timeout_s: float | None = None, reconnect_s: float = 0.0,
-             resend_s: float = 0.0) -> SendSummary:
+             resend_s: float | str = "auto") -> SendSummary:
     """Play ``items`` into a receiver of stream protocol v1 at ``host:port``.
 
     One connection (and header) per stream: a passage of another rate or
@@ -273,7 +337,9 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
     the stream goes on where it was; ``resend_s`` > 0: the frames of the last
     ``resend_s`` seconds before the failed one are sent again first (a gateway's
     retransmit buffer: what was in flight or not yet stored by a receiver that died is
-    not lost; a ``tcp://`` receiver drops the samples it already has).
+    not lost; a ``tcp://`` receiver drops the samples it already has); ``"auto"`` (the
+    default): what the sockets' buffers and a railrec recorder's memory can hold
+    (:func:`resend_samples`); 0: nothing.
     """
     if connect_timeout_s is None:
         import os
@@ -286,7 +352,7 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
     summary = SendSummary()
     started = time.monotonic()
     link = _Link(host, port, connect_timeout_s, reconnect_s)
-    resend_s = max(0.0, float(resend_s))
+    resend_s = parse_resend(resend_s)
     key = None        # (channels, fs) of the open stream
     t0_ns = 0
     next_index = 0
@@ -304,7 +370,8 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
                 fi = it.first_index if it.first_index is not None else 0
                 t0_ns = p.start_time_ns - int(round(fi * 1e9 / fs))
                 link.open(encode_header(StreamHeader(p.station.name, ids, fs, t0_ns, units)))
-                link.resend_n = int(math.ceil(resend_s * fs))
+                link.channels = len(ids)
+                link.resend_n = resend_samples(resend_s, fs, len(ids), link.sndbuf())
                 key, next_index = (ids, fs), 0
             index = int(round((p.start_time_ns - t0_ns) * fs / 1e9))
             data = np.vstack([sg.samples for sg in p.signals])
@@ -322,7 +389,7 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
             for a in range(skip, data.shape[1], n_frame):
                 b = min(a + n_frame, data.shape[1])
                 pacer.wait(p.start_time_ns + int(round(b * 1e9 / fs)))
-                link.send(encode_frame(index + a, data[:, a:b]), b - a)
+                link.send(encode_frame(index + a, data[:, a:b]), b - a, index + a)
                 summary.frames += 1
             summary.samples += data.shape[1] - skip
             next_index = index + data.shape[1]
@@ -335,6 +402,7 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
         link.close(None)
     summary.connections = link.connections
     summary.reconnects = link.reconnects
+    summary.resends = list(link.events)
     summary.seconds = time.monotonic() - started
     return summary
 

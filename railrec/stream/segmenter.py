@@ -58,6 +58,9 @@ STOP_DROP = 0.1
 #: Largest deceleration taken as braking (m/s^2; trains brake at <= ~1.5, emergency ~2.5):
 #: a faster drop between the entry and exit speeds is their estimation noise.
 STOP_DECEL_MAX = 5.0
+#: A static load is steady when its step medians move by less than this (window noise
+#: units; a step median's own noise is ~0.2) over three steps.
+STEADY_SIGMA = 0.5
 
 
 @dataclass
@@ -85,7 +88,7 @@ class SegmenterConfig:
     rebase_sigma: float = 10.0
     noise_rise_min: float = 1.25
     noise_rise_max: float = 4.0
-    stand_sigma: float = 3.0
+    stand_sigma: float = 2.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -311,7 +314,9 @@ class Segmenter:
         # a train that may stand on the site (``_standing_watch``)
         self.stop_pred = False  # latched: it slowed down to stop within max_axle_gap_m
         self.stop_at = -1  # index at which stop_pred was latched
-        self.load: np.ndarray | None = None  # its static load per channel (signed), largest seen
+        self.stop_seen = -1  # last_on when it was latched (latched once per stop)
+        self.load: np.ndarray | None = None  # its static load per channel (signed)
+        self.prev_static: tuple | None = None  # (static of the last step, of the one before)
 
     # -- margins ---------------------------------------------------------------
     def _clip_v(self, v: float | None) -> float:
@@ -660,12 +665,12 @@ class Segmenter:
             first = self.first_part if self.first_part is not None else self.pid
             part, pid = self.part, self.pid
             keep = (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in, self.peak,
-                    self.still, self.v_hint, self.stop_pred, self.stop_at, self.load)
+                    self.still, self.v_hint, self.stop_pred, self.stop_at, self.stop_seen, self.load)
             self._close(cut, "max_duration", out)
             # the train goes on: a new part starts at the cut, same detector state
             self.state = "active"
             (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in, self.peak,
-             self.still, self.v_hint, self.stop_pred, self.stop_at, self.load) = keep
+             self.still, self.v_hint, self.stop_pred, self.stop_at, self.stop_seen, self.load) = keep
             self.first_part, self.part, self.pid = first, part + 1, pid
             self.start = cut
             out.append(Open(self.pid, cut, self.trigger, self.part, first))
@@ -761,33 +766,44 @@ class Segmenter:
         channel at least ``stand_sigma`` off its baseline, which is not re-learnt meanwhile:
         ``_rebase``). The latch is released when an axle rolls onto a sensor again (a window at
         half the channel's peak in this passage, or ``on_sigma``), when no static load has shown
-        within ``stationary_s``, or when the load falls to half its largest value (the train
-        backed off, or it was drift). While a load is latched the passage is held open
+        within ``stationary_s`` (also after a load fell to half its largest value: the last
+        axle rolling off, the train backing off, or drift). While a load is seen the passage is held open
         (``_check_close``); ``max_duration_s`` still cuts it into linked parts."""
         cfg = self.cfg
         if cfg.stand_sigma <= 0:
             return
         if not self.stop_pred:
-            quiet = self.proc - int(self.last_on.max()) >= self.W
-            if quiet and self._stopping():
+            last_on = int(self.last_on.max())
+            if self.proc - last_on >= self.W and last_on > self.stop_seen and self._stopping():
                 self.stop_pred, self.stop_at, self.load = True, self.proc, None
+                self.stop_seen, self.prev_static = last_on, None
+                self.stats["stops_predicted"] = self.stats.get("stops_predicted", 0) + 1
             return
         if (z.max(axis=1) >= np.maximum(cfg.on_sigma, 0.5 * self.peak)).any():
             self.stop_pred, self.load = False, None  # moving again
             return
         static = np.median(M, axis=1) - self.baseline
-        big = np.abs(static) >= cfg.stand_sigma * self.noise
+        prev = self.prev_static
+        self.prev_static = (static, None if prev is None else prev[0])
         if self.load is None:
-            if big.any():
-                self.load = np.where(big, static, 0.0)
+            # a load that stays: at least stand_sigma off the baseline and steady over the last
+            # three steps (an axle still rolling off the sensors changes; drift is far slower)
+            big = np.abs(static) >= cfg.stand_sigma * self.noise
+            steady = np.zeros_like(big)
+            if prev is not None and prev[1] is not None:
+                p1, p2 = prev
+                tol = STEADY_SIGMA * self.noise
+                steady = (np.abs(static - p1) <= tol) & (np.abs(p1 - p2) <= tol)
+            if (big & steady).any():
+                self.load = np.where(big & steady, static, 0.0)
+                self.stats["standing_loads"] = self.stats.get("standing_loads", 0) + 1
             elif self.proc - self.stop_at >= cfg.stationary_s * self.fs:
                 self.stop_pred = False  # nothing standing to be seen
             return
-        same = np.sign(static) == np.sign(self.load)
-        grow = big & same & (np.abs(static) > np.abs(self.load))
-        self.load = np.where(grow | (big & (self.load == 0)), static, self.load)
-        if not ((self.load != 0) & same & (np.abs(static) >= 0.5 * np.abs(self.load))).any():
-            self.stop_pred, self.load = False, None  # the load has gone
+        same = (self.load != 0) & (np.abs(static - self.load) <= 0.5 * np.abs(self.load))
+        if not same.any():
+            # the load has gone (the train backed off, or it was drift): look for one again
+            self.load, self.stop_at = None, self.proc
 
     def _rebase(self, M: np.ndarray, z: np.ndarray) -> None:
         """During a passage: re-baseline a channel that has been still for ``stationary_s`` at

@@ -343,8 +343,37 @@ def test_stop_with_no_axle_near_the_sensors():
     tr = [Train(axles=freight_axles(20), loads=90e3, speed=2.28, arrive_s=10,
                 profile=[(17.56, 0.0), (54.7, 0.0), (10.0, 7.26)])]
     data, truth = kinematic_stream(st, tr, 200, fs=1000.0, noise=800, seed=2)
-    _, ev = run(st, blocks(data, st, 1000.0))
-    assert len(passages(ev)) == 1
+    seg, ev = run(st, blocks(data, st, 1000.0))
+    ps = passages(ev)
+    assert len(ps) == 1
+    match(ps, truth)
+    # held by the standing train's static load (the axle 2 m off the first sensor), after the
+    # entry and exit speeds said it stops within the axle gap
+    assert seg.stats["stops_predicted"] >= 1 and seg.stats["standing_loads"] >= 1
+    check_accounting(ev, data)
+    # without the standing hold: split (the failure this guards against)
+    _, ev = run(st, blocks(data, st, 1000.0), {"stand_sigma": 0})
+    assert len(passages(ev)) == 2
+
+
+@pytest.mark.parametrize("v, v_end", [(3.0, 1.2), (2.0, 0.8)])
+def test_braking_train_that_leaves_is_not_held_open(v, v_end):
+    """A 2-axle wagon braking over the site (its exit speed says it would stop within the axle
+    gap) that rolls on and leaves: no steady static load stays, so its passage is not held
+    (drift and offsets on every channel); the next train 30 s after its margins is its own."""
+    st = station((60, 63, 66))
+    ramp = 30.0 / v
+    tr = [Train(axles=np.array([0.0, 9.0]), loads=60e3, speed=v, arrive_s=10,
+                profile=[(ramp, v_end)]),
+          Train(speed=20, arrive_s=10 + ramp + 45 / v_end + 30)]
+    data, truth = kinematic_stream(st, tr, tr[1].arrive_s + 20, fs=1000.0, noise=800,
+                                   drift=1500, offsets=3000, seed=4)
+    seg, ev = run(st, blocks(data, st, 1000.0))
+    ps = passages(ev)
+    assert len(ps) == 2
+    match(ps, truth)
+    assert seg.stats["stops_predicted"] >= 1 and seg.stats.get("standing_loads", 0) == 0
+    check_accounting(ev, data)
 
 
 def test_noise_rising_under_an_open_passage_does_not_hold_it_open():
