@@ -52,6 +52,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--keep", action="store_true", help="keep the archive")
+    ap.add_argument("--mix", default=None,
+                    help="the sim: source's train mix, e.g. wagon:1,braking:3,stop:3 (default: its own)")
     a = ap.parse_args()
 
     from railrec.simulate.layouts import layout_station
@@ -69,7 +71,7 @@ def main() -> None:
     duration = a.hours * 3600.0
     headway = max(5.0, 86400.0 / a.trains_per_day - MEAN_ACTIVE_S - GAP_S)
     spec = (f"sim:?seed={a.seed}&rate=max&duration={duration:g}&snr=8-20&drift=0.2"
-            f"&headway={headway:.1f}&gap=30&start={START}")
+            f"&headway={headway:.1f}&gap=30&start={START}" + (f"&mix={a.mix}" if a.mix else ""))
     print(f"station: {len(station.sensors)} channels at 2 kHz; {a.hours:g} h of stream; {spec}")
     print(f"load average before: {loadavg()}")
     exe = shutil.which("railrec", path=str(Path(sys.executable).parent)) or "railrec"

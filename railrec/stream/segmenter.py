@@ -664,13 +664,15 @@ class Segmenter:
             cut = self.start + int(cfg.max_duration_s * self.fs)
             first = self.first_part if self.first_part is not None else self.pid
             part, pid = self.part, self.pid
-            keep = (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in, self.peak,
-                    self.still, self.v_hint, self.stop_pred, self.stop_at, self.stop_seen, self.load)
+            keep = (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in,
+                    self.peak, self.still, self.v_hint, self.stop_pred, self.stop_at,
+                    self.stop_seen, self.load)
             self._close(cut, "max_duration", out)
             # the train goes on: a new part starts at the cut, same detector state
             self.state = "active"
-            (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in, self.peak,
-             self.still, self.v_hint, self.stop_pred, self.stop_at, self.stop_seen, self.load) = keep
+            (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in,
+             self.peak, self.still, self.v_hint, self.stop_pred, self.stop_at,
+             self.stop_seen, self.load) = keep
             self.first_part, self.part, self.pid = first, part + 1, pid
             self.start = cut
             out.append(Open(self.pid, cut, self.trigger, self.part, first))
@@ -762,13 +764,14 @@ class Segmenter:
 
     def _standing_watch(self, M: np.ndarray, z: np.ndarray) -> None:
         """During a passage, per step: latch ``stop_pred`` when, with the site quiet, the train
-        is found to stop within the axle gap (``_stopping``); then follow its static load (a
-        channel at least ``stand_sigma`` off its baseline, which is not re-learnt meanwhile:
-        ``_rebase``). The latch is released when an axle rolls onto a sensor again (a window at
-        half the channel's peak in this passage, or ``on_sigma``), when no static load has shown
-        within ``stationary_s`` (also after a load fell to half its largest value: the last
-        axle rolling off, the train backing off, or drift). While a load is seen the passage is held open
-        (``_check_close``); ``max_duration_s`` still cuts it into linked parts."""
+        is found to stop within the axle gap (``_stopping``); then look for its static load: a
+        channel at least ``stand_sigma`` off its baseline (which is not re-learnt meanwhile,
+        ``_rebase``) and steady over three steps. While such a load stays within half of its
+        value the passage is held open (``_check_close``; ``max_duration_s`` still cuts it into
+        linked parts). The latch is released when an axle rolls onto a sensor again (a window
+        at half the channel's peak in this passage, or ``on_sigma``) or when no load has shown
+        for ``stationary_s`` (also counted again after a load went: the train backed off, or it
+        was drift)."""
         cfg = self.cfg
         if cfg.stand_sigma <= 0:
             return
