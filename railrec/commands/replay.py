@@ -39,6 +39,7 @@ def replay(
     from railrec.stream import replay as rp
 
     r = rp.parse_rate(rate)
+    resend_v = rp.parse_resend(resend)
     since_ns = rp.parse_time(since, "--since") if since else None
     until_ns = rp.parse_time(until, "--until") if until else None
     # idle files (record --keep-idle) complete the stream, unless idle time is skipped
@@ -46,7 +47,7 @@ def replay(
     if to.startswith("tcp:"):
         host, port = rp.parse_tcp_target(to)
         s = rp.send_tcp(items, host, port, rate=r, skip_idle=skip_idle, frame_s=frame,
-                        reconnect_s=reconnect, resend_s=rp.parse_resend(resend),
+                        reconnect_s=reconnect, resend_s=resend_v,
                         on_passage=lambda it: logger.info("sent %s", it.path))
         typer.echo(f"{to}: {s.passages} passage(s), {s.samples} samples per channel in "
                    f"{s.frames} frames over {s.connections} connection(s) "

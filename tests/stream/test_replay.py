@@ -223,10 +223,11 @@ def test_replay_to_rerun_file(tmp_path):
         assert "/day/trains" in dump and "/day/signals/s64l_kN" in dump
 
 
-@pytest.mark.parametrize("resend_s", [0.0, 20.0])
+@pytest.mark.parametrize("resend_s", [0.0, 20.0, "auto"])
 def test_sender_reconnects_to_a_restarted_receiver_and_goes_on(tmp_path, resend_s):
     """The receiver dies mid-stream; a new one on the same port gets the rest (with a
-    retransmit buffer longer than the stream: everything from index 0)."""
+    retransmit buffer longer than the stream: everything from index 0; ``auto``, the default,
+    keeps the socket buffers plus 16 s, more than this 10 s stream)."""
     import socket
     import time
 
@@ -262,10 +263,31 @@ def test_sender_reconnects_to_a_restarted_receiver_and_goes_on(tmp_path, resend_
     assert got and got[-1].end_index == 20_000       # the stream went on to its end
     idx = [b.first_index for b in got]
     assert all(x.end_index == y.first_index for x, y in zip(got, got[1:]))   # contiguous
+    ev = s.resends[0]
+    assert ev["failed_index"] > 0 and ev["unacked_bytes"] >= 0 and ev["wait_s"] >= 0
     if resend_s:
-        assert got[0].first_index == 0
+        assert got[0].first_index == 0 and ev["resent_from"] == 0
     else:
-        assert got[0].first_index > 0
+        assert got[0].first_index > 0 and ev["resent_from"] == ev["failed_index"]
+
+
+def test_resend_default_and_bad_values():
+    """``auto`` keeps the two socket buffers and one more read at 4 bytes a value, plus 16 s;
+    a bad --resend is a one-line error of the CLI."""
+    import subprocess
+
+    from tests.conftest import railrec_exe
+
+    assert rp.resend_samples("auto", 2000.0, 12, 131072) == 8192 + 32000
+    assert rp.resend_samples(2.5, 2000.0, 12, 131072) == 5000
+    assert rp.parse_resend("auto") == "auto" and rp.parse_resend("3") == 3.0
+    for bad in ("-1", "soon", "nan"):
+        with pytest.raises(rp.ReplayError, match="--resend"):
+            rp.parse_resend(bad)
+    r = subprocess.run(railrec_exe() + ["replay", ".", "--to", "tcp://127.0.0.1:9", "--resend",
+                        "soon"], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "--resend 'soon' must be 'auto' or seconds >= 0" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
 
 
 def _passages(archive):
