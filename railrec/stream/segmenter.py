@@ -768,10 +768,10 @@ class Segmenter:
         channel at least ``stand_sigma`` off its baseline (which is not re-learnt meanwhile,
         ``_rebase``) and steady over three steps. While such a load stays within half of its
         value the passage is held open (``_check_close``; ``max_duration_s`` still cuts it into
-        linked parts). The latch is released when an axle rolls onto a sensor again (a window
-        at half the channel's peak in this passage, or ``on_sigma``) or when no load has shown
-        for ``stationary_s`` (also counted again after a load went: the train backed off, or it
-        was drift)."""
+        linked parts). The latch is released when the train moves again (a channel's window
+        means in a step spread over ``stationary_sigma``, as in ``_rebase``) or when no load
+        has shown for ``stationary_s`` (also counted again after a load went: the train backed
+        off, or it was drift)."""
         cfg = self.cfg
         if cfg.stand_sigma <= 0:
             return
@@ -782,7 +782,8 @@ class Segmenter:
                 self.stop_seen, self.prev_static = last_on, None
                 self.stats["stops_predicted"] = self.stats.get("stops_predicted", 0) + 1
             return
-        if (z.max(axis=1) >= np.maximum(cfg.on_sigma, 0.5 * self.peak)).any():
+        if ((M.max(axis=1) - M.min(axis=1)) >= cfg.stationary_sigma * self.noise).any():
+            # a channel not still in this step (the test of ``_rebase``): an axle rolls
             self.stop_pred, self.load = False, None  # moving again
             return
         static = np.median(M, axis=1) - self.baseline
