@@ -239,8 +239,8 @@ class _Link:
     def _outq(self) -> int:
         try:
             import fcntl  # lazy: POSIX only
-            import struct
-            import termios
+            import struct  # lazy: with fcntl
+            import termios  # lazy: POSIX only
             buf = fcntl.ioctl(self.sock.fileno(), termios.TIOCOUTQ, b"\0\0\0\0")
             return int(struct.unpack("i", buf)[0])
         except (ImportError, OSError, AttributeError):
