@@ -109,14 +109,34 @@ class Plan:
         return info
 
     # -- reading
-    def rows(self, start: int, stop: int) -> np.ndarray:
-        """Samples ``[start, stop)`` of every sensor, float64 SI, shape (n_sensors, stop - start).
+    def rows(self, start: int, stop: int, dtype=np.float64,
+             out: np.ndarray | None = None) -> np.ndarray:
+        """Samples ``[start, stop)`` of every sensor in SI units, shape (n_sensors, stop - start).
 
-        Raises ImportDataError on non-uniform time or NaN/inf samples (naming the channel).
+        ``dtype`` float64 (default) or float32: the values the passage file stores, exactly
+        ``float32(float64 SI value)`` (what the passage writer makes of the float64 rows).
+        A float32 channel whose factor to SI is a float32 number (1, 1000) and that has no
+        scale/offset is converted in one float32 multiply: the float64 product of two
+        float32 numbers is exact, so rounding it to float32 gives the float32 product.
+
+        ``out``: an array of that dtype with room for the rows (at least ``stop - start``
+        columns) to fill instead of a new one (no page faults of fresh memory per call).
+
+        Raises ImportDataError on non-uniform time, NaN/inf samples or, for float32, values
+        beyond the float32 range (naming the channel).
         """
+        dtype = np.dtype(dtype)
+        if dtype not in (np.float64, np.float32):
+            raise ValueError(f"{dtype=} must be float64 or float32")
         if self._resampled is not None:
-            return self._resampled[:, start:stop]
-        out = np.empty((len(self.maps), stop - start))
+            return self._resampled[:, start:stop].astype(dtype, copy=False)
+        if out is None:
+            out = np.empty((len(self.maps), stop - start), dtype)
+        else:
+            out = out[:, :stop - start]
+            if out.dtype != dtype or out.shape != (len(self.maps), stop - start):
+                raise ValueError(f"out {out.dtype} {out.shape} does not fit ({dtype}, "
+                                 f"({len(self.maps)}, {stop - start}))")
         checked: set[str] = set()
         for m in self.maps:
             key = m.info.time_key
@@ -124,32 +144,62 @@ class Plan:
                 checked.add(key)
                 self._check_times(m, start, stop)
         raws = self.reader.read_many([m.info.name for m in self.maps], start, stop)
-        for i, (m, raw) in enumerate(zip(self.maps, raws)):
-            if isinstance(raw, list):  # consecutive pieces (a reader's segments), no concatenation
+        tmp = np.empty(0)
+        total = 0.0  # the sum of every value: NaN/inf if one is (summed while in cache)
+        with np.errstate(over="ignore", invalid="ignore"):  # reported below, by sample
+            for i, (m, raw) in enumerate(zip(self.maps, raws)):
                 k = 0
-                for piece in raw:
-                    self._convert(m, piece, out=out[i, k:k + len(piece)])
+                for piece in raw if isinstance(raw, list) else [raw]:  # a reader's segments
+                    dst = out[i, k:k + len(piece)]
                     k += len(piece)
-            else:
-                self._convert(m, raw, out=out[i])
-        # one pass, no temporary: a NaN/inf makes the sum non-finite (a finite sum can only
-        # overflow for values near 1e308, which the exact check below then clears)
-        if not np.isfinite(np.add.reduce(out, axis=None)) and not np.isfinite(out).all():
-            for i, m in enumerate(self.maps):
-                bad = ~np.isfinite(out[i])
-                if bad.any():
-                    j = int(np.argmax(bad))
-                    run = int(np.argmax(~bad[j:])) if not bad[j:].all() else bad.size - j
-                    raise ImportDataError(
-                        f"{m.where}: {run} NaN/inf sample{'s' if run > 1 else ''} from sample "
-                        f"{start + j} (t = {(start + j) / self.fs:.6f} s); "
-                        "--resample interpolates over them", self.reader.path)
+                    if dtype == np.float64 or self._f32_exact(m, piece):
+                        self._convert(m, piece, out=dst)
+                    else:  # float64 SI values, then rounded to float32 as the writer does
+                        if tmp.size < len(piece):
+                            tmp = np.empty(len(piece))
+                        np.copyto(dst, self._convert(m, piece, out=tmp[:len(piece)]),
+                                  casting="same_kind")
+                    total += float(np.add.reduce(dst))
+        # a NaN/inf makes the sum non-finite (a finite sum can only overflow for values near
+        # the dtype's maximum, which the exact check clears)
+        if not np.isfinite(total) and not np.isfinite(out).all():
+            self._raise_bad(out, start, stop, raws)
         return out
 
     @staticmethod
+    def _f32_exact(m: SensorMap, raw: np.ndarray) -> bool:
+        """True when the float32 SI value of ``raw`` is one float32 multiply (see rows)."""
+        f = m.sensor.to_si
+        return (raw.dtype == np.float32 and m.scale is None and m.offset is None
+                and float(np.float32(f)) == f)
+
+    def _raise_bad(self, out: np.ndarray, start: int, stop: int, raws: list) -> None:
+        for i, m in enumerate(self.maps):
+            bad = ~np.isfinite(out[i])
+            if not bad.any():
+                continue
+            j = int(np.argmax(bad))
+            run = int(np.argmax(~bad[j:])) if not bad[j:].all() else bad.size - j
+            if out.dtype == np.float32:  # the float64 SI value may be finite: out of range
+                raw = raws[i] if not isinstance(raws[i], list) else np.concatenate(raws[i])
+                with np.errstate(over="ignore", invalid="ignore"):
+                    v = float(self._convert(m, raw[j:j + 1])[0])
+                if np.isfinite(v):
+                    raise ImportDataError(
+                        f"{m.where}: sample {start + j} (t = {(start + j) / self.fs:.6f} s) is "
+                        f"{v:.6g} {m.sensor.si_unit}, beyond the float32 range of passage "
+                        f"files (|value| <= {float(np.finfo(np.float32).max):.4g})",
+                        self.reader.path)
+            raise ImportDataError(
+                f"{m.where}: {run} NaN/inf sample{'s' if run > 1 else ''} from sample "
+                f"{start + j} (t = {(start + j) / self.fs:.6f} s); "
+                "--resample interpolates over them", self.reader.path)
+
+    @staticmethod
     def _convert(m: SensorMap, raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """SI values (float64) = ((scale * raw) + offset) * to_si, in this order of float64
-        operations (no scale/offset: raw * to_si, as the CSV importer computes)."""
+        """SI values = ((scale * raw) + offset) * to_si, in this order of float64 operations
+        (no scale/offset: raw * to_si, as the CSV importer computes); into ``out`` (float64,
+        or float32 when :meth:`_f32_exact`)."""
         v = raw
         if m.scale is not None or m.offset is not None:
             v = np.asarray(raw, dtype=np.float64)
@@ -157,6 +207,8 @@ class Plan:
                 v = v * m.scale
             if m.offset is not None:
                 v = v + m.offset
+        if out is not None and out.dtype == np.float32:
+            return np.multiply(v, np.float32(m.sensor.to_si), out=out, dtype=np.float32)
         return np.multiply(v, m.sensor.to_si, out=out, dtype=np.float64)
 
     def _check_times(self, m: SensorMap, start: int, stop: int) -> None:
@@ -369,7 +421,7 @@ def import_file(path: str | Path, station: Station, output: str | Path, *,
     with open_reader(path, fmt) as reader:
         pl = plan(reader, station, start_time_ns=start_time_ns, resample=resample)
         write_passage_chunks(output, station, pl.passage_info(), pl.fs, pl.t0_ns, pl.n,
-                             pl.rows, compression=compression)
+                             lambda a, b: pl.rows(a, b, np.float32), compression=compression)
     return {"format": fmt, "sensors": len(pl.maps), "fs_hz": pl.fs, "n_samples": pl.n,
             "duration_s": pl.n / pl.fs, "channel_map": {m.sensor.id: m.info.name
                                                        for m in pl.maps}}
