@@ -31,6 +31,8 @@ from railrec.station import Sensor, Station
 UNIFORM_TOLERANCE = 0.01      # a step may differ from 1/fs by 1 % (as the CSV contract)
 MAX_TIME_NS = 253_402_300_799 * 10**9
 RESAMPLE_METHOD = "linear"
+#: samples per sensor read per step of an import (the chunked writer's read size)
+STEP = 64_000
 _LIST_MAX = 30
 
 
@@ -407,21 +409,23 @@ def import_file(path: str | Path, station: Station, output: str | Path, *,
         raise RailrecError("output is the input file", output)
     fmt = detect_format(path)
     if fmt == "csv" and not resample and not _uses_import_keys(station):
-        # the CSV contract's own importer: the passages it writes stay byte-identical
-        from railrec.csvimport import read_csv
-        from railrec.mcapio import write_passage
+        # the CSV contract's own importer, streaming: the bytes of write_passage(read_csv())
+        from railrec.csvimport import import_csv
 
-        p = read_csv(path, station, start_time_ns=start_time_ns)
-        write_passage(p, output, compression=compression)
-        return {"format": "csv", "sensors": len(p.signals), "fs_hz": p.fs,
-                "n_samples": len(p.signals[0].samples), "duration_s": p.duration_s,
+        r = import_csv(path, station, output, start_time_ns=start_time_ns,
+                       compression=compression)
+        return {"format": "csv", "sensors": len(station.sensors), "fs_hz": r["fs_hz"],
+                "n_samples": r["n_samples"], "duration_s": r["duration_s"],
                 "channel_map": {s.id: s.id for s in station.sensors}}
     from railrec.formats._writer import write_passage_chunks
 
     with open_reader(path, fmt) as reader:
         pl = plan(reader, station, start_time_ns=start_time_ns, resample=resample)
+        buf = np.empty((len(pl.maps), STEP), np.float32)  # one buffer: no fresh pages a step
         write_passage_chunks(output, station, pl.passage_info(), pl.fs, pl.t0_ns, pl.n,
-                             lambda a, b: pl.rows(a, b, np.float32), compression=compression)
+                             lambda a, b: pl.rows(a, b, np.float32, out=buf),
+                             compression=compression, block_samples=1000,
+                             chunk_blocks=STEP // 1000)
     return {"format": fmt, "sensors": len(pl.maps), "fs_hz": pl.fs, "n_samples": pl.n,
             "duration_s": pl.n / pl.fs, "channel_map": {m.sensor.id: m.info.name
                                                        for m in pl.maps}}
