@@ -398,8 +398,9 @@ class _CsvRows:
     checks and messages of :func:`read_csv`; checks over the whole file (time steps, start,
     rate, float32 range) run after the last row (the passage is then discarded)."""
 
-    def __init__(self, path: Path, station: Station, scan: _Scan, start_time_ns: int | None):
-        self.path, self.station, self.scan = path, station, scan
+    def __init__(self, path: Path, station: Station, scan: _Scan, start_time_ns: int | None,
+                 step: int):
+        self.path, self.station, self.scan, self.step = path, station, scan, step
         self.start_time_ns = start_time_ns
         self.header = _check_header(path, scan.header, station)
         self.ncol = len(self.header)
@@ -412,7 +413,7 @@ class _CsvRows:
         self._fh = io.TextIOWrapper(os.fdopen(fd, "rb"), encoding="utf-8-sig", newline=None)
         self._fh.readline()  # the header
         self.pos = 0
-        self.first = self._parse(min(self.n, STREAM_ROWS))  # the first rows: the start time
+        self.first = self._parse(min(self.n, step))  # the first rows: the start time
 
     def close(self) -> None:
         self._fh.close()
@@ -433,6 +434,8 @@ class _CsvRows:
             except ValueError:
                 ok = False
         if not ok:
+            if '"' in text:  # a quoted field may run on past this chunk: read_csv tells
+                raise _Fallback("quotes")
             _locate_problem(self.path, text, self.ncol, self.header, self.pos + 2, whole=False)
             raise _Fallback("a problem the row scan does not name")
         self.t[self.pos:self.pos + k] = arr[:, 0]
@@ -449,6 +452,8 @@ class _CsvRows:
             return None
 
     def _t_last(self) -> float:
+        if not self.scan.last_line.strip():
+            raise _Fallback("last row")
         try:
             row = np.loadtxt(io.StringIO(self.scan.last_line), delimiter=",", dtype=np.float64,
                              ndmin=2, quotechar='"', comments=None)
@@ -459,19 +464,22 @@ class _CsvRows:
         return float(row[0, 0])
 
     def rows(self, a: int, b: int) -> np.ndarray:
-        """SI rows ``[a, b)`` (float64, shape (n_sensors, b - a)); sequential calls."""
+        """SI rows ``[a, b)`` as the passage stores them (float32 of the float64 SI values
+        read_csv makes), shape (n_sensors, b - a); sequential calls."""
         if self.first is not None and a == 0 and b == len(self.first):
             arr, self.first = self.first, None
         elif a == self.pos and self.first is None:
             arr = self._parse(b - a)
         else:
             raise _Fallback(f"rows {a}..{b} out of order")
-        out = np.empty((len(self.cols), b - a))
+        out = np.empty((len(self.cols), b - a), np.float32)
+        si = np.empty(b - a)
         for i, (sensor, j) in enumerate(zip(self.station.sensors, self.cols)):
-            with np.errstate(over="ignore"):
-                np.multiply(arr[:, j], sensor.to_si, out=out[i])
+            with np.errstate(over="ignore"):  # an overflow is reported after the last row
+                np.multiply(arr[:, j], sensor.to_si, out=si)
+                out[i] = si
             if i not in self.over:
-                over = np.flatnonzero(~(np.abs(out[i]) <= MAX_SAMPLE_SI))
+                over = np.flatnonzero(~(np.abs(si) <= MAX_SAMPLE_SI))
                 if over.size:
                     self.over[i] = (a + int(over[0]), float(arr[over[0], j]))
         if b == self.n:
@@ -498,8 +506,8 @@ class _CsvRows:
 
     def drain(self) -> None:
         """Parse and check the whole file without writing (it has an error to find)."""
-        for a in range(self.pos, self.n, STREAM_ROWS):
-            self._parse(min(self.n, a + STREAM_ROWS) - a)
+        for a in range(self.pos, self.n, self.step):
+            self._parse(min(self.n, a + self.step) - a)
         self.finish()
 
 
@@ -516,7 +524,7 @@ def import_csv(path: str | Path, station: Station, output: str | Path, *,
     memory. Returns {"fs_hz", "n_samples", "duration_s", "start_time_ns"}.
     """
     # lazy: the chunked writer lives in railrec.formats, which imports this module's parser
-    from railrec.formats._writer import write_passage_chunks
+    from railrec.formats import write_passage_chunks
 
     path, output = Path(path), Path(output)
     try:
@@ -525,7 +533,8 @@ def import_csv(path: str | Path, station: Station, output: str | Path, *,
             raise ImportDataError("empty file", path)
         if scan.cr_only or scan.n_rows < 2:
             raise _Fallback("line ends")
-        src = _CsvRows(path, station, scan, start_time_ns)
+        blocks = max(1, STREAM_ROWS // 1000)  # SampleBlocks of 1000 samples (write_passage's)
+        src = _CsvRows(path, station, scan, start_time_ns, 1000 * blocks)
         try:
             base = src.time_base()
             if base is None:
@@ -535,7 +544,7 @@ def import_csv(path: str | Path, station: Station, output: str | Path, *,
             info = {"start_time_ns": t0_ns, "source": "imported", "imported_from": path.name}
             write_passage_chunks(output, station, info, fs, t0_ns, src.n, src.rows,
                                  compression=compression, block_samples=1000,
-                                 chunk_blocks=STREAM_ROWS // 1000)
+                                 chunk_blocks=blocks)
         finally:
             src.close()
         return {"fs_hz": fs, "n_samples": src.n, "duration_s": src.n / fs,

@@ -29,7 +29,15 @@ def export_passage(*args, **kwargs):
     return _export(*args, **kwargs)
 
 
+def write_passage_chunks(*args, **kwargs):
+    """See :func:`railrec.formats._writer.write_passage_chunks` (the bounded-memory writer)."""
+    from railrec.formats._writer import write_passage_chunks as _write  # lazy: mcap on demand
+
+    return _write(*args, **kwargs)
+
+
 EXPORT_FORMATS = ("csv", "parquet", "tdms", "mf4")
 
 __all__ = ["EXPORT_FORMATS", "EXTENSIONS", "FORMATS", "ChannelInfo", "FormatReader", "Plan",
-           "detect_format", "export_passage", "import_file", "iter_blocks", "open_reader", "plan"]
+           "detect_format", "export_passage", "import_file", "iter_blocks", "open_reader", "plan",
+           "write_passage_chunks"]
