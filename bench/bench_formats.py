@@ -9,18 +9,26 @@ datasets with fs/t0 attributes, CSV text), then read three ways:
 - ``raw``: the library's own plain read of the same channels (npTDMS
   ``read_data`` per channel, asammdf ``MDF.select`` of all channels, h5py
   ``ds[:]`` per channel, numpy ``loadtxt`` for CSV);
-- ``iter_blocks``: railrec's reading (mapping, unit and time checks, NaN check,
-  SI conversion) in 65 536-sample blocks;
+- ``read``: the import's reading (mapping, unit and time checks, NaN check, SI
+  conversion) to the float32 rows the passage writer takes, in the import's
+  read steps; ``blocks``: ``iter_blocks`` (float64 SI blocks of 65 536 samples,
+  the recorder's file source);
 - ``import``: ``railrec import`` in a subprocess (reading + writing the MCAP
-  passage, zstd), with its peak resident memory.
+  passage, zstd), with its CPU time and peak resident memory.
 
-MB/s is the source file size over the time; the ratio is raw time / railrec
-time (target >= 70 % for the reading). ``--big`` also writes a ~2 GB TDMS file
-and imports it, reporting the peak RSS (target < 500 MB).
+Times are wall and CPU (user + system) seconds: on the shared machine the load
+inflates wall times, CPU times much less. MB/s is the source file size over
+the time; the ratio is raw time / railrec time (target >= 70 % for the
+reading). ``--compare-code DIR`` also imports each file with another source
+tree (e.g. main's code, ``git archive main railrec analyzers simulate | tar -x
+-C DIR``) and says whether the passages are byte-identical. ``--big`` also
+writes a ~2 GB TDMS file and imports it, reporting the peak RSS (target <
+500 MB).
 
     python bench/bench_formats.py                  # 60 min, all formats
     python bench/bench_formats.py --minutes 5 --formats tdms,h5
     python bench/bench_formats.py --big --formats none
+    python bench/bench_formats.py --csv-minutes 10 --compare-code /tmp/main-code  # before/after
 """
 
 from __future__ import annotations
@@ -173,6 +181,21 @@ def raw_read(fmt: str, path: Path, n_ch: int) -> int:
 
 
 def railrec_read(path: Path, station) -> int:
+    """The import's reading: plan, then float32 SI rows (what the passage stores) in the
+    import's read steps into one reused buffer, with every check."""
+    from railrec.formats import open_reader, plan
+    from railrec.formats.importer import read_step
+
+    with open_reader(path) as reader:
+        pl = plan(reader, station)
+        step = read_step(len(pl.maps))
+        buf = np.empty((len(pl.maps), step), np.float32)
+        return sum(pl.rows(a, min(pl.n, a + step), np.float32, out=buf).size
+                   for a in range(0, pl.n, step))
+
+
+def railrec_blocks(path: Path, station) -> int:
+    """``iter_blocks`` (the recorder's file source): float64 SI blocks of 65 536 samples."""
     from railrec.formats import iter_blocks
 
     return sum(b.data.size for b in iter_blocks(path, station, block_samples=65536))
@@ -186,19 +209,21 @@ def railrec_read(path: Path, station) -> int:
 _RSS_PROBE = ("import os, subprocess, sys\n"
               "p = subprocess.Popen(sys.argv[1:])\n"
               "_, status, ru = os.wait4(p.pid, 0)\n"
-              "print(f'\\nRSS_KB {ru.ru_maxrss}', flush=True)\n"
+              "print(f'\\nRSS_KB {ru.ru_maxrss} CPU_S {ru.ru_utime + ru.ru_stime}', flush=True)\n"
               "sys.exit(os.waitstatus_to_exitcode(status))\n")
 
 
-def timed_subprocess(args: list[str]) -> tuple[float, float, str]:
-    """(seconds, peak RSS in MB, stderr) of a child process (RSS measured by _RSS_PROBE)."""
+def timed_subprocess(args: list[str], env: dict | None = None) -> tuple[float, float, str, float]:
+    """(seconds, peak RSS in MB, stderr, CPU seconds) of a child process (measured by
+    _RSS_PROBE)."""
     t = time.perf_counter()
-    p = subprocess.run([sys.executable, "-c", _RSS_PROBE, *args], capture_output=True, text=True)
+    p = subprocess.run([sys.executable, "-c", _RSS_PROBE, *args], capture_output=True, text=True,
+                       env=env)
     dt = time.perf_counter() - t
     if p.returncode:
         raise SystemExit(f"{' '.join(args)} failed: {p.stderr}")
-    rss_kb = int(p.stdout.rsplit("RSS_KB", 1)[1])
-    return dt, rss_kb / 1024, p.stderr
+    tail = p.stdout.rsplit("RSS_KB", 1)[1].split()
+    return dt, int(tail[0]) / 1024, p.stderr, float(tail[2])
 
 
 def railrec_cmd() -> list[str]:
@@ -207,12 +232,31 @@ def railrec_cmd() -> list[str]:
 
 
 def best(f, repeat):
-    ts, out = [], None
+    """(best wall s, best CPU s, result) of ``repeat`` runs: on this shared machine the CPU
+    time (``time.process_time``: user + system of this process) is what the load does not
+    inflate; the ratios are given for both."""
+    ts, cs, out = [], [], None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = f()
         ts.append(time.perf_counter() - t)
-    return min(ts), out
+        cs.append(time.process_time() - c)
+    return min(ts), min(cs), out
+
+
+def compare_import(code: Path, src: Path, st_path: Path, out: Path, mb: float) -> str:
+    """``railrec import`` of ``src`` with another source tree (PYTHONPATH=code, e.g. main's
+    code from ``git archive``): its time, CPU, RSS, and whether the passage is the same."""
+    import hashlib
+
+    other = out.with_suffix(".other.mcap")
+    env = {**os.environ, "PYTHONPATH": str(code), "RERUN_ANALYTICS": "0"}
+    t, rss, _, cpu = timed_subprocess([sys.executable, "-m", "railrec.cli", "import", str(src),
+                                       "-s", str(st_path), "-o", str(other)], env=env)
+    same = hashlib.sha256(other.read_bytes()).digest() == hashlib.sha256(out.read_bytes()).digest()
+    other.unlink()
+    return (f"  {code}: import {t:.2f} s ({mb / t:.1f} MB/s), CPU {cpu:.2f} s, RSS {rss:.0f} MB; "
+            f"passage bytes {'identical' if same else 'DIFFERENT'}")
 
 
 def main() -> None:
@@ -225,6 +269,10 @@ def main() -> None:
     ap.add_argument("--big", action="store_true", help="also import a ~2 GB TDMS file (RSS)")
     ap.add_argument("--big-gb", type=float, default=2.0)
     ap.add_argument("--dir", type=Path, default=None, help="work directory (default: a temp dir)")
+    ap.add_argument("--csv-minutes", type=float, default=None,
+                    help="minutes of the CSV file (default --minutes; 60 min of CSV is 1.8 GB)")
+    ap.add_argument("--compare-code", type=Path, default=None,
+                    help="also import with this source tree (PYTHONPATH), e.g. main's code")
     args = ap.parse_args()
     from railrec.station import Station
 
@@ -237,24 +285,31 @@ def main() -> None:
     print(f"# {args.minutes:g} min x {args.channels} ch x {args.fs:g} Hz = "
           f"{args.minutes * 60 * args.fs * args.channels / 1e6:.1f} M samples; load average "
           f"{os.getloadavg()[0]:.2f} at start")
-    print(f"{'format':<6} {'file MB':>8} {'raw s':>7} {'raw MB/s':>9} {'read s':>7} "
-          f"{'read MB/s':>9} {'ratio':>6} {'import s':>8} {'imp MB/s':>8} {'ratio':>6} "
-          f"{'RSS MB':>7} {'mcap MB':>8}  load")
+    print("# wall and CPU (user+system) seconds, best of --repeat; ratio = raw / railrec; "
+          "read = the import's reading (float32 rows), blocks = iter_blocks (float64)")
+    print(f"{'format':<6} {'file MB':>8} {'raw s':>6} {'raw cpu':>7} {'read s':>6} "
+          f"{'read cpu':>8} {'ratio':>6} {'cpu rat':>7} {'blk cpu':>7} {'blk rat':>7} "
+          f"{'import s':>8} {'imp cpu':>7} {'imp MB/s':>8} {'RSS MB':>7} {'mcap MB':>8}  load")
     try:
         for fmt in [f for f in args.formats.split(",") if f and f != "none"]:
             src = work / f"rec.{fmt}"
-            WRITERS[fmt](src, args.channels, args.fs, args.minutes)
+            minutes = args.csv_minutes if fmt == "csv" and args.csv_minutes else args.minutes
+            WRITERS[fmt](src, args.channels, args.fs, minutes)
             mb = src.stat().st_size / 1e6
-            t_raw, n_raw = best(lambda: raw_read(fmt, src, args.channels), args.repeat)
-            t_rd, n_rd = best(lambda: railrec_read(src, station), args.repeat)
-            assert n_rd == n_raw, (fmt, n_rd, n_raw)
+            t_raw, c_raw, n_raw = best(lambda: raw_read(fmt, src, args.channels), args.repeat)
+            t_rd, c_rd, n_rd = best(lambda: railrec_read(src, station), args.repeat)
+            _, c_bl, n_bl = best(lambda: railrec_blocks(src, station), args.repeat)
+            assert n_rd == n_raw == n_bl, (fmt, n_rd, n_raw, n_bl)
             out = work / f"rec-{fmt}.mcap"
-            t_imp, rss, _ = timed_subprocess(railrec_cmd() + ["import", str(src), "-s",
-                                                              str(st_path), "-o", str(out)])
-            print(f"{fmt:<6} {mb:8.1f} {t_raw:7.2f} {mb / t_raw:9.1f} {t_rd:7.2f} "
-                  f"{mb / t_rd:9.1f} {t_raw / t_rd:6.0%} {t_imp:8.2f} {mb / t_imp:8.1f} "
-                  f"{t_raw / t_imp:6.0%} {rss:7.0f} {out.stat().st_size / 1e6:8.1f}  "
-                  f"{os.getloadavg()[0]:.2f}", flush=True)
+            t_imp, rss, _, c_imp = timed_subprocess(railrec_cmd() + [
+                "import", str(src), "-s", str(st_path), "-o", str(out)])
+            print(f"{fmt:<6} {mb:8.1f} {t_raw:6.2f} {c_raw:7.2f} {t_rd:6.2f} {c_rd:8.2f} "
+                  f"{t_raw / t_rd:6.0%} {c_raw / c_rd:7.0%} {c_bl:7.2f} {c_raw / c_bl:7.0%} "
+                  f"{t_imp:8.2f} {c_imp:7.2f} {mb / t_imp:8.1f} {rss:7.0f} "
+                  f"{out.stat().st_size / 1e6:8.1f}  {os.getloadavg()[0]:.2f}"
+                  + (f" ({minutes:g} min)" if minutes != args.minutes else ""), flush=True)
+            if args.compare_code:
+                print(compare_import(args.compare_code, src, st_path, out, mb), flush=True)
             src.unlink()
             out.unlink()
         if args.big:
@@ -263,12 +318,14 @@ def main() -> None:
             write_tdms(src, args.channels, args.fs, minutes, seed=1)
             mb = src.stat().st_size / 1e6
             out = work / "big.mcap"
-            t_imp, rss, _ = timed_subprocess(railrec_cmd() + ["import", str(src), "-s",
-                                                              str(st_path), "-o", str(out)])
+            t_imp, rss, _, c_imp = timed_subprocess(railrec_cmd() + [
+                "import", str(src), "-s", str(st_path), "-o", str(out)])
             print(f"big TDMS: {mb:.0f} MB ({minutes / 60:.2f} h x {args.channels} ch x "
                   f"{args.fs:g} Hz float32) -> passage {out.stat().st_size / 1e6:.0f} MB in "
-                  f"{t_imp:.1f} s ({mb / t_imp:.1f} MB/s), peak RSS {rss:.0f} MB; load average "
-                  f"{os.getloadavg()[0]:.2f}", flush=True)
+                  f"{t_imp:.1f} s ({mb / t_imp:.1f} MB/s, CPU {c_imp:.1f} s), peak RSS "
+                  f"{rss:.0f} MB; load average {os.getloadavg()[0]:.2f}", flush=True)
+            if args.compare_code:
+                print(compare_import(args.compare_code, src, st_path, out, mb), flush=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

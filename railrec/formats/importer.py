@@ -31,8 +31,16 @@ from railrec.station import Sensor, Station
 UNIFORM_TOLERANCE = 0.01      # a step may differ from 1/fs by 1 % (as the CSV contract)
 MAX_TIME_NS = 253_402_300_799 * 10**9
 RESAMPLE_METHOD = "linear"
-#: samples per sensor read per step of an import (the chunked writer's read size)
-STEP = 64_000
+#: float32 bytes of all sensors read per step of an import (the chunked writer's read size):
+#: large steps spend less per-call time in the readers, small ones less memory
+STEP_BYTES = 16 << 20
+
+
+def read_step(n_sensors: int) -> int:
+    """Samples per sensor read per step of an import: ~STEP_BYTES of float32 rows, a whole
+    number of 1000-sample blocks, 64 000 .. 1 000 000."""
+    k = STEP_BYTES // (4 * max(1, n_sensors)) // 1000
+    return 1000 * min(1000, max(64, k))
 _LIST_MAX = 30
 
 
@@ -421,11 +429,12 @@ def import_file(path: str | Path, station: Station, output: str | Path, *,
 
     with open_reader(path, fmt) as reader:
         pl = plan(reader, station, start_time_ns=start_time_ns, resample=resample)
-        buf = np.empty((len(pl.maps), STEP), np.float32)  # one buffer: no fresh pages a step
+        step = read_step(len(pl.maps))
+        buf = np.empty((len(pl.maps), step), np.float32)  # one buffer: no fresh pages a step
         write_passage_chunks(output, station, pl.passage_info(), pl.fs, pl.t0_ns, pl.n,
                              lambda a, b: pl.rows(a, b, np.float32, out=buf),
                              compression=compression, block_samples=1000,
-                             chunk_blocks=STEP // 1000)
+                             chunk_blocks=step // 1000)
     return {"format": fmt, "sensors": len(pl.maps), "fs_hz": pl.fs, "n_samples": pl.n,
             "duration_s": pl.n / pl.fs, "channel_map": {m.sensor.id: m.info.name
                                                        for m in pl.maps}}
