@@ -238,9 +238,13 @@ def test_chunked_writer_writes_write_passage_bytes(rec, tmp_path):
     assert out.read_bytes() == again.read_bytes()
 
 
-def test_long_file_crosses_read_chunks(tmp_path):
+def test_long_file_crosses_read_chunks(tmp_path, monkeypatch):
     """More samples than one read chunk (64 blocks x 1000): chunk boundaries are seamless,
     and a time glitch right after a chunk boundary is found."""
+    from railrec.formats import importer
+
+    monkeypatch.setattr(importer, "STEP_BYTES", 4 * 4 * 64_000)  # 64 000 samples x 4 sensors
+    assert importer.read_step(4) == 64_000
     n = 150_001
     rng = np.random.default_rng(5)
     t = np.arange(n) / 2000.0
