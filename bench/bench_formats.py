@@ -213,12 +213,13 @@ _RSS_PROBE = ("import os, subprocess, sys\n"
               "sys.exit(os.waitstatus_to_exitcode(status))\n")
 
 
-def timed_subprocess(args: list[str], env: dict | None = None) -> tuple[float, float, str, float]:
+def timed_subprocess(args: list[str], env: dict | None = None,
+                     cwd: Path | None = None) -> tuple[float, float, str, float]:
     """(seconds, peak RSS in MB, stderr, CPU seconds) of a child process (measured by
     _RSS_PROBE)."""
     t = time.perf_counter()
     p = subprocess.run([sys.executable, "-c", _RSS_PROBE, *args], capture_output=True, text=True,
-                       env=env)
+                       env=env, cwd=cwd)
     dt = time.perf_counter() - t
     if p.returncode:
         raise SystemExit(f"{' '.join(args)} failed: {p.stderr}")
@@ -251,8 +252,13 @@ def compare_import(code: Path, src: Path, st_path: Path, out: Path, mb: float) -
 
     other = out.with_suffix(".other.mcap")
     env = {**os.environ, "PYTHONPATH": str(code), "RERUN_ANALYTICS": "0"}
+    probe = "import railrec, sys; print('CODE', railrec.__file__, file=sys.stderr)"
+    # run in ``code``: ``python -m`` puts the working directory first on sys.path
+    _, _, err, _ = timed_subprocess([sys.executable, "-c", probe], env=env, cwd=code)
+    if not err.split("CODE", 1)[1].strip().startswith(str(code.resolve())):
+        raise SystemExit(f"--compare-code {code}: railrec comes from {err.split()[-1]}")
     t, rss, _, cpu = timed_subprocess([sys.executable, "-m", "railrec.cli", "import", str(src),
-                                       "-s", str(st_path), "-o", str(other)], env=env)
+                                       "-s", str(st_path), "-o", str(other)], env=env, cwd=code)
     same = hashlib.sha256(other.read_bytes()).digest() == hashlib.sha256(out.read_bytes()).digest()
     other.unlink()
     return (f"  {code}: import {t:.2f} s ({mb / t:.1f} MB/s), CPU {cpu:.2f} s, RSS {rss:.0f} MB; "
@@ -278,7 +284,7 @@ def main() -> None:
 
     import tomllib
 
-    work = Path(tempfile.mkdtemp(prefix="bench-formats-", dir=args.dir))
+    work = Path(tempfile.mkdtemp(prefix="bench-formats-", dir=args.dir)).resolve()
     st_path = work / "station.toml"
     st_path.write_text(station_toml(args.channels))
     station = Station.from_dict(tomllib.loads(st_path.read_text()))
