@@ -41,6 +41,8 @@ def read_step(n_sensors: int) -> int:
     number of 1000-sample blocks, 64 000 .. 1 000 000."""
     k = STEP_BYTES // (4 * max(1, n_sensors)) // 1000
     return 1000 * min(1000, max(64, k))
+
+
 _LIST_MAX = 30
 
 
