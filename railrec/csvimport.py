@@ -286,6 +286,7 @@ def write_csv(passage: Passage, path: str | Path) -> None:
     with atomic_output(path) as f:
         f.write(buf.getvalue().encode())
 
+
 #: a number cell of the CSV import (also the formats' CSV reader)
 NUMBER = _NUMBER
 
