@@ -513,15 +513,17 @@ class Pipeline:
             return AnalyzeOutcome(str(path), "failed", ran, fresh, error=f"{path}: {msg}")
         return AnalyzeOutcome(str(path), "processed", ran, fresh)
 
-    def process_many(self, paths, force: bool = False) -> list[AnalyzeOutcome]:
+    def process_many(self, paths, force: bool = False,
+                     on_file: typing.Callable[[str, str], None] | None = None) -> list[AnalyzeOutcome]:
         """Analyze a group of files with one durable commit (group fsync).
 
         Each file is locked (in sorted order), analyzed and rewritten into a temp file; one
         ``syncfs`` makes the group durable, then every temp file is renamed into place and the
         locks are released. A crash before the commit leaves all old files intact. Never
-        raises for a bad file.
+        raises for a bad file. ``on_file(path, status)`` is called as each file is done, before
+        the group's commit (progress display; a ``"processed"`` file may still fail to commit).
         """
-        return _group_process(self, list(paths), force)
+        return _group_process(self, list(paths), force, on_file)
 
     def process(self, path: str | Path, force: bool = False) -> AnalyzeOutcome:
         """Analyze one file in place (locked, crash-safe). Never raises for a bad file."""
@@ -543,7 +545,8 @@ class Pipeline:
                                   seconds=time.perf_counter() - t0)
 
 
-def _group_process(pipe: "Pipeline", paths, force: bool) -> list[AnalyzeOutcome]:
+def _group_process(pipe: "Pipeline", paths, force: bool,
+                   on_file: typing.Callable[[str, str], None] | None = None) -> list[AnalyzeOutcome]:
     """See :meth:`Pipeline.process_many`."""
     from railrec import mcapio  # lazy: MCAP/numpy, not needed to list or configure analyzers
 
@@ -568,6 +571,8 @@ def _group_process(pipe: "Pipeline", paths, force: bool) -> list[AnalyzeOutcome]
                                      error=f"{path}: {type(err).__name__}: {err}")
             out.seconds = time.perf_counter() - t0
             (pending if out.status == "processed" else outcomes).append(out)
+            if on_file is not None:
+                on_file(out.path, out.status)
         t0 = time.perf_counter()
         try:
             gone = {target.get(str(p), str(p)) for p in mcapio.commit_deferred(staged)}

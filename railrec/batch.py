@@ -519,8 +519,10 @@ class BatchResult:
 class Progress:
     """Progress with ETA: a rich bar on a terminal, plain log lines otherwise.
 
-    The bar counts the files that are checked in this run, one step per result as it
-    arrives (a pool chunk's files arrive together). Files decided from the archive's cache
+    The bar counts the files that are checked in this run, one step per file as a worker
+    finishes it (:meth:`file_done`, sent before its pool chunk's group commit; the chunk's
+    results, :meth:`update`, then only correct a status that changed, e.g. a failed commit).
+    Files decided from the archive's cache
     without opening them (up to date, or known bad) are counted apart (:meth:`cached`): they
     are neither on the bar nor in the rate. The rate is *analysed* passages per second
     (files an analyzer ran on); files found up to date count as done but not in the rate.
@@ -530,17 +532,23 @@ class Progress:
     total : int — number of files
     stream : file — where to draw/print (default ``sys.stderr``)
     tty : bool or None — force the mode (None: ``stream.isatty()``)
-    interval_s : float — minimum time between plain lines in s
+    interval_s : float or None — minimum time between plain lines in s (None:
+        ``RAILREC_PROGRESS_INTERVAL_S`` from the environment, else 2)
     enabled : bool — False: print nothing
     on_change : callable, optional — called with :meth:`snapshot` after every update
     """
 
     def __init__(self, total: int, stream: Any = None, tty: bool | None = None,
-                 interval_s: float = 2.0, enabled: bool = True,
+                 interval_s: float | None = None, enabled: bool = True,
                  on_change: Callable[[dict[str, Any]], None] | None = None):
         self.total = total
         self.stream = stream if stream is not None else sys.stderr
         self.tty = bool(self.stream.isatty()) if tty is None else tty
+        if interval_s is None:
+            try:
+                interval_s = float(os.environ.get("RAILREC_PROGRESS_INTERVAL_S", "2"))
+            except ValueError:
+                interval_s = 2.0
         self.interval_s = interval_s
         self.enabled = enabled and total > 0
         self.on_change = on_change
@@ -550,6 +558,8 @@ class Progress:
         self.known_bad = 0  # failed before, unchanged, not retried
         self.t0 = time.perf_counter()
         self._last = 0.0
+        self._early: dict[str, str] = {}  # path -> status counted by file_done, no result yet
+        self._final: set[str] = set()  # paths whose result (update) was counted
         self._rich: Any = None
         self._task: Any = None
 
@@ -604,9 +614,28 @@ class Progress:
             self.from_cache += 1
         self._changed(None)
 
+    def file_done(self, path: str, status: str) -> None:
+        """Count a file as a worker finishes it (``status`` processed/skipped/failed), before
+        its result arrives with its pool chunk; ignored once its result was counted."""
+        if path in self._final or path in self._early:
+            return
+        self._early[path] = status
+        self.done += 1
+        self.counts[status] = self.counts.get(status, 0) + 1
+        self._changed(None, early=True)
+
     def update(self, outcome: Any) -> None:
         """Count the result of a file checked (analysed, up to date, or failed) in this run."""
-        self.done += 1
+        self._final.add(outcome.path)
+        early = self._early.pop(outcome.path, None)
+        if early is None:
+            self.done += 1
+        elif early == outcome.status:  # already on the bar: only a failure's message to print
+            if outcome.status == "failed":
+                self._changed(outcome, notify=False)
+            return
+        else:
+            self.counts[early] -= 1
         self.counts[outcome.status] = self.counts.get(outcome.status, 0) + 1
         self._changed(outcome)
 
@@ -618,13 +647,15 @@ class Progress:
             parts.append(f"{self.known_bad} known bad")
         return f"[dim]+{', '.join(parts)}[/dim]" if parts else ""
 
-    def _changed(self, outcome: Any) -> None:
+    def _changed(self, outcome: Any, early: bool = False, notify: bool = True) -> None:
         snap = self.snapshot()
-        if self.on_change is not None:
+        if self.on_change is not None and notify:
             self.on_change(snap)
         if not self.enabled:
             return
         if self._rich is not None:
+            if not notify:
+                return
             note = self._note() if self.work_done > 0 or not self.work_total else \
                 f"starting… {self._note()}"
             self._rich.update(self._task, total=self.work_total, completed=self.work_done,
@@ -632,12 +663,14 @@ class Progress:
                               processed=self.counts["processed"],
                               skipped=self.counts["skipped"] - self.from_cache, note=note)
             return
-        if outcome is None:  # decided from the cache: summarised in the next/last line
+        if outcome is None and not early:  # decided from the cache: in the next/last line
             return
-        if outcome.status == "failed":
+        if outcome is not None and outcome.status == "failed":
             err = outcome.error or "unknown error"
             msg = err if err.startswith(outcome.path) else f"{outcome.path}: {err}"
             print(f"batch: failed {msg}", file=self.stream, flush=True)
+        if not notify:
+            return
         now = time.perf_counter()
         if now - self._last >= self.interval_s or self.work_done == self.work_total:
             self._last = now
@@ -688,11 +721,14 @@ def _watch_parent(parent_pid: int) -> None:
 
 
 def _init_worker(names: list[str] | None, settings: dict[str, dict[str, Any]] | None,
-                 calibration: str | None, parent_pid: int) -> None:
+                 calibration: str | None, parent_pid: int, progress_queue: Any = None) -> None:
+    """Pool initializer: this worker's ``Pipeline``; ``progress_queue`` (a multiprocessing
+    queue, optional) receives ``(path, status)`` as each file of a task is done."""
     from railrec.analysis import Pipeline
 
     _watch_parent(parent_pid)
     _WORKER["pipeline"] = Pipeline(names, settings, calibration)
+    _WORKER["progress"] = progress_queue
 
 
 def _identity(path: str) -> tuple[int, int, int, int] | None:
@@ -719,11 +755,13 @@ def _process_one(pipe: "Pipeline", path: str, force: bool) -> tuple[Any, Any]:
     return o, after
 
 
-def _process_group(pipe: "Pipeline", paths: list[str], force: bool) -> list[tuple[Any, Any]]:
+def _process_group(pipe: "Pipeline", paths: list[str], force: bool,
+                   on_file: Callable[[str, str], None] | None = None) -> list[tuple[Any, Any]]:
     """Like :func:`_process_one` for a group committed with one filesystem sync
-    (:meth:`Pipeline.process_many`)."""
+    (:meth:`Pipeline.process_many`); ``on_file(path, status)`` as each file is done."""
     before = {p: _identity(p) for p in paths}
-    outs = pipe.process_many(paths, force=force)
+    outs = pipe.process_many(paths, force=force) if on_file is None else \
+        pipe.process_many(paths, force=force, on_file=on_file)
     pairs = []
     for o in outs:
         after = _identity(o.path)  # of a failed file: remembered as known-bad (run_batch)
@@ -737,7 +775,9 @@ def worker_process(paths: list[str], force: bool) -> list[Any]:
     """Pool task: process ``paths`` with this worker's ``Pipeline`` (built by the pool's
     initializer :func:`init_worker`); (outcome, identity) pairs."""
     pipe = _WORKER["pipeline"]
-    return _process_group(pipe, paths, force)
+    q = _WORKER.get("progress")
+    return _process_group(pipe, paths, force,
+                          None if q is None else (lambda p, status: q.put((p, status))))
 
 
 
@@ -792,10 +832,11 @@ def _failed(path: str, reason: str) -> Any:
 
 # ================================================================== engines
 def _run_inprocess(pipe: "Pipeline", paths: Sequence[str], force: bool,
-                   on_outcome: Callable[[Any], None]) -> list[Any]:
+                   on_outcome: Callable[[Any], None],
+                   on_file: Callable[[str, str], None] | None = None) -> list[Any]:
     out = []
     for group in _chunks(paths, 8):
-        for o, ident in _process_group(pipe, group, force):
+        for o, ident in _process_group(pipe, group, force, on_file):
             out.append((o, ident))
             on_outcome(o)
     return out
@@ -850,17 +891,33 @@ def pool_context(names: list[str] | None) -> Any:
 
 def _run_pool(paths: Sequence[str], jobs: int, names: list[str] | None,
               settings: dict[str, dict[str, Any]] | None, calibration: str | None,
-              force: bool, on_outcome: Callable[[Any], None]) -> list[Any]:
+              force: bool, on_outcome: Callable[[Any], None],
+              on_file: Callable[[str, str], None] | None = None) -> list[Any]:
+    import queue as _queue
+
     from railrec.executor import ProcessPool
 
     ctx = pool_context(names)
     results: dict[str, Any] = {}
     chunks = _pool_chunks(paths, jobs)
+    # the workers report every file as it is done (progress moves per passage, not per chunk)
+    q = ctx.Queue() if on_file is not None else None
+
+    def drain() -> None:
+        while q is not None:
+            try:
+                path, status = q.get_nowait()
+            except (_queue.Empty, OSError, EOFError, ValueError):
+                return
+            on_file(path, status)
+
     with ProcessPool(jobs, ctx, initializer=_init_worker,
-                     initargs=(names, settings, calibration, os.getpid())) as ex:
+                     initargs=(names, settings, calibration, os.getpid(), q)) as ex:
         pending = {ex.submit(worker_process, c, force): c for c in chunks}
         while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            done, _ = wait(pending, timeout=None if q is None else 0.1,
+                           return_when=FIRST_COMPLETED)
+            drain()
             for fut in done:
                 chunk = pending.pop(fut)
                 try:
@@ -871,6 +928,8 @@ def _run_pool(paths: Sequence[str], jobs: int, names: list[str] | None,
                 for o, ident in outs:
                     results[o.path] = (o, ident)
                     on_outcome(o)
+    if q is not None:
+        q.close()
     return [results[p] for p in paths]
 
 
@@ -1069,9 +1128,9 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
         if not todo:
             pairs = []
         elif engine == "local" and (jobs == 1 or len(todo) <= 1):
-            pairs = _run_inprocess(pipe, todo, force, cb)
+            pairs = _run_inprocess(pipe, todo, force, cb, prog.file_done)
         elif engine == "local":
-            pairs = _run_pool(todo, jobs, names, settings_d, calib, force, cb)
+            pairs = _run_pool(todo, jobs, names, settings_d, calib, force, cb, prog.file_done)
         else:
             pairs = _run_dask(todo, jobs, scheduler, names, settings_d, calib, force, cb,
                               dashboard)

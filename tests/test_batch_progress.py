@@ -33,9 +33,9 @@ def counting(monkeypatch):
             built.append(1)
             super().__init__(*a, **k)
 
-        def process_many(self, paths, force=False):
+        def process_many(self, paths, force=False, **kw):
             opened.extend(str(p) for p in paths)
-            return super().process_many(paths, force=force)
+            return super().process_many(paths, force=force, **kw)
 
     monkeypatch.setattr(analysis, "Pipeline", Counting)
     return built, opened
@@ -189,3 +189,71 @@ def test_cli_mentions_known_bad_files_in_one_line(tmp_path: Path):
 
     d = json.loads(js.stdout)
     assert len(d["known_bad"]) == 3 and d["failed"] == 3 and d["analysed_per_s"] == 0.0
+
+
+def _progress_with_finals(total: int):
+    """A plain Progress whose snapshots also record how many results (outcomes) had arrived."""
+    finals: list[str] = []
+    snaps: list[tuple[int, int, int]] = []  # (checked, processed, results so far)
+    prog = Progress(total, stream=io.StringIO(), tty=False, interval_s=0.0,
+                    on_change=lambda s: snaps.append((s["checked"], s["processed"], len(finals))))
+    return prog, finals, snaps
+
+
+def test_progress_moves_per_passage_inside_a_group(tmp_path: Path):
+    # in process, files are analysed in groups of 8 committed together: the bar moves as each
+    # file is done, before the group's results arrive (they only confirm the statuses)
+    root = tmp_path / "archive"
+    good = _make_archive(root, 6, bad=False)
+    prog, finals, snaps = _progress_with_finals(len(good))
+    res = run_batch(root, names=["tda"], jobs=1, progress=prog,
+                    on_outcome=lambda o: finals.append(o.path))
+    assert res.processed == len(good) and len(finals) == len(good)
+    assert [s[0] for s in snaps] == list(range(1, len(good) + 1))  # one step per file
+    assert [s[1] for s in snaps] == list(range(1, len(good) + 1))  # each one analysed
+    assert all(s[2] == 0 for s in snaps)  # all before the group's commit and results
+
+
+def test_progress_moves_per_passage_in_a_pool(tmp_path: Path):
+    # 2 workers, 34 files: chunks of 2 files (railrec.batch._pool_chunks); the workers report
+    # each file as it is done, so the bar runs ahead of the chunks' results
+    from railrec.batch import _pool_chunks
+
+    root = tmp_path / "archive"
+    good = _make_archive(root, 34, bad=False)
+    assert max(len(c) for c in _pool_chunks([str(p) for p in good], 2)) >= 2
+    prog, finals, snaps = _progress_with_finals(len(good))
+    res = run_batch(root, names=["tda"], jobs=2, progress=prog,
+                    on_outcome=lambda o: finals.append(o.path))
+    assert res.processed == len(good)
+    assert [s[0] for s in snaps] == list(range(1, len(good) + 1))  # one step per file
+    # a result is counted (snapshot) before on_outcome sees it: checked == results + 1 when
+    # the bar moves with the results, as it did per chunk
+    assert any(checked > results + 1 for checked, _, results in snaps)
+
+
+def test_cli_batch_prints_a_line_per_passage_with_analysed_rates(tmp_path: Path):
+    # the real command, output not a terminal: with RAILREC_PROGRESS_INTERVAL_S=0 one line per
+    # checked file, in order; the rate counts analysed passages only
+    root = tmp_path / "archive"
+    good = _make_archive(root, 5)
+    n = len(good) + len(BAD)
+    env = {"RAILREC_PROGRESS_INTERVAL_S": "0"}
+    res = run_cli("batch", root, "--with", "tda", "--jobs", "2", env=env)
+    assert res.returncode == 1, res.stderr  # the archive holds bad files
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("batch: ") and "checked" in ln]
+    import re
+
+    parsed = [re.match(r"batch: (\d+)/(\d+) checked \(\d+ %\) analysed=(\d+) up-to-date=(\d+) "
+                       r"failed=(\d+) ([\d.]+) analysed/s ETA", ln) for ln in lines]
+    assert all(parsed), lines
+    nums = [tuple(int(g) for g in m.groups()[:5]) for m in parsed]
+    assert [x[0] for x in nums] == list(range(1, n + 1)) and {x[1] for x in nums} == {n}
+    assert all(a + s + f == k for k, _, a, s, f in nums)
+    assert nums[-1][2:] == (len(good), 0, len(BAD))
+    assert res.stderr.count("batch: failed ") == len(BAD)
+    assert float(parsed[-1].group(6)) > 0
+    # again: nothing analysed, nothing to check, no rate
+    again = run_cli("batch", root, "--with", "tda", "--jobs", "2", env=env)
+    assert [ln for ln in again.stderr.splitlines() if ln.startswith("batch: ")] == \
+        [f"batch: nothing to check ({len(good)} up to date by cache, {len(BAD)} known bad)"]
