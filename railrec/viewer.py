@@ -657,18 +657,30 @@ class _Exporter:
         self, ent: str, sig: Signal, x: np.ndarray, t0: float, axle_t: np.ndarray | None
     ) -> tuple[tuple[float, float], tuple[float, float]]:
         """Log the spectrogram image of one signal with axis labels; return its scene extent
-        ((x0, x1), (y0, y1)) including the labels, for the view's visual bounds."""
+        ((x0, x1), (y0, y1)) including the labels, for the view's visual bounds.
+
+        The image shows the band that holds the passage (:func:`shown_band_hz`, unless
+        ``fmax_hz`` was given) and is stretched vertically to the shape of its panel
+        (height ``SPECTROGRAM_ASPECT`` × width), so that it fills the panel instead of a
+        flat strip: scene x = time in ms, scene y = −frequency × ``y_scene_per_hz``.
+        """
         rr = self.rr
         sp = spectrogram_db(x, sig.fs, **self.spec_kwargs)
         dt, df = sp.dt_s, sp.df_hz
-        # image row 0 = highest frequency; scene units: x = time in ms, y = -frequency in Hz.
-        # One byte per pixel: dB level as class id, coloured and labelled by the annotation context.
+        if "fmax_hz" not in self.spec_kwargs and sp.db.size:
+            nf = int(np.searchsorted(sp.f_hz, shown_band_hz(sp), side="right"))
+            sp = Spectrogram(sp.db[:nf], sp.t_s, sp.f_hz[:nf])
+        # image row 0 = highest frequency; one byte per pixel: dB level as class id, coloured
+        # and labelled by the annotation context.
         img = quantize_db(sp.db[::-1])
         f_top = float(sp.f_hz[-1])
         t_left = (t0 + float(sp.t_s[0]) - dt / 2) * 1e3
+        t_right = t_left + dt * 1e3 * sp.db.shape[1]
+        f_span = f_top + df / 2
+        ky = SPECTROGRAM_ASPECT * (t_right - t_left) / f_span if f_span > 0 else 1.0
         self.rec.log(
             f"{ent}/db",
-            rr.Transform3D(translation=[t_left, -(f_top + df / 2), 0.0], scale=[dt * 1e3, df, 1.0]),
+            rr.Transform3D(translation=[t_left, -f_span * ky, 0.0], scale=[dt * 1e3, df * ky, 1.0]),
             static=True,
         )
         self.rec.log(f"{ent}/db", rr.SegmentationImage(img, opacity=1.0), static=True)
@@ -676,7 +688,8 @@ class _Exporter:
             f"{ent}/db",
             rr.AnyValues(
                 x_axis="time in ms from the first sample",
-                y_axis="minus frequency in Hz (higher frequencies drawn higher)",
+                y_axis="minus frequency in Hz times y_scene_per_hz (higher frequencies higher)",
+                y_scene_per_hz=ky,
                 time_start_s=t0 + float(sp.t_s[0]),
                 time_step_s=dt,
                 n_time=int(sp.db.shape[1]),
@@ -687,8 +700,9 @@ class _Exporter:
                 db_levels=DB_LEVELS,
             ),
         )
+        height = f_span * ky
         if axle_t is not None and axle_t.size:
-            strips = [[[ta * 1e3, 0.0], [ta * 1e3, -(f_top + df / 2)]] for ta in axle_t]
+            strips = [[[ta * 1e3, 0.0], [ta * 1e3, -height]] for ta in axle_t]
             self.static(
                 f"{ent}/axles",
                 rr.LineStrips2D(
@@ -702,7 +716,6 @@ class _Exporter:
             )
         # axis labels in the scene (a 2D view draws no axes): frequency ticks left of the image,
         # time ticks below it, at round values
-        t_right = t_left + dt * 1e3 * sp.db.shape[1]
         f_step = _nice_step(f_top, 5)
         f_ticks = np.arange(f_step, f_top + 1e-9, f_step)  # 0 Hz would crowd the time labels
         t_lo, t_hi = t_left / 1e3, t_right / 1e3
@@ -713,7 +726,8 @@ class _Exporter:
         self.static(
             f"{ent}/axis",
             rr.Points2D(
-                [[t_left - pad / 2, -f] for f in f_ticks] + [[tt * 1e3, df * 3] for tt in t_ticks],
+                [[t_left - pad / 2, -f * ky] for f in f_ticks]
+                + [[tt * 1e3, 0.07 * height] for tt in t_ticks],
                 radii=[0.5],
                 colors=[(200, 200, 200)],
                 labels=[f"{f:.0f} Hz" for f in f_ticks]
@@ -722,8 +736,7 @@ class _Exporter:
                 draw_order=20.0,
             ),
         )
-        return ((t_left - 1.1 * pad, t_right + pad / 4), (-(f_top + df / 2) - 0.05 * f_top,
-                                                          0.12 * f_top))
+        return ((t_left - 1.1 * pad, t_right + pad / 4), (-height * 1.05, 0.16 * height))
 
     def _health_log(self, p: Passage, root: str) -> None:
         """The signal-health decisions and quality verdicts (docs/health.md) in the log."""
@@ -837,6 +850,28 @@ def _for_people(v: Any, digits: int = 5) -> Any:
     if isinstance(v, dict):
         return {k: _for_people(x, digits) for k, x in v.items()}
     return v
+
+
+#: height / width of the spectrogram image in the scene (about the shape of its panel in the
+#: default layout, so the image fills it)
+SPECTROGRAM_ASPECT = 0.42
+
+
+def shown_band_hz(sp: Spectrogram, margin: float = 2.0, min_hz: float = 50.0) -> float:
+    """The top frequency of the spectrogram band worth showing: ``margin`` × the highest
+    frequency whose loudest column is ≥ 10 dB above the noise floor (the median over the
+    frequency rows of each row's loudest value) and above −30 dB, rounded up to a round value,
+    at least ``min_hz``, at most the spectrogram's top. A passage's energy sits below a few
+    tens of Hz at low speed: the full band to 500 Hz would show it as a thin line."""
+    if not sp.db.size:
+        return float(sp.f_hz[-1]) if len(sp.f_hz) else min_hz
+    loud = sp.db.max(axis=1)
+    floor = float(np.median(loud))
+    above = np.nonzero(loud >= max(floor + 10.0, -30.0))[0]
+    f_sig = float(sp.f_hz[above[-1]]) if above.size else float(sp.f_hz[-1])
+    step = _nice_step(margin * f_sig, 4)
+    top = step * np.ceil(margin * f_sig / step)
+    return float(min(max(top, min_hz), sp.f_hz[-1]))
 
 
 def _nice_step(span: float, n: int) -> float:

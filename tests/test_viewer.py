@@ -26,6 +26,8 @@ from railrec.viewer import (
     level_db,
     minmax_indices,
     quantize_db,
+    SPECTROGRAM_ASPECT,
+    shown_band_hz,
     spectrogram_db,
     lowpass_cutoff_hz as tda_cutoff_hz,  # renamed: the core viewer names no analyzer
     window_mask,
@@ -405,6 +407,25 @@ def test_fda_tda_wim_results(tmp_path):
     assert column(rec[prov], "input_digest") == ["d1g35t"]
 
 
+def test_shown_band_holds_the_passage_energy():
+    # a 30 Hz burst in white noise at -40 dB: shown up to 2 x the last loud row, rounded up;
+    # pure noise or energy everywhere: the whole band; never below 50 Hz
+    fs = 1000.0
+    rng = np.random.default_rng(3)
+    t = np.arange(3000) / fs
+    x = np.sin(2 * np.pi * 30 * t) * (np.abs(t - 1.5) < 0.2) + 0.01 * rng.standard_normal(t.size)
+    sp = spectrogram_db(x, fs)
+    loud = sp.db.max(axis=1)
+    band = shown_band_hz(sp)
+    last = sp.f_hz[np.nonzero(loud >= max(np.median(loud) + 10, -30))[0][-1]]
+    assert 2 * last <= band <= 2 * last * 1.6 and band < 500
+    assert np.all(loud[sp.f_hz > band] < -30)  # nothing loud is cut off
+    noise = spectrogram_db(rng.standard_normal(t.size), fs)
+    assert shown_band_hz(noise) == noise.f_hz[-1]
+    low = spectrogram_db(np.sin(2 * np.pi * 2 * t) + 1e-3 * rng.standard_normal(t.size), fs)
+    assert 50.0 <= shown_band_hz(low) <= 100.0  # the 40 ms window spreads 2 Hz to ~40 Hz
+
+
 def test_spectrogram_extent_in_recording(tmp_path):
     p = analyzed_passage(snr_db=None)
     out = tmp_path / "spec.rrd"
@@ -415,7 +436,8 @@ def test_spectrogram_extent_in_recording(tmp_path):
     batches = rec[f"/s/fda/spectrogram/{sig.id}/db"]
     meta = {
         k: column(batches, k)[0]
-        for k in ("time_start_s", "time_step_s", "n_time", "frequency_step_hz", "n_frequency")
+        for k in ("time_start_s", "time_step_s", "n_time", "frequency_step_hz", "n_frequency",
+                  "y_scene_per_hz")
     }
     tr = column(batches, "Transform3D:translation")[0]
     sc = column(batches, "Transform3D:scale")[0]
@@ -423,17 +445,24 @@ def test_spectrogram_extent_in_recording(tmp_path):
     x0, x1 = tr[0], tr[0] + sc[0] * meta["n_time"]
     assert x0 <= 0 and abs(x0) <= meta["time_step_s"] * 1e3
     assert abs(x1 / 1e3 - sig.duration_s) <= 2 * meta["time_step_s"]
+    # scene y = -frequency x y_scene_per_hz spans 0..the band that holds the passage (not the
+    # whole 0..500 Hz), stretched to the panel's shape: height = SPECTROGRAM_ASPECT x width
+    ky, df = meta["y_scene_per_hz"], meta["frequency_step_hz"]
     y_top, y_bottom = tr[1], tr[1] + sc[1] * meta["n_frequency"]
-    assert y_bottom == pytest.approx(meta["frequency_step_hz"] / 2, rel=1e-5)
-    assert -y_top == pytest.approx(min(500.0, sig.fs / 2) + meta["frequency_step_hz"] / 2, rel=0.01)
+    assert sc[1] == pytest.approx(df * ky, rel=1e-6)
+    assert y_bottom == pytest.approx(ky * df / 2, rel=1e-5)
+    sp = spectrogram_db(sig.samples, sig.fs)
+    band = shown_band_hz(sp)
+    assert 50.0 <= band < 500.0
+    assert -y_top / ky == pytest.approx(band + df / 2, abs=df)
+    assert -y_top / (x1 - x0) == pytest.approx(SPECTROGRAM_ASPECT, rel=1e-6)  # 0 Hz at y=0
     # the logged image: dB class ids, rows from the highest frequency down
     fmt = column(batches, "SegmentationImage:format")[0]
     img = np.array(column(batches, "SegmentationImage:buffer")[0], dtype=np.uint8).reshape(
         fmt["height"], fmt["width"]
     )
     assert img.shape == (meta["n_frequency"], meta["n_time"]) and img.min() >= 1
-    sp = spectrogram_db(sig.samples, sig.fs)
-    np.testing.assert_array_equal(img, quantize_db(sp.db[::-1]))
+    np.testing.assert_array_equal(img, quantize_db(sp.db[: meta["n_frequency"]][::-1]))
     # the loudest columns lie at the axle crossings (window 40 ms): scene x of the column centre
     loud = img.max(axis=0)
     peaks = [
