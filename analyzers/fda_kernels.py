@@ -12,7 +12,10 @@ centred on sample ``p * hop``.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import sys
+from typing import Iterator
 
 import numpy as np
 from railrec.analyzers import _fft  # numpy FFT, scipy.fft bits, no scipy import (#17)
@@ -1148,10 +1151,11 @@ def fit_crossing_times(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray, spee
     Tr = np.ascontiguousarray(T.T)
     C = np.zeros((nr, 1 + na))
     rss0, rss = np.zeros(nr), np.zeros(nr)
-    it = kernel(np.ascontiguousarray(y), np.ascontiguousarray(tt), Tr, np.ascontiguousarray(v.T),
-                np.ascontiguousarray(G, dtype=float), np.ascontiguousarray(dG, dtype=float), rows,
-                float(xi0), float(dxi), int(iterations), float(tol_s), float(max_step_s),
-                C, rss0, rss)
+    with _light_blas_check(kernel):
+        it = kernel(np.ascontiguousarray(y), np.ascontiguousarray(tt), Tr,
+                    np.ascontiguousarray(v.T), np.ascontiguousarray(G, dtype=float),
+                    np.ascontiguousarray(dG, dtype=float), rows, float(xi0), float(dxi),
+                    int(iterations), float(tol_s), float(max_step_s), C, rss0, rss)
     info.update(iterations=int(it), rss0=rss0, rss=rss, amplitudes=C[:, 1:].T.copy())
     return Tr.T.copy(), info
 
@@ -1355,6 +1359,52 @@ def _gn_kernel(required: bool = False):
 
 _gn_solve_py = _gn_solve
 _gn_eval_row_py = _gn_eval_row
+
+
+@contextlib.contextmanager
+def _light_blas_check(kernel) -> Iterator[None]:
+    """Around the first call of the numba kernel in a process: numba's BLAS check finds
+    ``scipy.linalg.cython_blas`` loaded alone, without all of scipy.linalg (issue 17: saves
+    ~0.2-0.26 s CPU of every warm ``railrec analyze``).
+
+    That first call of a cached kernel refreshes numba's target context, which imports
+    ``numba.np.arraymath``, whose BLAS check (``numba.np.linalg.ensure_blas``) runs
+    ``import scipy.linalg.cython_blas``: that executes ``scipy/linalg/__init__.py`` (every
+    decomposition, scipy.sparse pieces) although numba only needs that extension module's
+    function pointers. Here the extension module is loaded from its file and registered under
+    its name for the duration of the call; numba finds it in ``sys.modules`` and uses the same
+    BLAS. Afterwards the name is removed again, so that a later ``import scipy.linalg`` runs
+    the package as usual (it gets the same extension module). Nothing is done when the kernel
+    already ran in this process, scipy.linalg is imported, or the file is not found (numba
+    then imports scipy.linalg itself).
+    """
+    name = "scipy.linalg.cython_blas"
+    added = False
+    if not getattr(kernel, "signatures", None) and name not in sys.modules \
+            and "scipy.linalg" not in sys.modules:
+        try:  # lazy: only for the numba kernel's first call
+            import importlib.machinery
+            import importlib.util
+            from pathlib import Path
+
+            import scipy
+
+            folder = Path(scipy.__file__).parent / "linalg"
+            path = next((folder / f"cython_blas{s}" for s in importlib.machinery.EXTENSION_SUFFIXES
+                         if (folder / f"cython_blas{s}").is_file()), None)
+            spec = None if path is None else importlib.util.spec_from_file_location(name, path)
+            if spec is not None and spec.loader is not None:
+                module = importlib.util.module_from_spec(spec)
+                spec.loader.exec_module(module)
+                sys.modules[name] = module
+                added = True
+        except Exception:  # noqa: BLE001 - any trouble: numba imports scipy.linalg itself
+            added = False
+    try:
+        yield
+    finally:
+        if added and "scipy.linalg" not in sys.modules:
+            sys.modules.pop(name, None)
 
 
 def _numba_cached(dispatcher) -> bool:

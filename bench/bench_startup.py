@@ -8,7 +8,19 @@ time (the ``(NNN ms)`` the command prints), the difference (process start-up: in
 imports, numba cache loading) and the import time of the heavy modules measured in separate
 fresh interpreters (``python -c "import X"``; each includes numpy and what X imports).
 
-    python bench/bench_startup.py [--runs 10] [--keep DIR]
+    python bench/bench_startup.py [--runs 10] [--stages 5] [--keep DIR]
+
+``--stages N`` (default 5; 0: off) also runs the steps of a warm ``railrec analyze`` one by one
+in N fresh interpreters (the command's own calls, in its order) and prints the median CPU
+(user+sys of the process) and wall time of each: importing the CLI, building the pipeline
+(the analyzer modules), the first-run check (imports numba), reading the passage, each
+analyzer (FDA's first call loads its numba kernel from the cache: numba's target context
+refresh, which imports numba's whole lowering library and, through its BLAS check,
+scipy.linalg), writing the estimates back, and FDA run again in the same process (its algorithm alone,
+the kernel loaded). The last line is the same in a process with one
+BLAS thread (``OPENBLAS_NUM_THREADS=1``; information only: WIM's least squares then round
+differently from the default thread count in about 1 passage in 6, so the command does not
+set it).
 
 Quote the load average (printed) beside every number: the machine is shared.
 """
@@ -16,6 +28,7 @@ Quote the load average (printed) beside every number: the machine is shared.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import resource
@@ -49,10 +62,69 @@ def timed(cmd: list[str], cwd: Path) -> tuple[float, str]:
     return wall, r.stdout
 
 
+STAGES = r"""
+import json, os, sys, time
+T, W = time.process_time, time.perf_counter
+res, t, w = {}, T(), W()
+def mark(name):
+    global t, w
+    res[name] = (T() - t, W() - w)
+    t, w = T(), W()
+import railrec.cli
+mark("import railrec.cli (typer, commands)")
+from railrec.analysis import Pipeline
+import railrec.analysis as A
+pipe = Pipeline(None, {}, None)
+mark("Pipeline: analyzer modules (numpy, kernels)")
+from railrec.plugins import compile_pending
+compile_pending(list(pipe.order))
+mark("first-run check (imports numba)")
+from railrec import mcapio
+mcapio.read_passage(sys.argv[1])
+mark("read the passage (not reused: process reads it again)")
+orig = A.run_analyzer
+def timed(an, passage, upstream, *a, **k):
+    t0, w0 = T(), W()
+    r = orig(an, passage, upstream, *a, **k)
+    res["analyzer " + an.name + (" (+ numba cache load)" if an.name == "fda" else "")] =         (T() - t0, W() - w0)
+    return r
+A.run_analyzer = timed
+t1, w1 = T(), W()
+pipe.process(sys.argv[1], force=True)
+mark("process (all analyzers + read + write)")
+an = [v for k, v in res.items() if k.startswith("analyzer ")]
+res["process minus analyzers (read, health, write)"] = (
+    res["process (all analyzers + read + write)"][0] - sum(c for c, _ in an),
+    res["process (all analyzers + read + write)"][1] - sum(x for _, x in an))
+res["total in process"] = (T(), None)
+again = {}
+A.run_analyzer = lambda an, *a, **k: (again.setdefault(an.name, T()), orig(an, *a, **k),
+                                      again.__setitem__(an.name, T() - again[an.name]))[1]
+pipe.process(sys.argv[1], force=True)
+res["fda again in the same process (kernel loaded: the algorithm)"] = (again["fda"], None)
+print(json.dumps(res))
+"""
+
+
+def stages(cmd_python: str, work: Path, runs: int, env: dict | None = None) -> dict:
+    """Median (CPU s, wall s) per step of a warm analyze, each run in a fresh interpreter."""
+    rows: dict[str, list[tuple[float, float | None]]] = {}
+    for _ in range(runs):
+        r = subprocess.run([cmd_python, "-c", STAGES, "p.mcap"], cwd=work, capture_output=True,
+                           text=True, check=True, env=env)
+        for k, v in json.loads(r.stdout.strip().splitlines()[-1]).items():
+            rows.setdefault(k, []).append(tuple(v))
+    return {k: (statistics.median(c for c, _ in v),
+                None if v[0][1] is None else statistics.median(x for _, x in v))
+            for k, v in rows.items()}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--keep", type=Path, default=None, help="work directory to keep")
+    ap.add_argument("--stages", type=int, default=5,
+                    help="fresh interpreters for the per-step breakdown (0: skip it)")
     args = ap.parse_args()
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     work = args.keep or Path(tempfile.mkdtemp(prefix="railrec-bench-startup-"))
@@ -83,6 +155,18 @@ def main() -> None:
         t = statistics.median(timed([sys.executable, "-c", f"import {mod}"], work)[0]
                               for _ in range(3))
         print(f"  import {mod:<24} {t:.3f} s (median of 3, fresh interpreter)")
+    if args.stages > 0:
+        print(f"steps of a warm analyze, median of {args.stages} fresh interpreters "
+              f"(CPU = user+sys of the process; load {os.getloadavg()[0]:.2f}):")
+        st = stages(sys.executable, work, args.stages)
+        for k, (c, w) in st.items():
+            print(f"  {k:<56} {c:6.3f} s CPU" + ("" if w is None else f" {w:6.3f} s wall"))
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1",
+                   MKL_NUM_THREADS="1")
+        one = stages(sys.executable, work, args.stages, env)
+        keys = [k for k in one if k.startswith("analyzer wim") or k.startswith("total")]
+        print("  with one BLAS thread (not used: changes WIM's rounding): " + "; ".join(
+            f"{k} {one[k][0]:.3f} s CPU" for k in keys))
     print(f"load average after: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} "
           f"{os.getloadavg()[2]:.2f}")
     if args.keep is None:
