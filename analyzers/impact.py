@@ -36,6 +36,9 @@ RAILS = ("left", "right")
 #: flat length power law L = a (DF - 1)^b v^c (m, m/s), fitted on the simulator's flats
 #: (bench/bench_impact.py --fit, calibration seeds disjoint from the benchmark's; docs/impact.md)
 LENGTH_MODEL = (0.0321, 0.423, 0.197)
+#: default limit of the dynamic increment (detector ``increment``; docs/impact.md "Limits")
+INCREMENT_LIMIT = 0.15
+DETECTORS = ("increment", "peak")
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,15 @@ class ImpactConfig:
         two instrumented sleepers lie within one revolution when no repetition is measured
     wheel_diameter_range_m : tuple — plausible wheel diameters (m) for the repetition distance
     length_model : tuple — (a, b, c) of the flat length law ``L = a (DF − 1)^b v^c`` (m, m/s)
+    detector : str — ``increment`` (default): flag on the dynamic increment, the largest part of
+        the sleeper load above its quasi-static response (the signal high-passed at
+        ``speed / highpass_m``) over the static load; ``peak``: only the dynamic factor and the
+        peak (version 1.0 behaviour; the increment is still reported)
+    increment_limit : float — flag a wheel whose dynamic increment exceeds it (increment mode)
+    highpass_m : float — wavelength (m) of the high-pass that removes the quasi-static response:
+        cut frequency ``speed / highpass_m`` (at most 0.4 of the sampling rate)
+    noise_z : float — an increment counts for the flag only where the residual is above this
+        many robust standard deviations of the sensor's high-passed record (its noise)
     """
 
     dynamic_factor_limit: float = 2.0
@@ -72,6 +84,10 @@ class ImpactConfig:
     wheel_diameter_m: float = 0.92
     wheel_diameter_range_m: tuple[float, float] = (0.6, 1.3)
     length_model: tuple[float, float, float] = LENGTH_MODEL
+    detector: str = "increment"
+    increment_limit: float = INCREMENT_LIMIT
+    highpass_m: float = 0.33
+    noise_z: float = 6.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dynamic_factor_limit) and self.dynamic_factor_limit > 1.0):
@@ -79,7 +95,10 @@ class ImpactConfig:
         if self.peak_limit_kN is not None and not (math.isfinite(self.peak_limit_kN)
                                                    and self.peak_limit_kN > 0):
             raise ValueError(f"peak_limit_kN={self.peak_limit_kN!r} must be > 0 (or none)")
-        for name in ("window_m", "merge_m", "wheel_diameter_m"):
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector={self.detector!r} must be one of {', '.join(DETECTORS)}")
+        for name in ("window_m", "merge_m", "wheel_diameter_m", "increment_limit", "highpass_m",
+                     "noise_z"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}={v!r} must be > 0")
@@ -104,6 +123,7 @@ _WHEEL_SCHEMA = {
         "dynamic_factor": {"type": ["number", "null"]},
         "flag": {"type": "boolean"},
         "flat_length_mm": {"type": ["number", "null"], "minimum": 0},
+        "dynamic_increment": {"type": ["number", "null"]},
     },
     "additionalProperties": False,
 }
@@ -145,10 +165,14 @@ class Impact(Analyzer):
             raise AnalyzerError("impact needs the fda and wim estimates")
         W = np.stack([np.asarray(wim.get(f"wheel_loads_N/{r}", []), dtype=np.float64).ravel()
                       for r in RAILS])
+        fsum = fda.get("summary") or {}
         n_ax = W.shape[1]
+        relative = n_ax == 0  # WIM weighed nothing (e.g. not_weighable): loads from the signals
+        if relative:
+            n_fda = _scalar(fda.get("axle_count", fsum.get("axle_count")))
+            n_ax = int(n_fda) if np.isfinite(n_fda) else 0
         if n_ax == 0:
             return _empty_result(c)
-        fsum = fda.get("summary") or {}
         speed = abs(_scalar(fda.get("speed_mps", fsum.get("speed_mps"))))
         direction = int(np.sign(_scalar(fda.get("direction", fsum.get("direction", 1))))) or 1
         if not (np.isfinite(speed) and speed > 0):
@@ -177,18 +201,33 @@ class Impact(Analyzer):
         rail_idx = np.array([RAILS.index(s.sensor.rail) for s in sigs])
         polarity = np.array([_polarity(y, t, T[k]) for k, (y, t) in enumerate(zip(ys, ts))])
         wp = _window_peaks(ys, ts, T, half, polarity)
+        if relative:
+            W = K.relative_loads(wp.peak, rail_idx)
         static = W[rail_idx]  # (n_sensors, n_axles): the wheel of each sensor's rail
         gains = K.sensor_gains(wp.peak, static)
         df = K.dynamic_factors(wp.peak, gains, static)
         factor = K.wheel_factors(df, rail_idx)
-        peak_N = factor * W
+        peak_N = factor * W if not relative else np.full_like(factor, np.nan)
         x_sensor = np.array([s.sensor.position_m for s in sigs], dtype=np.float64)
+        rp, sigma = _residual_peaks(sigs, ys, ts, T, half, polarity, speed, c.highpass_m)
+        res = rp.peak
+        inc = K.dynamic_factors(res, gains, static)  # residual / (gain · static load)
+        increment = K.wheel_factors(inc, rail_idx)
+        with np.errstate(invalid="ignore"):  # only residuals clear of the sensor's noise flag
+            significant = K.wheel_factors(np.where(res > c.noise_z * sigma[:, None], inc, 0.0),
+                                          rail_idx)
+        use_inc = c.detector == "increment"
         rail = None
         if c.one_wheel_per_axle:
-            rail = K.impact_rail(df, wp.time_s, _rail_pairs(x_sensor, rail_idx), factor,
-                                 c.event_fraction)
+            pairs = _rail_pairs(x_sensor, rail_idx)
+            # increment mode: the rail whose residual (the impact) peaks first at the sleepers
+            # of the largest increments; the partner wheel follows 1-3 ms later
+            if use_inc:
+                rail = K.impact_rail(inc + 1.0, rp.time_s, pairs, increment, c.event_fraction)
+            else:
+                rail = K.impact_rail(df, wp.time_s, pairs, factor, c.event_fraction)
         flags = K.flag_wheels(factor, peak_N / 1e3, c.dynamic_factor_limit, c.peak_limit_kN,
-                              rail)
+                              rail, significant if use_inc else None, c.increment_limit)
         lo, hi = (math.pi * d for d in c.wheel_diameter_range_m)
         length = np.full((2, n_ax), np.nan)
         rep = np.full((2, n_ax), np.nan)
@@ -199,7 +238,8 @@ class Impact(Analyzer):
             for i in range(n_ax):
                 if not flags[r, i]:
                     continue
-                pos = K.impact_positions(df[rows, i], wp.time_s[rows, i], T[rows, i],
+                ev, ev_t = (inc + 1.0, rp.time_s) if use_inc else (df, wp.time_s)
+                pos = K.impact_positions(ev[rows, i], ev_t[rows, i], T[rows, i],
                                          x_sensor[rows], direction, speed, c.event_fraction,
                                          c.merge_m)
                 d_rep = K.repetition_distance(pos, (lo, hi))
@@ -221,6 +261,7 @@ class Impact(Analyzer):
                     "dynamic_factor": _round(factor[r, i], 4),
                     "flag": bool(flags[r, i]),
                     "flat_length_mm": _round(length[r, i] * 1e3, 1),
+                    "dynamic_increment": _round(increment[r, i], 4),
                 })
         estimates: dict[str, Any] = {}
         for r, name in enumerate(RAILS):
@@ -229,6 +270,7 @@ class Impact(Analyzer):
             estimates[f"flag/{name}"] = flags[r].astype(np.int64)
             estimates[f"flat_length_m/{name}"] = length[r].copy()
             estimates[f"repetition_m/{name}"] = rep[r].copy()
+            estimates[f"dynamic_increment/{name}"] = increment[r].copy()
         if rail is not None:
             estimates["impact_rail"] = rail.astype(np.int64)  # per axle: 0 left, 1 right
         estimates["impacts"] = impacts
@@ -329,6 +371,20 @@ def _window_peaks(ys, ts, T, half, polarity) -> K.WindowPeaks:
     return K.WindowPeaks(peak, when)
 
 
+def _residual_peaks(sigs, ys, ts, T, half, polarity, speed: float,
+                    highpass_m: float) -> tuple[K.WindowPeaks, np.ndarray]:
+    """Window peaks (largest sample in a load's sign, and its time) of every sensor's signal
+    high-passed at ``speed / highpass_m`` (the quasi-static response removed), and
+    (n_sensors,) the robust noise level of each high-passed signal."""
+    r = []
+    sigma = np.full(T.shape[0], np.nan)
+    for k, (s, y) in enumerate(zip(sigs, ys)):
+        fc = min(speed / highpass_m, 0.4 * float(s.fs))
+        r.append(K.highpass(y, float(s.fs), fc))
+        sigma[k] = K.noise_sigma(r[-1])
+    return _window_peaks(r, ts, T, half, polarity), sigma
+
+
 def _rail_pairs(x: np.ndarray, rail_idx: np.ndarray) -> list[tuple[int, int]]:
     """(left row, right row) of every sensor position instrumented on both rails."""
     pairs = []
@@ -362,14 +418,15 @@ def _axle_positions(wim: Mapping[str, Any], T: np.ndarray, speed: float, n_ax: i
 
 
 def _limits(c: ImpactConfig) -> dict[str, Any]:
-    return {"dynamic_factor_limit": c.dynamic_factor_limit, "peak_limit_kN": c.peak_limit_kN}
+    return {"dynamic_factor_limit": c.dynamic_factor_limit, "peak_limit_kN": c.peak_limit_kN,
+            "detector": c.detector, "increment_limit": c.increment_limit}
 
 
 def _empty_result(c: ImpactConfig) -> AnalyzerResult:
     z = np.zeros(0)
     est: dict[str, Any] = {}
     for r in RAILS:
-        for k in ("dynamic_factor", "peak_N", "flat_length_m", "repetition_m"):
+        for k in ("dynamic_factor", "peak_N", "flat_length_m", "repetition_m", "dynamic_increment"):
             est[f"{k}/{r}"] = z.copy()
         est[f"flag/{r}"] = np.zeros(0, np.int64)
     est.update({"impacts": [], "sensor_gains": {}, "limits": _limits(c)})

@@ -165,8 +165,11 @@ def impact_rail(df: np.ndarray, when: np.ndarray, pairs: list[tuple[int, int]],
 
 
 def flag_wheels(factor: np.ndarray, peak_kN: np.ndarray, factor_limit: float,
-                peak_limit_kN: float | None, rail: np.ndarray | None = None) -> np.ndarray:
-    """(2, n_axles) bool: dynamic factor above ``factor_limit`` or peak above ``peak_limit_kN``.
+                peak_limit_kN: float | None, rail: np.ndarray | None = None,
+                increment: np.ndarray | None = None,
+                increment_limit: float | None = None) -> np.ndarray:
+    """(2, n_axles) bool: dynamic factor above ``factor_limit`` or peak above ``peak_limit_kN``
+    (or, given ``increment`` and ``increment_limit``, the dynamic increment above its limit).
 
     With ``rail`` ((n_axles,) 0/1, see :func:`impact_rail`) at most one wheel per axle is
     flagged, the one on that rail, when either wheel of the axle is over a limit: the rigid
@@ -176,7 +179,9 @@ def flag_wheels(factor: np.ndarray, peak_kN: np.ndarray, factor_limit: float,
         over = factor > factor_limit
         if peak_limit_kN is not None:
             over |= peak_kN > peak_limit_kN
-    over &= np.isfinite(factor)
+        over &= np.isfinite(factor)
+        if increment is not None and increment_limit is not None:
+            over |= np.isfinite(increment) & (increment > increment_limit)
     if rail is not None and factor.shape[1]:
         axle = over.any(axis=0)
         over = np.zeros_like(over)
@@ -243,3 +248,56 @@ def flat_length_m(factor: float, speed_mps: float, coef: tuple[float, float, flo
     if not (np.isfinite(factor) and factor > 1.0 and speed_mps > 0):
         return None
     return float(a * (factor - 1.0) ** b * speed_mps ** c)
+
+
+def highpass(y: np.ndarray, fs: float, fc_hz: float, order: int = 4) -> np.ndarray:
+    """Zero-phase high-pass of a uniformly sampled signal through the FFT: the magnitude of a
+    Butterworth filter of ``order`` squared (what a forward–backward IIR pass gives). NaN
+    samples count as the mean; the record is extended by its mirror image (continuous at
+    both ends, so no wrap-around step)."""
+    y = np.asarray(y, dtype=np.float64)
+    n = len(y)
+    if n < 4:
+        return np.zeros(n)
+    ok = np.isfinite(y)
+    z = np.where(ok, y, y[ok].mean() if ok.any() else 0.0)
+    z = np.concatenate([z, z[::-1]])
+    f = np.fft.rfftfreq(2 * n, 1.0 / float(fs))
+    with np.errstate(divide="ignore", over="ignore"):
+        h = 1.0 / (1.0 + (float(fc_hz) / np.maximum(f, 1e-12)) ** (2 * order))
+    return np.fft.irfft(np.fft.rfft(z) * h, 2 * n)[:n]
+
+
+def noise_sigma(r: np.ndarray) -> float:
+    """Robust standard deviation (1.4826 · median absolute deviation) of a residual signal:
+    impacts and passing wheels are short, the rest of the record is the sensor's noise."""
+    r = np.asarray(r, dtype=np.float64)
+    r = r[np.isfinite(r)]
+    if r.size == 0:
+        return float("nan")
+    return float(1.4826 * np.median(np.abs(r - np.median(r))))
+
+
+def relative_loads(peak: np.ndarray, sensor_rail: np.ndarray, iterations: int = 3) -> np.ndarray:
+    """(2, n_axles) wheel loads up to one scale per rail when no weighing is available: the
+    window peaks factored as gain (sensor) × load (wheel) by alternating medians (a flat wheel
+    is one of several, a high sensor one of several). Loads are scaled to median 1 per rail;
+    NaN where no sensor of the rail saw the wheel."""
+    out = np.full((2, peak.shape[1]), np.nan)
+    for r in (0, 1):
+        p = peak[sensor_rail == r]
+        if not p.size or not np.isfinite(p).any():
+            continue
+        with np.errstate(invalid="ignore", divide="ignore"):
+            g = np.nanmedian(p, axis=1)
+            w = np.ones(p.shape[1])
+            for _ in range(iterations):
+                ok = np.isfinite(g) & (g > 0)
+                if not ok.any():
+                    break
+                w = np.nanmedian(p[ok] / g[ok, None], axis=0) if ok.sum() > 0 else w
+                w = w / np.nanmedian(w)
+                g = np.nanmedian(p / w[None, :], axis=1)
+        out[r] = np.where(np.isfinite(w) & (w > 0), w, np.nan)
+    return out
+

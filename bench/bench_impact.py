@@ -25,6 +25,7 @@ import math
 import os
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,7 @@ CIRC = math.pi * 0.92
 def simulate_case(flat_mm, speed, irr, seed):
     from railrec.simulate.scenario import simulate
 
-    rng = np.random.default_rng([seed, int(flat_mm), int(speed * 10), hash(str(irr)) % 997])
+    rng = np.random.default_rng([seed, int(flat_mm), int(speed * 10), zlib.crc32(str(irr).encode()) % 997])
     axle = int(rng.integers(2, 4))
     rail = ("left", "right")[int(rng.integers(0, 2))]
     x_imp = (64 - 1) * 0.6 + float(rng.uniform(-0.5, 0.5)) * CIRC
@@ -258,17 +259,20 @@ def report(rows, limit_sweep=(1.15, 1.2, 1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
     return "\n".join(lines)
 
 
-def fit_length(rows):
-    """Least squares of log L = log a + b log(DF − 1) + c log v over the flat wheels' own
-    dynamic factor (every layout); prints (a, b, c)."""
+def fit_length(rows, key="dynamic_increment", floor=0.15):
+    """Least squares of log L = log a + b log(x) + c log v over the flat wheels' own statistic
+    (every layout): x = the dynamic increment (default; wheels above ``floor``) or, with
+    ``key="dynamic_factor"``, DF − 1 (DF > 1.05); prints (a, b, c)."""
     X, y = [], []
     for r in rows:
-        if not r["flat_mm"] or "wheels" not in r:
+        if not r["flat_mm"] or not r.get("wheels"):
             continue
         for w in r["wheels"]:
-            if (w["axle"], w["rail"]) == (r["axle"], r["rail"]) and w["dynamic_factor"] and \
-                    w["dynamic_factor"] > 1.05:
-                X.append([1.0, math.log(w["dynamic_factor"] - 1), math.log(r["speed"])])
+            if (w["axle"], w["rail"]) != (r["axle"], r["rail"]) or w.get(key) is None:
+                continue
+            x = w[key] - 1.0 if key == "dynamic_factor" else w[key]
+            if x > (0.05 if key == "dynamic_factor" else floor):
+                X.append([1.0, math.log(x), math.log(r["speed"])])
                 y.append(math.log(r["flat_mm"] / 1e3))
     X, y = np.array(X), np.array(y)
     coef, *_ = np.linalg.lstsq(X, y, rcond=None)
@@ -276,7 +280,9 @@ def fit_length(rows):
     c_free = (math.exp(coef[0]), coef[1], coef[2])
     coef2, *_ = np.linalg.lstsq(X[:, :2], y, rcond=None)
     res2 = y - X[:, :2] @ coef2
-    return {"n": len(y), "with_speed": c_free, "rms_log_with_speed": float(np.sqrt(np.mean(res ** 2))),
+    return {"statistic": key, "n": len(y), "with_speed": c_free,
+            "rms_log_with_speed": float(np.sqrt(np.mean(res ** 2))),
+            "within_20pct_with_speed": float(np.mean(np.abs(np.exp(res) - 1) <= 0.2)),
             "without_speed": (math.exp(coef2[0]), coef2[1], 0.0),
             "rms_log_without_speed": float(np.sqrt(np.mean(res2 ** 2)))}
 
@@ -315,7 +321,7 @@ def main(argv=None):
         if a.json:
             Path(a.json).write_text(json.dumps(rows))
     if a.fit:
-        print(json.dumps(fit_length(rows), indent=1))
+        print(json.dumps([fit_length(rows), fit_length(rows, "dynamic_factor")], indent=1))
         return
     print(report(rows))
     print(f"\nload average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")

@@ -93,6 +93,39 @@ def test_impact_positions_repetition_and_length_law():
     assert K.flat_length_m(0.9, 20.0, (0.03, 0.5, 0.0)) is None
 
 
+def test_highpass_removes_the_quasi_static_response_and_keeps_an_impact():
+    fs, v = 1000.0, 10.0
+    t = np.arange(3000) / fs
+    quasi = 50.0 * np.exp(-0.5 * ((t - 1.5) * v / 0.5) ** 2)  # a wheel passing (0.5 m wide)
+    spike = np.zeros_like(t)
+    spike[1600], spike[1601] = -8.0, 12.0  # the flat: unloading, then the impact
+    r0 = K.highpass(quasi, fs, v / 0.33)
+    r1 = K.highpass(quasi + spike, fs, v / 0.33)
+    assert np.max(np.abs(r0)) < 0.01 * 50.0  # the passing wheel is gone
+    assert 0.7 * 12.0 < r1[1601] < 1.1 * 12.0 and int(np.argmax(r1)) == 1601
+    assert np.max(np.abs(r1[:1400])) < 0.02 * 12.0  # no ringing far away, no wrap-around
+    assert np.max(np.abs(r1[-200:])) < 0.02 * 12.0
+    rng = np.random.default_rng(0)
+    assert K.noise_sigma(rng.normal(0, 2.0, 20000)) == pytest.approx(2.0, rel=0.03)
+    assert K.noise_sigma(np.full(10, np.nan)) != K.noise_sigma(np.zeros(10))  # NaN: nan
+
+
+def test_increment_flags_and_relative_loads():
+    f = np.array([[1.2, 1.0], [1.1, 1.0]])
+    inc = np.array([[0.4, 0.05], [0.3, 0.2]])
+    got = K.flag_wheels(f, f * 50.0, 2.0, None, np.array([0, 1]), inc, 0.15)
+    assert got.tolist() == [[True, False], [False, True]]
+    assert not K.flag_wheels(f, f * 50.0, 2.0, None, None, inc, 1.0).any()
+    # rank one: gains (sensor) x loads (wheel); wheel 3 hits hard at one sensor
+    g = np.array([1.0, 2.0, 0.7, 0.5, 1.5])
+    w = np.array([1.0, 1.2, 0.8, 1.0])
+    peak = g[:, None] * w[None, :]
+    peak[1, 2] *= 2.5
+    rel = K.relative_loads(peak, np.array([0, 0, 0, 1, 1]))
+    assert np.allclose(rel[0], w / np.median(w), rtol=0.02)
+    assert np.allclose(rel[1], w / np.median(w), rtol=1e-9)
+
+
 # ------------------------------------------------------------------------- simulator
 def test_flat_is_physical_depth_and_one_impact_per_revolution():
     from railrec.simulate.catalog import load_vehicle
@@ -126,6 +159,29 @@ def test_flat_is_physical_depth_and_one_impact_per_revolution():
     assert np.allclose(np.diff(xs), circ) and np.isclose(xs, X64).any()
     healthy = simulate(speed_mps=20.0, layout="L5", seed=0)
     assert "wheel_flats" not in healthy.truth  # unchanged when there is no flat
+
+
+@pytest.mark.slow
+def test_flat_impact_is_resolved_by_the_time_step():
+    """30 mm at 10 m/s (issue #16's smallest case): the contact-force peak with the default step
+    (1/8 of the flat's passage time) equals the one with a step four times smaller within 3 %,
+    and the 1 kHz output does not cut it (docs/impact.md "Physics check": 1.77-1.79 x static)."""
+    from railrec.simulate.catalog import load_vehicle
+    from railrec.simulate.engine import Probe, run_passage
+    from railrec.simulate.params import TrackParams, TrainModel
+
+    veh = load_vehicle("manchester")
+    x0 = 60 * 0.6
+    args = (TrackParams(), TrainModel([veh], []), [Probe("pad_force", x0, "left")], 10.0)
+    kw = dict(margin_m=3.0, wheel_flats=[(0, "left", 0.03, x0)])
+    coarse = run_passage(*args, **kw)
+    fine = run_passage(*args, fs_out=4000.0, dt=coarse.info["dt"] / 4, **kw)
+    assert fine.info["dt"] < coarse.info["dt"] / 3.9
+    f0 = coarse.info["static_contact_force"][0, 0]
+    pk_c = coarse.contact_force[0, 0].max() / f0
+    pk_f = fine.contact_force[0, 0].max() / f0
+    assert pk_c == pytest.approx(pk_f, rel=0.03)
+    assert 1.4 < pk_f < 2.3  # an impact well above static, but no numerical blow-up
 
 
 def test_flat_position_errors_are_one_line():
