@@ -5,12 +5,15 @@ crossing times per sensor, speed and direction, and WIM's static wheel loads. Bu
 public plugin contract (:class:`railrec.analysis.Analyzer`), as a third-party plugin would be.
 
 Per wheel (axles numbered as everywhere else, rails ``left``/``right``): the peak dynamic load
-(kN), the dynamic factor (peak / WIM's static load), an impact flag against configurable limits,
+(kN), the dynamic factor (peak / WIM's static load), the dynamic increment (the sleeper load
+above its quasi-static response, per unit static load: the detector), an impact flag against
+configurable limits,
 and — where two or more instrumented sleepers of the wheel's rail lie within one wheel
 circumference — the repetition distance of the impacts and an estimate of the flat length.
 Method, limits, validation: docs/impact.md. Kernels: :mod:`railrec.analyzers.impact_kernels`.
 
-Estimates (``/estimates/impact/...``): ``dynamic_factor/left|right``, ``peak_N/left|right``,
+Estimates (``/estimates/impact/...``): ``dynamic_factor/left|right``,
+``dynamic_increment/left|right``, ``peak_N/left|right``,
 ``flag/left|right`` (0/1), ``impact_rail`` (per axle, 0 left / 1 right: the rail an impact of
 that axle is attributed to), ``flat_length_m/left|right`` and ``repetition_m/left|right`` (NaN:
 none), ``impacts`` (JSON: per flagged wheel the station positions of the impacts seen),
@@ -38,7 +41,12 @@ RAILS = ("left", "right")
 LENGTH_MODEL = (0.0321, 0.423, 0.197)
 #: default limit of the dynamic increment (detector ``increment``; docs/impact.md "Limits")
 INCREMENT_LIMIT = 0.15
+#: flat length power law of the increment mode, L = a · increment^b · v^c (m, m/s), fitted the
+#: same way (bench/bench_impact.py --fit)
+INCREMENT_LENGTH_MODEL = (0.0259, 0.514, 0.283)
 DETECTORS = ("increment", "peak")
+#: residual peaks this close in time to a larger one of another axle are that axle's impact (s)
+ECHO_TOL_S = 0.004
 
 
 @dataclass(frozen=True)
@@ -73,6 +81,8 @@ class ImpactConfig:
         cut frequency ``speed / highpass_m`` (at most 0.4 of the sampling rate)
     noise_z : float — an increment counts for the flag only where the residual is above this
         many robust standard deviations of the sensor's high-passed record (its noise)
+    increment_length_model : tuple — (a, b, c) of the flat length law of the increment mode,
+        ``L = a · increment^b · v^c`` (m, m/s)
     """
 
     dynamic_factor_limit: float = 2.0
@@ -88,6 +98,7 @@ class ImpactConfig:
     increment_limit: float = INCREMENT_LIMIT
     highpass_m: float = 0.33
     noise_z: float = 6.0
+    increment_length_model: tuple[float, float, float] = INCREMENT_LENGTH_MODEL
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dynamic_factor_limit) and self.dynamic_factor_limit > 1.0):
@@ -108,9 +119,10 @@ class ImpactConfig:
         if not (0 < lo < hi and math.isfinite(hi)):
             raise ValueError(f"wheel_diameter_range_m={self.wheel_diameter_range_m!r} must be "
                              "0 < low < high")
-        if len(self.length_model) != 3 or not all(math.isfinite(v) for v in self.length_model) \
-                or not self.length_model[0] > 0:
-            raise ValueError(f"length_model={self.length_model!r} must be three numbers, a > 0")
+        for name in ("length_model", "increment_length_model"):
+            m = getattr(self, name)
+            if len(m) != 3 or not all(math.isfinite(v) for v in m) or not m[0] > 0:
+                raise ValueError(f"{name}={m!r} must be three numbers, a > 0")
 
 
 _WHEEL_SCHEMA = {
@@ -133,7 +145,7 @@ class Impact(Analyzer):
     """Wheel impact load detection: peak dynamic load, dynamic factor, flags, flat length."""
 
     name = "impact"
-    version = "1.0.0"
+    version = "1.1.0"
     requires = ("fda", "wim")
     kinds = USABLE_KINDS
     Config = ImpactConfig
@@ -214,7 +226,8 @@ class Impact(Analyzer):
         inc = K.dynamic_factors(res, gains, static)  # residual / (gain · static load)
         increment = K.wheel_factors(inc, rail_idx)
         with np.errstate(invalid="ignore"):  # only residuals clear of the sensor's noise flag
-            significant = K.wheel_factors(np.where(res > c.noise_z * sigma[:, None], inc, 0.0),
+            own = K.mask_echoes(inc, rp.time_s, ECHO_TOL_S)  # not another axle's impact
+            significant = K.wheel_factors(np.where(res > c.noise_z * sigma[:, None], own, 0.0),
                                           rail_idx)
         use_inc = c.detector == "increment"
         rail = None
@@ -249,7 +262,9 @@ class Impact(Analyzer):
                 if d_rep is not None:
                     rep[r, i] = d_rep
                 if len(xr) >= 2 and float(np.min(np.diff(xr))) <= circ:
-                    est = K.flat_length_m(float(factor[r, i]), speed, c.length_model)
+                    est = K.flat_length_m(1.0 + float(increment[r, i]), speed,
+                                          c.increment_length_model) if use_inc else \
+                        K.flat_length_m(float(factor[r, i]), speed, c.length_model)
                     if est is not None:
                         length[r, i] = est
         wheels = []

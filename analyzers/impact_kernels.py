@@ -301,3 +301,35 @@ def relative_loads(peak: np.ndarray, sensor_rail: np.ndarray, iterations: int = 
         out[r] = np.where(np.isfinite(w) & (w > 0), w, np.nan)
     return out
 
+
+
+def mask_echoes(inc: np.ndarray, when: np.ndarray, tol_s: float) -> np.ndarray:
+    """Increments with the echoes of another axle's impact removed (set to 0).
+
+    An impact happens at one time and every sensor near it sees it at once; a large one also
+    reaches a sensor inside the window of a neighbouring axle (the other axle of the bogie). So
+    an entry (sensor k, axle j) whose residual peak lies within ``tol_s`` of the time of a
+    larger increment of another axle (its largest over all sensors) is that axle's impact, not
+    axle j's. inc, when : (n_sensors, n_axles) increments and residual peak times.
+    """
+    out = np.array(inc, dtype=np.float64, copy=True)
+    n_ax = inc.shape[1]
+    if n_ax < 2:
+        return out
+    top = np.full(n_ax, -np.inf)
+    t_top = np.full(n_ax, np.nan)
+    for i in range(n_ax):
+        ok = np.isfinite(inc[:, i]) & np.isfinite(when[:, i])
+        if ok.any():
+            k = int(np.flatnonzero(ok)[np.argmax(inc[ok, i])])
+            top[i], t_top[i] = inc[k, i], when[k, i]
+    for i in range(n_ax):
+        if not np.isfinite(t_top[i]):
+            continue
+        for j in range(n_ax):
+            if j == i:
+                continue
+            with np.errstate(invalid="ignore"):
+                echo = (np.abs(when[:, j] - t_top[i]) <= tol_s) & (inc[:, j] < top[i])
+            out[echo, j] = 0.0
+    return out

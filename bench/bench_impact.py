@@ -103,9 +103,11 @@ def run(grid, seeds, snr_db, layouts, out_rows, log=print):
 N_SLEEPERS = {f"L{i}": n for i, n in zip(range(1, 17), [2] * 4 + [3] * 4 + [4] * 4 + [5] * 4)}
 
 
-def reflag(row, limit, peak_limit_kN=400.0):
-    """Flags of a row's summary recomputed for another dynamic-factor limit (the analyzer's
-    rule: when either wheel of an axle is over a limit, the wheel on the axle's impact rail)."""
+def reflag(row, limit=2.0, peak_limit_kN=400.0, inc_limit=None):
+    """Flags of a row's summary recomputed for other limits (the analyzer's rule: when either
+    wheel of an axle is over a limit, the wheel on the axle's impact rail). ``inc_limit``: also
+    the dynamic increment (re-scored from the reported increment, without the analyzer's noise
+    gate of 6 robust sigma; ``row_flags`` gives the analyzer's own flags)."""
     by_axle = {}
     for w in row["wheels"]:
         by_axle.setdefault(w["axle"], {})[w["rail"]] = w
@@ -113,30 +115,37 @@ def reflag(row, limit, peak_limit_kN=400.0):
     out = set()
     for ax, d in by_axle.items():
         over = any(w["dynamic_factor"] is not None and (
-            w["dynamic_factor"] > limit or (peak_limit_kN and w["peak_kN"] > peak_limit_kN))
+            w["dynamic_factor"] > limit or (peak_limit_kN and w["peak_kN"] is not None
+                                            and w["peak_kN"] > peak_limit_kN)
+            or (inc_limit is not None and (w.get("dynamic_increment") or 0) > inc_limit))
             for w in d.values())
         if over:
             out.add((ax, rails[ax - 1]))
     return out
 
 
-def summarize(rows, limit=2.0):
+def row_flags(row, *_):
+    """The analyzer's own flags of a row."""
+    return {(w["axle"], w["rail"]) for w in row["wheels"] if w["flag"]}
+
+
+def summarize(rows, flagger=row_flags):
     def det(sel):
         n = k = 0
         for r in sel:
             if r["flat_mm"] == 0:
                 continue
             n += 1
-            if "wheels" in r and (r["axle"], r["rail"]) in reflag(r, limit):
+            if r.get("wheels") and (r["axle"], r["rail"]) in flagger(r):
                 k += 1
         return k, n
 
     def false_flags(sel):
         n = k = 0
         for r in sel:
-            if "wheels" not in r:
+            if not r.get("wheels"):
                 continue
-            flags = reflag(r, limit)
+            flags = flagger(r)
             for w in r["wheels"]:
                 key = (w["axle"], w["rail"])
                 if r["flat_mm"] and key == (r["axle"], r["rail"]):
@@ -152,75 +161,80 @@ def pct(k, n):
     return f"{100 * k / n:.1f} % ({k}/{n})" if n else "-"
 
 
-def report(rows, limit_sweep=(1.15, 1.2, 1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
+def _partner(r):
+    return (r["axle"], "left" if r["rail"] == "right" else "right")
+
+
+def report(rows, inc_sweep=(0.12, 0.15, 0.2, 0.25, 0.3, 0.4)):
+    """Markdown tables of a run: the analyzer's own flags (its defaults) first."""
     lines = []
-    det, ff = summarize(rows, 2.0)
     flats = sorted({r["flat_mm"] for r in rows if r["flat_mm"]})
     speeds = sorted({r["speed"] for r in rows})
-    failed = [r for r in rows if "wheels" not in r]
-    lines.append(f"passages analysed: {len(rows)} ({len(failed)} without an impact result: "
-                 f"{sorted({(r['error'] or '')[:60] for r in failed})[:3]})")
-    mismatch = sum(1 for r in rows if "wheels" in r and reflag(r, 2.0) != {
-        (w["axle"], w["rail"]) for w in r["wheels"] if w["flag"]})
-    lines.append(f"self-check: re-scored flags at the default limit differ from the analyzer's "
-                 f"in {mismatch} passages")
-    for limit in (2.0, 1.3):
-        det, ff = summarize(rows, limit)
-        lines.append(f"\n### Detection rate (right axle AND rail), dynamic_factor_limit={limit}, "
-                     "layouts with >= 3 sleepers (L5-L16)\n")
-        lines.append("| flat | " + " | ".join(f"{v} m/s" for v in speeds) + " |")
-        lines.append("|---|" + "---|" * len(speeds))
-        for f in flats:
-            cells = [pct(*det([r for r in rows if r["flat_mm"] == f and r["speed"] == v
-                                and N_SLEEPERS[r["layout"]] >= 3])) for v in speeds]
-            lines.append(f"| {f} mm | " + " | ".join(cells) + " |")
-    lines.append("\n### Detection by layout (flats >= 30 mm, >= 10 m/s)\n")
-    lines.append("| layout | sleepers | detected, limit 2.0 | partner wheel flagged instead, 2.0 | "
-                 "detected, limit 1.3 | partner wheel flagged instead, 1.3 |")
-    lines.append("|---|---|---|---|---|---|")
+    failed = [r for r in rows if not r.get("wheels")]
+    lines.append(f"passages analysed: {len(rows)}; without an impact result: {len(failed)} "
+                 f"({sorted({(r['layout'], (r['error'] or 'no wheels')[:70]) for r in failed})[:6]})")
+    det, ff = summarize(rows)
+    lines.append("\n#### Detection rate (right axle AND rail), analyzer defaults, layouts with "
+                 ">= 3 sleepers (L5-L16)\n")
+    lines.append("| flat | " + " | ".join(f"{v:g} m/s" for v in speeds) + " |")
+    lines.append("|---|" + "---|" * len(speeds))
+    for f in flats:
+        cells = [pct(*det([r for r in rows if r["flat_mm"] == f and r["speed"] == v
+                            and N_SLEEPERS[r["layout"]] >= 3])) for v in speeds]
+        lines.append(f"| {f} mm | " + " | ".join(cells) + " |")
+    target = [r for r in rows if r["flat_mm"] >= 30 and r["speed"] >= 10
+              and N_SLEEPERS[r["layout"]] >= 3]
+    k, n = det(target)
+    part = sum(1 for r in target if r.get("wheels") and _partner(r) in row_flags(r))
+    none = sum(1 for r in target if r.get("wheels") and not ({(r["axle"], r["rail"]), _partner(r)}
+                                                           & row_flags(r)))
+    lines.append(f"\ntarget set (>= 30 mm, >= 10 m/s, >= 3 sleepers): detected {pct(k, n)}; "
+                 f"the partner wheel flagged instead {pct(part, n)}; axle not flagged {pct(none, n)}; "
+                 f"no impact result {pct(sum(1 for r in target if not r.get('wheels')), n)}")
+    lines.append("\n#### Detection by layout (flats >= 30 mm, >= 10 m/s), analyzer defaults\n")
+    lines.append("| layout | sleepers | detected | partner wheel flagged instead | no result |")
+    lines.append("|---|---|---|---|---|")
     for lay in sorted({r["layout"] for r in rows}, key=lambda s: int(s[1:])):
         sel = [r for r in rows if r["layout"] == lay and r["flat_mm"] >= 30 and r["speed"] >= 10]
-        cells = []
-        for limit in (2.0, 1.3):
-            det, _ = summarize(rows, limit)
-            k, n = det(sel)
-            wrong = sum(1 for r in sel if "wheels" in r and
-                        (r["axle"], "left" if r["rail"] == "right" else "right") in reflag(r, limit))
-            cells += [pct(k, n), pct(wrong, n)]
-        lines.append(f"| {lay} | {N_SLEEPERS[lay]} | " + " | ".join(cells) + " |")
-    lines.append("\n### False flags on healthy wheels (every wheel that is not the flat one)\n")
-    lines.append("| irregularity | limit | all healthy wheels | of which the flat wheel's partner | "
+        k, n = det(sel)
+        wrong = sum(1 for r in sel if r.get("wheels") and _partner(r) in row_flags(r))
+        lines.append(f"| {lay} | {N_SLEEPERS[lay]} | {pct(k, n)} | {pct(wrong, n)} | "
+                     f"{pct(sum(1 for r in sel if not r.get('wheels')), n)} |")
+    lines.append("\n#### False flags on healthy wheels (every wheel that is not the flat one), "
+                 "analyzer defaults\n")
+    lines.append("| irregularity | all healthy wheels | of which the flat wheel's partner | "
                  "wheels of other axles and of healthy passages |")
-    lines.append("|---|---|---|---|---|")
+    lines.append("|---|---|---|---|")
     for irr in sorted({r["irr"] for r in rows}):
         sel = [r for r in rows if r["irr"] == irr]
-        for limit in (2.0, 1.3):
-            _, ff = summarize(rows, limit)
-            k, n = ff(sel)
-            partner = sum(1 for r in sel if r["flat_mm"] and "wheels" in r and
-                          (r["axle"], "left" if r["rail"] == "right" else "right") in reflag(r, limit))
-            n_part = sum(1 for r in sel if r["flat_mm"] and "wheels" in r)
-            lines.append(f"| {irr} | {limit} | {pct(k, n)} | {pct(partner, n_part)} | "
-                         f"{pct(k - partner, n - n_part)} |")
-    healthy = [w["dynamic_factor"] for r in rows if not r["flat_mm"] and "wheels" in r
-               for w in r["wheels"] if w["dynamic_factor"] is not None]
-    if healthy:
-        lines.append(f"\nlargest dynamic factor of any wheel in a passage without a flat: "
-                     f"{max(healthy):.3f} (n = {len(healthy)} wheels)")
-    lines.append("\n### Limit sweep: detection (>= 30 mm, >= 10 m/s, >= 3 sleepers) vs false flags "
-                 "(ore-high)\n")
-    lines.append("| dynamic_factor_limit | detection | false flags ore-high | false flags all |")
+        k, n = ff(sel)
+        partner = sum(1 for r in sel if r["flat_mm"] and r.get("wheels") and
+                      _partner(r) in row_flags(r))
+        n_part = sum(1 for r in sel if r["flat_mm"] and r.get("wheels"))
+        lines.append(f"| {irr} | {pct(k, n)} | {pct(partner, n_part)} | "
+                     f"{pct(k - partner, n - n_part)} |")
+    for key, name in (("dynamic_increment", "dynamic increment"), ("dynamic_factor", "dynamic factor")):
+        healthy = [w[key] for r in rows if not r["flat_mm"] and r.get("wheels")
+                   for w in r["wheels"] if w.get(key) is not None]
+        if healthy:
+            lines.append(f"\nlargest {name} of any wheel in a passage without a flat: "
+                         f"{max(healthy):.3f} (n = {len(healthy)} wheels; 99.9th percentile "
+                         f"{np.percentile(healthy, 99.9):.3f})")
+    lines.append("\n#### Increment-limit sweep (re-scored from the reported increments, no noise "
+                 "gate): detection (target set) vs false flags\n")
+    lines.append("| increment_limit | detection | false flags ore-high | false flags all |")
     lines.append("|---|---|---|---|")
-    for limit in limit_sweep:
-        det, ff = summarize(rows, limit)
-        sel = [r for r in rows if r["flat_mm"] >= 30 and r["speed"] >= 10
-               and N_SLEEPERS[r["layout"]] >= 3]
-        lines.append(f"| {limit} | {pct(*det(sel))} | "
-                     f"{pct(*ff([r for r in rows if r['irr'] == 'ore-high']))} | {pct(*ff(rows))} |")
+    oreh = [r for r in rows if r["irr"] == "ore-high"]
+    for lim in inc_sweep:
+        det2, ff2 = summarize(rows, lambda r, lim=lim: reflag(r, 2.0, 400.0, lim))
+        lines.append(f"| {lim} | {pct(*det2(target))} | {pct(*ff2(oreh))} | {pct(*ff2(rows))} |")
+    det2, ff2 = summarize(rows, lambda r: reflag(r, 2.0, 400.0, None))
+    lines.append(f"| (dynamic factor > 2.0 only) | {pct(*det2(target))} | {pct(*ff2(oreh))} | "
+                 f"{pct(*ff2(rows))} |")
     # what a perfect contact-force measurement would give (the simulator's contact forces)
-    lines.append("\n### Upper bound: the simulator's own wheel-rail contact force "
+    lines.append("\n#### Upper bound: the simulator's own wheel-rail contact force "
                  "(true peak / static while the axle is over sleepers 56-72)\n")
-    lines.append("| flat | " + " | ".join(f"{v} m/s" for v in speeds) + " |")
+    lines.append("| flat | " + " | ".join(f"{v:g} m/s" for v in speeds) + " |")
     lines.append("|---|" + "---|" * len(speeds))
     seen = {}
     for r in rows:
@@ -235,16 +249,15 @@ def report(rows, limit_sweep=(1.15, 1.2, 1.3, 1.4, 1.5, 1.75, 2.0, 2.5)):
             cells.append(" ".join(f"{a:.2f}/{b:.2f}" for a, b in vals) or "-")
         lines.append(f"| {f} mm | " + " | ".join(cells) + " |")
     lines.append("(flat wheel / its partner on the other rail, per seed and irregularity)")
-    # flat length
     errs = []
     for r in rows:
-        if not r["flat_mm"] or "wheels" not in r:
+        if not r["flat_mm"] or not r.get("wheels"):
             continue
         for w in r["wheels"]:
             if (w["axle"], w["rail"]) == (r["axle"], r["rail"]) and w["flag"] and \
                     w["flat_length_mm"] is not None:
                 errs.append((r["flat_mm"], r["speed"], (w["flat_length_mm"] - r["flat_mm"]) / r["flat_mm"]))
-    lines.append("\n### Flat length error of detected flats (estimate / true − 1)\n")
+    lines.append("\n#### Flat length error of detected flats (estimate / true − 1)\n")
     lines.append("| flat | n | median abs error | within 20 % |")
     lines.append("|---|---|---|---|")
     for f in flats:

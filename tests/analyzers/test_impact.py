@@ -116,6 +116,11 @@ def test_increment_flags_and_relative_loads():
     got = K.flag_wheels(f, f * 50.0, 2.0, None, np.array([0, 1]), inc, 0.15)
     assert got.tolist() == [[True, False], [False, True]]
     assert not K.flag_wheels(f, f * 50.0, 2.0, None, None, inc, 1.0).any()
+    # an impact of axle 0 (at t = 1.000) reaches a sensor in axle 1's window: an echo
+    inc2 = np.array([[0.9, 0.3], [0.2, 0.25]])
+    when2 = np.array([[1.000, 1.002], [0.990, 1.300]])
+    m = K.mask_echoes(inc2, when2, 0.004)
+    assert m.tolist() == [[0.9, 0.0], [0.2, 0.25]]
     # rank one: gains (sensor) x loads (wheel); wheel 3 hits hard at one sensor
     g = np.array([1.0, 2.0, 0.7, 0.5, 1.5])
     w = np.array([1.0, 1.2, 0.8, 1.0])
@@ -253,6 +258,34 @@ def test_healthy_passage_on_rough_track_has_no_flag():
     assert sum(w["flag"] for w in q.estimates["impact"]["summary"]["wheels"]) == 1
 
 
+def test_small_flat_is_found_by_the_increment_not_by_the_peak():
+    """Issue #16's hard case: 30 mm at 10 m/s. Its contact force peaks at ~1.8 x static and the
+    sleepers read a dynamic factor of ~1.0-1.5, below any peak limit that spares healthy wheels;
+    the dynamic increment (the load above the quasi-static response) is ~0.3-0.6 against
+    <= 0.11 for healthy wheels (docs/impact.md), so the default detector flags the flat wheel."""
+    p = simulate(speed_mps=10.0, layout="L13", flat=(3, "right", 0.03, X64 + 0.3),
+                 irregularity="ore-high", snr_db=20.0, seed=5)
+    Pipeline(["impact"], settings={"wim": {"refine_timing": "false"}}).run_passage(p)
+    sec = p.estimates["impact"]["summary"]
+    assert [(w["axle"], w["rail"]) for w in sec["wheels"] if w["flag"]] == [(3, "right")]
+    flat = sec["wheels"][5]
+    assert flat["dynamic_factor"] < 2.0 and flat["dynamic_increment"] > 0.25
+    for w in sec["wheels"]:
+        if w["axle"] != 3:
+            assert w["dynamic_increment"] < 0.15
+    assert flat["flat_length_mm"] is not None and 15 < flat["flat_length_mm"] < 60
+    q = copy.deepcopy(p)
+    Pipeline(["impact"], settings={"impact": {"detector": "peak"}}).run_passage(q, names=["impact"])
+    assert not any(w["flag"] for w in q.estimates["impact"]["summary"]["wheels"])
+    # without WIM's loads (a passage WIM refuses): relative loads from the signals, same flag
+    up = {k: dict(v) for k, v in p.estimates.items()}
+    for r in ("left", "right"):
+        up["wim"][f"wheel_loads_N/{r}"] = np.zeros(0)
+    res = Impact().run(p, up)
+    assert [(w["axle"], w["rail"]) for w in res.summary["wheels"] if w["flag"]] == [(3, "right")]
+    assert all(w["peak_kN"] is None for w in res.summary["wheels"])
+
+
 def test_hooks_report_catalog(flat_passage):
     sec = flat_passage.estimates["impact"]["summary"]
     lines = Impact.report_lines(sec)
@@ -313,6 +346,11 @@ def test_config_validation_and_applicability():
         make_config(Impact, {"dynamic_factor_limit": "0.5"})
     with pytest.raises(ConfigError, match="event_fraction"):
         make_config(Impact, {"event_fraction": "2"})
+    with pytest.raises(ConfigError, match="detector"):
+        make_config(Impact, {"detector": "magic"})
+    with pytest.raises(ConfigError, match="increment_limit"):
+        make_config(Impact, {"increment_limit": "-1"})
+    assert make_config(Impact, {"detector": "peak"}).detector == "peak"
     assert make_config(Impact, {"peak_limit_kN": "none"}).peak_limit_kN is None
     assert get_analyzer_class("impact") is Impact
     one_rail = simulate(speed_mps=20.0, layout="L5", seed=1)
