@@ -226,7 +226,8 @@ class Impact(Analyzer):
         inc = K.dynamic_factors(res, gains, static)  # residual / (gain · static load)
         increment = K.wheel_factors(inc, rail_idx)
         with np.errstate(invalid="ignore"):  # only residuals clear of the sensor's noise flag
-            own = K.mask_echoes(inc, rp.time_s, ECHO_TOL_S)  # not another axle's impact
+            own = K.mask_echoes(inc, rp.time_s, ECHO_TOL_S,  # not another axle's impact
+                                math.pi * c.wheel_diameter_m / speed)
             significant = K.wheel_factors(np.where(res > c.noise_z * sigma[:, None], own, 0.0),
                                           rail_idx)
         use_inc = c.detector == "increment"

@@ -303,33 +303,33 @@ def relative_loads(peak: np.ndarray, sensor_rail: np.ndarray, iterations: int = 
 
 
 
-def mask_echoes(inc: np.ndarray, when: np.ndarray, tol_s: float) -> np.ndarray:
+def mask_echoes(inc: np.ndarray, when: np.ndarray, tol_s: float,
+                period_s: float | None = None, period_tol: float = 0.06) -> np.ndarray:
     """Increments with the echoes of another axle's impact removed (set to 0).
 
     An impact happens at one time and every sensor near it sees it at once; a large one also
-    reaches a sensor inside the window of a neighbouring axle (the other axle of the bogie). So
-    an entry (sensor k, axle j) whose residual peak lies within ``tol_s`` of the time of a
-    larger increment of another axle (its largest over all sensors) is that axle's impact, not
-    axle j's. inc, when : (n_sensors, n_axles) increments and residual peak times.
+    reaches sensors inside the window of a neighbouring axle (the other axle of the bogie), and
+    a flat wheel hits again every revolution (``period_s`` = circumference / speed), also when
+    it has left the instrumented sleepers and its neighbour is over them. An entry (sensor k,
+    axle j) whose residual peak lies within ``tol_s`` of a larger entry of another axle (any
+    sensor), or of that entry shifted by whole periods (± ``period_tol`` of the shift, the
+    wheel diameter being nominal), is that axle's impact, not axle j's.
+    inc, when : (n_sensors, n_axles) increments and residual peak times.
     """
     out = np.array(inc, dtype=np.float64, copy=True)
-    n_ax = inc.shape[1]
+    n_s, n_ax = inc.shape
     if n_ax < 2:
         return out
-    top = np.full(n_ax, -np.inf)
-    t_top = np.full(n_ax, np.nan)
-    for i in range(n_ax):
-        ok = np.isfinite(inc[:, i]) & np.isfinite(when[:, i])
-        if ok.any():
-            k = int(np.flatnonzero(ok)[np.argmax(inc[ok, i])])
-            top[i], t_top[i] = inc[k, i], when[k, i]
-    for i in range(n_ax):
-        if not np.isfinite(t_top[i]):
-            continue
-        for j in range(n_ax):
-            if j == i:
-                continue
-            with np.errstate(invalid="ignore"):
-                echo = (np.abs(when[:, j] - t_top[i]) <= tol_s) & (inc[:, j] < top[i])
-            out[echo, j] = 0.0
+    ok = np.isfinite(inc) & np.isfinite(when)
+    v = np.where(ok, inc, -np.inf).ravel()
+    t = np.where(ok, when, np.nan).ravel()
+    axle = np.tile(np.arange(n_ax), n_s)
+    with np.errstate(invalid="ignore"):
+        dt = t[:, None] - t[None, :]  # (entry, other entry)
+        near = np.abs(dt) <= tol_s
+        if period_s is not None and period_s > 0:
+            k = np.round(dt / period_s)
+            near |= (k != 0) & (np.abs(dt - k * period_s) <= tol_s + period_tol * np.abs(k) * period_s)
+        echo = near & (v[None, :] > v[:, None]) & (axle[:, None] != axle[None, :])
+    out.ravel()[echo.any(axis=1)] = 0.0
     return out

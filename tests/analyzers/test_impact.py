@@ -121,6 +121,10 @@ def test_increment_flags_and_relative_loads():
     when2 = np.array([[1.000, 1.002], [0.990, 1.300]])
     m = K.mask_echoes(inc2, when2, 0.004)
     assert m.tolist() == [[0.9, 0.0], [0.2, 0.25]]
+    # ... and its next impact one revolution (0.289 s) later, seen in axle 1's window
+    when3 = np.array([[1.000, 1.291], [0.930, 1.450]])
+    assert K.mask_echoes(inc2, when3, 0.004).tolist() == inc2.tolist()
+    assert K.mask_echoes(inc2, when3, 0.004, 0.289).tolist() == [[0.9, 0.0], [0.2, 0.25]]
     # rank one: gains (sensor) x loads (wheel); wheel 3 hits hard at one sensor
     g = np.array([1.0, 2.0, 0.7, 0.5, 1.5])
     w = np.array([1.0, 1.2, 0.8, 1.0])
