@@ -267,3 +267,72 @@ def test_cli_run_alias_and_size_errors(tmp_path):
     r = cli("run", "robustness", "--size", "tiny")
     assert r.returncode == 1 and "sizes: small" in r.stderr
     assert not (tmp_path / "o").exists()  # nothing written for a bad request
+
+
+# ------------------------------------------------------------------- per-axle speeds
+def test_true_axle_speeds_of_a_constant_acceleration_match_the_profile_truth():
+    """The kinematic formula (constant acceleration) against the simulator's own per-axle
+    truth of the same motion given as a speed table (the profile code computes it)."""
+    from railrec.campaign.robustness import true_axle_speeds
+    from railrec.simulate import simulate
+
+    p = simulate(vehicle="wagon_2axle", layout="L3", speed_mps=20.0, profile="0:20,3:17",
+                 seed=1)
+    assert p.truth["physics"] == "dynamic" and p.truth["acceleration_mps2"] == -1.0
+    want = np.asarray(p.truth["axle_speeds_mps"], float)
+    assert want[0] > want[1]  # braking: the second axle is slower over the middle
+    tr = {k: v for k, v in p.truth.items() if k not in ("axle_speeds_mps", "axle_stopped_on_layout")}
+    got, stood = true_axle_speeds(tr)
+    assert got == pytest.approx(want, rel=1e-9) and not stood.any()
+    # constant speed: every axle at speed_mps
+    v, st = true_axle_speeds({"speed_mps": 12.5, "acceleration_mps2": 0.0, "axle_count": 3})
+    assert v.tolist() == [12.5] * 3 and not st.any()
+    assert true_axle_speeds({"axle_count": 2}) is None
+
+
+def test_axle_speed_columns_within_two_percent_or_not():
+    from railrec.campaign.robustness import axle_speed_columns
+
+    truth = {"axle_speeds_mps": [10.0, 8.0, 0.5, 6.0],
+             "axle_stopped_on_layout": [False, False, True, False], "axle_count": 4}
+    c = axle_speed_columns({"axle_speeds_mps": [10.1, 8.08, 3.0, 5.94]}, truth)
+    assert c["axle_speed_within_2pct"] is True and c["axle_speeds_stood"] == 1
+    assert c["axle_speeds_compared"] == 3 and c["axle_speeds_missing"] == 0
+    assert c["axle_speed_err_max_pct"] == pytest.approx(1.0)
+    c = axle_speed_columns({"axle_speeds_mps": [10.1, 8.2, 0.5, 6.0]}, truth)  # 2.5 % off
+    assert c["axle_speed_within_2pct"] is False
+    assert c["axle_speed_err_max_pct"] == pytest.approx(2.5)
+    c = axle_speed_columns({"axle_speeds_mps": [10.0, None, 0.5, 6.0]}, truth)
+    assert c["axle_speed_within_2pct"] is False and c["axle_speeds_missing"] == 1
+    c = axle_speed_columns({"axle_speeds_mps": [10.0, 8.0]}, truth)  # another axle count
+    assert c["axle_speed_within_2pct"] is None and math.isnan(c["axle_speed_err_max_pct"])
+    assert axle_speed_columns({"speed_mps": 10.0}, truth) == {}  # no per-axle estimate
+    assert axle_speed_columns(None, truth) == {}
+
+
+def test_robust_campaign_reports_per_axle_speeds(tmp_path):
+    spec = {"name": "rob", "layouts": ["L5"], "speeds_mps": [10.0, 20.0], "masses_t": [30.0],
+            "snr_db": [20.0], "iterations": 2, "analyzers": ["tda", "fda"], "timing": False,
+            "faults": ["none", "dead:S2"]}
+    C.run_campaign(C.campaign_from_dict(spec), tmp_path / "o", progress=False, backend=BACKEND)
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(tmp_path / "o" / "results.parquet").to_pylist()
+    fda = [r for r in t if r["analyzer"] == "fda"]
+    assert fda and all(r["axle_speed_within_2pct"] in (True, False, None) for r in fda)
+    assert all(r["axle_speed_within_2pct"] is None for r in t if r["analyzer"] == "tda")
+    rows = list(csv.DictReader(open(tmp_path / "o" / "tables" / "robustness.csv")))
+    got = {(r["condition"], r["analyzer"]): r for r in rows}
+    for cond, fault in (("healthy", "none"), ("dead:S2", "dead:S2")):
+        mine = [r for r in fda if r["fault"] == fault]
+        within = [r["axle_speed_within_2pct"] for r in mine
+                  if r["axle_speed_within_2pct"] is not None]
+        g = got[(cond, "fda")]
+        assert int(g["axle_speed_passages"]) == len(within) > 0
+        assert float(g["axle_speed_within_2pct_pct"]) == pytest.approx(100 * np.mean(within))
+        worst = max(r["axle_speed_err_max_pct"] for r in mine
+                    if not math.isnan(r["axle_speed_err_max_pct"]))
+        assert float(g["axle_speed_err_max_pct"]) == pytest.approx(worst)
+        assert got[(cond, "tda")]["axle_speed_passages"] == "0"
+    report = (tmp_path / "o" / "report.md").read_text()
+    assert "### Per-axle speeds" in report and "every axle ≤ 2 % (%)" in report

@@ -23,6 +23,7 @@ from railrec.npzpassage import load_npz, save_npz
 from railrec.campaign.spec import CampaignError
 from railrec.campaign.plan import Plan, SimTask, Unit, stable_seed, unit_size
 from railrec.campaign.store import arrow_table, atomic_bytes
+from railrec.campaign.robustness import axle_speed_columns
 
 
 # ================================================================= execution
@@ -148,6 +149,8 @@ def analyze_iteration(analyzers: Mapping[str, Any], order: Sequence[str], noisy:
         row.update(metrics)
         if faulty is not None:
             row.update(quality_columns(res.summary, faulty))
+            if not count_only:  # per-axle speeds against the truth (robustness.py)
+                row.update(axle_speed_columns(res.summary, truth))
         rows.append(row)
     return rows
 
