@@ -464,6 +464,9 @@ class BatchResult:
     pipeline: dict[str, Any] = field(default_factory=dict)
     removed_temp_files: list[str] = field(default_factory=list)
     known_bad: list[str] = field(default_factory=list)
+    #: the ``--verdict`` selection (railrec/verdicts.py), None without one: ``verdict`` (the
+    #: terms), ``candidates`` (files found), ``selected``, ``unreadable`` (paths, not selected)
+    selection: dict[str, Any] | None = None
 
     def _count(self, status: str) -> int:
         return sum(1 for o in self.outcomes if o.status == status)
@@ -512,7 +515,8 @@ class BatchResult:
                 "engine": self.engine, "jobs": self.jobs, "pipeline": self.pipeline,
                 "failures": [{"path": p, "reason": r} for p, r in self.failures],
                 "removed_temp_files": self.removed_temp_files,
-                "outcomes": [asdict(o) for o in self.outcomes]}
+                "outcomes": [asdict(o) for o in self.outcomes],
+                **({"selection": self.selection} if self.selection is not None else {})}
 
 
 # ================================================================= progress
@@ -913,7 +917,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
               progress: bool | Progress | None = None,
               on_outcome: Callable[[Any], None] | None = None,
               use_cache: bool = True, dashboard: bool = False,
-              retry_failed: bool = False) -> BatchResult:
+              retry_failed: bool = False, verdicts: Any = None) -> BatchResult:
     """Run analyzers over every passage file of an archive.
 
     Parameters
@@ -935,6 +939,9 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     retry_failed : bool — retry known-bad files (files that failed before with the same
         pipeline and have not changed since); False: report them as failed with the
         remembered error without opening them (``BatchResult.known_bad``)
+    verdicts : VerdictSelection or None — only the passages whose stored quality verdicts
+        match (:func:`railrec.verdicts.parse_verdicts`; read before the run; files without a
+        verdict or unreadable are not selected); ``BatchResult.selection`` says what was kept
 
     Returns
     -------
@@ -963,6 +970,22 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     for r in roots:
         paths.extend(iter_passage_files(r))
     paths = list(dict.fromkeys(paths))  # no file twice
+    selection = None
+    if verdicts is not None:
+        from railrec.verdicts import file_verdicts
+
+        kept, unreadable = [], []
+        for p in paths:
+            v = file_verdicts(p)
+            if v is None:
+                unreadable.append(p)
+            elif verdicts.matches(v):
+                kept.append(p)
+        selection = {"verdict": verdicts.describe(), "candidates": len(paths),
+                     "selected": len(kept), "unreadable": unreadable}
+        logger.info("batch: --verdict %s selects %d of %d files (%d unreadable)",
+                    selection["verdict"], len(kept), len(paths), len(unreadable))
+        paths = kept
     calib = None if calibration is None else os.path.abspath(os.fspath(calibration))
     settings_d = {k: dict(v) for k, v in (settings or {}).items()}
     removed: list[str] = []
@@ -1021,7 +1044,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
                 return BatchResult(outcomes=[o for o, _ in fast],
                                    seconds=time.perf_counter() - t0, engine=engine, jobs=jobs,
                                    pipeline=fingerprint or {}, removed_temp_files=removed,
-                                   known_bad=known)
+                                   known_bad=known, selection=selection)
 
     if engine == "local" and jobs > 1 and len(paths) > 1:
         # start the pool's forkserver now: its imports and warm-up (~1 s) overlap with the
@@ -1093,7 +1116,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
         removed.extend(clean_temp_files(d))
     return BatchResult(outcomes=outcomes, seconds=time.perf_counter() - t0, engine=engine,
                        jobs=jobs, pipeline=pipe.fingerprint(), removed_temp_files=removed,
-                       known_bad=list(known))
+                       known_bad=list(known), selection=selection)
 
 
 def summary_table(result: BatchResult) -> Any:
@@ -1114,6 +1137,18 @@ def summary_table(result: BatchResult) -> Any:
     return t
 
 
+def selection_line(result: BatchResult) -> str | None:
+    """The one-line summary of a ``--verdict`` selection, or None without one."""
+    sel = result.selection
+    if sel is None:
+        return None
+    line = (f"--verdict {sel['verdict']}: {sel['selected']} of {sel['candidates']} passages "
+            "selected")
+    if sel["unreadable"]:
+        line += f" ({len(sel['unreadable'])} unreadable, not selected)"
+    return line
+
+
 def known_bad_line(result: BatchResult) -> str | None:
     """The one-line mention of the known-bad files a run did not retry, or None."""
     n = len(result.known_bad)
@@ -1125,4 +1160,4 @@ def known_bad_line(result: BatchResult) -> str | None:
 
 __all__ = ["BatchError", "BatchResult", "ENGINES", "Progress", "clean_temp_files", "discover",
            "dask_process", "iter_passage_files", "known_bad_line", "run_batch",
-           "stale_temp_files", "summary_table"]
+           "selection_line", "stale_temp_files", "summary_table"]

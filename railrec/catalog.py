@@ -23,7 +23,8 @@ Tables
     vehicle_count, total_mass_t, max_wheel_load_kN, flags (JSON list),
     analyzers (JSON {name: version}), error (why the file is unreadable, else NULL),
     indexed_ns, verdict (worst quality verdict over the analyzers: ok, degraded, uncertain,
-    failed; NULL before the health stage).
+    failed; NULL before the health stage), verdicts (JSON {analyzer: verdict} of the sections
+    with a quality; ``query``/``export`` select by both with ``verdicts=``, railrec/verdicts.py).
     Headline values come from the installed analyzers' ``catalog_columns`` and
     ``catalog_values`` (railrec.analysis.CatalogColumn): per column the analyzer with the
     highest priority that has a value; ``speed_source``/``axle_source`` name it. A column
@@ -86,7 +87,8 @@ CREATE TABLE IF NOT EXISTS passages (
     analyzers TEXT,
     error TEXT,
     indexed_ns INTEGER,
-    verdict TEXT
+    verdict TEXT,
+    verdicts TEXT
 );
 CREATE INDEX IF NOT EXISTS passages_start ON passages (start_time_ns);
 CREATE INDEX IF NOT EXISTS passages_station ON passages (station);
@@ -109,7 +111,7 @@ PASSAGE_COLUMNS: tuple[str, ...] = (
     "path", "size", "mtime_ns", "station", "source", "start_time", "start_time_ns",
     "duration_s", "sensors", "n_sensors", "speed_mps", "speed_source", "direction",
     "axle_count", "axle_source", "vehicle_count", "total_mass_t", "max_wheel_load_kN",
-    "flags", "analyzers", "error", "indexed_ns", "verdict")
+    "flags", "analyzers", "error", "indexed_ns", "verdict", "verdicts")
 
 #: Old vs new value of one estimate per passage (parameters :analyzer, :key, :old, :new).
 COMPARE_SQL = """
@@ -273,6 +275,7 @@ def passage_row(passage: Any, path: str, size: int, mtime_ns: int) -> dict[str, 
         "flags": json.dumps(_flags(passage)), "analyzers": json.dumps(versions, sort_keys=True),
         "error": None, "indexed_ns": time.time_ns(),
         "verdict": _verdict(passage),
+        "verdicts": _verdicts(passage),
     }
     for col in PASSAGE_COLUMNS:
         row.setdefault(col, None)
@@ -291,6 +294,13 @@ def _verdict(passage: Any) -> str | None:
 
     return verdict_of({n: e.get("summary") for n, e in passage.estimates.items()
                        if isinstance(e, Mapping)})
+
+
+def _verdicts(passage: Any) -> str:
+    """JSON {analyzer: verdict} of the passage's sections with a quality verdict."""
+    from railrec.verdicts import passage_verdicts
+
+    return json.dumps(passage_verdicts(passage), sort_keys=True)
 
 
 def estimate_rows(passage: Any, path: str) -> list[tuple[Any, ...]]:
@@ -377,6 +387,9 @@ def connect(catalog: str | Path, *, readonly: bool = False) -> sqlite3.Connectio
             con.execute("UPDATE passages SET mtime_ns = -1")  # files reads them again
         if "verdict" not in {r[1] for r in con.execute("PRAGMA table_info(passages)")}:
             con.execute("ALTER TABLE passages ADD COLUMN verdict TEXT")  # catalogs before it
+        if "verdicts" not in {r[1] for r in con.execute("PRAGMA table_info(passages)")}:
+            con.execute("ALTER TABLE passages ADD COLUMN verdicts TEXT")  # catalogs before it:
+            con.execute("UPDATE passages SET mtime_ns = -1")  # the next build fills it in
         con.execute("INSERT OR REPLACE INTO meta VALUES ('catalog_version', ?)",
                     (CATALOG_VERSION,))
         con.commit()
@@ -522,8 +535,14 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
 
 # ============================================================ query/export
 def query(catalog: str | Path, sql: str,
-          params: Sequence[Any] | Mapping[str, Any] = ()) -> tuple[list[str], list[tuple]]:
+          params: Sequence[Any] | Mapping[str, Any] = (), *,
+          verdicts: Any = None) -> tuple[list[str], list[tuple]]:
     """Run a read-only SQL query on a catalog.
+
+    With ``verdicts`` (a :class:`railrec.verdicts.VerdictSelection`) only the result rows whose
+    ``path`` is a passage whose verdicts match are kept (the query's result needs a ``path``
+    column); the same rule as ``railrec batch --verdict``, from the ``verdict`` and
+    ``verdicts`` columns.
 
     Returns
     -------
@@ -535,6 +554,8 @@ def query(catalog: str | Path, sql: str,
     """
     con = connect(catalog, readonly=True)
     try:
+        if verdicts is not None:
+            sql = _select_by_verdict(con, sql, params, verdicts, catalog)
         cur = con.execute(sql, params)
         cols = [d[0] for d in cur.description] if cur.description else []
         rows = cur.fetchall()
@@ -550,6 +571,38 @@ def query(catalog: str | Path, sql: str,
     return cols, rows
 
 
+def _select_by_verdict(con: sqlite3.Connection, sql: str,
+                       params: Sequence[Any] | Mapping[str, Any], verdicts: Any,
+                       catalog: str | Path) -> str:
+    """``sql`` wrapped to keep the rows of the passages whose verdicts match (a Python
+    function ``railrec_selected(path)`` registered on this connection)."""
+    have = {r[1] for r in con.execute("PRAGMA table_info(passages)")}
+    if "verdict" not in have:
+        raise CatalogError("--verdict: this catalog has no verdict column (built by an older "
+                           "railrec: run `railrec catalog build` again)", catalog)
+    per = "verdicts" if "verdicts" in have else "NULL"
+    selected = set()
+    for path, worst, per_json in con.execute(f"SELECT path, verdict, {per} FROM passages"):
+        try:
+            per_analyzer = json.loads(per_json) if per_json else {}
+        except ValueError:
+            per_analyzer = {}
+        if not isinstance(per_analyzer, dict):
+            per_analyzer = {}
+        if verdicts.matches(per_analyzer, worst):
+            selected.add(path)
+    con.create_function("railrec_selected", 1, lambda p: p in selected, deterministic=True)
+    inner = sql.strip().rstrip(";").strip()
+    try:
+        con.execute(f"SELECT path FROM ({inner}) LIMIT 0", params)
+    except sqlite3.Error as err:
+        if "no such column" in str(err) and "path" in str(err):
+            raise CatalogError("--verdict: the query's result has no path column (select "
+                               "passages.path, or leave the SQL out)", catalog) from None
+        raise CatalogError(f"SQL error: {err}", catalog) from None
+    return f"SELECT * FROM ({inner}) WHERE railrec_selected(path)"
+
+
 def compare(catalog: str | Path, analyzer: str, key: str, old: str,
             new: str) -> tuple[list[str], list[tuple]]:
     """Old vs new value of ``analyzer``'s estimate ``key`` per passage (:data:`COMPARE_SQL`)."""
@@ -561,7 +614,7 @@ EXPORT_FORMATS = (".parquet", ".csv")
 
 
 def export(catalog: str | Path, out: str | Path, *, table: str = "passages",
-           sql: str | None = None) -> int:
+           sql: str | None = None, verdicts: Any = None) -> int:
     """Export a table (or a query result) of a catalog to Parquet or CSV (by file suffix).
 
     Parameters
@@ -570,6 +623,7 @@ def export(catalog: str | Path, out: str | Path, *, table: str = "passages",
     out : str or Path — ``*.parquet`` (pyarrow) or ``*.csv``; written atomically
     table : str — table to export (``passages`` or ``estimates``) when ``sql`` is None
     sql : str or None — a query whose result is exported instead
+    verdicts : VerdictSelection or None — only the rows of matching passages (:func:`query`)
 
     Returns
     -------
@@ -586,7 +640,7 @@ def export(catalog: str | Path, out: str | Path, *, table: str = "passages",
         if table not in ("passages", "estimates"):
             raise CatalogError(f"table={table!r} must be 'passages' or 'estimates'", catalog)
         sql = f"SELECT * FROM {table} ORDER BY path"
-    cols, rows = query(catalog, sql)
+    cols, rows = query(catalog, sql, verdicts=verdicts)
     if not out.parent.is_dir():
         raise CatalogError("output directory does not exist", out.parent)
     out, old = rewrite_target(out, CatalogError)  # a symlink's target; refuses read-only

@@ -39,7 +39,8 @@ APPLICATIONS = ("railrec.cli", "railrec.commands", "railrec.batch", "railrec.cat
                 "railrec.stream", "railrec.report", "railrec.demo", "railrec.formats",
                 "railrec.csvimport", "railrec.daskcluster", "railrec.bounds", "railrec._warm",
                 "railrec.paths", "railrec._forkserver", "railrec.builtin", "railrec.executor",
-                "railrec.plugins")
+                "railrec.plugins",
+                "railrec.verdicts")
 
 #: (importer, imported): a lower layer importing a higher one, with the reason it is allowed
 UPWARD_ALLOWED = {

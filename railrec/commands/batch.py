@@ -31,6 +31,11 @@ def batch(
         False, "--retry-failed", help="Retry known-bad files (failed before and unchanged "
         "since; otherwise reported as failed without being opened again)."),
     calibration: Optional[Path] = typer.Option(None, "--calibration", help="Site calibration file (for the analyzers with a calibration setting)."),
+    verdict: Optional[List[str]] = typer.Option(
+        None, "--verdict", help="Only passages whose stored verdicts match: ok, degraded, "
+        "uncertain, failed (the passage's worst over its analyzers) or ANALYZER:VERDICT; "
+        "repeatable or a comma list, any term matches. Passages without a verdict are not "
+        "selected."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout."),
     progress: bool = typer.Option(True, "--progress/--no-progress",
                                   help="Progress bar on a terminal, plain lines otherwise."),
@@ -42,18 +47,20 @@ def batch(
     from rich.console import Console
 
     from railrec.analysis import parse_settings
-    from railrec.batch import known_bad_line, run_batch, summary_table
+    from railrec.batch import known_bad_line, run_batch, selection_line, summary_table
+    from railrec.verdicts import parse_verdicts
 
     names = [n.strip() for n in with_.split(",") if n.strip()] if with_ else None
     from railrec.safety import check_jobs, printable
 
     n_jobs = check_jobs(jobs)
+    selection = parse_verdicts(verdict)
     result = run_batch([str(a) for a in archive], names=names, settings=parse_settings(set_),
                        calibration=calibration, force=force, jobs=n_jobs,
                        engine=engine,  # type: ignore[arg-type]
                        scheduler=scheduler, progress=None if progress else False,
                        use_cache=not verify, dashboard=dashboard,
-                       retry_failed=retry_failed)
+                       retry_failed=retry_failed, verdicts=selection)
     if json_out:
         typer.echo(json.dumps(result.to_dict(), indent=2, default=str))
     else:
@@ -66,6 +73,9 @@ def batch(
             msg = reason if reason.startswith(path) else f"{path}: {reason}"
             typer.echo(f"failed {printable(msg)}")
         line = known_bad_line(result)
+        if line:
+            typer.echo(line)
+        line = selection_line(result)
         if line:
             typer.echo(line)
     if result.failed:

@@ -63,14 +63,26 @@ def _json_rows(cols: list[str], rows: list[tuple]) -> str:
 @catalog_app.command("query")
 def query(
     catalog: Path = typer.Argument(..., help="Catalog file.", show_default=False),
-    sql: str = typer.Argument(..., help='SQL, e.g. "SELECT path, speed_mps FROM passages".',
-                              show_default=False),
+    sql: Optional[str] = typer.Argument(
+        None, help='SQL, e.g. "SELECT path, speed_mps FROM passages" (with --verdict it may be '
+        'left out: every column of the selected passages).', show_default=False),
     json_out: bool = typer.Option(False, "--json", help="Print rows as a JSON list of objects."),
+    verdict: Optional[List[str]] = typer.Option(
+        None, "--verdict", help="Only rows of passages whose verdicts match: ok, degraded, "
+        "uncertain, failed (the passage's worst) or ANALYZER:VERDICT; repeatable or a comma "
+        "list, any term matches (as `railrec batch --verdict`; the result needs a path column)."),
 ) -> None:
     """Run a read-only SQL query (tables: passages, estimates) and print the result."""
+    from railrec.catalog import CatalogError
     from railrec.catalog import query as do_query
+    from railrec.verdicts import parse_verdicts
 
-    cols, rows = do_query(catalog, sql)
+    selection = parse_verdicts(verdict)
+    if sql is None:
+        if selection is None:
+            raise CatalogError("give an SQL query or --verdict", catalog)
+        sql = "SELECT * FROM passages ORDER BY path"
+    cols, rows = do_query(catalog, sql, verdicts=selection)
     if json_out:
         typer.echo(_json_rows(cols, rows))
         return
@@ -92,11 +104,15 @@ def export(
     output: Path = typer.Option(..., "-o", "--output", help="FILE.parquet or FILE.csv."),
     table: str = typer.Option("passages", "--table", help="passages or estimates."),
     sql: Optional[str] = typer.Option(None, "--sql", help="Export this query's result instead."),
+    verdict: Optional[List[str]] = typer.Option(
+        None, "--verdict", help="Only rows of passages whose verdicts match (as `catalog query "
+        "--verdict`)."),
 ) -> None:
     """Export the catalog to Parquet or CSV for pandas/polars/DuckDB/spreadsheets."""
     from railrec.catalog import export as do_export
+    from railrec.verdicts import parse_verdicts
 
-    n = do_export(catalog, output, table=table, sql=sql)
+    n = do_export(catalog, output, table=table, sql=sql, verdicts=parse_verdicts(verdict))
     typer.echo(f"{output}: {n} rows")
 
 
