@@ -46,7 +46,7 @@ class VerdictSelection:
         return any(verdicts.get(a) == v for a, v in self.per_analyzer)
 
     def describe(self) -> str:
-        """The terms as the user would write them, sorted: ``degraded,fda:failed``."""
+        """The terms as the user would write them, sorted: ``degraded,NAME:failed``."""
         return ",".join(sorted(self.worst, key=VERDICTS.index)
                         + sorted(f"{a}:{v}" for a, v in self.per_analyzer))
 
@@ -69,7 +69,7 @@ def parse_verdicts(values: Iterable[str] | None,
         if v not in VERDICTS or (sep and not _NAME.fullmatch(name.strip())):
             raise VerdictSelectionError(
                 f"{option}: {t!r} is not a verdict (expected one of {', '.join(VERDICTS)}, "
-                "or ANALYZER:VERDICT such as fda:uncertain)")
+                "or ANALYZER:VERDICT such as NAME:uncertain)")
         if sep:
             pairs.add((name.strip(), v))
         else:
