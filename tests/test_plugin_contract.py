@@ -27,9 +27,8 @@ NAMES = ("tda", "fda", "wim", "impact")
 ALLOWED = {"railrec/builtin.py"}  # the built-in plugin registration data
 # The campaign takes the thesis's analyzers from data (presets.toml, builtin.toml,
 # campaign_reference/sources.json and analyzers.json): its prose, plot and table names are made
-# from them. TODO(merge): robustness.py (branch robust3) still writes the weighing column's name;
-# remove this entry when that branch is merged (apply the same labels as campaign/report.py).
-EXCLUDED = ("railrec/campaign/robustness.py",)
+# from them. Nothing is excluded any more.
+EXCLUDED: tuple[str, ...] = ()
 _WORD = re.compile(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+|[0-9]+")
 
 

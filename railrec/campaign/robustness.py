@@ -11,10 +11,10 @@ a profile) and analyzer this module tabulates:
   that matters);
 - the speed error relative to healthy: mean |speed error| of the condition's passages over the
   mean of the healthy passages (fault ``none``, constant speed) of the same cells (layout,
-  speed, mass, f_n, CoG, SNR); likewise WIM's e_max;
+  speed, mass, f_n, CoG, SNR); likewise the weighing analyzer's e_max;
 - the share of verdicts ``degraded``, ``uncertain``, ``failed``;
 - how often the faulty sensor was named (its use is not ``used``);
-- per-axle speeds (an analyzer whose summary has ``axle_speeds_mps``, e.g. FDA): the share of
+- per-axle speeds (an analyzer whose summary has ``axle_speeds_mps``): the share of
   passages whose every axle's estimated speed is within 2 % of the true speed of that axle over
   the middle of the layout (:func:`true_axle_speeds`), and the p95 and maximum over passages of
   the worst axle's error (:func:`axle_speed_columns` makes the per-passage columns).
@@ -27,11 +27,13 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from railrec.campaign.thesis import WEIGHING, WEIGHING_LABEL
+
 #: the cell of a row: what a healthy reference passage must share with it
 CELL_COLUMNS = ("layout", "speed_mps", "mass_t", "lowpass_hz", "xb_m", "yb_m", "snr_db")
 VERDICT_SHARES = ("degraded", "uncertain", "failed")
 HEADER = ["condition", "analyzer", "passages", "wrong_counts", "wrong_flagged",
-          "speed_err_vs_healthy", "wim_err_vs_healthy", "degraded_pct", "uncertain_pct",
+          "speed_err_vs_healthy", f"{WEIGHING}_err_vs_healthy", "degraded_pct", "uncertain_pct",
           "failed_pct", "sensor_named_pct", "healthy_flagged_pct",
           "axle_speed_passages", "axle_speed_within_2pct_pct", "axle_speed_err_p95_pct",
           "axle_speed_err_max_pct", "axle_speeds_stood"]
@@ -162,7 +164,7 @@ def robustness_rows(f: Any) -> list[list[Any]]:
     count_ok = f["count_ok"].tolist()
     named = f["sensor_named"].tolist() if "sensor_named" in f.cols else [None] * f.n
     speed = np.abs(_num(f["speed_err_pct"]))
-    wim = np.abs(_num(f["e_max_pct"]))
+    weighing = np.abs(_num(f["e_max_pct"]))
     ax_in = f["axle_speed_within_2pct"].tolist() if "axle_speed_within_2pct" in f.cols \
         else [None] * f.n
     ax_err = _num(f["axle_speed_err_max_pct"]) if "axle_speed_err_max_pct" in f.cols \
@@ -202,7 +204,7 @@ def robustness_rows(f: Any) -> list[list[Any]]:
             errs = ax_err[idx][np.isfinite(ax_err[idx])]
             stood = ax_stood[idx][np.isfinite(ax_stood[idx])]
             rows.append([c, a, len(idx), len(wrong) if counted else float("nan"),
-                         flagged if counted else float("nan"), ratio(speed), ratio(wim), *shares,
+                         flagged if counted else float("nan"), ratio(speed), ratio(weighing), *shares,
                          100.0 * float(np.mean(nm)) if nm else float("nan"),
                          h_flag if c == "healthy" else float("nan"),
                          len(within), 100.0 * float(np.mean(within)) if within else float("nan"),
@@ -223,7 +225,7 @@ def robustness_section(rows: Sequence[Sequence[Any]], md_table: Any) -> str:
     lines = ["## Robustness: faulty sensors and vehicle profiles (issue #15)", "",
              "Per condition (an injected sensor fault, `railrec.simulate.faults`, after the "
              "noise; or a vehicle profile) and analyzer: wrong axle counts and how many of them "
-             "are flagged (verdict not `ok`), mean |speed error| and WIM e_max relative to the "
+             f"are flagged (verdict not `ok`), mean |speed error| and {WEIGHING_LABEL} e_max relative to the "
              "healthy passages of the same cells (1.00 = as good as healthy), the share of "
              "verdicts, and how often the health stage named the faulty sensor (its use is "
              "not `used`). `healthy`: fault none at constant speed; its last column is the "
@@ -234,7 +236,7 @@ def robustness_section(rows: Sequence[Sequence[Any]], md_table: Any) -> str:
     lines.append(f"Unflagged wrong axle counts over the grid: **{unflagged}**.")
     lines.append("")
     head = ["condition", "analyzer", "passages", "wrong counts (flagged)", "speed err ÷ healthy",
-            "WIM e_max ÷ healthy", "degraded %", "uncertain %", "failed %", "sensor named %",
+            f"{WEIGHING_LABEL} e_max ÷ healthy", "degraded %", "uncertain %", "failed %", "sensor named %",
             "healthy flagged %"]
     body = []
     for r in rows:
