@@ -4,6 +4,9 @@ each simulated fault names the faulty sensor (docs/health.md quotes the output).
     python bench/bench_health.py                 # false alarms (>= 500 passages) + cost
     python bench/bench_health.py --faults        # + named-sensor rate per fault kind and SNR
     python bench/bench_health.py --quick         # a small grid (smoke run)
+    python bench/bench_health.py --false-alarms 3200 --cache /tmp/fa   # issue #15 target 2
+    python bench/bench_health.py --compare OLD.py --cache /tmp/fa      # decisions identical?
+    python bench/bench_health.py --breakdown     # skew/gain named per speed and SNR
 
 Healthy grid: layouts L1 L3 L7 L13 x speeds 5 10 20 40 80 m/s x load cell / strain gauge /
 FBG (+ the chapter-4 train on L7 at 2500 Hz), each noise-free and with white noise at 20 and
@@ -38,6 +41,178 @@ def healthy_grid(quick: bool):
     return cases
 
 
+VEHICLES = ("manchester", "locomotive_bbb", "wagon_2axle", "wagon_4axle")
+KINDS = ("load_cell", "strain_gauge", "fbg")
+
+
+def false_alarm_grid(n_bases: int, seed: int = 2026):
+    """``n_bases`` healthy noise-free scenarios drawn over the whole envelope: layouts L1-L16,
+    speeds 5-80 m/s (log-uniform), the three sensor kinds, the four catalogue vehicles and the
+    chapter-4 train, constant speed, braking/accelerating and stop-and-go profiles, 1 kHz and
+    2.5 kHz (deterministic: the same list for the same arguments)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n_bases):
+        c: dict = dict(layout=f"L{1 + i % 16}", kind=KINDS[i % 3],
+                       speed_mps=float(np.exp(rng.uniform(np.log(5.0), np.log(80.0)))))
+        if i % 7 == 3:
+            c["train"] = "chapter4"
+        else:
+            c["vehicle"] = VEHICLES[int(rng.integers(len(VEHICLES)))]
+        if rng.random() < 0.2:
+            c["fs"] = 2500.0
+        u = rng.random()
+        if u < 0.12:   # braking (must leave the record: v >= 15 m/s)
+            c["speed_mps"] = float(rng.uniform(15.0, 40.0))
+            c["acceleration_mps2"] = -float(rng.uniform(0.3, 1.0))
+        elif u < 0.2:  # accelerating
+            c["acceleration_mps2"] = float(rng.uniform(0.3, 1.0))
+        elif u < 0.28:  # stop-and-go (a 5 s stop over the site)
+            c["speed_mps"] = float(rng.uniform(10.0, 20.0))
+            c["profile"] = "stop-and-go:dwell=5"
+        out.append(c)
+    return out
+
+
+def _cached_bases(cases, cache: str | None, seed0: int = 500):
+    """(case, noise-free passage) per case; simulated once, kept as .npz in ``cache``."""
+    from railrec.errors import RailrecError
+    from railrec.npzpassage import load_npz, save_npz
+    from railrec.simulate.scenario import simulate
+
+    out, failed = [], []
+    for i, c in enumerate(cases):
+        path = os.path.join(cache, f"base{i:04d}.npz") if cache else None
+        if path and os.path.exists(path):
+            out.append((c, load_npz(path)))
+            continue
+        try:
+            p = simulate(seed=seed0 + i, **c)
+        except RailrecError as err:
+            failed.append((c, str(err)[:80]))
+            continue
+        if path:
+            os.makedirs(cache, exist_ok=True)
+            save_npz(p, path)
+        out.append((c, p))
+    return out, failed
+
+
+def _variants(p0, k: int, i: int):
+    """The noise-free passage and ``k`` noisy copies at SNR 8-20 dB (uniform, seeded)."""
+    from railrec.simulate.scenario import add_noise
+
+    rng = np.random.default_rng(10_000 + i)
+    snrs = rng.uniform(8.0, 20.0, k)
+    return [(None, p0)] + [(float(s), add_noise(p0, float(s), 20_000 + 100 * i + j))
+                           for j, s in enumerate(snrs)]
+
+
+#: per passage of the false-alarm grid: the noise-free record and this many noisy copies
+FA_NOISY = 15
+
+#: the faults of railrec.simulate.faults used to compare two implementations (every kind,
+#: defaults and the variants the tests use)
+COMPARE_FAULTS = ("dead:{s}", "dead:{s}:mode=noise", "clip:{s}:0.6", "clip:{s}:0.3",
+                  "spikes:{s}", "spikes:{s}:rate=40", "hum:{s}", "hum:{s}:snr=0,freq=60",
+                  "hum:{s}:snr=10", "drift:{s}", "drift:{s}:0.05", "gain:{s}:5", "gain:{s}:-5",
+                  "gain:{s}:2", "gap:{s}", "gap:{s}:ms=80", "skew:{s}:2", "skew:{s}:0.5")
+
+
+def _decisions(h) -> dict:
+    return {i: (x.use, tuple(x.reasons), tuple(sorted(x.evidence.items())))
+            for i, x in h.sensors.items()}
+
+
+def run_false_alarms(args) -> None:
+    """Issue #15 target 2: no healthy passage marked worse than ``ok`` (<= 0.1 %)."""
+    from railrec.health import assess
+
+    n_bases = max(1, math.ceil(args.false_alarms / (FA_NOISY + 1)))
+    t0, c0 = time.perf_counter(), time.process_time()
+    bases, failed = _cached_bases(false_alarm_grid(n_bases), args.cache)
+    print(f"{len(bases)} noise-free scenarios ({len(failed)} not simulable: {failed[:3]}) "
+          f"in {time.perf_counter() - t0:.0f} s; {_load()}")
+    total = alarms = 0
+    by: dict = {}
+    examples = []
+    for i, (c, p0) in enumerate(bases):
+        for snr, p in _variants(p0, FA_NOISY, i):
+            h = assess(p)
+            total += 1
+            bad = not h.clean
+            alarms += bad
+            key = ("chapter4" if c.get("train") else c["vehicle"],
+                   "stop-and-go" if c.get("profile") else
+                   "braking" if c.get("acceleration_mps2", 0) < 0 else
+                   "accelerating" if c.get("acceleration_mps2", 0) > 0 else "constant")
+            a, t = by.get(key, (0, 0))
+            by[key] = (a + bad, t + 1)
+            if bad and len(examples) < 20:
+                examples.append((c, snr, {i: (x.use, x.reasons, x.evidence)
+                                          for i, x in h.sensors.items() if x.reasons}))
+    upper = 1 - 0.05 ** (1 / total)
+    print(f"false alarms: {alarms} of {total} healthy passages "
+          f"({100 * alarms / total:.3f} %; target <= 0.1 %); one-sided 95 % upper bound "
+          f"with 0 alarms in {total}: {100 * upper:.3f} %")
+    for k in sorted(by):
+        print(f"  {k[0]:<15} {k[1]:<13} {by[k][0]:>3} of {by[k][1]}")
+    print(f"  layouts L1-L16, speeds {min(c['speed_mps'] for c, _ in bases):.1f}-"
+          f"{max(c['speed_mps'] for c, _ in bases):.1f} m/s, SNR 8-20 dB + noise-free; "
+          f"{time.process_time() - c0:.0f} s CPU, {time.perf_counter() - t0:.0f} s wall; "
+          f"{_load()}")
+    for e in examples:
+        print("  alarm:", e)
+
+
+def run_compare(args) -> None:
+    """Decisions (use, reasons, evidence) and repaired samples of ``railrec.health`` against
+    another implementation (a copy of an older health.py) on the false-alarm grid and on every
+    fault of COMPARE_FAULTS: the speed-ups must not change a decision."""
+    import importlib.util
+    import sys
+
+    from railrec import health as new
+    from railrec.simulate.faults import apply_faults
+
+    spec = importlib.util.spec_from_file_location("_health_old", args.compare)
+    old = importlib.util.module_from_spec(spec)
+    sys.modules["_health_old"] = old
+    spec.loader.exec_module(old)
+    n_bases = max(1, math.ceil(args.false_alarms / (FA_NOISY + 1))) if args.false_alarms else 200
+    bases, _ = _cached_bases(false_alarm_grid(n_bases), args.cache)
+    total = same = 0
+    t_old = t_new = 0.0
+    diffs = []
+    for i, (c, p0) in enumerate(bases):
+        vs = _variants(p0, 3, i)
+        ids = [s.id for s in p0.signals]
+        for fi, f in enumerate(COMPARE_FAULTS):
+            snr = 8.0 + 12.0 * ((i + fi) % 5) / 4
+            p = apply_faults(vs[1 + fi % 3][1], [f.format(s=ids[(i + fi) % len(ids)])],
+                             seed=fi)
+            vs.append((snr, p))
+        for snr, p in vs:
+            t = time.perf_counter()
+            ho = old.assess(p)
+            t_old += time.perf_counter() - t
+            t = time.perf_counter()
+            hn = new.assess(p)
+            t_new += time.perf_counter() - t
+            total += 1
+            ok = _decisions(ho) == _decisions(hn) and set(ho.repaired) == set(hn.repaired) \
+                and all(np.array_equal(ho.repaired[k], hn.repaired[k]) for k in ho.repaired)
+            same += ok
+            if not ok and len(diffs) < 10:
+                diffs.append((c, snr, _decisions(ho), _decisions(hn)))
+    print(f"compare with {args.compare}: {same} of {total} passages identical (use, reasons, "
+          f"evidence, repaired samples); {len(bases)} scenarios x (noise-free + 3 noisy + "
+          f"{len(COMPARE_FAULTS)} faults); assess total {t_old:.1f} s old, {t_new:.1f} s new; "
+          f"{_load()}")
+    for d in diffs:
+        print("  differs:", d)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
@@ -45,7 +220,17 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--pipeline", type=int, default=0, metavar="N",
                     help="also run tda,fda,wim on N healthy noisy passages and count verdicts")
+    ap.add_argument("--false-alarms", type=int, default=0, metavar="N",
+                    help="false alarms on N healthy passages over the whole envelope")
+    ap.add_argument("--compare", metavar="OLD_HEALTH_PY",
+                    help="decisions of railrec.health against another implementation")
+    ap.add_argument("--cache", metavar="DIR",
+                    help="keep the simulated noise-free passages here (.npz)")
     args = ap.parse_args()
+    if args.compare:
+        return run_compare(args)
+    if args.false_alarms:
+        return run_false_alarms(args)
 
     from railrec.health import assess
     from railrec.simulate.faults import apply_faults

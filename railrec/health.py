@@ -323,7 +323,23 @@ def _noise_sigma(X: np.ndarray) -> np.ndarray:
     d = np.diff(X, axis=1)
     np.abs(d, out=d)
     k = d.shape[1] // 2                      # (the upper median: one partition, no mean)
-    return np.partition(d, k, axis=1)[:, k] / (0.6745 * math.sqrt(2.0))
+    d.partition(k, axis=1)                   # (in place: d is a fresh array)
+    return d[:, k] / (0.6745 * math.sqrt(2.0))
+
+
+def _edge_medians(X: np.ndarray, e: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.median`` of the first and of the last ``e`` samples of every row (the same values),
+    both from one partition."""
+    m = X.shape[0]
+    E = np.concatenate((X[:, :e], X[:, -e:]))
+    h = e // 2
+    if e % 2:
+        E.partition(h, axis=1)
+        med = E[:, h].copy()
+    else:
+        E.partition((h - 1, h), axis=1)
+        med = (E[:, h - 1] + E[:, h]) / 2.0
+    return med[:m], med[m:]
 
 
 def _smooth(X: np.ndarray, w: int, c: np.ndarray | None = None) -> np.ndarray:
@@ -459,8 +475,9 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
 
     changed = np.zeros(m, bool)
     # ---------------------------------------------------------------- gaps (non-finite)
-    finite = np.isfinite(X)
-    if not finite.all():
+    mx, mn = X.max(axis=1), X.min(axis=1)   # (NaN and inf show in the extremes)
+    if not (np.isfinite(mx).all() and np.isfinite(mn).all()):
+        finite = np.isfinite(X)
         writable()
         for r in np.flatnonzero(~finite.all(axis=1)):
             bad = ~finite[r]
@@ -473,12 +490,11 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                 H[r].add("gap", "repaired", gap_longest_s=longest / fs, gap_fraction=frac)
             X[r] = _interp_fill(X[r], bad)
             changed[r] = True
+        mx, mn = X.max(axis=1), X.min(axis=1)
     # ---------------------------------------------------------------- one-sensor statistics
     sigma = _noise_sigma(X)
     e = max(int(cfg.edge * n), 8)
-    b0 = np.median(X[:, :e], axis=1)
-    b1 = np.median(X[:, -e:], axis=1)
-    mx, mn = X.max(axis=1), X.min(axis=1)
+    b0, b1 = _edge_medians(X, e)
     rng = mx - mn
     alive = np.ones(m, bool)
     for r in range(m):
@@ -486,7 +502,8 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             H[r].add("dead", "excluded", range=0.0)
             alive[r] = False
     # ---------------------------------------------------------------- clipping
-    n_at = np.maximum((X == mx[:, None]).sum(axis=1), (X == mn[:, None]).sum(axis=1))
+    n_at = np.maximum(np.count_nonzero(X == mx[:, None], axis=1),
+                      np.count_nonzero(X == mn[:, None], axis=1))
     for r in np.flatnonzero(alive & (n_at >= cfg.clip_run)):
         for ext, sign in ((mx[r], 1.0), (mn[r], -1.0)):
             base = 0.5 * (b0[r] + b1[r])
@@ -517,14 +534,19 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         np.minimum(hi, b, out=hi)
         med = np.maximum(lo, hi, out=lo)                   # median of the three
         resid = c - med                                    # 0 where x is locally monotone
-        base = (0.5 * (b0 + b1))[:, None]
-        level = med - base
-        np.abs(level, out=level)
         ksig = cfg.spike_k * sigma[:, None]
-        t = level * cfg.spike_pair_shape
-        t += ksig
-        cand = np.abs(resid) > t
-        if cand.any():
+        ares = np.abs(resid)
+        # (the threshold below is at least ksig: without a residual above ksig nothing to do)
+        if cfg.spike_pair_shape < 0 or (ares > ksig).any():
+            base = (0.5 * (b0 + b1))[:, None]
+            level = med - base
+            np.abs(level, out=level)
+            t = level * cfg.spike_pair_shape
+            t += ksig
+            cand = ares > t
+        else:
+            cand = None
+        if cand is not None and cand.any():
             scale = np.sqrt(np.mean((X - base) ** 2, axis=1))
             scale = np.where(scale > 0, scale, 1.0)
             for r in np.flatnonzero(cand.any(axis=1) & alive):
@@ -615,8 +637,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             sigma = _noise_sigma(X)
             mx, mn = X.max(axis=1), X.min(axis=1)
             rng = mx - mn
-            b0 = np.median(X[:, :e], axis=1)
-            b1 = np.median(X[:, -e:], axis=1)
+            b0, b1 = _edge_medians(X, e)
     # ---------------------------------------------------------------- drift
     drift = (b1 - b0) / np.where(rng > 0, rng, 1.0)
     sig_d = 1.2533 * sigma * math.sqrt(2.0 / e) / np.where(rng > 0, rng, 1.0)
@@ -634,13 +655,13 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     w = max(int(round(cfg.smooth_s * fs)), 1)
     base = (0.5 * (b0 + b1))[:, None]
     if changed.any():
-        b0c = np.median(X[:, :e], axis=1)
-        b1c = np.median(X[:, -e:], axis=1)
+        b0c, b1c = _edge_medians(X, e)
         base = (0.5 * (b0c + b1c))[:, None]
     D = X - base
     csum = np.cumsum(D, axis=1)
     S = _smooth(D, w, csum)
-    act = np.sqrt(np.mean(S * S, axis=1))
+    ms = np.mean(S * S, axis=1)
+    act = np.sqrt(ms)
     # relative standard error of an rms estimate from the noise projected on the signal
     sig_act = sigma / np.maximum(act, 1e-300) / math.sqrt(n)
     if m > 1:
@@ -659,8 +680,18 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             if ratio < cfg.dead_ratio or noise_only:
                 H[r].add("dead", "excluded", activity_ratio=ratio)
                 alive[r] = False
+        memo: dict[int, tuple[float, float] | None] = {}   # (per set of alive sensors)
+        mates = [[j for j in range(m) if j != r and rails[j] != rails[r]
+                  and abs(pos[j] - pos[r]) < 1e-3] for r in range(m)]
+
         def gain_ratio(r: int) -> tuple[float, float] | None:
             """(rms ratio to the neighbours, its sigma), None without two neighbours."""
+            if r in memo:
+                return memo[r]
+            memo[r] = g = _gain_ratio(r)
+            return g
+
+        def _gain_ratio(r: int) -> tuple[float, float] | None:
             same = [j for j in range(m) if j != r and alive[j] and rails[j] == rails[r]]
             pool = same if len(same) >= 2 else [j for j in range(m) if j != r and alive[j]]
             if len(pool) < 2:
@@ -675,7 +706,8 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
 
         while True:  # the worst gain outlier first, then the others again without it
             worst_r, worst_x, worst_ev = None, 1.0, {}
-            for r in np.flatnonzero(alive):
+            memo.clear()
+            for r in np.flatnonzero(alive).tolist():
                 g = gain_ratio(r)
                 if g is None:
                     continue
@@ -684,8 +716,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                 # a gain error is one channel's: when the sensor at the same sleeper on the
                 # other rail is off too, and by as much, the train did it (a slower passage
                 # over that sleeper, an axle standing on it), not the amplifier
-                partner = [j for j in range(m) if j != r and alive[j] and rails[j] != rails[r]
-                           and abs(pos[j] - pos[r]) < 1e-3]
+                partner = [j for j in mates[r] if alive[j]]
                 gp = gain_ratio(partner[0]) if x > 1.0 and partner else None
                 if gp is not None and abs(gp[0] - 1.0) > max(cfg.gain_ratio, cfg.gain_k * gp[1]):
                     p = partner[0]  # both rails at this sleeper are off the others
@@ -720,8 +751,8 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         # (rms(s) / rms(s') in samples; a slow train's pulses are long)
         dS = np.diff(S, axis=1)
         ds2 = np.mean(dS * dS, axis=1) - 2.0 * (sigma / w) ** 2
-        tau = np.sqrt(np.mean(S * S, axis=1) / np.maximum(ds2, 1e-300))
-        w2 = int(min(max(w, 0.5 * float(np.median(tau[alive]))), max(n // 8, 1)))
+        tau = np.sqrt(ms / np.maximum(ds2, 1e-300))
+        w2 = int(min(max(w, 0.5 * statistics.median(tau[alive].tolist())), max(n // 8, 1)))
         S2 = _smooth(D, w2, csum) if w2 > w else S
     for i, j in pairs:
         a, b = S2[i], S2[j]
