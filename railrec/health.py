@@ -317,14 +317,19 @@ def _interp_fill(x: np.ndarray, bad: np.ndarray) -> np.ndarray:
     return y
 
 
-def _noise_sigma(X: np.ndarray) -> np.ndarray:
+def _noise_sigma(X: np.ndarray, repeats: bool = False):
     """Per-row white-noise sigma from the median absolute first difference (robust: the
-    signal's smooth parts hardly move the median)."""
+    signal's smooth parts hardly move the median). ``repeats``: also return per row whether
+    two neighbouring samples are equal (a zero difference)."""
     d = np.diff(X, axis=1)
     np.abs(d, out=d)
     k = d.shape[1] // 2                      # (the upper median: one partition, no mean)
     d.partition(k, axis=1)                   # (in place: d is a fresh array)
-    return d[:, k] / (0.6745 * math.sqrt(2.0))
+    sigma = d[:, k] / (0.6745 * math.sqrt(2.0))
+    if not repeats:
+        return sigma
+    # (after the partition every difference below the median is left of k)
+    return sigma, (d[:, :k + 1].min(axis=1) == 0) if k > 0 else (d.min(axis=1) == 0)
 
 
 def _edge_medians(X: np.ndarray, e: int) -> tuple[np.ndarray, np.ndarray]:
@@ -492,7 +497,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             changed[r] = True
         mx, mn = X.max(axis=1), X.min(axis=1)
     # ---------------------------------------------------------------- one-sensor statistics
-    sigma = _noise_sigma(X)
+    sigma, repeats = _noise_sigma(X, repeats=True)
     e = max(int(cfg.edge * n), 8)
     b0, b1 = _edge_medians(X, e)
     rng = mx - mn
@@ -502,9 +507,15 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             H[r].add("dead", "excluded", range=0.0)
             alive[r] = False
     # ---------------------------------------------------------------- clipping
-    n_at = np.maximum(np.count_nonzero(X == mx[:, None], axis=1),
-                      np.count_nonzero(X == mn[:, None], axis=1))
-    for r in np.flatnonzero(alive & (n_at >= cfg.clip_run)):
+    # (a plateau needs equal neighbouring samples: rows without any are not looked at)
+    look = alive & repeats if cfg.clip_run >= 2 else alive
+    rows = np.flatnonzero(look)
+    n_at = np.zeros(m, np.int64)
+    if len(rows):
+        Xr = X[rows]
+        n_at[rows] = np.maximum(np.count_nonzero(Xr == mx[rows, None], axis=1),
+                                np.count_nonzero(Xr == mn[rows, None], axis=1))
+    for r in np.flatnonzero(look & (n_at >= cfg.clip_run)):
         for ext, sign in ((mx[r], 1.0), (mn[r], -1.0)):
             base = 0.5 * (b0[r] + b1[r])
             if abs(ext - base) < 0.25 * rng[r]:
@@ -660,7 +671,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     D = X - base
     csum = np.cumsum(D, axis=1)
     S = _smooth(D, w, csum)
-    ms = np.mean(S * S, axis=1)
+    ms = np.einsum("ij,ij->i", S, S) / S.shape[1]
     act = np.sqrt(ms)
     # relative standard error of an rms estimate from the noise projected on the signal
     sig_act = sigma / np.maximum(act, 1e-300) / math.sqrt(n)
@@ -750,7 +761,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         # compare arrivals in the signal's own band: smooth over half its time scale
         # (rms(s) / rms(s') in samples; a slow train's pulses are long)
         dS = np.diff(S, axis=1)
-        ds2 = np.mean(dS * dS, axis=1) - 2.0 * (sigma / w) ** 2
+        ds2 = np.einsum("ij,ij->i", dS, dS) / dS.shape[1] - 2.0 * (sigma / w) ** 2
         tau = np.sqrt(ms / np.maximum(ds2, 1e-300))
         w2 = int(min(max(w, 0.5 * statistics.median(tau[alive].tolist())), max(n // 8, 1)))
         S2 = _smooth(D, w2, csum) if w2 > w else S
