@@ -74,7 +74,7 @@ def false_alarm_grid(n_bases: int, seed: int = 2026):
     return out
 
 
-def _cached_bases(cases, cache: str | None, seed0: int = 500):
+def _cached_bases(cases, cache: str | None, seed0: int = 500, prefix: str = "base"):
     """(case, noise-free passage) per case; simulated once, kept as .npz in ``cache``."""
     from railrec.errors import RailrecError
     from railrec.npzpassage import load_npz, save_npz
@@ -82,7 +82,7 @@ def _cached_bases(cases, cache: str | None, seed0: int = 500):
 
     out, failed = [], []
     for i, c in enumerate(cases):
-        path = os.path.join(cache, f"base{i:04d}.npz") if cache else None
+        path = os.path.join(cache, f"{prefix}{i:04d}.npz") if cache else None
         if path and os.path.exists(path):
             out.append((c, load_npz(path)))
             continue
@@ -175,10 +175,16 @@ def run_compare(args) -> None:
     from railrec import health as new
     from railrec.simulate.faults import apply_faults
 
-    spec = importlib.util.spec_from_file_location("_health_old", args.compare)
-    old = importlib.util.module_from_spec(spec)
-    sys.modules["_health_old"] = old
-    spec.loader.exec_module(old)
+    def load(path: str, name: str):
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+        return mod
+
+    old = load(args.compare, "_health_old")
+    if args.against:
+        new = load(args.against, "_health_new")
     n_bases = max(1, math.ceil(args.false_alarms / (FA_NOISY + 1))) if args.false_alarms else 200
     bases, _ = _cached_bases(false_alarm_grid(n_bases), args.cache)
     total = same = 0
@@ -205,12 +211,102 @@ def run_compare(args) -> None:
             same += ok
             if not ok and len(diffs) < 10:
                 diffs.append((c, snr, _decisions(ho), _decisions(hn)))
-    print(f"compare with {args.compare}: {same} of {total} passages identical (use, reasons, "
+    print(f"compare {args.against or 'railrec.health'} with {args.compare}: {same} of {total} passages identical (use, reasons, "
           f"evidence, repaired samples); {len(bases)} scenarios x (noise-free + 3 noisy + "
           f"{len(COMPARE_FAULTS)} faults); assess total {t_old:.1f} s old, {t_new:.1f} s new; "
           f"{_load()}")
     for d in diffs:
         print("  differs:", d)
+
+
+def run_breakdown(args) -> None:
+    """Issue #15 target 3: 2 ms skew and +-5 % gain on the layout's first sensor (as the
+    robustness campaign: Manchester wagon 30 t, L3/L7/L13), named per speed and SNR, with the
+    information limit of each cell from the healthy twins: the noise sigma of the statistic the
+    test uses (skew: the left/right lag's sigma; gain: the sd ratio's sigma) and the fault in
+    those sigmas. Named = the sensor excluded; flagged = given the reason but kept."""
+    from collections import defaultdict
+
+    from railrec import health
+    from railrec.simulate.faults import apply_faults
+    from railrec.simulate.scenario import add_noise
+
+    speeds = (5.0, 10.0, 20.0, 40.0, 60.0, 80.0)
+    snrs = (8.0, 12.0, 16.0, 20.0)
+    lays = ("L3", "L7", "L13")
+    cases = [dict(layout=lay, speed_mps=v, carbody_mass_t=30.0) for lay in lays for v in speeds]
+    bases, _ = _cached_bases(cases, args.cache, seed0=700, prefix="robust")
+    faults = ("skew:{s}:2", "gain:{s}:5", "gain:{s}:-5")
+    probe = health.HealthConfig(skew_s=0.0, skew_k=0.0)   # every pair's lag as evidence
+    cnt: dict = defaultdict(lambda: [0, 0, 0, 0])          # named, flagged, runs, other blamed
+    lim: dict = defaultdict(list)
+    for c, p0 in bases:
+        big = c["layout"] != "L3"
+        for snr in snrs:
+            for k in range(args.seeds):
+                p = add_noise(p0, snr, 3000 + k)
+                sid = p.signals[0].id
+                hp = health.assess(p, probe)
+                ev = hp.sensors[sid].evidence
+                if "skew_sigma_s" in ev:
+                    lim[("skew", big, c["speed_mps"], snr)].append(2e-3 / ev["skew_sigma_s"])
+                gs = _gain_sigma(p, 0)
+                if gs is not None:
+                    lim[("gain", big, c["speed_mps"], snr)].append(0.05 / gs)
+                for fi, f in enumerate(faults):
+                    h = health.assess(apply_faults(p, [f.format(s=sid)], seed=fi))
+                    x = cnt[(f.split(":")[0] + ":" + f.split(":")[2], big, c["speed_mps"], snr)]
+                    x[0] += h.sensors[sid].use == "excluded"
+                    x[1] += h.sensors[sid].use != "excluded" and bool(h.sensors[sid].reasons)
+                    x[2] += 1
+                    x[3] += any(y.reasons for i, y in h.sensors.items() if i != sid)
+    print(f"named (excluded) / flagged (reason, kept) of runs, first sensor, {args.seeds} noise "
+          f"seeds per cell; 'fault/sigma': the fault over the noise sigma of the test's "
+          f"statistic on the healthy twin (median); {_load()}")
+    for fault in ("skew:2", "gain:5", "gain:-5"):
+        kind = fault.split(":")[0]
+        for big in (False, True):
+            print(f"  {fault} on {'L7/L13 (3/5 sleepers)' if big else 'L3 (2 sleepers)'}:")
+            print("    speed  " + "".join(f"{s:>4.0f} dB: named flagged fault/sigma" for s in snrs))
+            for v in speeds:
+                row = f"    {v:>5.0f}  "
+                for snr in snrs:
+                    x = cnt[(fault, big, v, snr)]
+                    ls = lim.get((kind, big, v, snr))
+                    q = f"{statistics.median(ls):.1f}" if ls else "-"
+                    row += f"   {x[0]:>3}/{x[2]:<3} {x[1]:>3} {q:>10}  "
+                print(row)
+    tot = defaultdict(lambda: [0, 0, 0, 0])
+    for (f, big, v, snr), x in cnt.items():
+        for key in ((f, "all"), (f, snr)):
+            for i in range(4):
+                tot[key][i] += x[i]
+    for f in ("skew:2", "gain:5", "gain:-5"):
+        print(f"  {f}: named {tot[(f, 'all')][0]}/{tot[(f, 'all')][2]}, flagged (kept) "
+              f"{tot[(f, 'all')][1]}, other sensor blamed {tot[(f, 'all')][3]}; by SNR: "
+              + ", ".join(f"{s:.0f} dB {tot[(f, s)][0]}/{tot[(f, s)][2]}" for s in snrs))
+    print(f"  {_load()}")
+
+
+def _gain_sigma(p, r: int) -> float | None:
+    """Noise sigma of sensor ``r``'s sd ratio to its same-rail neighbours (as the gain test
+    computes it: both sigmas of the smoothed sd, sigma / (sd sqrt(n)))."""
+    from railrec.health import DEFAULT, _edge_medians, _noise_sigma, _smooth
+
+    X = np.stack([s.samples for s in p.signals])
+    m, n = X.shape
+    fs = p.signals[0].fs
+    e = max(int(DEFAULT.edge * n), 8)
+    b0, b1 = _edge_medians(X, e)
+    S = _smooth(X - (0.5 * (b0 + b1))[:, None], max(int(round(DEFAULT.smooth_s * fs)), 1))
+    sd = S.std(axis=1)
+    sal = _noise_sigma(X) / np.maximum(sd, 1e-300) / math.sqrt(n)
+    rail = p.signals[r].sensor.rail
+    same = [j for j in range(m) if j != r and p.signals[j].sensor.rail == rail]
+    pool = same if len(same) >= 2 else [j for j in range(m) if j != r]
+    if len(pool) < 2:
+        return None
+    return float(math.hypot(sal[r], statistics.median(sal[pool].tolist())))
 
 
 def main() -> None:
@@ -224,9 +320,15 @@ def main() -> None:
                     help="false alarms on N healthy passages over the whole envelope")
     ap.add_argument("--compare", metavar="OLD_HEALTH_PY",
                     help="decisions of railrec.health against another implementation")
+    ap.add_argument("--against", metavar="NEW_HEALTH_PY",
+                    help="with --compare: this implementation instead of railrec.health")
     ap.add_argument("--cache", metavar="DIR",
                     help="keep the simulated noise-free passages here (.npz)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="skew and gain named per speed and SNR, with the information limit")
     args = ap.parse_args()
+    if args.breakdown:
+        return run_breakdown(args)
     if args.compare:
         return run_compare(args)
     if args.false_alarms:
@@ -238,9 +340,8 @@ def main() -> None:
 
     print(f"start: {_load()}")
     t0 = time.perf_counter()
-    bases = []
-    for i, c in enumerate(healthy_grid(args.quick)):
-        bases.append((c, simulate(seed=100 + i, **c)))
+    bases, _ = _cached_bases(healthy_grid(args.quick), args.cache, seed0=100,
+                             prefix="quick" if args.quick else "grid")
     print(f"simulated {len(bases)} noise-free passages in {time.perf_counter() - t0:.0f} s")
 
     # ---------------------------------------------------------------- false alarms

@@ -507,6 +507,10 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             H[r].add("dead", "excluded", range=0.0)
             alive[r] = False
     # ---------------------------------------------------------------- clipping
+    rails = [s.sensor.rail for s in sigs]
+    pos = np.array([s.sensor.position_m for s in sigs])
+    partner = [next((j for j in range(m) if j != r and rails[j] != rails[r]
+                     and abs(pos[j] - pos[r]) < 1e-3), None) for r in range(m)]
     # (a plateau needs equal neighbouring samples: rows without any are not looked at)
     look = alive & repeats if cfg.clip_run >= 2 else alive
     rows = np.flatnonzero(look)
@@ -525,7 +529,14 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             if cnt < cfg.clip_run:
                 continue
             starts, lens = _runs(at)
-            if lens.max() < cfg.clip_run:
+            q = partner[r]
+            if q is not None and lens.max() >= cfg.clip_run:
+                # a flat stretch the partner (same sleeper, other rail) shares sample for
+                # sample is the train standing on the sleeper, not the amplifier's limit
+                keep = [k for k in range(len(starts)) if lens[k] < 2 or
+                        np.ptp(X[q, starts[k]:starts[k] + lens[k]]) != 0]
+                starts, lens = starts[keep], lens[keep]
+            if len(lens) == 0 or lens.max() < cfg.clip_run:
                 continue
             plateau = int(lens[lens >= 2].sum())
             level = (ext - base) / max(abs(mx[r] - base), abs(mn[r] - base))
@@ -535,10 +546,6 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                 H[r].add("clipped", "excluded", clip_samples=plateau, clip_level=level)
                 alive[r] = False
     # ---------------------------------------------------------------- spikes
-    rails = [s.sensor.rail for s in sigs]
-    pos = np.array([s.sensor.position_m for s in sigs])
-    partner = [next((j for j in range(m) if j != r and rails[j] != rails[r]
-                     and abs(pos[j] - pos[r]) < 1e-3), None) for r in range(m)]
     if n > 8:
         a, c, b = X[:, :-6], X[:, 3:-3], X[:, 6:]
         lo, hi = np.minimum(a, c), np.maximum(a, c)
@@ -691,6 +698,13 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             if ratio < cfg.dead_ratio or noise_only:
                 H[r].add("dead", "excluded", activity_ratio=ratio)
                 alive[r] = False
+        # the gain comparisons use the standard deviation of the smoothed signal (about its
+        # mean): the rms about the edge baseline also carries the baseline's own noise,
+        # shared by every sample, which doubled its spread on load cells (whose pulses have
+        # a large mean); the sd's relative error is sigma / (sd sqrt(n)) (docs/health.md)
+        sd = np.sqrt(np.maximum(ms - S.mean(axis=1) ** 2, 0.0))
+        al = sd.tolist()
+        sal = (sigma / np.maximum(sd, 1e-300) / math.sqrt(n)).tolist()
         memo: dict[int, tuple[float, float] | None] = {}   # (per set of alive sensors)
         mates = [[j for j in range(m) if j != r and rails[j] != rails[r]
                   and abs(pos[j] - pos[r]) < 1e-3] for r in range(m)]
@@ -724,30 +738,38 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                     continue
                 ratio, sig_r = g
                 x = abs(ratio - 1.0) / max(cfg.gain_ratio, cfg.gain_k * sig_r)
-                # a gain error is one channel's: when the sensor at the same sleeper on the
-                # other rail is off too, and by as much, the train did it (a slower passage
-                # over that sleeper, an axle standing on it), not the amplifier
+                # a gain error is one channel's: the rail-to-rail ratio at its sleeper must
+                # differ from the same ratio at the other sleepers too. What the train does
+                # to one sleeper (a slower passage over it, an axle standing on it, the
+                # track's response there) it does to both rails, and a lateral offset of the
+                # load is the same at every sleeper: both cancel in that comparison.
                 partner = [j for j in mates[r] if alive[j]]
-                gp = gain_ratio(partner[0]) if x > 1.0 and partner else None
-                if gp is not None and abs(gp[0] - 1.0) > max(cfg.gain_ratio, cfg.gain_k * gp[1]):
-                    p = partner[0]  # both rails at this sleeper are off the others
-                    # the rail-to-rail ratio at this sleeper against the same ratio at the
-                    # other sleepers (the train's motion and a lateral offset cancel in it)
-                    pairs_q = [al[a] / al[b] for a in range(m) for b in range(m)
-                               if a != r and alive[a] and alive[b] and rails[a] == rails[r]
-                               and rails[b] == rails[p] and abs(pos[a] - pos[b]) < 1e-3
-                               and al[b] > 0]
-                    if pairs_q and al[p] > 0:
+                ev = dict(gain_ratio=ratio, gain_sigma=sig_r)
+                if x > 1.0 and partner and al[partner[0]] > 0:
+                    p = partner[0]
+                    pq = [(a, b) for a in range(m) for b in range(m)
+                          if a != r and alive[a] and alive[b] and rails[a] == rails[r]
+                          and rails[b] == rails[p] and abs(pos[a] - pos[b]) < 1e-3
+                          and al[b] > 0]
+                    if pq:
+                        pairs_q = [al[a] / al[b] for a, b in pq]
                         ref_q = statistics.median(pairs_q)
-                        sig_q = math.hypot(sal[r], sal[p])
+                        # noise of this sleeper's ratio and of the reference (the median of
+                        # k ratios: variance ~ (pi/2) / k of one, 1 / k for k <= 2)
+                        v_ref = statistics.median([sal[a] ** 2 + sal[b] ** 2 for a, b in pq])
+                        v_ref *= (1.0 if len(pq) <= 2 else math.pi / 2) / len(pq)
+                        sig_q = math.sqrt(sal[r] ** 2 + sal[p] ** 2 + v_ref)
                         if len(pairs_q) >= 3:
                             sig_q = max(sig_q, 1.4826 * statistics.median(
                                 [abs(q / ref_q - 1.0) for q in pairs_q]))
-                        if abs(al[r] / al[p] / ref_q - 1.0) <= \
-                                max(cfg.gain_ratio, cfg.gain_k * sig_q):
+                        dq = al[r] / al[p] / ref_q - 1.0
+                        xq = abs(dq) / max(cfg.gain_ratio, cfg.gain_k * sig_q)
+                        if xq <= 1.0:
                             x = 0.0
+                        else:
+                            ev.update(pair_ratio=1.0 + dq, pair_sigma=sig_q)
                 if x > worst_x:
-                    worst_r, worst_x, worst_ev = r, x, dict(gain_ratio=ratio, gain_sigma=sig_r)
+                    worst_r, worst_x, worst_ev = r, x, ev
             if worst_r is None:
                 break
             H[worst_r].add("gain_mismatch", "excluded", **worst_ev)

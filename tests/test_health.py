@@ -58,6 +58,11 @@ FAULTS = [
 def test_fault_names_the_faulty_sensor(layout, speed, kind, fault, reason):
     p = add_noise(base(layout=layout, speed_mps=speed, kind=kind), 20.0, 5)
     sid = p.signals[len(p.signals) - 2].id
+    if fault.startswith("gain") and speed >= 80.0:
+        # 5 % in the 565 samples of an 80 m/s record is at the information limit of a test
+        # that keeps false alarms <= 0.1 % (4.3 sigma here; docs/health.md "skew and gain by
+        # speed and SNR"): 10 % is named
+        fault = fault.replace(":5", ":10").replace(":-5", ":-10")
     pf = apply_faults(p, [fault.format(s=sid)], seed=7)
     h = assess(pf)
     assert reason in h.sensors[sid].reasons, (fault, flagged(h), h.sensors[sid].evidence)
@@ -121,6 +126,54 @@ def test_healthy_passages_are_clean(kw):
         assert h.clean, (kw, flagged(h), {i: x.evidence for i, x in h.sensors.items()})
         assert h.apply(p) is p
 
+
+#: healthy passages of the false-alarm grid (bench_health.py --false-alarms) that the gain test
+#: excluded a sensor of, before the test compared standard deviations (the rms about the edge
+#: baseline carried the baseline's noise: twice the spread the test assumed) and checked the
+#: rail-to-rail ratio at the sleeper (scenario, simulation seed, SNR, noise seed)
+GAIN_ALARMS = [
+    (dict(layout="L7", kind="load_cell", speed_mps=13.930690415339681, vehicle="locomotive_bbb"),
+     602, 15.28, 30201),
+    (dict(layout="L5", kind="load_cell", speed_mps=14.470928095014283, vehicle="wagon_4axle"),
+     584, 13.363, 28411),
+]
+
+
+@pytest.mark.parametrize("kw,seed,snr,nseed", GAIN_ALARMS, ids=["loco-L7", "wagon4-L5"])
+def test_gain_test_holds_its_noise_model(kw, seed, snr, nseed):
+    p0 = simulate(seed=seed, **kw)
+    for s in (nseed, nseed + 1, nseed + 2):
+        h = assess(add_noise(p0, snr, s))
+        assert h.clean, (s, flagged(h), {i: x.evidence for i, x in h.sensors.items()})
+    # ... and the same passage with a 5 % gain error on one load cell at 20 dB is still named
+    pf = apply_faults(add_noise(p0, 20.0, nseed), [f"gain:{p0.signals[2].id}:5"])
+    h = assess(pf)
+    assert h.sensors[p0.signals[2].id].reasons == ["gain_mismatch"], flagged(h)
+    assert h.sensors[p0.signals[2].id].use == "excluded"
+
+
+def test_a_train_standing_on_a_sleeper_is_not_clipping():
+    # noise-free stop-and-go: an axle stands on sleeper 66 for 5 s and both rails there are
+    # flat at their extreme, sample for sample (the amplifier of one channel would not be)
+    p = simulate(seed=633, layout="L6", kind="strain_gauge", speed_mps=15.439146577146111,
+                 vehicle="locomotive_bbb", profile="stop-and-go:dwell=5")
+    h = assess(p)
+    assert h.clean, flagged(h)
+    # one channel saturating while its partner does not is still clipping
+    sid = p.signals[0].id
+    h = assess(apply_faults(add_noise(p, 20.0, 3), [f"clip:{sid}:0.6"]))
+    assert h.sensors[sid].reasons == ["clipped"], flagged(h)
+
+
+def test_edge_medians_equal_numpy_median():
+    from railrec.health import _edge_medians
+
+    rng = np.random.default_rng(4)
+    for e in (8, 9, 112, 301):
+        X = rng.normal(size=(5, 4 * e)) * 10.0 ** rng.uniform(-9, 9, (5, 1))
+        b0, b1 = _edge_medians(X, e)
+        assert np.array_equal(b0, np.median(X[:, :e], axis=1))
+        assert np.array_equal(b1, np.median(X[:, -e:], axis=1))
 
 def test_apply_is_shallow():
     p = add_noise(base(layout="L7", speed_mps=20.0), 20.0, 1)
