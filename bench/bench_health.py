@@ -130,7 +130,7 @@ def run_false_alarms(args) -> None:
 
     n_bases = max(1, math.ceil(args.false_alarms / (FA_NOISY + 1)))
     t0, c0 = time.perf_counter(), time.process_time()
-    bases, failed = _cached_bases(false_alarm_grid(n_bases), args.cache)
+    bases, failed = _cached_bases(false_alarm_grid(n_bases, args.grid_seed), args.cache)
     print(f"{len(bases)} noise-free scenarios ({len(failed)} not simulable: {failed[:3]}) "
           f"in {time.perf_counter() - t0:.0f} s; {_load()}")
     total = alarms = 0
@@ -322,6 +322,8 @@ def main() -> None:
                     help="decisions of railrec.health against another implementation")
     ap.add_argument("--against", metavar="NEW_HEALTH_PY",
                     help="with --compare: this implementation instead of railrec.health")
+    ap.add_argument("--grid-seed", type=int, default=2026,
+                    help="seed of the false-alarm grid's scenarios (another seed: a fresh set)")
     ap.add_argument("--cache", metavar="DIR",
                     help="keep the simulated noise-free passages here (.npz)")
     ap.add_argument("--breakdown", action="store_true",

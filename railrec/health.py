@@ -86,6 +86,9 @@ class HealthConfig:
     gain_ratio: float = 0.025
     #: sigma multiple of the gain test (the rms ratio's noise: sigma / (rms sqrt(n)))
     gain_k: float = 4.5
+    #: sigma multiple of the rail-to-rail confirmation at the sensor's sleeper (it only has to
+    #: rule out what the train does to both rails there; the gain test proper asks gain_k)
+    gain_pair_k: float = 3.0
     #: timing: lag to the sensor on the other rail at the same sleeper above this (s, and 5 sigma)
     skew_s: float = 0.0005
     skew_search_s: float = 0.008
@@ -763,7 +766,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                             sig_q = max(sig_q, 1.4826 * statistics.median(
                                 [abs(q / ref_q - 1.0) for q in pairs_q]))
                         dq = al[r] / al[p] / ref_q - 1.0
-                        xq = abs(dq) / max(cfg.gain_ratio, cfg.gain_k * sig_q)
+                        xq = abs(dq) / max(cfg.gain_ratio, cfg.gain_pair_k * sig_q)
                         if xq <= 1.0:
                             x = 0.0
                         else:

@@ -58,11 +58,6 @@ FAULTS = [
 def test_fault_names_the_faulty_sensor(layout, speed, kind, fault, reason):
     p = add_noise(base(layout=layout, speed_mps=speed, kind=kind), 20.0, 5)
     sid = p.signals[len(p.signals) - 2].id
-    if fault.startswith("gain") and speed >= 80.0:
-        # 5 % in the 565 samples of an 80 m/s record is at the information limit of a test
-        # that keeps false alarms <= 0.1 % (4.3 sigma here; docs/health.md "skew and gain by
-        # speed and SNR"): 10 % is named
-        fault = fault.replace(":5", ":10").replace(":-5", ":-10")
     pf = apply_faults(p, [fault.format(s=sid)], seed=7)
     h = assess(pf)
     assert reason in h.sensors[sid].reasons, (fault, flagged(h), h.sensors[sid].evidence)
