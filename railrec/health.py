@@ -82,9 +82,10 @@ class HealthConfig:
     #: gap: non-finite runs up to this long (s) are interpolated, longer ones exclude
     gap_repair_s: float = 0.05
     gap_max_fraction: float = 0.02
-    #: gain: rms ratio to the neighbours off by more than this (and 5 sigma)
+    #: gain: ratio of the smoothed signal's standard deviation to the neighbours' off by more
+    #: than this (and gain_k sigma)
     gain_ratio: float = 0.025
-    #: sigma multiple of the gain test (the rms ratio's noise: sigma / (rms sqrt(n)))
+    #: sigma multiple of the gain test (the sd ratio's noise: sigma / (sd sqrt(n)) of both)
     gain_k: float = 4.5
     #: sigma multiple of the rail-to-rail confirmation at the sensor's sleeper (it only has to
     #: rule out what the train does to both rails there; the gain test proper asks gain_k)
@@ -713,7 +714,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                   and abs(pos[j] - pos[r]) < 1e-3] for r in range(m)]
 
         def gain_ratio(r: int) -> tuple[float, float] | None:
-            """(rms ratio to the neighbours, its sigma), None without two neighbours."""
+            """(sd ratio to the neighbours, its sigma), None without two neighbours."""
             if r in memo:
                 return memo[r]
             memo[r] = g = _gain_ratio(r)
