@@ -358,8 +358,9 @@ def _smooth(X: np.ndarray, w: int, c: np.ndarray | None = None) -> np.ndarray:
         return X
     if c is None:
         c = np.cumsum(X, axis=1)
-    out = c[:, w - 1:].copy()
-    out[:, 1:] -= c[:, :-w]
+    out = np.empty((c.shape[0], c.shape[1] - w + 1))
+    out[:, 0] = c[:, w - 1]
+    np.subtract(c[:, w:], c[:, :-w], out=out[:, 1:])
     out *= 1.0 / w
     return out
 
