@@ -4,6 +4,9 @@ each simulated fault names the faulty sensor (docs/health.md quotes the output).
     python bench/bench_health.py                 # false alarms (>= 500 passages) + cost
     python bench/bench_health.py --faults        # + named-sensor rate per fault kind and SNR
     python bench/bench_health.py --quick         # a small grid (smoke run)
+    python bench/bench_health.py --false-alarms 3200 --cache /tmp/fa   # issue #15 target 2
+    python bench/bench_health.py --compare OLD.py --cache /tmp/fa      # decisions identical?
+    python bench/bench_health.py --breakdown     # skew/gain named per speed and SNR
 
 Healthy grid: layouts L1 L3 L7 L13 x speeds 5 10 20 40 80 m/s x load cell / strain gauge /
 FBG (+ the chapter-4 train on L7 at 2500 Hz), each noise-free and with white noise at 20 and
@@ -38,6 +41,274 @@ def healthy_grid(quick: bool):
     return cases
 
 
+VEHICLES = ("manchester", "locomotive_bbb", "wagon_2axle", "wagon_4axle")
+KINDS = ("load_cell", "strain_gauge", "fbg")
+
+
+def false_alarm_grid(n_bases: int, seed: int = 2026):
+    """``n_bases`` healthy noise-free scenarios drawn over the whole envelope: layouts L1-L16,
+    speeds 5-80 m/s (log-uniform), the three sensor kinds, the four catalogue vehicles and the
+    chapter-4 train, constant speed, braking/accelerating and stop-and-go profiles, 1 kHz and
+    2.5 kHz (deterministic: the same list for the same arguments)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n_bases):
+        c: dict = dict(layout=f"L{1 + i % 16}", kind=KINDS[i % 3],
+                       speed_mps=float(np.exp(rng.uniform(np.log(5.0), np.log(80.0)))))
+        if i % 7 == 3:
+            c["train"] = "chapter4"
+        else:
+            c["vehicle"] = VEHICLES[int(rng.integers(len(VEHICLES)))]
+        if rng.random() < 0.2:
+            c["fs"] = 2500.0
+        u = rng.random()
+        if u < 0.12:   # braking (must leave the record: v >= 15 m/s)
+            c["speed_mps"] = float(rng.uniform(15.0, 40.0))
+            c["acceleration_mps2"] = -float(rng.uniform(0.3, 1.0))
+        elif u < 0.2:  # accelerating
+            c["acceleration_mps2"] = float(rng.uniform(0.3, 1.0))
+        elif u < 0.28:  # stop-and-go (a 5 s stop over the site)
+            c["speed_mps"] = float(rng.uniform(10.0, 20.0))
+            c["profile"] = "stop-and-go:dwell=5"
+        out.append(c)
+    return out
+
+
+def _cached_bases(cases, cache: str | None, seed0: int = 500, prefix: str = "base"):
+    """(case, noise-free passage) per case; simulated once, kept as .npz in ``cache``."""
+    from railrec.errors import RailrecError
+    from railrec.npzpassage import load_npz, save_npz
+    from railrec.simulate.scenario import simulate
+
+    out, failed = [], []
+    for i, c in enumerate(cases):
+        path = os.path.join(cache, f"{prefix}{i:04d}.npz") if cache else None
+        if path and os.path.exists(path):
+            out.append((c, load_npz(path)))
+            continue
+        try:
+            p = simulate(seed=seed0 + i, **c)
+        except RailrecError as err:
+            failed.append((c, str(err)[:80]))
+            continue
+        if path:
+            os.makedirs(cache, exist_ok=True)
+            save_npz(p, path)
+        out.append((c, p))
+    return out, failed
+
+
+def _variants(p0, k: int, i: int):
+    """The noise-free passage and ``k`` noisy copies at SNR 8-20 dB (uniform, seeded)."""
+    from railrec.simulate.scenario import add_noise
+
+    rng = np.random.default_rng(10_000 + i)
+    snrs = rng.uniform(8.0, 20.0, k)
+    return [(None, p0)] + [(float(s), add_noise(p0, float(s), 20_000 + 100 * i + j))
+                           for j, s in enumerate(snrs)]
+
+
+#: per passage of the false-alarm grid: the noise-free record and this many noisy copies
+FA_NOISY = 15
+
+#: the faults of railrec.simulate.faults used to compare two implementations (every kind,
+#: defaults and the variants the tests use)
+COMPARE_FAULTS = ("dead:{s}", "dead:{s}:mode=noise", "clip:{s}:0.6", "clip:{s}:0.3",
+                  "spikes:{s}", "spikes:{s}:rate=40", "hum:{s}", "hum:{s}:snr=0,freq=60",
+                  "hum:{s}:snr=10", "drift:{s}", "drift:{s}:0.05", "gain:{s}:5", "gain:{s}:-5",
+                  "gain:{s}:2", "gap:{s}", "gap:{s}:ms=80", "skew:{s}:2", "skew:{s}:0.5")
+
+
+def _decisions(h) -> dict:
+    return {i: (x.use, tuple(x.reasons), tuple(sorted(x.evidence.items())))
+            for i, x in h.sensors.items()}
+
+
+def run_false_alarms(args) -> None:
+    """Issue #15 target 2: no healthy passage marked worse than ``ok`` (<= 0.1 %)."""
+    from railrec.health import assess
+
+    n_bases = max(1, math.ceil(args.false_alarms / (FA_NOISY + 1)))
+    t0, c0 = time.perf_counter(), time.process_time()
+    bases, failed = _cached_bases(false_alarm_grid(n_bases, args.grid_seed), args.cache)
+    print(f"{len(bases)} noise-free scenarios ({len(failed)} not simulable: {failed[:3]}) "
+          f"in {time.perf_counter() - t0:.0f} s; {_load()}")
+    total = alarms = 0
+    by: dict = {}
+    examples = []
+    for i, (c, p0) in enumerate(bases):
+        for snr, p in _variants(p0, FA_NOISY, i):
+            h = assess(p)
+            total += 1
+            bad = not h.clean
+            alarms += bad
+            key = ("chapter4" if c.get("train") else c["vehicle"],
+                   "stop-and-go" if c.get("profile") else
+                   "braking" if c.get("acceleration_mps2", 0) < 0 else
+                   "accelerating" if c.get("acceleration_mps2", 0) > 0 else "constant")
+            a, t = by.get(key, (0, 0))
+            by[key] = (a + bad, t + 1)
+            if bad and len(examples) < 20:
+                examples.append((c, snr, {i: (x.use, x.reasons, x.evidence)
+                                          for i, x in h.sensors.items() if x.reasons}))
+    upper = 1 - 0.05 ** (1 / total)
+    print(f"false alarms: {alarms} of {total} healthy passages "
+          f"({100 * alarms / total:.3f} %; target <= 0.1 %); one-sided 95 % upper bound "
+          f"with 0 alarms in {total}: {100 * upper:.3f} %")
+    for k in sorted(by):
+        print(f"  {k[0]:<15} {k[1]:<13} {by[k][0]:>3} of {by[k][1]}")
+    print(f"  layouts L1-L16, speeds {min(c['speed_mps'] for c, _ in bases):.1f}-"
+          f"{max(c['speed_mps'] for c, _ in bases):.1f} m/s, SNR 8-20 dB + noise-free; "
+          f"{time.process_time() - c0:.0f} s CPU, {time.perf_counter() - t0:.0f} s wall; "
+          f"{_load()}")
+    for e in examples:
+        print("  alarm:", e)
+
+
+def run_compare(args) -> None:
+    """Decisions (use, reasons, evidence) and repaired samples of ``railrec.health`` against
+    another implementation (a copy of an older health.py) on the false-alarm grid and on every
+    fault of COMPARE_FAULTS: the speed-ups must not change a decision."""
+    import importlib.util
+    import sys
+
+    from railrec import health as new
+    from railrec.simulate.faults import apply_faults
+
+    def load(path: str, name: str):
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+        return mod
+
+    old = load(args.compare, "_health_old")
+    if args.against:
+        new = load(args.against, "_health_new")
+    n_bases = max(1, math.ceil(args.false_alarms / (FA_NOISY + 1))) if args.false_alarms else 200
+    bases, _ = _cached_bases(false_alarm_grid(n_bases), args.cache)
+    total = same = 0
+    t_old = t_new = 0.0
+    diffs = []
+    for i, (c, p0) in enumerate(bases):
+        vs = _variants(p0, 3, i)
+        ids = [s.id for s in p0.signals]
+        for fi, f in enumerate(COMPARE_FAULTS):
+            snr = 8.0 + 12.0 * ((i + fi) % 5) / 4
+            p = apply_faults(vs[1 + fi % 3][1], [f.format(s=ids[(i + fi) % len(ids)])],
+                             seed=fi)
+            vs.append((snr, p))
+        for snr, p in vs:
+            t = time.perf_counter()
+            ho = old.assess(p)
+            t_old += time.perf_counter() - t
+            t = time.perf_counter()
+            hn = new.assess(p)
+            t_new += time.perf_counter() - t
+            total += 1
+            ok = _decisions(ho) == _decisions(hn) and set(ho.repaired) == set(hn.repaired) \
+                and all(np.array_equal(ho.repaired[k], hn.repaired[k]) for k in ho.repaired)
+            same += ok
+            if not ok and len(diffs) < 10:
+                diffs.append((c, snr, _decisions(ho), _decisions(hn)))
+    print(f"compare {args.against or 'railrec.health'} with {args.compare}: {same} of {total} passages identical (use, reasons, "
+          f"evidence, repaired samples); {len(bases)} scenarios x (noise-free + 3 noisy + "
+          f"{len(COMPARE_FAULTS)} faults); assess total {t_old:.1f} s old, {t_new:.1f} s new; "
+          f"{_load()}")
+    for d in diffs:
+        print("  differs:", d)
+
+
+def run_breakdown(args) -> None:
+    """Issue #15 target 3: 2 ms skew and +-5 % gain on the layout's first sensor (as the
+    robustness campaign: Manchester wagon 30 t, L3/L7/L13), named per speed and SNR, with the
+    information limit of each cell from the healthy twins: the noise sigma of the statistic the
+    test uses (skew: the left/right lag's sigma; gain: the sd ratio's sigma) and the fault in
+    those sigmas. Named = the sensor excluded; flagged = given the reason but kept."""
+    from collections import defaultdict
+
+    from railrec import health
+    from railrec.simulate.faults import apply_faults
+    from railrec.simulate.scenario import add_noise
+
+    speeds = (5.0, 10.0, 20.0, 40.0, 60.0, 80.0)
+    snrs = (8.0, 12.0, 16.0, 20.0)
+    lays = ("L3", "L7", "L13")
+    cases = [dict(layout=lay, speed_mps=v, carbody_mass_t=30.0) for lay in lays for v in speeds]
+    bases, _ = _cached_bases(cases, args.cache, seed0=700, prefix="robust")
+    faults = ("skew:{s}:2", "gain:{s}:5", "gain:{s}:-5")
+    probe = health.HealthConfig(skew_s=0.0, skew_k=0.0)   # every pair's lag as evidence
+    cnt: dict = defaultdict(lambda: [0, 0, 0, 0])          # named, flagged, runs, other blamed
+    lim: dict = defaultdict(list)
+    for c, p0 in bases:
+        big = c["layout"] != "L3"
+        for snr in snrs:
+            for k in range(args.seeds):
+                p = add_noise(p0, snr, 3000 + k)
+                sid = p.signals[0].id
+                hp = health.assess(p, probe)
+                ev = hp.sensors[sid].evidence
+                if "skew_sigma_s" in ev:
+                    lim[("skew", big, c["speed_mps"], snr)].append(2e-3 / ev["skew_sigma_s"])
+                gs = _gain_sigma(p, 0)
+                if gs is not None:
+                    lim[("gain", big, c["speed_mps"], snr)].append(0.05 / gs)
+                for fi, f in enumerate(faults):
+                    h = health.assess(apply_faults(p, [f.format(s=sid)], seed=fi))
+                    x = cnt[(f.split(":")[0] + ":" + f.split(":")[2], big, c["speed_mps"], snr)]
+                    x[0] += h.sensors[sid].use == "excluded"
+                    x[1] += h.sensors[sid].use != "excluded" and bool(h.sensors[sid].reasons)
+                    x[2] += 1
+                    x[3] += any(y.reasons for i, y in h.sensors.items() if i != sid)
+    print(f"named (excluded) / flagged (reason, kept) of runs, first sensor, {args.seeds} noise "
+          f"seeds per cell; 'fault/sigma': the fault over the noise sigma of the test's "
+          f"statistic on the healthy twin (median); {_load()}")
+    for fault in ("skew:2", "gain:5", "gain:-5"):
+        kind = fault.split(":")[0]
+        for big in (False, True):
+            print(f"  {fault} on {'L7/L13 (3/5 sleepers)' if big else 'L3 (2 sleepers)'}:")
+            print("    speed  " + "".join(f"{s:>4.0f} dB: named flagged fault/sigma" for s in snrs))
+            for v in speeds:
+                row = f"    {v:>5.0f}  "
+                for snr in snrs:
+                    x = cnt[(fault, big, v, snr)]
+                    ls = lim.get((kind, big, v, snr))
+                    q = f"{statistics.median(ls):.1f}" if ls else "-"
+                    row += f"   {x[0]:>3}/{x[2]:<3} {x[1]:>3} {q:>10}  "
+                print(row)
+    tot = defaultdict(lambda: [0, 0, 0, 0])
+    for (f, big, v, snr), x in cnt.items():
+        for key in ((f, "all"), (f, snr)):
+            for i in range(4):
+                tot[key][i] += x[i]
+    for f in ("skew:2", "gain:5", "gain:-5"):
+        print(f"  {f}: named {tot[(f, 'all')][0]}/{tot[(f, 'all')][2]}, flagged (kept) "
+              f"{tot[(f, 'all')][1]}, other sensor blamed {tot[(f, 'all')][3]}; by SNR: "
+              + ", ".join(f"{s:.0f} dB {tot[(f, s)][0]}/{tot[(f, s)][2]}" for s in snrs))
+    print(f"  {_load()}")
+
+
+def _gain_sigma(p, r: int) -> float | None:
+    """Noise sigma of sensor ``r``'s sd ratio to its same-rail neighbours (as the gain test
+    computes it: both sigmas of the smoothed sd, sigma / (sd sqrt(n)))."""
+    from railrec.health import DEFAULT, _edge_medians, _noise_sigma, _smooth
+
+    X = np.stack([s.samples for s in p.signals])
+    m, n = X.shape
+    fs = p.signals[0].fs
+    e = max(int(DEFAULT.edge * n), 8)
+    b0, b1 = _edge_medians(X, e)
+    S = _smooth(X - (0.5 * (b0 + b1))[:, None], max(int(round(DEFAULT.smooth_s * fs)), 1))
+    sd = S.std(axis=1)
+    sal = _noise_sigma(X) / np.maximum(sd, 1e-300) / math.sqrt(n)
+    rail = p.signals[r].sensor.rail
+    same = [j for j in range(m) if j != r and p.signals[j].sensor.rail == rail]
+    pool = same if len(same) >= 2 else [j for j in range(m) if j != r]
+    if len(pool) < 2:
+        return None
+    return float(math.hypot(sal[r], statistics.median(sal[pool].tolist())))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
@@ -45,7 +316,25 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--pipeline", type=int, default=0, metavar="N",
                     help="also run tda,fda,wim on N healthy noisy passages and count verdicts")
+    ap.add_argument("--false-alarms", type=int, default=0, metavar="N",
+                    help="false alarms on N healthy passages over the whole envelope")
+    ap.add_argument("--compare", metavar="OLD_HEALTH_PY",
+                    help="decisions of railrec.health against another implementation")
+    ap.add_argument("--against", metavar="NEW_HEALTH_PY",
+                    help="with --compare: this implementation instead of railrec.health")
+    ap.add_argument("--grid-seed", type=int, default=2026,
+                    help="seed of the false-alarm grid's scenarios (another seed: a fresh set)")
+    ap.add_argument("--cache", metavar="DIR",
+                    help="keep the simulated noise-free passages here (.npz)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="skew and gain named per speed and SNR, with the information limit")
     args = ap.parse_args()
+    if args.breakdown:
+        return run_breakdown(args)
+    if args.compare:
+        return run_compare(args)
+    if args.false_alarms:
+        return run_false_alarms(args)
 
     from railrec.health import assess
     from railrec.simulate.faults import apply_faults
@@ -53,9 +342,8 @@ def main() -> None:
 
     print(f"start: {_load()}")
     t0 = time.perf_counter()
-    bases = []
-    for i, c in enumerate(healthy_grid(args.quick)):
-        bases.append((c, simulate(seed=100 + i, **c)))
+    bases, _ = _cached_bases(healthy_grid(args.quick), args.cache, seed0=100,
+                             prefix="quick" if args.quick else "grid")
     print(f"simulated {len(bases)} noise-free passages in {time.perf_counter() - t0:.0f} s")
 
     # ---------------------------------------------------------------- false alarms

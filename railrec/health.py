@@ -82,10 +82,14 @@ class HealthConfig:
     #: gap: non-finite runs up to this long (s) are interpolated, longer ones exclude
     gap_repair_s: float = 0.05
     gap_max_fraction: float = 0.02
-    #: gain: rms ratio to the neighbours off by more than this (and 5 sigma)
+    #: gain: ratio of the smoothed signal's standard deviation to the neighbours' off by more
+    #: than this (and gain_k sigma)
     gain_ratio: float = 0.025
-    #: sigma multiple of the gain test (the rms ratio's noise: sigma / (rms sqrt(n)))
+    #: sigma multiple of the gain test (the sd ratio's noise: sigma / (sd sqrt(n)) of both)
     gain_k: float = 4.5
+    #: sigma multiple of the rail-to-rail confirmation at the sensor's sleeper (it only has to
+    #: rule out what the train does to both rails there; the gain test proper asks gain_k)
+    gain_pair_k: float = 3.0
     #: timing: lag to the sensor on the other rail at the same sleeper above this (s, and 5 sigma)
     skew_s: float = 0.0005
     skew_search_s: float = 0.008
@@ -317,13 +321,34 @@ def _interp_fill(x: np.ndarray, bad: np.ndarray) -> np.ndarray:
     return y
 
 
-def _noise_sigma(X: np.ndarray) -> np.ndarray:
+def _noise_sigma(X: np.ndarray, repeats: bool = False):
     """Per-row white-noise sigma from the median absolute first difference (robust: the
-    signal's smooth parts hardly move the median)."""
+    signal's smooth parts hardly move the median). ``repeats``: also return per row whether
+    two neighbouring samples are equal (a zero difference)."""
     d = np.diff(X, axis=1)
     np.abs(d, out=d)
     k = d.shape[1] // 2                      # (the upper median: one partition, no mean)
-    return np.partition(d, k, axis=1)[:, k] / (0.6745 * math.sqrt(2.0))
+    d.partition(k, axis=1)                   # (in place: d is a fresh array)
+    sigma = d[:, k] / (0.6745 * math.sqrt(2.0))
+    if not repeats:
+        return sigma
+    # (after the partition every difference below the median is left of k)
+    return sigma, (d[:, :k + 1].min(axis=1) == 0) if k > 0 else (d.min(axis=1) == 0)
+
+
+def _edge_medians(X: np.ndarray, e: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.median`` of the first and of the last ``e`` samples of every row (the same values),
+    both from one partition."""
+    m = X.shape[0]
+    E = np.concatenate((X[:, :e], X[:, -e:]))
+    h = e // 2
+    if e % 2:
+        E.partition(h, axis=1)
+        med = E[:, h].copy()
+    else:
+        E.partition((h - 1, h), axis=1)
+        med = (E[:, h - 1] + E[:, h]) / 2.0
+    return med[:m], med[m:]
 
 
 def _smooth(X: np.ndarray, w: int, c: np.ndarray | None = None) -> np.ndarray:
@@ -333,8 +358,9 @@ def _smooth(X: np.ndarray, w: int, c: np.ndarray | None = None) -> np.ndarray:
         return X
     if c is None:
         c = np.cumsum(X, axis=1)
-    out = c[:, w - 1:].copy()
-    out[:, 1:] -= c[:, :-w]
+    out = np.empty((c.shape[0], c.shape[1] - w + 1))
+    out[:, 0] = c[:, w - 1]
+    np.subtract(c[:, w:], c[:, :-w], out=out[:, 1:])
     out *= 1.0 / w
     return out
 
@@ -459,8 +485,9 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
 
     changed = np.zeros(m, bool)
     # ---------------------------------------------------------------- gaps (non-finite)
-    finite = np.isfinite(X)
-    if not finite.all():
+    mx, mn = X.max(axis=1), X.min(axis=1)   # (NaN and inf show in the extremes)
+    if not (np.isfinite(mx).all() and np.isfinite(mn).all()):
+        finite = np.isfinite(X)
         writable()
         for r in np.flatnonzero(~finite.all(axis=1)):
             bad = ~finite[r]
@@ -473,12 +500,11 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                 H[r].add("gap", "repaired", gap_longest_s=longest / fs, gap_fraction=frac)
             X[r] = _interp_fill(X[r], bad)
             changed[r] = True
+        mx, mn = X.max(axis=1), X.min(axis=1)
     # ---------------------------------------------------------------- one-sensor statistics
-    sigma = _noise_sigma(X)
+    sigma, repeats = _noise_sigma(X, repeats=True)
     e = max(int(cfg.edge * n), 8)
-    b0 = np.median(X[:, :e], axis=1)
-    b1 = np.median(X[:, -e:], axis=1)
-    mx, mn = X.max(axis=1), X.min(axis=1)
+    b0, b1 = _edge_medians(X, e)
     rng = mx - mn
     alive = np.ones(m, bool)
     for r in range(m):
@@ -486,8 +512,19 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             H[r].add("dead", "excluded", range=0.0)
             alive[r] = False
     # ---------------------------------------------------------------- clipping
-    n_at = np.maximum((X == mx[:, None]).sum(axis=1), (X == mn[:, None]).sum(axis=1))
-    for r in np.flatnonzero(alive & (n_at >= cfg.clip_run)):
+    rails = [s.sensor.rail for s in sigs]
+    pos = np.array([s.sensor.position_m for s in sigs])
+    partner = [next((j for j in range(m) if j != r and rails[j] != rails[r]
+                     and abs(pos[j] - pos[r]) < 1e-3), None) for r in range(m)]
+    # (a plateau needs equal neighbouring samples: rows without any are not looked at)
+    look = alive & repeats if cfg.clip_run >= 2 else alive
+    rows = np.flatnonzero(look)
+    n_at = np.zeros(m, np.int64)
+    if len(rows):
+        Xr = X[rows]
+        n_at[rows] = np.maximum(np.count_nonzero(Xr == mx[rows, None], axis=1),
+                                np.count_nonzero(Xr == mn[rows, None], axis=1))
+    for r in np.flatnonzero(look & (n_at >= cfg.clip_run)):
         for ext, sign in ((mx[r], 1.0), (mn[r], -1.0)):
             base = 0.5 * (b0[r] + b1[r])
             if abs(ext - base) < 0.25 * rng[r]:
@@ -497,7 +534,14 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             if cnt < cfg.clip_run:
                 continue
             starts, lens = _runs(at)
-            if lens.max() < cfg.clip_run:
+            q = partner[r]
+            if q is not None and lens.max() >= cfg.clip_run:
+                # a flat stretch the partner (same sleeper, other rail) shares sample for
+                # sample is the train standing on the sleeper, not the amplifier's limit
+                keep = [k for k in range(len(starts)) if lens[k] < 2 or
+                        np.ptp(X[q, starts[k]:starts[k] + lens[k]]) != 0]
+                starts, lens = starts[keep], lens[keep]
+            if len(lens) == 0 or lens.max() < cfg.clip_run:
                 continue
             plateau = int(lens[lens >= 2].sum())
             level = (ext - base) / max(abs(mx[r] - base), abs(mn[r] - base))
@@ -507,24 +551,25 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                 H[r].add("clipped", "excluded", clip_samples=plateau, clip_level=level)
                 alive[r] = False
     # ---------------------------------------------------------------- spikes
-    rails = [s.sensor.rail for s in sigs]
-    pos = np.array([s.sensor.position_m for s in sigs])
-    partner = [next((j for j in range(m) if j != r and rails[j] != rails[r]
-                     and abs(pos[j] - pos[r]) < 1e-3), None) for r in range(m)]
     if n > 8:
         a, c, b = X[:, :-6], X[:, 3:-3], X[:, 6:]
         lo, hi = np.minimum(a, c), np.maximum(a, c)
         np.minimum(hi, b, out=hi)
         med = np.maximum(lo, hi, out=lo)                   # median of the three
         resid = c - med                                    # 0 where x is locally monotone
-        base = (0.5 * (b0 + b1))[:, None]
-        level = med - base
-        np.abs(level, out=level)
         ksig = cfg.spike_k * sigma[:, None]
-        t = level * cfg.spike_pair_shape
-        t += ksig
-        cand = np.abs(resid) > t
-        if cand.any():
+        ares = np.abs(resid)
+        # (the threshold below is at least ksig: without a residual above ksig nothing to do)
+        if cfg.spike_pair_shape < 0 or (ares > ksig).any():
+            base = (0.5 * (b0 + b1))[:, None]
+            level = med - base
+            np.abs(level, out=level)
+            t = level * cfg.spike_pair_shape
+            t += ksig
+            cand = ares > t
+        else:
+            cand = None
+        if cand is not None and cand.any():
             scale = np.sqrt(np.mean((X - base) ** 2, axis=1))
             scale = np.where(scale > 0, scale, 1.0)
             for r in np.flatnonzero(cand.any(axis=1) & alive):
@@ -615,8 +660,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             sigma = _noise_sigma(X)
             mx, mn = X.max(axis=1), X.min(axis=1)
             rng = mx - mn
-            b0 = np.median(X[:, :e], axis=1)
-            b1 = np.median(X[:, -e:], axis=1)
+            b0, b1 = _edge_medians(X, e)
     # ---------------------------------------------------------------- drift
     drift = (b1 - b0) / np.where(rng > 0, rng, 1.0)
     sig_d = 1.2533 * sigma * math.sqrt(2.0 / e) / np.where(rng > 0, rng, 1.0)
@@ -634,13 +678,13 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     w = max(int(round(cfg.smooth_s * fs)), 1)
     base = (0.5 * (b0 + b1))[:, None]
     if changed.any():
-        b0c = np.median(X[:, :e], axis=1)
-        b1c = np.median(X[:, -e:], axis=1)
+        b0c, b1c = _edge_medians(X, e)
         base = (0.5 * (b0c + b1c))[:, None]
     D = X - base
     csum = np.cumsum(D, axis=1)
     S = _smooth(D, w, csum)
-    act = np.sqrt(np.mean(S * S, axis=1))
+    ms = np.einsum("ij,ij->i", S, S) / S.shape[1]
+    act = np.sqrt(ms)
     # relative standard error of an rms estimate from the noise projected on the signal
     sig_act = sigma / np.maximum(act, 1e-300) / math.sqrt(n)
     if m > 1:
@@ -659,8 +703,25 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             if ratio < cfg.dead_ratio or noise_only:
                 H[r].add("dead", "excluded", activity_ratio=ratio)
                 alive[r] = False
+        # the gain comparisons use the standard deviation of the smoothed signal (about its
+        # mean): the rms about the edge baseline also carries the baseline's own noise,
+        # shared by every sample, which doubled its spread on load cells (whose pulses have
+        # a large mean); the sd's relative error is sigma / (sd sqrt(n)) (docs/health.md)
+        sd = np.sqrt(np.maximum(ms - S.mean(axis=1) ** 2, 0.0))
+        al = sd.tolist()
+        sal = (sigma / np.maximum(sd, 1e-300) / math.sqrt(n)).tolist()
+        memo: dict[int, tuple[float, float] | None] = {}   # (per set of alive sensors)
+        mates = [[j for j in range(m) if j != r and rails[j] != rails[r]
+                  and abs(pos[j] - pos[r]) < 1e-3] for r in range(m)]
+
         def gain_ratio(r: int) -> tuple[float, float] | None:
-            """(rms ratio to the neighbours, its sigma), None without two neighbours."""
+            """(sd ratio to the neighbours, its sigma), None without two neighbours."""
+            if r in memo:
+                return memo[r]
+            memo[r] = g = _gain_ratio(r)
+            return g
+
+        def _gain_ratio(r: int) -> tuple[float, float] | None:
             same = [j for j in range(m) if j != r and alive[j] and rails[j] == rails[r]]
             pool = same if len(same) >= 2 else [j for j in range(m) if j != r and alive[j]]
             if len(pool) < 2:
@@ -675,37 +736,45 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
 
         while True:  # the worst gain outlier first, then the others again without it
             worst_r, worst_x, worst_ev = None, 1.0, {}
-            for r in np.flatnonzero(alive):
+            memo.clear()
+            for r in np.flatnonzero(alive).tolist():
                 g = gain_ratio(r)
                 if g is None:
                     continue
                 ratio, sig_r = g
                 x = abs(ratio - 1.0) / max(cfg.gain_ratio, cfg.gain_k * sig_r)
-                # a gain error is one channel's: when the sensor at the same sleeper on the
-                # other rail is off too, and by as much, the train did it (a slower passage
-                # over that sleeper, an axle standing on it), not the amplifier
-                partner = [j for j in range(m) if j != r and alive[j] and rails[j] != rails[r]
-                           and abs(pos[j] - pos[r]) < 1e-3]
-                gp = gain_ratio(partner[0]) if x > 1.0 and partner else None
-                if gp is not None and abs(gp[0] - 1.0) > max(cfg.gain_ratio, cfg.gain_k * gp[1]):
-                    p = partner[0]  # both rails at this sleeper are off the others
-                    # the rail-to-rail ratio at this sleeper against the same ratio at the
-                    # other sleepers (the train's motion and a lateral offset cancel in it)
-                    pairs_q = [al[a] / al[b] for a in range(m) for b in range(m)
-                               if a != r and alive[a] and alive[b] and rails[a] == rails[r]
-                               and rails[b] == rails[p] and abs(pos[a] - pos[b]) < 1e-3
-                               and al[b] > 0]
-                    if pairs_q and al[p] > 0:
+                # a gain error is one channel's: the rail-to-rail ratio at its sleeper must
+                # differ from the same ratio at the other sleepers too. What the train does
+                # to one sleeper (a slower passage over it, an axle standing on it, the
+                # track's response there) it does to both rails, and a lateral offset of the
+                # load is the same at every sleeper: both cancel in that comparison.
+                partner = [j for j in mates[r] if alive[j]]
+                ev = dict(gain_ratio=ratio, gain_sigma=sig_r)
+                if x > 1.0 and partner and al[partner[0]] > 0:
+                    p = partner[0]
+                    pq = [(a, b) for a in range(m) for b in range(m)
+                          if a != r and alive[a] and alive[b] and rails[a] == rails[r]
+                          and rails[b] == rails[p] and abs(pos[a] - pos[b]) < 1e-3
+                          and al[b] > 0]
+                    if pq:
+                        pairs_q = [al[a] / al[b] for a, b in pq]
                         ref_q = statistics.median(pairs_q)
-                        sig_q = math.hypot(sal[r], sal[p])
+                        # noise of this sleeper's ratio and of the reference (the median of
+                        # k ratios: variance ~ (pi/2) / k of one, 1 / k for k <= 2)
+                        v_ref = statistics.median([sal[a] ** 2 + sal[b] ** 2 for a, b in pq])
+                        v_ref *= (1.0 if len(pq) <= 2 else math.pi / 2) / len(pq)
+                        sig_q = math.sqrt(sal[r] ** 2 + sal[p] ** 2 + v_ref)
                         if len(pairs_q) >= 3:
                             sig_q = max(sig_q, 1.4826 * statistics.median(
                                 [abs(q / ref_q - 1.0) for q in pairs_q]))
-                        if abs(al[r] / al[p] / ref_q - 1.0) <= \
-                                max(cfg.gain_ratio, cfg.gain_k * sig_q):
+                        dq = al[r] / al[p] / ref_q - 1.0
+                        xq = abs(dq) / max(cfg.gain_ratio, cfg.gain_pair_k * sig_q)
+                        if xq <= 1.0:
                             x = 0.0
+                        else:
+                            ev.update(pair_ratio=1.0 + dq, pair_sigma=sig_q)
                 if x > worst_x:
-                    worst_r, worst_x, worst_ev = r, x, dict(gain_ratio=ratio, gain_sigma=sig_r)
+                    worst_r, worst_x, worst_ev = r, x, ev
             if worst_r is None:
                 break
             H[worst_r].add("gain_mismatch", "excluded", **worst_ev)
@@ -719,9 +788,9 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         # compare arrivals in the signal's own band: smooth over half its time scale
         # (rms(s) / rms(s') in samples; a slow train's pulses are long)
         dS = np.diff(S, axis=1)
-        ds2 = np.mean(dS * dS, axis=1) - 2.0 * (sigma / w) ** 2
-        tau = np.sqrt(np.mean(S * S, axis=1) / np.maximum(ds2, 1e-300))
-        w2 = int(min(max(w, 0.5 * float(np.median(tau[alive]))), max(n // 8, 1)))
+        ds2 = np.einsum("ij,ij->i", dS, dS) / dS.shape[1] - 2.0 * (sigma / w) ** 2
+        tau = np.sqrt(ms / np.maximum(ds2, 1e-300))
+        w2 = int(min(max(w, 0.5 * statistics.median(tau[alive].tolist())), max(n // 8, 1)))
         S2 = _smooth(D, w2, csum) if w2 > w else S
     for i, j in pairs:
         a, b = S2[i], S2[j]
