@@ -28,6 +28,7 @@ def rfft(x, n: int | None = None, axis: int = -1) -> np.ndarray:
     x = np.asarray(x)
     if x.dtype == np.float64 or x.dtype.kind in "biu":
         return np.fft.rfft(x, n, axis)
+    # lazy: start-up (scipy.fft)
     import scipy.fft  # float32 etc.: scipy's own single-precision transform
 
     return scipy.fft.rfft(x, n, axis)
@@ -38,6 +39,7 @@ def irfft(x, n: int | None = None, axis: int = -1) -> np.ndarray:
     x = np.asarray(x)
     if x.dtype in (np.complex128, np.float64) or x.dtype.kind in "biu":
         return np.fft.irfft(x, n, axis)
+    # lazy: start-up (scipy.fft)
     import scipy.fft  # complex64 etc.: scipy's own single-precision transform
 
     return scipy.fft.irfft(x, n, axis)

@@ -509,24 +509,28 @@ class FDA(Analyzer):
 
     @classmethod
     def report_lines(cls, section: Any) -> list[str]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.fda_report import report_lines
 
         return report_lines(cls.name, section)
 
     @classmethod
     def catalog_values(cls, summary: Any) -> dict[str, Any]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.fda_report import catalog_values
 
         return catalog_values(summary)
 
     @classmethod
     def viewer_hints(cls, estimates: Any) -> dict[str, Any]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.fda_view import viewer_hints
 
         return viewer_hints(estimates)
 
     @classmethod
     def viewer_panels(cls, panel: Any, estimates: Any) -> list[Any]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.fda_view import viewer_panels  # rerun only when viewing
 
         return viewer_panels(panel, estimates)
@@ -537,6 +541,7 @@ class FDA(Analyzer):
 
     @classmethod
     def warm_up(cls) -> None:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.fda_warm import warm_kernel
 
         warm_kernel()
@@ -549,6 +554,7 @@ class FDA(Analyzer):
     def campaign_metrics(cls, summary: dict[str, Any], estimates: dict[str, Any],
                          truth: dict[str, Any]) -> dict[str, Any]:
         """Speed, axle-count and crossing-time errors (analyzers/campaign_metrics.py)."""
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.campaign_metrics import crossing_time_metrics
 
         return crossing_time_metrics(summary, truth)
@@ -640,6 +646,7 @@ class FDA(Analyzer):
                        if not np.all(np.isfinite(sigs[k].samples[offs[k]: offs[k] + n])))
             raise AnalyzerError(f"fda: signal {bad.sensor.id!r} contains NaN or inf")
         xs = np.array([g.x for g in groups])
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.health import few_sensors
 
         self._quality = ["few_sensors"] if few_sensors(passage, {g.kind for g in groups}, xs) \
@@ -790,6 +797,7 @@ class FDA(Analyzer):
     def _provider(self):
         prov = getattr(self, "_basis_provider", None)
         if prov is None:
+            # lazy: start-up (tempfile)
             from railrec.analyzers.wim_basis import (BasisProvider, default_cache_dir,
                                                      shared_cache)
             cfg = self.config
@@ -815,6 +823,7 @@ class FDA(Analyzer):
         ``(W_left + W_right) / 2`` times the mean template. Returns ``(xi0, dxi, G, digest)``,
         G of shape (n_positions, m), each row scaled to a peak of 1.
         """
+        # lazy: start-up (tempfile)
         from railrec.analyzers.wim_basis import SensorGeometry, model_shift
 
         st = passage.station
@@ -833,6 +842,7 @@ class FDA(Analyzer):
             G[j] = vals[k: k + len(g.ids)].mean(axis=0)
             k += len(g.ids)
         if lowpass_hz:
+            # lazy: start-up (scipy.signal)
             from scipy.signal import butter, sosfiltfilt
 
             fs_grid = speed / basis.dxi        # the grid in time at the passage speed, Hz
@@ -856,6 +866,7 @@ class FDA(Analyzer):
         cfg = self.config
         info = {"method": cfg.refine, "fallback": None}
         self._time_info = info
+        # lazy: start-up (tempfile)
         from railrec.analyzers import wim_basis as WB
 
         if not WB.simulator_available():
@@ -871,6 +882,7 @@ class FDA(Analyzer):
         speed = float(kin["speed"])
         v_ax = np.asarray(kin["axle_speeds"], float)
         v_ax = np.where(np.isfinite(v_ax) & (v_ax > 0), v_ax, speed)
+        # lazy: start-up (tempfile)
         from railrec.analyzers.wim_basis import chain_lowpass_hz
 
         lowpass = chain_lowpass_hz(passage)
@@ -1032,6 +1044,7 @@ class FDA(Analyzer):
         # decimate (zero-phase polyphase FIR) to about 10 samples per period of the bandwidth
         q = max(1, int(fs / (10.0 * bw)))
         fsd = fs / q
+        # lazy: start-up (scipy.signal)
         from scipy.signal import resample_poly
 
         def dec(v):
@@ -1355,6 +1368,7 @@ class FDA(Analyzer):
         stood loaded on the sensors (an axle standing on or next to a sensor); otherwise
         ``degraded``.
         """
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.analyzers.tda_kernels import standing_intervals
 
         prof = getattr(self, "_profile", None)
@@ -1411,6 +1425,7 @@ class FDA(Analyzer):
     def _halves_change(self, T_axles: np.ndarray | None) -> float | None:
         """Relative speed change between the first and the second half of the axles, from the
         outermost positions' signals (:func:`tda_kernels.segment_speed`), or None."""
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.analyzers.tda_kernels import segment_speed
 
         raw = getattr(self, "_raw", None)

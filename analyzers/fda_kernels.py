@@ -126,6 +126,7 @@ class STFTPlan:
         if name.startswith("__") or name == "_scipy":
             raise AttributeError(name)
         if self._scipy is None:
+            # lazy: start-up (scipy.signal)
             from scipy.signal import ShortTimeFFT
 
             self._scipy = ShortTimeFFT(self.win, hop=self.hop, fs=self.fs, fft_mode="onesided",
@@ -905,6 +906,7 @@ def pulse_template(w: float, fc_hz: float | None, fs: float, half_s: float, over
     -------
     (t, g) : template times in s (centred on 0) and shape with peak 1 (zero-phase: peak at t = 0)
     """
+    # lazy: start-up (scipy.signal)
     from scipy.signal import butter, sosfiltfilt
 
     fo = fs * oversample
@@ -940,6 +942,7 @@ def fit_pulse_train(y: np.ndarray, tt: np.ndarray, tau0: np.ndarray, w0: float, 
     -------
     (tau, a, w, fc, rss) : fitted times (s), amplitudes, shape parameters and residual sum of squares
     """
+    # lazy: start-up (scipy.optimize)
     from scipy.optimize import least_squares
 
     tau0 = np.asarray(tau0, float)
@@ -1403,6 +1406,7 @@ def _gn_kernel(required: bool = False):
     if _GN_KERNEL:
         return _GN_KERNEL[0]
     try:
+        # lazy: start-up (numba)
         import numba
     except ImportError:
         if required:
@@ -1492,6 +1496,7 @@ def kernels_to_compile() -> list[str]:
         return []
     out = ["FDA's crossing-time fit"]
     try:
+        # lazy: optional dependency
         from railrec.simulate.kernels import dispatchers  # type: ignore[import-not-found]
     except ImportError:
         return out

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 def warm_kernel() -> bool:
     """Run FDA's crossing-time fit once on a tiny problem; True if a compiled kernel was used."""
+    # lazy: start-up (numpy)
     import numpy as np
 
     from railrec.analyzers import fda_kernels as K

@@ -45,6 +45,7 @@ except ImportError:  # pragma: no cover - standalone use before the framework ex
 
     class Analyzer:  # type: ignore[no-redef]
         def __init__(self, config=None, **overrides):
+            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
             import dataclasses
             config = config if config is not None else self.Config()
             self.config = dataclasses.replace(config, **overrides) if overrides else config
@@ -204,24 +205,28 @@ class TDA(Analyzer):
 
     @classmethod
     def report_lines(cls, section: Mapping[str, Any]) -> list[str]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.tda_report import report_lines
 
         return report_lines(cls.name, section)
 
     @classmethod
     def catalog_values(cls, summary: Mapping[str, Any]) -> dict[str, Any]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.tda_report import catalog_values
 
         return catalog_values(summary)
 
     @classmethod
     def viewer_hints(cls, estimates: Mapping[str, Any]) -> dict[str, Any]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.tda_view import viewer_hints
 
         return viewer_hints(estimates)
 
     @classmethod
     def viewer_panels(cls, panel: Any, estimates: Mapping[str, Any]) -> list[Any]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.tda_view import viewer_panels  # rerun only when viewing
 
         return viewer_panels(panel, estimates)
@@ -234,6 +239,7 @@ class TDA(Analyzer):
     def campaign_metrics(cls, summary: Mapping[str, Any], estimates: Mapping[str, Any],
                          truth: Mapping[str, Any]) -> dict[str, Any]:
         """Speed and axle-count errors (analyzers/campaign_metrics.py)."""
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.campaign_metrics import count_metrics
 
         return count_metrics(summary, truth)
@@ -300,6 +306,7 @@ class TDA(Analyzer):
         }
         logger.debug("tda: v=%s dir=%s axles=%d coherence=%.3f stack_snr=%.1f",
                      res.speed_mps, res.direction, res.axle_count, res.coherence, res.stack_snr)
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.health import few_sensors, worst
 
         quality, verdict = speed_check(inp, res, est, summary)
@@ -335,6 +342,7 @@ def speed_check(inp: TDAInput, res: Any, est: dict[str, Any], summary: dict[str,
 
     Adds ``speed_halves_mps`` / ``standing_s`` to estimates and summary only when it flags.
     """
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.analyzers.tda_kernels import segment_speed, standing_intervals
 
     fs = inp.fs

@@ -651,6 +651,7 @@ def sliding_max(x: np.ndarray, half_width: int) -> np.ndarray:
         xp = np.concatenate([np.repeat(x[..., :1], h, axis=-1), x,
                              np.repeat(x[..., -1:], h, axis=-1)], axis=-1)
         return np.lib.stride_tricks.sliding_window_view(xp, 2 * h + 1, axis=-1).max(axis=-1)
+    # lazy: start-up (scipy.ndimage)
     from scipy.ndimage import maximum_filter1d
 
     return maximum_filter1d(x, size=2 * h + 1, mode="nearest")

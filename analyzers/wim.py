@@ -202,24 +202,28 @@ class WIM(Analyzer):
 
     @classmethod
     def report_lines(cls, section: Mapping[str, Any]) -> list[str]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.wim_report import report_lines
 
         return report_lines(cls.name, section)
 
     @classmethod
     def catalog_values(cls, summary: Mapping[str, Any]) -> dict[str, Any]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.wim_report import catalog_values
 
         return catalog_values(summary)
 
     @classmethod
     def flag_help(cls, code: str) -> str | None:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.wim_report import flag_help
 
         return flag_help(code)
 
     @classmethod
     def viewer_panels(cls, panel: Any, estimates: Mapping[str, Any]) -> list[Any]:
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.wim_view import viewer_panels  # rerun only when viewing
 
         return viewer_panels(panel, estimates)
@@ -228,6 +232,7 @@ class WIM(Analyzer):
     def campaign_metrics(cls, summary: Mapping[str, Any], estimates: Mapping[str, Any],
                          truth: Mapping[str, Any]) -> dict[str, Any]:
         """Wheel-load, mass and CoG errors (analyzers/campaign_metrics.py)."""
+        # lazy: plugin contract: an output hook's code loads when the hook runs
         from railrec.analyzers.campaign_metrics import weighing_metrics
 
         return weighing_metrics(summary, truth)
@@ -237,6 +242,7 @@ class WIM(Analyzer):
         c = self.config
         self._calibration = None
         if c.calibration:
+            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
             from railrec.analyzers.wim_calibration import load_calibration
 
             self._calibration = load_calibration(c.calibration)
@@ -298,6 +304,7 @@ class WIM(Analyzer):
         prep = self.prepare(passage, fda)
         sol, kin, basis = self.solve(prep)
         res = self.results(prep, sol, kin, basis, fda)
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.health import few_sensors
 
         used = [s.sensor.position_m for s in passage.signals if s.sensor.kind in USABLE_KINDS]
@@ -417,6 +424,7 @@ class WIM(Analyzer):
         f_cut = [f for f in (prep["lowpass"], fs / (2.5 * q) if q > 1 else None) if f]
         pad_s = 5.0 / min(f_cut) if f_cut else 0.0  # filtfilt impulse response has died out
         if q > 1:
+            # lazy: start-up (scipy.signal)
             from scipy.signal import sosfiltfilt
 
             sos_aa = _butter_sos(fs / (2.5 * q), fs, 4).copy()
@@ -693,6 +701,7 @@ def chain_sos(lowpass_hz: float | None, fs: float, order: int) -> np.ndarray | N
 
 @lru_cache(maxsize=64)
 def _butter_sos(lowpass_hz: float, fs: float, order: int) -> np.ndarray:
+    # lazy: start-up (scipy.signal)
     from scipy.signal import butter
 
     return butter(order, lowpass_hz, btype="low", fs=fs, output="sos")

@@ -178,11 +178,13 @@ def _digest(obj: Any) -> str:
 
 
 def _track_params(track: Mapping[str, Any]) -> Any:
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.simulate.params import TrackParams  # type: ignore[import-not-found]
 
     base = TrackParams()
     if not track:
         return base
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     import dataclasses
 
     if dataclasses.is_dataclass(base):
@@ -191,6 +193,7 @@ def _track_params(track: Mapping[str, Any]) -> Any:
 
 
 def _probes(sensors: Sequence[SensorGeometry], shift_m: float) -> list[Any]:
+    # lazy: start-up (scipy.linalg, scipy.sparse, scipy.sparse.linalg)
     from railrec.simulate.engine import Probe  # type: ignore[import-not-found]
 
     return [Probe(kind=PROBE_KIND[s.kind], x_m=s.position_m + shift_m, rail=s.rail)
@@ -244,6 +247,7 @@ def build_quasi_static(sensors: Sequence[SensorGeometry], track: Mapping[str, An
     dxi : float — grid step in m
     shift_m : float — station-to-model coordinate shift in m (:func:`model_shift`)
     """
+    # lazy: start-up (scipy.linalg, scipy.sparse, scipy.sparse.linalg)
     from railrec.simulate.response import influence_lines  # type: ignore[import-not-found]
 
     tp = _track_params(track)
@@ -271,6 +275,7 @@ def build_dynamic(sensors: Sequence[SensorGeometry], track: Mapping[str, Any], d
     The simulator output is resampled onto the relative-position grid using the load's
     position at every output sample.
     """
+    # lazy: start-up (scipy.linalg, scipy.sparse, scipy.sparse.linalg)
     from railrec.simulate.response import single_load_response  # type: ignore[import-not-found]
 
     tp = _track_params(track)
@@ -340,6 +345,7 @@ class BasisCache:
 
     def _lock(self, path: Path) -> int | None:
         """fd holding the build lock of ``path`` (``<digest>.lock``), or None (build anyway)."""
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         import errno
         import fcntl
         import time
@@ -375,6 +381,7 @@ class BasisCache:
             delay = min(2 * delay, 0.05)
 
     def _build(self, digest: str, build: Callable[[], Basis], path: Path | None) -> Basis:
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         import time
 
         t0 = time.perf_counter()
@@ -433,6 +440,7 @@ def simulator_available() -> bool:
     costs ~0.25 s of every warm analysis whose bases come from the cache (#17); the functions
     are imported where a basis is built.
     """
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     import importlib.util
 
     try:
@@ -500,6 +508,7 @@ class BasisProvider:
 
 def _simulate_version() -> str:
     try:
+        # lazy: optional dependency
         import railrec.simulate as sim
 
         return str(getattr(sim, "__version__", getattr(sim, "MODEL_VERSION", "0")))

@@ -126,6 +126,7 @@ def file_digest(data: bytes) -> str:
 
 def write_calibration(cal: Calibration, path: str | Path) -> str:
     """Write a calibration file atomically (temp file, fsync, rename); returns its digest."""
+    # lazy: start-up (mcap.records)
     from railrec.mcapio import atomic_output
 
     data = cal.to_toml().encode()
@@ -148,6 +149,7 @@ def load_calibration(path: str | Path) -> Calibration:
     check_choice(doc.get("version"), "version", (VERSION,), path=p)
     track = check_table(doc.get("track", {}), "track", path=p)
     try:
+        # lazy: optional dependency
         from railrec.simulate.params import TRACK_PARAMETER_NAMES
     except ImportError:  # pragma: no cover - simulator always installed with railrec
         TRACK_PARAMETER_NAMES = None
@@ -386,6 +388,7 @@ def fit_calibration(problems: Sequence[RefProblem], wim: Any, *,
     -------
     Calibration — with ``fit`` diagnostics (rms before/after, wheel-load errors before/after)
     """
+    # lazy: start-up (scipy.optimize)
     from scipy.optimize import least_squares
 
     from railrec.simulate.params import TrackParams
@@ -488,6 +491,7 @@ def calibrate_passages(passages: Sequence[Any], loads: Sequence[np.ndarray], *,
     CalibrationError — the references cannot determine the requested fit
     """
     check_identifiable(parameters, [np.asarray(ld, float) for ld in loads], fit_gains)
+    # lazy: start-up (tempfile)
     from railrec.analyzers.wim import WIM
 
     settings = {k: v for k, v in dict(wim_settings or {}).items() if k != "calibration"}

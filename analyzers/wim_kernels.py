@@ -436,6 +436,7 @@ def apply_chain_filter(A: np.ndarray, n_sensors: int, sos: np.ndarray | None,
     """
     if sos is None:
         return A
+    # lazy: start-up (scipy.signal)
     from scipy.signal import sosfilt, sosfiltfilt
 
     n = A.shape[0] // n_sensors
@@ -642,6 +643,7 @@ def axle_bases(basis: np.ndarray, xi0: float, dxi: float, speeds: np.ndarray, fs
         vals = np.stack([sample_basis(xi0, dxi, row, grid) for row in flat])
         dv = None
         if sos is not None:
+            # lazy: start-up (scipy.signal)
             from scipy.signal import sosfiltfilt  # only here: scipy.signal is slow to import
 
             # F(xi; v) = filt_n[B(n v / fs)] at xi = n v / fs, so at fixed xi

@@ -225,6 +225,7 @@ def plugin_columns() -> dict[str, str]:
     """Headline columns the installed analyzers declare that the core table does not have:
     {column: SQLite type}, source columns included (TEXT), in analyzer then declaration
     order."""
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     import re
 
     from railrec.plugins import classes
@@ -244,6 +245,7 @@ def plugin_columns() -> dict[str, str]:
 
 
 def _headline_types() -> dict[str, str]:
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.plugins import catalog_columns
 
     return {col: entries[0][1].type for col, entries in catalog_columns().items()}
@@ -252,6 +254,7 @@ def _headline_types() -> dict[str, str]:
 def passage_row(passage: Any, path: str, size: int, mtime_ns: int) -> dict[str, Any]:
     """The ``passages`` row of a passage read without its signals (headline estimates from
     the installed analyzers' ``catalog_columns``; see :func:`railrec.plugins.headline`)."""
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.plugins import catalog_columns, headline
 
     summaries = {name: _summary(passage, name) for name in passage.estimates}
@@ -290,6 +293,7 @@ def passage_row(passage: Any, path: str, size: int, mtime_ns: int) -> dict[str, 
 
 def _verdict(passage: Any) -> str | None:
     """Worst quality verdict over the passage's analyzers (SPEC "Signal quality")."""
+    # lazy: start-up (numpy)
     from railrec.health import verdict_of
 
     return verdict_of({n: e.get("summary") for n, e in passage.estimates.items()
@@ -298,6 +302,7 @@ def _verdict(passage: Any) -> str | None:
 
 def _verdicts(passage: Any) -> str:
     """JSON {analyzer: verdict} of the passage's sections with a quality verdict."""
+    # lazy: start-up (numpy)
     from railrec.verdicts import passage_verdicts
 
     return json.dumps(passage_verdicts(passage), sort_keys=True)
@@ -343,12 +348,14 @@ def _read_only_authorizer(action: int, arg1: str | None, arg2: str | None, db: s
 
 
 def _uri_path(path: Path) -> str:
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from urllib.parse import quote
 
     return quote(str(path.resolve()), safe="/")
 
 
 def _refuse_symlink(catalog: Path) -> None:
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.safety import refuse_symlinked_db
 
     try:
@@ -427,6 +434,7 @@ def _write_error(err: sqlite3.DatabaseError, catalog: Path, *, created: bool) ->
 
 
 def _stat_files(roots: Iterable[str | Path]) -> dict[str, tuple[int, int]]:
+    # lazy: start-up (concurrent.futures)
     from railrec.batch import iter_passage_files
 
     out: dict[str, tuple[int, int]] = {}
@@ -458,6 +466,7 @@ def build(archive: str | Path | Sequence[str | Path], catalog: str | Path, *,
     -------
     BuildReport — counts and time
     """
+    # lazy: start-up (mcap.records, numpy)
     from railrec.mcapio import read_passage
 
     t0 = time.perf_counter()
@@ -629,6 +638,7 @@ def export(catalog: str | Path, out: str | Path, *, table: str = "passages",
     -------
     int — number of rows written
     """
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.safety import csv_cell
 
     out = Path(out)
@@ -654,6 +664,7 @@ def export(catalog: str | Path, out: str | Path, *, table: str = "passages",
                 f.flush()
                 os.fsync(f.fileno())
         else:
+            # lazy: start-up (pyarrow)
             import pyarrow as pa
             import pyarrow.parquet as pq
 

@@ -37,6 +37,7 @@ COMMAND_MODULES += ("export",)
 
 def _version_callback(value: bool) -> None:
     if value:
+        # lazy: start-up (railrec loads these names' modules on first use)
         from railrec import __version__
 
         typer.echo(f"railrec {__version__}")
@@ -58,6 +59,7 @@ def _echo_json(obj) -> None:
 
 
 def _json_default(o):
+    # lazy: start-up (numpy)
     import numpy as np
 
     if isinstance(o, np.ndarray):
@@ -88,6 +90,7 @@ def import_cmd(
 ) -> None:
     """Turn a recording (CSV, TDMS, MDF4, HDF5) plus a station file into a passage file, or with
     --split into an archive of passages (ARCHIVE/<station>/<date>/<station>_<UTC>Z.mcap)."""
+    # lazy: start-up (numpy)
     from railrec.formats import import_file
     from railrec.station import load_station
 
@@ -97,6 +100,7 @@ def import_cmd(
     st = load_station(station)
     start_ns = None
     if start_time is not None:
+        # lazy: CLI start-up (loaded when the command runs)
         from datetime import datetime, timezone
 
         try:
@@ -110,6 +114,7 @@ def import_cmd(
         if resample:
             raise RailrecError("--resample does not go with --split (the recorder reads one "
                                "uniform time base); resample the file first")
+        # lazy: start-up (concurrent.futures, numpy)
         from railrec.stream.recorder import record
         from railrec.stream.sources.file import FileSource
 
@@ -132,6 +137,7 @@ def info_cmd(
     as_json: bool = typer.Option(False, "--json", help="Machine-readable JSON."),
 ) -> None:
     """Summarise a passage: station, sensors, rate, duration, channels, estimates."""
+    # lazy: start-up (mcap.records, numpy)
     from railrec.report import format_info, info
 
     d = info(passage)
@@ -147,6 +153,7 @@ def report_cmd(
     as_json: bool = typer.Option(False, "--json", help="JSON (the report contract)."),
 ) -> None:
     """The report of a passage: duration, sensors and each analyzer's results."""
+    # lazy: start-up (mcap.records, numpy)
     from railrec.report import report
 
     reps = [report(p) for p in passages]
@@ -160,12 +167,14 @@ def report_cmd(
 def _printable_lines(text: str) -> str:
     """Text output with the control characters of ids and names read from a file escaped
     (ESC sequences could recolour, retitle or rewrite the terminal; docs/security.md)."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.safety import printable
 
     return "\n".join(printable(line) for line in text.split("\n"))
 
 
 def _format_report(rep: dict) -> str:
+    # lazy: start-up (mcap.records, numpy)
     from railrec.report import report_lines
 
     from railrec.health import report_lines as quality_lines  # lazy: as the report
@@ -186,6 +195,7 @@ def analyze_cmd(
                                help="Re-run even if the estimates are up to date (default)."),
 ) -> None:
     """Run analyzers and append their estimates to the passage files (crash-safe)."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.analysis import Pipeline, parse_settings
     from railrec.paths import expand_passage_paths
 
@@ -217,6 +227,7 @@ def first_run_notice(pipe=None):
     """
     todo: list[str] = []
     if pipe is not None and getattr(pipe, "order", ()):
+        # lazy: CLI start-up (loaded when the command runs)
         from railrec.plugins import compile_pending
 
         todo = compile_pending(list(pipe.order))
@@ -226,6 +237,7 @@ def first_run_notice(pipe=None):
     msg = (f"first run: numba is compiling {' and '.join(todo)} (once; cached for later runs; "
            f"10-30 s)")
     if sys.stderr.isatty():
+        # lazy: start-up (rich.console)
         from rich.console import Console
 
         with Console(stderr=True).status(msg + " ..."):
@@ -238,6 +250,7 @@ def first_run_notice(pipe=None):
 @app.command("analyzers")
 def analyzers_cmd() -> None:
     """List the installed analyzer plugins."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.analysis import available, get_analyzer_class
 
     for name in available():
@@ -252,6 +265,7 @@ def demo_cmd(
     spawn: bool = typer.Option(False, "--spawn", help="Open the rerun viewer on the result."),
 ) -> None:
     """Simulate (or load) a sample passage, analyze it, write a report and a .rrd review file."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.demo import run_demo
 
     run_demo(out_dir, spawn=spawn, echo=typer.echo)
@@ -275,12 +289,14 @@ def main() -> None:
     Usage errors are handled by click (message + usage, exit code 2); a ``RailrecError``
     becomes one line on stderr with exit code 1.
     """
+    # lazy: CLI start-up (loaded when the command runs)
     from typer import Abort
     from typer._click.exceptions import ClickException, NoArgsIsHelpError
 
     try:
         rv = app(standalone_mode=False)  # click exceptions come here instead of being printed
     except RailrecError as e:
+        # lazy: CLI start-up (loaded when the command runs)
         from railrec.safety import printable
 
         typer.echo(f"railrec: error: {printable(e)}", err=True)  # one line, whatever the data

@@ -274,6 +274,7 @@ def write_csv(passage: Passage, path: str | Path) -> None:
 
     ``time_s`` starts at 0; import it back with ``start_time_ns=passage.start_time_ns``.
     """
+    # lazy: start-up (mcap.records)
     from railrec.mcapio import atomic_output
 
     n = min(len(s.samples) for s in passage.signals)
@@ -324,6 +325,7 @@ def _decode_error(err: UnicodeDecodeError, pos: int) -> str:
 def _scan_bytes(path: Path) -> _Scan:
     """One pass over the file in ``_BLOCK`` blocks: the long-line and UTF-8 checks of
     :func:`_read_text` (same messages, same precedence), line counts, first and last line."""
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     import codecs
 
     fd = open_regular(path, ImportDataError, what="CSV file")
@@ -423,6 +425,7 @@ class _CsvRows:
         self._fh.close()
 
     def _parse(self, k: int) -> np.ndarray:
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         import itertools
 
         lines = list(itertools.islice(self._fh, k))

@@ -66,6 +66,7 @@ def local_cluster(jobs: int, *, dashboard: bool = False) -> Iterator[Any]:
     The scheduler still opens its HTTP port (dask always does); without the dashboard it has
     no routes (every request is a 404) and listens on a random loopback port.
     """
+    # lazy: start-up (dask)
     import dask
     from distributed import Client, LocalCluster
     from distributed.security import Security
@@ -104,6 +105,7 @@ def connect(scheduler: str | None, jobs: int, *, dashboard: bool = False,
         with local_cluster(jobs, dashboard=dashboard) as client:
             yield client
         return
+    # lazy: start-up (distributed)
     from distributed import Client
 
     address = check_scheduler(scheduler)

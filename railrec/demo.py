@@ -27,6 +27,7 @@ def _samples_dir() -> Path | None:
 def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] = print,
              png: bool = True) -> dict:
     """Simulate, analyze, write report/.rrd/.png into ``out_dir``; returns the report dict."""
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.analysis import Pipeline
     from railrec.mcapio import atomic_output, read_passage, write_passage
     from railrec.report import build_report
@@ -37,6 +38,7 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
     sim = importlib.util.find_spec("railrec.simulate")
     passage = None
     if sim is not None:
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         import railrec.simulate as rs
 
         if hasattr(rs, "simulate"):
@@ -48,6 +50,7 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
         samples = _samples_dir()
         if samples is None:
             raise RailrecError("no simulator and no samples/ directory for the demo")
+        # lazy: start-up (numpy)
         from railrec.csvimport import read_csv
         from railrec.station import load_station
 
@@ -55,6 +58,7 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
         passage = read_csv(samples / "site-a.csv", load_station(samples / "site-a.toml"))
     write_passage(passage, passage_path)
     pipe = Pipeline()
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.plugins import compile_pending
 
     todo = compile_pending(list(pipe.order))
@@ -81,6 +85,7 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
         write_overview_png(analyzed, png_path)
         echo(f"overview: {png_path}  (signals, detected axles, wheel loads)")
     if importlib.util.find_spec("railrec.viewer") is not None:
+        # lazy: start-up (numpy)
         from railrec.viewer import export
 
         rrd = out_dir / "demo.rrd"
@@ -89,6 +94,7 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
     echo("")
     echo(VALIDATION_SENTENCE)
     if spawn and importlib.util.find_spec("railrec.viewer") is not None:
+        # lazy: start-up (numpy)
         from railrec.viewer import spawn_viewer
 
         spawn_viewer(rrd)  # 127.0.0.1 only, ends with railrec
@@ -107,6 +113,7 @@ def _summaries(p: Any) -> dict[str, dict]:
 
 def _sources(p: Any, column: str) -> list[str]:
     """Analyzers of the passage that declare the catalog column ``column``, best first."""
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.plugins import catalog_columns
 
     have = _summaries(p)
@@ -120,6 +127,7 @@ def comparison_rows(p: Any) -> list[tuple[str, str, str, str]]:
     analyzers' ``catalog_columns``): every source of ``speed_mps``, the best source of
     ``axle_count`` (and its ``axle_spacing_m``), of ``max_wheel_load_kN`` (its wheel loads
     and vehicles)."""
+    # lazy: start-up (numpy)
     import numpy as np
 
     from railrec.plugins import headline
@@ -183,6 +191,7 @@ def comparison_rows(p: Any) -> list[tuple[str, str, str, str]]:
 
 def flag_lines(p: Any) -> list[str]:
     """One line per distinct flag of each analyzer of a passage, with what it means."""
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.plugins import hooks_of
 
     out = []
@@ -214,15 +223,18 @@ def write_overview_png(p: Any, path: Path) -> Path:
 
     Written with matplotlib's headless Agg backend, through a temp file + fsync + rename.
     """
+    # lazy: start-up (matplotlib)
     import matplotlib
 
     matplotlib.use("Agg", force=True)
+    # lazy: start-up (matplotlib.pyplot)
     import matplotlib.pyplot as plt
     import numpy as np
 
     from railrec.mcapio import atomic_output
 
     t0 = min(s.t0_ns for s in p.signals)
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.plugins import classes, headline
 
     axle_src, axle_times = None, {}

@@ -49,6 +49,7 @@ def pool_context(preload: Sequence[str] | None = None, start: str = "forkserver"
         ``"fork"`` (``spawn`` on Windows): workers inherit the parent's memory, e.g. a
         campaign's loaded and compiled analyzers.
     """
+    # lazy: start-up (multiprocessing)
     import multiprocessing as mp
 
     one_blas_thread()
@@ -58,6 +59,7 @@ def pool_context(preload: Sequence[str] | None = None, start: str = "forkserver"
         raise ValueError(f"start={start!r} must be 'forkserver' or 'fork'")
     ctx = mp.get_context("forkserver" if sys.platform.startswith("linux") else "spawn")
     if ctx.get_start_method() == "forkserver":
+        # lazy: start-up (multiprocessing)
         from multiprocessing import forkserver
 
         if preload:
@@ -107,6 +109,7 @@ class InlinePool:
             initializer(*initargs)
 
     def submit(self, fn: Callable[..., Any], *args: Any):
+        # lazy: start-up (concurrent.futures)
         from concurrent.futures import Future
 
         f: Future = Future()
@@ -118,6 +121,7 @@ class InlinePool:
 
     @staticmethod
     def as_completed(futures: Iterable[Any]) -> Iterator[Any]:
+        # lazy: start-up (concurrent.futures)
         from concurrent.futures import as_completed
 
         return as_completed(list(futures))
@@ -137,6 +141,7 @@ class ProcessPool:
 
     def __init__(self, jobs: int, context: Any, initializer: Callable[..., Any] | None = None,
                  initargs: Sequence[Any] = ()):
+        # lazy: start-up (concurrent.futures)
         from concurrent.futures import ProcessPoolExecutor
 
         self.executor = ProcessPoolExecutor(max_workers=jobs, mp_context=context,
@@ -147,6 +152,7 @@ class ProcessPool:
 
     @staticmethod
     def as_completed(futures: Iterable[Any]) -> Iterator[Any]:
+        # lazy: start-up (concurrent.futures)
         from concurrent.futures import as_completed
 
         return as_completed(list(futures))
@@ -171,6 +177,7 @@ class DaskPool:
     def __init__(self, jobs: int, scheduler: str | None = None,
                  initializer: Callable[..., Any] | None = None, initargs: Sequence[Any] = (),
                  dashboard: bool = False):
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.daskcluster import connect
 
         self._stack = contextlib.ExitStack()
@@ -191,6 +198,7 @@ class DaskPool:
 
     @staticmethod
     def as_completed(futures: Iterable[Any]) -> Iterator[Any]:
+        # lazy: start-up (distributed)
         from distributed import as_completed
 
         return iter(as_completed(list(futures)))

@@ -24,6 +24,7 @@ def expand_passage_paths(paths: Iterable[str | Path]) -> list[Path]:
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
+            # lazy: start-up (concurrent.futures)
             from railrec.batch import iter_passage_files
 
             root = os.path.abspath(p)

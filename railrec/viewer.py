@@ -223,6 +223,7 @@ def spectrogram_db(
     -------
     Spectrogram — dB image (frequency × time) with window-centre times (s) and frequencies (Hz)
     """
+    # lazy: start-up (scipy.signal)
     from scipy.signal import ShortTimeFFT
     from scipy.signal.windows import taylor
 
@@ -408,6 +409,7 @@ class PanelContext:
 
     def __init__(self, exporter: "_Exporter", passage: Passage, root: str, title: str,
                  t_ref: int):
+        # lazy: start-up (rerun.blueprint)
         import rerun.blueprint as rrb
 
         self._exp = exporter
@@ -518,6 +520,7 @@ class _Exporter:
         filtered: bool,
         spec_kwargs: Mapping[str, Any],
     ):
+        # lazy: start-up (rerun)
         import rerun as rr
 
         self.rr = rr
@@ -548,6 +551,7 @@ class _Exporter:
     # -- one passage ---------------------------------------------------------
     def passage(self, p: Passage, root: str, title: str) -> dict[str, Any]:
         """Log one passage under ``root``; returns the layout facts for the blueprint."""
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.plugins import classes, viewer_hints
 
         rr = self.rr
@@ -607,6 +611,7 @@ class _Exporter:
             )
             self.scalars(f"{ent}/raw", t[idx], x[idx])
             if self.filtered and len(x) > 27:
+                # lazy: start-up (scipy.signal)
                 from scipy.signal import butter, sosfiltfilt
 
                 fc = min(cutoff, 0.45 * sig.fs)
@@ -740,6 +745,7 @@ class _Exporter:
 
     def _health_log(self, p: Passage, root: str) -> None:
         """The signal-health decisions and quality verdicts (docs/health.md) in the log."""
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.health import report_lines
 
         rep = {n: e.get("summary") for n, e in p.estimates.items() if isinstance(e, Mapping)}
@@ -935,6 +941,7 @@ def _blueprint(layouts: list[dict[str, Any]]) -> Any:
     The side panels (blueprint tree, selection, streams) start collapsed so that the first view
     shows the passage itself; the time panel keeps its play/scrub bar.
     """
+    # lazy: start-up (rerun.blueprint)
     import rerun.blueprint as rrb
 
     tabs = []
@@ -1017,6 +1024,7 @@ def export(
     ------
     ViewerError — no passages, bad decimation, or the output cannot be written
     """
+    # lazy: start-up (rerun)
     import rerun as rr
 
     if isinstance(passages, Passage):
@@ -1096,6 +1104,7 @@ def viewer_command(exe: str, path: Path) -> list[str]:
 def _rerun_binary() -> str:
     """The rerun executable itself: the ``rerun`` console script of rerun-sdk is a Python
     wrapper that would survive as an orphan-maker (it does not pass signals on)."""
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     import importlib.util
     import os
     import shutil
@@ -1116,6 +1125,7 @@ def spawn_viewer(path: Path, env: dict[str, str] | None = None) -> None:
     (Ctrl-C, SIGTERM, SIGKILL via PR_SET_PDEATHSIG on Linux), so no viewer server is left
     behind. It needs a display; if it cannot start, a one-line error with its reason.
     """
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     import signal
     import subprocess
     import sys
@@ -1126,6 +1136,7 @@ def spawn_viewer(path: Path, env: dict[str, str] | None = None) -> None:
 
     def die_with_parent() -> None:  # runs in the child between fork and exec
         if sys.platform.startswith("linux"):
+            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
             import ctypes
 
             ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG

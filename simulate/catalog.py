@@ -214,6 +214,7 @@ def load_vehicle(ref: str | Path, overrides: Mapping[str, Any] | None = None):
     ------
     SimulationError — unknown name, missing file, invalid TOML, unknown key (named with the file).
     """
+    # lazy: start-up (numpy)
     from railrec.simulate.params import VehicleParams
 
     path = _resolve(ref, "vehicle")
@@ -238,6 +239,7 @@ def load_train(ref: str | Path):
     TrainModel — ``vehicles`` in order of passage, ``gaps_m[i]`` = distance in m from the last axle
     of vehicle ``i`` to the first axle of vehicle ``i + 1``.
     """
+    # lazy: start-up (numpy)
     from railrec.simulate.params import TrainModel, VehicleParams
 
     path = _resolve(ref, "train")

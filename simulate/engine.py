@@ -503,6 +503,7 @@ def column_templates(tm: TrackModel, ut: np.ndarray, dinv: np.ndarray) -> dict:
     ``end_buffer_m`` (the reflection returns to the wheel attenuated by the square of the decay
     over the buffer, ``info["column_end_ratio"]``, ~1e-4 at dt = 1 ms, i.e. ~1e-8 overall).
     """
+    # lazy: start-up (numba)
     from railrec.simulate._kernel import chol_solve
 
     r = int(round(tm.params.pitch / tm.h))
@@ -531,6 +532,7 @@ def _integrate(c: dict, n_steps: int, ut, dinv, md, cd, q, v, a, prescribed, f_p
                flat_len, flat_s0, flat_circ, pr, slot_node, node_slot, cols, col_rng, out_pr,
                out_f, out_x, stats, progress) -> None:
     """Run the compiled kernel over all steps (in chunks when reporting progress)."""
+    # lazy: start-up (numba)
     from railrec.simulate._kernel import run_kernel
 
     n_chunks = 1 if progress is None else max(1, min(50, n_steps // 500))

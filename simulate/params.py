@@ -299,6 +299,7 @@ class VehicleParams:
         level rails. For statically determinate layouts (two bogies of two axles, two
         axles) this is the lever rule; otherwise the suspension stiffness decides.
         """
+        # lazy: import cycle (railrec.simulate.vehicle imports this module)
         from railrec.simulate.vehicle import build_vehicle  # local: avoid import cycle
 
         return build_vehicle(self).static_wheel_loads_rigid()

@@ -54,6 +54,7 @@ _ON_SLEEPER_TOL_M = 1e-3
 
 
 def _gravity() -> float:
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.simulate import params
 
     for name in ("G", "GRAVITY", "g", "GRAVITY_MPS2"):
@@ -95,6 +96,7 @@ def _finite(name: str, value: Any, *, positive: bool = False, nonneg: bool = Fal
 
 def _resolve_train(vehicle: Any, train: Any, carbody_mass_t: float | None, xb: float | None,
                    yb: float | None):
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.simulate.catalog import load_train, load_vehicle
     from railrec.simulate.params import TrainModel, VehicleParams
 
@@ -126,6 +128,7 @@ def _resolve_train(vehicle: Any, train: Any, carbody_mass_t: float | None, xb: f
 
 
 def _resolve_track(station: Station, track: Mapping[str, Any] | None, damping: str | None):
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.simulate.params import TRACK_PARAMETER_NAMES, TrackParams
 
     overrides: dict[str, Any] = {}
@@ -230,6 +233,7 @@ def _irregularity(irregularity: Any, x0: float, x1: float, seed: int, offset: fl
     if irregularity is None:
         return None, None
     if isinstance(irregularity, str):
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.simulate.irregularity import track_irregularity
 
         rng = np.random.default_rng([seed, _STREAM_IRREGULARITY])
@@ -357,6 +361,7 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
         raise SimulationError(f"with acceleration_mps2={accel} the train stops before leaving the "
                               f"record ({travel:.1f} m at {speed} m/s)")
 
+    # lazy: start-up (scipy.linalg, scipy.sparse, scipy.sparse.linalg)
     from railrec.simulate.engine import Probe, run_passage
 
     probes = []
@@ -430,6 +435,7 @@ def simulate(vehicle: Any = "manchester", *, train: Any = None, carbody_mass_t: 
     if prof_info is not None:
         sim_info["profile"] = _jsonable({k: v for k, v in prof_info.items() if k != "profile"})
         sim_info["physics"] = prof_info["physics"]
+    # lazy: start-up (railrec loads these names' modules on first use)
     from railrec import __version__
 
     info = {"source": "simulated", "start_time_ns": t0_ns, "railrec_version": __version__,
@@ -506,6 +512,7 @@ def _resolve_profile(profile: Any, speed: float, offsets: np.ndarray, span: floa
                      margin: float, travel: float) -> tuple[Any, dict[str, Any]]:
     """The :class:`SpeedProfile` of a ``profile`` argument (first axle at s = 0 at the record
     start) and a JSON-able description."""
+    # lazy: start-up (scipy.linalg, scipy.sparse, scipy.sparse.linalg)
     from railrec.simulate.profile import (SpeedProfile, parse_profile, profile_from_table,
                                           stop_and_go_for)
 
@@ -535,6 +542,7 @@ def _run_quasi_static(tp: Any, train: Any, probes: list, prof: Any, fs: float, d
                       margin: float, t_end: float, progress: Callable[[float], None] | None):
     """Quasi-static passage along a speed profile (:class:`railrec.simulate.profile.InfluenceTable`
     with the static wheel loads): the same result object as the dynamic engine."""
+    # lazy: start-up (scipy.linalg, scipy.sparse, scipy.sparse.linalg)
     from railrec.simulate.engine import SimResult
     from railrec.simulate.profile import InfluenceTable
 

@@ -25,9 +25,11 @@ def plot_speed(sts: Mapping[tuple[str, float], Mapping[str, Any]],
                bounds: Mapping[tuple[str, float], Mapping[str, Mapping[str, float]]], out: Path,
                layout_info: Mapping[str, tuple[int, float]]) -> list[str]:
     """E_mv vs speed per layout (ours, thesis, bound) and vs sensor spacing (Fig. 3.6/3.30)."""
+    # lazy: start-up (matplotlib)
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: start-up (matplotlib.pyplot)
     import matplotlib.pyplot as plt
 
     refs = speed_refs()
@@ -132,9 +134,11 @@ def plot_weighing(f: Frame, m: np.ndarray, out: Path) -> list[str]:
     """Weigh-in-motion (:data:`WEIGHING`) e_max vs speed per group (cf. thesis Fig. 6.3–6.7), with the thesis' values (Tab. 6.2
     worst wheel at 40 m/s, 50 t; Tab. 6.4/6.5 without CoG offset) and the 0.5 % target, on a
     log axis that always spans ours, the thesis and the target (one cell is still readable)."""
+    # lazy: start-up (matplotlib)
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: start-up (matplotlib.pyplot)
     import matplotlib.pyplot as plt
 
     e = f["e_max_pct"].astype(float)

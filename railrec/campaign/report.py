@@ -32,6 +32,8 @@ from railrec.campaign.plots import save_png, plot_speed, plot_weighing
 from railrec.campaign.timing import machine_info
 from railrec.campaign.robustness import (HEADER, conditions, is_robust, robustness_rows,
                                          robustness_section)
+from railrec.bounds import bounds_of
+from railrec.bounds import cell_bounds
 
 
 # =================================================================== outputs
@@ -74,8 +76,6 @@ class _Report:
             items = []
             sims_dir = self.out / "cache" / "sims"
             if snrs:
-                from railrec.bounds import bounds_of
-
                 for sim in self.plan.sims.values():
                     if not (sims_dir / f"{sim.key}.npz").exists():
                         continue
@@ -89,8 +89,6 @@ class _Report:
                     except (ValueError, np.linalg.LinAlgError) as err:
                         logger.debug("bound of %s: %s", sim.key, err)
             if items:
-                from railrec.bounds import cell_bounds
-
                 self._bounds = cell_bounds(items)
             elif (self.out / "tables" / "bounds.csv").exists():
                 self._bounds = read_bounds_csv(self.out / "tables" / "bounds.csv")
@@ -564,9 +562,11 @@ class _Report:
         """Monte Carlo convergence (thesis Fig. 3.21/3.24): running E_mTimax (thesis definition)
         and E_mv vs the number of iterations, with the thesis' Tab. 3.7 / speed-table values and
         the bounds drawn at the right end. Layout 6 (the layout of Tab. 3.7) when present."""
+        # lazy: start-up (matplotlib)
         import matplotlib
 
         matplotlib.use("Agg")
+        # lazy: start-up (matplotlib.pyplot)
         import matplotlib.pyplot as plt
         from matplotlib.ticker import MaxNLocator
 
@@ -714,6 +714,7 @@ def refresh_report(out: str | Path) -> Path:
                 info = {r["layout"]: (int(r["n_sleepers"]), float(r["length_m"])) for r in csv.DictReader(fh)}
         plot_speed(sts, bounds, out, info)
     if (tables / f"{WEIGHING}.csv").exists():
+        # lazy: start-up (pyarrow.csv)
         import pyarrow.csv as pcsv
 
         wt = pcsv.read_csv(tables / f"{WEIGHING}.csv")
@@ -750,9 +751,11 @@ def method_comparison(runs: Mapping[str, str | Path], campaign: str | Path, dest
     run of our method on a superset of the same passages). Writes ``dest/report.md``,
     ``dest/cells.csv`` and ``dest/ratio_to_bound_<an>.png``; returns the report path.
     """
+    # lazy: start-up (matplotlib)
     import matplotlib
 
     matplotlib.use("Agg")
+    # lazy: start-up (matplotlib.pyplot)
     import matplotlib.pyplot as plt
     import pyarrow.parquet as pq
 

@@ -17,6 +17,9 @@ from railrec.campaign.execute import (RunStats, default_backend, init_worker, pr
                                       run_unit, estimate, make_pool)
 from railrec.campaign.timing import measure_timings
 from railrec.campaign.report import write_outputs
+from railrec.analysis import Pipeline
+from railrec.daskcluster import check_scheduler
+from railrec.safety import check_jobs
 
 
 def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: bool = True,
@@ -44,15 +47,11 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
     -------
     RunStats
     """
-    from railrec.analysis import Pipeline
 
     say = echo or (lambda s: logger.info("%s", s))
-    from railrec.safety import check_jobs
 
     check_jobs(jobs, "jobs")
     if scheduler:
-        from railrec.daskcluster import check_scheduler
-
         check_scheduler(scheduler)
     out = Path(out)
     cache = out / "cache"
@@ -139,6 +138,7 @@ def run_campaign(campaign: Campaign, out: str | Path, jobs: int = 1, progress: b
 def supported_plan(plan: Plan, backend: Any, say: Callable[[str], None]) -> Plan:
     """The plan without the cells the simulator cannot run: speed profiles need a simulator
     with a ``profile`` parameter (``railrec simulate --profile``). Dropped cells are named."""
+    # lazy: start-up (inspect)
     import inspect
 
     if not any(s.profile is not None for s in plan.sims.values()):

@@ -17,6 +17,9 @@ import numpy as np
 from railrec.errors import RailrecError
 from railrec.options import (check_int, check_keys, check_number, check_string, check_table, fail,
                              read_toml)
+from railrec.errors import SimulationError
+from railrec.simulate.faults import parse_fault
+from railrec.simulate.layouts import LAYOUTS
 
 
 def _builtin() -> dict[str, Any]:
@@ -188,7 +191,6 @@ def parse_layout(v: Any, where: str) -> Layout:
         key = v.strip().upper()
         if key not in THESIS_LAYOUTS:
             fail(where, f"unknown layout {v!r}", "L1…L16 or a list of sleeper ids", error=CampaignError)
-        from railrec.simulate.layouts import LAYOUTS
 
         return Layout(key, tuple(LAYOUTS[key]))
     if isinstance(v, list) and len(v) >= 1 and all(isinstance(x, int) and not isinstance(x, bool)
@@ -253,8 +255,6 @@ def _group(d: Mapping[str, Any], defaults: Mapping[str, Any], where: str, name: 
 
 def _faults(v: Any, where: str) -> tuple[tuple[str, ...], ...]:
     """The fault axis: "none" (healthy), a fault spec, or a list of specs applied together."""
-    from railrec.errors import SimulationError
-    from railrec.simulate.faults import parse_fault
 
     items = v if isinstance(v, list) else [v]
     if not items:

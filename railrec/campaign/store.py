@@ -20,6 +20,7 @@ from railrec.campaign.plan import Plan
 
 def atomic_bytes(path: Path, data: bytes) -> None:
     """Write a campaign output crash-safely (temp file, fsync, rename)."""
+    # lazy: start-up (mcap.records)
     from railrec.mcapio import atomic_output
 
     with atomic_output(path) as f:
@@ -49,6 +50,7 @@ def extra_columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:
 def column_type(values: Sequence[Any]):
     """The Arrow type of an extra column, from its values: bool, int64, float64 (any float, or
     ints mixed with floats), string (strings; lists and dicts as JSON)."""
+    # lazy: start-up (pyarrow)
     import pyarrow as pa
 
     present = [v for v in values if v is not None]
@@ -76,6 +78,7 @@ def _cell_text(v: Any) -> str:
 
 
 def arrow_table(rows: list[dict[str, Any]]):
+    # lazy: start-up (pyarrow)
     import pyarrow as pa
 
     extra = extra_columns(rows)
@@ -129,6 +132,7 @@ def campaign_json(c: Campaign) -> dict[str, Any]:
 
 def collect(plan: Plan, out: Path):
     """Concatenate the finished units of this plan into ``results.parquet`` and ``results.csv``."""
+    # lazy: start-up (pyarrow)
     import pyarrow as pa
     import pyarrow.csv as pcsv
     import pyarrow.parquet as pq

@@ -12,6 +12,9 @@ import numpy as np
 from railrec.campaign.spec import BUILTIN, Campaign, parse_layout
 from railrec.campaign.thesis import COUNTERS
 from railrec.campaign.execute import default_backend
+from railrec.analysis import get_analyzer_class
+import cProfile
+import platform
 
 
 # ==================================================================== timing
@@ -25,7 +28,6 @@ def measure_timings(campaign: Campaign, layouts: Sequence[str] = ("L1", "L5", "L
     analyzer's run is profiled and the time spent in its detection kernels (axle counting) is
     separated from the rest (crossing times and speed); see :data:`TASK_FUNCTIONS`.
     """
-    from railrec.analysis import get_analyzer_class
 
     simulate, add_noise = backend if backend is not None else default_backend()
     s = campaign.settings
@@ -61,7 +63,7 @@ TASK_FUNCTIONS: dict[str, tuple[str, ...]] = {
 
 
 def _task_split(a: Any, passages: Sequence[Any], name: str, total: float) -> dict[str, float]:
-    import cProfile
+    # lazy: start-up (pstats)
     import pstats
 
     pr = cProfile.Profile()
@@ -85,8 +87,6 @@ def _task_split(a: Any, passages: Sequence[Any], name: str, total: float) -> dic
 
 
 def machine_info() -> str:
-    import platform
-
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

@@ -44,6 +44,7 @@ def batch(
 
     Exit code 0 if every file was processed or up to date, 1 if any file failed.
     """
+    # lazy: start-up (rich.console)
     from rich.console import Console
 
     from railrec.analysis import parse_settings
@@ -51,6 +52,7 @@ def batch(
     from railrec.verdicts import parse_verdicts
 
     names = [n.strip() for n in with_.split(",") if n.strip()] if with_ else None
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.safety import check_jobs, printable
 
     n_jobs = check_jobs(jobs)

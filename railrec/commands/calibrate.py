@@ -13,6 +13,7 @@ import typer
 
 def register(app: typer.Typer) -> None:
     """Add the ``calibrate`` command to the railrec CLI."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.builtin import COMMANDS
 
     importlib.import_module(COMMANDS["calibrate"]).register(app)

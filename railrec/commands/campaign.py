@@ -30,6 +30,7 @@ def campaign(
 
     A rerun into the same OUTPUT skips finished work.
     """
+    # lazy: start-up (numpy)
     from railrec.campaign import CampaignError, get_campaign, run_campaign
     from railrec.safety import check_jobs
 
@@ -43,6 +44,7 @@ def campaign(
         raise CampaignError("give a campaign file or preset name, or --preset NAME (not both)")
     c = get_campaign(preset if preset is not None else spec, size)  # type: ignore[arg-type]
     if estimate_only:
+        # lazy: CLI start-up (loaded when the command runs)
         from railrec.analysis import Pipeline
         from railrec.campaign import (all_names, estimate, init_worker, plan_campaign,
                                       supported_plan)

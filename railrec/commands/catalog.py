@@ -22,6 +22,7 @@ def build(
     full: bool = typer.Option(False, "--full", help="Re-read every file, changed or not."),
 ) -> None:
     """Index every passage (headline estimates + analyzer versions); only changed files are read."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.catalog import build as do_build
     from railrec.safety import printable
 
@@ -35,6 +36,7 @@ def build(
 
 
 def _cell(v: object) -> str:
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.safety import printable
 
     if v is None:
@@ -73,6 +75,7 @@ def query(
         "list, any term matches (as `railrec batch --verdict`; the result needs a path column)."),
 ) -> None:
     """Run a read-only SQL query (tables: passages, estimates) and print the result."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.catalog import CatalogError
     from railrec.catalog import query as do_query
     from railrec.verdicts import parse_verdicts
@@ -86,6 +89,7 @@ def query(
     if json_out:
         typer.echo(_json_rows(cols, rows))
         return
+    # lazy: start-up (rich.console)
     from rich.console import Console
     from rich.table import Table
 
@@ -109,6 +113,7 @@ def export(
         "--verdict`)."),
 ) -> None:
     """Export the catalog to Parquet or CSV for pandas/polars/DuckDB/spreadsheets."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.catalog import export as do_export
     from railrec.verdicts import parse_verdicts
 
@@ -128,10 +133,12 @@ def compare(
     json_out: bool = typer.Option(False, "--json", help="Print rows as JSON."),
 ) -> None:
     """Old vs new value of one estimate per passage (two analyzer versions over an archive)."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.catalog import CatalogError
     from railrec.catalog import compare as do_compare
 
     if analyzer is None:
+        # lazy: CLI start-up (loaded when the command runs)
         from railrec.plugins import catalog_columns
 
         best = catalog_columns().get(key)
@@ -143,6 +150,7 @@ def compare(
     if json_out:
         typer.echo(_json_rows(cols, rows))
         return
+    # lazy: start-up (rich.console)
     from rich.console import Console
     from rich.table import Table
 

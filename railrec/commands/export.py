@@ -16,6 +16,7 @@ def export(
     force: bool = typer.Option(False, "--force", help="Replace existing output files."),
 ) -> None:
     """Export raw signals (station units) and, for parquet, the estimates as a second file."""
+    # lazy: start-up (numpy, mcap.records)
     from railrec.formats.export import EXPORT_FORMATS, export_passage
 
     if fmt not in EXPORT_FORMATS:

@@ -40,6 +40,7 @@ def record(
                                                                   "host 127.0.0.1 by default)."),
 ) -> None:
     """Record a stream: every train becomes a passage file in ARCHIVE/<station>/<date>/."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.analysis import parse_settings, parse_value
     from railrec.errors import ConfigError
     from railrec.log import logger

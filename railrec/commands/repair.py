@@ -18,6 +18,7 @@ def repair(
     json_out: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ) -> None:
     """Copy every intact record (linear scan, CRC-checked) into a new valid MCAP file."""
+    # lazy: start-up (mcap.records, mcap.stream_reader, mcap.writer, numpy)
     from railrec.repair import repair as do_repair
 
     out = file if in_place and output is None else output

@@ -35,6 +35,7 @@ def replay(
         "rerun+http://127.0.0.1:9876/proxy."),
 ) -> None:
     """Play passages in time order with their original timing (or faster)."""
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.log import logger
     from railrec.stream import replay as rp
 

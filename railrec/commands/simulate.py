@@ -99,6 +99,7 @@ def simulate_command(
                                             help="progress bar (default: on a terminal)"),
 ) -> None:
     """Simulate one passage over a measurement layout and write it as a passage file."""
+    # lazy: CLI start-up (loaded when the command runs)
     import railrec
     from railrec.simulate import simulate
 
@@ -117,6 +118,7 @@ def simulate_command(
         acceleration_mps2=acceleration, irregularity=irregularity, flat=flats, seed=seed,
         track=track_over, damping=damping, margin_m=margin)
     if profile is not None:
+        # lazy: start-up (numpy, scipy.linalg, scipy.sparse, scipy.sparse.linalg)
         from railrec.simulate.profile import parse_profile
 
         if acceleration:
@@ -125,6 +127,7 @@ def simulate_command(
         kwargs["profile"] = profile
     show = sys.stderr.isatty() if progress is None else progress
     if show:
+        # lazy: start-up (rich.progress)
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
         with Progress(TextColumn("simulating"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),

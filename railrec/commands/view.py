@@ -10,6 +10,7 @@ import typer
 
 def parse_decimate(value: str) -> int | str:
     """Parse ``--decimate``: ``auto`` or an integer ≥ 1 (1 = full resolution)."""
+    # lazy: start-up (numpy)
     from railrec.viewer import ViewerError
 
     if value.strip().lower() == "auto":
@@ -43,6 +44,7 @@ def view(
     ),
 ) -> None:
     """Export passages and everything the analyzers found to a rerun recording for review."""
+    # lazy: CLI start-up (loaded when the command runs)
     import os
 
     import railrec
@@ -52,10 +54,12 @@ def view(
     # one-line error; keep it quiet unless the user asked for its logs (before importing rerun)
     user_rust_log = os.environ.get("RUST_LOG")
     os.environ.setdefault("RUST_LOG", "off")
+    # lazy: start-up (numpy)
     from railrec.viewer import export, spawn_viewer
 
     dec = parse_decimate(decimate)
     loaded = []
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.paths import expand_passage_paths
 
     passages = expand_passage_paths(passages)  # a directory: every passage under it

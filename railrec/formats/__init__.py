@@ -24,6 +24,7 @@ from railrec.formats.importer import Plan, import_file, iter_blocks, plan
 
 def export_passage(*args, **kwargs):
     """See :func:`railrec.formats.export.export_passage`."""
+    # lazy: import cycle (railrec.formats.export imports this module)
     from railrec.formats.export import export_passage as _export
 
     return _export(*args, **kwargs)

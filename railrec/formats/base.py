@@ -111,6 +111,7 @@ def detect_format(path: str | Path) -> str:
     Returns one of :data:`FORMATS`. A file whose content contradicts its extension is read
     as what its content is (a ``.csv`` that is really TDMS is read as TDMS).
     """
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.files import open_regular
 
     path = Path(path)
@@ -148,12 +149,16 @@ def open_reader(path: str | Path, fmt: str | None = None) -> FormatReader:
     """Open ``path`` with the reader of its format (sniffed with :func:`detect_format`)."""
     fmt = fmt or detect_format(path)
     if fmt == "tdms":
+        # lazy: import cycle (railrec.formats.tdms imports this module)
         from railrec.formats.tdms import TdmsReader as cls
     elif fmt == "mdf":
+        # lazy: import cycle (railrec.formats.mdf imports this module)
         from railrec.formats.mdf import MdfReader as cls
     elif fmt == "hdf5":
+        # lazy: import cycle (railrec.formats.hdf5 imports this module)
         from railrec.formats.hdf5 import Hdf5Reader as cls
     elif fmt == "csv":
+        # lazy: import cycle (railrec.formats.csvfile imports this module)
         from railrec.formats.csvfile import CsvReader as cls
     else:
         raise ValueError(f"{fmt=} is not one of {FORMATS}")

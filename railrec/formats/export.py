@@ -110,6 +110,7 @@ def _write_csv(p: Passage, n: int, dst: Path) -> None:
 # ------------------------------------------------------------------ TDMS
 def tdms_timestamp(t_ns: int):
     """The npTDMS timestamp (2^-64 s fractions) of UTC ns since the Unix epoch (exact)."""
+    # lazy: start-up (nptdms.timestamp)
     from nptdms.timestamp import TdmsTimestamp
 
     s, r = divmod(int(t_ns), 10**9)
@@ -122,6 +123,7 @@ def _split_channel(name: str, default_group: str) -> tuple[str, str]:
 
 
 def _write_tdms(p: Passage, n: int, dst: Path) -> None:
+    # lazy: start-up (nptdms)
     from nptdms import ChannelObject, GroupObject, RootObject, TdmsWriter
 
     fs, t0 = p.fs, p.signals[0].t0_ns
@@ -145,6 +147,7 @@ def _write_tdms(p: Passage, n: int, dst: Path) -> None:
 
 # ------------------------------------------------------------------ MDF4
 def _write_mf4(p: Passage, n: int, dst: Path) -> None:
+    # lazy: start-up (asammdf)
     from asammdf import MDF, Signal
 
     fs, t0 = p.fs, p.signals[0].t0_ns
@@ -166,6 +169,7 @@ def _write_mf4(p: Passage, n: int, dst: Path) -> None:
 
 # ------------------------------------------------------------------ Parquet
 def _write_parquet(p: Passage, n: int, dst: Path) -> list[Path]:
+    # lazy: start-up (pyarrow)
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -193,6 +197,7 @@ def _write_parquet(p: Passage, n: int, dst: Path) -> list[Path]:
 
 def _estimates_table(p: Passage):
     """One row per value of every numeric estimate array; other estimates as one JSON row."""
+    # lazy: start-up (pyarrow)
     import pyarrow as pa
 
     from railrec.jsonutil import to_jsonable

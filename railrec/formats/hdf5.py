@@ -33,6 +33,7 @@ class Hdf5Reader(FormatReader):
 
     def __init__(self, path: str | Path):
         super().__init__(path)
+        # lazy: start-up (h5py)
         import h5py
 
         try:
@@ -56,6 +57,7 @@ class Hdf5Reader(FormatReader):
         return hit
 
     def _lookup(self, name: str):
+        # lazy: start-up (h5py)
         import h5py
 
         key = name if name.startswith("/") else "/" + name
@@ -83,6 +85,7 @@ class Hdf5Reader(FormatReader):
                                  "epoch or an ISO 8601 time") from None
             if dt.tzinfo is None:
                 dt = dt.replace(tzinfo=timezone.utc)
+            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
             from railrec.formats.mdf import datetime_ns
 
             return datetime_ns(dt)

@@ -408,6 +408,7 @@ def import_file(path: str | Path, station: Station, output: str | Path, *,
 
     Returns a summary: format, sensors, fs_hz, n_samples, duration_s, channel_map.
     """
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.formats.base import detect_format
 
     path, output = Path(path), Path(output)
@@ -420,6 +421,7 @@ def import_file(path: str | Path, station: Station, output: str | Path, *,
     fmt = detect_format(path)
     if fmt == "csv" and not resample and not _uses_import_keys(station):
         # the CSV contract's own importer, streaming: the bytes of write_passage(read_csv())
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.csvimport import import_csv
 
         r = import_csv(path, station, output, start_time_ns=start_time_ns,
@@ -427,6 +429,7 @@ def import_file(path: str | Path, station: Station, output: str | Path, *,
         return {"format": "csv", "sensors": len(station.sensors), "fs_hz": r["fs_hz"],
                 "n_samples": r["n_samples"], "duration_s": r["duration_s"],
                 "channel_map": {s.id: s.id for s in station.sensors}}
+    # lazy: import cycle (railrec.formats._writer imports this module)
     from railrec.formats._writer import write_passage_chunks
 
     with open_reader(path, fmt) as reader:
@@ -459,6 +462,7 @@ def iter_blocks(path: str | Path, station: Station, *, block_samples: int = 6553
     channel, unit mismatch, different rates, non-uniform time, NaN) are ImportDataError,
     raised before the first block or at the block where they occur.
     """
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.stream.source import Block
 
     if block_samples < 1:

@@ -42,6 +42,7 @@ def datetime_ns(dt: datetime) -> int:
 
 
 def _collect_quietly() -> None:
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     import gc
     import sys
 
@@ -58,6 +59,7 @@ class MdfReader(FormatReader):
 
     def __init__(self, path: str | Path):
         super().__init__(path)
+        # lazy: start-up (asammdf)
         from asammdf import MDF
 
         log = logging.getLogger("asammdf")

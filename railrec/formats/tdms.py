@@ -62,10 +62,12 @@ class TdmsReader(FormatReader):
 
     def __init__(self, path: str | Path):
         super().__init__(path)
+        # lazy: start-up (nptdms)
         from nptdms import TdmsFile
 
         log = logging.getLogger("nptdms")
         cap = _Capture()
+        # lazy: start-up (nptdms.log)
         from nptdms.log import log_manager
 
         log.addHandler(cap)

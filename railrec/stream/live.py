@@ -22,6 +22,7 @@ def connect_url(target: str) -> str:
 
 class LiveView:
     def __init__(self, connect: str | None = None):
+        # lazy: start-up (rerun)
         import rerun as rr
 
         from railrec.viewer import Exporter as _Exporter
@@ -37,6 +38,7 @@ class LiveView:
 
     def passage(self, path: str | Path) -> None:
         """Log one passage file (signals and whatever estimates it holds)."""
+        # lazy: start-up (mcap.records, numpy)
         from railrec.mcapio import read_passage
         from railrec.viewer import safe as _safe
 

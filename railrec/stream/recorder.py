@@ -133,12 +133,14 @@ class _PassageWriter:
     def __init__(self, station: Station, channels: tuple[str, ...], fs: float, t0_ns: int,
                  start_index: int, path: Path, source: str, extra: dict[str, Any],
                  chunk_s: float, fsync_s: float, compression: str):
+        # lazy: start-up (mcap.records)
         from railrec.mcapio import SENSOR_TOPIC, McapWriter, railrec_version, station_metadata
         from mcap.records import Channel, Schema
         from railrec.mcapio import META_PASSAGE, META_STATION, passage_metadata
         from railrec.schema import SAMPLE_BLOCK, descriptor_set_bytes
 
         if len(channels) < len(station.sensors):  # a stream of some of the sensors
+            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
             import dataclasses
 
             keep = set(channels)
@@ -246,6 +248,7 @@ class _PassageWriter:
             self.partial = partial
         self.path = path
     def _write_chunk(self, n: int) -> None:
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.schema import encode_sample_block
 
         buf = np.concatenate(self.pending, axis=1) if len(self.pending) > 1 else self.pending[0]
@@ -278,6 +281,7 @@ class _PassageWriter:
 
     def finish(self, extra: dict[str, Any], incomplete: bool, compression: str) -> Path:
         """Write the final passage file (atomically) and remove the partial file."""
+        # lazy: start-up (mcap.records)
         from railrec.mcapio import write_passage
 
         self.extra.update(extra)
@@ -310,6 +314,7 @@ def recover(archive: str | Path, station: str | None = None, *,
     recorder died between the rename and the removal) is just removed; one that holds no
     sample is removed.
     """
+    # lazy: start-up (mcap.records)
     from railrec.mcapio import read_passage, write_passage
     from railrec.repair import repair
 
@@ -371,6 +376,7 @@ def recover(archive: str | Path, station: str | None = None, *,
 def _init_analysis_worker(*args: Any) -> None:
     """Worker set-up: a Ctrl-C at the terminal reaches the whole process group; the recorder
     decides (it finishes the queued analyses), so workers ignore SIGINT."""
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.batch import init_worker as _init_worker
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -396,6 +402,7 @@ class _Analysis:
     def start(self) -> None:
         if self.names is None:
             return
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from concurrent.futures import ProcessPoolExecutor
 
         from railrec.analysis import Pipeline
@@ -412,6 +419,7 @@ class _Analysis:
         if self.ex is None:
             self._catalog(path)
             return
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.batch import worker_process
 
         fut = self.ex.submit(worker_process, [str(path)], False)
@@ -452,6 +460,7 @@ class _Analysis:
             self.live.passage(path)
         if self.catalog is None:
             return
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.catalog import build
 
         try:
@@ -478,6 +487,7 @@ class _Status:
 
     def __enter__(self):
         if self.mode == "tty":
+            # lazy: start-up (rich.console)
             from rich.console import Console
             from rich.live import Live
 
@@ -557,6 +567,7 @@ class _IdleWriter:
         self.n = 0
         first = self.first
         self.first += n
+        # lazy: start-up (mcap.records)
         from railrec.mcapio import write_passage
 
         channels, fs, t0 = self.hdr
@@ -590,6 +601,7 @@ def _read_state(path: Path) -> dict[str, Any]:
 
 
 def _write_state(path: Path, state: dict[str, Any]) -> None:
+    # lazy: start-up (mcap.records)
     from railrec.mcapio import atomic_output
 
     with atomic_output(path) as f:
@@ -638,6 +650,7 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     view : None, True (spawn a rerun viewer) or a port/URL to connect to — live view of each
         passage once written and analyzed
     """
+    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
     from railrec.station import load_station
 
     t_wall = time.perf_counter()
@@ -698,6 +711,7 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
     cut_part: tuple | None = None  # (end, part, name, first part name) of the latest recovered
     if resume:
         # a recovered partial passage of this stream moves the resume point to its end
+        # lazy: start-up (mcap.records)
         from railrec.mcapio import read_passage
 
         for f in touched:
@@ -738,6 +752,7 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             saved_det["detector"] = det
     live = None
     if view:
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.stream.live import LiveView
 
         live = LiveView(None if view is True else str(view))

@@ -116,6 +116,7 @@ class Source:
 
 def available() -> dict[str, Any]:
     """Installed sources: {scheme: entry point} (not loaded)."""
+    # lazy: start-up (importlib.metadata)
     from importlib.metadata import entry_points
 
     eps = entry_points(group=ENTRY_POINT_GROUP)

@@ -120,6 +120,7 @@ def parse_sim_spec(spec: str) -> dict[str, Any]:
     rate = math.inf if o["rate"].lower() in ("max", "inf") else _num(spec, "rate", o["rate"], 0, True)
     start = None
     if "start" in raw:
+        # lazy: start-up (mcap.records)
         from railrec.stream.replay import ReplayError, parse_time
         try:
             start = parse_time(raw["start"], "start")
@@ -186,6 +187,7 @@ class SimSource(Source):
 
     # ------------------------------------------------------------------ set-up
     def _setup(self) -> None:
+        # lazy: start-up (scipy.linalg, scipy.sparse, scipy.sparse.linalg)
         from railrec.simulate.engine import Probe
         from railrec.simulate.profile import InfluenceTable
         from railrec.simulate.scenario import (PROBE_KIND as _PROBE_KIND, model_offset as _model_offset,
@@ -208,6 +210,7 @@ class SimSource(Source):
         self._rng = np.random.default_rng([self.opts["seed"], 7])
         self._noise_rng = np.random.default_rng([self.opts["seed"], 8])
         # reference: one 4-axle coach (manchester, 32 t) at 20 m/s over the standard record
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.simulate.catalog import load_vehicle
         from railrec.simulate.params import TrainModel
         from railrec.simulate.profile import SpeedProfile
@@ -272,6 +275,7 @@ class SimSource(Source):
         axle_x = front[None, :] - tr.direction * tr.offsets[:, None]
         out = self._table.response(axle_x, tr.loads)
         if self._fbg:
+            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
             from railrec.simulate.sensors import fbg_shift
 
             for i, s in self._fbg:
@@ -280,6 +284,7 @@ class SimSource(Source):
 
     # ------------------------------------------------------------------ trains
     def _next_train(self, number: int, earliest: int) -> _Train:
+        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
         from railrec.simulate.catalog import load_train, load_vehicle
         from railrec.simulate.params import TrainModel
         from railrec.simulate.profile import SpeedProfile
@@ -375,6 +380,7 @@ class SimSource(Source):
         self._truth_f = None
         archive = getattr(self, "_archive", None)
         if archive is not None:
+            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
             from datetime import datetime, timezone
 
             stamp = datetime.fromtimestamp(self._t0 / 1e9, timezone.utc).strftime("%Y%m%dT%H%M%S")
