@@ -646,7 +646,7 @@ class FDA(Analyzer):
                        if not np.all(np.isfinite(sigs[k].samples[offs[k]: offs[k] + n])))
             raise AnalyzerError(f"fda: signal {bad.sensor.id!r} contains NaN or inf")
         xs = np.array([g.x for g in groups])
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from railrec.health import few_sensors
 
         self._quality = ["few_sensors"] if few_sensors(passage, {g.kind for g in groups}, xs) \
@@ -1368,7 +1368,7 @@ class FDA(Analyzer):
         stood loaded on the sensors (an axle standing on or next to a sensor); otherwise
         ``degraded``.
         """
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from railrec.analyzers.tda_kernels import standing_intervals
 
         prof = getattr(self, "_profile", None)
@@ -1425,7 +1425,7 @@ class FDA(Analyzer):
     def _halves_change(self, T_axles: np.ndarray | None) -> float | None:
         """Relative speed change between the first and the second half of the axles, from the
         outermost positions' signals (:func:`tda_kernels.segment_speed`), or None."""
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from railrec.analyzers.tda_kernels import segment_speed
 
         raw = getattr(self, "_raw", None)

@@ -45,7 +45,7 @@ except ImportError:  # pragma: no cover - standalone use before the framework ex
 
     class Analyzer:  # type: ignore[no-redef]
         def __init__(self, config=None, **overrides):
-            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+            # lazy: none at start-up (cheap or already loaded): may move to the top
             import dataclasses
             config = config if config is not None else self.Config()
             self.config = dataclasses.replace(config, **overrides) if overrides else config
@@ -306,7 +306,7 @@ class TDA(Analyzer):
         }
         logger.debug("tda: v=%s dir=%s axles=%d coherence=%.3f stack_snr=%.1f",
                      res.speed_mps, res.direction, res.axle_count, res.coherence, res.stack_snr)
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from railrec.health import few_sensors, worst
 
         quality, verdict = speed_check(inp, res, est, summary)
@@ -342,7 +342,7 @@ def speed_check(inp: TDAInput, res: Any, est: dict[str, Any], summary: dict[str,
 
     Adds ``speed_halves_mps`` / ``standing_s`` to estimates and summary only when it flags.
     """
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.analyzers.tda_kernels import segment_speed, standing_intervals
 
     fs = inp.fs

@@ -178,13 +178,13 @@ def _digest(obj: Any) -> str:
 
 
 def _track_params(track: Mapping[str, Any]) -> Any:
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.simulate.params import TrackParams  # type: ignore[import-not-found]
 
     base = TrackParams()
     if not track:
         return base
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     import dataclasses
 
     if dataclasses.is_dataclass(base):
@@ -345,7 +345,7 @@ class BasisCache:
 
     def _lock(self, path: Path) -> int | None:
         """fd holding the build lock of ``path`` (``<digest>.lock``), or None (build anyway)."""
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         import errno
         import fcntl
         import time
@@ -381,7 +381,7 @@ class BasisCache:
             delay = min(2 * delay, 0.05)
 
     def _build(self, digest: str, build: Callable[[], Basis], path: Path | None) -> Basis:
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         import time
 
         t0 = time.perf_counter()
@@ -440,7 +440,7 @@ def simulator_available() -> bool:
     costs ~0.25 s of every warm analysis whose bases come from the cache (#17); the functions
     are imported where a basis is built.
     """
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     import importlib.util
 
     try:

@@ -19,7 +19,7 @@ import os
 
 def warm() -> dict[str, float]:
     """Warm the analyzers of ``RAILREC_WARM_UP``; ``{analyzer: seconds}`` of each that ran."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.plugins import warm_up
 
     names = os.environ.get("RAILREC_WARM_UP")

@@ -325,7 +325,7 @@ def _decode_error(err: UnicodeDecodeError, pos: int) -> str:
 def _scan_bytes(path: Path) -> _Scan:
     """One pass over the file in ``_BLOCK`` blocks: the long-line and UTF-8 checks of
     :func:`_read_text` (same messages, same precedence), line counts, first and last line."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     import codecs
 
     fd = open_regular(path, ImportDataError, what="CSV file")
@@ -425,7 +425,7 @@ class _CsvRows:
         self._fh.close()
 
     def _parse(self, k: int) -> np.ndarray:
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         import itertools
 
         lines = list(itertools.islice(self._fh, k))

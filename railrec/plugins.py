@@ -156,7 +156,7 @@ def compile_pending(names: list[str] | None = None) -> list[str]:
 def warm_up(names: list[str] | None = None) -> dict[str, float]:
     """Run :meth:`Analyzer.warm_up` of the analyzers ``names`` (None: all installed);
     ``{name: seconds}`` of each that ran. A failure is logged at debug level and ignored."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     import time
 
     out: dict[str, float] = {}

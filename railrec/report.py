@@ -38,7 +38,7 @@ def report_schema() -> dict[str, Any]:
     duration_s, sensors, the shared ``$defs``) with each installed analyzer's
     ``report_schema`` fragment under ``properties[<name>]`` (an analyzer without one, or a
     section of an analyzer that is not installed, is any object: ``additionalProperties``)."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     import copy
 
     from railrec.plugins import classes
@@ -62,7 +62,7 @@ CORE_KEYS = ("file", "duration_s", "sensors")
 def report_lines(rep: dict[str, Any]) -> list[str]:
     """The text report of one passage (``railrec report``): a header line, then each
     analyzer's ``report_lines`` (indented; sections in ``report_order``, then by name)."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.plugins import hooks_of
 
     lines = [f"{rep['file']}: {rep['duration_s']:.3f} s, sensors {', '.join(rep['sensors'])}"]
@@ -139,7 +139,7 @@ def _rates(r: Any) -> str:
 
 def format_info(d: dict[str, Any]) -> str:
     """Human-readable rendering of :func:`info`."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from datetime import datetime, timezone
 
     start = datetime.fromtimestamp(d["start_time_ns"] / 1e9, tz=timezone.utc)

@@ -318,13 +318,13 @@ def test_no_private_names_of_other_modules():
 
 def test_lazy_imports_carry_a_reason():
     """Imports inside functions say why they are there (``# lazy: ...``), in every package.
-    Outside the core the comments come from ``/work/lazy_reasons.py`` (re-run it after a merge):
-    ``start-up (<package>)``, ``import cycle (...)``, ``optional dependency``, ``CLI start-up``;
-    ``TODO(merge): move to the top`` marks the ones without a start-up reason (counted, ``-s``)."""
+    Outside the core the reasons are ``start-up (<package>)``, ``import cycle (...)``,
+    ``optional dependency``, ``CLI start-up``; ``may move to the top`` marks the ones without a
+    start-up reason (counted, ``-s``)."""
     bad = sorted(f"{m}:{line}" for m, line, ok in LAZY if not ok)
     todo = 0
     for name, (path, _) in MODULES.items():
-        todo += path.read_text().count("TODO(merge): move to the top")
+        todo += path.read_text().count("may move to the top")
     print(f"imports inside functions: {len(LAZY)}; without a start-up reason (to move): {todo}")
     assert not bad, "imports inside functions without '# lazy: <reason>':\n" + "\n".join(bad)
 

@@ -40,11 +40,11 @@ def default_backend() -> tuple[Callable[..., Any], Callable[..., Any]]:
 def init_worker(names: Sequence[str], settings: Mapping[str, Mapping[str, Any]],
                  backend: tuple[Callable[..., Any], Callable[..., Any]] | None = None) -> None:
     """Build the analyzers once per worker process."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     import warnings
 
     warnings.filterwarnings("ignore")
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.analysis import Pipeline
 
     pipe = Pipeline(list(names), settings) if names else None
@@ -196,7 +196,7 @@ def _unit_rows(unit: Unit, campaign: str, cache: str) -> list[dict[str, Any]]:
             seed = stable_seed(unit.sim.key, unit.snr_db, it) % (2**31 - 1)
             noisy = add_noise(clean, unit.snr_db, seed)
         if faults:  # after the noise, as in the sensor chain (railrec.simulate.faults)
-            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+            # lazy: none at start-up (cheap or already loaded): may move to the top
             from railrec.simulate.faults import apply_faults
 
             noisy = apply_faults(noisy, faults, seed)
@@ -214,7 +214,7 @@ def fault_label(faults: Sequence[str]) -> str:
 def resolve_faults(faults: Sequence[str], sensor_ids: Sequence[str]) -> tuple[list[str], list[str]]:
     """Fault specs with ``S<n>`` (the n-th sensor of the layout, 1-based) replaced by the
     sensor's id, and the ids of the faulty sensors."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.simulate.faults import parse_fault
 
     out, ids = [], []
@@ -284,7 +284,7 @@ def _init_pool_worker(parent_pid: int, names: Sequence[str], settings: Mapping[s
                       backend: Any) -> None:
     """Initializer of a local pool's workers: exit when the campaign process is gone, then
     build the analyzers."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.executor import watch_parent
 
     watch_parent(parent_pid)
@@ -297,7 +297,7 @@ def make_pool(engine: str, jobs: int, scheduler: str | None, names: Sequence[str
     local process pool forked from this process (it has loaded and compiled the analyzers in
     the pilot runs, the workers inherit them), or a Dask cluster; the analyzers are built
     once in every worker."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec import executor
 
     if engine == "dask":

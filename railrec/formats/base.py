@@ -111,7 +111,7 @@ def detect_format(path: str | Path) -> str:
     Returns one of :data:`FORMATS`. A file whose content contradicts its extension is read
     as what its content is (a ``.csv`` that is really TDMS is read as TDMS).
     """
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.files import open_regular
 
     path = Path(path)

@@ -408,7 +408,7 @@ def import_file(path: str | Path, station: Station, output: str | Path, *,
 
     Returns a summary: format, sensors, fs_hz, n_samples, duration_s, channel_map.
     """
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.formats.base import detect_format
 
     path, output = Path(path), Path(output)
@@ -421,7 +421,7 @@ def import_file(path: str | Path, station: Station, output: str | Path, *,
     fmt = detect_format(path)
     if fmt == "csv" and not resample and not _uses_import_keys(station):
         # the CSV contract's own importer, streaming: the bytes of write_passage(read_csv())
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from railrec.csvimport import import_csv
 
         r = import_csv(path, station, output, start_time_ns=start_time_ns,
@@ -462,7 +462,7 @@ def iter_blocks(path: str | Path, station: Station, *, block_samples: int = 6553
     channel, unit mismatch, different rates, non-uniform time, NaN) are ImportDataError,
     raised before the first block or at the block where they occur.
     """
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.stream.source import Block
 
     if block_samples < 1:

@@ -42,7 +42,7 @@ def datetime_ns(dt: datetime) -> int:
 
 
 def _collect_quietly() -> None:
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     import gc
     import sys
 

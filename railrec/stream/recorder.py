@@ -140,7 +140,7 @@ class _PassageWriter:
         from railrec.schema import SAMPLE_BLOCK, descriptor_set_bytes
 
         if len(channels) < len(station.sensors):  # a stream of some of the sensors
-            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+            # lazy: none at start-up (cheap or already loaded): may move to the top
             import dataclasses
 
             keep = set(channels)
@@ -248,7 +248,7 @@ class _PassageWriter:
             self.partial = partial
         self.path = path
     def _write_chunk(self, n: int) -> None:
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from railrec.schema import encode_sample_block
 
         buf = np.concatenate(self.pending, axis=1) if len(self.pending) > 1 else self.pending[0]
@@ -376,7 +376,7 @@ def recover(archive: str | Path, station: str | None = None, *,
 def _init_analysis_worker(*args: Any) -> None:
     """Worker set-up: a Ctrl-C at the terminal reaches the whole process group; the recorder
     decides (it finishes the queued analyses), so workers ignore SIGINT."""
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.batch import init_worker as _init_worker
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -402,7 +402,7 @@ class _Analysis:
     def start(self) -> None:
         if self.names is None:
             return
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from concurrent.futures import ProcessPoolExecutor
 
         from railrec.analysis import Pipeline
@@ -419,7 +419,7 @@ class _Analysis:
         if self.ex is None:
             self._catalog(path)
             return
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from railrec.batch import worker_process
 
         fut = self.ex.submit(worker_process, [str(path)], False)
@@ -460,7 +460,7 @@ class _Analysis:
             self.live.passage(path)
         if self.catalog is None:
             return
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from railrec.catalog import build
 
         try:
@@ -650,7 +650,7 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     view : None, True (spawn a rerun viewer) or a port/URL to connect to — live view of each
         passage once written and analyzed
     """
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.station import load_station
 
     t_wall = time.perf_counter()
@@ -752,7 +752,7 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             saved_det["detector"] = det
     live = None
     if view:
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from railrec.stream.live import LiveView
 
         live = LiveView(None if view is True else str(view))

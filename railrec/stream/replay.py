@@ -342,7 +342,7 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
     (:func:`resend_samples`); 0: nothing.
     """
     if connect_timeout_s is None:
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         import os
         connect_timeout_s = float(os.environ.get("RAILREC_CONNECT_TIMEOUT_S", "10"))
     stations = sorted({it.station for it in items})
@@ -431,7 +431,7 @@ def _connect(host: str, port: int, timeout_s: float) -> socket.socket:
 
 
 def parse_tcp_target(target: str) -> tuple[str, int]:
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from urllib.parse import urlsplit
 
     parts = urlsplit(target)
@@ -459,7 +459,7 @@ def _est_scalars(p: Passage) -> dict[str, float]:
 
 
 def _marker_text(p: Passage, path: Path) -> str:
-    # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+    # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.plugins import headline
 
     parts = [path.stem]
@@ -498,7 +498,7 @@ def to_rerun(items: Sequence[Item], *, output: Path | None = None, spawn: bool =
     rec = rr.RecordingStream(application_id, send_properties=True)
     tmp = None
     if output is not None:
-        # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+        # lazy: none at start-up (cheap or already loaded): may move to the top
         from railrec.mcapio import TMP_PREFIX as _TP
         output = Path(output)
         if not output.parent.is_dir():
@@ -541,7 +541,7 @@ def to_rerun(items: Sequence[Item], *, output: Path | None = None, spawn: bool =
         rec.flush()
         if tmp is not None:
             rec.disconnect()
-            # lazy: none at start-up (cheap or already loaded); TODO(merge): move to the top
+            # lazy: none at start-up (cheap or already loaded): may move to the top
             import os
             os.replace(tmp, output)
             tmp = None
