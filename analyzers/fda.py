@@ -492,7 +492,7 @@ class FDA(Analyzer):
     """
 
     name: ClassVar[str] = "fda"
-    version: ClassVar[str] = "1.4.0"
+    version: ClassVar[str] = "1.4.1"
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig

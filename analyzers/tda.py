@@ -189,7 +189,7 @@ class TDA(Analyzer):
     """Time-domain approach: speed, direction, axle count from auto/cross-correlations."""
 
     name = "tda"
-    version = "1.2.0"
+    version = "1.2.1"
     requires: tuple[str, ...] = ()
     kinds: tuple[str, ...] = ("load_cell", "strain_gauge", "fbg")
     Config = TDAConfig

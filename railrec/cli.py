@@ -196,6 +196,10 @@ def analyze_cmd(
 ) -> None:
     """Run analyzers and append their estimates to the passage files (crash-safe)."""
     # lazy: CLI start-up (loaded when the command runs)
+    from railrec.executor import one_blas_thread
+
+    one_blas_thread()  # before numpy loads: the same numbers as batch's workers, no idle spinning
+    # lazy: CLI start-up (loaded when the command runs)
     from railrec.analysis import Pipeline, parse_settings
     from railrec.paths import expand_passage_paths
 

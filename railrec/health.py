@@ -28,7 +28,7 @@ if TYPE_CHECKING:
     from railrec.passage import Passage, Signal
 
 #: version of the health stage (enters the provenance record)
-VERSION = "1.0.0"
+VERSION = "1.1.0"
 
 #: SPEC.md "Signal quality": the reasons, in the order they are listed
 REASONS = ("dead", "clipped", "spikes", "hum", "drift", "gap", "gain_mismatch", "timing_skew",
