@@ -7,6 +7,7 @@ each simulated fault names the faulty sensor (docs/health.md quotes the output).
     python bench/bench_health.py --false-alarms 3200 --cache /tmp/fa   # issue #15 target 2
     python bench/bench_health.py --compare OLD.py --cache /tmp/fa      # decisions identical?
     python bench/bench_health.py --breakdown     # skew/gain named per speed and SNR
+    python bench/bench_health.py --cost-vs OLD.py   # cost of OLD's and this assess, alternately
 
 Healthy grid: layouts L1 L3 L7 L13 x speeds 5 10 20 40 80 m/s x load cell / strain gauge /
 FBG (+ the chapter-4 train on L7 at 2500 Hz), each noise-free and with white noise at 20 and
@@ -219,6 +220,55 @@ def run_compare(args) -> None:
         print("  differs:", d)
 
 
+def run_cost_vs(args) -> None:
+    """Cost of ``assess`` (6 sensors, L7 20 m/s 20 dB, as the default run) of another
+    implementation (``--cost-vs OLD.py``) and of ``railrec.health`` (or ``--against``), called
+    alternately in one process: blocks of 20 calls each, wall time per call and CPU time per
+    block; medians and minima of both, with the load average."""
+    import importlib.util
+    import sys
+
+    from railrec import health as new
+    from railrec.simulate.scenario import add_noise, simulate
+
+    def load(path: str, name: str):
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+        return mod
+
+    old = load(args.cost_vs, "_health_old")
+    if args.against:
+        new = load(args.against, "_health_new")
+    p6 = add_noise(simulate(seed=7, layout="L7", speed_mps=20.0), 20.0, 1)
+    n = len(p6.signals[0].samples)
+    for _ in range(30):
+        old.assess(p6)
+        new.assess(p6)
+    wall: dict = {"old": [], "new": []}
+    cpu: dict = {"old": [], "new": []}
+    print(f"start: {_load()}")
+    for _ in range(args.blocks):
+        for name, mod in (("old", old), ("new", new)):
+            c0 = time.process_time()
+            for _ in range(20):
+                t = time.perf_counter()
+                mod.assess(p6)
+                wall[name].append(time.perf_counter() - t)
+            cpu[name].append((time.process_time() - c0) / 20)
+    for name, path in (("old", args.cost_vs), ("new", args.against or "railrec.health")):
+        w, c = wall[name], cpu[name]
+        print(f"{name} {path}: assess of {len(p6.signals)} sensors x {n} samples: wall median "
+              f"{1e3 * statistics.median(w):.3f} ms, min {1e3 * min(w):.3f} ms; CPU per call "
+              f"(blocks of 20) median {1e3 * statistics.median(c):.3f} ms, "
+              f"min {1e3 * min(c):.3f} ms ({len(w)} calls)")
+    med = {k: (statistics.median(wall[k]), statistics.median(cpu[k])) for k in wall}
+    print(f"new / old: wall median {med['new'][0] / med['old'][0]:.3f}, "
+          f"CPU median {med['new'][1] / med['old'][1]:.3f}; "
+          f"end: {_load()}")
+
+
 def run_breakdown(args) -> None:
     """Issue #15 target 3: 2 ms skew and +-5 % gain on the layout's first sensor (as the
     robustness campaign: Manchester wagon 30 t, L3/L7/L13), named per speed and SNR, with the
@@ -326,11 +376,16 @@ def main() -> None:
                     help="seed of the false-alarm grid's scenarios (another seed: a fresh set)")
     ap.add_argument("--cache", metavar="DIR",
                     help="keep the simulated noise-free passages here (.npz)")
+    ap.add_argument("--cost-vs", metavar="OLD_HEALTH_PY",
+                    help="cost of assess: another implementation and this one, alternately")
+    ap.add_argument("--blocks", type=int, default=25, help="with --cost-vs: blocks of 20 calls")
     ap.add_argument("--breakdown", action="store_true",
                     help="skew and gain named per speed and SNR, with the information limit")
     args = ap.parse_args()
     if args.breakdown:
         return run_breakdown(args)
+    if args.cost_vs:
+        return run_cost_vs(args)
     if args.compare:
         return run_compare(args)
     if args.false_alarms:

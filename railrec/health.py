@@ -325,7 +325,7 @@ def _noise_sigma(X: np.ndarray, repeats: bool = False):
     """Per-row white-noise sigma from the median absolute first difference (robust: the
     signal's smooth parts hardly move the median). ``repeats``: also return per row whether
     two neighbouring samples are equal (a zero difference)."""
-    d = np.diff(X, axis=1)
+    d = X[:, 1:] - X[:, :-1]                 # (np.diff without its call overhead)
     np.abs(d, out=d)
     k = d.shape[1] // 2                      # (the upper median: one partition, no mean)
     d.partition(k, axis=1)                   # (in place: d is a fresh array)
@@ -513,9 +513,11 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             alive[r] = False
     # ---------------------------------------------------------------- clipping
     rails = [s.sensor.rail for s in sigs]
-    pos = np.array([s.sensor.position_m for s in sigs])
-    partner = [next((j for j in range(m) if j != r and rails[j] != rails[r]
-                     and abs(pos[j] - pos[r]) < 1e-3), None) for r in range(m)]
+    pos = [float(s.sensor.position_m) for s in sigs]
+    # the sensors on the other rail at the same sleeper (partner: the first of them)
+    mates = [[j for j in range(m) if j != r and rails[j] != rails[r]
+              and abs(pos[j] - pos[r]) < 1e-3] for r in range(m)]
+    partner = [ms_[0] if ms_ else None for ms_ in mates]
     # (a plateau needs equal neighbouring samples: rows without any are not looked at)
     look = alive & repeats if cfg.clip_run >= 2 else alive
     rows = np.flatnonzero(look)
@@ -617,7 +619,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     # ---------------------------------------------------------------- hum
     lines, BL, colsum, refs, scale = _hum_basis(n, fs, cfg)
     if len(lines):
-        mean = X.mean(axis=1)
+        mean = np.add.reduce(X, axis=1) / n          # (X.mean without its call overhead)
         P = np.einsum("ij,ij->i", X, X) / n - mean * mean
         C = X @ BL - mean[:, None] * colsum[None, :]
         L = len(lines)
@@ -628,45 +630,48 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         # ``hum_noise`` times above that
         floor = cfg.hum_noise * 3.0 * sigma ** 2 / n
         hit = (share > cfg.hum_share) & (line_p > floor[:, None])
-        for r, li in zip(*np.nonzero(hit)):  # ... and above the spectrum beside it
-            cr = (X[r] - mean[r]) @ refs[li]
-            ref_p = float(np.median(cr[:4] ** 2 + cr[4:] ** 2)) * (scale * scale / 2)
-            if line_p[r, li] <= cfg.hum_contrast * max(ref_p, 1e-300):
-                hit[r, li] = False
-        for r, li in zip(*np.nonzero(hit)):
-            coh = _phase_coherence(X[r], fs, float(lines[li]))
-            if coh < cfg.hum_coherence:
-                hit[r, li] = False
-        for r in np.flatnonzero(hit.any(axis=1) & alive):
-            # remove every harmonic of the mains frequency whose lines were found (a line
-            # the train's own spectrum hides is still there)
-            fams = [f for f in cfg.hum_freqs_hz
-                    if any(abs(x / f - round(x / f)) < 1e-9 for x in lines[hit[r]])]
-            fl = np.array([x for x in lines if any(abs(x / f - round(x / f)) < 1e-9
-                                                    for f in fams)])
-            writable()
-            t = np.arange(n) / fs
-            ph = 2 * np.pi * np.outer(t, fl)
-            A = np.concatenate([np.cos(ph), np.sin(ph), np.ones((n, 1))], axis=1)
-            coef, *_ = np.linalg.lstsq(A, X[r], rcond=None)
-            hum = A[:, :-1] @ coef[:-1]
-            p_hum = float(np.mean(hum * hum))
-            H[r].add("hum", "repaired", hum_hz=float(lines[hit[r]][np.argmax(share[r][hit[r]])]),
-                     hum_share=p_hum / P[r] if P[r] > 0 else float("inf"),
-                     hum_lines=int(len(fl)))
-            X[r] = X[r] - hum
-            changed[r] = True
-        if hit.any():
-            sigma = _noise_sigma(X)
-            mx, mn = X.max(axis=1), X.min(axis=1)
-            rng = mx - mn
-            b0, b1 = _edge_medians(X, e)
+        if hit.any():  # (most passages: no candidate line)
+            for r, li in zip(*np.nonzero(hit)):  # ... and above the spectrum beside it
+                cr = (X[r] - mean[r]) @ refs[li]
+                ref_p = float(np.median(cr[:4] ** 2 + cr[4:] ** 2)) * (scale * scale / 2)
+                if line_p[r, li] <= cfg.hum_contrast * max(ref_p, 1e-300):
+                    hit[r, li] = False
+            for r, li in zip(*np.nonzero(hit)):
+                coh = _phase_coherence(X[r], fs, float(lines[li]))
+                if coh < cfg.hum_coherence:
+                    hit[r, li] = False
+            for r in np.flatnonzero(hit.any(axis=1) & alive):
+                # remove every harmonic of the mains frequency whose lines were found (a line
+                # the train's own spectrum hides is still there)
+                fams = [f for f in cfg.hum_freqs_hz
+                        if any(abs(x / f - round(x / f)) < 1e-9 for x in lines[hit[r]])]
+                fl = np.array([x for x in lines if any(abs(x / f - round(x / f)) < 1e-9
+                                                        for f in fams)])
+                writable()
+                t = np.arange(n) / fs
+                ph = 2 * np.pi * np.outer(t, fl)
+                A = np.concatenate([np.cos(ph), np.sin(ph), np.ones((n, 1))], axis=1)
+                coef, *_ = np.linalg.lstsq(A, X[r], rcond=None)
+                hum = A[:, :-1] @ coef[:-1]
+                p_hum = float(np.mean(hum * hum))
+                H[r].add("hum", "repaired",
+                         hum_hz=float(lines[hit[r]][np.argmax(share[r][hit[r]])]),
+                         hum_share=p_hum / P[r] if P[r] > 0 else float("inf"),
+                         hum_lines=int(len(fl)))
+                X[r] = X[r] - hum
+                changed[r] = True
+            if hit.any():
+                sigma = _noise_sigma(X)
+                mx, mn = X.max(axis=1), X.min(axis=1)
+                rng = mx - mn
+                b0, b1 = _edge_medians(X, e)
     # ---------------------------------------------------------------- drift
     drift = (b1 - b0) / np.where(rng > 0, rng, 1.0)
     sig_d = 1.2533 * sigma * math.sqrt(2.0 / e) / np.where(rng > 0, rng, 1.0)
     dl = drift.tolist()
-    for r in np.flatnonzero(alive):
-        others = [dl[j] for j in range(m) if j != r and alive[j]]
+    live = alive.tolist()     # (a list mirror of ``alive`` for the Python loops below)
+    for r in np.flatnonzero(alive).tolist():
+        others = [dl[j] for j in range(m) if j != r and live[j]]
         excess = dl[r] - (statistics.median(others) if others else 0.0)
         if abs(excess) > max(cfg.drift_ratio, cfg.k_sigma * sig_d[r]):
             tc0, tc1 = (e - 1) / 2, n - 1 - (e - 1) / 2
@@ -689,8 +694,8 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     sig_act = sigma / np.maximum(act, 1e-300) / math.sqrt(n)
     if m > 1:
         al, sl, sal = act.tolist(), sigma.tolist(), sig_act.tolist()
-        for r in np.flatnonzero(alive):
-            others = [al[j] for j in range(m) if j != r and alive[j]]
+        for r in np.flatnonzero(alive).tolist():
+            others = [al[j] for j in range(m) if j != r and live[j]]
             if not others:
                 continue
             ref = statistics.median(others)
@@ -698,21 +703,19 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             # lifeless: far below the others, or no more than its own smoothed noise while
             # the others carry a signal well above theirs
             noise_only = al[r] < 2.0 * sl[r] / math.sqrt(w) and \
-                ref > 5.0 * statistics.median([sl[j] for j in range(m) if j != r and alive[j]]) \
+                ref > 5.0 * statistics.median([sl[j] for j in range(m) if j != r and live[j]]) \
                 / math.sqrt(w)
             if ratio < cfg.dead_ratio or noise_only:
                 H[r].add("dead", "excluded", activity_ratio=ratio)
-                alive[r] = False
+                alive[r] = live[r] = False
         # the gain comparisons use the standard deviation of the smoothed signal (about its
         # mean): the rms about the edge baseline also carries the baseline's own noise,
         # shared by every sample, which doubled its spread on load cells (whose pulses have
         # a large mean); the sd's relative error is sigma / (sd sqrt(n)) (docs/health.md)
-        sd = np.sqrt(np.maximum(ms - S.mean(axis=1) ** 2, 0.0))
+        sd = np.sqrt(np.maximum(ms - (np.add.reduce(S, axis=1) / S.shape[1]) ** 2, 0.0))
         al = sd.tolist()
         sal = (sigma / np.maximum(sd, 1e-300) / math.sqrt(n)).tolist()
         memo: dict[int, tuple[float, float] | None] = {}   # (per set of alive sensors)
-        mates = [[j for j in range(m) if j != r and rails[j] != rails[r]
-                  and abs(pos[j] - pos[r]) < 1e-3] for r in range(m)]
 
         def gain_ratio(r: int) -> tuple[float, float] | None:
             """(sd ratio to the neighbours, its sigma), None without two neighbours."""
@@ -722,8 +725,8 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             return g
 
         def _gain_ratio(r: int) -> tuple[float, float] | None:
-            same = [j for j in range(m) if j != r and alive[j] and rails[j] == rails[r]]
-            pool = same if len(same) >= 2 else [j for j in range(m) if j != r and alive[j]]
+            same = [j for j in range(m) if j != r and live[j] and rails[j] == rails[r]]
+            pool = same if len(same) >= 2 else [j for j in range(m) if j != r and live[j]]
             if len(pool) < 2:
                 return None
             ref = statistics.median([al[j] for j in pool])
@@ -748,12 +751,12 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                 # to one sleeper (a slower passage over it, an axle standing on it, the
                 # track's response there) it does to both rails, and a lateral offset of the
                 # load is the same at every sleeper: both cancel in that comparison.
-                partner = [j for j in mates[r] if alive[j]]
+                partner = [j for j in mates[r] if live[j]]
                 ev = dict(gain_ratio=ratio, gain_sigma=sig_r)
                 if x > 1.0 and partner and al[partner[0]] > 0:
                     p = partner[0]
                     pq = [(a, b) for a in range(m) for b in range(m)
-                          if a != r and alive[a] and alive[b] and rails[a] == rails[r]
+                          if a != r and live[a] and live[b] and rails[a] == rails[r]
                           and rails[b] == rails[p] and abs(pos[a] - pos[b]) < 1e-3
                           and al[b] > 0]
                     if pq:
@@ -778,28 +781,30 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             if worst_r is None:
                 break
             H[worst_r].add("gain_mismatch", "excluded", **worst_ev)
-            alive[worst_r] = False
+            alive[worst_r] = live[worst_r] = False
     # ---------------------------------------------------------------- neighbours: timing
     L = max(int(math.ceil(cfg.skew_search_s * fs)), 2)
     pairs = [(i, j) for i in range(m) for j in range(i + 1, m)
-             if alive[i] and alive[j] and abs(pos[i] - pos[j]) < 1e-3 and rails[i] != rails[j]]
+             if live[i] and live[j] and j in mates[i]]
     skewed: list[tuple[int, int, float, float]] = []
     if pairs:
         # compare arrivals in the signal's own band: smooth over half its time scale
         # (rms(s) / rms(s') in samples; a slow train's pulses are long)
-        dS = np.diff(S, axis=1)
+        dS = S[:, 1:] - S[:, :-1]
         ds2 = np.einsum("ij,ij->i", dS, dS) / dS.shape[1] - 2.0 * (sigma / w) ** 2
         tau = np.sqrt(ms / np.maximum(ds2, 1e-300))
         w2 = int(min(max(w, 0.5 * statistics.median(tau[alive].tolist())), max(n // 8, 1)))
         S2 = _smooth(D, w2, csum) if w2 > w else S
+    sgl = sigma.tolist()
     for i, j in pairs:
         a, b = S2[i], S2[j]
         lag, rho = _lag_xcorr(a, b, L)
         # lag precision (samples): noise of both over the energy of the signal's derivative
         # (derivative energy from the smoothed signal: its noise is w2^2 times smaller)
-        d = np.diff(S2[i])
-        energy = max(float(d @ d) - 2.0 * len(d) * (sigma[i] / w2) ** 2, 1e-300)
-        sig_lag = math.hypot(sigma[i], sigma[j]) / math.sqrt(energy)
+        d = S2[i, 1:] - S2[i, :-1]
+        q = sgl[i] / w2
+        energy = max(float(d @ d) - 2.0 * len(d) * (q * q), 1e-300)
+        sig_lag = math.hypot(sgl[i], sgl[j]) / math.sqrt(energy)
         if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs) and rho > 0.5:
             skewed.append((i, j, lag / fs, sig_lag / fs))
     if skewed:
