@@ -18,7 +18,6 @@ Nothing here knows an analyzer by name.
 from __future__ import annotations
 
 import math
-import statistics
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Iterable, Mapping
 
@@ -302,6 +301,13 @@ def verdict_of(summaries: Mapping[str, Any]) -> str | None:
 
 
 # ===================================================================== kernels
+def _median(xs: list[float]) -> float:
+    """``statistics.median`` of a list of floats (the same value, without its overhead)."""
+    d = sorted(xs)
+    k = len(d) // 2
+    return d[k] if len(d) % 2 else (d[k - 1] + d[k]) / 2
+
+
 def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Start indices and lengths of the True runs of a 1-D boolean mask."""
     d = np.diff(np.concatenate(([0], mask.view(np.int8), [0])))
@@ -472,8 +478,14 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     m, n = len(sigs), len(sigs[0].samples)
     ids = [s.sensor.id for s in sigs]
     H = [health.sensors[i] for i in ids]
-    # a fresh array (np.stack copies; one signal: copied before its first repair)
-    X = np.stack([s.samples for s in sigs]) if m > 1 else sigs[0].samples[None, :]
+    # a fresh array (the rows copied, as np.stack does; one signal: copied before its first
+    # repair)
+    if m > 1:
+        X = np.empty((m, n), np.result_type(*[s.samples for s in sigs]))
+        for r, s in enumerate(sigs):
+            X[r] = s.samples
+    else:
+        X = sigs[0].samples[None, :]
     owned = [m > 1]
 
     def writable() -> np.ndarray:
@@ -668,12 +680,12 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     # ---------------------------------------------------------------- drift
     drift = (b1 - b0) / np.where(rng > 0, rng, 1.0)
     sig_d = 1.2533 * sigma * math.sqrt(2.0 / e) / np.where(rng > 0, rng, 1.0)
-    dl = drift.tolist()
+    dl, sdl = drift.tolist(), sig_d.tolist()
     live = alive.tolist()     # (a list mirror of ``alive`` for the Python loops below)
     for r in np.flatnonzero(alive).tolist():
         others = [dl[j] for j in range(m) if j != r and live[j]]
-        excess = dl[r] - (statistics.median(others) if others else 0.0)
-        if abs(excess) > max(cfg.drift_ratio, cfg.k_sigma * sig_d[r]):
+        excess = dl[r] - (_median(others) if others else 0.0)
+        if abs(excess) > max(cfg.drift_ratio, cfg.k_sigma * sdl[r]):
             tc0, tc1 = (e - 1) / 2, n - 1 - (e - 1) / 2
             ramp = b0[r] + (b1[r] - b0[r]) * (np.arange(n) - tc0) / (tc1 - tc0)
             writable()[r] = X[r] - ramp
@@ -698,12 +710,12 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             others = [al[j] for j in range(m) if j != r and live[j]]
             if not others:
                 continue
-            ref = statistics.median(others)
+            ref = _median(others)
             ratio = al[r] / ref if ref > 0 else 1.0
             # lifeless: far below the others, or no more than its own smoothed noise while
             # the others carry a signal well above theirs
             noise_only = al[r] < 2.0 * sl[r] / math.sqrt(w) and \
-                ref > 5.0 * statistics.median([sl[j] for j in range(m) if j != r and live[j]]) \
+                ref > 5.0 * _median([sl[j] for j in range(m) if j != r and live[j]]) \
                 / math.sqrt(w)
             if ratio < cfg.dead_ratio or noise_only:
                 H[r].add("dead", "excluded", activity_ratio=ratio)
@@ -729,12 +741,12 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             pool = same if len(same) >= 2 else [j for j in range(m) if j != r and live[j]]
             if len(pool) < 2:
                 return None
-            ref = statistics.median([al[j] for j in pool])
+            ref = _median([al[j] for j in pool])
             ratio = al[r] / ref if ref > 0 else 1.0
-            sig_r = math.hypot(sal[r], statistics.median([sal[j] for j in pool]))
+            sig_r = math.hypot(sal[r], _median([sal[j] for j in pool]))
             if len(pool) >= 3:  # the scatter of the neighbours themselves (physics, noise)
                 dev = [abs(al[j] / ref - 1.0) for j in pool]
-                sig_r = max(sig_r, 1.4826 * statistics.median(dev))
+                sig_r = max(sig_r, 1.4826 * _median(dev))
             return ratio, sig_r
 
         while True:  # the worst gain outlier first, then the others again without it
@@ -761,14 +773,14 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                           and al[b] > 0]
                     if pq:
                         pairs_q = [al[a] / al[b] for a, b in pq]
-                        ref_q = statistics.median(pairs_q)
+                        ref_q = _median(pairs_q)
                         # noise of this sleeper's ratio and of the reference (the median of
                         # k ratios: variance ~ (pi/2) / k of one, 1 / k for k <= 2)
-                        v_ref = statistics.median([sal[a] ** 2 + sal[b] ** 2 for a, b in pq])
+                        v_ref = _median([sal[a] ** 2 + sal[b] ** 2 for a, b in pq])
                         v_ref *= (1.0 if len(pq) <= 2 else math.pi / 2) / len(pq)
                         sig_q = math.sqrt(sal[r] ** 2 + sal[p] ** 2 + v_ref)
                         if len(pairs_q) >= 3:
-                            sig_q = max(sig_q, 1.4826 * statistics.median(
+                            sig_q = max(sig_q, 1.4826 * _median(
                                 [abs(q / ref_q - 1.0) for q in pairs_q]))
                         dq = al[r] / al[p] / ref_q - 1.0
                         xq = abs(dq) / max(cfg.gain_ratio, cfg.gain_pair_k * sig_q)
@@ -793,7 +805,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         dS = S[:, 1:] - S[:, :-1]
         ds2 = np.einsum("ij,ij->i", dS, dS) / dS.shape[1] - 2.0 * (sigma / w) ** 2
         tau = np.sqrt(ms / np.maximum(ds2, 1e-300))
-        w2 = int(min(max(w, 0.5 * statistics.median(tau[alive].tolist())), max(n // 8, 1)))
+        w2 = int(min(max(w, 0.5 * _median(tau[alive].tolist())), max(n // 8, 1)))
         S2 = _smooth(D, w2, csum) if w2 > w else S
     sgl = sigma.tolist()
     for i, j in pairs:
