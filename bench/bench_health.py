@@ -265,8 +265,20 @@ def run_cost_vs(args) -> None:
               f"min {1e3 * min(c):.3f} ms ({len(w)} calls)")
     med = {k: (statistics.median(wall[k]), statistics.median(cpu[k])) for k in wall}
     print(f"new / old: wall median {med['new'][0] / med['old'][0]:.3f}, "
-          f"CPU median {med['new'][1] / med['old'][1]:.3f}; "
-          f"end: {_load()}")
+          f"CPU median {med['new'][1] / med['old'][1]:.3f}; {_load()}")
+    from railrec.simulate.faults import apply_faults
+
+    pf = apply_faults(p6, ["hum:s65l", "spikes:s62r"], seed=1)
+    tf: dict = {"old": [], "new": []}
+    for _ in range(max(args.blocks // 5, 1)):
+        for name, mod in (("old", old), ("new", new)):
+            for _ in range(5):
+                t = time.perf_counter()
+                mod.assess(pf)
+                tf[name].append(time.perf_counter() - t)
+    print("with a hum and a spiky sensor (detect + repair): wall median "
+          + ", ".join(f"{k} {1e3 * statistics.median(v):.2f} ms (min {1e3 * min(v):.2f})"
+                      for k, v in tf.items()) + f"; end: {_load()}")
 
 
 def run_breakdown(args) -> None:

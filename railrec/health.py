@@ -570,7 +570,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         lo, hi = np.minimum(a, c), np.maximum(a, c)
         np.minimum(hi, b, out=hi)
         med = np.maximum(lo, hi, out=lo)                   # median of the three
-        resid = c - med                                    # 0 where x is locally monotone
+        resid = np.subtract(c, med, out=hi)                # 0 where x is locally monotone
         ksig = cfg.spike_k * sigma[:, None]
         ares = np.abs(resid)
         # (the threshold below is at least ksig: without a residual above ksig nothing to do)
