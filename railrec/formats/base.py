@@ -83,6 +83,13 @@ class FormatReader:
         file's segments) to spare a concatenation."""
         return [self.read(n, start, stop) for n in names]
 
+    def read_into(self, name: str, start: int, stop: int, out: np.ndarray) -> bool:
+        """Samples ``[start, stop)`` of channel ``name`` straight into ``out`` (a contiguous
+        1-D array of ``stop - start`` values) when the file holds them in ``out``'s dtype and
+        the reader can read into memory it is given; False (nothing read) otherwise, and the
+        caller uses :meth:`read_many`."""
+        return False
+
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
         """Times of samples ``[start, stop)`` of time source ``key``: float64 seconds from the
         ``time_ref_ns`` of the channels that use it."""

@@ -45,6 +45,7 @@ class Hdf5Reader(FormatReader):
             raise self.error(f"not a readable HDF5 file ({library_message(err)})") from None
         self._paths = paths
         self._cache: dict = {}  # name -> (path, Dataset): h5py lookups cost ~0.1 ms each
+        self._spaces: dict = {}  # name -> the dataset's file dataspace (read_into)
 
     def names(self) -> list[str]:
         return list(self._paths)
@@ -138,6 +139,27 @@ class Hdf5Reader(FormatReader):
             return ds[start:stop]
         except Exception as err:
             raise self.error(f"cannot read dataset {name!r} ({library_message(err)})") from None
+
+    def read_into(self, name: str, start: int, stop: int, out: np.ndarray) -> bool:
+        """One HDF5 read of the hyperslab into ``out`` (no fresh array, no copy: the import's
+        float32 rows are then converted in place while in cache; see docs/formats.md)."""
+        # lazy: start-up (h5py)
+        import h5py
+
+        _, ds = self._dataset(name)
+        n = stop - start
+        if (ds.dtype != out.dtype or not ds.dtype.isnative or out.ndim != 1 or out.size != n
+                or not out.flags.c_contiguous or not 0 <= start < stop <= ds.shape[0]):
+            return False
+        space = self._spaces.get(name)
+        if space is None:
+            space = self._spaces[name] = ds.id.get_space()
+        try:
+            space.select_hyperslab((start,), (n,))
+            ds.id.read(h5py.h5s.create_simple((n,)), space, out)
+        except Exception as err:
+            raise self.error(f"cannot read dataset {name!r} ({library_message(err)})") from None
+        return True
 
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
         try:

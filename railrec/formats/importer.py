@@ -155,11 +155,26 @@ class Plan:
             if key is not None and key not in checked:
                 checked.add(key)
                 self._check_times(m, start, stop)
-        raws = self.reader.read_many([m.info.name for m in self.maps], start, stop)
         tmp = np.empty(0)
-        total = 0.0  # the sum of every value: NaN/inf if one is (summed while in cache)
+        total = 0.0  # max - min of every piece, summed: NaN/inf if a value is (while in cache)
+        direct: set[int] = set()  # rows read straight into ``out`` (float32 x float32 factor)
         with np.errstate(over="ignore", invalid="ignore"):  # reported below, by sample
+            if dtype == np.float32:
+                for i, m in enumerate(self.maps):
+                    f = m.sensor.to_si
+                    if (m.scale is None and m.offset is None and float(np.float32(f)) == f
+                            and self.reader.read_into(m.info.name, start, stop, out[i])):
+                        direct.add(i)  # converted in place while in cache (as _convert)
+                        np.multiply(out[i], np.float32(f), out=out[i], dtype=np.float32)
+                        if stop > start:
+                            total += (float(np.maximum.reduce(out[i]))
+                                      - float(np.minimum.reduce(out[i])))
+            rest = [m.info.name for i, m in enumerate(self.maps) if i not in direct]
+            got = iter(self.reader.read_many(rest, start, stop) if rest else [])
+            raws = [None if i in direct else next(got) for i in range(len(self.maps))]
             for i, (m, raw) in enumerate(zip(self.maps, raws)):
+                if raw is None:
+                    continue
                 k = 0
                 for piece in raw if isinstance(raw, list) else [raw]:  # a reader's segments
                     dst = out[i, k:k + len(piece)]
@@ -171,9 +186,10 @@ class Plan:
                             tmp = np.empty(len(piece))
                         np.copyto(dst, self._convert(m, piece, out=tmp[:len(piece)]),
                                   casting="same_kind")
-                    total += float(np.add.reduce(dst))
-        # a NaN/inf makes the sum non-finite (a finite sum can only overflow for values near
-        # the dtype's maximum, which the exact check clears)
+                    if len(dst):  # maximum/minimum propagate NaN; half np.add.reduce's cost
+                        total += float(np.maximum.reduce(dst)) - float(np.minimum.reduce(dst))
+        # a NaN/inf makes the total non-finite (a finite total can only overflow for float64
+        # values near the dtype's maximum, which the exact check clears)
         if not np.isfinite(total) and not np.isfinite(out).all():
             self._raise_bad(out, start, stop, raws)
         return out
@@ -194,6 +210,8 @@ class Plan:
             run = int(np.argmax(~bad[j:])) if not bad[j:].all() else bad.size - j
             if out.dtype == np.float32:  # the float64 SI value may be finite: out of range
                 raw = raws[i] if not isinstance(raws[i], list) else np.concatenate(raws[i])
+                if raw is None:  # read into ``out`` and converted there: read it again
+                    raw = self.reader.read(m.info.name, start, stop)
                 with np.errstate(over="ignore", invalid="ignore"):
                     v = float(self._convert(m, raw[j:j + 1])[0])
                 if np.isfinite(v):

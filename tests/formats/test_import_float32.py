@@ -52,6 +52,10 @@ CASES = {
                                                    values=_noisy(rec, 1.0)),
     "h5-f32-N": lambda p, rec: files.write_h5(p / "x.h5", rec, dtype=np.float32,
                                               values=_noisy(rec, 900.0), units=["N"] * 4),
+    "h5-f32-kN": lambda p, rec: files.write_h5(p / "x.h5", rec, dtype=np.float32,
+                                               values=_noisy(rec, 1.0)),
+    "h5-f32be-kN": lambda p, rec: files.write_h5(p / "x.h5", rec, dtype=">f4",
+                                                 values=_noisy(rec, 1.0)),
     "h5-int16-scaled": lambda p, rec: files.write_h5(p / "x.h5", rec, dtype=np.int16,
                                                      values=np.round(rec.cols / 0.01),
                                                      units=["V"] * 4),
@@ -115,3 +119,51 @@ def test_float32_overflow_is_refused_not_written_as_inf(rec, tmp_path):
     files.write_tdms(tmp_path / "x.tdms", rec, dtype=np.float32, values=vals)
     with pytest.raises(ImportDataError, match=r"1 NaN/inf sample from sample 123"):
         import_file(tmp_path / "x.tdms", load_station(SAMPLES / "site-a.toml"), out)
+
+
+def test_h5_float32_is_read_into_the_rows(rec, tmp_path):
+    """HDF5 float32 datasets are read straight into the float32 rows (read_into) and converted
+    there; other dtypes, sizes and byte orders are not (read_many, as before)."""
+    files.write_h5(tmp_path / "x.h5", rec, dtype=np.float32, values=_noisy(rec, 1.0))
+    files.write_h5(tmp_path / "be.h5", rec, dtype=">f4", values=_noisy(rec, 1.0))
+    station = load_station(SAMPLES / "site-a.toml")
+    with open_reader(tmp_path / "x.h5") as reader:
+        name = reader.names()[0]
+        buf = np.full(500, np.nan, np.float32)
+        assert reader.read_into(name, 100, 600, buf)
+        assert np.array_equal(buf, reader.read(name, 100, 600))
+        assert not reader.read_into(name, 100, 600, np.empty(500))  # float64: not the dtype
+        assert not reader.read_into(name, 100, 601, buf)  # not the size
+        assert not reader.read_into(name, 0, reader.info(name).n + 1,
+                                    np.empty(reader.info(name).n + 1, np.float32))
+        pl = plan(reader, station)
+        reader.read_many = None  # every row read into ``out``: read_many is not called
+        buf = np.full((4, 700), np.nan, np.float32)
+        parts = [pl.rows(a, min(pl.n, a + 700), np.float32, out=buf).copy()
+                 for a in range(0, pl.n, 700)]
+    with open_reader(tmp_path / "x.h5") as reader:
+        r64 = plan(reader, station).rows(0, pl.n)
+    assert np.array_equal(np.concatenate(parts, axis=1), r64.astype(np.float32))
+    with open_reader(tmp_path / "be.h5") as reader:
+        name = reader.names()[0]
+        assert not reader.read_into(name, 0, 500, np.empty(500, np.float32))
+
+
+def test_h5_float32_overflow_and_nan_are_refused(rec, tmp_path):
+    """The HDF5 rows converted in place: the out-of-range value and the NaN are still named."""
+    vals = rec.cols.copy()
+    vals[2, 123] = 1e37  # kN: 1e40 N
+    files.write_h5(tmp_path / "x.h5", rec, dtype=np.float32, values=vals)
+    out = tmp_path / "p.mcap"
+    with pytest.raises(ImportDataError, match=r"channel '/bridge/s65l' \(sensor 's65l'\): "
+                                              r"sample 123 .* beyond the float32 range"):
+        import_file(tmp_path / "x.h5", load_station(SAMPLES / "site-a.toml"), out)
+    assert not out.exists()
+    vals[2, 123] = np.nan
+    files.write_h5(tmp_path / "x.h5", rec, dtype=np.float32, values=vals)
+    with pytest.raises(ImportDataError, match=r"'/bridge/s65l'.*1 NaN/inf sample from sample 123"):
+        import_file(tmp_path / "x.h5", load_station(SAMPLES / "site-a.toml"), out)
+    vals[2, 123] = -np.inf
+    files.write_h5(tmp_path / "x.h5", rec, dtype=np.float32, values=vals)
+    with pytest.raises(ImportDataError, match=r"'/bridge/s65l'.*1 NaN/inf sample from sample 123"):
+        import_file(tmp_path / "x.h5", load_station(SAMPLES / "site-a.toml"), out)
