@@ -71,6 +71,16 @@ class Hdf5Reader(FormatReader):
         obj = self._f.get(key) if key in self._paths else None
         if not isinstance(obj, h5py.Dataset):
             raise KeyError(name)
+        if obj.chunks is not None and not obj.id.get_create_plist().get_nfilters():
+            # unfiltered chunks: opened without a chunk cache, HDF5 then reads them straight
+            # into the array (through the cache it copies each chunk once more: ~25 % of the
+            # read). The cache belongs to the first open of a dataset: this one, once the
+            # probe above is closed. Compressed chunks keep it (a chunk cut by a read step
+            # would be decompressed twice).
+            obj.id.close()
+            dapl = h5py.h5p.create(h5py.h5p.DATASET_ACCESS)
+            dapl.set_chunk_cache(0, 0, 1.0)
+            obj = h5py.Dataset(h5py.h5d.open(self._f.id, key.encode(), dapl))
         return key, obj
 
     def _t0_ns(self, attrs, where: str) -> int | None:
@@ -152,9 +162,9 @@ class Hdf5Reader(FormatReader):
                 or not out.flags.c_contiguous or not 0 <= start < stop <= ds.shape[0]):
             return False
         space = self._spaces.get(name)
-        if space is None:
-            space = self._spaces[name] = ds.id.get_space()
         try:
+            if space is None:
+                space = self._spaces[name] = ds.id.get_space()
             space.select_hyperslab((start,), (n,))
             ds.id.read(h5py.h5s.create_simple((n,)), space, out)
         except Exception as err:

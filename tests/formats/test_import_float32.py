@@ -167,3 +167,39 @@ def test_h5_float32_overflow_and_nan_are_refused(rec, tmp_path):
     files.write_h5(tmp_path / "x.h5", rec, dtype=np.float32, values=vals)
     with pytest.raises(ImportDataError, match=r"'/bridge/s65l'.*1 NaN/inf sample from sample 123"):
         import_file(tmp_path / "x.h5", load_station(SAMPLES / "site-a.toml"), out)
+
+
+@pytest.mark.parametrize("chunks", [(333,), None])
+def test_h5_unfiltered_datasets_without_chunk_cache(chunks, rec, tmp_path):
+    """Unfiltered chunked datasets are opened without a chunk cache (read straight into the
+    rows), compressed ones keep it; the samples and passage bytes are the same either way."""
+    import h5py
+
+    vals = _noisy(rec, 1.0)
+    src = tmp_path / "plain.h5"
+    with h5py.File(src, "w") as f:
+        g = f.create_group("bridge")
+        g.attrs["fs"] = rec.fs
+        g.attrs["t0"] = files.START_ISO
+        for j, name in enumerate(rec.ids):
+            g.create_dataset(name, data=vals[j].astype(np.float32), chunks=chunks)
+            g[name].attrs["unit"] = rec.unit
+    files.write_h5(tmp_path / "gz.h5", rec, dtype=np.float32, values=vals)
+    station = load_station(SAMPLES / "site-a.toml")
+    with open_reader(src) as reader, open_reader(tmp_path / "gz.h5") as gz:
+        _, ds = reader._dataset(rec.ids[0])
+        _, dz = gz._dataset(rec.ids[0])
+        assert ds.chunks == chunks and dz.compression == "gzip"
+        assert (ds.id.get_access_plist().get_chunk_cache()[1] == 0) == (chunks is not None)
+        assert dz.id.get_access_plist().get_chunk_cache()[1] > 0  # h5py's default
+        assert reader.info(rec.ids[0]).unit == rec.unit and ds.parent.attrs["fs"] == rec.fs
+        assert np.array_equal(ds[100:1100], dz[100:1100])
+        pl, pz = plan(reader, station), plan(gz, station)
+        buf = np.empty((4, 700), np.float32)
+        parts = [pl.rows(a, min(pl.n, a + 700), np.float32, out=buf).copy()
+                 for a in range(0, pl.n, 700)]
+        assert np.array_equal(np.concatenate(parts, axis=1), pz.rows(0, pz.n, np.float32))
+    new, old = tmp_path / "new.mcap", tmp_path / "old.mcap"
+    import_file(src, station, new)
+    _float64_import(src, station, old)  # (the file name is in the passage)
+    assert new.read_bytes() != b"" and new.read_bytes() == old.read_bytes()
