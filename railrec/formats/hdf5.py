@@ -45,6 +45,7 @@ class Hdf5Reader(FormatReader):
             raise self.error(f"not a readable HDF5 file ({library_message(err)})") from None
         self._paths = paths
         self._cache: dict = {}  # name -> (path, Dataset): h5py lookups cost ~0.1 ms each
+        self._spaces: dict = {}  # name -> the dataset's file dataspace (read_into)
 
     def names(self) -> list[str]:
         return list(self._paths)
@@ -70,6 +71,16 @@ class Hdf5Reader(FormatReader):
         obj = self._f.get(key) if key in self._paths else None
         if not isinstance(obj, h5py.Dataset):
             raise KeyError(name)
+        if obj.chunks is not None and not obj.id.get_create_plist().get_nfilters():
+            # unfiltered chunks: opened without a chunk cache, HDF5 then reads them straight
+            # into the array (through the cache it copies each chunk once more: ~25 % of the
+            # read). The cache belongs to the first open of a dataset: this one, once the
+            # probe above is closed. Compressed chunks keep it (a chunk cut by a read step
+            # would be decompressed twice).
+            obj.id.close()
+            dapl = h5py.h5p.create(h5py.h5p.DATASET_ACCESS)
+            dapl.set_chunk_cache(0, 0, 1.0)
+            obj = h5py.Dataset(h5py.h5d.open(self._f.id, key.encode(), dapl))
         return key, obj
 
     def _t0_ns(self, attrs, where: str) -> int | None:
@@ -138,6 +149,27 @@ class Hdf5Reader(FormatReader):
             return ds[start:stop]
         except Exception as err:
             raise self.error(f"cannot read dataset {name!r} ({library_message(err)})") from None
+
+    def read_into(self, name: str, start: int, stop: int, out: np.ndarray) -> bool:
+        """One HDF5 read of the hyperslab into ``out`` (no fresh array, no copy: the import's
+        float32 rows are then converted in place while in cache; see docs/formats.md)."""
+        # lazy: start-up (h5py)
+        import h5py
+
+        _, ds = self._dataset(name)
+        n = stop - start
+        if (ds.dtype != out.dtype or not ds.dtype.isnative or out.ndim != 1 or out.size != n
+                or not out.flags.c_contiguous or not 0 <= start < stop <= ds.shape[0]):
+            return False
+        space = self._spaces.get(name)
+        try:
+            if space is None:
+                space = self._spaces[name] = ds.id.get_space()
+            space.select_hyperslab((start,), (n,))
+            ds.id.read(h5py.h5s.create_simple((n,)), space, out)
+        except Exception as err:
+            raise self.error(f"cannot read dataset {name!r} ({library_message(err)})") from None
+        return True
 
     def read_times(self, key: str, start: int, stop: int) -> np.ndarray:
         try:
