@@ -728,6 +728,11 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         al = sd.tolist()
         sal = (sigma / np.maximum(sd, 1e-300) / math.sqrt(n)).tolist()
         memo: dict[int, tuple[float, float] | None] = {}   # (per set of alive sensors)
+        # the neighbours' scatter as it is before any exclusion: on rough track the sleepers
+        # really carry loads 10-20 % apart, and taking the scatter again after each exclusion
+        # let it shrink until sensor after sensor was "the worst outlier" (a cascade that
+        # excluded 8 of 10 healthy sensors of an ore-high passage)
+        floor0: dict[int, float] = {}
 
         def gain_ratio(r: int) -> tuple[float, float] | None:
             """(sd ratio to the neighbours, its sigma), None without two neighbours."""
@@ -747,6 +752,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             if len(pool) >= 3:  # the scatter of the neighbours themselves (physics, noise)
                 dev = [abs(al[j] / ref - 1.0) for j in pool]
                 sig_r = max(sig_r, 1.4826 * _median(dev))
+            sig_r = max(sig_r, floor0.setdefault(r, sig_r))
             return ratio, sig_r
 
         while True:  # the worst gain outlier first, then the others again without it
