@@ -561,15 +561,8 @@ class FDA(Analyzer):
 
     #: configuration fields added after 1.4.0 that leave the configuration digest (provenance,
     #: campaign unit keys) unchanged while they keep their default: existing files stay up to date
-    _DIGEST_NEUTRAL: ClassVar[dict[str, Any]] = {"threshold_ref": "peak", "min_load_db": -24.0,
-                                                 "marginal_db": 1.0}
-
-    def config_dict(self) -> dict[str, Any]:
-        d = super().config_dict()
-        for k, default in self._DIGEST_NEUTRAL.items():
-            if d.get(k, default) == default:
-                d.pop(k, None)
-        return d
+    digest_neutral: ClassVar[dict[str, Any]] = {"threshold_ref": "peak", "min_load_db": -24.0,
+                                                "marginal_db": 1.0}
 
     def __init__(self, config: FDAConfig | None = None, **overrides: Any) -> None:
         super().__init__(config, **overrides)

@@ -25,7 +25,7 @@ label is the id of its first sensor in station order. Curves hold at most
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Any, Literal, Mapping, get_args
+from typing import Any, ClassVar, Literal, Mapping, get_args
 
 import numpy as np
 
@@ -246,15 +246,8 @@ class TDA(Analyzer):
 
     #: configuration fields added after 1.2.0 that leave the configuration digest (provenance)
     #: unchanged while they keep their default
-    _DIGEST_NEUTRAL: dict[str, Any] = {"marginal_sigma": 3.0, "miss_sigma": None,
-                                       "all_positions_test": True}
-
-    def config_dict(self) -> dict[str, Any]:
-        d = super().config_dict()
-        for k, default in self._DIGEST_NEUTRAL.items():
-            if d.get(k, default) == default:
-                d.pop(k, None)
-        return d
+    digest_neutral: ClassVar[dict[str, Any]] = {"marginal_sigma": 3.0, "miss_sigma": None,
+                                                "all_positions_test": True}
 
     def __init__(self, config: TDAConfig | None = None, **overrides: Any):
         super().__init__(config, **overrides)

@@ -98,6 +98,10 @@ class Analyzer:
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = KINDS_ALL
     Config: ClassVar[type] = EmptyConfig
+    #: configuration fields added after a release that leave the configuration digest
+    #: (provenance, campaign unit keys) unchanged while they keep this default: the files
+    #: analyzed before stay up to date; :meth:`config_dict` leaves them out at their default
+    digest_neutral: ClassVar[dict[str, Any]] = {}
 
     def __init__(self, config: Any = None, **overrides: Any):
         if config is None:
@@ -192,6 +196,9 @@ class Analyzer:
         if cached is None or cached[0] is not self.config:
             d = _plain(dataclasses.asdict(self.config)) if dataclasses.is_dataclass(self.config) \
                 else dict(self.config)
+            for k, default in self.digest_neutral.items():
+                if d.get(k, default) == default:
+                    d.pop(k, None)
             cached = self._config_dict_cache = (self.config, d)
         return dict(cached[1])
 
