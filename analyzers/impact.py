@@ -145,10 +145,14 @@ class Impact(Analyzer):
     """Wheel impact load detection: peak dynamic load, dynamic factor, flags, flat length."""
 
     name = "impact"
-    version = "1.1.0"
+    version = "1.2.0"
     requires = ("fda", "wim")
     kinds = USABLE_KINDS
     Config = ImpactConfig
+    #: a flat's impact is an impulse: the signal-health ``spikes`` repair removed it from the
+    #: flat wheel's rail (and left the partner's smaller response), so sensors whose only
+    #: reason is ``spikes`` reach this analyzer as recorded (docs/impact.md "Which rail")
+    health_keeps = ("spikes",)
 
     report_schema: ClassVar[Mapping[str, Any]] = {
         "type": "object",

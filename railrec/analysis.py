@@ -98,6 +98,10 @@ class Analyzer:
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = KINDS_ALL
     Config: ClassVar[type] = EmptyConfig
+    #: signal-health reasons that are this analyzer's own signal: a sensor whose every reason
+    #: is one of them reaches :meth:`run` as recorded (neither repaired nor excluded); e.g.
+    #: ``impact`` measures the impulses that the ``spikes`` check repairs (docs/impact.md)
+    health_keeps: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, config: Any = None, **overrides: Any):
         if config is None:
@@ -297,7 +301,7 @@ def run_analyzer(analyzer: Analyzer, passage: Passage,
     from railrec import health as H  # lazy: numpy-backed; light commands start without it
 
     h = H.passage_health(passage)
-    view = h.apply(passage)
+    view = h.apply(passage, keep=analyzer.health_keeps)
     if view is not passage and not analyzer.applicable(view):
         bad = ", ".join(f"{i} ({', '.join(x.reasons)})" for i, x in h.sensors.items()
                         if x.use == "excluded" and x.kind in analyzer.kinds)

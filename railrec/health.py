@@ -147,19 +147,27 @@ class Health:
     def excluded(self) -> list[str]:
         return [i for i, h in self.sensors.items() if h.use == "excluded"]
 
-    def apply(self, passage: "Passage") -> "Passage":
+    def apply(self, passage: "Passage", keep: Iterable[str] = ()) -> "Passage":
         """The passage the analyzers see: repaired samples, excluded signals left out.
 
         Shallow: signals without a repair are the same objects; a clean passage is returned
-        as is. The view shares station, info, truth, estimates and provenance.
+        as is. The view shares station, info, truth, estimates and provenance. ``keep``:
+        reasons that are the analyzer's own signal (``Analyzer.health_keeps``): a sensor whose
+        every reason is one of them is given as recorded (neither repaired nor excluded).
         """
-        if not self.repaired and not self.excluded():
+        keep_set = frozenset(keep)
+        as_recorded = {i for i, h in self.sensors.items()
+                       if keep_set and h.reasons and set(h.reasons) <= keep_set}
+        if not (set(self.repaired) - as_recorded) and not (set(self.excluded()) - as_recorded):
             return passage
         from railrec.passage import Passage, Signal  # lazy: only a faulty passage needs a copy
 
         out: list[Signal] = []
         for s in passage.signals:
             h = self.sensors.get(s.sensor.id)
+            if s.sensor.id in as_recorded:
+                out.append(s)
+                continue
             if h is not None and h.use == "excluded":
                 continue
             if s.sensor.id in self.repaired:

@@ -394,3 +394,33 @@ def test_repetition_distance_is_the_circumference_on_a_long_layout():
     true_x = [i["x_m"] for i in p.truth["wheel_flats"][0]["impacts"]]
     for x in est["impacts"][0]["x_m"]:
         assert min(abs(x - t) for t in true_x) < 0.05
+
+
+def test_spike_repair_of_the_health_stage_does_not_hide_the_impact():
+    """Issue #16 (impact4): the signal-health ``spikes`` check takes a flat's impact on the flat
+    wheel's rail for an outlier and repairs it away, leaving the partner wheel's smaller
+    response the larger one: the partner was flagged. The analyzer declares ``spikes`` its
+    own signal (``Analyzer.health_keeps``), so those sensors reach it as recorded."""
+    from railrec import health as H
+    from railrec.analysis import run_analyzer
+
+    p = simulate(speed_mps=20.0, layout="L7", flat=(2, "left", 0.03, X64 + 0.46), seed=0)
+    h = H.passage_health(p)
+    spiky = [i for i, s in h.sensors.items() if s.reasons == ["spikes"] and i.endswith("l")]
+    assert spiky and all(i in h.repaired for i in spiky)  # the health stage repairs the impact
+    view = h.apply(p, keep=Impact.health_keeps)
+    rec = {s.sensor.id: s for s in p.signals}
+    for s in view.signals:  # kept sensors as recorded, the same objects
+        if s.sensor.id in spiky:
+            assert s is rec[s.sensor.id]
+    assert h.apply(p) is not p and h.apply(p, keep=("hum",)) is not p  # other analyzers: repaired
+    Pipeline(["impact"], settings={"wim": {"refine_timing": "false"}}).run_passage(p)
+    sec = p.estimates["impact"]["summary"]
+    assert [(w["axle"], w["rail"]) for w in sec["wheels"] if w["flag"]] == [(2, "left")]
+    inc = {(w["axle"], w["rail"]): w["dynamic_increment"] for w in sec["wheels"]}
+    assert inc[(2, "left")] > 1.5 * inc[(2, "right")]
+    # the same analyzer on the repaired passage (what 1.1 saw) names the partner wheel
+    up = {k: v for k, v in p.estimates.items() if k in ("fda", "wim")}
+    old = Impact().run(h.apply(p), up)
+    assert [(w["axle"], w["rail"]) for w in old.summary["wheels"] if w["flag"]] == [(2, "right")]
+    assert run_analyzer(Impact(), p, up).summary["wheels"] == sec["wheels"]
