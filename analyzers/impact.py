@@ -43,7 +43,7 @@ LENGTH_MODEL = (0.0321, 0.423, 0.197)
 INCREMENT_LIMIT = 0.15
 #: flat length power law of the increment mode, L = a · increment^b · v^c (m, m/s), fitted the
 #: same way (bench/bench_impact.py --fit)
-INCREMENT_LENGTH_MODEL = (0.0259, 0.514, 0.283)
+INCREMENT_LENGTH_MODEL = (0.0272, 0.541, 0.252)
 DETECTORS = ("increment", "peak")
 #: residual peaks this close in time to a larger one of another axle are that axle's impact (s)
 ECHO_TOL_S = 0.004

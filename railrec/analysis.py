@@ -301,7 +301,7 @@ def run_analyzer(analyzer: Analyzer, passage: Passage,
     from railrec import health as H  # lazy: numpy-backed; light commands start without it
 
     h = H.passage_health(passage)
-    view = h.apply(passage, keep=analyzer.health_keeps)
+    view = h.apply(passage, keep=getattr(analyzer, "health_keeps", ()))
     if view is not passage and not analyzer.applicable(view):
         bad = ", ".join(f"{i} ({', '.join(x.reasons)})" for i, x in h.sensors.items()
                         if x.use == "excluded" and x.kind in analyzer.kinds)
