@@ -99,8 +99,8 @@ class Analyzer:
     kinds: ClassVar[tuple[str, ...]] = KINDS_ALL
     Config: ClassVar[type] = EmptyConfig
     #: signal-health reasons that are this analyzer's own signal: a sensor whose every reason
-    #: is one of them reaches :meth:`run` as recorded (neither repaired nor excluded); e.g.
-    #: ``impact`` measures the impulses that the ``spikes`` check repairs (docs/impact.md)
+    #: is one of them reaches :meth:`run` as recorded (neither repaired nor excluded); e.g. an
+    #: analyzer that measures impulses keeps the ones the ``spikes`` check would repair
     health_keeps: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, config: Any = None, **overrides: Any):
