@@ -43,7 +43,7 @@ LENGTH_MODEL = (0.0321, 0.423, 0.197)
 INCREMENT_LIMIT = 0.15
 #: flat length power law of the increment mode, L = a · increment^b · v^c (m, m/s), fitted the
 #: same way (bench/bench_impact.py --fit)
-INCREMENT_LENGTH_MODEL = (0.0259, 0.514, 0.283)
+INCREMENT_LENGTH_MODEL = (0.0272, 0.541, 0.252)
 DETECTORS = ("increment", "peak")
 #: residual peaks this close in time to a larger one of another axle are that axle's impact (s)
 ECHO_TOL_S = 0.004
@@ -145,10 +145,14 @@ class Impact(Analyzer):
     """Wheel impact load detection: peak dynamic load, dynamic factor, flags, flat length."""
 
     name = "impact"
-    version = "1.1.0"
+    version = "1.2.0"
     requires = ("fda", "wim")
     kinds = USABLE_KINDS
     Config = ImpactConfig
+    #: a flat's impact is an impulse: the signal-health ``spikes`` repair removed it from the
+    #: flat wheel's rail (and left the partner's smaller response), so sensors whose only
+    #: reason is ``spikes`` reach this analyzer as recorded (docs/impact.md "Which rail")
+    health_keeps = ("spikes",)
 
     report_schema: ClassVar[Mapping[str, Any]] = {
         "type": "object",

@@ -103,6 +103,11 @@ class Analyzer:
     #: analyzed before stay up to date; :meth:`config_dict` leaves them out at their default
     digest_neutral: ClassVar[dict[str, Any]] = {}
 
+    #: signal-health reasons that are this analyzer's own signal: a sensor whose every reason
+    #: is one of them reaches :meth:`run` as recorded (neither repaired nor excluded); e.g. an
+    #: analyzer that measures impulses keeps the ones the ``spikes`` check would repair
+    health_keeps: ClassVar[tuple[str, ...]] = ()
+
     def __init__(self, config: Any = None, **overrides: Any):
         if config is None:
             config = self.Config()
@@ -304,7 +309,7 @@ def run_analyzer(analyzer: Analyzer, passage: Passage,
     from railrec import health as H  # lazy: numpy-backed; light commands start without it
 
     h = H.passage_health(passage)
-    view = h.apply(passage)
+    view = h.apply(passage, keep=getattr(analyzer, "health_keeps", ()))
     if view is not passage and not analyzer.applicable(view):
         bad = ", ".join(f"{i} ({', '.join(x.reasons)})" for i, x in h.sensors.items()
                         if x.use == "excluded" and x.kind in analyzer.kinds)
