@@ -20,6 +20,13 @@ layout L5 [64 65 66] on both rails, 1 kHz):
 Usage::
 
     python bench/bench_batch.py [--n 1000] [--distinct 20] [--workdir DIR] [--json]
+    python bench/bench_batch.py --dask --n 200 [--jobs 2] [--code DIR]  # Dask progress
+
+``--dask`` measures only ``--engine dask`` (a LocalCluster of ``--jobs`` workers, warm basis
+cache) on fresh copies of one archive, with this tree and each ``--code`` tree (e.g. main's
+code, ``git archive main railrec | tar -x -C DIR``), alternating, twice each: wall time, first
+result, steady rate, and how the progress bar moved (moves = progress snapshots more than
+10 ms apart; the most files counted in one move; the longest still time between moves).
 
 The archive holds ``--distinct`` different simulated passages (speeds 10–40 m/s,
 noise at 20 dB SNR, different seeds), each replicated to reach ``--n`` files
@@ -41,6 +48,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+if os.environ.get("RAILREC_BENCH_CODE"):  # the child of a --code run: that tree's railrec
+    sys.path.insert(0, os.environ["RAILREC_BENCH_CODE"])
 
 
 def _railrec() -> list[str]:
@@ -115,30 +124,93 @@ def run_cli(*args: str, cache_home: Path | None = None) -> tuple[float, dict]:
     return wall, out
 
 
-def _stamps_child(archive: str, jobs: int) -> None:
-    """``--stamps``: run the batch in this (fresh) process, print the outcome times as JSON."""
-    from railrec.batch import run_batch
+def _stamps_child(archive: str, jobs: int, engine: str = "local") -> None:
+    """``--stamps``: run the batch in this (fresh) process, print the outcome times and the
+    progress snapshots ``(time, checked)`` as JSON."""
+    from railrec.batch import Progress, discover, run_batch
 
     stamps: list[float] = []
-    r = run_batch(archive, names=["tda", "fda"], jobs=jobs, progress=False,
+    ticks: list[tuple[float, int]] = []
+    prog = Progress(len(discover(archive)), enabled=False,
+                    on_change=lambda s: ticks.append((time.time(), s["checked"])))
+    r = run_batch(archive, names=["tda", "fda"], jobs=jobs, progress=prog, engine=engine,
                   on_outcome=lambda o: stamps.append(time.time()))
-    print(json.dumps({"t": stamps, "end": time.time(), "failed": r.failed}))
+    print(json.dumps({"t": stamps, "ticks": ticks, "end": time.time(), "failed": r.failed,
+                      "code": str(Path(sys.modules["railrec.batch"].__file__).parent.parent)}))
 
 
-def stamped_run(archive: Path, jobs: int, cache_home: Path) -> dict:
-    """Time to the first result (from the interpreter launch) and the steady-state rate."""
+def _moves(ticks: list[tuple[float, int]], t0: float, gap_s: float = 0.01) -> dict:
+    """How the bar moved: ``moves`` (snapshots more than ``gap_s`` after the previous one), the
+    most files counted in one move, the longest still time between two moves (s), the first
+    move after ``t0`` (s)."""
+    moves: list[tuple[float, int]] = []  # (time, checked at the end of the move)
+    for t, checked in ticks:
+        if moves and t - moves[-1][0] <= gap_s:
+            moves[-1] = (moves[-1][0], checked)
+        else:
+            moves.append((t, checked))
+    steps = [b[1] - a[1] for a, b in zip([(0.0, 0)] + moves, moves)]
+    gaps = [b[0] - a[0] for a, b in zip(moves, moves[1:])]
+    return {"moves": len(moves), "max_step": max(steps, default=0),
+            "max_still_s": round(max(gaps, default=0.0), 2),
+            "first_move_s": round(moves[0][0] - t0, 2) if moves else None}
+
+
+def stamped_run(archive: Path, jobs: int, cache_home: Path, engine: str = "local",
+                code: Path | None = None) -> dict:
+    """Time to the first result (from the interpreter launch) and the steady-state rate;
+    ``code``: run with that source tree first on PYTHONPATH (e.g. main's, from git archive)."""
     env = dict(os.environ, XDG_CACHE_HOME=str(cache_home))
+    if code is not None:
+        env["PYTHONPATH"] = env["RAILREC_BENCH_CODE"] = str(code.resolve())
     t_launch = time.time()
     res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--stamps", str(archive),
-                          str(jobs)], capture_output=True, text=True, env=env)
+                          str(jobs), "--engine", engine], capture_output=True, text=True, env=env)
     if res.returncode != 0:
         raise RuntimeError(f"stamped batch failed: {res.stderr}")
     d = json.loads(res.stdout.strip().splitlines()[-1])
+    if code is not None and not d["code"].startswith(str(code.resolve())):
+        raise RuntimeError(f"--code {code}: railrec came from {d['code']}")
     t = d["t"]
     n, k = len(t), len(t) // 10
     return {"first_result_s": round(t[0] - t_launch, 2), "wall_s": round(d["end"] - t_launch, 2),
             "steady_per_s": round((n - 1 - k) / (t[-1] - t[k]), 1) if t[-1] > t[k] else None,
-            "overall_per_s": round(n / (d["end"] - t_launch), 1), "failed": d["failed"]}
+            "overall_per_s": round(n / (d["end"] - t_launch), 1), "failed": d["failed"],
+            "progress": _moves(d["ticks"], t_launch)}
+
+
+def dask_main(args: argparse.Namespace, tmp: Path) -> None:
+    """``--dask``: how the progress of a Dask batch (LocalCluster of ``--jobs`` workers) moves,
+    and its rates, with this tree and with each ``--code`` tree, on copies of one archive."""
+    t0 = time.perf_counter()
+    origin = build_archive(tmp, args.n, args.distinct)
+    setup_s = time.perf_counter() - t0
+    base, cache = tmp / "archive", tmp / "cache"
+    trees: list[Path | None] = [None, *args.code]
+    runs = []
+    # the first run (local pool) fills the basis cache; then every tree, twice, alternating
+    for i, (engine, code) in enumerate([("local", None)] + [("dask", c) for c in trees] * 2):
+        a = tmp / f"run{i}"
+        shutil.copytree(base, a)
+        r = stamped_run(a, args.jobs, cache, engine=engine, code=code)
+        r.update(engine=engine, code=str(code) if code else "this tree",
+                 load_avg=[round(x, 2) for x in os.getloadavg()])
+        runs.append(r)
+        shutil.rmtree(a)
+    res = {"passages": args.n, "distinct": args.distinct, "origin": origin, "jobs": args.jobs,
+           "setup_s": round(setup_s, 1), "runs": runs, "cpus": os.cpu_count()}
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return
+    print(f"archive: {args.n} passages ({args.distinct} distinct, {origin}); built in "
+          f"{setup_s:.1f} s; --jobs {args.jobs}; the first run fills the basis cache")
+    for r in runs:
+        m = r["progress"]
+        print(f"{r['engine']:>5} {r['code']}: wall {r['wall_s']} s, first result "
+              f"{r['first_result_s']} s, steady {r['steady_per_s']} passages/s, overall "
+              f"{r['overall_per_s']}/s, failed {r['failed']}; progress: {m['moves']} moves, "
+              f"at most {m['max_step']} files in one, still for at most {m['max_still_s']} s, "
+              f"first move {m['first_move_s']} s; load avg {r['load_avg']}")
 
 
 def main() -> None:
@@ -147,15 +219,29 @@ def main() -> None:
     ap.add_argument("--distinct", type=int, default=20, help="distinct simulated passages")
     ap.add_argument("--workdir", type=Path, default=None, help="where to build the archive")
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
+    ap.add_argument("--dask", action="store_true",
+                    help="only the Dask progress bench (LocalCluster of --jobs workers)")
+    ap.add_argument("--jobs", type=int, default=2, help="workers of the --dask runs")
+    ap.add_argument("--code", type=Path, action="append", default=[],
+                    help="with --dask: also run with this source tree (PYTHONPATH), e.g. "
+                    "main's code from git archive (repeatable)")
     ap.add_argument("--stamps", nargs=2, metavar=("ARCHIVE", "JOBS"), default=None,
                     help=argparse.SUPPRESS)  # internal: the timed child of stamped_run
+    ap.add_argument("--engine", default="local", help=argparse.SUPPRESS)  # with --stamps
     args = ap.parse_args()
     if args.stamps:
-        _stamps_child(args.stamps[0], int(args.stamps[1]))
+        _stamps_child(args.stamps[0], int(args.stamps[1]), args.engine)
         return
 
     tmp = Path(args.workdir or tempfile.mkdtemp(prefix="railrec-bench-"))
     tmp.mkdir(parents=True, exist_ok=True)
+    if args.dask:
+        try:
+            dask_main(args, tmp)
+        finally:
+            if args.workdir is None:
+                shutil.rmtree(tmp, ignore_errors=True)
+        return
     t0 = time.perf_counter()
     origin = build_archive(tmp, args.n, args.distinct)
     setup_s = time.perf_counter() - t0

@@ -795,10 +795,20 @@ def worker_process(paths: list[str], force: bool) -> list[Any]:
 
 
 
+#: the Dask event topic on which workers report each file as it is done (``[run id, path,
+#: status]``): concurrent batches on one scheduler share it, each reads its own run id; the
+#: scheduler keeps the last ``distributed.admin.low-level-log-length`` events of a topic
+DASK_PROGRESS_TOPIC = "railrec-batch-progress"
+
+
 def dask_process(paths: list[str], names: list[str] | None,
                  settings: dict[str, dict[str, Any]] | None, calibration: str | None,
-                 force: bool) -> list[dict[str, Any]]:
-    """Dask task: process ``paths`` with this worker's cached ``Pipeline``; outcomes as dicts."""
+                 force: bool, progress: str | None = None) -> list[dict[str, Any]]:
+    """Dask task: process ``paths`` with this worker's cached ``Pipeline``; outcomes as dicts.
+
+    ``progress`` (a run id, optional): log ``[progress, path, status]`` on
+    :data:`DASK_PROGRESS_TOPIC` as each file is done (the batch's bar moves per file, not per
+    task)."""
     # lazy: none at start-up (cheap or already loaded): may move to the top
     from railrec.analysis import Pipeline
 
@@ -809,7 +819,17 @@ def dask_process(paths: list[str], names: list[str] | None,
     pipe = cache.get(key)
     if pipe is None:
         pipe = cache[key] = Pipeline(names, settings, calibration)
-    return [(asdict(o), ident) for o, ident in _process_group(pipe, list(paths), force)]
+    on_file = None
+    if progress is not None:
+        # lazy: start-up (distributed)
+        from distributed import get_worker
+
+        worker = get_worker()
+
+        def on_file(path: str, status: str) -> None:
+            worker.log_event(DASK_PROGRESS_TOPIC, [progress, path, status])
+
+    return [(asdict(o), ident) for o, ident in _process_group(pipe, list(paths), force, on_file)]
 
 
 def _chunks(items: Sequence[str], size: int) -> list[list[str]]:
@@ -955,34 +975,69 @@ def _run_pool(paths: Sequence[str], jobs: int, names: list[str] | None,
 def _run_dask(paths: Sequence[str], jobs: int, scheduler: str | None, names: list[str] | None,
               settings: dict[str, dict[str, Any]] | None, calibration: str | None,
               force: bool, on_outcome: Callable[[Any], None],
-              dashboard: bool = False) -> list[Any]:
+              dashboard: bool = False,
+              on_file: Callable[[str, str], None] | None = None) -> list[Any]:
+    """The batch as Dask tasks of :func:`_chunk_size` files; ``on_file(path, status)`` as each
+    file is done (the workers' events on :data:`DASK_PROGRESS_TOPIC`), ``on_outcome`` with
+    each result as its task's results arrive."""
     try:
         # lazy: start-up (distributed)
-        from distributed import as_completed
+        import distributed  # noqa: F401 - the engine's dependency, checked here
     except ImportError as err:  # pragma: no cover - dask is a dependency
         raise BatchError(f"--engine dask needs dask.distributed: {err}") from None
     # lazy: none at start-up (cheap or already loaded): may move to the top
+    import queue as _queue
+    import uuid
+
     from railrec.analysis import AnalyzeOutcome
     from railrec.executor import DaskPool
 
+    # one queue in this thread: the workers' per-file events (from the client's event loop)
+    # and the finished tasks (their done callbacks); the bar moves as each file is done
+    inbox: _queue.SimpleQueue = _queue.SimpleQueue()
+    run_id = None if on_file is None else f"{os.getpid()}-{uuid.uuid4().hex}"
+
+    def on_event(event: Any) -> None:  # (scheduler time, [run id, path, status])
+        msg = event[1] if isinstance(event, (list, tuple)) and len(event) == 2 else None
+        if isinstance(msg, (list, tuple)) and len(msg) == 3 and msg[0] == run_id:
+            inbox.put((str(msg[1]), str(msg[2])))
+
     # a local cluster: mutual TLS on 127.0.0.1, no dashboard unless asked (docs/security.md)
     with DaskPool(jobs, scheduler, dashboard=dashboard) as pool:
-        nworkers = pool.n_workers(jobs)
-        chunks = _chunks(paths, _chunk_size(len(paths), nworkers))
-        futs = [pool.submit(dask_process, c, names, settings, calibration, force) for c in chunks]
-        by_future = dict(zip(futs, chunks))
-        results: dict[str, Any] = {}
-        for fut in as_completed(futs):
-            chunk = by_future[fut]
-            try:
-                outs = [(AnalyzeOutcome(**d), None if ident is None else tuple(ident))
-                        for d, ident in fut.result()]
-            except Exception as err:  # worker lost, task error
-                outs = [(_failed(p, f"dask task failed: {type(err).__name__}: {err}"), None)
-                        for p in chunk]
-            for o, ident in outs:
-                results[o.path] = (o, ident)
-                on_outcome(o)
+        if run_id is not None:  # subscribed before the first task is sent
+            pool.client.subscribe_topic(DASK_PROGRESS_TOPIC, on_event)
+        try:
+            nworkers = pool.n_workers(jobs)
+            chunks = _chunks(paths, _chunk_size(len(paths), nworkers))
+            pending = {pool.submit(dask_process, c, names, settings, calibration, force,
+                                   run_id): c for c in chunks}
+            for fut in list(pending):
+                fut.add_done_callback(inbox.put)
+            results: dict[str, Any] = {}
+            while pending:
+                try:
+                    item = inbox.get(timeout=0.5)  # a timeout: Ctrl-C is seen while waiting
+                except _queue.Empty:
+                    continue
+                if isinstance(item, tuple):
+                    on_file(*item)  # type: ignore[misc]
+                    continue
+                chunk = pending.pop(item, None)
+                if chunk is None:
+                    continue
+                try:
+                    outs = [(AnalyzeOutcome(**d), None if ident is None else tuple(ident))
+                            for d, ident in item.result()]
+                except Exception as err:  # worker lost, task error
+                    outs = [(_failed(p, f"dask task failed: {type(err).__name__}: {err}"), None)
+                            for p in chunk]
+                for o, ident in outs:
+                    results[o.path] = (o, ident)
+                    on_outcome(o)
+        finally:
+            if run_id is not None:
+                with contextlib.suppress(Exception):  # the client may be closing already
+                    pool.client.unsubscribe_topic(DASK_PROGRESS_TOPIC)
         return [results[p] for p in paths]
 
 
@@ -1177,7 +1232,8 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
             pairs = _run_pool(todo, jobs, names, settings_d, calib, force, cb, prog.file_done)
         else:
             pairs = _run_dask(todo, jobs, scheduler, names, settings_d, calib, force, cb,
-                              dashboard)
+                              dashboard, prog.file_done if prog.enabled or
+                              prog.on_change is not None else None)
     done = {o.path: o for o, _ in pairs}
     for o, ident in pairs:
         c = cache_of.get(o.path)

@@ -257,3 +257,77 @@ def test_cli_batch_prints_a_line_per_passage_with_analysed_rates(tmp_path: Path)
     again = run_cli("batch", root, "--with", "tda", "--jobs", "2", env=env)
     assert [ln for ln in again.stderr.splitlines() if ln.startswith("batch: ")] == \
         [f"batch: nothing to check ({len(good)} up to date by cache, {len(BAD)} known bad)"]
+
+
+def _summary(res, root: Path) -> list[tuple]:
+    return sorted((os.path.relpath(o.path, root), o.status, tuple(o.ran), tuple(o.skipped))
+                  for o in res.outcomes)
+
+
+def test_progress_moves_per_passage_on_dask_and_results_match_local(tmp_path: Path):
+    # a real LocalCluster (railrec's own: 2 TLS workers on 127.0.0.1), 34 files in tasks of 2
+    # (railrec.batch._chunk_size): the workers report each file as it is done, so the bar runs
+    # ahead of the tasks' results; the files and outcomes are those of the local path
+    import shutil
+
+    from railrec.batch import _chunk_size
+    from railrec.mcapio import raw_message_bytes
+    from tests.test_batch import _state
+
+    src = tmp_path / "src"
+    good = _make_archive(src, 34, bad=False)
+    assert _chunk_size(len(good), 2) >= 2
+    local, dask = tmp_path / "local", tmp_path / "dask"
+    shutil.copytree(src, local)
+    shutil.copytree(src, dask)
+    ref = run_batch(local, names=["tda"], jobs=1, progress=False)
+    prog, finals, snaps = _progress_with_finals(len(good))
+    res = run_batch(dask, names=["tda"], engine="dask", jobs=2, progress=prog,
+                    on_outcome=lambda o: finals.append(o.path))
+    assert res.engine == "dask" and res.processed == len(good) and len(finals) == len(good)
+    assert len(snaps) > 1
+    assert [s[0] for s in snaps] == list(range(1, len(good) + 1))  # monotonic, one per file
+    assert [s[1] for s in snaps] == list(range(1, len(good) + 1))  # each one analysed
+    # per chunk, checked would be at most results + 1 (the result counted before on_outcome)
+    assert any(checked > results + 1 for checked, _, results in snaps)
+    assert _summary(res, dask) == _summary(ref, local)
+    rel = [g.relative_to(src) for g in good]
+    assert _state([dask / r for r in rel]) == _state([local / r for r in rel])
+    for r in rel:
+        assert raw_message_bytes(dask / r) == raw_message_bytes(local / r) == \
+            raw_message_bytes(src / r)
+
+
+def test_dask_progress_ignores_other_batches_events(tmp_path: Path):
+    # a scheduler shared with another batch (same event topic, another run id): its events —
+    # here one naming a file of this archive as failed, sent while this batch runs — are not
+    # counted; failures still reach the bar (early, then confirmed by the task's results)
+    from distributed import Client, LocalCluster
+
+    from railrec.batch import DASK_PROGRESS_TOPIC
+
+    root = tmp_path / "archive"
+    good = _make_archive(root, 16)
+    total = len(good) + len(BAD)
+    paths = sorted(str(p) for p in root.rglob("*.mcap") if ".hidden" not in p.parts)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=":0", host="127.0.0.1") as cluster, \
+            Client(cluster.scheduler_address) as other:
+        sent: list[int] = []
+
+        def on_change(s: dict) -> None:
+            if not sent:  # the other batch reports every file of this archive as failed
+                for p in paths:
+                    other.log_event(DASK_PROGRESS_TOPIC, ["other-run", p, "failed"])
+                sent.append(s["checked"])
+            snaps.append(s)
+
+        snaps: list[dict] = []
+        res = run_batch(root, names=["tda"], engine="dask", scheduler=cluster.scheduler_address,
+                        progress=Progress(total, stream=io.StringIO(), tty=False, interval_s=0.0,
+                                          on_change=on_change))
+        assert len(other.get_events(DASK_PROGRESS_TOPIC)) >= len(paths) + len(good)
+    assert sent and (res.processed, res.failed) == (len(good), len(BAD))
+    assert [s["checked"] for s in snaps] == list(range(1, total + 1))
+    assert (snaps[-1]["processed"], snaps[-1]["failed"]) == (len(good), len(BAD))
+    assert all(s["failed"] <= len(BAD) for s in snaps)
