@@ -16,6 +16,7 @@ import re
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -163,39 +164,54 @@ def _si_samples(path: Path, values: np.ndarray, sensor, first_row: int = 0) -> n
     return samples
 
 
+class _Blocks:
+    """The bytes of a CSV file in ``_BLOCK`` blocks, with the checks every reader of it makes:
+    a regular file, readable, no line longer than ``MAX_LINE_BYTES`` (refused after reading
+    at most that much of it). ``n_lf``, ``n_cr``: the line ends (LF, CR) of the blocks so far."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.n_lf = self.n_cr = 0
+
+    def __iter__(self) -> Iterator[bytes]:
+        fd = open_regular(self.path, ImportDataError, what="CSV file")
+        run = 0  # bytes since the last line end
+        with os.fdopen(fd, "rb") as f:
+            while True:
+                try:
+                    block = f.read(_BLOCK)
+                except OSError as err:
+                    raise ImportDataError(f"cannot read: {err.strerror or err}",
+                                          self.path) from None
+                if not block:
+                    return
+                last = max(block.rfind(b"\n"), block.rfind(b"\r"))
+                if last < 0:
+                    run += len(block)
+                else:
+                    first = min(i for i in (block.find(b"\n"), block.find(b"\r")) if i >= 0)
+                    if run + first > MAX_LINE_BYTES:  # the line ending in this block
+                        self._too_long()
+                    run = len(block) - last - 1
+                self.n_lf += block.count(b"\n")
+                self.n_cr += block.count(b"\r")
+                if run > MAX_LINE_BYTES:  # the line still running
+                    self._too_long()
+                yield block
+
+    def _too_long(self) -> None:
+        """Refuse the line after the line ends counted so far (LF, or CR in a CR-only file)."""
+        raise ImportDataError(f"line {(self.n_lf or self.n_cr) + 1}: longer than "
+                              f"{MAX_LINE_BYTES} bytes (the longest line railrec reads)", self.path)
+
+
 def _read_text(path: Path) -> str:
     """The file as text with ``\\n`` line ends; a regular file, lines <= MAX_LINE_BYTES.
 
-    Read in blocks: a runaway line is refused after at most ``MAX_LINE_BYTES`` of it.
+    Read in blocks (:class:`_Blocks`): a runaway line is refused after at most
+    ``MAX_LINE_BYTES`` of it.
     """
-    fd = open_regular(path, ImportDataError, what="CSV file")
-    blocks: list[bytes] = []
-    run = 0  # bytes since the last line end
-    long_line = 0  # line number of a line longer than MAX_LINE_BYTES
-    with os.fdopen(fd, "rb") as f:
-        while not long_line:
-            try:
-                block = f.read(_BLOCK)
-            except OSError as err:
-                raise ImportDataError(f"cannot read: {err.strerror or err}", path) from None
-            if not block:
-                break
-            last = max(block.rfind(b"\n"), block.rfind(b"\r"))
-            if last < 0:
-                run += len(block)
-            else:
-                first = min(i for i in (block.find(b"\n"), block.find(b"\r")) if i >= 0)
-                if run + first > MAX_LINE_BYTES:  # the line ending in this block
-                    long_line = _count_lines(blocks) + 1
-                run = len(block) - last - 1
-            blocks.append(block)
-            if run > MAX_LINE_BYTES and not long_line:  # the line still running
-                long_line = _count_lines(blocks) + 1
-    if long_line:
-        raise ImportDataError(f"line {long_line}: longer than {MAX_LINE_BYTES} bytes (the "
-                              "longest line railrec reads)", path)
-    data = b"".join(blocks)
-    del blocks
+    data = b"".join(_Blocks(path))
     try:
         text = data.decode("utf-8-sig")
     except UnicodeDecodeError as err:
@@ -204,11 +220,6 @@ def _read_text(path: Path) -> str:
     if "\r" in text:  # CRLF (Windows) or CR-only (classic Mac) line ends
         text = text.replace("\r\n", "\n").replace("\r", "\n")
     return text
-
-
-def _count_lines(blocks: list[bytes]) -> int:
-    """Line ends in ``blocks`` (LF, or CR in a CR-only file)."""
-    return sum(b.count(b"\n") for b in blocks) or sum(b.count(b"\r") for b in blocks)
 
 
 def _parse_body(path: Path, body: str, ncol: int, header: list[str]) -> np.ndarray:
@@ -323,15 +334,15 @@ def _decode_error(err: UnicodeDecodeError, pos: int) -> str:
 
 
 def _scan_bytes(path: Path) -> _Scan:
-    """One pass over the file in ``_BLOCK`` blocks: the long-line and UTF-8 checks of
-    :func:`_read_text` (same messages, same precedence), line counts, first and last line."""
+    """One pass over the file in ``_BLOCK`` blocks (:class:`_Blocks`, as :func:`_read_text`
+    reads it): its long-line and UTF-8 checks (same messages, same precedence), line counts,
+    first and last line."""
     # lazy: none at start-up (cheap or already loaded): may move to the top
     import codecs
 
-    fd = open_regular(path, ImportDataError, what="CSV file")
     dec = codecs.getincrementaldecoder("utf-8")()
-    run = long_line = 0
-    n_lf = n_cr = n_crlf = 0
+    blocks = _Blocks(path)
+    n_crlf = 0
     fed = 0                          # bytes given to the decoder (after a BOM)
     bad_utf8: str | None = None
     head = bytearray()
@@ -340,48 +351,27 @@ def _scan_bytes(path: Path) -> _Scan:
     prev_cr = False
     content = False
     first = True
-    with os.fdopen(fd, "rb") as f:
-        while not long_line:
+    for block in blocks:
+        n_crlf += block.count(b"\r\n") + (prev_cr and block[:1] == b"\n")
+        prev_cr = block[-1:] == b"\r"
+        data = block
+        if first:
+            data = block[3:] if block.startswith(_BOM) else block
+            first = False
+        if not head_done:
+            cut = [i for i in (data.find(b"\n"), data.find(b"\r")) if i >= 0]
+            head += data[:min(cut)] if cut else data
+            head_done = bool(cut)
+        if bad_utf8 is None:
             try:
-                block = f.read(_BLOCK)
-            except OSError as err:
-                raise ImportDataError(f"cannot read: {err.strerror or err}", path) from None
-            if not block:
-                break
-            last = max(block.rfind(b"\n"), block.rfind(b"\r"))
-            if last < 0:
-                run += len(block)
-            else:
-                i_first = min(i for i in (block.find(b"\n"), block.find(b"\r")) if i >= 0)
-                if run + i_first > MAX_LINE_BYTES:  # the line ending in this block
-                    long_line = (n_lf or n_cr) + 1
-                run = len(block) - last - 1
-            n_lf += block.count(b"\n")
-            n_cr += block.count(b"\r")
-            n_crlf += block.count(b"\r\n") + (prev_cr and block[:1] == b"\n")
-            prev_cr = block[-1:] == b"\r"
-            if run > MAX_LINE_BYTES and not long_line:  # the line still running
-                long_line = (n_lf or n_cr) + 1
-            data = block
-            if first:
-                data = block[3:] if block.startswith(_BOM) else block
-                first = False
-            if not head_done:
-                cut = [i for i in (data.find(b"\n"), data.find(b"\r")) if i >= 0]
-                head += data[:min(cut)] if cut else data
-                head_done = bool(cut)
-            if bad_utf8 is None:
-                try:
-                    text = dec.decode(data)
-                    content = content or bool(text.strip())
-                except UnicodeDecodeError as err:
-                    pending = len(err.object) - len(data)  # bytes held from the last block
-                    bad_utf8 = _decode_error(err, fed - pending + err.start)
-            fed += len(data)
-            tail = (tail + block)[-65536:]
-    if long_line:
-        raise ImportDataError(f"line {long_line}: longer than {MAX_LINE_BYTES} bytes (the "
-                              "longest line railrec reads)", path)
+                text = dec.decode(data)
+                content = content or bool(text.strip())
+            except UnicodeDecodeError as err:
+                pending = len(err.object) - len(data)  # bytes held from the last block
+                bad_utf8 = _decode_error(err, fed - pending + err.start)
+        fed += len(data)
+        tail = (tail + block)[-65536:]
+    n_lf, n_cr = blocks.n_lf, blocks.n_cr
     if bad_utf8 is None:
         try:
             dec.decode(b"", final=True)
