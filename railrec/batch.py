@@ -15,7 +15,9 @@ Engines
     cluster) or, without an address, a ``LocalCluster`` with ``jobs`` worker
     processes. Workers open the files by path, so every worker must see the
     archive at the same path (shared filesystem). Each worker process caches
-    one ``Pipeline`` per configuration.
+    one ``Pipeline`` per configuration. Tasks are chunks of files; the workers
+    report each file as it is done on a Dask event topic
+    (:data:`DASK_PROGRESS_TOPIC`), so the progress moves per file.
 
 Both engines call the same ``Pipeline.process`` on the same files, so their
 results are identical. ``Pipeline.process`` holds a per-file lock while it
