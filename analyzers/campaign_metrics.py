@@ -6,7 +6,8 @@ Each analyzer's ``campaign_metrics`` classmethod (the plugin contract,
 passage and analyzer. Definitions: ``docs/campaign.md`` ("Error definitions").
 
 - :func:`count_metrics` — speed and axle count (every analyzer whose summary has ``speed_mps``)
-- :func:`time_errors`, :func:`first_sleeper_errors` — crossing times (FDA)
+- :func:`time_errors`, :func:`first_sleeper_errors` — crossing times (FDA); their signed
+  counterparts :func:`signed_time_error`, :func:`first_sleeper_signed_errors`
 - :func:`wheel_load_metrics` — wheel loads, vehicle mass and CoG (WIM)
 """
 
@@ -89,11 +90,53 @@ def first_sleeper_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -
     return json.dumps(out)
 
 
+def signed_time_error(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> float:
+    """The signed (t̂−t)/t in % of the axle and sensor whose |t̂−t|/t is the largest (the one
+    :func:`time_errors` reports; the first of equal ones); NaN when :func:`time_errors` has none."""
+    est = summary.get("axle_times_s") or {}
+    true = truth.get("axle_times_s") or {}
+    worst, signed = -1.0, float("nan")
+    for sid, tt in true.items():
+        te = est.get(sid)
+        if te is None or len(te) != len(tt):
+            return float("nan")
+        for a, b in zip(te, tt):
+            if a is None or b is None or not np.isfinite(a):
+                return float("nan")
+            if b > 0:
+                e = 100.0 * (float(a) - float(b)) / float(b)
+                if abs(e) > worst:
+                    worst, signed = abs(e), e
+    return signed
+
+
+def first_sleeper_signed_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> str:
+    """Per-axle signed (t̂−t)/t in % on the first sleeper (the signs of
+    :func:`first_sleeper_errors`, same rounding: their magnitudes are equal), as a JSON list;
+    "" when the axle counts differ."""
+    sid = first_sleeper(truth)
+    if sid is None:
+        return ""
+    tt = (truth.get("axle_times_s") or {})[sid]
+    te = (summary.get("axle_times_s") or {}).get(sid)
+    if te is None or len(te) != len(tt):
+        return ""
+    out = []
+    for a, b in zip(te, tt):
+        if a is None or not np.isfinite(a) or not b:
+            return ""
+        out.append(round(100.0 * (float(a) - float(b)) / float(b), 9))
+    return json.dumps(out)
+
+
 def crossing_time_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[str, Any]:
     """Speed/count metrics plus the crossing-time errors (FDA's row)."""
     out = count_metrics(summary, truth)
     out["t_err_max_pct"], out["t_err_max_ms"] = time_errors(summary, truth)
     out["t_err_first_pct"] = first_sleeper_errors(summary, truth)
+    # signed means beside the absolute ones (campaign metrics version 4)
+    out["t_err_max_signed_pct"] = signed_time_error(summary, truth)
+    out["t_err_first_signed_pct"] = first_sleeper_signed_errors(summary, truth)
     return out
 
 

@@ -14,11 +14,12 @@ from railrec.campaign.spec import Campaign, Layout
 
 #: version of the per-iteration metrics of speed/crossing-time iterations; part of their unit
 #: keys (bump when those rows change). 3: per-axle crossing-time errors on the first sleeper.
-METRICS_VERSION = 3
+#: 4: their signed counterparts (``t_err_max_signed_pct``, ``t_err_first_signed_pct``).
+METRICS_VERSION = 4
 
 
-#: the same for units of count-only iterations (their rows did not change in version 3, so
-#: their finished units stay valid)
+#: the same for units of count-only iterations (their rows did not change in versions 3 and 4,
+#: so their finished units stay valid)
 COUNT_METRICS_VERSION = 2
 
 

@@ -19,8 +19,9 @@ from railrec.npzpassage import load_npz
 from railrec.campaign.spec import THESIS_LAYOUTS
 from railrec.campaign.presets import get_campaign
 from railrec.campaign.plan import Plan, plan_campaign
-from railrec.campaign.store import (Frame, Frame_view, atomic_bytes, layout_sort_key,
-                                    read_bounds_csv, speed_tables_from_csv, time_tables_from_csv)
+from railrec.campaign.store import (SIGNED_TIME_COLUMNS, Frame, Frame_view, atomic_bytes,
+                                    layout_sort_key, read_bounds_csv, speed_tables_from_csv,
+                                    time_tables_from_csv)
 from railrec.campaign.execute import RunStats, load_clean
 from railrec.campaign.tables import cell_stats, count_tables, speed_tables, time_tables
 from railrec.campaign.thesis import (BOUND_FACTOR, COUNTERS, CROSSING, TIMING_REFS, WEIGHING,
@@ -190,11 +191,12 @@ class _Report:
                 speeds = sorted({k[1] for k in st["E_mv"]})
                 self.write_csv(f"speed_{an}_snr{snr:g}", ["layout", "speed_mps", "E_mv_pct",
                                                           "E_Mv_max_pct", "E_Mv_max_mass_t",
-                                                          "E_mv_signed_pct", "n_iter", "no_speed"],
+                                                          "E_mv_signed_pct", "n_iter", "no_speed",
+                                                          "E_Mv_max_signed_pct"],
                                [[L_, v, st["E_mv"][(L_, v)], *st["E_Mv_max"][(L_, v)],
                                  st["E_mv_signed"][(L_, v)], st["n_iter"][(L_, v)],
-                                 st["no_speed"][(L_, v)]] for L_ in lays for v in speeds
-                                if (L_, v) in st["E_mv"]])
+                                 st["no_speed"][(L_, v)], st["E_Mv_max_signed"][(L_, v)]]
+                                for L_ in lays for v in speeds if (L_, v) in st["E_mv"]])
         text = speed_verdict_section(sts, self.bounds, self.score, self.verdict_rows)
         info = {}
         for L_ in self.f.unique("layout"):
@@ -217,13 +219,17 @@ class _Report:
             lays = sorted({k[0] for k in tt["E_mTimax"]}, key=layout_sort_key)
             speeds = sorted({k[1] for k in tt["E_mTimax"]})
             nan2 = (float("nan"), float("nan"))
+            # the signed means (metrics version 4) follow the old columns, only when present
+            signed = [k for k in SIGNED_TIME_COLUMNS if tt.get(k)]
             self.write_csv(f"crossing_times_{CROSSING}_snr{snr:g}", ["layout", "speed_mps", "E_mTimax_pct",
                                                               "E_MTimax_max_pct", "mass_t", "max_abs_ms",
                                                               "excluded_wrong_count", "E_mTimax_thesis_pct",
-                                                              "E_MTimax_thesis_max_pct", "thesis_mass_t"],
+                                                              "E_MTimax_thesis_max_pct", "thesis_mass_t"]
+                           + [SIGNED_TIME_COLUMNS[k] for k in signed],
                            [[L_, v, tt["E_mTimax"][(L_, v)], *tt["E_MTimax_max"][(L_, v)], tt["ms_max"][(L_, v)],
                              tt["excluded"][(L_, v)], tt["E_mTimax_th"].get((L_, v), float("nan")),
                              *tt["E_MTimax_th_max"].get((L_, v), nan2)]
+                            + [tt[k].get((L_, v), float("nan")) for k in signed]
                             for L_ in lays for v in speeds if (L_, v) in tt["E_mTimax"]])
         text = time_verdict_section(tts, self.bounds, self.score, self.verdict_rows)
         self.plots += self._plot_convergence()

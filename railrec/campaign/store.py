@@ -240,7 +240,7 @@ def _f(x: str) -> float:
 
 def speed_tables_from_csv(path: Path) -> dict[str, Any]:
     """:func:`speed_tables`' dict read back from a ``tables/speed_<an>_snr<S>.csv`` file (the
-    signed mean of the worst mass is not in the file)."""
+    signed mean of the worst mass only from files that have its column, ``E_Mv_max_signed_pct``)."""
     out: dict[str, Any] = {"E_mv": {}, "E_Mv_max": {}, "E_mv_signed": {}, "n_iter": {},
                            "no_speed": {}, "E_Mv_max_signed": {}}
     with open(path, newline="", encoding="utf-8") as fh:
@@ -251,7 +251,18 @@ def speed_tables_from_csv(path: Path) -> dict[str, Any]:
             out["E_mv_signed"][k] = _f(r["E_mv_signed_pct"])
             out["n_iter"][k] = int(float(r["n_iter"]))
             out["no_speed"][k] = int(float(r["no_speed"]))
+            if r.get("E_Mv_max_signed_pct"):
+                out["E_Mv_max_signed"][k] = _f(r["E_Mv_max_signed_pct"])
     return out
+
+
+#: the signed crossing-time means of :func:`railrec.campaign.tables.time_tables` (metrics
+#: version 4) and their columns in ``tables/crossing_times_<analyzer>_snr<S>.csv`` (after the
+#: older columns; absent in tables of older runs)
+SIGNED_TIME_COLUMNS = {"E_mTimax_signed": "E_mTimax_signed_pct",
+                       "E_MTimax_max_signed": "E_MTimax_max_signed_pct",
+                       "E_mTimax_th_signed": "E_mTimax_thesis_signed_pct",
+                       "E_MTimax_th_max_signed": "E_MTimax_thesis_max_signed_pct"}
 
 
 def time_tables_from_csv(path: Path) -> dict[str, Any]:
@@ -268,6 +279,9 @@ def time_tables_from_csv(path: Path) -> dict[str, Any]:
             if r.get("E_mTimax_thesis_pct"):
                 out["E_mTimax_th"][k] = _f(r["E_mTimax_thesis_pct"])
                 out["E_MTimax_th_max"][k] = (_f(r["E_MTimax_thesis_max_pct"]), _f(r["thesis_mass_t"]))
+            for key, name in SIGNED_TIME_COLUMNS.items():
+                if r.get(name):
+                    out.setdefault(key, {})[k] = _f(r[name])
     return out
 
 

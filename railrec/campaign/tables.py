@@ -62,46 +62,90 @@ def time_tables(f: Frame, snr: float) -> dict[str, Any]:
     axles and sensors, then Monte Carlo and mass means. ``E_mTimax_th`` / ``E_MTimax_th_max``:
     the thesis definition on the first sleeper (eq. 3.2 + 3.6, NaN for rows written before
     metrics version 3). Also the worst error in ms and the passages left out (wrong count).
+
+    Signed means beside them (rows of metrics version 4; absent for older rows):
+    ``E_mTimax_signed`` / ``E_MTimax_max_signed`` (the signed error of each passage's worst axle
+    and sensor, Monte Carlo and mass means; at the mass of ``E_MTimax_max``),
+    ``E_mTimax_th_signed`` / ``E_MTimax_th_max_signed`` (per mass the Monte Carlo mean of the
+    signed error of the axle the thesis definition picks; mass mean; at the mass of
+    ``E_MTimax_th_max``).
     """
     m = f.mask(analyzer=CROSSING, snr_db=snr, phase="speed")
     out: dict[str, Any] = {"E_mTimax": {}, "E_MTimax_max": {}, "ms_max": {}, "excluded": {},
                            "E_mTimax_th": {}, "E_MTimax_th_max": {}}
-    cells: dict[tuple[str, float], dict[float, list[tuple[float, float]]]] = defaultdict(
+    cells: dict[tuple[str, float], dict[float, list[tuple[float, float, float]]]] = defaultdict(
         lambda: defaultdict(list))
-    firsts: dict[tuple[str, float], dict[float, list[list[float]]]] = defaultdict(
-        lambda: defaultdict(list))
+    firsts: dict[tuple[str, float], dict[float, list[tuple[list[float], list[float] | None]]]] = \
+        defaultdict(lambda: defaultdict(list))
+    n_m = int(m.sum())
     col = f.cols.get("t_err_first_pct")
-    first_vals = col[m] if col is not None else [None] * int(m.sum())
-    for L_, v, M, e, ms, fe in zip(f["layout"][m], f["speed_mps"][m], f["mass_t"][m],
-                                   f["t_err_max_pct"][m], f["t_err_max_ms"][m], first_vals):
-        cells[(L_, float(v))][float(M)].append((float(e), float(ms)))
+    first_vals = col[m] if col is not None else [None] * n_m
+    # signed columns (metrics version 4); rows of older units have none (null or missing)
+    has_signed = "t_err_max_signed_pct" in f.cols
+    col = f.cols.get("t_err_max_signed_pct")
+    signed_vals = col[m] if col is not None else [None] * n_m
+    col = f.cols.get("t_err_first_signed_pct")
+    first_signed = col[m] if col is not None else [None] * n_m
+    for L_, v, M, e, ms, fe, sg, fs in zip(f["layout"][m], f["speed_mps"][m], f["mass_t"][m],
+                                           f["t_err_max_pct"][m], f["t_err_max_ms"][m], first_vals,
+                                           signed_vals, first_signed):
+        cells[(L_, float(v))][float(M)].append((float(e), float(ms),
+                                                float("nan") if sg is None else float(sg)))
         if fe:
-            firsts[(L_, float(v))][float(M)].append(json.loads(fe))
+            firsts[(L_, float(v))][float(M)].append((json.loads(fe), json.loads(fs) if fs else None))
+    th_signed: dict[tuple[str, float], dict[float, float]] = {}
     for key, per_mass in firsts.items():
-        th = {}
-        for M, lists in per_mass.items():
-            n_ax = Counter(len(x) for x in lists).most_common(1)[0][0]
-            th[M] = thesis_time_error([x for x in lists if len(x) == n_ax])
+        th, ths = {}, {}
+        for M, pairs in per_mass.items():
+            n_ax = Counter(len(x) for x, _ in pairs).most_common(1)[0][0]
+            sel = [(x, s) for x, s in pairs if len(x) == n_ax]
+            th[M] = thesis_time_error([x for x, _ in sel])
+            ths[M] = thesis_signed_error(sel)
         out["E_mTimax_th"][key] = finite_mean(np.array(list(th.values())))
         Mmax = max(th, key=lambda k: th[k])
         out["E_MTimax_th_max"][key] = (th[Mmax], Mmax)
+        th_signed[key] = ths
+        if any(math.isfinite(x) for x in ths.values()):
+            out.setdefault("E_mTimax_th_signed", {})[key] = finite_mean(np.array(list(ths.values())))
+            out.setdefault("E_MTimax_th_max_signed", {})[key] = ths[Mmax]
     for key, per_mass in cells.items():
-        means = {}
+        means, signed = {}, {}
         worst_ms = 0.0
         excluded = 0
         for M, es in per_mass.items():
-            a = np.array([x for x, _ in es])
+            a = np.array([x for x, _, _ in es])
             excluded += int(np.sum(~np.isfinite(a)))
             means[M] = finite_mean(a)
-            b = np.array([y for _, y in es])
+            b = np.array([y for _, y, _ in es])
             worst_ms = max(worst_ms, float(np.nanmax(b)) if np.any(np.isfinite(b)) else float("nan"))
+            sg = np.array([z for _, _, z in es])
+            # the signed mean over the same passages as the absolute one (else NaN)
+            signed[M] = finite_mean(sg) if np.array_equal(np.isfinite(sg), np.isfinite(a)) \
+                else float("nan")
         out["E_mTimax"][key] = finite_mean(np.array(list(means.values())))
         fin = {k: v for k, v in means.items() if math.isfinite(v)}
         Mmax = max(fin, key=lambda k: fin[k]) if fin else next(iter(means))
         out["E_MTimax_max"][key] = (means[Mmax], Mmax)
         out["ms_max"][key] = worst_ms
         out["excluded"][key] = excluded
+        if has_signed and any(math.isfinite(x) for x in signed.values()):
+            out.setdefault("E_mTimax_signed", {})[key] = finite_mean(np.array(list(signed.values())))
+            out.setdefault("E_MTimax_max_signed", {})[key] = signed[Mmax]
     return out
+
+
+def thesis_signed_error(pairs: Sequence[tuple[Sequence[float], Sequence[float] | None]]) -> float:
+    """The signed counterpart of :func:`thesis_time_error` for one mass: the Monte Carlo mean of
+    the signed errors of the axle whose mean absolute error is the largest (the axle eq. 3.6
+    picks). ``pairs``: (absolute, signed) per-axle errors of each passage; NaN when a passage
+    has no signed errors (rows of metrics version < 4) or they do not match the absolute ones."""
+    if not pairs or any(s is None or len(s) != len(x) for x, s in pairs):
+        return float("nan")
+    a = np.asarray([x for x, _ in pairs], float)
+    s = np.asarray([s for _, s in pairs], float)
+    if not np.allclose(np.abs(s), a, rtol=0, atol=1e-8):
+        return float("nan")
+    return float(np.mean(s[:, int(np.argmax(np.mean(a, axis=0)))]))
 
 
 def count_tables(f: Frame, analyzer: str, snr: float) -> dict[str, Any]:

@@ -205,6 +205,17 @@ def speed_verdict_section(sts: Mapping[tuple[str, float], Mapping[str, Any]],
     return "\n".join(lines) + "\n"
 
 
+#: the signed crossing-time means of :func:`railrec.campaign.tables.time_tables`
+SIGNED_KEYS = ("E_mTimax_th_signed", "E_MTimax_th_max_signed", "E_mTimax_signed", "E_MTimax_max_signed")
+
+SIGNED_TIMES_TXT = ("Signed means (\"ours signed\", metrics version 4): the Monte Carlo and mass "
+                    "means of (t̂ − t)/t over the same passages as the absolute ones; for the thesis "
+                    "definition of the axle eq. 3.6 picks on the first sleeper, for the conservative "
+                    "one of each passage's worst axle and sensor. A signed mean near 0 beside the "
+                    "absolute one says the errors are noise, not a bias. The grid of every layout "
+                    "also shows B and ours/B of the thesis-definition value.")
+
+
 def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
                          bounds: Mapping[tuple[str, float], Mapping[str, Mapping[str, float]]],
                          score: dict[str, dict[str, int]], long_rows: list[list[Any]]) -> str:
@@ -220,12 +231,15 @@ def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
              "(first sleeper, worst axle; mean over the masses, for max E_MTimax the largest over "
              "the masses). Verdicts as for speed, for the thesis definition; the conservative "
              "value (about 1.45 × the thesis definition for an efficient estimator) has no bound "
-             "of its own and is only compared with the thesis (its ours/B is shown for scale). Signed means: the result rows store |t̂ − t| per axle "
-             "(metrics version 3), so no signed crossing-time mean is shown."]
+             "of its own and is only compared with the thesis (its ours/B is shown for scale). "
+             + (SIGNED_TIMES_TXT if any(tt.get(k) for tt in tts.values() for k in SIGNED_KEYS)
+                else "Signed means: the result rows store |t̂ − t| per axle "
+                     "(metrics version 3), so no signed crossing-time mean is shown.")]
     for snr in sorted(tts, reverse=True):
         tt = tts[snr]
         if not tt.get("E_mTimax"):
             continue
+        has_sg = any(tt.get(k) for k in SIGNED_KEYS)
         rows = []
         vs: dict[str, list[str | None]] = {"thesis": [], "conservative": []}
         for metric, th_key, cons_key, agg in (("E_mTimax", "E_mTimax_th", "E_mTimax", "mean"),
@@ -248,16 +262,22 @@ def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
                     "beats thesis" if verdict(o_c, th, None) == "beats thesis" else "not below thesis")
                 vs["thesis"].append(v_th)
                 vs["conservative"].append(v_c)
-                rows.append([metric.replace("_max", " (max over masses)"), f"{v:g}",
-                             fmt(o_th if o_th is not None else float("nan"), 3), f"{th:g}",
-                             fmt(b, 3) if b else "–", fmt(sig, 3) if sig else "–",
-                             _ratio_txt(o_th if o_th is not None else float("nan"), b), v_th or "–",
-                             fmt(o_c, 3), _ratio_txt(o_c, b), v_c or "–"])
+                sg_th = tt.get(th_key + "_signed", {}).get(cell, float("nan"))
+                sg_c = tt.get(cons_key + "_signed", {}).get(cell, float("nan"))
+                row = [metric.replace("_max", " (max over masses)"), f"{v:g}",
+                       fmt(o_th if o_th is not None else float("nan"), 3), f"{th:g}",
+                       fmt(b, 3) if b else "–", fmt(sig, 3) if sig else "–",
+                       _ratio_txt(o_th if o_th is not None else float("nan"), b), v_th or "–",
+                       fmt(o_c, 3), _ratio_txt(o_c, b), v_c or "–"]
+                if has_sg:  # our signed mean beside each absolute one
+                    row.insert(9, _signed_txt(sg_c))
+                    row.insert(3, _signed_txt(sg_th))
+                rows.append(row)
                 long_rows.append(["3.7", CROSSING, snr, metric + " thesis", "L6", v,
-                                  o_th if o_th is not None else float("nan"), float("nan"), th, b,
+                                  o_th if o_th is not None else float("nan"), sg_th, th, b,
                                   (o_th / b) if (b and o_th is not None) else float("nan"), v_th or ""])
                 long_rows.append(["3.7", CROSSING, snr, metric + " conservative", "L6", v, o_c,
-                                  float("nan"), th, b, (o_c / b) if b else float("nan"), v_c or ""])
+                                  sg_c, th, b, (o_c / b) if b else float("nan"), v_c or ""])
         caps = []
         if any(x is not None for x in vs["thesis"]):
             t = _tally(vs["thesis"])
@@ -273,22 +293,38 @@ def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
             caps.append(f"conservative definition: beats thesis {nb} of {len(cons)}")
         lines += ["", f"### SNR {snr:g} dB: " + "; ".join(caps)]
         if rows:
-            lines += ["", markdown_table(["metric", "V m/s", "ours (thesis def.) %", "thesis %", "B %",
-                                     "B σ ms", "ours/B", "verdict", "ours (conservative) %",
-                                     "ours/B", "verdict"], rows)]
+            hdr = ["metric", "V m/s", "ours (thesis def.) %", "thesis %", "B %", "B σ ms", "ours/B",
+                   "verdict", "ours (conservative) %", "ours/B", "verdict"]
+            if has_sg:
+                hdr.insert(9, "ours signed %")
+                hdr.insert(3, "ours signed %")
+            lines += ["", markdown_table(hdr, rows)]
         # every layout, no thesis counterpart
         lays = sorted({k[0] for k in tt["E_mTimax"]}, key=layout_sort_key)
         speeds = sorted({k[1] for k in tt["E_mTimax"]})
         grid = []
+        spec = [("E_mTimax thesis", "E_mTimax_th"), ("E_mTimax conservative", "E_mTimax"),
+                ("max \\|Δt\\| ms", "ms_max")]
+        if has_sg:  # signed means, and the bound of the thesis-definition value with ours/B
+            spec[1:1] = [("signed", "E_mTimax_th_signed"), ("B", "bound"), ("ours/B", "ratio")]
+            spec.insert(5, ("signed", "E_mTimax_signed"))
         for L_ in lays:
-            for label, key in (("E_mTimax thesis", "E_mTimax_th"), ("E_mTimax conservative", "E_mTimax"),
-                               ("max \\|Δt\\| ms", "ms_max")):
-                if not tt.get(key):
+            for label, key in spec:
+                if key not in ("bound", "ratio") and not tt.get(key):
                     continue
                 r = [L_, label]
                 for v in speeds:
+                    b = bounds.get((L_, v), {}).get("mean", {}).get(f"times_{snr:g}")
+                    if key in ("bound", "ratio"):
+                        o = tt.get("E_mTimax_th", {}).get((L_, v))
+                        r.append("–" if not b else fmt(b, 3) if key == "bound" else
+                                 _ratio_txt(float("nan") if o is None else o, b))
+                        continue
                     val = tt[key].get((L_, v))
                     val = val[0] if isinstance(val, tuple) else val
+                    if key.endswith("_signed"):
+                        r.append("" if val is None else _signed_txt(val))
+                        continue
                     txt = "" if val is None else fmt(val, 3 if key != "ms_max" else 2)
                     if key == "ms_max" and tt.get("excluded", {}).get((L_, v)):
                         txt += f" ({tt['excluded'][(L_, v)]} excl.)"
