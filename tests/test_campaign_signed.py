@@ -223,3 +223,32 @@ def test_refresh_from_new_tables_is_stable(tmp_path):
     after = (copy / "report.md").read_text()
     sect = lambda t: t.split("## FDA crossing times")[1].split("\n## ")[0]  # noqa: E731
     assert sect(after) == sect(before) and "ours signed %" in sect(after)
+
+
+def test_splice_adds_signed_means_only_where_the_rerun_has_the_same_values(tmp_path):
+    from railrec.campaign.report import splice_time_columns
+
+    old_hdr = ["layout", "speed_mps", "E_mTimax_pct", "E_MTimax_max_pct", "mass_t", "max_abs_ms",
+               "excluded_wrong_count", "E_mTimax_thesis_pct", "E_MTimax_thesis_max_pct",
+               "thesis_mass_t"]
+    same = ["L6", "20.0", "0.06", "0.07", "20.0", "1.2", "0", "0.04", "0.05", "20.0"]
+    differs = ["L6", "2.0", "0.03", "0.033", "10.0", "4.2", "0", "0.021", "0.023", "10.0"]
+    other = ["L1", "2.0", "0.02", "0.025", "50.0", "3.4", "0", "0.015", "0.017", "50.0"]
+    dest, rerun = tmp_path / "dest", tmp_path / "rerun"
+    dest.mkdir(), rerun.mkdir()
+    name = "crossing_times_fda_snr4.csv"
+    with open(dest / name, "w", newline="") as fh:
+        csv.writer(fh).writerows([old_hdr, other, same, differs])
+    signed = list(SIGNED_TIME_COLUMNS.values())
+    with open(rerun / name, "w", newline="") as fh:
+        csv.writer(fh).writerows([old_hdr + signed, same + ["0.001", "0.002", "-0.003", "0.004"],
+                                  differs[:6] + ["5"] + differs[7:] + ["0.1", "0.2", "0.3", "0.4"]])
+    assert splice_time_columns(dest, rerun) == {name: [1, 3]}
+    with open(dest / name, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["E_mTimax_thesis_signed_pct"] for r in rows] == ["", "-0.003", ""]
+    assert [r["E_mTimax_pct"] for r in rows] == ["0.02", "0.06", "0.03"]  # old columns kept
+    tt = time_tables_from_csv(dest / name)
+    assert tt["E_mTimax_th_signed"] == {("L6", 20.0): -0.003}
+    with pytest.raises(ValueError, match="already has signed columns"):
+        splice_time_columns(dest, rerun)

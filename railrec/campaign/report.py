@@ -745,6 +745,43 @@ def refresh_report(out: str | Path) -> Path:
     return report
 
 
+def splice_time_columns(dest: str | Path, rerun: str | Path) -> dict[str, list[int]]:
+    """Add the signed crossing-time means of a re-run (its ``tables/``, metrics version 4) to a
+    committed report's ``tables/crossing_times_*.csv`` whose result rows are not kept.
+
+    A row gets the re-run's signed columns only when the re-run has the same cell with the same
+    values in every older column (the same passages and estimates); other rows get empty ones
+    (shown as "–"). Written crash-safely; returns {file name: [rows spliced, rows]}. Then
+    :func:`refresh_report` rebuilds the sections from the tables.
+    """
+    dest, rerun = Path(dest), Path(rerun)
+    names = list(SIGNED_TIME_COLUMNS.values())
+    done: dict[str, list[int]] = {}
+    for p in sorted(dest.glob(f"crossing_times_{CROSSING}_snr*.csv")):
+        q = rerun / p.name
+        with open(p, newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+        header, body = rows[0], rows[1:]
+        if any(n in header for n in names):
+            raise ValueError(f"{p}: already has signed columns")
+        new: dict[tuple[str, ...], list[str]] = {}
+        if q.exists():
+            with open(q, newline="", encoding="utf-8") as fh:
+                for r in csv.DictReader(fh):
+                    new[tuple(r.get(h, "") for h in header)] = [r.get(n, "") for n in names]
+        fh2 = io.StringIO(newline="")
+        w = csv.writer(fh2)
+        w.writerow(header + names)
+        n = 0
+        for r in body:
+            vals = new.get(tuple(r))
+            n += vals is not None and any(vals)
+            w.writerow(r + (vals or [""] * len(names)))
+        atomic_bytes(p, fh2.getvalue().encode("utf-8"))
+        done[p.name] = [n, len(body)]
+    return done
+
+
 def method_comparison(runs: Mapping[str, str | Path], campaign: str | Path, dest: str | Path,
                       reference: str | Path | None = None, intro: str = "") -> Path:
     """Markdown, CSV and plot of two (or more) campaigns run on the same passages with different

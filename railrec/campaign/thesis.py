@@ -212,8 +212,9 @@ SIGNED_TIMES_TXT = ("Signed means (\"ours signed\", metrics version 4): the Mont
                     "means of (t̂ − t)/t over the same passages as the absolute ones; for the thesis "
                     "definition of the axle eq. 3.6 picks on the first sleeper, for the conservative "
                     "one of each passage's worst axle and sensor. A signed mean near 0 beside the "
-                    "absolute one says the errors are noise, not a bias. The grid of every layout "
-                    "also shows B and ours/B of the thesis-definition value.")
+                    "absolute one says the errors are noise, not a bias; \"–\": no signed mean for "
+                    "that cell. The grid of every layout also shows B and ours/B of the "
+                    "thesis-definition value.")
 
 
 def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
@@ -312,6 +313,8 @@ def time_verdict_section(tts: Mapping[float, Mapping[str, Any]],
             for label, key in spec:
                 if key not in ("bound", "ratio") and not tt.get(key):
                     continue
+                if key.endswith("_signed") and not any((L_, v) in tt[key] for v in speeds):
+                    continue  # no signed means for this layout (older rows)
                 r = [L_, label]
                 for v in speeds:
                     b = bounds.get((L_, v), {}).get("mean", {}).get(f"times_{snr:g}")
