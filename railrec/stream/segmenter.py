@@ -300,7 +300,6 @@ class Segmenter:
         self.trigger = -1
         self.start = -1  # fixed start index, -1 while not yet fixed
         self.onset = np.full(P, -1, dtype=np.int64)  # first window start > on, per position
-        self.last = np.full(P, -1, dtype=np.int64)  # last window end > off, per position
         self.last_on = np.full(P, -1, dtype=np.int64)  # last window end > on, per position
         self.last_any = -1
         self.gaps: list[list[int]] = []
@@ -529,7 +528,7 @@ class Segmenter:
             self.stats["passage_samples"] += d.shape[1]
             self.emitted = end
             self.ring.drop(end)
-        v_out = self._pair_speed(self.last)
+        v_out = self._pair_speed(self.last_on)
         # cut before its quiet end (gap, stream end, stop): does it still hold the end of its
         # standard record, i.e. at least the pre-margin's distance after the last activity?
         v_end = self._clip_v(min(x for x in (self._pair_speed(self.onset), v_out, self.cfg.v_max_mps)
@@ -591,9 +590,7 @@ class Segmenter:
         else:
             zp = np.stack([z[r].max(axis=0) for r in self.pos_rows])
         on = zp > cfg.on_sigma  # P x nW
-        off = zp > cfg.off_sigma
         on_any = on.any(axis=0)
-        off_any = off.any(axis=0)
         wstart = i0 + np.arange(nW) * W
         k = 0
         while k < nW:
@@ -609,7 +606,7 @@ class Segmenter:
                 self.trigger = int(wstart[k])
                 self.start = -1
             # active from window k
-            k = self._active(k, nW, wstart, on, off, off_any, out)
+            k = self._active(k, nW, wstart, on, on_any, out)
         H = self._roughness(X, nW)
         if self.state == "active":
             self._standing_watch(M, z)
@@ -642,7 +639,7 @@ class Segmenter:
         if self.state != "active":
             return False
         cfg = self.cfg
-        known = [x for x in (self._pair_speed(self.onset), self._pair_speed(self.last))
+        known = [x for x in (self._pair_speed(self.onset), self._pair_speed(self.last_on))
                  if x is not None]
         if not known and self.v_hint is not None:
             known = [self.v_hint]
@@ -664,13 +661,13 @@ class Segmenter:
             cut = self.start + int(cfg.max_duration_s * self.fs)
             first = self.first_part if self.first_part is not None else self.pid
             part, pid = self.part, self.pid
-            keep = (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in,
+            keep = (self.onset, self.last_on, self.last_any, self.trigger, self.v_in,
                     self.peak, self.still, self.v_hint, self.stop_pred, self.stop_at,
                     self.stop_seen, self.load)
             self._close(cut, "max_duration", out)
             # the train goes on: a new part starts at the cut, same detector state
             self.state = "active"
-            (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in,
+            (self.onset, self.last_on, self.last_any, self.trigger, self.v_in,
              self.peak, self.still, self.v_hint, self.stop_pred, self.stop_at,
              self.stop_seen, self.load) = keep
             self.first_part, self.part, self.pid = first, part + 1, pid
@@ -679,12 +676,13 @@ class Segmenter:
             return False
         return False
 
-    def _active(self, k: int, nW: int, wstart: np.ndarray, on: np.ndarray, off: np.ndarray,
-                off_any: np.ndarray, out: list) -> int:
+    def _active(self, k: int, nW: int, wstart: np.ndarray, on: np.ndarray, on_any: np.ndarray,
+                out: list) -> int:
         """Advance the open passage over windows k..nW-1; return where idle processing resumes."""
         W = self.W
-        # windows that matter: activity (off level) and first onsets
-        hot = np.flatnonzero(off_any[k:]) + k
+        # windows that matter: activity above on_sigma (it renews the passage's end; see
+        # "Passage end" in the module docstring)
+        hot = np.flatnonzero(on_any[k:]) + k
         # candidate ends lie in quiet runs; walk the hot windows in runs separated by quiet
         # stretches longer than the shortest possible post-margin
         min_post = self._post_samples(self.cfg.v_max_mps)
@@ -700,7 +698,7 @@ class Segmenter:
             # absorb a run of activity, then check the quiet stretch after it
             seg = hot[j0:c]
             if seg.size:
-                self._absorb(seg, wstart, on, off)
+                self._absorb(seg, wstart, on)
             j0 = c
             now = int(wstart[hot[c]]) if c < hot.size else int(wstart[-1] + W)
             self._check_fix(now, out)
@@ -710,7 +708,7 @@ class Segmenter:
                 return max(kk, k)
         return nW
 
-    def _absorb(self, seg: np.ndarray, wstart: np.ndarray, on: np.ndarray, off: np.ndarray) -> None:
+    def _absorb(self, seg: np.ndarray, wstart: np.ndarray, on: np.ndarray) -> None:
         """Update onsets and last activity with the hot windows ``seg`` (indices into the step)."""
         W = self.W
         lo, hi = int(seg[0]), int(seg[-1]) + 1
@@ -719,10 +717,6 @@ class Segmenter:
         first_on = lo + onw.argmax(axis=1)
         new = has_on & (self.onset < 0)
         self.onset[new] = wstart[first_on[new]]
-        offw = off[:, lo:hi]
-        has_off = offw.any(axis=1)
-        last_off = hi - 1 - offw[:, ::-1].argmax(axis=1)
-        self.last[has_off] = wstart[last_off[has_off]] + W
         last_on = hi - 1 - onw[:, ::-1].argmax(axis=1)
         self.last_on[has_on] = wstart[last_on[has_on]] + W
         self.last_any = max(self.last_any, int(wstart[seg[-1]] + W))

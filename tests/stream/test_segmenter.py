@@ -417,3 +417,59 @@ def test_passages_separated_by_index_gaps_are_whole_and_not_held_open(mix):
     # the first run's in its tail, so it is not known to be whole); the others are
     assert all(c.info["post_margin_held"] for _s, _e, c, _o in ps2[:-1])
     assert ps2[-1][2].reason == "end"
+
+
+
+def _detector_state(st, data, upto):
+    """Baseline and noise scale per channel of a segmenter fed ``data[:, :upto]``."""
+    seg = Segmenter(st)
+    for b in blocks(data[:, :upto], st, FS, size=1000):
+        seg.feed(b)
+    d = seg.detector_state()
+    return np.array(d["baseline"]), np.array(d["noise"])
+
+
+@pytest.mark.parametrize("stale_offset", [False, True])
+def test_stray_windows_after_a_slow_departure_do_not_extend_the_passage(stale_offset):
+    """The 2 h stop-heavy simulated day's merge (docs/replay.md, record3): after a slow train,
+    single windows between ``off_sigma`` and ``on_sigma`` at one position (noise read against a
+    scale a little low) must neither renew the passage's end nor give its exit speed (a pair of
+    a noise window and a real last axle gives a speed far below the train's, clipped to v_min:
+    25 m / 1 m/s of margin, long enough for the next stray window, until the next train merged
+    in). Each stray window's mean is set to 6.5 of the detector's own noise units off its
+    baseline (as read at the train's end). ``stale_offset``: before them, a steady offset of
+    -6 noise units on one channel for 8 s after the train (a baseline re-learnt only after the
+    standing hold let go, as in that day; its noise peaks above on_sigma still renew the end,
+    and the exit speed is then v_min: the strays must not extend that 25 s margin)."""
+    st = station()
+    noise = 400.0
+    W = int(0.01 * FS)
+    first = Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=5.0, arrive_s=10)
+    # its last axle is 10 m past the last sensor (std_end) at t_end
+    t_end = 10 + (10 + 3.6 + 10 + 47.25) / 5.0
+    second = Train(speed=20, arrive_s=t_end + 75.0)
+    data, truth = kinematic_stream(st, [first, second], t_end + 90, fs=FS, noise=noise, seed=12)
+    base, scale = _detector_state(st, data, int(t_end * FS) // 1000 * 1000)
+    strays = [t_end + 1.5, t_end + 16.5, t_end + 34.0, t_end + 52.0, t_end + 70.0]
+    if stale_offset:
+        a, b = int((t_end - 2.0) * FS), int((t_end + 6.0) * FS)
+        data[5, a:b] -= 6.0 * scale[5]
+        strays = [t_end + 6.0 + d for d in (15.0, 33.0, 51.0, 68.0)]
+    for k, t in enumerate(strays):
+        c = (2 * k + 1) % data.shape[0]  # one channel at one position each time
+        i = int(round(t * FS)) // W * W
+        data[c, i:i + W] += base[c] + 6.5 * scale[c] - data[c, i:i + W].mean()
+    seg, ev = run(st, blocks(data, st, FS, size=1000))
+    ps = passages(ev)
+    assert len(ps) == 2, [(s, e, c.info["speed_out_mps"]) for s, e, c, _o in ps]
+    match(ps, truth)
+    check_accounting(ev, data)
+    c = ps[0][2]
+    if stale_offset:
+        # renewed by the offset's peaks up to its end, then 25 m / v_min + 0.25 s
+        assert ps[0][1] <= int((t_end + 6.0 + 25.25 + 0.5) * FS)
+    else:
+        # ends within the margin of the train's real exit (25 m / 5 m/s + 0.25 s after the
+        # last axle left), not 25 m / 1 m/s after a stray window
+        assert c.info["speed_out_mps"] >= 2.5
+        assert ps[0][1] <= truth[0]["std_end"] + 8.0 * FS
