@@ -15,9 +15,16 @@ Detector
   is tracked the same way (median absolute deviation of quiet windows).
 - ``z = |window mean - baseline| / noise`` per channel, maximum over the channels at one
   track position (both rails of a sleeper). A passage opens when any position exceeds
-  ``on_sigma`` and stays open while any position exceeds ``off_sigma`` (hysteresis).
+  ``on_sigma``; windows below ``off_sigma`` are the quiet ones the baseline and noise scale
+  are learnt from.
+- Passage end: only windows above ``on_sigma`` renew the passage's last activity (the
+  post-margin below is the hysteresis, in time). A real axle is far above it (the 10 ms
+  window peak of an axle at SNR 8 dB is ~25 sigma); single windows between ``off_sigma`` and
+  ``on_sigma`` are noise (a scale read a little low), and letting them renew the end and give
+  the exit speed held a slow train's passage open until the next train merged in (the 2 h
+  stop-heavy simulated day, docs/replay.md).
 - Speed: the order and times at which the positions first exceed ``on_sigma`` give the
-  entry speed and direction; the times they were last above ``off_sigma`` give the exit
+  entry speed and direction; the times they were last above ``on_sigma`` give the exit
   speed. Every pairwise estimate is ``|dx| / (|dt| + window)`` (a window of quantisation
   can only make it slower, i.e. the margins longer) and the smallest one is used.
 - Margins: the passage starts ``margin_factor * standard_m / v_in + pad_s`` before the
@@ -272,6 +279,7 @@ class Segmenter:
         pre_max = self._pre_samples(cfg.v_min_mps)
         self.ring = _Ring(C, pre_max + int((self.span / cfg.v_min_mps + 2) * self.fs) + 4 * self.S)
         self.ring.reset(block.first_index)
+        self._before: tuple[int, np.ndarray] | None = None  # see _early_close
         self.proc = block.first_index  # next index the detector processes
         self.emitted = block.first_index  # samples before this are out
         self.state = "idle"
@@ -398,6 +406,7 @@ class Segmenter:
         self.ring.append(data)
         while self.ring.end - self.proc >= self.S:
             self._step(self.proc, self.proc + self.S, out)
+        self._early_close(out)
         self._emit(out)
         return out
 
@@ -565,8 +574,13 @@ class Segmenter:
         """Run the detector over samples [i0, i1) (whole windows; a tail < window is quiet)."""
         cfg = self.cfg
         W = self.W
-        X = self.ring.get(i0, i1) if i0 >= self.ring.first else None
-        assert X is not None
+        if i0 >= self.ring.first:
+            X = self.ring.get(i0, i1)
+        else:  # after an early close (``_early_close``)
+            a, before = self._before
+            assert a == i0 and a + before.shape[1] == self.ring.first, (a, i0, self.ring.first)
+            X = np.concatenate([before, self.ring.get(self.ring.first, i1)], axis=1)
+        self._before = None
         nW = (i1 - i0) // W
         self.proc = i1
         if nW == 0:
@@ -639,12 +653,7 @@ class Segmenter:
         if self.state != "active":
             return False
         cfg = self.cfg
-        known = [x for x in (self._pair_speed(self.onset), self._pair_speed(self.last_on))
-                 if x is not None]
-        if not known and self.v_hint is not None:
-            known = [self.v_hint]
-        v = self._clip_v(min(known + [cfg.v_max_mps]))
-        end = max(self.last_any, self.trigger + self.W) + self._post_samples(v)
+        end = self._quiet_end()
         if now >= end and self.stop_pred and self.load is not None and self.start >= 0:
             end = now + 1  # a train standing on the site (its static load is there): held open
         if now >= end:
@@ -675,6 +684,40 @@ class Segmenter:
             out.append(Open(self.pid, cut, self.trigger, self.part, first))
             return False
         return False
+
+    def _quiet_end(self) -> int:
+        """Index at which the open passage ends if no window above ``on_sigma`` comes first:
+        the post-margin at ``min(v_in, v_out)`` after the last activity."""
+        known = [x for x in (self._pair_speed(self.onset), self._pair_speed(self.last_on))
+                 if x is not None]
+        if not known and self.v_hint is not None:
+            known = [self.v_hint]
+        v = self._clip_v(min(known + [self.cfg.v_max_mps]))
+        return max(self.last_any, self.trigger + self.W) + self._post_samples(v)
+
+    def _early_close(self, out: list) -> None:
+        """Close the open passage before the step that holds its quiet end is complete, as soon
+        as the samples up to that end are here: the next step would close it at the same index
+        (its windows' z come from the baseline and noise scale as they are now, the standing
+        hold's state only changes at a step's end), so the events are those of the step-wise
+        close, only up to ``step_s`` earlier (the recorder's latency)."""
+        if self.state != "active" or self.start < 0 or (self.stop_pred and self.load is not None):
+            return
+        end = self._quiet_end()
+        W = self.W
+        n = -(-(end - self.proc) // W)  # windows starting before the end
+        if end <= self.proc or self.proc + n * W > self.ring.end:
+            return
+        X = self.ring.get(self.proc, self.proc + n * W)
+        M = X.reshape(X.shape[0], n, W).mean(axis=2)
+        z = np.abs(M - self.baseline[:, None]) / self.noise[:, None]
+        if (z > self.cfg.on_sigma).any():
+            return  # activity before the end: the step decides
+        self._resume = end = max(end, self.emitted)
+        # the closed passage's samples leave the ring; the next step still needs those of its
+        # windows before the end (the idle baseline update goes over the whole step)
+        self._before = (self.proc, self.ring.get(self.proc, end))
+        self._close(end, "quiet", out)
 
     def _active(self, k: int, nW: int, wstart: np.ndarray, on: np.ndarray, on_any: np.ndarray,
                 out: list) -> int:

@@ -473,3 +473,68 @@ def test_stray_windows_after_a_slow_departure_do_not_extend_the_passage(stale_of
         # last axle left), not 25 m / 1 m/s after a stray window
         assert c.info["speed_out_mps"] >= 2.5
         assert ps[0][1] <= truth[0]["std_end"] + 8.0 * FS
+
+
+def _events_with_feed_end(st, bl, stepwise=False):
+    """Events of a run and, per Close, the end index of the block whose feed returned it;
+    ``stepwise``: without the early close (the close decided by the 0.5 s step only)."""
+    seg = Segmenter(st)
+    if stepwise:
+        seg._early_close = lambda out: None
+    ev, at = [], {}
+    for b in bl:
+        new = seg.feed(b)
+        for e in new:
+            if isinstance(e, Close):
+                at[e.passage] = b.first_index + b.n
+        ev += new
+    ev += seg.finish()
+    return ev, at
+
+
+def _same_events(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert type(x) is type(y)
+        if isinstance(x, (Idle, Data)):
+            assert x.first_index == y.first_index and np.array_equal(x.data, y.data)
+        else:
+            assert x == y
+
+
+def test_quiet_close_is_decided_as_soon_as_its_end_is_received(mix):
+    """The quiet end of a passage is decided from the first block that holds it (plus the
+    window it falls in), not at the next 0.5 s step of the detector (<= 0.5 s of recorder
+    latency won, docs/recording.md "What the 2 s target allows"); every event (passages,
+    idle pieces, their samples) is exactly that of the step-wise close."""
+    st, data, truth = mix
+    W = int(0.01 * FS)
+    ev, at = _events_with_feed_end(st, blocks(data, st, FS, size=100))
+    ev_step, at_step = _events_with_feed_end(st, blocks(data, st, FS, size=100), stepwise=True)
+    closes = [e for e in ev if isinstance(e, Close)]
+    assert len(closes) == len(MIX) and all(c.reason == "quiet" for c in closes)
+    delay = [at[c.passage] - c.end_index for c in closes]
+    delay_step = [at_step[c.passage] - c.end_index for c in closes]
+    assert all(0 <= d <= W + 100 for d in delay), delay
+    assert max(delay_step) > W + 100  # the step-wise close waits for the step (up to 0.5 s)
+    # the events are those of the step-wise close, and of other block sizes
+    _same_events(ev, ev_step)
+    check_accounting(ev, data)
+    ev_big, _ = _events_with_feed_end(st, blocks(data, st, FS, size=1234))
+    assert [(s, e) for s, e, *_ in passages(ev_big)] == [(s, e) for s, e, *_ in passages(ev)]
+
+
+@pytest.mark.parametrize("seed", [1])
+def test_early_close_gives_the_events_of_the_step_wise_close_on_random_traffic(seed):
+    """Random traffic (stops, braking, freight, drift): identical events with and without the
+    early close, in 0.05 s blocks."""
+    st = station((60, 63, 66))
+    fs = 1000.0
+    trains, _snr = at_snr(st, random_day(0.5, fs, seed), 1800, fs, 800.0, seed)
+    data, truth = kinematic_stream(st, trains, 1800, fs=fs, noise=800, drift=1500, offsets=3000,
+                                   seed=seed)
+    ev, at = _events_with_feed_end(st, blocks(data, st, fs, size=50))
+    ev_step, _ = _events_with_feed_end(st, blocks(data, st, fs, size=50), stepwise=True)
+    _same_events(ev, ev_step)
+    match(passages(ev), truth)
+    check_accounting(ev, data)
