@@ -34,6 +34,8 @@ Detector
   ``v = min(v_in, v_out)`` clipped to [v_min, v_max]. With the defaults that is 15 m before
   the first and 25 m after the last activity: the SPEC standard record (10 m each side)
   with 50 % to spare, and no passage ends in the gap between two bogies (< 25 m).
+  The close is decided as soon as the stream up to that end has been received (after each
+  block, ``_early_close``), with the same events as at the next ``step_s`` step.
 - During a passage, a channel that has been still for ``stationary_s`` at an offset below
   ``rebase_fraction`` of its peak in that passage or below ``rebase_sigma`` is re-baselined
   (drift under a long or standing train; a wheel standing on a sensor loads it far more).
