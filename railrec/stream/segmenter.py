@@ -15,9 +15,16 @@ Detector
   is tracked the same way (median absolute deviation of quiet windows).
 - ``z = |window mean - baseline| / noise`` per channel, maximum over the channels at one
   track position (both rails of a sleeper). A passage opens when any position exceeds
-  ``on_sigma`` and stays open while any position exceeds ``off_sigma`` (hysteresis).
+  ``on_sigma``; windows below ``off_sigma`` are the quiet ones the baseline and noise scale
+  are learnt from.
+- Passage end: only windows above ``on_sigma`` renew the passage's last activity (the
+  post-margin below is the hysteresis, in time). A real axle is far above it (the 10 ms
+  window peak of an axle at SNR 8 dB is ~25 sigma); single windows between ``off_sigma`` and
+  ``on_sigma`` are noise (a scale read a little low), and letting them renew the end and give
+  the exit speed held a slow train's passage open until the next train merged in (the 2 h
+  stop-heavy simulated day, docs/replay.md).
 - Speed: the order and times at which the positions first exceed ``on_sigma`` give the
-  entry speed and direction; the times they were last above ``off_sigma`` give the exit
+  entry speed and direction; the times they were last above ``on_sigma`` give the exit
   speed. Every pairwise estimate is ``|dx| / (|dt| + window)`` (a window of quantisation
   can only make it slower, i.e. the margins longer) and the smallest one is used.
 - Margins: the passage starts ``margin_factor * standard_m / v_in + pad_s`` before the
@@ -27,6 +34,8 @@ Detector
   ``v = min(v_in, v_out)`` clipped to [v_min, v_max]. With the defaults that is 15 m before
   the first and 25 m after the last activity: the SPEC standard record (10 m each side)
   with 50 % to spare, and no passage ends in the gap between two bogies (< 25 m).
+  The close is decided as soon as the stream up to that end has been received (after each
+  block, ``_early_close``), with the same events as at the next ``step_s`` step.
 - During a passage, a channel that has been still for ``stationary_s`` at an offset below
   ``rebase_fraction`` of its peak in that passage or below ``rebase_sigma`` is re-baselined
   (drift under a long or standing train; a wheel standing on a sensor loads it far more).
@@ -272,6 +281,7 @@ class Segmenter:
         pre_max = self._pre_samples(cfg.v_min_mps)
         self.ring = _Ring(C, pre_max + int((self.span / cfg.v_min_mps + 2) * self.fs) + 4 * self.S)
         self.ring.reset(block.first_index)
+        self._before: tuple[int, np.ndarray] | None = None  # see _early_close
         self.proc = block.first_index  # next index the detector processes
         self.emitted = block.first_index  # samples before this are out
         self.state = "idle"
@@ -300,7 +310,6 @@ class Segmenter:
         self.trigger = -1
         self.start = -1  # fixed start index, -1 while not yet fixed
         self.onset = np.full(P, -1, dtype=np.int64)  # first window start > on, per position
-        self.last = np.full(P, -1, dtype=np.int64)  # last window end > off, per position
         self.last_on = np.full(P, -1, dtype=np.int64)  # last window end > on, per position
         self.last_any = -1
         self.gaps: list[list[int]] = []
@@ -399,6 +408,7 @@ class Segmenter:
         self.ring.append(data)
         while self.ring.end - self.proc >= self.S:
             self._step(self.proc, self.proc + self.S, out)
+        self._early_close(out)
         self._emit(out)
         return out
 
@@ -529,7 +539,7 @@ class Segmenter:
             self.stats["passage_samples"] += d.shape[1]
             self.emitted = end
             self.ring.drop(end)
-        v_out = self._pair_speed(self.last)
+        v_out = self._pair_speed(self.last_on)
         # cut before its quiet end (gap, stream end, stop): does it still hold the end of its
         # standard record, i.e. at least the pre-margin's distance after the last activity?
         v_end = self._clip_v(min(x for x in (self._pair_speed(self.onset), v_out, self.cfg.v_max_mps)
@@ -566,8 +576,13 @@ class Segmenter:
         """Run the detector over samples [i0, i1) (whole windows; a tail < window is quiet)."""
         cfg = self.cfg
         W = self.W
-        X = self.ring.get(i0, i1) if i0 >= self.ring.first else None
-        assert X is not None
+        if i0 >= self.ring.first:
+            X = self.ring.get(i0, i1)
+        else:  # after an early close (``_early_close``)
+            a, before = self._before
+            assert a == i0 and a + before.shape[1] == self.ring.first, (a, i0, self.ring.first)
+            X = np.concatenate([before, self.ring.get(self.ring.first, i1)], axis=1)
+        self._before = None
         nW = (i1 - i0) // W
         self.proc = i1
         if nW == 0:
@@ -591,9 +606,7 @@ class Segmenter:
         else:
             zp = np.stack([z[r].max(axis=0) for r in self.pos_rows])
         on = zp > cfg.on_sigma  # P x nW
-        off = zp > cfg.off_sigma
         on_any = on.any(axis=0)
-        off_any = off.any(axis=0)
         wstart = i0 + np.arange(nW) * W
         k = 0
         while k < nW:
@@ -609,7 +622,7 @@ class Segmenter:
                 self.trigger = int(wstart[k])
                 self.start = -1
             # active from window k
-            k = self._active(k, nW, wstart, on, off, off_any, out)
+            k = self._active(k, nW, wstart, on, on_any, out)
         H = self._roughness(X, nW)
         if self.state == "active":
             self._standing_watch(M, z)
@@ -642,12 +655,7 @@ class Segmenter:
         if self.state != "active":
             return False
         cfg = self.cfg
-        known = [x for x in (self._pair_speed(self.onset), self._pair_speed(self.last))
-                 if x is not None]
-        if not known and self.v_hint is not None:
-            known = [self.v_hint]
-        v = self._clip_v(min(known + [cfg.v_max_mps]))
-        end = max(self.last_any, self.trigger + self.W) + self._post_samples(v)
+        end = self._quiet_end()
         if now >= end and self.stop_pred and self.load is not None and self.start >= 0:
             end = now + 1  # a train standing on the site (its static load is there): held open
         if now >= end:
@@ -664,13 +672,13 @@ class Segmenter:
             cut = self.start + int(cfg.max_duration_s * self.fs)
             first = self.first_part if self.first_part is not None else self.pid
             part, pid = self.part, self.pid
-            keep = (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in,
+            keep = (self.onset, self.last_on, self.last_any, self.trigger, self.v_in,
                     self.peak, self.still, self.v_hint, self.stop_pred, self.stop_at,
                     self.stop_seen, self.load)
             self._close(cut, "max_duration", out)
             # the train goes on: a new part starts at the cut, same detector state
             self.state = "active"
-            (self.onset, self.last, self.last_on, self.last_any, self.trigger, self.v_in,
+            (self.onset, self.last_on, self.last_any, self.trigger, self.v_in,
              self.peak, self.still, self.v_hint, self.stop_pred, self.stop_at,
              self.stop_seen, self.load) = keep
             self.first_part, self.part, self.pid = first, part + 1, pid
@@ -679,12 +687,47 @@ class Segmenter:
             return False
         return False
 
-    def _active(self, k: int, nW: int, wstart: np.ndarray, on: np.ndarray, off: np.ndarray,
-                off_any: np.ndarray, out: list) -> int:
+    def _quiet_end(self) -> int:
+        """Index at which the open passage ends if no window above ``on_sigma`` comes first:
+        the post-margin at ``min(v_in, v_out)`` after the last activity."""
+        known = [x for x in (self._pair_speed(self.onset), self._pair_speed(self.last_on))
+                 if x is not None]
+        if not known and self.v_hint is not None:
+            known = [self.v_hint]
+        v = self._clip_v(min(known + [self.cfg.v_max_mps]))
+        return max(self.last_any, self.trigger + self.W) + self._post_samples(v)
+
+    def _early_close(self, out: list) -> None:
+        """Close the open passage before the step that holds its quiet end is complete, as soon
+        as the samples up to that end are here: the next step would close it at the same index
+        (its windows' z come from the baseline and noise scale as they are now, the standing
+        hold's state only changes at a step's end), so the events are those of the step-wise
+        close, only up to ``step_s`` earlier (the recorder's latency)."""
+        if self.state != "active" or self.start < 0 or (self.stop_pred and self.load is not None):
+            return
+        end = self._quiet_end()
+        W = self.W
+        n = -(-(end - self.proc) // W)  # windows starting before the end
+        if end <= self.proc or self.proc + n * W > self.ring.end:
+            return
+        X = self.ring.get(self.proc, self.proc + n * W)
+        M = X.reshape(X.shape[0], n, W).mean(axis=2)
+        z = np.abs(M - self.baseline[:, None]) / self.noise[:, None]
+        if (z > self.cfg.on_sigma).any():
+            return  # activity before the end: the step decides
+        self._resume = end = max(end, self.emitted)
+        # the closed passage's samples leave the ring; the next step still needs those of its
+        # windows before the end (the idle baseline update goes over the whole step)
+        self._before = (self.proc, self.ring.get(self.proc, end))
+        self._close(end, "quiet", out)
+
+    def _active(self, k: int, nW: int, wstart: np.ndarray, on: np.ndarray, on_any: np.ndarray,
+                out: list) -> int:
         """Advance the open passage over windows k..nW-1; return where idle processing resumes."""
         W = self.W
-        # windows that matter: activity (off level) and first onsets
-        hot = np.flatnonzero(off_any[k:]) + k
+        # windows that matter: activity above on_sigma (it renews the passage's end; see
+        # "Passage end" in the module docstring)
+        hot = np.flatnonzero(on_any[k:]) + k
         # candidate ends lie in quiet runs; walk the hot windows in runs separated by quiet
         # stretches longer than the shortest possible post-margin
         min_post = self._post_samples(self.cfg.v_max_mps)
@@ -700,7 +743,7 @@ class Segmenter:
             # absorb a run of activity, then check the quiet stretch after it
             seg = hot[j0:c]
             if seg.size:
-                self._absorb(seg, wstart, on, off)
+                self._absorb(seg, wstart, on)
             j0 = c
             now = int(wstart[hot[c]]) if c < hot.size else int(wstart[-1] + W)
             self._check_fix(now, out)
@@ -710,7 +753,7 @@ class Segmenter:
                 return max(kk, k)
         return nW
 
-    def _absorb(self, seg: np.ndarray, wstart: np.ndarray, on: np.ndarray, off: np.ndarray) -> None:
+    def _absorb(self, seg: np.ndarray, wstart: np.ndarray, on: np.ndarray) -> None:
         """Update onsets and last activity with the hot windows ``seg`` (indices into the step)."""
         W = self.W
         lo, hi = int(seg[0]), int(seg[-1]) + 1
@@ -719,10 +762,6 @@ class Segmenter:
         first_on = lo + onw.argmax(axis=1)
         new = has_on & (self.onset < 0)
         self.onset[new] = wstart[first_on[new]]
-        offw = off[:, lo:hi]
-        has_off = offw.any(axis=1)
-        last_off = hi - 1 - offw[:, ::-1].argmax(axis=1)
-        self.last[has_off] = wstart[last_off[has_off]] + W
         last_on = hi - 1 - onw[:, ::-1].argmax(axis=1)
         self.last_on[has_on] = wstart[last_on[has_on]] + W
         self.last_any = max(self.last_any, int(wstart[seg[-1]] + W))

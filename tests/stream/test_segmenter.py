@@ -417,3 +417,124 @@ def test_passages_separated_by_index_gaps_are_whole_and_not_held_open(mix):
     # the first run's in its tail, so it is not known to be whole); the others are
     assert all(c.info["post_margin_held"] for _s, _e, c, _o in ps2[:-1])
     assert ps2[-1][2].reason == "end"
+
+
+
+def _detector_state(st, data, upto):
+    """Baseline and noise scale per channel of a segmenter fed ``data[:, :upto]``."""
+    seg = Segmenter(st)
+    for b in blocks(data[:, :upto], st, FS, size=1000):
+        seg.feed(b)
+    d = seg.detector_state()
+    return np.array(d["baseline"]), np.array(d["noise"])
+
+
+@pytest.mark.parametrize("stale_offset", [False, True])
+def test_stray_windows_after_a_slow_departure_do_not_extend_the_passage(stale_offset):
+    """The 2 h stop-heavy simulated day's merge (docs/replay.md, record3): after a slow train,
+    single windows between ``off_sigma`` and ``on_sigma`` at one position (noise read against a
+    scale a little low) must neither renew the passage's end nor give its exit speed (a pair of
+    a noise window and a real last axle gives a speed far below the train's, clipped to v_min:
+    25 m / 1 m/s of margin, long enough for the next stray window, until the next train merged
+    in). Each stray window's mean is set to 6.5 of the detector's own noise units off its
+    baseline (as read at the train's end). ``stale_offset``: before them, a steady offset of
+    -6 noise units on one channel for 8 s after the train (a baseline re-learnt only after the
+    standing hold let go, as in that day; its noise peaks above on_sigma still renew the end,
+    and the exit speed is then v_min: the strays must not extend that 25 s margin)."""
+    st = station()
+    noise = 400.0
+    W = int(0.01 * FS)
+    first = Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=5.0, arrive_s=10)
+    # its last axle is 10 m past the last sensor (std_end) at t_end
+    t_end = 10 + (10 + 3.6 + 10 + 47.25) / 5.0
+    second = Train(speed=20, arrive_s=t_end + 75.0)
+    data, truth = kinematic_stream(st, [first, second], t_end + 90, fs=FS, noise=noise, seed=12)
+    base, scale = _detector_state(st, data, int(t_end * FS) // 1000 * 1000)
+    strays = [t_end + 1.5, t_end + 16.5, t_end + 34.0, t_end + 52.0, t_end + 70.0]
+    if stale_offset:
+        a, b = int((t_end - 2.0) * FS), int((t_end + 6.0) * FS)
+        data[5, a:b] -= 6.0 * scale[5]
+        strays = [t_end + 6.0 + d for d in (15.0, 33.0, 51.0, 68.0)]
+    for k, t in enumerate(strays):
+        c = (2 * k + 1) % data.shape[0]  # one channel at one position each time
+        i = int(round(t * FS)) // W * W
+        data[c, i:i + W] += base[c] + 6.5 * scale[c] - data[c, i:i + W].mean()
+    seg, ev = run(st, blocks(data, st, FS, size=1000))
+    ps = passages(ev)
+    assert len(ps) == 2, [(s, e, c.info["speed_out_mps"]) for s, e, c, _o in ps]
+    match(ps, truth)
+    check_accounting(ev, data)
+    c = ps[0][2]
+    if stale_offset:
+        # renewed by the offset's peaks up to its end, then 25 m / v_min + 0.25 s
+        assert ps[0][1] <= int((t_end + 6.0 + 25.25 + 0.5) * FS)
+    else:
+        # ends within the margin of the train's real exit (25 m / 5 m/s + 0.25 s after the
+        # last axle left), not 25 m / 1 m/s after a stray window
+        assert c.info["speed_out_mps"] >= 2.5
+        assert ps[0][1] <= truth[0]["std_end"] + 8.0 * FS
+
+
+def _events_with_feed_end(st, bl, stepwise=False):
+    """Events of a run and, per Close, the end index of the block whose feed returned it;
+    ``stepwise``: without the early close (the close decided by the 0.5 s step only)."""
+    seg = Segmenter(st)
+    if stepwise:
+        seg._early_close = lambda out: None
+    ev, at = [], {}
+    for b in bl:
+        new = seg.feed(b)
+        for e in new:
+            if isinstance(e, Close):
+                at[e.passage] = b.first_index + b.n
+        ev += new
+    ev += seg.finish()
+    return ev, at
+
+
+def _same_events(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert type(x) is type(y)
+        if isinstance(x, (Idle, Data)):
+            assert x.first_index == y.first_index and np.array_equal(x.data, y.data)
+        else:
+            assert x == y
+
+
+def test_quiet_close_is_decided_as_soon_as_its_end_is_received(mix):
+    """The quiet end of a passage is decided from the first block that holds it (plus the
+    window it falls in), not at the next 0.5 s step of the detector (<= 0.5 s of recorder
+    latency won, docs/recording.md "What the 2 s target allows"); every event (passages,
+    idle pieces, their samples) is exactly that of the step-wise close."""
+    st, data, truth = mix
+    W = int(0.01 * FS)
+    ev, at = _events_with_feed_end(st, blocks(data, st, FS, size=100))
+    ev_step, at_step = _events_with_feed_end(st, blocks(data, st, FS, size=100), stepwise=True)
+    closes = [e for e in ev if isinstance(e, Close)]
+    assert len(closes) == len(MIX) and all(c.reason == "quiet" for c in closes)
+    delay = [at[c.passage] - c.end_index for c in closes]
+    delay_step = [at_step[c.passage] - c.end_index for c in closes]
+    assert all(0 <= d <= W + 100 for d in delay), delay
+    assert max(delay_step) > W + 100  # the step-wise close waits for the step (up to 0.5 s)
+    # the events are those of the step-wise close, and of other block sizes
+    _same_events(ev, ev_step)
+    check_accounting(ev, data)
+    ev_big, _ = _events_with_feed_end(st, blocks(data, st, FS, size=1234))
+    assert [(s, e) for s, e, *_ in passages(ev_big)] == [(s, e) for s, e, *_ in passages(ev)]
+
+
+@pytest.mark.parametrize("seed", [1])
+def test_early_close_gives_the_events_of_the_step_wise_close_on_random_traffic(seed):
+    """Random traffic (stops, braking, freight, drift): identical events with and without the
+    early close, in 0.05 s blocks."""
+    st = station((60, 63, 66))
+    fs = 1000.0
+    trains, _snr = at_snr(st, random_day(0.5, fs, seed), 1800, fs, 800.0, seed)
+    data, truth = kinematic_stream(st, trains, 1800, fs=fs, noise=800, drift=1500, offsets=3000,
+                                   seed=seed)
+    ev, at = _events_with_feed_end(st, blocks(data, st, fs, size=50))
+    ev_step, _ = _events_with_feed_end(st, blocks(data, st, fs, size=50), stepwise=True)
+    _same_events(ev, ev_step)
+    match(passages(ev), truth)
+    check_accounting(ev, data)
