@@ -17,7 +17,8 @@ Estimates (``/estimates/impact/...``): ``dynamic_factor/left|right``,
 ``flag/left|right`` (0/1), ``impact_rail`` (per axle, 0 left / 1 right: the rail an impact of
 that axle is attributed to), ``flat_length_m/left|right`` and ``repetition_m/left|right`` (NaN:
 none), ``impacts`` (JSON: per flagged wheel the station positions of the impacts seen),
-``sensor_gains`` (JSON: sensor id -> signal units per N), ``limits`` (JSON).
+``sensor_gains`` (JSON: sensor id -> signal units per N), ``limits`` (JSON), ``spike_samples``
+(JSON: sensor id -> samples repaired as electrical spikes, none seen by another sensor).
 The summary is the ``impact`` section of the report (SPEC.md "Wheel impact").
 """
 
@@ -47,6 +48,9 @@ INCREMENT_LENGTH_MODEL = (0.0272, 0.541, 0.252)
 DETECTORS = ("increment", "peak")
 #: residual peaks this close in time to a larger one of another axle are that axle's impact (s)
 ECHO_TOL_S = 0.004
+#: passes of the electrical-spike repair (a pass repairs the largest lone spikes; their
+#: filter ringing, which could hide smaller ones, is gone in the next)
+SPIKE_PASSES = 3
 
 
 @dataclass(frozen=True)
@@ -83,6 +87,12 @@ class ImpactConfig:
         many robust standard deviations of the sensor's high-passed record (its noise)
     increment_length_model : tuple — (a, b, c) of the flat length law of the increment mode,
         ``L = a · increment^b · v^c`` (m, m/s)
+    despike : bool — repair electrical spikes first: residual samples above ``noise_z`` that no
+        other sensor corroborates (within 4 ms, at least ``spike_fraction`` of it and above its
+        own ``spike_corr_z`` robust sigmas), on sensors that have such samples also where no
+        wheel is (an impact is seen by the sensors near it, while a wheel is there)
+    spike_fraction : float — the corroborating residual's least share of the candidate's (0..1]
+    spike_corr_z : float — a corroborating residual is above this many robust noise sigmas
     """
 
     dynamic_factor_limit: float = 2.0
@@ -99,6 +109,9 @@ class ImpactConfig:
     highpass_m: float = 0.33
     noise_z: float = 6.0
     increment_length_model: tuple[float, float, float] = INCREMENT_LENGTH_MODEL
+    despike: bool = True
+    spike_fraction: float = 0.25
+    spike_corr_z: float = 4.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dynamic_factor_limit) and self.dynamic_factor_limit > 1.0):
@@ -113,6 +126,10 @@ class ImpactConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}={v!r} must be > 0")
+        if not (math.isfinite(self.spike_corr_z) and self.spike_corr_z > 0):
+            raise ValueError(f"spike_corr_z={self.spike_corr_z!r} must be > 0")
+        if not 0.0 < self.spike_fraction <= 1.0:
+            raise ValueError(f"spike_fraction={self.spike_fraction!r} must be in (0, 1]")
         if not 0.0 < self.event_fraction <= 1.0:
             raise ValueError(f"event_fraction={self.event_fraction!r} must be in (0, 1]")
         lo, hi = self.wheel_diameter_range_m
@@ -145,7 +162,7 @@ class Impact(Analyzer):
     """Wheel impact load detection: peak dynamic load, dynamic factor, flags, flat length."""
 
     name = "impact"
-    version = "1.2.0"
+    version = "1.3.0"
     requires = ("fda", "wim")
     kinds = USABLE_KINDS
     Config = ImpactConfig
@@ -216,16 +233,32 @@ class Impact(Analyzer):
         half = K.half_widths_s(axle_x, speed, c.window_m)
         rail_idx = np.array([RAILS.index(s.sensor.rail) for s in sigs])
         polarity = np.array([_polarity(y, t, T[k]) for k, (y, t) in enumerate(zip(ys, ts))])
-        wp = _window_peaks(ys, ts, T, half, polarity)
-        if relative:
-            W = K.relative_loads(wp.peak, rail_idx)
-        static = W[rail_idx]  # (n_sensors, n_axles): the wheel of each sensor's rail
-        gains = K.sensor_gains(wp.peak, static)
+        spikes: dict[str, int] = {}
+        spiky = None
+        for attempt in range(SPIKE_PASSES + 1):
+            wp = _window_peaks(ys, ts, T, half, polarity)
+            if relative:
+                W = K.relative_loads(wp.peak, rail_idx)
+            static = W[rail_idx]  # (n_sensors, n_axles): the wheel of each sensor's rail
+            gains = K.sensor_gains(wp.peak, static)
+            resid, sigma = _residuals(sigs, ys, speed, c.highpass_m)
+            if attempt == SPIKE_PASSES or not c.despike:
+                break
+            # electrical spikes: residual samples no other sensor sees (an impact is seen by
+            # every sensor near it, on both rails); repaired in the signal, then all again
+            bad, spiky = _lone_spikes(resid, ts, T, half, gains, W, rail_idx, sigma, speed, c,
+                                      spiky)
+            if not any(b.any() for b in bad):
+                break
+            for s, b in zip(sigs, bad):
+                if b.any():
+                    spikes[s.sensor.id] = spikes.get(s.sensor.id, 0) + int(b.sum())
+            ys = [K.fill_masked(y, b) if b.any() else y for y, b in zip(ys, bad)]
         df = K.dynamic_factors(wp.peak, gains, static)
         factor = K.wheel_factors(df, rail_idx)
         peak_N = factor * W if not relative else np.full_like(factor, np.nan)
         x_sensor = np.array([s.sensor.position_m for s in sigs], dtype=np.float64)
-        rp, sigma = _residual_peaks(sigs, ys, ts, T, half, polarity, speed, c.highpass_m)
+        rp = _window_peaks(resid, ts, T, half, polarity)
         res = rp.peak
         inc = K.dynamic_factors(res, gains, static)  # residual / (gain · static load)
         increment = K.wheel_factors(inc, rail_idx)
@@ -296,6 +329,7 @@ class Impact(Analyzer):
         estimates["impacts"] = impacts
         estimates["sensor_gains"] = {s.sensor.id: _round(g, 9) for s, g in zip(sigs, gains)}
         estimates["limits"] = _limits(c)
+        estimates["spike_samples"] = spikes  # sensor id -> samples repaired as lone spikes
         quality = [] if np.isfinite(factor).all() else ["few_sensors"]  # a wheel no sensor saw
         return AnalyzerResult(estimates=estimates, summary={"wheels": wheels}, quality=quality)
 
@@ -391,18 +425,41 @@ def _window_peaks(ys, ts, T, half, polarity) -> K.WindowPeaks:
     return K.WindowPeaks(peak, when)
 
 
-def _residual_peaks(sigs, ys, ts, T, half, polarity, speed: float,
-                    highpass_m: float) -> tuple[K.WindowPeaks, np.ndarray]:
-    """Window peaks (largest sample in a load's sign, and its time) of every sensor's signal
-    high-passed at ``speed / highpass_m`` (the quasi-static response removed), and
-    (n_sensors,) the robust noise level of each high-passed signal."""
+def _residuals(sigs, ys, speed: float, highpass_m: float) -> tuple[list[np.ndarray], np.ndarray]:
+    """Every sensor's signal high-passed at ``speed / highpass_m`` (the quasi-static response
+    removed), and (n_sensors,) the robust noise level of each high-passed signal."""
     r = []
-    sigma = np.full(T.shape[0], np.nan)
+    sigma = np.full(len(sigs), np.nan)
     for k, (s, y) in enumerate(zip(sigs, ys)):
         fc = min(speed / highpass_m, 0.4 * float(s.fs))
         r.append(K.highpass(y, float(s.fs), fc))
         sigma[k] = K.noise_sigma(r[-1])
-    return _window_peaks(r, ts, T, half, polarity), sigma
+    return r, sigma
+
+
+def _lone_spikes(resid, ts, T, half, gains, W, rail_idx, sigma, speed: float, c: ImpactConfig,
+                 spiky):
+    """Per sensor the residual samples that are electrical spikes, and the spiky sensors
+    (K.lone_spikes), with every residual in units of the static load of its rail's median
+    wheel; a sensor's wheel windows are its crossing times ± ``half``."""
+    inside = []
+    for k, t in enumerate(ts):
+        m = np.zeros(len(t), bool)
+        for ti, h in zip(T[k], half):
+            if np.isfinite(ti):
+                m[np.searchsorted(t, ti - h):np.searchsorted(t, ti + h, side="right")] = True
+        inside.append(m)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w_med = np.array([np.nanmedian(W[r]) if np.isfinite(W[r]).any() else np.nan
+                          for r in (0, 1)])
+        scale = gains * w_med[rail_idx]
+        scale = np.where(np.isfinite(scale) & (scale > 0), scale, np.nan)
+        U = [r / scale[k] for k, r in enumerate(resid)]
+        unit_sigma = sigma / scale
+    # the high-pass rings for about two periods of its cut frequency around a large spike
+    return K.lone_spikes(U, ts, c.noise_z * unit_sigma, c.spike_corr_z * unit_sigma,
+                         ECHO_TOL_S, c.spike_fraction, 2.0 * c.highpass_m / speed, inside,
+                         spiky)
 
 
 def _rail_pairs(x: np.ndarray, rail_idx: np.ndarray) -> list[tuple[int, int]]:
@@ -449,7 +506,7 @@ def _empty_result(c: ImpactConfig) -> AnalyzerResult:
         for k in ("dynamic_factor", "peak_N", "flat_length_m", "repetition_m", "dynamic_increment"):
             est[f"{k}/{r}"] = z.copy()
         est[f"flag/{r}"] = np.zeros(0, np.int64)
-    est.update({"impacts": [], "sensor_gains": {}, "limits": _limits(c)})
+    est.update({"impacts": [], "sensor_gains": {}, "limits": _limits(c), "spike_samples": {}})
     return AnalyzerResult(estimates=est, summary={"wheels": []})
 
 

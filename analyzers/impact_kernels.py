@@ -11,6 +11,7 @@ near where the flat hits the rail.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -333,3 +334,102 @@ def mask_echoes(inc: np.ndarray, when: np.ndarray, tol_s: float,
         echo = near & (v[None, :] > v[:, None]) & (axle[:, None] != axle[None, :])
     out.ravel()[echo.any(axis=1)] = 0.0
     return out
+
+
+def lone_spikes(U: list[np.ndarray], ts: list[np.ndarray], z: np.ndarray, z_corr: np.ndarray,
+                tol_s: float, fraction: float, shadow_s: float = 0.0,
+                inside: list[np.ndarray] | None = None,
+                spiky: np.ndarray | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+    """Samples of each residual that are electrical spikes, and which sensors have them.
+
+    An impact is one event on the track, at a wheel's time: the sensors near it (the same
+    sleeper's sensor on the other rail, the neighbouring sleepers) see it within a few ms,
+    while a wheel is near. An electrical spike (EMI) is 1-3 samples of one sensor, at any time.
+    A sample of sensor k is *lone* when its residual ``|U[k]|`` is above ``z[k]`` while no
+    other sensor's ``|U|`` within ``± tol_s`` is both above ``z_corr`` (its own noise gate) and
+    at least ``fraction`` of it. A sensor is *spiky* when it has a lone event outside every
+    wheel's window (``inside[k]`` False: no impact can be there) or is given as such
+    (``spiky``). On a sparse layout (sleepers 1.8-2.4 m apart) a short impact may be seen by
+    one sensor only: so only spiky sensors are repaired, and there only what no sensor that is
+    not spiky corroborates (two spiky sensors can coincide). A run of lone samples is a spike's
+    core where it is at least half the run's peak; runs whose peak is less than half that of a
+    larger lone run within ``± shadow_s`` (the high-pass ringing around a large spike) are left
+    for the next pass. ``inside`` None: every sensor with a lone sample counts as spiky.
+
+    U : per sensor the residual in common units (per unit static load; sign irrelevant);
+    ts : per sensor its sample times (s, increasing); z, z_corr : (n_sensors,) thresholds in
+    the same units (e.g. 6 and 4 robust noise sigmas); inside : per sensor a bool mask of the
+    samples inside some wheel's window.
+    Returns per sensor a bool mask of the spike cores (grown by one sample each side), and
+    (n_sensors,) bool: the spiky sensors (the given ones included).
+    """
+    n_s = len(U)
+    A = [np.where(np.isfinite(u), np.abs(u), 0.0) for u in U]
+    out = [np.zeros(len(u), bool) for u in U]
+    spiky = np.zeros(n_s, bool) if spiky is None else np.array(spiky, bool, copy=True)
+    cand = [np.flatnonzero(a > z[k]) for k, a in enumerate(A)]
+    if n_s < 2 or not any(c.size for c in cand):
+        return out, spiky
+    near = []  # every sensor's largest gated residual within +- tol of each of its samples
+    for j, a in enumerate(A):
+        g = np.where(a > z_corr[j], a, 0.0)
+        dt = float(ts[j][1] - ts[j][0]) if len(ts[j]) > 1 else 1.0
+        h = max(int(math.ceil(tol_s / dt - 1e-9)), 0)
+        m = g.copy()
+        for d in range(1, min(h, len(g) - 1) + 1):
+            np.maximum(m[d:], g[:-d], out=m[d:])
+            np.maximum(m[:-d], g[d:], out=m[:-d])
+        near.append(m)
+
+    def lone(k: int, use: np.ndarray) -> np.ndarray:
+        c = cand[k]
+        tk = ts[k][c]
+        best = np.zeros(c.size)
+        for j in np.flatnonzero(use):
+            if j == k or not len(ts[j]):
+                continue
+            dtj = float(ts[j][1] - ts[j][0]) if len(ts[j]) > 1 else 0.0
+            idx = np.clip(np.searchsorted(ts[j], tk), 0, len(ts[j]) - 1)
+            lo = np.clip(idx - 1, 0, len(ts[j]) - 1)  # the nearer of the two neighbours
+            pick = np.where(np.abs(ts[j][lo] - tk) < np.abs(ts[j][idx] - tk), lo, idx)
+            ok = np.abs(ts[j][pick] - tk) <= tol_s + 0.5 * dtj
+            np.maximum(best, np.where(ok, near[j][pick], 0.0), out=best)
+        return c[best < fraction * A[k][c]]
+
+    every = np.ones(n_s, bool)
+    for k in range(n_s):
+        if cand[k].size and not spiky[k]:
+            lk = lone(k, every)
+            spiky[k] = bool(lk.size) and (inside is None or not inside[k][lk].all())
+    for k in np.flatnonzero(spiky):
+        if not cand[k].size:
+            continue
+        lk = lone(k, ~spiky)
+        if not lk.size:
+            continue
+        # runs of lone samples (neighbours at most 2 samples apart), their peaks and times
+        runs = np.split(lk, np.flatnonzero(np.diff(lk) > 2) + 1)
+        pk = np.array([A[k][r].max() for r in runs])
+        tp = np.array([ts[k][r[np.argmax(A[k][r])]] for r in runs])
+        m = out[k]
+        for r, p, t in zip(runs, pk, tp):
+            if shadow_s > 0 and np.any((np.abs(tp - t) <= shadow_s) & (pk > 2.0 * p)):
+                continue  # ringing of a larger spike: gone once that one is repaired
+            seg = np.arange(r[0], r[-1] + 1)
+            m[seg[A[k][seg] >= 0.5 * p]] = True
+        m[1:] |= m[:-1].copy()
+        m[:-1] |= m[1:].copy()
+    return out, spiky
+
+
+def fill_masked(y: np.ndarray, bad: np.ndarray) -> np.ndarray:
+    """``y`` with the ``bad`` samples replaced by the straight line between the good samples
+    either side (the ends: the nearest good sample)."""
+    y = np.array(y, dtype=np.float64, copy=True)
+    bad = np.asarray(bad, bool)
+    if not bad.any() or bad.all():
+        return y
+    i = np.arange(len(y))
+    good = ~bad & np.isfinite(y)
+    y[bad] = np.interp(i[bad], i[good], y[good])
+    return y

@@ -34,6 +34,7 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 SLEEPERS = list(range(56, 73))
 CIRC = math.pi * 0.92
+INCREMENT_B = 0.541  # exponent of the default increment length law (analyzers/impact.py)
 
 
 def simulate_case(flat_mm, speed, irr, seed):
@@ -49,8 +50,12 @@ def simulate_case(flat_mm, speed, irr, seed):
     return p, (axle, rail, x_imp)
 
 
-def layout_passage(p, layout, snr_db, seed):
+def layout_passage(p, layout, snr_db, seed, spikes=None):
+    """One layout's passage cut from the all-sleeper simulation, noise added; ``spikes`` =
+    (rate, amp, n_sensors): that many sensors of the layout (drawn from ``seed``) get the
+    simulator's ``spikes`` fault (EMI: 1-3 samples of ±amp × peak, Poisson ``rate`` per s)."""
     from railrec.passage import Passage
+    from railrec.simulate.faults import apply_faults
     from railrec.simulate.layouts import layout_station
     from railrec.simulate.scenario import add_noise
 
@@ -60,13 +65,20 @@ def layout_passage(p, layout, snr_db, seed):
     truth = copy.deepcopy(p.truth)
     truth["axle_times_s"] = {k: v for k, v in truth["axle_times_s"].items() if k in ids}
     q = Passage(station=st, signals=sig, info=copy.deepcopy(p.info), truth=truth)
-    return add_noise(q, snr_db, seed) if snr_db is not None else q
+    q = add_noise(q, snr_db, seed) if snr_db is not None else q
+    if spikes:
+        rate, amp, n_bad = spikes
+        rng = np.random.default_rng([seed, 0x5B1C])
+        bad = rng.choice(sorted(ids), size=min(int(n_bad), len(ids)), replace=False)
+        q = apply_faults(q, [f"spikes:{b}:rate={rate:g},amp={amp:g}" for b in sorted(bad)], seed)
+    return q
 
 
-def run(grid, seeds, snr_db, layouts, out_rows, log=print):
+def run(grid, seeds, snr_db, layouts, out_rows, log=print, spikes=None, impact_settings=None):
     from railrec.analysis import Pipeline
 
-    pipe = Pipeline(["impact"], settings={"wim": {"refine_timing": "false"}})
+    pipe = Pipeline(["impact"], settings={"wim": {"refine_timing": "false"},
+                                          "impact": dict(impact_settings or {})})
     n_cases = len(grid["flats"]) * len(grid["speeds"]) * len(grid["irr"]) * len(seeds)
     done = 0
     t0 = time.perf_counter()
@@ -80,13 +92,14 @@ def run(grid, seeds, snr_db, layouts, out_rows, log=print):
                     true_df = {r: (np.array(cf[r]["max"], float) / np.array(st[r], float)).tolist()
                                for r in ("left", "right")}
                     for li, lay in enumerate(layouts):
-                        q = layout_passage(p, lay, snr_db, seed * 100 + li)
+                        q = layout_passage(p, lay, snr_db, seed * 100 + li, spikes)
                         errors: dict[str, str] = {}
                         pipe.run_passage(q, errors=errors)
                         row = {"flat_mm": flat_mm, "speed": speed, "irr": irr or "none",
                                "seed": seed, "layout": lay, "axle": axle if flat_mm else None,
                                "rail": rail if flat_mm else None, "x_imp": x_imp,
-                               "true_df": true_df, "error": "; ".join(errors.values()) or None}
+                               "true_df": true_df, "error": "; ".join(errors.values()) or None,
+                               "spiky": [f["sensor"] for f in (q.truth or {}).get("faults", [])]}
                         if "impact" in q.estimates:
                             row["wheels"] = q.estimates["impact"]["summary"]["wheels"]
                             ir = q.estimates["impact"].get("impact_rail")
@@ -300,13 +313,69 @@ def fit_length(rows, key="dynamic_increment", floor=0.15):
             "rms_log_without_speed": float(np.sqrt(np.mean(res2 ** 2)))}
 
 
+def length_spread(rows, b=INCREMENT_B):
+    """How well can one number per wheel give the flat length? Per (flat, speed): the spread
+    over cases (impact position against the sleepers, irregularity, seed, layout) of the log of
+    (a) the simulator's own wheel-rail contact-force increment (true peak / static - 1: what a
+    perfect force measurement at the contact would give) and (b) the analyzer's dynamic
+    increment of the flat wheel (what the sleepers give at 20 dB). A length law L ∝ x^b maps a
+    spread s of log x into a spread b·s of log L; a lognormal error of that spread is within
+    20 % with probability P(|exp(N(0, b·s)) - 1| <= 0.2) (the best any law of x alone can do
+    when the law is centred). Markdown table."""
+    from math import erf, log, sqrt
+
+    def within(sd):
+        if sd <= 0:
+            return 1.0
+        lo, hi = log(0.8), log(1.2)
+        cdf = lambda x: 0.5 * (1 + erf(x / (sd * sqrt(2))))
+        return cdf(hi) - cdf(lo)
+
+    out = ["| flat | speed | n | contact increment median | sd log (contact) | "
+           "within 20 % from contact | n | sleeper increment median | sd log (sleepers) | "
+           "within 20 % from sleepers |", "|---|---|---|---|---|---|---|---|---|---|"]
+    keys = sorted({(r["flat_mm"], r["speed"]) for r in rows if r["flat_mm"]})
+    for f, v in keys:
+        sel = [r for r in rows if r["flat_mm"] == f and r["speed"] == v]
+        seen, true_inc = set(), []
+        for r in sel:  # one contact force per simulation (the layouts share it)
+            k = (r["irr"], r["seed"])
+            if k not in seen:
+                seen.add(k)
+                true_inc.append(r["true_df"][r["rail"]][r["axle"] - 1] - 1.0)
+        meas = [w["dynamic_increment"] for r in sel if r.get("wheels") for w in r["wheels"]
+                if (w["axle"], w["rail"]) == (r["axle"], r["rail"])
+                and (w.get("dynamic_increment") or 0) > 0]
+        ti = np.log(np.array([x for x in true_inc if x > 0]))
+        mi = np.log(np.array(meas)) if meas else np.zeros(0)
+        sd_t = float(ti.std(ddof=1)) if ti.size > 1 else float("nan")
+        sd_m = float(mi.std(ddof=1)) if mi.size > 1 else float("nan")
+        out.append(f"| {f} mm | {v:g} m/s | {ti.size} | {np.exp(np.median(ti)):.2f} | "
+                   f"{sd_t:.2f} | {100 * within(b * sd_t):.0f} % | {mi.size} | "
+                   f"{np.exp(np.median(mi)) if mi.size else float('nan'):.3f} | {sd_m:.2f} | "
+                   f"{100 * within(b * sd_m):.0f} % |")
+    out.append(f"(b = {b:g}, the exponent of the analyzer's length law on the increment)")
+    return "\n".join(out)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--full", action="store_true", help="more flats and speeds, 3 seeds")
     ap.add_argument("--fit", action="store_true", help="fit the flat-length law on calibration seeds")
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds")
+    ap.add_argument("--seed0", type=int, default=None, help="first seed (default 0)")
     ap.add_argument("--snr", type=float, default=20.0, help="SNR in dB per signal (default 20)")
     ap.add_argument("--layouts", default=",".join(f"L{i}" for i in range(1, 17)))
+    ap.add_argument("--reduced", action="store_true",
+                    help="reduced grid: flats 0/30/100 mm x 10/20/40 m/s x none/ore-high")
+    ap.add_argument("--spikes", default=None, metavar="RATE[,AMP[,N]]",
+                    help="EMI spikes on N (1) random sensors of every layout passage: the "
+                         "simulator's spikes fault, RATE per s, AMP x peak (default amp 1)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an impact configuration value (repeatable), e.g. despike=false")
+    ap.add_argument("--spread", action="store_true",
+                    help="flat-length information: 30/100 mm x 10/20/40 m/s, ore-high and "
+                         "none, 6 seeds, L13/L16; prints the spread table (length_spread)")
     ap.add_argument("--json", default=None, help="write every row to this JSON file")
     ap.add_argument("--from-json", default=None, help="only re-score rows of an earlier run")
     a = ap.parse_args(argv)
@@ -321,20 +390,36 @@ def main(argv=None):
             grid = {"flats": [0, 10, 30, 50, 100], "speeds": [5, 10, 20, 40],
                     "irr": [None, "ore-low", "ore-high"]}
             n_seeds = a.seeds or 1
-        base = 1000 if a.fit else 0  # calibration seeds are disjoint from the benchmark's
+        if a.reduced:
+            grid = {"flats": [0, 30, 100], "speeds": [10, 20, 40], "irr": [None, "ore-high"]}
+        if a.spread:
+            grid = {"flats": [30, 100], "speeds": [10, 20, 40], "irr": [None, "ore-high"]}
+            n_seeds = a.seeds or 6
+            if a.layouts == ap.get_default("layouts"):
+                a.layouts = "L13,L16"
+        base = (1000 if a.fit else 0) + (a.seed0 or 0)  # calibration seeds are disjoint from the benchmark's
         if a.fit:
             grid = {"flats": [20, 30, 50, 75, 100], "speeds": [10, 20, 30, 40],
                     "irr": ["ore-low", "ore-high"]}
         rows = []
         t0 = time.perf_counter()
+        spikes = None
+        if a.spikes:
+            v = [float(x) for x in a.spikes.split(",")]
+            spikes = (v[0], v[1] if len(v) > 1 else 1.0, int(v[2]) if len(v) > 2 else 1)
         run(grid, list(range(base, base + n_seeds)), a.snr, a.layouts.split(","), rows,
-            log=lambda s: print(s, file=sys.stderr, flush=True))
+            log=lambda s: print(s, file=sys.stderr, flush=True), spikes=spikes,
+            impact_settings=dict(kv.split("=", 1) for kv in a.set))
         print(f"wall {time.perf_counter() - t0:.0f} s; load average "
               f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
         if a.json:
             Path(a.json).write_text(json.dumps(rows))
     if a.fit:
         print(json.dumps([fit_length(rows), fit_length(rows, "dynamic_factor")], indent=1))
+        return
+    if a.spread:
+        print(length_spread(rows))
+        print(f"\nload average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
         return
     print(report(rows))
     print(f"\nload average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")

@@ -424,3 +424,82 @@ def test_spike_repair_of_the_health_stage_does_not_hide_the_impact():
     old = Impact().run(h.apply(p), up)
     assert [(w["axle"], w["rail"]) for w in old.summary["wheels"] if w["flag"]] == [(2, "right")]
     assert run_analyzer(Impact(), p, up).summary["wheels"] == sec["wheels"]
+
+
+# ------------------------------------------------------------------------- electrical spikes
+def test_lone_spikes_are_one_sensor_an_impact_is_seen_by_its_neighbours():
+    t = np.arange(400) / 1000.0
+    rng = np.random.default_rng(5)
+    U = [rng.normal(0, 0.02, 400) for _ in range(3)]
+    U[0][100] += 0.9           # spikes on sensor 0 only: one in a wheel window, one outside
+    U[0][300] -= 0.7
+    U[1][200:202] += 0.6       # an impact: sensor 1, sensor 2 2 ms later at 0.4 of it
+    U[2][203] += 0.25
+    inside = [np.zeros(400, bool) for _ in range(3)]
+    for m in inside:
+        m[80:220] = True       # a wheel's window
+    z, zc = np.full(3, 0.12), np.full(3, 0.08)
+    bad, spiky = K.lone_spikes(U, [t, t, t], z, zc, 0.004, 0.25, 0.0, inside)
+    assert spiky.tolist() == [True, False, False]
+    assert np.flatnonzero(bad[0]).tolist() == [99, 100, 101, 299, 300, 301]
+    assert not bad[1].any() and not bad[2].any()
+    # the impact's corroborator must clear its own noise gate and be a quarter of it; if not,
+    # it is still not repaired: the sensor has no lone event where no wheel is
+    U[2][203] = 0.1
+    bad, spiky = K.lone_spikes(U, [t, t, t], z, np.full(3, 0.12), 0.004, 0.25, 0.0, inside)
+    assert spiky.tolist() == [True, False, False] and not bad[1].any()
+    # ... unless it is known to be spiky (an earlier pass) or the windows are not given
+    bad, _ = K.lone_spikes(U, [t, t, t], z, np.full(3, 0.12), 0.004, 0.25, 0.0, inside,
+                           np.array([False, True, False]))
+    assert bad[1][200] and bad[1][201]
+    assert K.lone_spikes(U, [t, t, t], z, zc, 0.004, 0.5)[0][1][200]
+    # two spiky sensors at the same time do not corroborate each other
+    U[2][203], U[2][100], U[2][350] = 0.0, 0.8, 0.9
+    bad, spiky = K.lone_spikes(U, [t, t, t], z, zc, 0.004, 0.25, 0.0, inside)
+    assert spiky.tolist() == [True, False, True] and bad[0][100] and bad[2][100]
+    y = np.arange(10.0)
+    y[4] = 99.0
+    m = np.zeros(10, bool)
+    m[4] = True
+    assert K.fill_masked(y, m).tolist() == list(np.arange(10.0))
+
+
+def _spiky(p, sensors, seed, rate=10.0, amp=1.0):
+    from railrec.simulate.faults import apply_faults
+
+    return apply_faults(p, [f"spikes:{s}:rate={rate:g},amp={amp:g}" for s in sensors], seed)
+
+
+def _flags(p):
+    return [(w["axle"], w["rail"]) for w in p.estimates["impact"]["summary"]["wheels"]
+            if w["flag"]]
+
+
+def test_electrical_spikes_do_not_flag_a_healthy_wheel_and_keep_the_flat():
+    """Issue #16 (impact7): health keeps ``spikes`` for impact, so EMI spikes (1-3 samples of
+    one sensor, at any time) reach it; a spike inside a wheel's window read as an impact. The
+    analyzer repairs, on sensors that have lone spikes, the residual samples no other sensor
+    sees."""
+    settings = {"wim": {"refine_timing": "false"}}
+    p = simulate(speed_mps=20.0, layout="L13", irregularity="ore-high", snr_db=20.0, seed=3)
+    off = Pipeline(["impact"], settings={**settings, "impact": {"despike": "false"}})
+    on = Pipeline(["impact"], settings=settings)
+    for fault_seed, sensors in ((0, ["s64l"]), (3, ["s64l"]), (1, ["s64l", "s65r"])):
+        q = _spiky(p, sensors, fault_seed)
+        raw = copy.deepcopy(q)
+        off.run_passage(raw)
+        on.run_passage(q)
+        assert _flags(raw), "the spikes must be able to flag a wheel when not repaired"
+        assert _flags(q) == []
+        assert set(q.estimates["impact"]["spike_samples"]) == set(sensors)
+    f = simulate(speed_mps=20.0, layout="L13", irregularity="ore-high", snr_db=20.0, seed=3,
+                 flat=(2, "left", 0.03, X64 + 0.3))
+    fq = _spiky(f, ["s64l", "s65r"], 1)
+    on.run_passage(fq)
+    assert _flags(fq) == [(2, "left")]
+    clean = copy.deepcopy(f)
+    on.run_passage(clean)  # no spikes: nothing repaired, the same result as without the repair
+    assert clean.estimates["impact"]["spike_samples"] == {}
+    ref = copy.deepcopy(f)
+    off.run_passage(ref)
+    assert clean.estimates["impact"]["summary"] == ref.estimates["impact"]["summary"]
