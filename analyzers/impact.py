@@ -44,10 +44,13 @@ LENGTH_MODEL = (0.0321, 0.423, 0.197)
 INCREMENT_LIMIT = 0.15
 #: flat length power law of the increment mode, L = a · increment^b · v^c (m, m/s), fitted the
 #: same way (bench/bench_impact.py --fit)
-INCREMENT_LENGTH_MODEL = (0.0272, 0.541, 0.252)
+INCREMENT_LENGTH_MODEL = (0.0309, 0.591, 0.181)
 DETECTORS = ("increment", "peak")
-#: residual peaks this close in time to a larger one of another axle are that axle's impact (s)
-ECHO_TOL_S = 0.004
+#: residual peaks this close in time to a larger one of another axle are that axle's impact (s;
+#: 1.2: 4 ms — far from an impact the sleepers see its later part, docs/impact.md "impact7")
+ECHO_TOL_S = 0.012
+#: residuals of two sensors this close in time are one event (the spike repair, s)
+SPIKE_TOL_S = 0.004
 #: passes of the electrical-spike repair (a pass repairs the largest lone spikes; their
 #: filter ringing, which could hide smaller ones, is gone in the next)
 SPIKE_PASSES = 3
@@ -87,6 +90,11 @@ class ImpactConfig:
         many robust standard deviations of the sensor's high-passed record (its noise)
     increment_length_model : tuple — (a, b, c) of the flat length law of the increment mode,
         ``L = a · increment^b · v^c`` (m, m/s)
+    rail_dominance : float or None — increment mode: a wheel whose dynamic increment is more
+        than this many times its partner's is the axle's impact rail whatever the timing vote
+        (None: the vote alone, version 1.2)
+    echo_ms : float — a residual peak within this many ms of a larger one of another axle
+        (or of it shifted by whole revolutions) is that axle's impact (the echo mask)
     despike : bool — repair electrical spikes first: residual samples above ``noise_z`` that no
         other sensor corroborates (within 4 ms, at least ``spike_fraction`` of it and above its
         own ``spike_corr_z`` robust sigmas), on sensors that have such samples also where no
@@ -109,6 +117,8 @@ class ImpactConfig:
     highpass_m: float = 0.33
     noise_z: float = 6.0
     increment_length_model: tuple[float, float, float] = INCREMENT_LENGTH_MODEL
+    echo_ms: float = 12.0  # ECHO_TOL_S in ms
+    rail_dominance: float | None = 2.0
     despike: bool = True
     spike_fraction: float = 0.25
     spike_corr_z: float = 4.0
@@ -122,7 +132,7 @@ class ImpactConfig:
         if self.detector not in DETECTORS:
             raise ValueError(f"detector={self.detector!r} must be one of {', '.join(DETECTORS)}")
         for name in ("window_m", "merge_m", "wheel_diameter_m", "increment_limit", "highpass_m",
-                     "noise_z"):
+                     "noise_z", "echo_ms"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}={v!r} must be > 0")
@@ -130,6 +140,9 @@ class ImpactConfig:
             raise ValueError(f"spike_corr_z={self.spike_corr_z!r} must be > 0")
         if not 0.0 < self.spike_fraction <= 1.0:
             raise ValueError(f"spike_fraction={self.spike_fraction!r} must be in (0, 1]")
+        if self.rail_dominance is not None and not (math.isfinite(self.rail_dominance)
+                                                    and self.rail_dominance >= 1.0):
+            raise ValueError(f"rail_dominance={self.rail_dominance!r} must be >= 1 (or none)")
         if not 0.0 < self.event_fraction <= 1.0:
             raise ValueError(f"event_fraction={self.event_fraction!r} must be in (0, 1]")
         lo, hi = self.wheel_diameter_range_m
@@ -263,7 +276,7 @@ class Impact(Analyzer):
         inc = K.dynamic_factors(res, gains, static)  # residual / (gain · static load)
         increment = K.wheel_factors(inc, rail_idx)
         with np.errstate(invalid="ignore"):  # only residuals clear of the sensor's noise flag
-            own = K.mask_echoes(inc, rp.time_s, ECHO_TOL_S,  # not another axle's impact
+            own = K.mask_echoes(inc, rp.time_s, c.echo_ms / 1e3,  # not another axle's impact
                                 math.pi * c.wheel_diameter_m / speed)
             significant = K.wheel_factors(np.where(res > c.noise_z * sigma[:, None], own, 0.0),
                                           rail_idx)
@@ -274,7 +287,8 @@ class Impact(Analyzer):
             # increment mode: the rail whose residual (the impact) peaks first at the sleepers
             # of the largest increments; the partner wheel follows 1-3 ms later
             if use_inc:
-                rail = K.impact_rail(inc + 1.0, rp.time_s, pairs, increment, c.event_fraction)
+                rail = K.impact_rail(inc + 1.0, rp.time_s, pairs, increment, c.event_fraction,
+                                     c.rail_dominance)
             else:
                 rail = K.impact_rail(df, wp.time_s, pairs, factor, c.event_fraction)
         flags = K.flag_wheels(factor, peak_N / 1e3, c.dynamic_factor_limit, c.peak_limit_kN,
@@ -458,7 +472,7 @@ def _lone_spikes(resid, ts, T, half, gains, W, rail_idx, sigma, speed: float, c:
         unit_sigma = sigma / scale
     # the high-pass rings for about two periods of its cut frequency around a large spike
     return K.lone_spikes(U, ts, c.noise_z * unit_sigma, c.spike_corr_z * unit_sigma,
-                         ECHO_TOL_S, c.spike_fraction, 2.0 * c.highpass_m / speed, inside,
+                         SPIKE_TOL_S, c.spike_fraction, 2.0 * c.highpass_m / speed, inside,
                          spiky)
 
 

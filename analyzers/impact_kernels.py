@@ -129,7 +129,8 @@ def wheel_factors(df: np.ndarray, sensor_rail: np.ndarray) -> np.ndarray:
 
 
 def impact_rail(df: np.ndarray, when: np.ndarray, pairs: list[tuple[int, int]],
-                factor: np.ndarray, fraction: float = 0.5) -> np.ndarray:
+                factor: np.ndarray, fraction: float = 0.5,
+                dominance: float | None = None) -> np.ndarray:
     """(n_axles,) rail of each axle's largest dynamic event: 0 left, 1 right.
 
     A wheelset is rigid: a flat on one wheel drops and hits that wheel first, and the other
@@ -137,7 +138,9 @@ def impact_rail(df: np.ndarray, when: np.ndarray, pairs: list[tuple[int, int]],
     (docs/impact.md). So at every instrumented sleeper with both rails (``pairs`` of sensor rows
     (left, right)) whose summed increment is at least ``fraction`` of the largest, the rail whose
     peak comes first gets a vote weighted by the increment. A tie (or no pair) falls back to the
-    rail with the larger dynamic factor (``factor``, (2, n_axles)).
+    rail with the larger dynamic factor (``factor``, (2, n_axles)). With ``dominance``, a rail
+    whose ``factor`` is more than ``dominance`` times the other's is the rail whatever the
+    vote (the partner's response is mostly 0.5-1.0 of the flat rail's: docs/impact.md).
     """
     n_ax = df.shape[1]
     f = np.where(np.isfinite(factor), factor, -np.inf)
@@ -162,6 +165,10 @@ def impact_rail(df: np.ndarray, when: np.ndarray, pairs: list[tuple[int, int]],
             rail[i] = 0
         elif vote < 0:
             rail[i] = 1
+    if dominance is not None:
+        with np.errstate(invalid="ignore"):
+            rail = np.where(f[0] > dominance * np.maximum(f[1], 0), 0,
+                            np.where(f[1] > dominance * np.maximum(f[0], 0), 1, rail))
     return rail
 
 

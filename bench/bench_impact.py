@@ -34,7 +34,7 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 SLEEPERS = list(range(56, 73))
 CIRC = math.pi * 0.92
-INCREMENT_B = 0.541  # exponent of the default increment length law (analyzers/impact.py)
+INCREMENT_B = 0.591  # exponent of the default increment length law (analyzers/impact.py)
 
 
 def simulate_case(flat_mm, speed, irr, seed):
@@ -362,6 +362,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--full", action="store_true", help="more flats and speeds, 3 seeds")
     ap.add_argument("--fit", action="store_true", help="fit the flat-length law on calibration seeds")
+    ap.add_argument("--fit-grid", choices=("full", "small"), default="full",
+                    help="--fit grid: full (1.2's law) or small (20/30/50/100 mm x 10/20/40 m/s, "
+                         "1.3's law, with --layouts L9,L13,L16)")
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds")
     ap.add_argument("--seed0", type=int, default=None, help="first seed (default 0)")
     ap.add_argument("--snr", type=float, default=20.0, help="SNR in dB per signal (default 20)")
@@ -401,6 +404,9 @@ def main(argv=None):
         if a.fit:
             grid = {"flats": [20, 30, 50, 75, 100], "speeds": [10, 20, 30, 40],
                     "irr": ["ore-low", "ore-high"]}
+            if a.fit_grid == "small":  # version 1.3's law (docs/impact.md, step 3 of impact7)
+                grid = {"flats": [20, 30, 50, 100], "speeds": [10, 20, 40],
+                        "irr": ["ore-high", "ore-low"]}
         rows = []
         t0 = time.perf_counter()
         spikes = None

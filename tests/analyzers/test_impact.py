@@ -503,3 +503,18 @@ def test_electrical_spikes_do_not_flag_a_healthy_wheel_and_keep_the_flat():
     ref = copy.deepcopy(f)
     off.run_passage(ref)
     assert clean.estimates["impact"]["summary"] == ref.estimates["impact"]["summary"]
+
+
+def test_a_rail_with_twice_the_partner_increment_is_the_impact_rail():
+    """impact7: the timing vote named the partner wheel in cases where the flat rail's
+    increment was 2.9-34 x the partner's; a dominant rail now wins (``rail_dominance``)."""
+    df = np.array([[1.9], [1.4], [1.8], [1.3]])                  # increments 0.9/0.4, 0.8/0.3
+    when = np.array([[1.002], [1.000], [1.003], [1.001]])        # the right rail peaks first
+    inc = np.array([[0.9], [0.4]])
+    assert K.impact_rail(df, when, [(0, 1), (2, 3)], inc).tolist() == [1]
+    assert K.impact_rail(df, when, [(0, 1), (2, 3)], inc, 0.5, 2.0).tolist() == [0]
+    assert K.impact_rail(df, when, [(0, 1), (2, 3)], np.array([[0.7], [0.4]]), 0.5,
+                         2.0).tolist() == [1]                    # 1.75 x: the vote decides
+    with pytest.raises(ConfigError, match="rail_dominance"):
+        make_config(Impact, {"rail_dominance": "0.5"})
+    assert make_config(Impact, {"rail_dominance": "none"}).rail_dominance is None
