@@ -11,6 +11,11 @@ where the flat hits the rail (uniform over one wheel circumference) are drawn pe
     python bench/bench_impact.py --full     # more flats, speeds and 3 seeds
     python bench/bench_impact.py --fit      # fit the flat-length law on calibration seeds
                                             # (disjoint from the benchmark's) and print it
+    python bench/bench_impact.py --fit --fit-grid small --layouts L9,L13,L16   # 1.3's law
+    python bench/bench_impact.py --reduced  # flats 0/30/100 x 10/20/40 m/s x none/ore-high
+    python bench/bench_impact.py --reduced --spikes 10,1,1   # EMI spikes on one sensor
+    python bench/bench_impact.py --reduced --set despike=false   # an impact setting
+    python bench/bench_impact.py --spread --seeds 4   # flat-length information table
 
 WIM runs with ``refine_timing=false`` here (0.2 s instead of 2 s a passage): the dynamic factor
 is a ratio to the passage's own median wheel, so WIM's absolute accuracy cancels out.
