@@ -298,7 +298,10 @@ class FDAConfig:
         count rests on a marginal peak when a decision on an axle candidate lies within this
         margin (dB) of its threshold: a maximum of the aligned detection curve within it of
         the height threshold or of ``peak_prominence_db`` (accepted or rejected), a candidate
-        within it of the sign check's or the load check's ratio. None disables it.
+        within it of the sign check's or the load check's ratio. None disables it. Rejected
+        marginal maxima are also tried as axles (1.4.2) when the station model does not fit
+        the signals without them: they become axles when it fits with them and the load check
+        keeps every one (``crossing_time_model["accepted_marginal"]``; still ``marginal_peak``).
     """
 
     threshold_db: float = -24.0
@@ -492,7 +495,7 @@ class FDA(Analyzer):
     """
 
     name: ClassVar[str] = "fda"
-    version: ClassVar[str] = "1.4.1"
+    version: ClassVar[str] = "1.4.2"
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
@@ -951,6 +954,33 @@ class FDA(Analyzer):
                                  "signal range beyond the noise)",
                         basis=digest, residual_chi2=float(np.max(chi2)))
             logger.debug("fda: %s", info["fallback"])
+            if self._marg_rej and not getattr(self, "_marg_retry", False):
+                # (1.4.2) the curve's rejected marginal maxima (within marginal_db of a threshold,
+                # passing the sign check) tried as axles: when the station model fits the signals
+                # with them and not without them, they are axles (a bogie whose dip fell just under
+                # peak_prominence_db; the count stays marginal_peak), provided the load check keeps
+                # every candidate (a duplicate of an axle takes its load away). Else nothing changes.
+                cand = np.stack([r for r, _ in self._marg_rej])
+                # each candidate's delays from its nearest axle (the curve's alignment assumes one
+                # speed for the whole record)
+                near = np.argmin(np.abs(T[:, :1] - cand[:, 0][None, :]), axis=0)
+                cand = cand[:, :1] + (T[near] - T[near, :1])
+                Tc = np.vstack([T, cand])
+                order = np.argsort(_nanmean(Tc, axis=1))
+                vc = np.concatenate([v_ax, np.full(len(cand), float(np.median(v_ax)))])
+                saved, self._marg_rej, self._marg_retry = self._marg_rej, [], True
+                try:
+                    out2 = self._model_times(passage, sigs, groups, X_raw, fs, Tc[order],
+                                             dict(kin, axle_speeds=vc[order]), t_a0)
+                finally:
+                    self._marg_retry = False
+                if out2 is not None and out2.shape[0] == Tc.shape[0]:
+                    self._marginal += [f"{why}: taken as an axle (the station model fits the "
+                                       "signals with it, not without it)" for _, why in saved]
+                    self._time_info["accepted_marginal"] = len(saved)
+                    return out2
+                self._marg_rej = saved
+                self._time_info = info
             return None
         if cfg.min_load_db is not None and T.shape[0] >= 2:
             # load check (1.4.1): every axle must carry load. The loads of the candidates at

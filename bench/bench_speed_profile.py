@@ -16,10 +16,21 @@ speed of each axle over the middle of the layout (``truth["axle_speeds_mps"]``; 
 between the outermost sensors are reported separately), WIM's wheel loads against the static
 wheel loads or the ``not_weighable`` flag.
 
+``--bound``: FDA's per-axle speeds against their Cramér–Rao bound (the robustness campaign's
+cells: Manchester wagon, 30 t, constant acceleration ``--accels`` from ``--speeds`` on
+``--layouts`` at ``--snrs``). Per cell one noise-free passage, its per-axle bound
+(:func:`axle_speed_crb`: every axle's own speed and crossing time free, the waveform known),
+then ``--seeds`` noise draws through FDA: per-axle signed error (mean = bias, with its standard
+error), standard deviation against the bound, the share of passages with every axle within 2 %
+and the share an efficient unbiased estimator would reach (Gaussian, σ = the bound); beside
+it the same passages' one-motion fit (``speed_mps`` + ``acceleration_mps2`` × each axle's mean
+crossing time from the mean: every axle's speed from all axles' crossings, a rigid train).
+
 Usage::
 
     nice -n 10 python bench/bench_speed_profile.py --grid small      # ~2 min
     nice -n 10 python bench/bench_speed_profile.py --grid full       # ~15 min
+    nice -n 10 python bench/bench_speed_profile.py --bound --seeds 20  # ~3 min
 """
 
 from __future__ import annotations
@@ -157,6 +168,102 @@ def run_case(c: dict, pipeline) -> dict:
     return row
 
 
+def axle_speed_crb(passage, snr_db: float) -> np.ndarray:
+    """Cramér–Rao bound (standard deviation, in % of the true speed) of each axle's own speed.
+
+    Axle k crosses position x_p at ``t_k + q_k x_p`` (its own slowness q_k = 1/v_k over the
+    layout); unknowns (t_k, q_k) per axle, the waveform known, white noise of the SPEC
+    (``σ_p² = mean(s_p²)/10^(SNR/10)``, as :func:`railrec.bounds.bounds_of`). Signal p carries
+    ``E_pk = Σ ṡ_p²/σ_p²`` over axle k's window (halfway to the neighbouring axles' crossings),
+    so ``var(q_k) ≥ 1 / Σ_p E_pk (x_p − x̄_k)²`` (x̄_k the E-weighted mean position). Axles
+    share nothing here: the bound of an estimator of each axle's speed from its own crossings."""
+    from railrec.bounds import _derivative
+    from railrec.campaign.robustness import true_axle_speeds
+
+    tr = passage.truth
+    na = int(tr["axle_count"])
+    fim = np.zeros((na, 2, 2))
+    for s in passage.signals:
+        x = np.asarray(s.samples, float)
+        d = _derivative(x, s.fs)
+        var = np.mean(x ** 2) / 10 ** (snr_db / 10)
+        tt = np.asarray(tr["axle_times_s"][s.sensor.id], float)
+        order = np.argsort(tt)
+        t = np.arange(d.size) / s.fs
+        edges = np.concatenate(([-np.inf], 0.5 * (tt[order][1:] + tt[order][:-1]), [np.inf]))
+        g = np.array([1.0, s.sensor.position_m])
+        for rank, k in enumerate(order):
+            m = (t >= edges[rank]) & (t < edges[rank + 1])
+            fim[k] += np.sum(d[m] ** 2) / var * np.outer(g, g)
+    v = true_axle_speeds(tr)[0]
+    sd_q = np.sqrt([np.linalg.inv(f)[1, 1] for f in fim])
+    return 100.0 * sd_q * v
+
+
+def bound_cells(layouts, speeds, accels, snrs, seeds: int) -> list[dict]:
+    """FDA's per-axle speed errors over ``seeds`` noise draws per cell, against the bound."""
+    from math import erf, sqrt
+
+    from railrec.analysis import Pipeline
+    from railrec.campaign.robustness import true_axle_speeds
+    from railrec.simulate import simulate
+    from railrec.simulate.scenario import add_noise
+
+    pipe = Pipeline(["fda"])
+    out = []
+    for lay in layouts:
+        for v in speeds:
+            for a in accels:
+                clean = simulate("manchester", carbody_mass_t=30.0, speed_mps=v, layout=lay,
+                                 acceleration_mps2=a, seed=1)
+                vt = true_axle_speeds(clean.truth)[0]
+                for snr in snrs:
+                    crb = axle_speed_crb(clean, snr)
+                    errs, errs_fit, wrong = [], [], 0
+                    for k in range(seeds):
+                        s = pipe.run_passage(add_noise(clean, snr, 7000 + k))["fda"].summary
+                        if s["axle_count"] != len(vt):
+                            wrong += 1
+                            continue
+                        est = np.array([np.nan if x is None else x for x in s["axle_speeds_mps"]])
+                        errs.append(100.0 * (est - vt) / vt)
+                        # the same passage's one-motion fit (speed_mps at the mean crossing
+                        # time, acceleration_mps2; 0 when not significant) at each axle's time
+                        tt = np.array([[np.nan if x is None else x for x in col]
+                                       for col in s["axle_times_s"].values()], float)
+                        tm = np.nanmean(tt, axis=0)
+                        fit = s["speed_mps"] + (s["acceleration_mps2"] or 0.0) * (tm - np.mean(tm))
+                        errs_fit.append(100.0 * (fit - vt) / vt)
+                    e = np.array(errs).reshape(-1, len(vt))
+                    f = np.array(errs_fit).reshape(-1, len(vt))
+                    p_bound = float(np.prod([erf(2.0 / (sd * sqrt(2.0))) for sd in crb]))
+                    out.append(dict(layout=lay, v=v, a=a, snr=snr, n=len(e), wrong=wrong,
+                                    crb=crb.tolist(), bias=e.mean(0).tolist(),
+                                    bias_se=(e.std(0, ddof=1) / np.sqrt(len(e))).tolist(),
+                                    sd=e.std(0, ddof=1).tolist(),
+                                    max_abs=float(np.nanmax(np.abs(e))),
+                                    within2=float(np.mean(np.all(np.abs(e) <= 2.0, axis=1))),
+                                    within2_bound=p_bound,
+                                    fit_max_abs=float(np.nanmax(np.abs(f))),
+                                    fit_within2=float(np.mean(np.all(np.abs(f) <= 2.0, axis=1)))))
+    return out
+
+
+def bound_table(cells: list[dict]) -> str:
+    out = ["| layout | v0 m/s | a m/s² | SNR dB | passages | bound σ % (per axle, max) | FDA σ % "
+           "(max) | FDA σ ÷ bound (max) | worst bias % (± se) | max err % | all axles ≤ 2 %: "
+           "FDA / efficient | one-motion fit: max err %, all ≤ 2 % |", "|" + "---|" * 12]
+    for c in cells:
+        crb, sd, b, se = (np.asarray(c[k]) for k in ("crb", "sd", "bias", "bias_se"))
+        i = int(np.argmax(np.abs(b)))
+        out.append(f"| {c['layout']} | {c['v']:g} | {c['a']:+g} | {c['snr']:g} | {c['n']} | "
+                   f"{crb.max():.2f} | {sd.max():.2f} | {np.max(sd / crb):.2f} | "
+                   f"{b[i]:+.2f} ± {se[i]:.2f} | {c['max_abs']:.2f} | "
+                   f"{100 * c['within2']:.0f} % / {100 * c['within2_bound']:.0f} % | "
+                   f"{c['fit_max_abs']:.2f}, {100 * c['fit_within2']:.0f} % |")
+    return "\n".join(out)
+
+
 def table(rows: list[dict]) -> str:
     out = ["| group | layout | vehicle | passages | TDA wrong (flagged) | FDA wrong (flagged) | "
            "per-axle speed err max / p99 % (FDA not uncertain) | stood axles: err max % | WIM err max % (unflagged) "
@@ -196,7 +303,29 @@ def main() -> None:
     ap.add_argument("-v", "--verbose", action="store_true")
     ap.add_argument("--jsonl", default=None, help="append every case's row to this file")
     ap.add_argument("--table", default=None, help="print the table of a --jsonl file and exit")
+    ap.add_argument("--bound", action="store_true",
+                    help="FDA's per-axle speeds against their Cramér–Rao bound (see the docstring)")
+    ap.add_argument("--seeds", type=int, default=20, help="noise draws per --bound cell")
+    ap.add_argument("--layouts", default="L3,L7,L13")
+    ap.add_argument("--speeds", default="40,80")
+    ap.add_argument("--accels", default="-1,0,1")
+    ap.add_argument("--snrs", default="8,20")
     args = ap.parse_args()
+    if args.bound:
+        t0 = time.perf_counter()
+        fl = lambda s: [float(x) for x in s.split(",")]  # noqa: E731
+        cells = bound_cells(args.layouts.split(","), fl(args.speeds), fl(args.accels),
+                            fl(args.snrs), args.seeds)
+        if args.jsonl:
+            import json
+
+            with open(args.jsonl, "a") as fh:
+                for c in cells:
+                    fh.write(json.dumps(c) + "\n")
+        print(bound_table(cells))
+        print(f"\n{len(cells)} cells in {time.perf_counter() - t0:.0f} s; load average "
+              f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        return
     if args.table:
         import json
 

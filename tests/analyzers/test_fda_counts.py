@@ -102,9 +102,11 @@ def test_peak_decisions_marginal_heights_and_prominences():
 
 
 def test_marginal_peak_flags_the_chapter4_l13_accelerating_miss():
-    """Task 2: the chapter-4 train on L13 accelerating at +1 m/s2 from 40 m/s: FDA misses one
-    of 12 axles (the last bogie's dip is 2.98 dB, the prominence threshold 3 dB); the count
-    rests on that marginal peak: quality marginal_peak, verdict uncertain."""
+    """Task 2: the chapter-4 train on L13 accelerating at +1 m/s2 from 40 m/s: the last bogie's
+    dip in the aligned curve is 2.98 dB, the prominence threshold 3 dB. FDA <= 1.4.1 counted 11
+    of 12 axles (flagged marginal_peak). 1.4.2: the station model does not fit the signals with
+    11 axles (5 windows, residual up to 11 % of the range beyond the noise) and fits them with
+    the rejected marginal maximum as the 12th: the count is right and stays marginal_peak."""
     import sys
     from pathlib import Path
 
@@ -117,11 +119,29 @@ def test_marginal_peak_flags_the_chapter4_l13_accelerating_miss():
     p = sim.simulate(layout="L13", speed_mps=40.0, snr_db=20.0, seed=1,
                      profile=accel_profile(40.0, 1.0, spec, "L13"), **spec)
     r = FDA().run(p, {})
-    assert r.summary["axle_count"] != p.truth["axle_count"]     # still wrong: now flagged
+    assert r.summary["axle_count"] == p.truth["axle_count"] == 12
     assert "marginal_peak" in r.quality
-    assert "marginal_peak" not in FDA(marginal_db=None).run(p, {}).quality
+    model = r.estimates["crossing_time_model"]
+    assert model["accepted_marginal"] == 1 and model["fallback"] is None
+    # the axle's crossing times are the model's: within 1 ms of the truth at every sensor
+    for sid, tt in r.summary["axle_times_s"].items():
+        assert max(abs(a - b) for a, b in zip(tt, p.truth["axle_times_s"][sid])) < 1e-3, sid
+    # without the marginal candidates (marginal_db=None) nothing is retried: 11 of 12
+    old = FDA(marginal_db=None).run(p, {})
+    assert old.summary["axle_count"] == 11
+    assert "marginal_peak" not in old.quality
     res = run_analyzer(FDA(), p, {})
-    assert res.summary["quality"]["verdict"] == "uncertain"
+    assert res.summary["quality"]["verdict"] != "ok"
+
+
+def test_marginal_retry_leaves_a_fitting_model_alone():
+    """The retry runs only when the model does not fit: on the same train at constant speed
+    (dip 3.05 dB: accepted, the model fits) nothing is retried."""
+    sim = pytest.importorskip("railrec.simulate")
+    p = sim.simulate(layout="L13", speed_mps=40.0, snr_db=20.0, seed=1, train="chapter4")
+    r = FDA().run(p, {})
+    assert r.summary["axle_count"] == 12
+    assert "accepted_marginal" not in r.estimates["crossing_time_model"]
 
 
 def test_healthy_passages_not_marginal():
