@@ -84,6 +84,11 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    pairs of ``dS_jk / dT_ijk``. Constant acceleration is fitted (``dir x_j = c + v0 t + a t²/2 −
    d_i``) and used when ``|a| > accel_sigma`` standard errors. Axle spacing from the fitted axle
    offsets; direction from the sign of the slowness.
+6a. **Re-alignment when the speed varies** (1.4.2). When the axles' own speeds (a Theil–Sen
+   line over time) move an axle's pulses at the positions by more than half the detection
+   window from the coarse delays, steps 4–5 are repeated (before 5b) on the curve aligned with
+   the delays of that line (the chapter-4 train accelerating from 5 m/s merged its bogies' axles);
+   ``crossing_time_model["aligned_by_axle_speeds_s"]``.
 6b. **Time-varying speed** (issue 15; constant-speed passages unchanged). When the fitted
    (significant) acceleration changes the speed by more than ``SPEED_VARIES_FRACTION`` (5 %)
    over the passage or a stop shows
@@ -479,6 +484,14 @@ def _nanmean(T: np.ndarray, axis: int | None = None) -> Any:
     return T.sum(axis=axis) / (T.size if axis is None else T.shape[axis])
 
 
+def _line_delays(t: np.ndarray, line: tuple[float, float], delays: np.ndarray,
+                 v0: float) -> np.ndarray:
+    """Delays (n, n_positions) at row-0 times ``t`` for the speed ``line`` (c0 + c1 t), from the
+    one-speed ``delays`` at ``v0``; the speed held within 0.5-2 v0 (step 6a, 1.4.2)."""
+    v_t = np.clip(line[0] + line[1] * np.asarray(t, float), 0.5 * v0, 2.0 * v0)
+    return delays[None, :] * (v0 / v_t)[:, None]
+
+
 def _nan_list(a: np.ndarray) -> list[float | None]:
     a = np.asarray(a, float)
     return [v if ok else None for v, ok in zip(a.tolist(), np.isfinite(a).tolist())]
@@ -603,6 +616,7 @@ class FDA(Analyzer):
         self._profile = None
         self._raw = None
         self._marginal: list[str] = []
+        self._aligned_mis: float | None = None
         self._marg_acc: list[tuple[float, str]] = []     # accepted marginal maxima (time, why)
         self._marg_rej: list[tuple[np.ndarray, str]] = []  # rejected ones (times per position)
         sigs = [s for s in passage.signals if s.sensor.kind in self.kinds]
@@ -745,6 +759,51 @@ class FDA(Analyzer):
 
         # 6. kinematics
         kin = self._kinematics(T, xs, distinct)
+        # 6a. (1.4.2) delays of the axles' own speeds: step 4 aligns the positions with one
+        # speed; when the speed varies an axle's pulses at the positions then lie up to
+        # |delay| * |v0 / v_axle - 1| apart on the combined curve. When that reaches half the
+        # detection window (they no longer overlap in one window: a bogie's two axles merge,
+        # e.g. the chapter-4 train accelerating from 5 m/s) the curve is re-aligned with the
+        # delays of the speed at each time (a robust straight line through the axles' own
+        # speeds over time) and the axles found again. (Per-axle speed noise is a few % at
+        # 8 dB: far from half a window.)
+        for _pass in range(3):   # again with the new axles' speeds while the count grows
+            v_own = np.asarray(kin["axle_speeds"], float)
+            t_own = _nanmean(T, axis=1) - t_dec
+            ok_own = np.isfinite(v_own) & np.isfinite(t_own) & (v_own > 0)
+            if aligned and npos > 1 and kin["direction"] is not None and ok_own.sum() >= 2 \
+                    and np.all((v_own[ok_own] > 0.5 * v0) & (v_own[ok_own] < 2.0 * v0)):
+                # (a stop, or speeds off by more than 2x, is left to 6b's per-position curves)
+                o = np.argsort(t_own[ok_own])
+                t_k, v_k = t_own[ok_own][o], v_own[ok_own][o]
+                line = K.theil_sen(t_k, v_k)     # robust: a merged axle's own speed is off
+                mis = float(np.max(np.abs(_line_delays(t_k, line, delays, v0) - delays)))
+                logger.debug("fda: 6a pass %d: axle speeds %s, misalignment %.1f ms "
+                             "(window %.1f ms)", _pass, np.round(v_k, 2).tolist(), 1e3 * mis,
+                             1e3 * Ld / fsd)
+                if mis > 0.5 * Ld / fsd:
+                    t_sl = np.arange(C.shape[1]) * hop_d
+                    comb_tv = K.align_mean_db(C, hop_d, _line_delays(t_sl, line, delays, v0).T)
+                    floor_tv, peak_tv = float(median_last(comb_tv)), float(comb_tv.max())
+                    thr_tv = max(cfg.threshold_db, floor_tv + cfg.floor_margin_db - peak_tv)
+                    saved = (self._marginal, self._marg_acc, self._marg_rej)
+                    self._marginal, self._marg_acc, self._marg_rej = [], [], []
+                    T_tv = self._cross_aligned(
+                        comb_tv, peak_tv + thr_tv, hop_d, delays, B, pc, Lc, Xd, fsd,
+                        delay_fn=lambda t, ln=line: _line_delays(t, ln, delays, v0)) + t_dec
+                    if cfg.refine == "signal" and q > 1 and T_tv.size:
+                        T_tv = self._polish_full_rate(X, T_tv, Lc_full, pc.hop * q, fs)
+                    if T_tv.shape[0]:
+                        grew = T_tv.shape[0] > T.shape[0]
+                        T = T_tv[np.argsort(_nanmean(T_tv, axis=1))]
+                        kin = self._kinematics(T, xs, distinct)
+                        curves.update(comb=comb_tv, peak=peak_tv, thr_rel=thr_tv)
+                        self._aligned_mis = round(mis, 6)
+                        if grew:
+                            continue
+                    else:
+                        self._marginal, self._marg_acc, self._marg_rej = saved
+            break
         # 5b. model-based crossing times (v1.3)
         if cfg.crossing_model != "never" and kin["direction"] is not None:
             T2 = self._model_times(passage, sigs, groups, X_raw, fs, T, kin, t_start - t_pass0)
@@ -1163,11 +1222,14 @@ class FDA(Analyzer):
                 self._Lr = max(Lc, int(round(cfg.refine_window_m / self._v0 * fs)))
             self._F = K.triangle_filter(X, max(1, (self._Lr + 1) // 2))
 
-    def _cross_aligned(self, comb, thr, hop_d, delays, B, pc, Lc, X, fs) -> np.ndarray:
+    def _cross_aligned(self, comb, thr, hop_d, delays, B, pc, Lc, X, fs,
+                       delay_fn=None) -> np.ndarray:
         """Axles from the combined curve; per position the best Bartlett window near its delay.
 
         ``B`` is the Bartlett max-PSD curve (n_positions, n_slices) of plan ``pc``, or None:
         then it is evaluated only on the searched slices (:func:`K.max_psd_db_at`).
+        ``delay_fn(t)`` (1.4.2), when given, gives the delays (n, n_positions) of events at
+        row-0 times ``t`` (the fitted motion) instead of the one-speed ``delays``.
         """
         hop_c = pc.hop
         cfg = self.config
@@ -1196,7 +1258,7 @@ class FDA(Analyzer):
         right = np.minimum(right, np.maximum(win_s, hop_d * 1.5))
         nB = -(-X.shape[1] // hop_c)            # number of Bartlett slices (max_psd_db)
         rows = np.repeat(np.arange(npos)[None, :], na, axis=0).ravel()
-        c = (Tref[:, None] + delays[None, :])
+        c = Tref[:, None] + (delays[None, :] if delay_fn is None else delay_fn(Tref))
         lo = _clip(np.floor((c - left[:, None]) * fs / hop_c).astype(int), 0, nB - 1).ravel()
         hi = _clip(np.ceil((c + right[:, None]) * fs / hop_c).astype(int) + 1, 1, nB).ravel()
         hi = np.maximum(hi, lo + 1)
@@ -1239,7 +1301,7 @@ class FDA(Analyzer):
             # if they are still axles at the end (_result), rejected ones if the load check
             # (when the model is used) would not reject them either (_model_times)
             F = self._F
-            cn = near_t[:, None] + delays[None, :]
+            cn = near_t[:, None] + (delays[None, :] if delay_fn is None else delay_fn(near_t))
             idx = _clip(np.rint(cn * fs).astype(int), 0, F.shape[1] - 1)
             a_n = F[np.arange(npos)[None, :], idx].mean(axis=1)
             ok = np.ones(len(near_t), bool)
@@ -1541,6 +1603,8 @@ class FDA(Analyzer):
         else:
             veh = []
         ti = dict(getattr(self, "_time_info", {"method": self.config.refine}))
+        if getattr(self, "_aligned_mis", None) is not None:
+            ti["aligned_by_axle_speeds_s"] = self._aligned_mis   # 1.4.2, step 6a
         est["crossing_time_method"] = str(ti.get("method"))
         est["crossing_time_model"] = ti
         est.update({"speed_mps": kin["speed"], "direction": kin["direction"], "axle_count": na,

@@ -1642,6 +1642,27 @@ def accelerating_times(T: np.ndarray, x: np.ndarray, direction: int, v0: float, 
 
 # ---------------------------------------------------------------- time-varying speed (1.5)
 
+def theil_sen(t: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    """Robust straight line ``v = c0 + c1 t``: c1 the median of the pairwise slopes, c0 the
+    median of ``v - c1 t`` (Theil–Sen; one outlier among n >= 3 points leaves it unmoved).
+
+    Parameters
+    ----------
+    t, v : ndarray (n,) — abscissae (distinct) and values, n >= 2
+
+    Returns
+    -------
+    (c0, c1) : intercept and slope
+    """
+    t = np.asarray(t, float)
+    v = np.asarray(v, float)
+    i, j = np.triu_indices(t.size, 1)
+    dt = t[j] - t[i]
+    ok = dt != 0
+    c1 = float(np.median((v[j] - v[i])[ok] / dt[ok])) if ok.any() else 0.0
+    return float(np.median(v - c1 * t)), c1
+
+
 def axle_middle_speeds(T: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each axle's speed and time over the middle of the layout, from its own crossing times.
 

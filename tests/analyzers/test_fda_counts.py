@@ -176,3 +176,51 @@ def test_peak_decisions_agree_with_detect_peaks():
         assert pk.tolist() == ref.tolist()
         acc = pk[(above >= 0) & (pr >= prom)]
         assert acc.tolist() == K.detect_peaks(c, thr, prom)[0].tolist()
+
+
+def test_theil_sen_ignores_one_outlier():
+    import numpy as np
+
+    from railrec.analyzers import fda_kernels as K
+
+    t = np.arange(10.0)
+    v = 7.0 + 0.5 * t
+    v[-1] = 3.0        # a merged axle's own speed
+    c0, c1 = K.theil_sen(t, v)
+    assert abs(c1 - 0.5) < 1e-12 and abs(c0 - 7.0) < 1e-12
+    ls = np.polyfit(t, v, 1)
+    assert abs(ls[0] - 0.5) > 0.1         # least squares is pulled away
+
+
+def test_realignment_by_axle_speeds_counts_the_accelerating_train():
+    """Task 2 (1.4.2, step 6a): the chapter-4 train accelerating at +1 m/s2 from 5 m/s (axle
+    speeds 6.9-12 m/s over the layout): step 4's one-speed alignment puts an axle's pulses at
+    the five positions of L13 up to ~0.1 s apart, as long as the detection window, and the two
+    axles of the last bogies merge (10 of 12). Re-aligned with the delays of a robust line
+    through the axles' own speeds the count is right."""
+    import sys
+    from pathlib import Path
+
+    sim = pytest.importorskip("railrec.simulate")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from bench_speed_profile import accel_profile
+
+    spec = dict(train="chapter4")
+    p = sim.simulate(layout="L13", speed_mps=5.0, snr_db=20.0, seed=1,
+                     profile=accel_profile(5.0, 1.0, spec, "L13"), **spec)
+    r = FDA().run(p, {})
+    assert r.summary["axle_count"] == p.truth["axle_count"] == 12
+    assert r.estimates["crossing_time_model"]["aligned_by_axle_speeds_s"] > 0.05
+    assert r.verdict != "ok" or r.quality      # speed_varies stays
+
+
+def test_realignment_leaves_constant_speed_alone():
+    """Per-axle speed noise never reaches half a detection window: no re-alignment on
+    constant-speed passages at 8 dB (short layout, high speed: the noisiest own speeds)."""
+    sim = pytest.importorskip("railrec.simulate")
+    for lay, v in [("L3", 80.0), ("L13", 5.0), ("L7", 40.0)]:
+        clean = sim.simulate(layout=lay, speed_mps=v, seed=2)
+        for seed in (1, 2):
+            r = FDA().run(sim.add_noise(clean, 8.0, seed), {})
+            assert r.summary["axle_count"] == 4
+            assert "aligned_by_axle_speeds_s" not in r.estimates["crossing_time_model"], (lay, v)
