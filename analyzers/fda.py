@@ -85,10 +85,10 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    d_i``) and used when ``|a| > accel_sigma`` standard errors. Axle spacing from the fitted axle
    offsets; direction from the sign of the slowness.
 6a. **Re-alignment when the speed varies** (1.4.2). When the axles' own speeds (a Theil–Sen
-   line over time) move an axle's pulses at the positions by more than half the detection
-   window from the coarse delays, steps 4–5 are repeated (before 5b) on the curve aligned with
-   the delays of that line (the chapter-4 train accelerating from 5 m/s merged its bogies' axles);
-   ``crossing_time_model["aligned_by_axle_speeds_s"]``.
+   line over time, at least 4 axles) move an axle's pulses at the positions by more than half
+   the detection window from the coarse delays, steps 4–5 are repeated (before 5b) on the curve
+   aligned with the delays of that line (the chapter-4 train accelerating from 5 m/s merged its
+   bogies' axles); ``crossing_time_model["aligned_by_axle_speeds_s"]``.
 6b. **Time-varying speed** (issue 15; constant-speed passages unchanged). When the fitted
    (significant) acceleration changes the speed by more than ``SPEED_VARIES_FRACTION`` (5 %)
    over the passage or a stop shows
@@ -771,9 +771,11 @@ class FDA(Analyzer):
             v_own = np.asarray(kin["axle_speeds"], float)
             t_own = _nanmean(T, axis=1) - t_dec
             ok_own = np.isfinite(v_own) & np.isfinite(t_own) & (v_own > 0)
-            if aligned and npos > 1 and kin["direction"] is not None and ok_own.sum() >= 2 \
+            if aligned and npos > 1 and kin["direction"] is not None and ok_own.sum() >= 4 \
                     and np.all((v_own[ok_own] > 0.5 * v0) & (v_own[ok_own] < 2.0 * v0)):
-                # (a stop, or speeds off by more than 2x, is left to 6b's per-position curves)
+                # (a stop, or speeds off by more than 2x, is left to 6b's per-position curves;
+                # at least 4 axles, so that one merged axle's speed cannot move the line: the
+                # Theil-Sen breakdown point is 29 %)
                 o = np.argsort(t_own[ok_own])
                 t_k, v_k = t_own[ok_own][o], v_own[ok_own][o]
                 line = K.theil_sen(t_k, v_k)     # robust: a merged axle's own speed is off
