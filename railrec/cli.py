@@ -33,6 +33,7 @@ COMMAND_MODULES = ("simulate", "view", "batch", "catalog", "repair", "calibrate"
                    "record")
 COMMAND_MODULES += ("replay",)
 COMMAND_MODULES += ("export",)
+COMMAND_MODULES += ("serve",)
 
 
 def _version_callback(value: bool) -> None:
@@ -195,6 +196,12 @@ def analyze_cmd(
                                help="Re-run even if the estimates are up to date (default)."),
 ) -> None:
     """Run analyzers and append their estimates to the passage files (crash-safe)."""
+    # lazy: CLI start-up (loaded when the command runs)
+    from railrec.commands.serve import forward
+
+    code = forward()  # a running `railrec serve` runs this command line (same results)
+    if code is not None:
+        raise typer.Exit(code)
     # lazy: CLI start-up (loaded when the command runs)
     from railrec.executor import one_blas_thread
 

@@ -36,6 +36,7 @@ def _isolated_home(tmp_path_factory):
         os.environ[var] = str(base / var.lower())
     os.environ["RERUN_ANALYTICS"] = "0"
     os.environ.setdefault("NUMBA_CACHE_DIR", str(base / "numba"))
+    os.environ["RAILREC_SERVE_DIR"] = str(base / "serve")  # never a user's `railrec serve`
     yield
 
 
