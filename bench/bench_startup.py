@@ -17,10 +17,16 @@ in N fresh interpreters (the command's own calls, in its order) and prints the m
 analyzer (FDA's first call loads its numba kernel from the cache: numba's target context
 refresh, which imports numba's whole lowering library and, through its BLAS check,
 scipy.linalg), writing the estimates back, and FDA run again in the same process (its algorithm alone,
-the kernel loaded). The last line is the same in a process with one
-BLAS thread (``OPENBLAS_NUM_THREADS=1``; information only: WIM's least squares then round
-differently from the default thread count in about 1 passage in 6, so the command does not
-set it).
+the kernel loaded). Like the command, the steps run with one BLAS thread
+(``railrec.executor.one_blas_thread`` before numpy loads).
+
+``--serve N`` (default 10; 0: off) then starts ``railrec serve`` (a resident warmed worker, in a
+private temporary runtime directory) and times N warm ``railrec analyze`` runs through it:
+wall time, the client's CPU and the server's forked workers' CPU (``cutime+cstime`` of the
+server from ``/proc``), and checks that every run went through the server (its log).
+The floor of a fresh process (``--floor``, default on) is measured too: ``python -c pass``,
+``import numpy``, ``import numba`` and numpy + numba + the FDA kernel's cache load (its
+warm-up), each CPU median of 3 fresh interpreters.
 
 Quote the load average (printed) beside every number: the machine is shared.
 """
@@ -64,6 +70,8 @@ def timed(cmd: list[str], cwd: Path) -> tuple[float, str]:
 
 STAGES = r"""
 import json, os, sys, time
+from railrec.executor import one_blas_thread
+one_blas_thread()  # as `railrec analyze` does, before numpy loads
 T, W = time.process_time, time.perf_counter
 res, t, w = {}, T(), W()
 def mark(name):
@@ -119,14 +127,96 @@ def stages(cmd_python: str, work: Path, runs: int, env: dict | None = None) -> d
             for k, v in rows.items()}
 
 
+FLOOR = {
+    "python -c pass": "pass",
+    "import numpy (one BLAS thread)": "import numpy",
+    "import numpy, numba": "import numpy, numba",
+    "numpy + numba + FDA kernel cache load (warm-up)":
+        "from railrec.analyzers.fda_warm import warm_kernel; warm_kernel()",
+}
+
+
+def floor(work: Path) -> None:
+    """CPU of what any fresh `railrec analyze` process must load (median of 3 each)."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    print(f"floor of a fresh process, CPU median of 3 (load {os.getloadavg()[0]:.2f}):")
+    for label, code in FLOOR.items():
+        cpu = []
+        for _ in range(3):
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            subprocess.run([sys.executable, "-c", code], cwd=work, check=True, env=env)
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu.append(r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
+        print(f"  {label:<50} {statistics.median(cpu):.3f} s CPU")
+
+
+def _children_cpu(pid: int) -> float:
+    """cutime + cstime (s) of process ``pid``: the CPU of its reaped children."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[13]) + int(fields[14])) / os.sysconf("SC_CLK_TCK")
+
+
+def served(cmd: list[str], work: Path, runs: int) -> None:
+    """Warm `railrec analyze` through a `railrec serve` started here (private runtime dir)."""
+    rt = Path(tempfile.mkdtemp(prefix="railrec-bench-serve-"))  # mode 0700
+    env = dict(os.environ, RAILREC_SERVE_DIR=str(rt))
+    env.pop("RAILREC_SERVE", None)
+    log = work / "serve.log"
+    with open(log, "w") as err:
+        srv = subprocess.Popen(cmd + ["serve"], cwd=work, env=env, stdout=subprocess.DEVNULL,
+                               stderr=err)
+    try:
+        t0 = time.perf_counter()
+        while "ready on" not in log.read_text():
+            if srv.poll() is not None or time.perf_counter() - t0 > 600:
+                raise SystemExit(f"railrec serve did not start: {log.read_text()}")
+            time.sleep(0.05)
+        print(f"railrec serve ready after {time.perf_counter() - t0:.2f} s "
+              f"(loads and warms every analyzer once)")
+        walls, client, worker, inner = [], [], [], []
+        for _ in range(runs):
+            c0 = _children_cpu(srv.pid)
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t1 = time.perf_counter()
+            r = subprocess.run(cmd + ["analyze", "p.mcap"], cwd=work, env=env, check=True,
+                               capture_output=True, text=True)
+            walls.append(time.perf_counter() - t1)
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            client.append(r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
+            time.sleep(1.2)  # the server reaps its worker within 1 s
+            worker.append(_children_cpu(srv.pid) - c0)
+            m = re.search(r"\((\d+) ms\)", r.stdout)
+            inner.append(int(m.group(1)) / 1e3 if m else float("nan"))
+        n_served = log.read_text().count("analyze p.mcap in ")
+        med = statistics.median(walls)
+        print(f"warm `railrec analyze p.mcap` through `railrec serve`, {runs} runs "
+              f"({n_served} served): median {med:.3f} s wall (min {min(walls):.3f}, max "
+              f"{max(walls):.3f}); analyzers median {statistics.median(inner):.3f} s; CPU median "
+              f"client {statistics.median(client):.3f} s + server worker "
+              f"{statistics.median(worker):.3f} s; target <= 1 s wall: "
+              f"{'met' if med <= 1.0 and n_served == runs else 'NOT met'} "
+              f"(load {os.getloadavg()[0]:.2f})")
+    finally:
+        subprocess.run(cmd + ["serve", "--stop"], cwd=work, env=env, capture_output=True)
+        try:
+            srv.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            srv.kill()
+        shutil.rmtree(rt, ignore_errors=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--keep", type=Path, default=None, help="work directory to keep")
     ap.add_argument("--stages", type=int, default=5,
                     help="fresh interpreters for the per-step breakdown (0: skip it)")
+    ap.add_argument("--serve", type=int, default=10,
+                    help="warm analyzes through `railrec serve` (0: skip it)")
+    ap.add_argument("--floor", type=int, default=1, help="measure a fresh process' floor (0: no)")
     args = ap.parse_args()
     os.environ.setdefault("RERUN_ANALYTICS", "0")
+    os.environ["RAILREC_SERVE"] = "0"  # the in-process figures never use a running server
     work = args.keep or Path(tempfile.mkdtemp(prefix="railrec-bench-startup-"))
     work.mkdir(parents=True, exist_ok=True)
     cmd = railrec_cmd()
@@ -161,12 +251,10 @@ def main() -> None:
         st = stages(sys.executable, work, args.stages)
         for k, (c, w) in st.items():
             print(f"  {k:<56} {c:6.3f} s CPU" + ("" if w is None else f" {w:6.3f} s wall"))
-        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1",
-                   MKL_NUM_THREADS="1")
-        one = stages(sys.executable, work, args.stages, env)
-        keys = [k for k in one if k.startswith("analyzer wim") or k.startswith("total")]
-        print("  with one BLAS thread (not used: changes WIM's rounding): " + "; ".join(
-            f"{k} {one[k][0]:.3f} s CPU" for k in keys))
+    if args.floor:
+        floor(work)
+    if args.serve > 0:
+        served(cmd, work, args.serve)
     print(f"load average after: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} "
           f"{os.getloadavg()[2]:.2f}")
     if args.keep is None:

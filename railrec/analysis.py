@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import sys
 import time
 import typing
 from dataclasses import dataclass, field
@@ -252,12 +253,19 @@ def parse_settings(items: list[str] | None) -> dict[str, dict[str, Any]]:
 
 
 # =================================================================== registry
-def available() -> dict[str, Any]:
-    """Installed analyzers: {name: entry point} (not loaded)."""
-    from importlib.metadata import entry_points  # lazy: ~20 ms; only the registry needs it
+_AVAILABLE: dict[tuple[str, ...], dict[str, Any]] = {}
 
-    eps = entry_points(group=ENTRY_POINT_GROUP)
-    return {ep.name: ep for ep in sorted(eps, key=lambda e: e.name)}
+
+def available() -> dict[str, Any]:
+    """Installed analyzers: {name: entry point} (not loaded). The scan of every installed
+    distribution (~10 ms CPU; one `railrec analyze` asked 13 times) is kept per ``sys.path``."""
+    key = tuple(sys.path)
+    if key not in _AVAILABLE:
+        from importlib.metadata import entry_points  # lazy: ~20 ms; only the registry needs it
+
+        eps = entry_points(group=ENTRY_POINT_GROUP)
+        _AVAILABLE[key] = {ep.name: ep for ep in sorted(eps, key=lambda e: e.name)}
+    return dict(_AVAILABLE[key])
 
 
 def get_analyzer_class(name: str) -> type[Analyzer]:

@@ -398,7 +398,9 @@ def _handle(listener: socket.socket, conn: socket.socket, mine: str, stopping: l
         pid = os.fork()
         if pid == 0:
             _child(listener, conn, fds, req)  # never returns
-        echo(f"railrec serve: {' '.join(req['argv'][1:])} in {req['cwd']} (pid {pid})", err=True)
+        args = req["argv"][1:]
+        shown = " ".join(args[:8]) + (f" ... ({len(args) - 8} more)" if len(args) > 8 else "")
+        echo(f"railrec serve: {shown} in {req['cwd']} (pid {pid})", err=True)
     except (OSError, ValueError) as err:
         echo(f"railrec serve: a request failed: {type(err).__name__}: {err}", err=True)
     finally:
