@@ -149,6 +149,8 @@ from railrec.analyzers import fda_kernels as K
 from railrec.analyzers.tda_kernels import clip as _clip, median_last
 from railrec.errors import AnalyzerError
 from railrec.log import logger
+from railrec.analyzers.tda_kernels import standing_intervals
+from railrec.analyzers.tda_kernels import segment_speed
 
 try:  # the framework (railrec/analysis.py) is written in parallel; keep a compatible fallback
     from railrec.analysis import Analyzer, AnalyzerResult
@@ -639,7 +641,7 @@ class FDA(Analyzer):
                        if not np.all(np.isfinite(sigs[k].samples[offs[k]: offs[k] + n])))
             raise AnalyzerError(f"fda: signal {bad.sensor.id!r} contains NaN or inf")
         xs = np.array([g.x for g in groups])
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.health)
         from railrec.health import few_sensors
 
         self._quality = ["few_sensors"] if few_sensors(passage, {g.kind for g in groups}, xs) \
@@ -1361,9 +1363,6 @@ class FDA(Analyzer):
         stood loaded on the sensors (an axle standing on or next to a sensor); otherwise
         ``degraded``.
         """
-        # lazy: none at start-up (cheap or already loaded): may move to the top
-        from railrec.analyzers.tda_kernels import standing_intervals
-
         prof = getattr(self, "_profile", None)
         raw = getattr(self, "_raw", None)
         stands = []
@@ -1418,9 +1417,6 @@ class FDA(Analyzer):
     def _halves_change(self, T_axles: np.ndarray | None) -> float | None:
         """Relative speed change between the first and the second half of the axles, from the
         outermost positions' signals (:func:`tda_kernels.segment_speed`), or None."""
-        # lazy: none at start-up (cheap or already loaded): may move to the top
-        from railrec.analyzers.tda_kernels import segment_speed
-
         raw = getattr(self, "_raw", None)
         xs = getattr(self, "_xs", None)
         if raw is None or T_axles is None or xs is None or T_axles.shape[0] < 2 or len(xs) < 2:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar, Literal, Mapping, get_args
+import dataclasses
 
 import numpy as np
 
@@ -34,6 +35,7 @@ from railrec.log import logger
 from railrec.passage import Passage, Signal
 
 from railrec.analyzers.tda_kernels import TDAParams, tda_core
+from railrec.analyzers.tda_kernels import segment_speed, standing_intervals
 
 try:  # the framework of railrec/analysis.py
     from railrec.analysis import Analyzer, AnalyzerResult
@@ -45,8 +47,6 @@ except ImportError:  # pragma: no cover - standalone use before the framework ex
 
     class Analyzer:  # type: ignore[no-redef]
         def __init__(self, config=None, **overrides):
-            # lazy: none at start-up (cheap or already loaded): may move to the top
-            import dataclasses
             config = config if config is not None else self.Config()
             self.config = dataclasses.replace(config, **overrides) if overrides else config
 
@@ -299,7 +299,7 @@ class TDA(Analyzer):
         }
         logger.debug("tda: v=%s dir=%s axles=%d coherence=%.3f stack_snr=%.1f",
                      res.speed_mps, res.direction, res.axle_count, res.coherence, res.stack_snr)
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.health)
         from railrec.health import few_sensors, worst
 
         quality, verdict = speed_check(inp, res, est, summary)
@@ -335,9 +335,6 @@ def speed_check(inp: TDAInput, res: Any, est: dict[str, Any], summary: dict[str,
 
     Adds ``speed_halves_mps`` / ``standing_s`` to estimates and summary only when it flags.
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from railrec.analyzers.tda_kernels import segment_speed, standing_intervals
-
     fs = inp.fs
     quality: list[str] = []
     verdict = None

@@ -242,7 +242,7 @@ class WIM(Analyzer):
         c = self.config
         self._calibration = None
         if c.calibration:
-            # lazy: none at start-up (cheap or already loaded): may move to the top
+            # lazy: start-up (railrec.analyzers.wim_calibration)
             from railrec.analyzers.wim_calibration import load_calibration
 
             self._calibration = load_calibration(c.calibration)
@@ -304,7 +304,7 @@ class WIM(Analyzer):
         prep = self.prepare(passage, fda)
         sol, kin, basis = self.solve(prep)
         res = self.results(prep, sol, kin, basis, fda)
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.health)
         from railrec.health import few_sensors
 
         used = [s.sensor.position_m for s in passage.signals if s.sensor.kind in USABLE_KINDS]

@@ -30,6 +30,11 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
+import dataclasses
+import errno
+import fcntl
+import time
+import importlib.util
 
 import numpy as np
 
@@ -178,14 +183,12 @@ def _digest(obj: Any) -> str:
 
 
 def _track_params(track: Mapping[str, Any]) -> Any:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.simulate.params)
     from railrec.simulate.params import TrackParams  # type: ignore[import-not-found]
 
     base = TrackParams()
     if not track:
         return base
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    import dataclasses
 
     if dataclasses.is_dataclass(base):
         return dataclasses.replace(base, **dict(track))
@@ -345,11 +348,6 @@ class BasisCache:
 
     def _lock(self, path: Path) -> int | None:
         """fd holding the build lock of ``path`` (``<digest>.lock``), or None (build anyway)."""
-        # lazy: none at start-up (cheap or already loaded): may move to the top
-        import errno
-        import fcntl
-        import time
-
         lock_path = path.with_suffix(".lock")
         try:
             lock_path.parent.mkdir(parents=True, exist_ok=True)
@@ -381,9 +379,6 @@ class BasisCache:
             delay = min(2 * delay, 0.05)
 
     def _build(self, digest: str, build: Callable[[], Basis], path: Path | None) -> Basis:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
-        import time
-
         t0 = time.perf_counter()
         b = build()
         b = Basis(b.sensor_ids, b.xi0, b.dxi, b.values, b.speed_mps, b.method, digest)
@@ -440,9 +435,6 @@ def simulator_available() -> bool:
     costs ~0.25 s of every warm analysis whose bases come from the cache (#17); the functions
     are imported where a basis is built.
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    import importlib.util
-
     try:
         return all(importlib.util.find_spec(m) is not None for m in
                    ("railrec.simulate.response", "railrec.simulate.engine",

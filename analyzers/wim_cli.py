@@ -49,7 +49,7 @@ def calibrate_command(
                                help="write the calibration even if it does not improve the "
                                     "references or a parameter is not identified"),
 ) -> None:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.analysis, wim_calibration, numpy and 6 more)
     import railrec
     from railrec.analysis import Pipeline, parse_settings
     from railrec.analyzers.wim_calibration import (

@@ -15,13 +15,11 @@ ignored.
 from __future__ import annotations
 
 import os
+from railrec.plugins import warm_up
 
 
 def warm() -> dict[str, float]:
     """Warm the analyzers of ``RAILREC_WARM_UP``; ``{analyzer: seconds}`` of each that ran."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from railrec.plugins import warm_up
-
     names = os.environ.get("RAILREC_WARM_UP")
     wanted = None if names is None else [n.strip() for n in names.split(",") if n.strip()]
     return warm_up(wanted)

@@ -42,6 +42,9 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, Literal, Mapping, Seq
 from railrec.executor import pid_alive
 from railrec.errors import RailrecError
 from railrec.log import logger
+from railrec.files import open_regular
+from railrec.executor import watch_parent
+from railrec.executor import pool_context as _context
 
 if TYPE_CHECKING:  # pragma: no cover
     from railrec.analysis import AnalyzeOutcome, Pipeline
@@ -81,8 +84,6 @@ def iter_passage_files(root: str | Path) -> Iterator[str]:
         return
     if not os.path.isdir(root):
         if os.path.lexists(root):  # a FIFO, a device, a broken link: say what it is
-            # lazy: none at start-up (cheap or already loaded): may move to the top
-            from railrec.files import open_regular
 
             os.close(open_regular(root, BatchError))
         raise BatchError("no such archive directory", root)
@@ -246,7 +247,7 @@ class UpToDateCache:
         self.ok = True
 
     def _connect(self) -> Any:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (sqlite3)
         import sqlite3
 
         from railrec.safety import refuse_symlinked_db
@@ -269,7 +270,7 @@ class UpToDateCache:
         return con
 
     def _safe(self, fn: Callable[[Any], Any], what: str) -> Any:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (sqlite3)
         import sqlite3
 
         if not self.ok:
@@ -364,7 +365,7 @@ def _remember_failure(error: str | None) -> bool:
 
 def pipeline_key(pipe: "Pipeline") -> str:
     """Digest of everything that decides up-to-date-ness besides the file itself."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (hashlib)
     import hashlib
 
     from railrec import __version__
@@ -378,7 +379,7 @@ def pipeline_key(pipe: "Pipeline") -> str:
 def _source_dirs() -> list[str] | None:
     """Directories of railrec and of every installed analyzer plugin (found without importing
     the plugins), or None if one cannot be located."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (importlib.metadata, array, base64 and 18 more)
     import importlib.util
     from importlib.metadata import entry_points
 
@@ -408,7 +409,7 @@ def request_key(names: Sequence[str] | None, settings: Mapping[str, Any],
     """Digest of a batch request and of the installed code (every file's size and mtime),
     or None when the code cannot be located. Any change of code, names, settings or the
     calibration file gives another key."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (hashlib, importlib.metadata, array and 19 more)
     import hashlib
     from importlib.metadata import entry_points
 
@@ -726,9 +727,6 @@ def _pipeline_key(names: Sequence[str] | None, settings: Mapping[str, Any] | Non
 
 def _watch_parent(parent_pid: int) -> None:
     """Exit this worker when the batch process is gone (:func:`railrec.executor.watch_parent`)."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from railrec.executor import watch_parent
-
     watch_parent(parent_pid)
 
 
@@ -736,7 +734,7 @@ def _init_worker(names: list[str] | None, settings: dict[str, dict[str, Any]] | 
                  calibration: str | None, parent_pid: int, progress_queue: Any = None) -> None:
     """Pool initializer: this worker's ``Pipeline``; ``progress_queue`` (a multiprocessing
     queue, optional) receives ``(path, status)`` as each file of a task is done."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.analysis, railrec.digest, hashlib and 1 more)
     from railrec.analysis import Pipeline
 
     _watch_parent(parent_pid)
@@ -799,7 +797,7 @@ def dask_process(paths: list[str], names: list[str] | None,
                  settings: dict[str, dict[str, Any]] | None, calibration: str | None,
                  force: bool) -> list[dict[str, Any]]:
     """Dask task: process ``paths`` with this worker's cached ``Pipeline``; outcomes as dicts."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.analysis, railrec.digest, hashlib and 1 more)
     from railrec.analysis import Pipeline
 
     key = _pipeline_key(names, settings, calibration)
@@ -833,14 +831,14 @@ def _chunk_size(n: int, workers: int, max_size: int = 16) -> int:
 
 def _known_bad(path: str, error: str) -> Any:
     """The outcome of a known-bad file: failed, with the error it failed with, not retried."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.analysis, railrec.digest, hashlib and 1 more)
     from railrec.analysis import AnalyzeOutcome
 
     return AnalyzeOutcome(path=path, status="failed", error=error or f"{path}: failed before")
 
 
 def _failed(path: str, reason: str) -> Any:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.analysis, railrec.digest, hashlib and 1 more)
     from railrec.analysis import AnalyzeOutcome
 
     return AnalyzeOutcome(path=path, status="failed", error=f"{path}: {reason}")
@@ -870,7 +868,7 @@ def _preload_modules(names: list[str] | None) -> list[str]:
     imports them while this process goes on). A module that cannot be imported is skipped by
     the forkserver.
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.analysis, railrec.digest, hashlib and 1 more)
     from railrec.analysis import available
 
     mods = ["numpy", "scipy.fft", "scipy.signal", "scipy.linalg", "numba", "railrec.analysis",
@@ -899,9 +897,6 @@ def pool_context(names: list[str] | None) -> Any:
     preload list is the first one set). One BLAS thread per worker (set before the server
     starts, which passes its environment on to every worker).
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from railrec.executor import pool_context as _context
-
     return _context(_preload_modules(names), start="forkserver")
 
 
@@ -911,7 +906,7 @@ def _run_pool(paths: Sequence[str], jobs: int, names: list[str] | None,
               settings: dict[str, dict[str, Any]] | None, calibration: str | None,
               force: bool, on_outcome: Callable[[Any], None],
               on_file: Callable[[str, str], None] | None = None) -> list[Any]:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (queue, heapq)
     import queue as _queue
 
     from railrec.executor import ProcessPool
@@ -961,7 +956,7 @@ def _run_dask(paths: Sequence[str], jobs: int, scheduler: str | None, names: lis
         from distributed import as_completed
     except ImportError as err:  # pragma: no cover - dask is a dependency
         raise BatchError(f"--engine dask needs dask.distributed: {err}") from None
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.analysis, railrec.digest, hashlib and 1 more)
     from railrec.analysis import AnalyzeOutcome
     from railrec.executor import DaskPool
 
@@ -1028,7 +1023,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     BatchError — no such archive, bad engine/jobs; AnalyzerError/ConfigError — bad analyzer
         names or settings (validated once, before any file is touched)
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.analysis, railrec.digest, hashlib and 1 more)
     from railrec.analysis import Pipeline
 
     if engine not in ENGINES:
@@ -1038,7 +1033,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     if scheduler and engine != "dask":
         raise BatchError("--scheduler needs --engine dask")
     if scheduler:  # checked before anything else, even when every file is up to date
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.daskcluster)
         from railrec.daskcluster import check_scheduler
 
         check_scheduler(scheduler)
@@ -1071,7 +1066,7 @@ def run_batch(archive: str | Path | Sequence[str | Path], *, names: list[str] | 
     clean_dirs = _temp_dirs(roots)
     for d in clean_dirs:
         removed.extend(clean_temp_files(d))
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.analysis, railrec.digest, hashlib and 1 more)
     from railrec.analysis import AnalyzeOutcome
 
     caches: dict[str, UpToDateCache] = {}

@@ -54,6 +54,8 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
+import re
+from urllib.parse import quote
 
 from railrec.digest import config_digest  # one definition (railrec.digest); catalog.config_digest stays importable
 from railrec.errors import RailrecError
@@ -225,9 +227,7 @@ def plugin_columns() -> dict[str, str]:
     """Headline columns the installed analyzers declare that the core table does not have:
     {column: SQLite type}, source columns included (TEXT), in analyzer then declaration
     order."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    import re
-
+    # lazy: start-up (railrec.plugins, railrec.analysis)
     from railrec.plugins import classes
 
     out: dict[str, str] = {}
@@ -245,7 +245,7 @@ def plugin_columns() -> dict[str, str]:
 
 
 def _headline_types() -> dict[str, str]:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.plugins, railrec.analysis)
     from railrec.plugins import catalog_columns
 
     return {col: entries[0][1].type for col, entries in catalog_columns().items()}
@@ -254,7 +254,7 @@ def _headline_types() -> dict[str, str]:
 def passage_row(passage: Any, path: str, size: int, mtime_ns: int) -> dict[str, Any]:
     """The ``passages`` row of a passage read without its signals (headline estimates from
     the installed analyzers' ``catalog_columns``; see :func:`railrec.plugins.headline`)."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.plugins, railrec.analysis)
     from railrec.plugins import catalog_columns, headline
 
     summaries = {name: _summary(passage, name) for name in passage.estimates}
@@ -348,14 +348,11 @@ def _read_only_authorizer(action: int, arg1: str | None, arg2: str | None, db: s
 
 
 def _uri_path(path: Path) -> str:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from urllib.parse import quote
-
     return quote(str(path.resolve()), safe="/")
 
 
 def _refuse_symlink(catalog: Path) -> None:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.safety)
     from railrec.safety import refuse_symlinked_db
 
     try:
@@ -638,7 +635,7 @@ def export(catalog: str | Path, out: str | Path, *, table: str = "passages",
     -------
     int — number of rows written
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.safety)
     from railrec.safety import csv_cell
 
     out = Path(out)

@@ -16,6 +16,8 @@ import re
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+import codecs
+import itertools
 
 import numpy as np
 
@@ -325,9 +327,6 @@ def _decode_error(err: UnicodeDecodeError, pos: int) -> str:
 def _scan_bytes(path: Path) -> _Scan:
     """One pass over the file in ``_BLOCK`` blocks: the long-line and UTF-8 checks of
     :func:`_read_text` (same messages, same precedence), line counts, first and last line."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    import codecs
-
     fd = open_regular(path, ImportDataError, what="CSV file")
     dec = codecs.getincrementaldecoder("utf-8")()
     run = long_line = 0
@@ -425,9 +424,6 @@ class _CsvRows:
         self._fh.close()
 
     def _parse(self, k: int) -> np.ndarray:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
-        import itertools
-
         lines = list(itertools.islice(self._fh, k))
         if len(lines) != k:
             raise _Fallback("fewer rows than counted")

@@ -27,7 +27,7 @@ def _samples_dir() -> Path | None:
 def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] = print,
              png: bool = True) -> dict:
     """Simulate, analyze, write report/.rrd/.png into ``out_dir``; returns the report dict."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.analysis, railrec.mcapio, railrec.report and 26 more)
     from railrec.analysis import Pipeline
     from railrec.mcapio import atomic_output, read_passage, write_passage
     from railrec.report import build_report
@@ -38,7 +38,7 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
     sim = importlib.util.find_spec("railrec.simulate")
     passage = None
     if sim is not None:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.simulate)
         import railrec.simulate as rs
 
         if hasattr(rs, "simulate"):
@@ -58,7 +58,7 @@ def run_demo(out_dir: Path, *, spawn: bool = False, echo: Callable[[str], None] 
         passage = read_csv(samples / "site-a.csv", load_station(samples / "site-a.toml"))
     write_passage(passage, passage_path)
     pipe = Pipeline()
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.plugins, railrec.analysis, railrec.digest and 2 more)
     from railrec.plugins import compile_pending
 
     todo = compile_pending(list(pipe.order))
@@ -113,7 +113,7 @@ def _summaries(p: Any) -> dict[str, dict]:
 
 def _sources(p: Any, column: str) -> list[str]:
     """Analyzers of the passage that declare the catalog column ``column``, best first."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.plugins, railrec.analysis, railrec.digest and 2 more)
     from railrec.plugins import catalog_columns
 
     have = _summaries(p)
@@ -191,7 +191,7 @@ def comparison_rows(p: Any) -> list[tuple[str, str, str, str]]:
 
 def flag_lines(p: Any) -> list[str]:
     """One line per distinct flag of each analyzer of a passage, with what it means."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.plugins, railrec.analysis, railrec.digest and 2 more)
     from railrec.plugins import hooks_of
 
     out = []
@@ -234,7 +234,7 @@ def write_overview_png(p: Any, path: Path) -> Path:
     from railrec.mcapio import atomic_output
 
     t0 = min(s.t0_ns for s in p.signals)
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.plugins, railrec.analysis, railrec.digest and 2 more)
     from railrec.plugins import classes, headline
 
     axle_src, axle_times = None, {}

@@ -177,7 +177,7 @@ class DaskPool:
     def __init__(self, jobs: int, scheduler: str | None = None,
                  initializer: Callable[..., Any] | None = None, initargs: Sequence[Any] = (),
                  dashboard: bool = False):
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.daskcluster)
         from railrec.daskcluster import connect
 
         self._stack = contextlib.ExitStack()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from typing import Any, Mapping
+import time
 
 from railrec.analysis import Analyzer, AnalyzerError, CatalogColumn, available, get_analyzer_class
 from railrec.log import logger
@@ -156,9 +157,6 @@ def compile_pending(names: list[str] | None = None) -> list[str]:
 def warm_up(names: list[str] | None = None) -> dict[str, float]:
     """Run :meth:`Analyzer.warm_up` of the analyzers ``names`` (None: all installed);
     ``{name: seconds}`` of each that ran. A failure is logged at debug level and ignored."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    import time
-
     out: dict[str, float] = {}
     for name, cls in _selected(names).items():
         if getattr(cls.warm_up, "__func__", None) is getattr(Analyzer.warm_up, "__func__", None):

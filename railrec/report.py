@@ -7,6 +7,8 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import Any
+import copy
+from datetime import datetime, timezone
 
 from railrec.jsonutil import to_jsonable
 from railrec.mcapio import channel_topics, read_passage
@@ -38,9 +40,7 @@ def report_schema() -> dict[str, Any]:
     duration_s, sensors, the shared ``$defs``) with each installed analyzer's
     ``report_schema`` fragment under ``properties[<name>]`` (an analyzer without one, or a
     section of an analyzer that is not installed, is any object: ``additionalProperties``)."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    import copy
-
+    # lazy: start-up (railrec.plugins, railrec.analysis)
     from railrec.plugins import classes
 
     text = resources.files("railrec.schemas").joinpath("report.schema.json").read_text()
@@ -62,7 +62,7 @@ CORE_KEYS = ("file", "duration_s", "sensors")
 def report_lines(rep: dict[str, Any]) -> list[str]:
     """The text report of one passage (``railrec report``): a header line, then each
     analyzer's ``report_lines`` (indented; sections in ``report_order``, then by name)."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.plugins, railrec.analysis)
     from railrec.plugins import hooks_of
 
     lines = [f"{rep['file']}: {rep['duration_s']:.3f} s, sensors {', '.join(rep['sensors'])}"]
@@ -139,9 +139,6 @@ def _rates(r: Any) -> str:
 
 def format_info(d: dict[str, Any]) -> str:
     """Human-readable rendering of :func:`info`."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from datetime import datetime, timezone
-
     start = datetime.fromtimestamp(d["start_time_ns"] / 1e9, tz=timezone.utc)
     lines = [
         f"file:      {d['file']} ({d['size_bytes'] / 1e6:.2f} MB)",

@@ -93,7 +93,7 @@ def passage_verdicts(passage: Any) -> dict[str, str]:
 
 def file_verdicts(path: str) -> dict[str, str] | None:
     """:func:`passage_verdicts` of a passage file; None when it cannot be read."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.mcapio, railrec.digest, railrec.jsonutil and 10 more)
     from railrec.errors import RailrecError
     from railrec.mcapio import read_passage
 

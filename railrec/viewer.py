@@ -34,6 +34,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
+import ctypes
 
 import numpy as np
 
@@ -551,7 +552,7 @@ class _Exporter:
     # -- one passage ---------------------------------------------------------
     def passage(self, p: Passage, root: str, title: str) -> dict[str, Any]:
         """Log one passage under ``root``; returns the layout facts for the blueprint."""
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.plugins, railrec.analysis, railrec.digest and 1 more)
         from railrec.plugins import classes, viewer_hints
 
         rr = self.rr
@@ -745,7 +746,7 @@ class _Exporter:
 
     def _health_log(self, p: Passage, root: str) -> None:
         """The signal-health decisions and quality verdicts (docs/health.md) in the log."""
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.health)
         from railrec.health import report_lines
 
         rep = {n: e.get("summary") for n, e in p.estimates.items() if isinstance(e, Mapping)}
@@ -1104,7 +1105,7 @@ def viewer_command(exe: str, path: Path) -> list[str]:
 def _rerun_binary() -> str:
     """The rerun executable itself: the ``rerun`` console script of rerun-sdk is a Python
     wrapper that would survive as an orphan-maker (it does not pass signals on)."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (shutil, bz2, lzma and 1 more)
     import importlib.util
     import os
     import shutil
@@ -1125,7 +1126,7 @@ def spawn_viewer(path: Path, env: dict[str, str] | None = None) -> None:
     (Ctrl-C, SIGTERM, SIGKILL via PR_SET_PDEATHSIG on Linux), so no viewer server is left
     behind. It needs a display; if it cannot start, a one-line error with its reason.
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (signal, subprocess, tempfile and 9 more)
     import signal
     import subprocess
     import sys
@@ -1136,9 +1137,6 @@ def spawn_viewer(path: Path, env: dict[str, str] | None = None) -> None:
 
     def die_with_parent() -> None:  # runs in the child between fork and exec
         if sys.platform.startswith("linux"):
-            # lazy: none at start-up (cheap or already loaded): may move to the top
-            import ctypes
-
             ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
     with tempfile.TemporaryFile(mode="w+b") as log:

@@ -141,7 +141,7 @@ class InfluenceTable:
 
     def __init__(self, track: TrackParams, probes: list[Probe], half_width_m: float = 14.0,
                  dx_m: float = 0.005):
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.simulate.response)
         from railrec.simulate.response import influence_lines
 
         px = np.array([p.x_m for p in probes])

@@ -54,7 +54,7 @@ _ON_SLEEPER_TOL_M = 1e-3
 
 
 def _gravity() -> float:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.simulate.params)
     from railrec.simulate import params
 
     for name in ("G", "GRAVITY", "g", "GRAVITY_MPS2"):
@@ -96,7 +96,7 @@ def _finite(name: str, value: Any, *, positive: bool = False, nonneg: bool = Fal
 
 def _resolve_train(vehicle: Any, train: Any, carbody_mass_t: float | None, xb: float | None,
                    yb: float | None):
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.simulate.catalog, railrec.simulate.params, bisect and 7 more)
     from railrec.simulate.catalog import load_train, load_vehicle
     from railrec.simulate.params import TrainModel, VehicleParams
 
@@ -128,7 +128,7 @@ def _resolve_train(vehicle: Any, train: Any, carbody_mass_t: float | None, xb: f
 
 
 def _resolve_track(station: Station, track: Mapping[str, Any] | None, damping: str | None):
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.simulate.params)
     from railrec.simulate.params import TRACK_PARAMETER_NAMES, TrackParams
 
     overrides: dict[str, Any] = {}
@@ -233,7 +233,7 @@ def _irregularity(irregularity: Any, x0: float, x1: float, seed: int, offset: fl
     if irregularity is None:
         return None, None
     if isinstance(irregularity, str):
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.simulate.irregularity)
         from railrec.simulate.irregularity import track_irregularity
 
         rng = np.random.default_rng([seed, _STREAM_IRREGULARITY])

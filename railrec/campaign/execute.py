@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
+import warnings
 
 from railrec.analysis import run_analyzer
 from railrec.errors import PassageFormatError, RailrecError
@@ -24,6 +25,9 @@ from railrec.campaign.spec import CampaignError
 from railrec.campaign.plan import Plan, SimTask, Unit, stable_seed, unit_size
 from railrec.campaign.store import arrow_table, atomic_bytes
 from railrec.campaign.robustness import axle_speed_columns
+from railrec.analysis import Pipeline
+from railrec.simulate.faults import apply_faults
+from railrec.simulate.faults import parse_fault
 
 
 # ================================================================= execution
@@ -40,12 +44,7 @@ def default_backend() -> tuple[Callable[..., Any], Callable[..., Any]]:
 def init_worker(names: Sequence[str], settings: Mapping[str, Mapping[str, Any]],
                  backend: tuple[Callable[..., Any], Callable[..., Any]] | None = None) -> None:
     """Build the analyzers once per worker process."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    import warnings
-
     warnings.filterwarnings("ignore")
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from railrec.analysis import Pipeline
 
     pipe = Pipeline(list(names), settings) if names else None
     WORKER["pipe"] = pipe
@@ -196,8 +195,6 @@ def _unit_rows(unit: Unit, campaign: str, cache: str) -> list[dict[str, Any]]:
             seed = stable_seed(unit.sim.key, unit.snr_db, it) % (2**31 - 1)
             noisy = add_noise(clean, unit.snr_db, seed)
         if faults:  # after the noise, as in the sensor chain (railrec.simulate.faults)
-            # lazy: none at start-up (cheap or already loaded): may move to the top
-            from railrec.simulate.faults import apply_faults
 
             noisy = apply_faults(noisy, faults, seed)
         count_only = it >= unit.speed_iterations
@@ -214,9 +211,6 @@ def fault_label(faults: Sequence[str]) -> str:
 def resolve_faults(faults: Sequence[str], sensor_ids: Sequence[str]) -> tuple[list[str], list[str]]:
     """Fault specs with ``S<n>`` (the n-th sensor of the layout, 1-based) replaced by the
     sensor's id, and the ids of the faulty sensors."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from railrec.simulate.faults import parse_fault
-
     out, ids = [], []
     for spec in faults:
         kind, sensor, *rest = spec.split(":", 2)
@@ -284,7 +278,7 @@ def _init_pool_worker(parent_pid: int, names: Sequence[str], settings: Mapping[s
                       backend: Any) -> None:
     """Initializer of a local pool's workers: exit when the campaign process is gone, then
     build the analyzers."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.executor)
     from railrec.executor import watch_parent
 
     watch_parent(parent_pid)
@@ -297,7 +291,7 @@ def make_pool(engine: str, jobs: int, scheduler: str | None, names: Sequence[str
     local process pool forked from this process (it has loaded and compiled the analyzers in
     the pilot runs, the workers inherit them), or a Dask cluster; the analyzers are built
     once in every worker."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.executor)
     from railrec import executor
 
     if engine == "dask":

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from railrec.errors import ImportDataError
+from railrec.files import open_regular
 
 #: sniffed format names, in the order ``railrec import`` documents them
 FORMATS = ("csv", "tdms", "mdf", "hdf5")
@@ -118,9 +119,6 @@ def detect_format(path: str | Path) -> str:
     Returns one of :data:`FORMATS`. A file whose content contradicts its extension is read
     as what its content is (a ``.csv`` that is really TDMS is read as TDMS).
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from railrec.files import open_regular
-
     path = Path(path)
     fd = open_regular(path, ImportDataError, what="file")  # regular files only: no FIFO hangs
     try:

@@ -96,7 +96,7 @@ class Hdf5Reader(FormatReader):
                                  "epoch or an ISO 8601 time") from None
             if dt.tzinfo is None:
                 dt = dt.replace(tzinfo=timezone.utc)
-            # lazy: none at start-up (cheap or already loaded): may move to the top
+            # lazy: start-up (railrec.formats.mdf, mmap)
             from railrec.formats.mdf import datetime_ns
 
             return datetime_ns(dt)

@@ -27,6 +27,7 @@ import numpy as np
 from railrec.errors import ImportDataError, RailrecError
 from railrec.formats.base import ChannelInfo, FormatReader, open_reader
 from railrec.station import Sensor, Station
+from railrec.formats.base import detect_format
 
 UNIFORM_TOLERANCE = 0.01      # a step may differ from 1/fs by 1 % (as the CSV contract)
 MAX_TIME_NS = 253_402_300_799 * 10**9
@@ -426,9 +427,6 @@ def import_file(path: str | Path, station: Station, output: str | Path, *,
 
     Returns a summary: format, sensors, fs_hz, n_samples, duration_s, channel_map.
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from railrec.formats.base import detect_format
-
     path, output = Path(path), Path(output)
     if output.is_dir():
         raise RailrecError("output path is a directory", output)
@@ -439,7 +437,7 @@ def import_file(path: str | Path, station: Station, output: str | Path, *,
     fmt = detect_format(path)
     if fmt == "csv" and not resample and not _uses_import_keys(station):
         # the CSV contract's own importer, streaming: the bytes of write_passage(read_csv())
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.csvimport, railrec.passage, csv)
         from railrec.csvimport import import_csv
 
         r = import_csv(path, station, output, start_time_ns=start_time_ns,
@@ -480,7 +478,7 @@ def iter_blocks(path: str | Path, station: Station, *, block_samples: int = 6553
     channel, unit mismatch, different rates, non-uniform time, NaN) are ImportDataError,
     raised before the first block or at the block where they occur.
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.stream.source)
     from railrec.stream.source import Block
 
     if block_samples < 1:

@@ -15,6 +15,8 @@ import logging
 import mmap
 from datetime import datetime, timezone
 from pathlib import Path
+import gc
+import sys
 
 import numpy as np
 
@@ -42,10 +44,6 @@ def datetime_ns(dt: datetime) -> int:
 
 
 def _collect_quietly() -> None:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    import gc
-    import sys
-
     hook = sys.unraisablehook
     sys.unraisablehook = lambda unraisable: None
     try:

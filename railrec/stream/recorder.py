@@ -36,6 +36,7 @@ from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
+import dataclasses
 
 import numpy as np
 
@@ -45,6 +46,7 @@ from railrec.passage import Passage, Signal
 from railrec.station import Station
 from railrec.stream.segmenter import Close, Data, Gap, Idle, Open, Segmenter, SegmenterConfig, StreamStart
 from railrec.stream.source import Block, Source, open_source
+from railrec.station import load_station
 
 PARTIAL_SUFFIX = ".partial"
 STATE_NAME = ".railrec-record.json"
@@ -140,8 +142,6 @@ class _PassageWriter:
         from railrec.schema import SAMPLE_BLOCK, descriptor_set_bytes
 
         if len(channels) < len(station.sensors):  # a stream of some of the sensors
-            # lazy: none at start-up (cheap or already loaded): may move to the top
-            import dataclasses
 
             keep = set(channels)
             station = dataclasses.replace(
@@ -248,7 +248,7 @@ class _PassageWriter:
             self.partial = partial
         self.path = path
     def _write_chunk(self, n: int) -> None:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.schema, railrec.jsonutil, binascii and 3 more)
         from railrec.schema import encode_sample_block
 
         buf = np.concatenate(self.pending, axis=1) if len(self.pending) > 1 else self.pending[0]
@@ -376,7 +376,7 @@ def recover(archive: str | Path, station: str | None = None, *,
 def _init_analysis_worker(*args: Any) -> None:
     """Worker set-up: a Ctrl-C at the terminal reaches the whole process group; the recorder
     decides (it finishes the queued analyses), so workers ignore SIGINT."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.batch, railrec.executor)
     from railrec.batch import init_worker as _init_worker
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -402,7 +402,7 @@ class _Analysis:
     def start(self) -> None:
         if self.names is None:
             return
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (concurrent.futures: multiprocessing, subprocess and 15 more)
         from concurrent.futures import ProcessPoolExecutor
 
         from railrec.analysis import Pipeline
@@ -419,7 +419,7 @@ class _Analysis:
         if self.ex is None:
             self._catalog(path)
             return
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.batch, railrec.executor)
         from railrec.batch import worker_process
 
         fut = self.ex.submit(worker_process, [str(path)], False)
@@ -460,7 +460,7 @@ class _Analysis:
             self.live.passage(path)
         if self.catalog is None:
             return
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.catalog, railrec.digest, csv and 2 more)
         from railrec.catalog import build
 
         try:
@@ -650,9 +650,6 @@ def record(source: Source | str, station: Station | str | Path, archive: str | P
     view : None, True (spawn a rerun viewer) or a port/URL to connect to — live view of each
         passage once written and analyzed
     """
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from railrec.station import load_station
-
     t_wall = time.perf_counter()
     st = station if isinstance(station, Station) else load_station(station)
     archive = Path(archive)
@@ -752,7 +749,7 @@ def _record(src, st, archive, desc, cfg, summary, analyzers, settings, calibrati
             saved_det["detector"] = det
     live = None
     if view:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.stream.live, uuid)
         from railrec.stream.live import LiveView
 
         live = LiveView(None if view is True else str(view))

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Sequence
+import os
+from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -35,6 +37,7 @@ from railrec.mcapio import TMP_PREFIX, read_passage
 from railrec.passage import Passage
 from railrec.stream.protocol import MAX_SAMPLES, encode_end, encode_frame, encode_header
 from railrec.stream.source import StreamHeader
+from railrec.mcapio import TMP_PREFIX as _TP
 
 
 class ReplayError(RailrecError):
@@ -342,8 +345,6 @@ def send_tcp(items: Sequence[Item], host: str, port: int, *, rate: float = 1.0,
     (:func:`resend_samples`); 0: nothing.
     """
     if connect_timeout_s is None:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
-        import os
         connect_timeout_s = float(os.environ.get("RAILREC_CONNECT_TIMEOUT_S", "10"))
     stations = sorted({it.station for it in items})
     if len(stations) > 1:
@@ -431,9 +432,6 @@ def _connect(host: str, port: int, timeout_s: float) -> socket.socket:
 
 
 def parse_tcp_target(target: str) -> tuple[str, int]:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    from urllib.parse import urlsplit
-
     parts = urlsplit(target)
     try:
         port = parts.port
@@ -459,7 +457,7 @@ def _est_scalars(p: Passage) -> dict[str, float]:
 
 
 def _marker_text(p: Passage, path: Path) -> str:
-    # lazy: none at start-up (cheap or already loaded): may move to the top
+    # lazy: start-up (railrec.plugins, railrec.analysis)
     from railrec.plugins import headline
 
     parts = [path.stem]
@@ -498,8 +496,6 @@ def to_rerun(items: Sequence[Item], *, output: Path | None = None, spawn: bool =
     rec = rr.RecordingStream(application_id, send_properties=True)
     tmp = None
     if output is not None:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
-        from railrec.mcapio import TMP_PREFIX as _TP
         output = Path(output)
         if not output.parent.is_dir():
             raise ReplayError("output directory does not exist", output.parent)
@@ -541,8 +537,6 @@ def to_rerun(items: Sequence[Item], *, output: Path | None = None, spawn: bool =
         rec.flush()
         if tmp is not None:
             rec.disconnect()
-            # lazy: none at start-up (cheap or already loaded): may move to the top
-            import os
             os.replace(tmp, output)
             tmp = None
     finally:

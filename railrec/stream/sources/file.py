@@ -12,6 +12,8 @@ import threading
 import time
 from pathlib import Path
 from typing import Any, Iterator
+import numpy as np
+from datetime import datetime, timezone
 
 
 from railrec.errors import SourceError
@@ -30,9 +32,6 @@ def read_continuous(path: str | Path, station: Station, start_time_ns: int | Non
                     ) -> tuple[tuple[str, ...], float, int, "np.ndarray"]:
     """(channels, fs, t0_ns, data C x N in SI units) of a whole continuous recording, exactly as
     :class:`FileSource` yields it (for tests and small files: this holds it all in memory)."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    import numpy as np
-
     src = FileSource(f"file:{path}", station, start_time_ns=start_time_ns)
     blocks = list(src.blocks())
     if not blocks:
@@ -64,9 +63,6 @@ class FileSource(Source):
         self.realtime = bool(options.get("realtime", False))
         self.start_time_ns = options.get("start_time_ns")
         if options.get("start_time") is not None:
-            # lazy: none at start-up (cheap or already loaded): may move to the top
-            from datetime import datetime, timezone
-
             try:
                 dt = datetime.fromisoformat(str(options["start_time"]))
             except ValueError:
@@ -81,7 +77,7 @@ class FileSource(Source):
         """The file in blocks of ``block_s``, read chunk by chunk by the format readers of
         :mod:`railrec.formats` (CSV, TDMS, MDF4, HDF5; the same channel mapping, units and
         scaling as ``railrec import``): memory ~ one block, whatever the file's length."""
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.formats)
         from railrec.formats import open_reader, plan
 
         if not self.path.exists():

@@ -59,6 +59,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 from urllib.parse import parse_qs
+from datetime import datetime, timezone
 
 import numpy as np
 
@@ -210,7 +211,7 @@ class SimSource(Source):
         self._rng = np.random.default_rng([self.opts["seed"], 7])
         self._noise_rng = np.random.default_rng([self.opts["seed"], 8])
         # reference: one 4-axle coach (manchester, 32 t) at 20 m/s over the standard record
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.simulate.catalog, numpy, scipy and 43 more)
         from railrec.simulate.catalog import load_vehicle
         from railrec.simulate.params import TrainModel
         from railrec.simulate.profile import SpeedProfile
@@ -275,7 +276,7 @@ class SimSource(Source):
         axle_x = front[None, :] - tr.direction * tr.offsets[:, None]
         out = self._table.response(axle_x, tr.loads)
         if self._fbg:
-            # lazy: none at start-up (cheap or already loaded): may move to the top
+            # lazy: start-up (railrec.simulate.sensors)
             from railrec.simulate.sensors import fbg_shift
 
             for i, s in self._fbg:
@@ -284,7 +285,7 @@ class SimSource(Source):
 
     # ------------------------------------------------------------------ trains
     def _next_train(self, number: int, earliest: int) -> _Train:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
+        # lazy: start-up (railrec.simulate.catalog, numpy, scipy and 43 more)
         from railrec.simulate.catalog import load_train, load_vehicle
         from railrec.simulate.params import TrainModel
         from railrec.simulate.profile import SpeedProfile
@@ -380,9 +381,6 @@ class SimSource(Source):
         self._truth_f = None
         archive = getattr(self, "_archive", None)
         if archive is not None:
-            # lazy: none at start-up (cheap or already loaded): may move to the top
-            from datetime import datetime, timezone
-
             stamp = datetime.fromtimestamp(self._t0 / 1e9, timezone.utc).strftime("%Y%m%dT%H%M%S")
             d = archive / self.station.name
             d.mkdir(parents=True, exist_ok=True)
