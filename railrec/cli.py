@@ -197,7 +197,7 @@ def analyze_cmd(
 ) -> None:
     """Run analyzers and append their estimates to the passage files (crash-safe)."""
     # lazy: CLI start-up (loaded when the command runs)
-    from railrec.commands.serve import forward
+    from railrec.commands.serve_client import forward
 
     code = forward()  # a running `railrec serve` runs this command line (same results)
     if code is not None:

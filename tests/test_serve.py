@@ -174,3 +174,17 @@ def test_a_second_server_is_refused(server):
     assert res.returncode == 1
     assert "an analyze server is already running" in res.stderr
     assert (server.dir / "analyze.sock").exists()
+
+
+def test_the_served_client_does_not_load_the_cli(server, passage, tmp_path):
+    """The console script offers `railrec analyze` to the server before it imports typer
+    (pydantic adapters on every call); the import-time profile shows the client's imports."""
+    shutil.copy(passage, tmp_path / "light.mcap")
+    res = run_cli("analyze", "light.mcap", cwd=tmp_path,
+                  env=server.env(PYTHONPROFILEIMPORTTIME="1"))
+    assert res.returncode == 0, res.stderr
+    server.wait_for(r"analyze light\.mcap in ")
+    imported = {line.split("|")[-1].strip() for line in res.stderr.splitlines()
+                if line.startswith("import time:")}
+    assert "railrec.commands.serve_client" in imported
+    assert not {"typer", "railrec.cli", "numpy", "pydantic"} & imported
