@@ -9,8 +9,10 @@ and the row/column.
 
 from __future__ import annotations
 
+import codecs
 import csv
 import io
+import itertools
 import os
 import re
 from collections import Counter
@@ -337,9 +339,6 @@ def _scan_bytes(path: Path) -> _Scan:
     """One pass over the file in ``_BLOCK`` blocks (:class:`_Blocks`, as :func:`_read_text`
     reads it): its long-line and UTF-8 checks (same messages, same precedence), line counts,
     first and last line."""
-    # lazy: none at start-up (cheap or already loaded): may move to the top
-    import codecs
-
     dec = codecs.getincrementaldecoder("utf-8")()
     blocks = _Blocks(path)
     n_crlf = 0
@@ -415,9 +414,6 @@ class _CsvRows:
         self._fh.close()
 
     def _parse(self, k: int) -> np.ndarray:
-        # lazy: none at start-up (cheap or already loaded): may move to the top
-        import itertools
-
         lines = list(itertools.islice(self._fh, k))
         if len(lines) != k:
             raise _Fallback("fewer rows than counted")
