@@ -8,6 +8,8 @@ each simulated fault names the faulty sensor (docs/health.md quotes the output).
     python bench/bench_health.py --compare OLD.py --cache /tmp/fa      # decisions identical?
     python bench/bench_health.py --breakdown     # skew/gain named per speed and SNR
     python bench/bench_health.py --cost-vs OLD.py   # cost of OLD's and this assess, alternately
+    python bench/bench_health.py --rough --cache DIR   # rough track: gain false alarms, +-5 % named
+    python bench/bench_health.py --spikes --cache DIR  # spikes named per SNR (robustness grid)
 
 Healthy grid: layouts L1 L3 L7 L13 x speeds 5 10 20 40 80 m/s x load cell / strain gauge /
 FBG (+ the chapter-4 train on L7 at 2500 Hz), each noise-free and with white noise at 20 and
@@ -371,6 +373,119 @@ def _gain_sigma(p, r: int) -> float | None:
     return float(math.hypot(sal[r], statistics.median(sal[pool].tolist())))
 
 
+ROUGH_FAULTS = ("gain:{s}:5", "gain:{s}:-5")
+
+
+def rough_grid(seeds: int = 2):
+    """Healthy rough-track scenarios (issue #15): Manchester wagon 30 t on L7/L13/L16 x 10, 20,
+    40 m/s x ore-high/ore-low irregularity x ``seeds`` irregularity seeds."""
+    return [dict(layout=lay, speed_mps=v, carbody_mass_t=30.0, irregularity=irr)
+            for lay in ("L7", "L13", "L16") for v in (10.0, 20.0, 40.0)
+            for irr in ("ore-high", "ore-low") for _ in range(seeds)]
+
+
+def run_rough(args, mods=None) -> None:
+    """Rough track: healthy passages (8 and 20 dB) with a sensor excluded as gain_mismatch or
+    not clean at all (by reason), and +-5 % gain on the first sensor named, of each health
+    implementation (``--compare OLD.py``: the old one beside ``railrec.health``)."""
+    from collections import Counter
+
+    from railrec.simulate.faults import apply_faults
+    from railrec.simulate.scenario import add_noise
+
+    if mods is None:
+        from railrec import health
+
+        mods = {"railrec.health": health}
+    bases, failed = _cached_bases(rough_grid(args.rough_seeds), args.cache, seed0=900,
+                                  prefix="rough")
+    print(f"{len(bases)} rough-track scenarios ({len(failed)} not simulable); {_load()}")
+    for name, mod in mods.items():
+        gain_x = not_clean = total = 0
+        by_reason: Counter = Counter()
+        named: Counter = Counter()
+        runs: Counter = Counter()
+        examples = []
+        for i, (c, p0) in enumerate(bases):
+            for snr in (8.0, 20.0):
+                p = add_noise(p0, snr, 4000 + i)
+                h = mod.assess(p)
+                total += 1
+                reasons = {r for x in h.sensors.values() for r in x.reasons}
+                not_clean += not h.clean
+                by_reason.update(reasons)
+                if any("gain_mismatch" in x.reasons for x in h.sensors.values()):
+                    gain_x += 1
+                    if len(examples) < 6:
+                        examples.append((c["layout"], c["speed_mps"], c["irregularity"], snr,
+                                         {k: x.evidence for k, x in h.sensors.items()
+                                          if "gain_mismatch" in x.reasons}))
+                sid = p.signals[0].id
+                for fi, f in enumerate(ROUGH_FAULTS):
+                    hf = mod.assess(apply_faults(p, [f.format(s=sid)], seed=1))
+                    runs[(f, snr)] += 1
+                    named[(f, snr)] += hf.sensors[sid].use == "excluded"
+        print(f"{name}: healthy rough passages with a gain_mismatch exclusion: {gain_x} of "
+              f"{total}; not clean: {not_clean} (passages per reason: "
+              f"{dict(sorted(by_reason.items()))})")
+        print(f"  gain on the first sensor named (excluded): "
+              + ", ".join(f"{f.split(':')[2]} % {snr:.0f} dB {named[(f, snr)]}/{runs[(f, snr)]}"
+                          for f in ROUGH_FAULTS for snr in (8.0, 20.0)))
+        for e in examples:
+            print("  gain alarm:", e)
+    print(f"  {_load()}")
+
+
+def run_spikes(args, mods=None) -> None:
+    """Spikes (rate 10/s and 50/s, 1-3 samples of 1 x peak) on the first sensor of the
+    robustness grid (L3/L7/L13 x 6 speeds x 8/20 dB x ``--seeds`` noise seeds): named (reason
+    ``spikes`` on the faulty sensor), another sensor blamed, healthy twins not clean."""
+    from collections import Counter
+
+    from railrec.simulate.faults import apply_faults
+    from railrec.simulate.scenario import add_noise
+
+    if mods is None:
+        from railrec import health
+
+        mods = {"railrec.health": health}
+    cases = [dict(layout=lay, speed_mps=v, carbody_mass_t=30.0) for lay in ("L3", "L7", "L13")
+             for v in (5.0, 10.0, 20.0, 40.0, 60.0, 80.0)]
+    bases, _ = _cached_bases(cases, args.cache, seed0=700, prefix="robust")
+    faults = ("spikes:{s}:10", "spikes:{s}:50")
+    for name, mod in mods.items():
+        named, runs, other, healthy = Counter(), Counter(), Counter(), Counter()
+        for c, p0 in bases:
+            for snr in (8.0, 20.0):
+                for k in range(args.seeds):
+                    p = add_noise(p0, snr, 3000 + k)
+                    healthy[snr] += not mod.assess(p).clean
+                    sid = p.signals[0].id
+                    for f in faults:
+                        h = mod.assess(apply_faults(p, [f.format(s=sid)], seed=11 + k))
+                        runs[(f, snr)] += 1
+                        named[(f, snr)] += "spikes" in h.sensors[sid].reasons
+                        other[(f, snr)] += any(x.reasons for i, x in h.sensors.items()
+                                               if i != sid)
+        print(f"{name}: spikes named " + ", ".join(
+            f"{f.split(':')[2]}/s {snr:.0f} dB {named[(f, snr)]}/{runs[(f, snr)]} "
+            f"(other blamed {other[(f, snr)]})" for f in faults for snr in (8.0, 20.0))
+            + f"; healthy twins not clean: 8 dB {healthy[8.0]}, 20 dB {healthy[20.0]} of "
+            f"{len(bases) * args.seeds} each")
+    print(f"  {_load()}")
+
+
+def _load_module(path: str, name: str):
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
@@ -393,7 +508,20 @@ def main() -> None:
     ap.add_argument("--blocks", type=int, default=25, help="with --cost-vs: blocks of 20 calls")
     ap.add_argument("--breakdown", action="store_true",
                     help="skew and gain named per speed and SNR, with the information limit")
+    ap.add_argument("--rough", action="store_true",
+                    help="rough track: gain false alarms and +-5 %% gain named")
+    ap.add_argument("--rough-seeds", type=int, default=2,
+                    help="with --rough: irregularity seeds per cell (2: 72 healthy passages)")
+    ap.add_argument("--spikes", action="store_true",
+                    help="spikes named on the robustness grid (with --seeds noise seeds)")
     args = ap.parse_args()
+    if args.rough or args.spikes:
+        from railrec import health
+
+        mods = {"railrec.health": health}
+        if args.compare:
+            mods = {args.compare: _load_module(args.compare, "_health_old"), **mods}
+        return run_rough(args, mods) if args.rough else run_spikes(args, mods)
     if args.breakdown:
         return run_breakdown(args)
     if args.cost_vs:

@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from railrec.passage import Passage, Signal
 
 #: version of the health stage (enters the provenance record)
-VERSION = "1.1.0"
+VERSION = "1.2.0"
 
 #: SPEC.md "Signal quality": the reasons, in the order they are listed
 REASONS = ("dead", "clipped", "spikes", "hum", "drift", "gap", "gain_mismatch", "timing_skew",
@@ -64,6 +64,10 @@ class HealthConfig:
     spike_shape: float = 1.0
     #: ... with a partner (same sleeper, other rail): its residual subtracted, this × level
     spike_pair_shape: float = 0.25
+    #: ... and its residual minus the partner's above this many noise sigmas of both (the
+    #: difference's noise is sqrt(2) times one sensor's: ``spike_k`` there missed the 1 x peak
+    #: spikes of 8 dB records, which stand 9-12 sigma above one sensor's noise)
+    spike_pair_k: float = 6.0
     #: more flagged samples than this fraction: the sensor is excluded, not repaired
     spike_max_fraction: float = 0.08
     #: hum: a line with at least this share of the signal power ...
@@ -579,7 +583,10 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         np.minimum(hi, b, out=hi)
         med = np.maximum(lo, hi, out=lo)                   # median of the three
         resid = np.subtract(c, med, out=hi)                # 0 where x is locally monotone
-        ksig = cfg.spike_k * sigma[:, None]
+        # (rows with a partner alive: the lower pair threshold; the pair test below decides)
+        paired = np.array([q is not None and bool(alive[q]) for q in partner])
+        ksig = np.where(paired, min(cfg.spike_pair_k, cfg.spike_k), cfg.spike_k)[:, None] \
+            * sigma[:, None]
         ares = np.abs(resid)
         # (the threshold below is at least ksig: without a residual above ksig nothing to do)
         if cfg.spike_pair_shape < 0 or (ares > ksig).any():
@@ -604,7 +611,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                     # what this sensor has and its partner has not
                     k = scale[r] / scale[q]
                     diff = resid[r] - k * resid[q]
-                    t2 = cfg.spike_k * math.hypot(sigma[r], k * sigma[q]) \
+                    t2 = cfg.spike_pair_k * math.hypot(sigma[r], k * sigma[q]) \
                         + cfg.spike_pair_shape * level[r]
                     # (the partner's largest residual within +-3 samples: a timing skew
                     # between the two shifts the sharp parts of a fast train)
@@ -761,7 +768,42 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                 dev = [abs(al[j] / ref - 1.0) for j in pool]
                 sig_r = max(sig_r, 1.4826 * _median(dev))
             sig_r = max(sig_r, floor0.setdefault(r, sig_r))
+            if abs(ratio - 1.0) > max(cfg.gain_ratio, cfg.gain_k * sig_r):
+                # a candidate: add the sleepers' own spread beyond noise (rough track)
+                sig_r = math.hypot(sig_r, dynamic_spread(r))
             return ratio, sig_r
+
+        live0 = list(live)    # the sensors alive before any gain exclusion
+        spread0: dict[int, float] = {}
+
+        def dynamic_spread(r: int) -> float:
+            """The spread of the other sensors' sd ratios (each to its own rail's others, ``r``
+            left out, as before any exclusion) beyond what their noise explains: on rough track
+            the sleepers carry dynamic loads 10-40 % apart, and a sensor's ratio is then not a
+            gain error unless it stands out of that spread too (0 on smooth track)."""
+            if r in spread0:
+                return spread0[r]
+            d2, v2 = [], []
+            for j in range(m):
+                if j == r or not live0[j]:
+                    continue
+                refs = [k for k in range(m) if k != r and k != j and live0[k]
+                        and rails[k] == rails[j]]
+                if not refs:
+                    continue
+                ref = _median([al[k] for k in refs])
+                if ref <= 0:
+                    continue
+                d2.append((al[j] / ref - 1.0) ** 2)
+                v2.append(sal[j] ** 2 + _median([sal[k] ** 2 for k in refs]))
+            # the ratios' mean square beyond their noise's, less two standard errors of the
+            # noise's own mean square (2 v sqrt(2 / k) of k ratios): on smooth track a few
+            # ratios' chance spread must not raise the threshold (it cost ~10 % of the 5 %
+            # gain errors named)
+            k = len(d2)
+            v = (sum(d2) - sum(v2) * (1.0 + 2.0 * math.sqrt(2.0 / k))) / k if k >= 2 else 0.0
+            spread0[r] = g = math.sqrt(max(v, 0.0))
+            return g
 
         while True:  # the worst gain outlier first, then the others again without it
             worst_r, worst_x, worst_ev = None, 1.0, {}
