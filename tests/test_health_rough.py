@@ -44,10 +44,12 @@ def test_rough_track_dynamic_loads_are_not_a_gain_error(lay, v, irr, seed, snr, 
     h = assess(p)
     gained = [i for i, x in h.sensors.items() if "gain_mismatch" in x.reasons]
     assert not gained, flagged(h)
-    # the same test on the same track still finds a gain error well outside that spread (the
-    # sleepers' ratios scatter by ~10 % here: a gain error must stand 4.5 x that apart)
+    # the same test on the same track still finds a gain error well outside that spread: a
+    # doubled calibration factor (the sleepers' ratios scatter by 5-18 % rms on these passages
+    # and a gain error must stand 4.5 x that apart: a -40 % gain is named on the L13 passage
+    # only, docs/validation/robustness/README.md)
     sid = p.signals[0].id
-    hf = assess(apply_faults(p, [f"gain:{sid}:-60"], seed=1))
+    hf = assess(apply_faults(p, [f"gain:{sid}:100"], seed=1))
     assert hf.sensors[sid].use == "excluded", flagged(hf)
     assert "gain_mismatch" in hf.sensors[sid].reasons
 
