@@ -33,11 +33,9 @@ import errno
 import fcntl
 import json
 import os
-import queue as _queue
 import sys
 import threading
 import time
-import uuid
 from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -984,6 +982,10 @@ def _run_dask(paths: Sequence[str], jobs: int, scheduler: str | None, names: lis
         import distributed  # noqa: F401 - the engine's dependency, checked here
     except ImportError as err:  # pragma: no cover - dask is a dependency
         raise BatchError(f"--engine dask needs dask.distributed: {err}") from None
+    # lazy: start-up (queue, heapq, uuid)
+    import queue as _queue
+    import uuid
+
     # lazy: start-up (railrec.analysis, railrec.digest, hashlib and 1 more)
     from railrec.analysis import AnalyzeOutcome
     from railrec.executor import DaskPool
