@@ -72,9 +72,10 @@ def first_sleeper(truth: Mapping[str, Any]) -> str | None:
     return min(times, key=lambda sid: min(times[sid])) if times else None
 
 
-def first_sleeper_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> str:
-    """Per-axle |t̂−t|/t in % on the first sleeper (thesis eq. 3.2, Fig. 3.17), as a JSON list;
-    "" when the axle counts differ (no axle-to-axle match)."""
+def _first_sleeper_list(summary: Mapping[str, Any], truth: Mapping[str, Any],
+                        signed: bool) -> str:
+    """Per-axle 100·(t̂−t)/t (``signed``) or 100·|t̂−t|/t on the first sleeper, rounded to 9
+    decimals, as a JSON list; "" when the axle counts differ (no axle-to-axle match)."""
     sid = first_sleeper(truth)
     if sid is None:
         return ""
@@ -86,8 +87,15 @@ def first_sleeper_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -
     for a, b in zip(te, tt):
         if a is None or not np.isfinite(a) or not b:
             return ""
-        out.append(round(100.0 * abs(float(a) - float(b)) / float(b), 9))
+        d = float(a) - float(b)
+        out.append(round(100.0 * (d if signed else abs(d)) / float(b), 9))
     return json.dumps(out)
+
+
+def first_sleeper_errors(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> str:
+    """Per-axle |t̂−t|/t in % on the first sleeper (thesis eq. 3.2, Fig. 3.17), as a JSON list;
+    "" when the axle counts differ (no axle-to-axle match)."""
+    return _first_sleeper_list(summary, truth, signed=False)
 
 
 def signed_time_error(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> float:
@@ -114,19 +122,7 @@ def first_sleeper_signed_errors(summary: Mapping[str, Any], truth: Mapping[str, 
     """Per-axle signed (t̂−t)/t in % on the first sleeper (the signs of
     :func:`first_sleeper_errors`, same rounding: their magnitudes are equal), as a JSON list;
     "" when the axle counts differ."""
-    sid = first_sleeper(truth)
-    if sid is None:
-        return ""
-    tt = (truth.get("axle_times_s") or {})[sid]
-    te = (summary.get("axle_times_s") or {}).get(sid)
-    if te is None or len(te) != len(tt):
-        return ""
-    out = []
-    for a, b in zip(te, tt):
-        if a is None or not np.isfinite(a) or not b:
-            return ""
-        out.append(round(100.0 * (float(a) - float(b)) / float(b), 9))
-    return json.dumps(out)
+    return _first_sleeper_list(summary, truth, signed=True)
 
 
 def crossing_time_metrics(summary: Mapping[str, Any], truth: Mapping[str, Any]) -> dict[str, Any]:
