@@ -283,7 +283,7 @@ def run_cost_vs(args) -> None:
                       for k, v in tf.items()) + f"; end: {_load()}")
 
 
-def run_breakdown(args) -> None:
+def run_breakdown(args, health=None) -> None:
     """Issue #15 target 3: 2 ms skew and +-5 % gain on the layout's first sensor (as the
     robustness campaign: Manchester wagon 30 t, L3/L7/L13), named per speed and SNR, with the
     information limit of each cell from the healthy twins: the noise sigma of the statistic the
@@ -291,10 +291,11 @@ def run_breakdown(args) -> None:
     those sigmas. Named = the sensor excluded; flagged = given the reason but kept."""
     from collections import defaultdict
 
-    from railrec import health
     from railrec.simulate.faults import apply_faults
     from railrec.simulate.scenario import add_noise
 
+    if health is None:
+        from railrec import health
     speeds = (5.0, 10.0, 20.0, 40.0, 60.0, 80.0)
     snrs = (8.0, 12.0, 16.0, 20.0)
     lays = ("L3", "L7", "L13")
@@ -523,6 +524,10 @@ def main() -> None:
             mods = {args.compare: _load_module(args.compare, "_health_old"), **mods}
         return run_rough(args, mods) if args.rough else run_spikes(args, mods)
     if args.breakdown:
+        if args.compare:   # the old implementation's breakdown first, in the same process
+            print(f"--- {args.compare}")
+            run_breakdown(args, _load_module(args.compare, "_health_old"))
+            print("--- railrec.health")
         return run_breakdown(args)
     if args.cost_vs:
         return run_cost_vs(args)

@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from railrec.passage import Passage, Signal
 
 #: version of the health stage (enters the provenance record)
-VERSION = "1.2.0"
+VERSION = "1.3.0"
 
 #: SPEC.md "Signal quality": the reasons, in the order they are listed
 REASONS = ("dead", "clipped", "spikes", "hum", "drift", "gap", "gain_mismatch", "timing_skew",
@@ -864,6 +864,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         w2 = int(min(max(w, 0.5 * _median(tau[alive].tolist())), max(n // 8, 1)))
         S2 = _smooth(D, w2, csum) if w2 > w else S
     sgl = sigma.tolist()
+    lags = []
     for i, j in pairs:
         a, b = S2[i], S2[j]
         lag, rho = _lag_xcorr(a, b, L)
@@ -872,14 +873,36 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         d = S2[i, 1:] - S2[i, :-1]
         q = sgl[i] / w2
         energy = max(float(d @ d) - 2.0 * len(d) * (q * q), 1e-300)
-        sig_lag = math.hypot(sgl[i], sgl[j]) / math.sqrt(energy)
+        lags.append((i, j, lag, math.hypot(sgl[i], sgl[j]) / math.sqrt(energy), rho))
+    for i, j, lag, sig_lag, rho in lags:
         if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs) and rho > 0.5:
-            skewed.append((i, j, lag / fs, sig_lag / fs))
+            # a candidate (health 1.3.0): add the other pairs' lag spread beyond noise. On
+            # rough track the rails' dynamic loads differ and the pulses' shapes with them:
+            # the left/right lag scatters from sleeper to sleeper by +-0.3-1.9 ms against a
+            # noise sigma of ~0.1 ms; a skew is one sensor's clock and must stand out of that
+            # scatter too (0 on smooth track, where the other pairs' lags are noise)
+            sig_lag = math.hypot(sig_lag, _lag_spread(lags, i, j))
+            if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs):
+                skewed.append((i, j, lag / fs, sig_lag / fs))
     if skewed:
         _resolve_skew(skewed, S, pos, rails, alive, H, fs)
     for r in np.flatnonzero(changed):
         if H[r].use == "repaired":
             health.repaired[ids[r]] = np.ascontiguousarray(X[r]).copy()
+
+
+def _lag_spread(lags, i: int, j: int) -> float:
+    """The spread (samples, rms) of the other left/right pairs' lags (those sharing neither
+    sensor of the pair ``i, j``, correlated with rho > 0.5) beyond what their noise explains:
+    their mean square less their noise's, less two standard errors of that noise's mean square
+    (2 v sqrt(2 / k) of k lags), as the gain test's sleeper spread; 0 with fewer than two."""
+    d2 = [lag * lag for a, b, lag, _, rho in lags if rho > 0.5 and not {a, b} & {i, j}]
+    v2 = [s * s for a, b, _, s, rho in lags if rho > 0.5 and not {a, b} & {i, j}]
+    k = len(d2)
+    if k < 2:
+        return 0.0
+    v = (sum(d2) - sum(v2) * (1.0 + 2.0 * math.sqrt(2.0 / k))) / k
+    return math.sqrt(max(v, 0.0))
 
 
 def _resolve_skew(skewed, S, pos, rails, alive, H, fs) -> None:

@@ -108,3 +108,52 @@ def test_short_spikes_at_8_db_are_found(lay, v, nseed, width):
         sl = slice(start, start + w)
         hit += np.abs(rep[sl] - clean[sl]).max() < 0.5 * np.abs(spiky[sl] - clean[sl]).max()
     assert hit >= 2, (hit, h.sensors[sid].evidence)
+
+
+#: healthy rough-track passages where the skew test (health 1.2.0) gave left/right pairs
+#: timing_skew (lags 0.5-1.6 ms against a noise sigma of 0.07-0.08 ms at 20 dB):
+#: (layout, speed, irregularity, simulation seed, SNR, noise seed, pairs flagged by 1.2.0)
+ROUGH_SKEWS = [
+    ("L7", 40.0, "ore-high", 908, 20.0, 4008, 2),    # s62 0.96 ms, s65 0.54 ms
+    ("L13", 40.0, "ore-high", 921, 20.0, 4021, 3),   # s64 -1.40, s65 -0.83, s66 1.64 ms
+]
+
+
+@pytest.mark.slow  # (dynamic simulations over rough track)
+@pytest.mark.parametrize("lay,v,irr,seed,snr,nseed,before", ROUGH_SKEWS,
+                         ids=[f"{a[0]}-{a[2]}-{a[3]}" for a in ROUGH_SKEWS])
+def test_rough_track_lag_scatter_is_not_a_timing_skew(lay, v, irr, seed, snr, nseed, before):
+    p = add_noise(base(seed, layout=lay, speed_mps=v, irregularity=irr), snr, nseed)
+    h = assess(p)
+    assert not [i for i, x in h.sensors.items() if "timing_skew" in x.reasons], flagged(h)
+    if lay == "L7":
+        # a skew well outside the pairs' scatter (there ~0.5 ms rms) is still found and
+        # assigned on the same track
+        sid = p.signals[0].id
+        hf = assess(apply_faults(p, [f"skew:{sid}:5"], seed=1))
+        assert hf.sensors[sid].use == "excluded", flagged(hf)
+        assert "timing_skew" in hf.sensors[sid].reasons
+
+
+def test_lag_spread_is_the_scatter_beyond_noise():
+    from railrec.health import _lag_spread
+
+    rng = np.random.default_rng(7)
+    # smooth track: the other pairs' lags are noise only (sigma 1 sample): no spread in
+    # nearly every draw, and never more than a fraction of the noise
+    sp = [_lag_spread([(2 * k, 2 * k + 1, float(x), 1.0, 0.9)
+                       for k, x in enumerate(rng.normal(0.0, 1.0, 5))], 0, 1)
+          for _ in range(400)]
+    assert np.mean(np.array(sp) == 0.0) > 0.9
+    # rough track: a real scatter of 8 samples rms over noise 1 sample is seen (~8)
+    sp = [_lag_spread([(2 * k, 2 * k + 1, float(x), 1.0, 0.9)
+                       for k, x in enumerate(rng.normal(0.0, np.hypot(8.0, 1.0), 9))], 0, 1)
+          for _ in range(400)]
+    assert 6.0 < np.median(sp) < 10.0
+    # the candidate pair's own lag, pairs sharing one of its sensors and uncorrelated pairs
+    # do not count; fewer than two others give 0
+    lags = [(0, 1, 50.0, 1.0, 0.9), (1, 3, 40.0, 1.0, 0.9), (4, 5, 30.0, 1.0, 0.2),
+            (6, 7, 9.0, 1.0, 0.9), (8, 9, -9.0, 1.0, 0.9)]
+    assert _lag_spread(lags, 0, 1) == pytest.approx(
+        np.sqrt(81.0 - 1.0 * (1.0 + 2.0 * np.sqrt(2.0 / 2))))
+    assert _lag_spread(lags[:4], 0, 1) == 0.0
