@@ -46,6 +46,9 @@ INCREMENT_LIMIT = 0.15
 #: same way (bench/bench_impact.py --fit)
 INCREMENT_LENGTH_MODEL = (0.0309, 0.591, 0.181)
 DETECTORS = ("increment", "peak")
+#: default limit of the dip + impact swing (version 1.4; docs/impact.md "impact8"): twice the
+#: increment limit, a rise from a trough being two noise extremes where there is no flat
+SWING_LIMIT = 0.30
 #: residual peaks this close in time to a larger one of another axle are that axle's impact (s;
 #: 1.2: 4 ms — far from an impact the sleepers see its later part, docs/impact.md "impact7")
 ECHO_TOL_S = 0.012
@@ -93,6 +96,11 @@ class ImpactConfig:
     rail_dominance : float or None — increment mode: a wheel whose dynamic increment is more
         than this many times its partner's is the axle's impact rail whatever the timing vote
         (None: the vote alone, version 1.2)
+    swing_limit : float or None — increment mode: also flag a wheel whose swing (the largest
+        rise of the residual from a trough at most ``highpass_m / 2`` of travel before it:
+        a flat's unloading dip, then its impact) over the static load exceeds it, where the
+        rise is above ``noise_z`` · √2 robust sigmas and not an echo of another axle
+        (None: off, version 1.3)
     echo_ms : float — a residual peak within this many ms of a larger one of another axle
         (or of it shifted by whole revolutions) is that axle's impact (the echo mask)
     despike : bool — repair electrical spikes first: residual samples above ``noise_z`` that no
@@ -119,6 +127,7 @@ class ImpactConfig:
     increment_length_model: tuple[float, float, float] = INCREMENT_LENGTH_MODEL
     echo_ms: float = 12.0  # ECHO_TOL_S in ms
     rail_dominance: float | None = 2.0
+    swing_limit: float | None = SWING_LIMIT
     despike: bool = True
     spike_fraction: float = 0.25
     spike_corr_z: float = 4.0
@@ -140,6 +149,9 @@ class ImpactConfig:
             raise ValueError(f"spike_corr_z={self.spike_corr_z!r} must be > 0")
         if not 0.0 < self.spike_fraction <= 1.0:
             raise ValueError(f"spike_fraction={self.spike_fraction!r} must be in (0, 1]")
+        if self.swing_limit is not None and not (math.isfinite(self.swing_limit)
+                                                 and self.swing_limit > 0):
+            raise ValueError(f"swing_limit={self.swing_limit!r} must be > 0 (or none)")
         if self.rail_dominance is not None and not (math.isfinite(self.rail_dominance)
                                                     and self.rail_dominance >= 1.0):
             raise ValueError(f"rail_dominance={self.rail_dominance!r} must be >= 1 (or none)")
@@ -175,7 +187,7 @@ class Impact(Analyzer):
     """Wheel impact load detection: peak dynamic load, dynamic factor, flags, flat length."""
 
     name = "impact"
-    version = "1.3.0"
+    version = "1.4.0"
     requires = ("fda", "wim")
     kinds = USABLE_KINDS
     Config = ImpactConfig
@@ -281,6 +293,26 @@ class Impact(Analyzer):
             significant = K.wheel_factors(np.where(res > c.noise_z * sigma[:, None], own, 0.0),
                                           rail_idx)
         use_inc = c.detector == "increment"
+        # the dip + impact swing (version 1.4): at 40 m/s a flat's largest residual is the
+        # unloading dip just before its impact; rough track and noise give no such pair
+        sw = np.full(T.shape, np.nan)
+        sw_t = np.full(T.shape, np.nan)
+        dp = np.full(T.shape, np.nan)
+        lag_s = 0.5 * c.highpass_m / speed
+        for k in range(T.shape[0]):
+            a_, b_, d_ = K.window_swings(resid[k][None, :], ts[k], T[k:k + 1], half,
+                                         polarity[k:k + 1], lag_s)
+            sw[k], sw_t[k], dp[k] = a_[0], b_[0], d_[0]
+        sw_n = K.dynamic_factors(sw, gains, static)
+        swing = K.wheel_factors(sw_n, rail_idx)
+        dip = K.wheel_factors(K.dynamic_factors(dp, gains, static), rail_idx)
+        with np.errstate(invalid="ignore"):
+            # a swing spans up to its lag before its top: two overlap within echo_ms + lag
+            sw_own = K.mask_echoes(sw_n, sw_t, c.echo_ms / 1e3 + lag_s,
+                                   math.pi * c.wheel_diameter_m / speed)
+            sw_own = np.where(own < inc, 0.0, sw_own)  # the window's peak is another axle's
+            sw_sig = K.wheel_factors(np.where(sw > math.sqrt(2.0) * c.noise_z * sigma[:, None],
+                                              sw_own, 0.0), rail_idx)
         rail = None
         if c.one_wheel_per_axle:
             pairs = _rail_pairs(x_sensor, rail_idx)
@@ -291,6 +323,8 @@ class Impact(Analyzer):
                                      c.rail_dominance)
             else:
                 rail = K.impact_rail(df, wp.time_s, pairs, factor, c.event_fraction)
+        if use_inc and c.swing_limit is not None:  # either over its own limit
+            significant = np.fmax(significant, sw_sig * (c.increment_limit / c.swing_limit))
         flags = K.flag_wheels(factor, peak_N / 1e3, c.dynamic_factor_limit, c.peak_limit_kN,
                               rail, significant if use_inc else None, c.increment_limit)
         lo, hi = (math.pi * d for d in c.wheel_diameter_range_m)
@@ -338,6 +372,8 @@ class Impact(Analyzer):
             estimates[f"flat_length_m/{name}"] = length[r].copy()
             estimates[f"repetition_m/{name}"] = rep[r].copy()
             estimates[f"dynamic_increment/{name}"] = increment[r].copy()
+            estimates[f"swing/{name}"] = swing[r].copy()  # dip + impact, per static load
+            estimates[f"dip/{name}"] = dip[r].copy()  # deepest unloading, per static load
         if rail is not None:
             estimates["impact_rail"] = rail.astype(np.int64)  # per axle: 0 left, 1 right
         estimates["impacts"] = impacts
@@ -510,14 +546,16 @@ def _axle_positions(wim: Mapping[str, Any], T: np.ndarray, speed: float, n_ax: i
 
 def _limits(c: ImpactConfig) -> dict[str, Any]:
     return {"dynamic_factor_limit": c.dynamic_factor_limit, "peak_limit_kN": c.peak_limit_kN,
-            "detector": c.detector, "increment_limit": c.increment_limit}
+            "detector": c.detector, "increment_limit": c.increment_limit,
+            "swing_limit": c.swing_limit}
 
 
 def _empty_result(c: ImpactConfig) -> AnalyzerResult:
     z = np.zeros(0)
     est: dict[str, Any] = {}
     for r in RAILS:
-        for k in ("dynamic_factor", "peak_N", "flat_length_m", "repetition_m", "dynamic_increment"):
+        for k in ("dynamic_factor", "peak_N", "flat_length_m", "repetition_m", "dynamic_increment",
+                  "swing", "dip"):
             est[f"{k}/{r}"] = z.copy()
         est[f"flag/{r}"] = np.zeros(0, np.int64)
     est.update({"impacts": [], "sensor_gains": {}, "limits": _limits(c), "spike_samples": {}})

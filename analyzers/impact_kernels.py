@@ -74,6 +74,44 @@ def window_peaks(X: np.ndarray, t: np.ndarray, T: np.ndarray, half_s: np.ndarray
     return WindowPeaks(peak, when)
 
 
+def window_swings(X: np.ndarray, t: np.ndarray, T: np.ndarray, half_s: np.ndarray,
+                  polarity: np.ndarray, lag_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per (sensor, axle) window ``T[k, i] ± half_s[i]`` of ``y = polarity * X[k]``: the
+    largest rise of ``y`` from a trough at most ``lag_s`` before it (a flat's unloading dip,
+    then its impact, in that order), the time of the rise's top, and the deepest dip
+    (largest ``-y``). Returns (swing, time_s, dip), each (n_sensors, n_axles), NaN where
+    the window is empty.
+    """
+    n_s, n_ax = T.shape
+    swing = np.full((n_s, n_ax), np.nan)
+    when = np.full((n_s, n_ax), np.nan)
+    dip = np.full((n_s, n_ax), np.nan)
+    if len(t) < 2:
+        return swing, when, dip
+    lag = max(1, int(round(lag_s / (t[1] - t[0]))))
+    for k in range(n_s):
+        y = polarity[k] * X[k]
+        for i in range(n_ax):
+            ti = T[k, i]
+            if not np.isfinite(ti):
+                continue
+            a = int(np.searchsorted(t, ti - half_s[i], side="left"))
+            b = int(np.searchsorted(t, ti + half_s[i], side="right"))
+            if b - a < 2:
+                continue
+            seg = y[a:b]
+            if not np.isfinite(seg).all():
+                continue
+            m = seg.copy()  # running minimum over the last ``lag`` samples (inclusive)
+            for d in range(1, min(lag, len(seg) - 1) + 1):
+                np.minimum(m[d:], seg[:-d], out=m[d:])
+            j = int(np.argmax(seg - m))
+            swing[k, i] = float(seg[j] - m[j])
+            when[k, i] = t[a + j]
+            dip[k, i] = float(np.max(-seg))
+    return swing, when, dip
+
+
 def _parabolic_offset(seg: np.ndarray, j: int) -> float:
     """Sub-sample position (in samples, within ±0.5) of a maximum from its two neighbours."""
     if 0 < j < len(seg) - 1:

@@ -110,6 +110,12 @@ def run(grid, seeds, snr_db, layouts, out_rows, log=print, spikes=None, impact_s
                             ir = q.estimates["impact"].get("impact_rail")
                             row["impact_rail"] = None if ir is None else \
                                 ["left" if v == 0 else "right" for v in np.asarray(ir).tolist()]
+                        if "impact" in q.estimates:  # diagnostics (impact8), when reported
+                            for key in ("swing", "dip"):
+                                if f"{key}/left" in q.estimates["impact"]:
+                                    row[key] = {r: [None if not np.isfinite(v) else round(float(v), 4)
+                                                    for v in np.asarray(q.estimates["impact"][f"{key}/{r}"]).ravel()]
+                                                for r in ("left", "right")}
                         out_rows.append(row)
                     done += 1
                     el = time.perf_counter() - t0

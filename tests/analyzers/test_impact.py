@@ -518,3 +518,25 @@ def test_a_rail_with_twice_the_partner_increment_is_the_impact_rail():
     with pytest.raises(ConfigError, match="rail_dominance"):
         make_config(Impact, {"rail_dominance": "0.5"})
     assert make_config(Impact, {"rail_dominance": "none"}).rail_dominance is None
+
+
+def test_swing_is_a_dip_then_an_impact_in_that_order():
+    """impact8: the swing is the rise from a trough at most ``lag`` before it, so a dip then a
+    peak gives their sum; a peak then a dip, or a trough too early, only the larger of the two
+    (the dip's own recovery is a rise)."""
+    t = np.arange(1000) / 1000.0
+    y = np.zeros(1000)
+    y[100], y[103] = -0.3, 0.15        # dip, then the impact 3 ms later
+    y[300], y[303] = 0.15, -0.3        # the other order
+    y[500], y[540] = -0.3, 0.15        # a trough 40 ms before: farther than the lag
+    T = np.array([[0.1, 0.3, 0.52]])
+    half = np.array([0.05, 0.05, 0.05])
+    sw, when, dip = K.window_swings(y[None], t, T, half, np.array([1.0]), 0.005)
+    assert np.allclose(sw, [[0.45, 0.3, 0.3]])
+    assert np.allclose(when, [[0.103, 0.304, 0.501]])
+    assert np.allclose(dip, [[0.3, 0.3, 0.3]])
+    sw, _, _ = K.window_swings(-y[None], t, T, half, np.array([-1.0]), 0.005)
+    assert np.allclose(sw, [[0.45, 0.3, 0.3]])  # polarity: a load is negative in the signal
+    with pytest.raises(ConfigError, match="swing_limit"):
+        make_config(Impact, {"swing_limit": "0"})
+    assert make_config(Impact, {"swing_limit": "none"}).swing_limit is None
