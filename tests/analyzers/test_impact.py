@@ -540,3 +540,26 @@ def test_swing_is_a_dip_then_an_impact_in_that_order():
     with pytest.raises(ConfigError, match="swing_limit"):
         make_config(Impact, {"swing_limit": "0"})
     assert make_config(Impact, {"swing_limit": "none"}).swing_limit is None
+
+
+def test_a_30mm_flat_at_40mps_is_found_by_its_dip_and_impact():
+    """impact8 (issue #16): at 40 m/s a 30 mm flat's landing reads under the increment limit
+    at the sleepers (here 0.135 < 0.15), but its unloading dip comes just before it; the swing
+    (dip + impact, ~0.48 here against <= 0.18 for the wheels of healthy passages in the reduced
+    grid) flags it, on its own wheel, and nothing else."""
+    p = simulate(speed_mps=40.0, layout="L9", flat=(2, "right", 0.03, X64 + 0.35),
+                 irregularity="ore-high", snr_db=20.0, seed=1)
+    Pipeline(["impact"], settings={"wim": {"refine_timing": "false"}}).run_passage(p)
+    est = p.estimates["impact"]
+    assert _flags(p) == [(2, "right")]
+    wheels = est["summary"]["wheels"]
+    assert wheels[3]["dynamic_increment"] < 0.15 < est["swing/right"][1]
+    assert est["dip/right"][1] > wheels[3]["dynamic_increment"]  # the dip is the larger part
+    assert est["limits"]["swing_limit"] == 0.30
+    others = [est[f"swing/{r}"][i] for r in ("left", "right") for i in range(4)
+              if (i, r) != (1, "right")]
+    assert max(others) < 0.30
+    q = copy.deepcopy(p)
+    Pipeline(["impact"], settings={"impact": {"swing_limit": "none"}}).run_passage(
+        q, names=["impact"])
+    assert _flags(q) == []  # version 1.3's detector misses it
