@@ -99,7 +99,7 @@ class ImpactConfig:
     swing_limit : float or None — increment mode: also flag a wheel whose swing (the largest
         rise of the residual from a trough at most ``highpass_m / 2`` of travel before it:
         a flat's unloading dip, then its impact) over the static load exceeds it, where the
-        rise is above ``noise_z`` · √2 robust sigmas and not an echo of another axle
+        rise is above 2 · ``noise_z`` robust sigmas and not an echo of another axle
         (None: off, version 1.3)
     echo_ms : float — a residual peak within this many ms of a larger one of another axle
         (or of it shifted by whole revolutions) is that axle's impact (the echo mask)
@@ -311,7 +311,7 @@ class Impact(Analyzer):
             sw_own = K.mask_echoes(sw_n, sw_t, c.echo_ms / 1e3 + lag_s,
                                    math.pi * c.wheel_diameter_m / speed)
             sw_own = np.where(own < inc, 0.0, sw_own)  # the window's peak is another axle's
-            sw_sig = K.wheel_factors(np.where(sw > math.sqrt(2.0) * c.noise_z * sigma[:, None],
+            sw_sig = K.wheel_factors(np.where(sw > 2.0 * c.noise_z * sigma[:, None],
                                               sw_own, 0.0), rail_idx)
         rail = None
         if c.one_wheel_per_axle:
