@@ -518,3 +518,48 @@ def test_a_rail_with_twice_the_partner_increment_is_the_impact_rail():
     with pytest.raises(ConfigError, match="rail_dominance"):
         make_config(Impact, {"rail_dominance": "0.5"})
     assert make_config(Impact, {"rail_dominance": "none"}).rail_dominance is None
+
+
+def test_swing_is_a_dip_then_an_impact_in_that_order():
+    """impact8: the swing is the rise from a trough at most ``lag`` before it, so a dip then a
+    peak gives their sum; a peak then a dip, or a trough too early, only the larger of the two
+    (the dip's own recovery is a rise)."""
+    t = np.arange(1000) / 1000.0
+    y = np.zeros(1000)
+    y[100], y[103] = -0.3, 0.15        # dip, then the impact 3 ms later
+    y[300], y[303] = 0.15, -0.3        # the other order
+    y[500], y[540] = -0.3, 0.15        # a trough 40 ms before: farther than the lag
+    T = np.array([[0.1, 0.3, 0.52]])
+    half = np.array([0.05, 0.05, 0.05])
+    sw, when, dip = K.window_swings(y[None], t, T, half, np.array([1.0]), 0.005)
+    assert np.allclose(sw, [[0.45, 0.3, 0.3]])
+    assert np.allclose(when, [[0.103, 0.304, 0.501]])
+    assert np.allclose(dip, [[0.3, 0.3, 0.3]])
+    sw, _, _ = K.window_swings(-y[None], t, T, half, np.array([-1.0]), 0.005)
+    assert np.allclose(sw, [[0.45, 0.3, 0.3]])  # polarity: a load is negative in the signal
+    with pytest.raises(ConfigError, match="swing_limit"):
+        make_config(Impact, {"swing_limit": "0"})
+    assert make_config(Impact, {"swing_limit": "none"}).swing_limit is None
+
+
+def test_a_30mm_flat_at_40mps_is_found_by_its_dip_and_impact():
+    """impact8 (issue #16): at 40 m/s a 30 mm flat's landing reads under the increment limit
+    at the sleepers (here 0.135 < 0.15), but its unloading dip comes just before it; the swing
+    (dip + impact, ~0.48 here against <= 0.18 for the wheels of healthy passages in the reduced
+    grid) flags it, on its own wheel, and nothing else."""
+    p = simulate(speed_mps=40.0, layout="L9", flat=(2, "right", 0.03, X64 + 0.35),
+                 irregularity="ore-high", snr_db=20.0, seed=1)
+    Pipeline(["impact"], settings={"wim": {"refine_timing": "false"}}).run_passage(p)
+    est = p.estimates["impact"]
+    assert _flags(p) == [(2, "right")]
+    wheels = est["summary"]["wheels"]
+    assert wheels[3]["dynamic_increment"] < 0.15 < est["swing/right"][1]
+    assert est["dip/right"][1] > wheels[3]["dynamic_increment"]  # the dip is the larger part
+    assert est["limits"]["swing_limit"] == 0.30
+    others = [est[f"swing/{r}"][i] for r in ("left", "right") for i in range(4)
+              if (i, r) != (1, "right")]
+    assert max(others) < 0.30
+    q = copy.deepcopy(p)
+    Pipeline(["impact"], settings={"impact": {"swing_limit": "none"}}).run_passage(
+        q, names=["impact"])
+    assert _flags(q) == []  # version 1.3's detector misses it
