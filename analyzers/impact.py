@@ -49,6 +49,8 @@ DETECTORS = ("increment", "peak")
 #: default limit of the dip + impact swing (version 1.4; docs/impact.md "impact8"): twice the
 #: increment limit, a rise from a trough being two noise extremes where there is no flat
 SWING_LIMIT = 0.30
+#: default half-width cap of the residual windows (version 1.5): half a nominal circumference
+RESIDUAL_WINDOW_M = round(math.pi * 0.92 / 2, 3)
 #: residual peaks this close in time to a larger one of another axle are that axle's impact (s;
 #: 1.2: 4 ms — far from an impact the sleepers see its later part, docs/impact.md "impact7")
 ECHO_TOL_S = 0.012
@@ -71,6 +73,9 @@ class ImpactConfig:
         None = off. Default 400 kN: the AAR's 90 kip condemning limit for wheel impact loads
     window_m : float — at most this much travel either side of a wheel's crossing time is that
         wheel's window at a sensor (m; also at most half the distance to the next axle)
+    residual_window_m : float or None — the same for the windows of the residual (dynamic
+        increment, swing): default half a nominal wheel circumference (π · 0.92 / 2 m), so that
+        the windows of neighbouring axles meet; None: ``window_m`` (version 1.4)
     one_wheel_per_axle : bool — flag at most one wheel per axle when either is over a limit: the
         wheel whose rail peaks first at the sleepers of the largest increments (the rigid
         wheelset carries a flat's impact to the other rail a few ms later, docs/impact.md)
@@ -114,6 +119,7 @@ class ImpactConfig:
     dynamic_factor_limit: float = 2.0
     peak_limit_kN: float | None = 400.0
     window_m: float = 0.75
+    residual_window_m: float | None = RESIDUAL_WINDOW_M
     one_wheel_per_axle: bool = True
     event_fraction: float = 0.5
     merge_m: float = 0.4
@@ -149,6 +155,9 @@ class ImpactConfig:
             raise ValueError(f"spike_corr_z={self.spike_corr_z!r} must be > 0")
         if not 0.0 < self.spike_fraction <= 1.0:
             raise ValueError(f"spike_fraction={self.spike_fraction!r} must be in (0, 1]")
+        if self.residual_window_m is not None and not (math.isfinite(self.residual_window_m)
+                                                       and self.residual_window_m > 0):
+            raise ValueError(f"residual_window_m={self.residual_window_m!r} must be > 0 (or none)")
         if self.swing_limit is not None and not (math.isfinite(self.swing_limit)
                                                  and self.swing_limit > 0):
             raise ValueError(f"swing_limit={self.swing_limit!r} must be > 0 (or none)")
@@ -187,14 +196,14 @@ class Impact(Analyzer):
     """Wheel impact load detection: peak dynamic load, dynamic factor, flags, flat length."""
 
     name = "impact"
-    version = "1.4.0"
+    version = "1.5.0"
     requires = ("fda", "wim")
     kinds = USABLE_KINDS
     Config = ImpactConfig
     #: a flat's impact is an impulse: the signal-health ``spikes`` repair removed it from the
     #: flat wheel's rail (and left the partner's smaller response), so sensors whose only
     #: reason is ``spikes`` reach this analyzer as recorded (docs/impact.md "Which rail")
-    health_keeps = ("spikes",)
+    health_keeps = ("spikes", "gain_mismatch")
 
     report_schema: ClassVar[Mapping[str, Any]] = {
         "type": "object",
@@ -254,6 +263,10 @@ class Impact(Analyzer):
             T[k, :m] = at[:m]
         if not np.isfinite(T).any():
             raise AnalyzerError("impact: fda estimates hold no axle crossing times")
+        # a sensor FDA did not time (the health stage excluded it from FDA's view, e.g. as
+        # gain_mismatch) but that reaches this analyzer: crossing times from its neighbours
+        T = K.fill_crossing_times(T, np.array([s.sensor.position_m for s in sigs]), speed,
+                                  direction)
         axle_x = _axle_positions(wim, T, speed, n_ax)
         half = K.half_widths_s(axle_x, speed, c.window_m)
         rail_idx = np.array([RAILS.index(s.sensor.rail) for s in sigs])
@@ -283,7 +296,12 @@ class Impact(Analyzer):
         factor = K.wheel_factors(df, rail_idx)
         peak_N = factor * W if not relative else np.full_like(factor, np.nan)
         x_sensor = np.array([s.sensor.position_m for s in sigs], dtype=np.float64)
-        rp = _window_peaks(resid, ts, T, half, polarity)
+        # the residual windows reach the midpoint between axles (at most half a circumference:
+        # one impact of a wheel per window): an impact up to ~1.3 m from a sleeper still
+        # reaches it above the noise, though outside the ±window_m of the load peaks
+        half_r = half if c.residual_window_m is None else \
+            K.half_widths_s(axle_x, speed, c.residual_window_m)
+        rp = _window_peaks(resid, ts, T, half_r, polarity)
         res = rp.peak
         inc = K.dynamic_factors(res, gains, static)  # residual / (gain · static load)
         increment = K.wheel_factors(inc, rail_idx)
@@ -300,7 +318,7 @@ class Impact(Analyzer):
         dp = np.full(T.shape, np.nan)
         lag_s = 0.5 * c.highpass_m / speed
         for k in range(T.shape[0]):
-            a_, b_, d_ = K.window_swings(resid[k][None, :], ts[k], T[k:k + 1], half,
+            a_, b_, d_ = K.window_swings(resid[k][None, :], ts[k], T[k:k + 1], half_r,
                                          polarity[k:k + 1], lag_s)
             sw[k], sw_t[k], dp[k] = a_[0], b_[0], d_[0]
         sw_n = K.dynamic_factors(sw, gains, static)
@@ -547,7 +565,7 @@ def _axle_positions(wim: Mapping[str, Any], T: np.ndarray, speed: float, n_ax: i
 def _limits(c: ImpactConfig) -> dict[str, Any]:
     return {"dynamic_factor_limit": c.dynamic_factor_limit, "peak_limit_kN": c.peak_limit_kN,
             "detector": c.detector, "increment_limit": c.increment_limit,
-            "swing_limit": c.swing_limit}
+            "swing_limit": c.swing_limit, "residual_window_m": c.residual_window_m}
 
 
 def _empty_result(c: ImpactConfig) -> AnalyzerResult:

@@ -122,6 +122,28 @@ def _parabolic_offset(seg: np.ndarray, j: int) -> float:
     return 0.0
 
 
+def fill_crossing_times(T: np.ndarray, x_m: np.ndarray, speed_mps: float,
+                        direction: int) -> np.ndarray:
+    """Crossing times of sensors with none (a row of NaN: a sensor the axle detector did not
+    time) from the nearest timed sensors: ``T[j, i] + direction · (x_k − x_j) / v`` averaged
+    over the timed sensors nearest to sensor k (both rails of a sleeper are equally near).
+    Rows with any time are left as they are. T : (n_sensors, n_axles); x_m : (n_sensors,)."""
+    T = np.array(T, dtype=np.float64, copy=True)
+    timed = np.isfinite(T).any(axis=1)
+    if timed.all() or not timed.any() or not speed_mps > 0:
+        return T
+    x = np.asarray(x_m, dtype=np.float64)
+    for k in np.flatnonzero(~timed):
+        for i in range(T.shape[1]):
+            ok = np.flatnonzero(np.isfinite(T[:, i]))
+            if not ok.size:
+                continue
+            d = np.abs(x[ok] - x[k])
+            near = ok[d <= d.min() + 1e-6]
+            T[k, i] = float(np.mean(T[near, i] + direction * (x[k] - x[near]) / speed_mps))
+    return T
+
+
 def sensor_gains(peak: np.ndarray, static_N: np.ndarray) -> np.ndarray:
     """Gain of each sensor (signal units per N of wheel load): median over the axles of
     ``peak / static`` (the passage calibrates itself: a flat wheel is one of several).

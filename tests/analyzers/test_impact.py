@@ -563,3 +563,73 @@ def test_a_30mm_flat_at_40mps_is_found_by_its_dip_and_impact():
     Pipeline(["impact"], settings={"impact": {"swing_limit": "none"}}).run_passage(
         q, names=["impact"])
     assert _flags(q) == []  # version 1.3's detector misses it
+
+
+# ------------------------------------------------------------------------- impact9 (1.5)
+def test_crossing_times_of_an_untimed_sensor_come_from_its_nearest_neighbours():
+    T = np.array([[1.0, 2.0], [np.nan, np.nan], [1.06, 2.06], [1.12, np.nan]])
+    x = np.array([0.0, 0.6, 0.6, 1.2])
+    out = K.fill_crossing_times(T, x, 10.0, 1)
+    assert np.allclose(out[1], [1.06, 2.06])            # the timed sensor at the same position
+    assert np.isnan(out[3, 1])                           # a timed row is left as it is
+    assert np.allclose(out[[0, 2, 3]], T[[0, 2, 3]], equal_nan=True)
+    T2 = np.array([[np.nan], [1.0], [1.12]])
+    assert np.allclose(K.fill_crossing_times(T2, np.array([0.6, 0.0, 1.2]), 10.0, 1), [[1.06], [1.0], [1.12]])
+    # the nearest one alone, the direction of travel respected
+    assert np.allclose(K.fill_crossing_times(T2, np.array([0.5, 0.0, 1.2]), 10.0, 1)[0], [1.05])
+    assert np.allclose(K.fill_crossing_times(T2, np.array([0.5, 0.0, 1.2]), 10.0, -1)[0], [0.95])
+
+
+def test_an_impact_a_metre_from_the_nearest_sleeper_is_found_in_the_residual_window():
+    """impact9 (issue #16): on L8 (sleepers 2.4 m apart) a 30 mm flat at 20 m/s hits 1.0-1.4 m
+    from every instrumented sleeper: outside the ±0.75 m load windows, so version 1.4 saw an
+    increment of 0.08 (noise). Its impact still reaches the sleeper 1.0 m away (0.23-0.25 there
+    noise-free); the residual windows now reach the midpoint between axles."""
+    p = simulate(speed_mps=20.0, layout="L8", flat=(3, "left", 0.03, 36.444),
+                 irregularity="ore-high", snr_db=20.0, seed=0)
+    q = copy.deepcopy(p)
+    Pipeline(["impact"], settings={"wim": {"refine_timing": "false"}}).run_passage(p)
+    assert _flags(p) == [(3, "left")]
+    wheels = p.estimates["impact"]["summary"]["wheels"]
+    assert wheels[4]["dynamic_increment"] > 0.15 > wheels[5]["dynamic_increment"]
+    assert p.estimates["impact"]["limits"]["residual_window_m"] == pytest.approx(1.445)
+    Pipeline(["impact"], settings={"wim": {"refine_timing": "false"},
+                                   "impact": {"residual_window_m": "none"}}).run_passage(q)
+    assert _flags(q) == []  # version 1.4's windows: not seen
+    assert q.estimates["impact"]["summary"]["wheels"][4]["dynamic_increment"] < 0.15
+    with pytest.raises(ConfigError, match="residual_window_m"):
+        make_config(Impact, {"residual_window_m": "-1"})
+
+
+def test_a_sensor_excluded_as_gain_mismatch_still_reaches_impact():
+    """impact9 (issue #16): the health stage excludes the sensor nearest to a 100 mm flat's
+    impact as ``spikes`` + ``gain_mismatch`` (the impact lifts its gain estimate), so FDA does
+    not time it and impact read the flat rail at a farther sleeper (seed 1 of the reduced grid:
+    the partner was flagged). The analyzer calibrates every sensor's gain on the passage itself,
+    so a gain mismatch is no harm to it: it keeps ``gain_mismatch`` sensors as recorded and
+    times them from their neighbours."""
+    import dataclasses
+
+    from railrec import health as H
+    from railrec.analysis import run_analyzer
+
+    p = simulate(speed_mps=20.0, layout="L6", flat=(3, "left", 0.1, 38.695), snr_db=20.0, seed=1)
+    h = H.passage_health(p)
+    assert h.sensors["s66l"].use == "excluded" and "gain_mismatch" in h.sensors["s66l"].reasons
+    Pipeline(["impact"], settings={"wim": {"refine_timing": "false"}}).run_passage(p)
+    est = p.estimates["impact"]
+    assert "s66l" in est["sensor_gains"] and p.estimates["fda"].get("axle_times_s/s66l") is None
+    assert _flags(p) == [(3, "left")]
+    inc = [w["dynamic_increment"] for w in est["summary"]["wheels"]]
+    up = {k: v for k, v in p.estimates.items() if k in ("fda", "wim")}
+
+    class Spikes(Impact):  # version 1.4's health_keeps
+        health_keeps = ("spikes",)
+
+    old = [w["dynamic_increment"] for w in run_analyzer(Spikes(), p, up).summary["wheels"]]
+    assert inc[4] > inc[5] > old[4]  # with s66l the flat rail reads larger than its partner
+    # a real gain error on that sensor changes nothing: its gain is calibrated on the passage
+    sig = [dataclasses.replace(s, samples=np.asarray(s.samples) * 1.3) if s.sensor.id == "s66l"
+           else s for s in p.signals]
+    scaled = run_analyzer(Impact(), dataclasses.replace(p, signals=sig), up)
+    assert [w["dynamic_increment"] for w in scaled.summary["wheels"]] == pytest.approx(inc, rel=1e-6)
