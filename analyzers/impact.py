@@ -269,6 +269,11 @@ class Impact(Analyzer):
                                   direction)
         axle_x = _axle_positions(wim, T, speed, n_ax)
         half = K.half_widths_s(axle_x, speed, c.window_m)
+        # the residual windows reach the midpoint between axles (at most half a circumference:
+        # one impact of a wheel per window): an impact up to ~1.3 m from a sleeper still
+        # reaches it above the noise, though outside the ±window_m of the load peaks
+        half_r = half if c.residual_window_m is None else \
+            K.half_widths_s(axle_x, speed, c.residual_window_m)
         rail_idx = np.array([RAILS.index(s.sensor.rail) for s in sigs])
         polarity = np.array([_polarity(y, t, T[k]) for k, (y, t) in enumerate(zip(ys, ts))])
         spikes: dict[str, int] = {}
@@ -284,7 +289,8 @@ class Impact(Analyzer):
                 break
             # electrical spikes: residual samples no other sensor sees (an impact is seen by
             # every sensor near it, on both rails); repaired in the signal, then all again
-            bad, spiky = _lone_spikes(resid, ts, T, half, gains, W, rail_idx, sigma, speed, c,
+            # (an impact can be anywhere in a residual window: not "outside every wheel")
+            bad, spiky = _lone_spikes(resid, ts, T, half_r, gains, W, rail_idx, sigma, speed, c,
                                       spiky)
             if not any(b.any() for b in bad):
                 break
@@ -296,11 +302,6 @@ class Impact(Analyzer):
         factor = K.wheel_factors(df, rail_idx)
         peak_N = factor * W if not relative else np.full_like(factor, np.nan)
         x_sensor = np.array([s.sensor.position_m for s in sigs], dtype=np.float64)
-        # the residual windows reach the midpoint between axles (at most half a circumference:
-        # one impact of a wheel per window): an impact up to ~1.3 m from a sleeper still
-        # reaches it above the noise, though outside the ±window_m of the load peaks
-        half_r = half if c.residual_window_m is None else \
-            K.half_widths_s(axle_x, speed, c.residual_window_m)
         rp = _window_peaks(resid, ts, T, half_r, polarity)
         res = rp.peak
         inc = K.dynamic_factors(res, gains, static)  # residual / (gain · static load)
