@@ -202,7 +202,9 @@ class Impact(Analyzer):
     Config = ImpactConfig
     #: a flat's impact is an impulse: the signal-health ``spikes`` repair removed it from the
     #: flat wheel's rail (and left the partner's smaller response), so sensors whose only
-    #: reason is ``spikes`` reach this analyzer as recorded (docs/impact.md "Which rail")
+    #: reason is ``spikes`` reach this analyzer as recorded (docs/impact.md "Which rail");
+    #: ``gain_mismatch`` too (1.5): every sensor's gain is calibrated on the passage itself,
+    #: and the impact near a sensor is what lifts its amplitude (docs/impact.md "impact9")
     health_keeps = ("spikes", "gain_mismatch")
 
     report_schema: ClassVar[Mapping[str, Any]] = {
