@@ -1418,8 +1418,47 @@ def _gn_kernel(required: bool = False):
     # the helpers are looked up as globals when _gn_rows compiles: swap in their compiled forms
     g["_gn_solve"] = jit(_gn_solve_py)
     g["_gn_eval_row"] = jit(_gn_eval_row_py)
-    _GN_KERNEL.append(jit(_gn_rows))
+    kernel = jit(_gn_rows)
+    _light_cache_load(kernel)
+    _GN_KERNEL.append(kernel)
     return _GN_KERNEL[0]
+
+
+def _light_cache_load(dispatcher) -> None:
+    """Load ``dispatcher``'s machine code from numba's cache without refreshing the target context
+    (issue 17: ~0.55 s CPU of every warm ``railrec analyze``).
+
+    numba's ``load_overload`` first calls ``target_context.refresh()``, which imports numba's
+    whole lowering library (every ``numba.cpython``/``numba.np``/``numba.typed`` implementation
+    module, 40-odd of them, and registers them with the typing and target contexts): that is
+    what a *compilation* needs; loading cached object code does not. What the loaded code needs
+    at run time is NRT (``rtsys.initialize``: NRT's symbols and its atomic functions; without it
+    the kernel's ``np.zeros`` crashes) and the helper symbols the target context registers when
+    it is created (``numba_*``, ``PyExc_*``, C math). The cached object code of ``_gn_rows``
+    references no other symbol (``nm -u``: NRT_*, numba_*, the Python C API, ``log10``,
+    ``memset``). The machine code is the same bytes either way, so are the results.
+
+    On a cache miss nothing changes: the dispatcher compiles, and numba's compiler refreshes
+    both contexts itself. Other dispatchers (the simulator's) keep numba's own loader.
+    Unknown numba internals: numba's loader is left in place.
+    """
+    cache = getattr(dispatcher, "_cache", None)
+    load = getattr(cache, "_load_overload", None)
+    guard = getattr(cache, "_guard_against_spurious_io_errors", None)
+    try:  # lazy: start-up (numba is imported by the caller, _gn_kernel)
+        from numba.core.runtime import rtsys
+    except ImportError:
+        return
+    if load is None or guard is None or not callable(getattr(rtsys, "initialize", None)):
+        return
+
+    def load_overload(sig, target_context):
+        rtsys.initialize(target_context)  # once per process; a no-op afterwards
+        with guard():
+            return load(sig, target_context)
+        return None  # pragma: no cover - the guard swallowed an error (Windows): compile
+
+    cache.load_overload = load_overload
 
 
 _gn_solve_py = _gn_solve
