@@ -1215,11 +1215,13 @@ def fit_crossing_times(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray, spee
     Tr = np.ascontiguousarray(T.T)
     C = np.zeros((nr, 1 + na))
     rss0, rss = np.zeros(nr), np.zeros(nr)
+    args = (np.ascontiguousarray(y), np.ascontiguousarray(tt), Tr, np.ascontiguousarray(v.T),
+            np.ascontiguousarray(G, dtype=float), np.ascontiguousarray(dG, dtype=float), rows,
+            float(xi0), float(dxi), int(iterations), float(tol_s), float(max_step_s), C, rss0,
+            rss)
     with _light_blas_check(kernel):
-        it = kernel(np.ascontiguousarray(y), np.ascontiguousarray(tt), Tr,
-                    np.ascontiguousarray(v.T), np.ascontiguousarray(G, dtype=float),
-                    np.ascontiguousarray(dG, dtype=float), rows, float(xi0), float(dxi),
-                    int(iterations), float(tol_s), float(max_step_s), C, rss0, rss)
+        _load_for(kernel, args)
+        it = kernel(*args)
     info.update(iterations=int(it), rss0=rss0, rss=rss, amplitudes=C[:, 1:].T.copy())
     return Tr.T.copy(), info
 
@@ -1422,6 +1424,41 @@ def _gn_kernel(required: bool = False):
     _light_cache_load(kernel)
     _GN_KERNEL.append(kernel)
     return _GN_KERNEL[0]
+
+
+def _load_for(dispatcher, args: tuple) -> None:
+    """Before the first call of ``dispatcher`` in a process: load (or compile) it for the
+    signature of ``args`` by ``dispatcher.compile(signature)``, the signature written out here.
+
+    The first call through the dispatcher would first initialise numba's extension entry points
+    (an ``importlib.metadata`` scan of every installed distribution) and type each argument in
+    Python (``typeof``); ~0.04-0.05 s CPU of a warm ``railrec analyze`` (issue 17). The
+    signature is the one ``typeof`` gives (C-contiguous, writeable, aligned float64/int64
+    arrays, Python floats and ints); for any other argument nothing is done here and the call
+    types its arguments as usual. The same machine code is loaded either way.
+    """
+    if getattr(dispatcher, "signatures", None) or not hasattr(dispatcher, "compile"):
+        return
+    try:  # lazy: start-up (numba is imported by the caller, _gn_kernel)
+        from numba.core import types
+    except ImportError:
+        return
+    sig = []
+    for a in args:
+        if isinstance(a, np.ndarray):
+            f = a.flags
+            if not (f.c_contiguous and f.writeable and f.aligned) \
+                    or a.dtype not in (np.dtype(np.float64), np.dtype(np.int64)):
+                return
+            sig.append(types.Array(types.float64 if a.dtype == np.float64 else types.int64,
+                                   a.ndim, "C"))
+        elif type(a) is float:
+            sig.append(types.float64)
+        elif type(a) is int:
+            sig.append(types.int64)
+        else:
+            return
+    dispatcher.compile(tuple(sig))
 
 
 def _light_cache_load(dispatcher) -> None:

@@ -8,15 +8,20 @@ time (the ``(NNN ms)`` the command prints), the difference (process start-up: in
 imports, numba cache loading) and the import time of the heavy modules measured in separate
 fresh interpreters (``python -c "import X"``; each includes numpy and what X imports).
 
-    python bench/bench_startup.py [--runs 10] [--stages 5] [--keep DIR]
+    python bench/bench_startup.py [--runs 10] [--stages 5] [--keep DIR] [--compare RAILREC]
+
+``--compare RAILREC`` times a second ``railrec`` console script (e.g. main's, in its own venv) on
+a copy of the same passage, interleaved run by run with this one, so both see the same load.
+The warm-up runs write Python's bytecode caches even when ``PYTHONDONTWRITEBYTECODE`` is set
+(without them every process compiles railrec's modules from source: ~0.28 s CPU).
 
 ``--stages N`` (default 5; 0: off) also runs the steps of a warm ``railrec analyze`` one by one
 in N fresh interpreters (the command's own calls, in its order) and prints the median CPU
 (user+sys of the process) and wall time of each: importing the CLI, building the pipeline
 (the analyzer modules), the first-run check (imports numba), reading the passage, each
-analyzer (FDA's first call loads its numba kernel from the cache: numba's target context
-refresh, which imports numba's whole lowering library and, through its BLAS check,
-scipy.linalg), writing the estimates back, and FDA run again in the same process (its algorithm alone,
+analyzer (FDA's first call loads its numba kernel from the cache: NRT and the object code,
+without numba's target-context refresh, ``fda_kernels._light_cache_load``), writing the
+estimates back, and FDA run again in the same process (its algorithm alone,
 the kernel loaded). Like the command, the steps run with one BLAS thread
 (``railrec.executor.one_blas_thread`` before numpy loads).
 
@@ -26,7 +31,8 @@ wall time, the client's CPU and the server's forked workers' CPU (``cutime+cstim
 server from ``/proc``), and checks that every run went through the server (its log).
 The floor of a fresh process (``--floor``, default on) is measured too: ``python -c pass``,
 ``import numpy``, ``import numba`` and numpy + numba + the FDA kernel's cache load (its
-warm-up), each CPU median of 3 fresh interpreters.
+warm-up; and the same through numba's own loader, which refreshes the target context), each
+CPU median of 3 fresh interpreters.
 
 Quote the load average (printed) beside every number: the machine is shared.
 """
@@ -58,10 +64,10 @@ def railrec_cmd() -> list[str]:
 CPU: list[float] = []  # user + sys CPU seconds of each timed child
 
 
-def timed(cmd: list[str], cwd: Path) -> tuple[float, str]:
+def timed(cmd: list[str], cwd: Path, env: dict | None = None) -> tuple[float, str]:
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    r = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=True)
+    r = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, check=True, env=env)
     wall = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     CPU.append(r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
@@ -133,6 +139,10 @@ FLOOR = {
     "import numpy, numba": "import numpy, numba",
     "numpy + numba + FDA kernel cache load (warm-up)":
         "from railrec.analyzers.fda_warm import warm_kernel; warm_kernel()",
+    "the same through numba's own loader (target-context refresh)":
+        "from railrec.analyzers import fda_kernels as K; k = K.gn_kernel(); "
+        "del k._cache.load_overload; from railrec.analyzers.fda_warm import warm_kernel; "
+        "warm_kernel()",
 }
 
 
@@ -214,6 +224,8 @@ def main() -> None:
     ap.add_argument("--serve", type=int, default=10,
                     help="warm analyzes through `railrec serve` (0: skip it)")
     ap.add_argument("--floor", type=int, default=1, help="measure a fresh process' floor (0: no)")
+    ap.add_argument("--compare", default=None,
+                    help="a second railrec console script, timed interleaved with this one")
     args = ap.parse_args()
     os.environ.setdefault("RERUN_ANALYTICS", "0")
     os.environ["RAILREC_SERVE"] = "0"  # the in-process figures never use a running server
@@ -224,21 +236,35 @@ def main() -> None:
           f"{os.getloadavg()[2]:.2f} on {os.cpu_count()} cores")
     subprocess.run(cmd + ["simulate", "--speed", "20", "--seed", "1", "-o", "p.mcap"],
                    cwd=work, check=True, capture_output=True)
-    first, _ = timed(cmd + ["analyze", "p.mcap"], work)
-    print(f"first analyze (may compile numba kernels / build a basis): {first:.2f} s")
-    walls, inner, cpus = [], [], []
+    # the warm-up writes the bytecode caches (a normal installation has them)
+    env_pyc = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    if "PYTHONDONTWRITEBYTECODE" in os.environ:
+        print("PYTHONDONTWRITEBYTECODE is set: the warm-up runs write the bytecode caches anyway")
+    cmds = {"this": (cmd, "p.mcap")}
+    if args.compare:
+        shutil.copy(work / "p.mcap", work / "q.mcap")
+        cmds["compare"] = ([args.compare], "q.mcap")
+    for key, (c, name) in cmds.items():
+        first, _ = timed(c + ["analyze", name], work, env_pyc)
+        timed(c + ["analyze", name], work, env_pyc)
+        print(f"first analyze ({key}; may compile numba kernels / build a basis): {first:.2f} s")
+    res: dict[str, tuple[list, list, list]] = {k: ([], [], []) for k in cmds}
     for _ in range(args.runs):
-        w, out = timed(cmd + ["analyze", "p.mcap"], work)
-        walls.append(w)
-        cpus.append(CPU[-1])
-        m = re.search(r"\((\d+) ms\)", out)
-        inner.append(int(m.group(1)) / 1e3 if m else float("nan"))
-    med, med_in = statistics.median(walls), statistics.median(inner)
-    print(f"warm `railrec analyze p.mcap`, {args.runs} runs: median {med:.3f} s wall "
-          f"(min {min(walls):.3f}, max {max(walls):.3f}); analyzers median {med_in:.3f} s; "
-          f"process overhead {med - med_in:.3f} s; target <= 1 s wall: "
-          f"{'met' if med <= 1.0 else 'NOT met'}; CPU (user+sys) median "
-          f"{statistics.median(cpus):.3f} s")
+        for key, (c, name) in cmds.items():
+            w, out = timed(c + ["analyze", name], work)
+            res[key][0].append(w)
+            res[key][2].append(CPU[-1])
+            m = re.search(r"\((\d+) ms\)", out)
+            res[key][1].append(int(m.group(1)) / 1e3 if m else float("nan"))
+    for key, (walls, inner, cpus) in res.items():
+        med, med_in = statistics.median(walls), statistics.median(inner)
+        label = "" if key == "this" else f" ({args.compare})"
+        print(f"warm `railrec analyze p.mcap`{label}, {args.runs} runs: median {med:.3f} s wall "
+              f"(min {min(walls):.3f}, max {max(walls):.3f}); analyzers median {med_in:.3f} s; "
+              f"process overhead {med - med_in:.3f} s; target <= 1 s wall: "
+              f"{'met' if med <= 1.0 else 'NOT met'}; CPU (user+sys) median "
+              f"{statistics.median(cpus):.3f} s (min {min(cpus):.3f}); "
+              f"load {os.getloadavg()[0]:.2f}")
     t_none = statistics.median(timed([sys.executable, "-c", "pass"], work)[0] for _ in range(3))
     print(f"python -c pass: {t_none:.3f} s")
     for mod in MODULES:

@@ -92,10 +92,16 @@ def _child(listener: socket.socket, conn: socket.socket, fds: list[int], req: di
         send_msg(conn, {"accepted": True, "pid": os.getpid()})
         # lazy: CLI start-up (loaded in the server already)
         from railrec.cli import main
+        from railrec.commands.entry import fast_analyze_args, fast_path_matches, run_analyze
 
+        argv = sys.argv[2:] if sys.argv[1:2] == ["analyze"] else None
+        kwargs = None if argv is None else fast_analyze_args(argv)
         try:
-            main()
-            code = 0
+            if kwargs is not None and fast_path_matches():  # as the console script: no typer parse
+                code = run_analyze(kwargs)
+            else:
+                main()
+                code = 0
         except SystemExit as e:
             if e.code is None:
                 code = 0
