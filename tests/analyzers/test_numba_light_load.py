@@ -15,6 +15,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 import railrec
 
@@ -134,3 +135,38 @@ def test_cached_object_code_needs_only_symbols_known_without_refresh():
     assert r.returncode == 0, r.stderr[-2000:]
     count, *missing = r.stdout.split()
     assert int(count) > 10 and not missing, r.stdout
+
+
+@pytest.mark.slow
+def test_a_cold_cache_compiles_by_signature_and_gives_the_same_bits(tmp_path):
+    """An empty numba cache (``NUMBA_CACHE_DIR``): the first call compiles through
+    ``dispatcher.compile(signature)`` (``fda_kernels._load_for``) and saves the cache, the
+    next process loads it lightly; both give the bits of the default (warm) cache."""
+    import os
+
+    code = ("import sys, numpy as np\n"
+            "from railrec.analyzers import fda_kernels as K\n"
+            "k = K.gn_kernel()\n"
+            "rng = np.random.default_rng(4)\n"
+            "dxi, hw = 0.01, 1.0\n"
+            "xi = np.arange(-hw, hw + dxi / 2, dxi)\n"
+            "G = np.stack([np.exp(-(xi / w) ** 2) for w in (0.25, 0.3)])\n"
+            "dG = np.gradient(G, dxi, axis=-1)\n"
+            "fs, v = 400.0, 25.0\n"
+            "t = np.arange(300) / fs\n"
+            "T0 = np.array([[0.3, 0.31]])\n"
+            "Y = np.stack([np.interp(v * (t - T0[0, r] - 0.003), xi, G[r], left=0, right=0)"
+            " for r in range(2)]) + 0.02 * rng.standard_normal((2, 300))\n"
+            "T, info = K.fit_crossing_times(Y, 0.0, 1 / fs, T0, np.full((1, 2), v), float(xi[0]),"
+            " dxi, G, dG, hw, iterations=8, template_rows=np.arange(2))\n"
+            "print(T.tobytes().hex(), info['rss'].tobytes().hex(), sum(k.stats.cache_hits.values()),"
+            " sum(k.stats.cache_misses.values()))\n")
+    cold = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    out = []
+    for env in (cold, cold, None):
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           timeout=1800, env=env)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out.append(r.stdout.split())
+    assert out[0][2:] == ["0", "1"] and out[1][2:] == ["1", "0"], out  # compiled, then loaded
+    assert out[0][:2] == out[1][:2] == out[2][:2]
