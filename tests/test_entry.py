@@ -149,8 +149,10 @@ def test_fast_path_output_codes_and_estimates_equal_typers(tmp_path):
                 assert vb == vc, (name, key)
 
 
-def test_fast_path_does_not_import_pydantic(tmp_path):
-    """The point of the fast path: typer's parser (pydantic adapters) is not loaded."""
+def test_warm_analyze_imports_no_parser_plotting_or_simulator_kernels(tmp_path):
+    """The point of the fast path: typer's parser (pydantic adapters) is not loaded; and a warm
+    analyze loads nothing it does not use (plotting, rerun, Dask, rich, scipy.linalg/signal,
+    the simulator's numba kernels, numba's lowering library)."""
     import sys
 
     run_cli("simulate", "--speed", "20", "--layout", "L5", "--seed", "7", "-o",
@@ -160,11 +162,16 @@ def test_fast_path_does_not_import_pydantic(tmp_path):
             "from railrec.commands.entry import main\n"
             "sys.argv[1:] = sys.argv[2:]\n"
             "main()\n")
-    r = subprocess.run([sys.executable, "-c", code, "-", "analyze", "p.mcap", "--with", "tda"],
-                       cwd=tmp_path, capture_output=True, text=True, timeout=600,
-                       env={**os.environ, "RAILREC_SERVE": "0"})
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert r.stdout.startswith("p.mcap: tda (")
+    for _ in range(2):  # the first run may compile / build the WIM bases; then warm
+        r = subprocess.run([sys.executable, "-c", code, "-", "analyze", "p.mcap"],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                           env={**os.environ, "RAILREC_SERVE": "0"})
+        assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.startswith("p.mcap: fda, wim"), r.stdout
     mods = set(r.stderr.split("MODULES", 1)[1].split())
-    assert "railrec.cli" in mods and "typer" in mods
-    assert not {m for m in mods if m.split(".")[0] in ("pydantic", "pydantic_core")}
+    assert {"railrec.cli", "typer", "numba", "railrec.analyzers.fda"} <= mods
+    tops = {m.split(".")[0] for m in mods}
+    assert not tops & {"pydantic", "pydantic_core", "matplotlib", "rerun", "dask", "distributed",
+                       "rich"}, sorted(tops)
+    assert not mods & {"scipy.linalg", "scipy.signal", "railrec.simulate._kernel",
+                       "railrec.simulate.engine", "numba.np.linalg", "numba.np.arraymath"}
