@@ -1463,7 +1463,8 @@ def _load_for(dispatcher, args: tuple) -> None:
 
 def _light_cache_load(dispatcher) -> None:
     """Load ``dispatcher``'s machine code from numba's cache without refreshing the target context
-    (issue 17: ~0.55 s CPU of every warm ``railrec analyze``).
+    (issue 17: FDA's step of a warm ``railrec analyze`` 0.355 -> 0.123 s CPU, load 11-15; the
+    refresh alone 0.65 s CPU when it also imports scipy.linalg).
 
     numba's ``load_overload`` first calls ``target_context.refresh()``, which imports numba's
     whole lowering library (every ``numba.cpython``/``numba.np``/``numba.typed`` implementation
