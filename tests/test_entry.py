@@ -62,6 +62,7 @@ def _typer_kwargs(args):
     import functools
 
     from railrec import cli
+    from railrec.log import logger
 
     cmd = next(c for c in cli.app.registered_commands if c.name == "analyze")
     orig, seen = cmd.callback, {}
@@ -71,10 +72,13 @@ def _typer_kwargs(args):
         seen.update(kw)
 
     cmd.callback = spy
+    saved = logger.handlers[:], logger.level  # the root callback configures railrec's logger
     try:
         cli.app(["analyze", *args], standalone_mode=False)
     finally:
         cmd.callback = orig
+        logger.handlers[:] = saved[0]
+        logger.setLevel(saved[1])
     return seen
 
 
