@@ -1215,11 +1215,13 @@ def fit_crossing_times(Y: np.ndarray, t0: float, dt: float, T0: np.ndarray, spee
     Tr = np.ascontiguousarray(T.T)
     C = np.zeros((nr, 1 + na))
     rss0, rss = np.zeros(nr), np.zeros(nr)
+    args = (np.ascontiguousarray(y), np.ascontiguousarray(tt), Tr, np.ascontiguousarray(v.T),
+            np.ascontiguousarray(G, dtype=float), np.ascontiguousarray(dG, dtype=float), rows,
+            float(xi0), float(dxi), int(iterations), float(tol_s), float(max_step_s), C, rss0,
+            rss)
     with _light_blas_check(kernel):
-        it = kernel(np.ascontiguousarray(y), np.ascontiguousarray(tt), Tr,
-                    np.ascontiguousarray(v.T), np.ascontiguousarray(G, dtype=float),
-                    np.ascontiguousarray(dG, dtype=float), rows, float(xi0), float(dxi),
-                    int(iterations), float(tol_s), float(max_step_s), C, rss0, rss)
+        _load_for(kernel, args)
+        it = kernel(*args)
     info.update(iterations=int(it), rss0=rss0, rss=rss, amplitudes=C[:, 1:].T.copy())
     return Tr.T.copy(), info
 
@@ -1418,8 +1420,83 @@ def _gn_kernel(required: bool = False):
     # the helpers are looked up as globals when _gn_rows compiles: swap in their compiled forms
     g["_gn_solve"] = jit(_gn_solve_py)
     g["_gn_eval_row"] = jit(_gn_eval_row_py)
-    _GN_KERNEL.append(jit(_gn_rows))
+    kernel = jit(_gn_rows)
+    _light_cache_load(kernel)
+    _GN_KERNEL.append(kernel)
     return _GN_KERNEL[0]
+
+
+def _load_for(dispatcher, args: tuple) -> None:
+    """Before the first call of ``dispatcher`` in a process: load (or compile) it for the
+    signature of ``args`` by ``dispatcher.compile(signature)``, the signature written out here.
+
+    The first call through the dispatcher would first initialise numba's extension entry points
+    (an ``importlib.metadata`` scan of every installed distribution) and type each argument in
+    Python (``typeof``); ~0.04-0.05 s CPU of a warm ``railrec analyze`` (issue 17). The
+    signature is the one ``typeof`` gives (C-contiguous, writeable, aligned float64/int64
+    arrays, Python floats and ints); for any other argument nothing is done here and the call
+    types its arguments as usual. The same machine code is loaded either way.
+    """
+    if getattr(dispatcher, "signatures", None) or not hasattr(dispatcher, "compile"):
+        return
+    try:  # lazy: start-up (numba is imported by the caller, _gn_kernel)
+        from numba.core import types
+    except ImportError:
+        return
+    sig = []
+    for a in args:
+        if isinstance(a, np.ndarray):
+            f = a.flags
+            if not (f.c_contiguous and f.writeable and f.aligned) \
+                    or a.dtype not in (np.dtype(np.float64), np.dtype(np.int64)):
+                return
+            sig.append(types.Array(types.float64 if a.dtype == np.float64 else types.int64,
+                                   a.ndim, "C"))
+        elif type(a) is float:
+            sig.append(types.float64)
+        elif type(a) is int:
+            sig.append(types.int64)
+        else:
+            return
+    dispatcher.compile(tuple(sig))
+
+
+def _light_cache_load(dispatcher) -> None:
+    """Load ``dispatcher``'s machine code from numba's cache without refreshing the target context
+    (issue 17: FDA's step of a warm ``railrec analyze`` 0.355 -> 0.123 s CPU, load 11-15; the
+    refresh alone 0.65 s CPU when it also imports scipy.linalg).
+
+    numba's ``load_overload`` first calls ``target_context.refresh()``, which imports numba's
+    whole lowering library (every ``numba.cpython``/``numba.np``/``numba.typed`` implementation
+    module, 40-odd of them, and registers them with the typing and target contexts): that is
+    what a *compilation* needs; loading cached object code does not. What the loaded code needs
+    at run time is NRT (``rtsys.initialize``: NRT's symbols and its atomic functions; without it
+    the kernel's ``np.zeros`` crashes) and the helper symbols the target context registers when
+    it is created (``numba_*``, ``PyExc_*``, C math). The cached object code of ``_gn_rows``
+    references no other symbol (``nm -u``: NRT_*, numba_*, the Python C API, ``log10``,
+    ``memset``). The machine code is the same bytes either way, so are the results.
+
+    On a cache miss nothing changes: the dispatcher compiles, and numba's compiler refreshes
+    both contexts itself. Other dispatchers (the simulator's) keep numba's own loader.
+    Unknown numba internals: numba's loader is left in place.
+    """
+    cache = getattr(dispatcher, "_cache", None)
+    load = getattr(cache, "_load_overload", None)
+    guard = getattr(cache, "_guard_against_spurious_io_errors", None)
+    try:  # lazy: start-up (numba is imported by the caller, _gn_kernel)
+        from numba.core.runtime import rtsys
+    except ImportError:
+        return
+    if load is None or guard is None or not callable(getattr(rtsys, "initialize", None)):
+        return
+
+    def load_overload(sig, target_context):
+        rtsys.initialize(target_context)  # once per process; a no-op afterwards
+        with guard():
+            return load(sig, target_context)
+        return None  # pragma: no cover - the guard swallowed an error (Windows): compile
+
+    cache.load_overload = load_overload
 
 
 _gn_solve_py = _gn_solve
