@@ -9,6 +9,8 @@ beside the archive:
 - every train in exactly one passage: missed / split / merged / false passages;
 - each passage holds its train's standard record (first axle 10 m before the first sensor to
   the last axle 10 m past the last);
+- how long after its standard record each passage ends, per train kind (median, max), and the
+  shortest time from a passage's end to the next train;
 - the samples of every passage identical to the source's over its index range (the source is
   run a second time with the same seed and compared block by block).
 
@@ -34,7 +36,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from stream_score import (archive_passages, compare_samples, loadavg,  # noqa: E402
-                          score_segmentation)
+                          record_slack, score_segmentation)
 
 SLEEPERS = [60, 62, 64, 66, 68, 70]
 START = "2025-12-06T00:00:00Z"
@@ -106,6 +108,11 @@ def main() -> None:
     for name in ("missed", "split", "merged", "false", "record_short"):
         for item in getattr(seg, name)[:5]:
             print(f"  {name}: {item}")
+    slack = record_slack(trains, passages, float((params.get("sim") or {}).get("fs", 2000.0)))
+    for kind, v in slack["after_record"].items():
+        print(f"  {kind}: {v['n']} passages end {v['median_s']:.2f} s (median), at most "
+              f"{v['max_s']:.2f} s after their standard record")
+    print(f"  closest next train after a passage's end: {slack['next_gap_s']} s")
     t = time.perf_counter()
     src = open_source(spec, station)
     cmp = compare_samples(passages, src.blocks())
@@ -118,7 +125,8 @@ def main() -> None:
                "trains": len(trains), "kinds": kinds, "passages": len(passages),
                "missed": len(seg.missed), "split": len(seg.split), "merged": len(seg.merged),
                "false": len(seg.false), "record_short": len(seg.record_short),
-               "identical": cmp["identical"], "different": len(cmp["different"])}
+               "identical": cmp["identical"], "different": len(cmp["different"]),
+               "slack_after_record": slack["after_record"], "next_gap_s": slack["next_gap_s"]}
     print(json.dumps(summary))
     if not a.keep and a.workdir is None:
         shutil.rmtree(work, ignore_errors=True)

@@ -4,6 +4,7 @@
   (``info["stream"]``: ``first_index``, ``n_samples``, ``gaps``, ``incomplete``).
 - :func:`score_segmentation` — trains of a sim truth file against the passages: missed, split,
   merged, false passages, standard record held.
+- :func:`record_slack` — per train kind, how long after its standard record a passage ends.
 - :func:`compare_samples` — the samples of every passage against the source's over its range.
 """
 
@@ -105,6 +106,23 @@ def score_segmentation(trains: list[dict], passages: list[PassageRange]) -> SegS
                 s.record_short.append((tr["train"], tr["kind"], (r0, r1),
                                        (ps[0].first, ps[0].end)))
     return s
+
+
+def record_slack(trains: list[dict], passages: list[PassageRange], fs: float) -> dict:
+    """Per train kind: how long after its standard record's end (s) each train's passage ends,
+    for the trains in exactly one passage; and ``next_gap_s``, the shortest time from a
+    passage's end to the next train's first activity (how close a merge came)."""
+    kinds: dict[str, list[float]] = {}
+    for tr in trains:
+        a0, a1 = tr["active_index"]
+        own = [p for p in passages if _overlap(p.first, p.end, a0, a1)]
+        if len(own) == 1:
+            kinds.setdefault(tr["kind"], []).append((own[0].end - tr["record_index"][1]) / fs)
+    starts = sorted(tr["active_index"][0] for tr in trains)
+    gaps = [(s - p.end) / fs for p in passages for s in starts[np.searchsorted(starts, p.end):][:1]]
+    out = {k: {"n": len(v), "median_s": round(float(np.median(v)), 2),
+               "max_s": round(float(np.max(v)), 2)} for k, v in sorted(kinds.items())}
+    return {"after_record": out, "next_gap_s": round(min(gaps), 1) if gaps else None}
 
 
 def compare_samples(passages: list[PassageRange], blocks: Iterable) -> dict:

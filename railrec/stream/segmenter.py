@@ -320,6 +320,7 @@ class Segmenter:
         self.peak = np.zeros(C)
         self.still = np.zeros(C, dtype=np.int64)
         self.noise0: np.ndarray | None = None  # noise scale when the passage opened
+        self.base0: np.ndarray | None = None  # baseline when the passage opened (``_stale``)
         # a train that may stand on the site (``_standing_watch``)
         self.stop_pred = False  # latched: it slowed down to stop within max_axle_gap_m
         self.stop_at = -1  # index at which stop_pred was latched
@@ -600,6 +601,8 @@ class Segmenter:
             self.baseline = np.median(M, axis=1)
         self.stale = False
         z = np.abs(M - self.baseline[:, None]) / self.noise[:, None]
+        if self.state == "active":
+            self._stale(M, z)
         P = len(self.pos_x)
         if P == 1:
             zp = z.max(axis=0)[None, :]
@@ -621,6 +624,7 @@ class Segmenter:
                 self.state = "active"
                 self.trigger = int(wstart[k])
                 self.start = -1
+                self.base0 = self.baseline.copy()
             # active from window k
             k = self._active(k, nW, wstart, on, on_any, out)
         H = self._roughness(X, nW)
@@ -674,13 +678,13 @@ class Segmenter:
             part, pid = self.part, self.pid
             keep = (self.onset, self.last_on, self.last_any, self.trigger, self.v_in,
                     self.peak, self.still, self.v_hint, self.stop_pred, self.stop_at,
-                    self.stop_seen, self.load)
+                    self.stop_seen, self.load, self.base0)
             self._close(cut, "max_duration", out)
             # the train goes on: a new part starts at the cut, same detector state
             self.state = "active"
             (self.onset, self.last_on, self.last_any, self.trigger, self.v_in,
              self.peak, self.still, self.v_hint, self.stop_pred, self.stop_at,
-             self.stop_seen, self.load) = keep
+             self.stop_seen, self.load, self.base0) = keep
             self.first_part, self.part, self.pid = first, part + 1, pid
             self.start = cut
             out.append(Open(self.pid, cut, self.trigger, self.part, first))
@@ -847,6 +851,34 @@ class Segmenter:
         if not same.any():
             # the load has gone (the train backed off, or it was drift): look for one again
             self.load, self.stop_at = None, self.proc
+
+    def _stale(self, M: np.ndarray, z: np.ndarray) -> None:
+        """During a passage, per step (before its windows are walked): a channel above
+        ``on_sigma`` that is still over the whole step (its window means spread less than
+        ``stationary_sigma``, the test of ``_rebase``) at a level near the baseline it had when
+        the passage opened (less than ``rebase_fraction`` of its peak in this passage or
+        ``rebase_sigma`` off it) reads against a stale baseline: the train it was re-baselined
+        under has left, or the site drifted while the baseline was not learnt. Its baseline is
+        re-learnt at once (the step's median) and its windows of this step are taken against
+        it, so they neither renew the passage's end nor give its exit speed. Not while the
+        standing hold is latched (its load is measured against the frozen baseline), and a
+        load that is not small (a wheel standing on a sensor) is never taken."""
+        cfg = self.cfg
+        if self.stop_pred or M.shape[1] * self.W * 2 < self.S:
+            return
+        if self.base0 is None:  # opened at the stream start (a restart inside a passage)
+            self.base0 = self.baseline.copy()
+        hot = z.max(axis=1) > cfg.on_sigma
+        if not hot.any():
+            return
+        still = (M.max(axis=1) - M.min(axis=1)) < cfg.stationary_sigma * self.noise
+        med = np.median(M, axis=1)
+        near = np.abs(med - self.base0) < cfg.rebase_sigma * self.noise
+        stale = hot & still & near
+        if stale.any():
+            self.baseline[stale] = med[stale]
+            z[stale] = np.abs(M[stale] - med[stale, None]) / self.noise[stale, None]
+            self.stats["stale_rebased"] = self.stats.get("stale_rebased", 0) + int(stale.sum())
 
     def _rebase(self, M: np.ndarray, z: np.ndarray) -> None:
         """During a passage: re-baseline a channel that has been still for ``stationary_s`` at

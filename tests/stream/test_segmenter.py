@@ -538,3 +538,39 @@ def test_early_close_gives_the_events_of_the_step_wise_close_on_random_traffic(s
     _same_events(ev, ev_step)
     match(passages(ev), truth)
     check_accounting(ev, data)
+
+
+@pytest.mark.parametrize("drift_sigma", [0.0, -7.0, 7.0])
+def test_stop_and_go_passage_ends_soon_after_the_train_leaves(drift_sigma):
+    """The slack after stop-and-go trains (docs/replay.md, seg8): the chapter-4 train brakes
+    onto the site, stands 2 min (an axle 0.6 m off the middle sensors: ~50 noise units there,
+    below 10 % of their peak, so re-baselined as drift after 10 s of stillness) and leaves at
+    4 m/s; ``drift_sigma``: that channel's offset drifts by so many noise units while the
+    train stands on it (not learnable under a load). After the departure the channel reads
+    its pre-train level (plus the drift) against a baseline learnt under the train: ~50 noise
+    units off, still. Until seg8 its windows renewed the passage's end and, as the last
+    activity of its position, gave an exit speed of 0.1 m/s (v_min: 25.25 s of margin) until
+    it was re-baselined after 10 s of stillness: the passage ended 38 s after the standard
+    record and the next train, 30 s behind, merged in. Now a still channel near the level it
+    had when the passage opened is re-learnt at once, and the passage ends within the 25 m
+    margin of the real exit."""
+    st = station()
+    first = Train(axles=CH4_AXLES, loads=CH4_LOADS, speed=6.0, arrive_s=20,
+                  profile=[(6.0, 0.0), (120.0, 0.0), (15.0, 4.0)])
+    std_end = 166.7125  # s (first's standard record end, asserted below)
+    second = Train(speed=20, arrive_s=std_end + 30.0)
+    data, truth = kinematic_stream(st, [first, second], std_end + 60, fs=FS, noise=400, seed=7)
+    assert truth[0]["std_end"] == int(std_end * FS)
+    t = np.arange(data.shape[1]) / FS
+    data[2] += drift_sigma * 400 / np.sqrt(0.01 * FS) * np.clip((t - 30) / 110, 0, 1)
+    seg, ev = run(st, blocks(data, st, FS))
+    ps = passages(ev)
+    assert len(ps) == 2, [((s - truth[0]["std_end"]) / FS, (e - truth[0]["std_end"]) / FS,
+                           c.info["speed_out_mps"]) for s, e, c, _o in ps]
+    match(ps, truth)
+    check_accounting(ev, data)
+    # 25 m / min(v_in 3.7, v_out >= 3) + 0.25 s after the last axle's activity, which is
+    # ~2.5 s before the standard record's end (10 m past the last sensor at 4 m/s)
+    assert ps[0][1] <= truth[0]["std_end"] + 8.0 * FS
+    assert ps[0][2].info["speed_out_mps"] >= 3.0
+    assert seg.stats["stale_rebased"] >= 1
