@@ -39,6 +39,10 @@ Detector
 - During a passage, a channel that has been still for ``stationary_s`` at an offset below
   ``rebase_fraction`` of its peak in that passage or below ``rebase_sigma`` is re-baselined
   (drift under a long or standing train; a wheel standing on a sensor loads it far more).
+- A stale baseline after a standing train (``_stale``): during a passage, a channel above
+  ``on_sigma`` that is still over a whole step at a level less than ``rebase_sigma`` off its
+  baseline when the passage opened is re-baselined at once and its windows of that step are
+  not activity (the train it was re-baselined under has left, or it drifted under a load).
 - A passage longer than ``max_duration_s`` is cut; the parts follow each other without a
   sample in between and carry ``part`` numbers and the id of their first part.
 - Gaps (a block starting after the previous block's end) are reported, never stitched: a gap
