@@ -859,10 +859,10 @@ class Segmenter:
     def _stale(self, M: np.ndarray, z: np.ndarray) -> None:
         """During a passage, per step (before its windows are walked): a channel above
         ``on_sigma`` that is still over the whole step (its window means spread less than
-        ``stationary_sigma``, the test of ``_rebase``) at a level near the baseline it had when
-        the passage opened (less than ``rebase_fraction`` of its peak in this passage or
-        ``rebase_sigma`` off it) reads against a stale baseline: the train it was re-baselined
-        under has left, or the site drifted while the baseline was not learnt. Its baseline is
+        ``stationary_sigma``, the test of ``_rebase``) at a level less than ``rebase_sigma``
+        off the baseline it had when the passage opened (the pre-train level plus drift: no
+        load on it) reads against a stale baseline: the train it was re-baselined under has
+        left, or the site drifted while the baseline was not learnt. Its baseline is
         re-learnt at once (the step's median) and its windows of this step are taken against
         it, so they neither renew the passage's end nor give its exit speed. Not while the
         standing hold is latched (its load is measured against the frozen baseline), and a
