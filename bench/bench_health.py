@@ -385,6 +385,15 @@ def rough_grid(seeds: int = 2):
             for irr in ("ore-high", "ore-low") for _ in range(seeds)]
 
 
+def rough_wide_grid(seeds: int = 4):
+    """A larger, fresh rough-track sample (health 1.4.0; never used to tune): Manchester wagon
+    30 t on L7/L8/L13/L16 x 10, 20, 30, 40, 60 m/s x ore-high/ore-low x ``seeds`` irregularity
+    seeds (simulated with seeds 5000 + i, cache prefix ``wide``)."""
+    return [dict(layout=lay, speed_mps=v, carbody_mass_t=30.0, irregularity=irr)
+            for lay in ("L7", "L8", "L13", "L16") for v in (10.0, 20.0, 30.0, 40.0, 60.0)
+            for irr in ("ore-high", "ore-low") for _ in range(seeds)]
+
+
 def run_rough(args, mods=None) -> None:
     """Rough track: healthy passages (8 and 20 dB) with a sensor excluded as gain_mismatch or
     not clean at all (by reason), and +-5 % gain on the first sensor named, of each health
@@ -398,8 +407,12 @@ def run_rough(args, mods=None) -> None:
         from railrec import health
 
         mods = {"railrec.health": health}
-    bases, failed = _cached_bases(rough_grid(args.rough_seeds), args.cache, seed0=900,
-                                  prefix="rough")
+    if args.rough_wide:
+        bases, failed = _cached_bases(rough_wide_grid(args.rough_wide), args.cache, seed0=5000,
+                                      prefix=f"wide{args.rough_wide}_")
+    else:
+        bases, failed = _cached_bases(rough_grid(args.rough_seeds), args.cache, seed0=900,
+                                      prefix="rough")
     print(f"{len(bases)} rough-track scenarios ({len(failed)} not simulable); {_load()}")
     for name, mod in mods.items():
         gain_x = not_clean = total = 0
@@ -476,6 +489,38 @@ def run_spikes(args, mods=None) -> None:
     print(f"  {_load()}")
 
 
+def run_low_snr(args, mods) -> None:
+    """SNR 4 dB (outside the issue #15 grid; the thesis-ch3 crossing-time campaign's low SNR):
+    healthy Manchester passages on L7/L13/L16 x 2 and 10 m/s x car-body 10-50 t, ``--seeds``
+    noise seeds each: passages with a sensor excluded as ``timing_skew``, with the reason kept,
+    and not clean at all, per health implementation (``--compare OLD.py`` beside this one)."""
+    from collections import Counter
+
+    from railrec.simulate.scenario import add_noise
+
+    cases = [dict(layout=lay, speed_mps=v, carbody_mass_t=mt) for v in (2.0, 10.0)
+             for lay in ("L7", "L13", "L16") for mt in (10.0, 20.0, 30.0, 40.0, 50.0)]
+    bases, _ = _cached_bases(cases, args.cache, seed0=1300, prefix="snr4_")
+    print(f"{len(bases)} noise-free scenarios; {_load()}")
+    for name, mod in mods.items():
+        cnt: Counter = Counter()
+        for i, (c, p0) in enumerate(bases):
+            for k in range(args.seeds):
+                h = mod.assess(add_noise(p0, 4.0, 6000 + 100 * i + k))
+                v = c["speed_mps"]
+                cnt[("runs", v)] += 1
+                cnt[("excluded", v)] += any(x.use == "excluded" and "timing_skew" in x.reasons
+                                            for x in h.sensors.values())
+                cnt[("kept", v)] += any(x.use == "used" and "timing_skew" in x.reasons
+                                        for x in h.sensors.values())
+                cnt[("not clean", v)] += not h.clean
+        print(f"{name}: SNR 4 dB healthy passages, " + "; ".join(
+            f"{v:g} m/s: timing_skew excluded {cnt[('excluded', v)]}, kept with the reason "
+            f"{cnt[('kept', v)]}, not clean {cnt[('not clean', v)]} of {cnt[('runs', v)]}"
+            for v in (2.0, 10.0)))
+    print(f"  {_load()}")
+
+
 def _load_module(path: str, name: str):
     import importlib.util
     import sys
@@ -513,9 +558,21 @@ def main() -> None:
                     help="rough track: gain false alarms and +-5 %% gain named")
     ap.add_argument("--rough-seeds", type=int, default=2,
                     help="with --rough: irregularity seeds per cell (2: 72 healthy passages)")
+    ap.add_argument("--rough-wide", type=int, default=0, metavar="SEEDS",
+                    help="with --rough: the larger fresh sample (L7/L8/L13/L16 x 5 speeds x 2 "
+                         "irregularities x SEEDS; 4: 320 healthy passages)")
     ap.add_argument("--spikes", action="store_true",
                     help="spikes named on the robustness grid (with --seeds noise seeds)")
+    ap.add_argument("--low-snr", action="store_true",
+                    help="SNR 4 dB: timing_skew on healthy slow passages (with --seeds)")
     args = ap.parse_args()
+    if args.low_snr:
+        from railrec import health
+
+        mods = {"railrec.health": health}
+        if args.compare:
+            mods = {args.compare: _load_module(args.compare, "_health_old"), **mods}
+        return run_low_snr(args, mods)
     if args.rough or args.spikes:
         from railrec import health
 

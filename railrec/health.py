@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from railrec.passage import Passage, Signal
 
 #: version of the health stage (enters the provenance record)
-VERSION = "1.3.0"
+VERSION = "1.4.0"
 
 #: SPEC.md "Signal quality": the reasons, in the order they are listed
 REASONS = ("dead", "clipped", "spikes", "hum", "drift", "gap", "gain_mismatch", "timing_skew",
@@ -68,6 +68,9 @@ class HealthConfig:
     #: difference's noise is sqrt(2) times one sensor's: ``spike_k`` there missed the 1 x peak
     #: spikes of 8 dB records, which stand 9-12 sigma above one sensor's noise)
     spike_pair_k: float = 6.0
+    #: ... and not seen by another sensor (residual above ``spike_pair_k`` sigmas) within
+    #: this many seconds: else a wheel impact, not a spike (health 1.4.0)
+    impact_window_s: float = 0.005
     #: more flagged samples than this fraction: the sensor is excluded, not repaired
     spike_max_fraction: float = 0.08
     #: hum: a line with at least this share of the signal power ...
@@ -601,26 +604,37 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         if cand is not None and cand.any():
             scale = np.sqrt(np.mean((X - base) ** 2, axis=1))
             scale = np.where(scale > 0, scale, 1.0)
-            for r in np.flatnonzero(cand.any(axis=1) & alive):
+            def flag(r: int) -> np.ndarray:
                 q = partner[r]
                 if q is None or not alive[q]:
                     # no partner: the signal's own shape
-                    out_r = np.abs(resid[r]) > ksig[r] + cfg.spike_shape * level[r]
-                else:
-                    # the same sleeper on the other rail sees the same waveform: a spike is
-                    # what this sensor has and its partner has not
-                    k = scale[r] / scale[q]
-                    diff = resid[r] - k * resid[q]
-                    t2 = cfg.spike_pair_k * math.hypot(sigma[r], k * sigma[q]) \
-                        + cfg.spike_pair_shape * level[r]
-                    # (the partner's largest residual within +-3 samples: a timing skew
-                    # between the two shifts the sharp parts of a fast train)
-                    rq = np.abs(resid[q])
-                    near = rq.copy()
-                    for d in (1, 2, 3):
-                        np.maximum(near[d:], rq[:-d], out=near[d:])
-                        np.maximum(near[:-d], rq[d:], out=near[:-d])
-                    out_r = cand[r] & (np.abs(diff) > t2) & (np.abs(resid[r]) > 2.0 * k * near)
+                    return np.abs(resid[r]) > ksig[r] + cfg.spike_shape * level[r]
+                # the same sleeper on the other rail sees the same waveform: a spike is
+                # what this sensor has and its partner has not
+                k = scale[r] / scale[q]
+                diff = resid[r] - k * resid[q]
+                t2 = cfg.spike_pair_k * math.hypot(sigma[r], k * sigma[q]) \
+                    + cfg.spike_pair_shape * level[r]
+                # (the partner's largest residual within +-3 samples: a timing skew
+                # between the two shifts the sharp parts of a fast train)
+                rq = np.abs(resid[q])
+                near = rq.copy()
+                for d in (1, 2, 3):
+                    np.maximum(near[d:], rq[:-d], out=near[d:])
+                    np.maximum(near[:-d], rq[d:], out=near[:-d])
+                return cand[r] & (np.abs(diff) > t2) & (np.abs(resid[r]) > 2.0 * k * near)
+
+            rows_c = np.flatnonzero(cand.any(axis=1) & alive).tolist()
+            pre = {r: flag(r) for r in rows_c}
+            was_alive = alive.copy()
+            seen = _impacts(pre, ares, sigma, level, alive, cfg, fs) if m > 1 else {}
+            for r in rows_c:
+                q = partner[r]
+                out_r = pre[r] if q is None or alive[q] == was_alive[q] else flag(r)
+                if r in seen:
+                    # (health 1.4.0) what another sensor sees within a few ms is the track's
+                    # response to a wheel impact (a flat), not interference on this channel
+                    out_r = out_r & ~seen[r]
                 if not out_r.any():
                     continue
                 bad = np.zeros(n, bool)
@@ -905,16 +919,72 @@ def _lag_spread(lags, i: int, j: int) -> float:
     return math.sqrt(max(v, 0.0))
 
 
+def _impacts(flags: dict, ares: np.ndarray, sigma: np.ndarray, level: np.ndarray,
+             alive: np.ndarray, cfg: HealthConfig, fs: float) -> dict:
+    """Of each row's spike candidates (``flags[r]``: residual samples), those another sensor of
+    the group sees too: a residual above ``spike_pair_k`` noise sigmas within
+    ``impact_window_s``. An EMI spike is one channel's (no other sensor sees
+    it); a wheel impact loads the rail, and the partner and the neighbouring sleepers see it
+    within a few ms. A sensor with candidates that no other sensor sees (a spiky channel)
+    corroborates nobody (two interfering channels do not make an impact). Returns {row: mask
+    of its candidates seen elsewhere} for the rows with any."""
+    hit = [r for r, f in flags.items() if f.any()]
+    if not hit:
+        return {}
+    W = max(int(math.ceil(cfg.impact_window_s * fs)), 1)
+    strong = ares > (cfg.spike_pair_k * sigma)[:, None]
+    strong &= alive[:, None]
+
+    def dilate(x: np.ndarray) -> np.ndarray:
+        c = np.concatenate(([0], np.cumsum(x, dtype=np.int64)))
+        n = len(x)
+        i = np.arange(n)
+        return (c[np.minimum(i + W + 1, n)] - c[np.maximum(i - W, 0)]) > 0
+
+    def seen_by(r: int, rows: np.ndarray) -> np.ndarray:
+        others = rows.copy()
+        others[r] = False
+        return dilate(strong[others].any(axis=0)) if others.any() else np.zeros(
+            ares.shape[1], bool)
+
+    every = np.ones(len(ares), bool)
+    first = {r: flags[r] & seen_by(r, every) for r in hit}
+    spiky = np.zeros(len(ares), bool)
+    for r in hit:
+        n_lone = len(_runs(flags[r] & ~first[r])[0])
+        spiky[r] = n_lone >= 2 and n_lone > len(_runs(first[r])[0])
+    if spiky.any():
+        # without the spiky channels: what the others still see of each other; a candidate
+        # only a spiky channel saw is itself unconfirmed and corroborates nothing
+        quiet = ~spiky
+        strong[spiky] = False
+        second = {r: flags[r] & seen_by(r, quiet) for r in hit if not spiky[r]}
+        for r, s in second.items():
+            strong[r] &= ~(flags[r] & ~s)
+        first = {r: flags[r] & seen_by(r, quiet) for r in hit}
+    return {r: s for r, s in first.items() if s.any()}
+
+
 def _resolve_skew(skewed, S, pos, rails, alive, H, fs) -> None:
     """Name the skewed sensor of each left/right pair that disagrees: the one whose rail's
     arrival times (vs position) stop lying on a straight line; ambiguous with fewer than three
-    sleepers (both sensors keep their data and carry ``timing_skew``)."""
+    sleepers (both sensors keep their data and carry ``timing_skew``).
+
+    Health 1.4.0: a clock skew is one sensor's, so on three or more sleepers it must show in
+    that sensor's rail: its arrival off the line through the rail's others by the lag (the
+    rms residual of one point displaced by ``lag`` in a line fit of k points with leverage h is
+    ``|lag| sqrt((1 - h) / k)``, ``expected``). If neither rail's misfit reaches half of that
+    expectation, the pair's lag is shared along the site (a lag the same on every pair or
+    changing linearly with position: the wheelsets' lateral motion, a layout model mismatch);
+    if both rails' misfits reach half of it, the arrival times of both rails are disturbed at
+    that sleeper (the track's dynamic response on rough track, a wheel impact): neither is one
+    sensor's clock, and the pair is left alone."""
     for i, j, lag_s, sig in skewed:
-        misfit = {}
+        misfit, expected = {}, {}
         for r in (i, j):
             rail = [k for k in range(len(rails)) if rails[k] == rails[r] and alive[k]]
             xs = np.array([pos[k] for k in rail])
-            if len(set(np.round(xs, 3))) < 3:
+            if len(set(np.round(xs, 3))) < 3 or r not in rail:
                 misfit = {}
                 break
             ref = rail[int(np.argmin(xs))]
@@ -922,6 +992,14 @@ def _resolve_skew(skewed, S, pos, rails, alive, H, fs) -> None:
             coef = np.polyfit(xs, t, 1)
             res = t - np.polyval(coef, xs)
             misfit[r] = float(np.sqrt(np.mean(res * res)))
+            dx = xs - xs.mean()
+            h = 1.0 / len(xs) + float(dx[rail.index(r)] ** 2 / np.sum(dx * dx))
+            expected[r] = abs(lag_s) * math.sqrt(max(1.0 - h, 0.0) / len(xs))
+        if misfit:
+            share = {r: misfit[r] / expected[r] if expected[r] > 0 else 0.0 for r in misfit}
+            if max(share.values()) < 0.5 or min(share.values()) >= 0.5 and \
+                    max(misfit.values()) <= 3 * min(misfit.values()):
+                continue
         if misfit and max(misfit.values()) > 3 * min(misfit.values()):
             bad = max(misfit, key=misfit.get)
             other = j if bad == i else i
