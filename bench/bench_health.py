@@ -415,7 +415,7 @@ def run_rough(args, mods=None) -> None:
                                       prefix="rough")
     print(f"{len(bases)} rough-track scenarios ({len(failed)} not simulable); {_load()}")
     for name, mod in mods.items():
-        gain_x = not_clean = total = 0
+        gain_x = skew_x = not_clean = total = 0
         by_reason: Counter = Counter()
         named: Counter = Counter()
         runs: Counter = Counter()
@@ -428,6 +428,8 @@ def run_rough(args, mods=None) -> None:
                 reasons = {r for x in h.sensors.values() for r in x.reasons}
                 not_clean += not h.clean
                 by_reason.update(reasons)
+                skew_x += any("timing_skew" in x.reasons and x.use == "excluded"
+                              for x in h.sensors.values())
                 if any("gain_mismatch" in x.reasons for x in h.sensors.values()):
                     gain_x += 1
                     if len(examples) < 6:
@@ -440,8 +442,8 @@ def run_rough(args, mods=None) -> None:
                     runs[(f, snr)] += 1
                     named[(f, snr)] += hf.sensors[sid].use == "excluded"
         print(f"{name}: healthy rough passages with a gain_mismatch exclusion: {gain_x} of "
-              f"{total}; not clean: {not_clean} (passages per reason: "
-              f"{dict(sorted(by_reason.items()))})")
+              f"{total}; with a timing_skew exclusion: {skew_x}; not clean: {not_clean} "
+              f"(passages per reason: {dict(sorted(by_reason.items()))})")
         print(f"  gain on the first sensor named (excluded): "
               + ", ".join(f"{f.split(':')[2]} % {snr:.0f} dB {named[(f, snr)]}/{runs[(f, snr)]}"
                           for f in ROUGH_FAULTS for snr in (8.0, 20.0)))
@@ -521,6 +523,53 @@ def run_low_snr(args, mods) -> None:
     print(f"  {_load()}")
 
 
+def run_flats(args, mods) -> None:
+    """Wheel flats (healthy sensors, bench_impact.py's simulation: every sleeper 56-72 on both
+    rails, a flat of 30 or 100 mm on axle 2 or 3 hitting the rail near sleeper 64, each layout
+    L1-L16 cut from it, 20 dB): passages with a sensor given ``spikes`` (the impact repaired
+    as interference) or ``timing_skew``, and not clean, per health implementation."""
+    import sys
+    from collections import Counter
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import bench_impact as bi
+    from railrec.npzpassage import load_npz, save_npz
+
+    cases = [(flat, v, irr, seed) for flat in (30, 100) for v in (10.0, 20.0, 40.0)
+             for irr in (None, "ore-high") for seed in range(args.flat_seeds)]
+    lays = [f"L{i}" for i in range(1, 17)]
+    sims = []
+    for flat, v, irr, seed in cases:
+        path = os.path.join(args.cache, f"flat{flat}_{v:g}_{irr}_{seed}.npz") if args.cache \
+            else None
+        if path and os.path.exists(path):
+            sims.append(((flat, v, irr, seed), load_npz(path)))
+            continue
+        p, _ = bi.simulate_case(flat, v, irr, seed)
+        if path:
+            os.makedirs(args.cache, exist_ok=True)
+            save_npz(p, path)
+        sims.append(((flat, v, irr, seed), p))
+    print(f"{len(sims)} flat simulations x {len(lays)} layouts at 20 dB; {_load()}")
+    for name, mod in mods.items():
+        cnt: Counter = Counter()
+        for (flat, v, irr, seed), p in sims:
+            for li, lay in enumerate(lays):
+                h = mod.assess(bi.layout_passage(p, lay, 20.0, seed * 100 + li))
+                key = "L8" if lay == "L8" else "other"
+                cnt[("runs", key)] += 1
+                cnt[("spikes", key)] += any("spikes" in x.reasons for x in h.sensors.values())
+                cnt[("skew", key)] += any("timing_skew" in x.reasons for x in h.sensors.values())
+                cnt[("skew_x", key)] += any("timing_skew" in x.reasons and x.use == "excluded"
+                                            for x in h.sensors.values())
+                cnt[("not clean", key)] += not h.clean
+        print(f"{name}: " + "; ".join(
+            f"{key}: spikes {cnt[('spikes', key)]}, timing_skew {cnt[('skew', key)]} "
+            f"(excluded {cnt[('skew_x', key)]}), not clean {cnt[('not clean', key)]} of "
+            f"{cnt[('runs', key)]}" for key in ("L8", "other")))
+    print(f"  {_load()}")
+
+
 def _load_module(path: str, name: str):
     import importlib.util
     import sys
@@ -565,7 +614,17 @@ def main() -> None:
                     help="spikes named on the robustness grid (with --seeds noise seeds)")
     ap.add_argument("--low-snr", action="store_true",
                     help="SNR 4 dB: timing_skew on healthy slow passages (with --seeds)")
+    ap.add_argument("--flats", action="store_true",
+                    help="wheel flats: impacts taken for spikes, timing_skew (healthy sensors)")
+    ap.add_argument("--flat-seeds", type=int, default=2, help="with --flats: seeds per cell")
     args = ap.parse_args()
+    if args.flats:
+        from railrec import health
+
+        mods = {"railrec.health": health}
+        if args.compare:
+            mods = {args.compare: _load_module(args.compare, "_health_old"), **mods}
+        return run_flats(args, mods)
     if args.low_snr:
         from railrec import health
 

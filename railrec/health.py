@@ -889,7 +889,11 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         energy = max(float(d @ d) - 2.0 * len(d) * (q * q), 1e-300)
         lags.append((i, j, lag, math.hypot(sgl[i], sgl[j]) / math.sqrt(energy), rho))
     for i, j, lag, sig_lag, rho in lags:
-        if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs) and rho > 0.5:
+        # (health 1.4.0: a maximum at the end of the search range is no measured lag: at low
+        # SNR the correlation of slow trains' long pulses can run off to the limit)
+        if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs) and rho > 0.5 \
+                and abs(lag) < L:
+            sig_noise = sig_lag
             # a candidate (health 1.3.0): add the other pairs' lag spread beyond noise. On
             # rough track the rails' dynamic loads differ and the pulses' shapes with them:
             # the left/right lag scatters from sleeper to sleeper by +-0.3-1.9 ms against a
@@ -897,7 +901,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             # scatter too (0 on smooth track, where the other pairs' lags are noise)
             sig_lag = math.hypot(sig_lag, _lag_spread(lags, i, j))
             if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs):
-                skewed.append((i, j, lag / fs, sig_lag / fs))
+                skewed.append((i, j, lag / fs, sig_lag / fs, sig_noise / fs))
     if skewed:
         _resolve_skew(skewed, S, pos, rails, alive, H, fs)
     for r in np.flatnonzero(changed):
@@ -978,9 +982,12 @@ def _resolve_skew(skewed, S, pos, rails, alive, H, fs) -> None:
     changing linearly with position: the wheelsets' lateral motion, a layout model mismatch);
     if both rails' misfits reach half of it, the arrival times of both rails are disturbed at
     that sleeper (the track's dynamic response on rough track, a wheel impact): neither is one
-    sensor's clock, and the pair is left alone."""
-    for i, j, lag_s, sig in skewed:
-        misfit, expected = {}, {}
+    sensor's clock, and the pair is left alone. And the rail named must misfit by what the lag
+    explains: beyond three times that (after its noise, ``sig_noise`` per arrival: a mean square of
+    ``sig_noise^2 (k - 2) / k``) its arrival line is not to be trusted (at SNR 4 dB, the
+    correlation of a slow train jumps between maxima): both kept with the reason."""
+    for i, j, lag_s, sig, sig_noise in skewed:
+        misfit, expected, noise2 = {}, {}, {}
         for r in (i, j):
             rail = [k for k in range(len(rails)) if rails[k] == rails[r] and alive[k]]
             xs = np.array([pos[k] for k in rail])
@@ -995,13 +1002,15 @@ def _resolve_skew(skewed, S, pos, rails, alive, H, fs) -> None:
             dx = xs - xs.mean()
             h = 1.0 / len(xs) + float(dx[rail.index(r)] ** 2 / np.sum(dx * dx))
             expected[r] = abs(lag_s) * math.sqrt(max(1.0 - h, 0.0) / len(xs))
+            noise2[r] = sig_noise ** 2 * (len(xs) - 2) / len(xs)
         if misfit:
             share = {r: misfit[r] / expected[r] if expected[r] > 0 else 0.0 for r in misfit}
             if max(share.values()) < 0.5 or min(share.values()) >= 0.5 and \
                     max(misfit.values()) <= 3 * min(misfit.values()):
                 continue
-        if misfit and max(misfit.values()) > 3 * min(misfit.values()):
-            bad = max(misfit, key=misfit.get)
+        bad = max(misfit, key=misfit.get) if misfit else None
+        if bad is not None and max(misfit.values()) > 3 * min(misfit.values()) and \
+                misfit[bad] ** 2 - noise2[bad] <= (3.0 * expected[bad]) ** 2:
             other = j if bad == i else i
             H[bad].add("timing_skew", "excluded", skew_s=lag_s if bad == i else -lag_s,
                        skew_sigma_s=sig, line_misfit_s=misfit[bad],
