@@ -627,7 +627,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             rows_c = np.flatnonzero(cand.any(axis=1) & alive).tolist()
             pre = {r: flag(r) for r in rows_c}
             was_alive = alive.copy()
-            seen = _impacts(pre, ares, sigma, level, alive, cfg, fs) if m > 1 else {}
+            seen = _impacts(pre, ares, sigma, alive, cfg, fs) if m > 1 else {}
             for r in rows_c:
                 q = partner[r]
                 out_r = pre[r] if q is None or alive[q] == was_alive[q] else flag(r)
@@ -923,8 +923,8 @@ def _lag_spread(lags, i: int, j: int) -> float:
     return math.sqrt(max(v, 0.0))
 
 
-def _impacts(flags: dict, ares: np.ndarray, sigma: np.ndarray, level: np.ndarray,
-             alive: np.ndarray, cfg: HealthConfig, fs: float) -> dict:
+def _impacts(flags: dict, ares: np.ndarray, sigma: np.ndarray, alive: np.ndarray,
+             cfg: HealthConfig, fs: float) -> dict:
     """Of each row's spike candidates (``flags[r]``: residual samples), those another sensor of
     the group sees too: a residual above ``spike_pair_k`` noise sigmas within
     ``impact_window_s``. An EMI spike is one channel's (no other sensor sees

@@ -49,7 +49,6 @@ def test_impacts_kernel_one_channel_is_interference_two_are_an_impact():
     n, m = 400, 4
     sigma = np.ones(m)
     ares = np.zeros((m, n))
-    level = np.zeros((m, n))
     alive = np.ones(m, bool)
     fs = 1000.0
     # sensor 0: a candidate at 100 that sensor 2 sees 3 samples later (an impact), and one at
@@ -57,19 +56,19 @@ def test_impacts_kernel_one_channel_is_interference_two_are_an_impact():
     ares[0, 100] = ares[0, 300] = 40.0
     ares[2, 103] = 7.0
     flags = {0: ares[0] > 8.0}
-    seen = _impacts(flags, ares, sigma, level, alive, DEFAULT, fs)
+    seen = _impacts(flags, ares, sigma, alive, DEFAULT, fs)
     assert np.flatnonzero(seen[0]).tolist() == [100]
     # farther than impact_window_s (5 ms): not the same event
     ares[2, 103], ares[2, 107] = 0.0, 7.0
-    assert _impacts(flags, ares, sigma, level, alive, DEFAULT, fs) == {}
+    assert _impacts(flags, ares, sigma, alive, DEFAULT, fs) == {}
     # below spike_pair_k (6) noise sigmas, or on an excluded sensor: does not count
     ares[2, 107], ares[2, 102] = 0.0, 5.5
-    assert _impacts(flags, ares, sigma, level, alive, DEFAULT, fs) == {}
+    assert _impacts(flags, ares, sigma, alive, DEFAULT, fs) == {}
     ares[2, 102] = 7.0
-    assert 0 in _impacts(flags, ares, sigma, level, alive, DEFAULT, fs)
+    assert 0 in _impacts(flags, ares, sigma, alive, DEFAULT, fs)
     dead = alive.copy()
     dead[2] = False
-    assert _impacts(flags, ares, sigma, level, dead, DEFAULT, fs) == {}
+    assert _impacts(flags, ares, sigma, dead, DEFAULT, fs) == {}
     # a spiky channel (most of its candidates seen by nobody) corroborates nobody: two
     # interfering channels that happen to coincide once are not an impact
     ares[:] = 0.0
@@ -77,7 +76,7 @@ def test_impacts_kernel_one_channel_is_interference_two_are_an_impact():
         ares[1, t] = 30.0
     ares[0, 200] = 30.0
     flags = {0: ares[0] > 8.0, 1: ares[1] > 8.0}
-    assert _impacts(flags, ares, sigma, level, alive, DEFAULT, fs) == {}
+    assert _impacts(flags, ares, sigma, alive, DEFAULT, fs) == {}
 
 
 def test_l8_rough_track_rail_to_rail_lag_is_not_a_timing_skew():
