@@ -155,6 +155,7 @@ from railrec.analyzers.tda_kernels import clip as _clip, median_last
 from railrec.errors import AnalyzerError
 from railrec.log import logger
 from railrec.analyzers.tda_kernels import standing_intervals
+from railrec.analyzers.tda_kernels import standing_loads
 from railrec.analyzers.tda_kernels import segment_speed
 
 try:  # the framework (railrec/analysis.py) is written in parallel; keep a compatible fallback
@@ -464,6 +465,9 @@ HALVES_UNTRUSTED_FRACTION = 0.25
 #: per-axle speeds spreading by more than this fraction of their median, unexplained by the
 #: fitted motion: the count is not trusted (verdict ``uncertain``)
 AXLE_SPREAD_UNTRUSTED = 0.20
+#: a position whose load while the train stands is below this fraction of its range is free of
+#: it: it sees every axle once (1.4.3; ``standing_intervals`` calls a row loaded from 0.1)
+STANDING_FREE_LOAD = 0.1
 
 
 @dataclass
@@ -510,7 +514,7 @@ class FDA(Analyzer):
     """
 
     name: ClassVar[str] = "fda"
-    version: ClassVar[str] = "1.4.2"
+    version: ClassVar[str] = "1.4.3"
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
@@ -617,6 +621,7 @@ class FDA(Analyzer):
         cfg = self.config
         self._profile = None
         self._raw = None
+        self._stood: list = []
         self._marginal: list[str] = []
         self._aligned_mis: float | None = None
         self._marg_acc: list[tuple[float, str]] = []     # accepted marginal maxima (time, why)
@@ -679,9 +684,18 @@ class FDA(Analyzer):
             d = xs[-1] - xs[0]
             lag_lo = int(d / cfg.max_speed_mps * fs)
             lag_hi = int(math.ceil(d / cfg.min_speed_mps * fs))
-            L = K.xcorr_fft_len(n, lag_hi)
-            A, Bs = _fft.rfft(X[[0, -1]], L, axis=-1)
-            lag, _ = K.xcorr_lag_spectra(A, Bs, L, n, lag_lo, lag_hi)
+            X_ends, n_ends = X[[0, -1]], n
+            stood = standing_intervals(X_raw, fs) if n >= 16 else []
+            self._stood = stood
+            L = K.xcorr_fft_len(n_ends, lag_hi)
+            A, Bs = _fft.rfft(X_ends, L, axis=-1)
+            lag, _ = K.xcorr_lag_spectra(A, Bs, L, n_ends, lag_lo, lag_hi)
+            if stood:
+                # (1.4.3) the train stood loaded on the site: the plateaus of the stand dominate
+                # the correlation (speeds of 0.5-20 m/s were found for trains at 1-7 m/s);
+                # the coarse speed from the moving stretch before or after the stand whose
+                # outermost positions correlate best (normalised)
+                lag = self._moving_lag(X, xs, fs, stood, lag)
             if lag == 0:
                 lag = 1.0
             v0 = d * fs / abs(lag)
@@ -689,6 +703,7 @@ class FDA(Analyzer):
             delays = dir0 * (xs - xs[0]) / v0
             S = np.abs(A) ** 2 + np.abs(Bs) ** 2
         else:
+            stood = []
             v0, dir0 = cfg.default_speed_mps, 0
             delays = np.zeros(npos)
             L = n
@@ -732,7 +747,9 @@ class FDA(Analyzer):
             return self._empty(ids_all, "no train", curves, groups)
 
         # 4b. model-based resolution of merged axles (low-bandwidth measurement chains)
-        if cfg.resolve != "never" and distinct:
+        # (1.4.3) not when the train stood loaded on the site: the stand's plateau, not the
+        # measurement chain, makes the aligned mean's bandwidth low
+        if cfg.resolve != "never" and distinct and not stood:
             T = self._resolve(Xd, delays, fsd, v0)
             if T is not None:
                 T = T[np.argsort(_nanmean(T, axis=1))] + t_dec
@@ -838,6 +855,21 @@ class FDA(Analyzer):
                     self._time_info = {"method": f"{cfg.refine}:per_position", "fallback": None}
                     per_position = True
                     self._profile = prof = self._speed_profile(T, xs, kin)
+        # 6c. (1.4.3) the train stood loaded on the site: a position carrying load while it
+        # stands sees the load's arrival and departure as extra pulses on its own curve (and
+        # the aligned curve mixes them in); the positions free of load count the axles
+        if aligned and npos > 1 and (prof is not None or T.shape[0] <= 2):
+            Ts = self._standing_times(C, hop_d, B, pc, Lc, Xd, fsd, X_raw, fs, xs, T - t_dec)
+            if Ts is not None:
+                Ts = Ts + t_dec
+                if cfg.refine == "signal" and q > 1:
+                    Ts = self._polish_full_rate(X, Ts, Lc_full, pc.hop * q, fs)
+                T = Ts[np.argsort(_nanmean(Ts, axis=1))]
+                kin = self._kinematics(T, xs, distinct)
+                self._time_info = {"method": f"{cfg.refine}:standing_free_positions",
+                                   "fallback": None}
+                per_position = True
+                self._profile = prof = self._speed_profile(T, xs, kin)
         if prof is not None and prof["replace"]:
             kin = dict(kin, axle_speeds=prof["axle_speeds"], speed=prof["speed"])
             if prof["spacing"] is not None:
@@ -1350,6 +1382,125 @@ class FDA(Analyzer):
             T[:, j] = self._refine(B, hop_c, Lc, X, np.full(na, j), pidx, fs)
         return T
 
+    def _moving_lag(self, X: np.ndarray, xs: np.ndarray, fs: float, stood: list,
+                    lag: float) -> float:
+        """The outermost positions' lag (samples) from the moving stretches around the stands
+        (1.4.3): the correlation of the signals' differences over 50 ms (a band-limited
+        derivative: the plateaus of the stand carry none), the stretches joined; ``lag`` when
+        too little moves."""
+        cfg = self.config
+        n = X.shape[1]
+        d = float(xs[-1] - xs[0])
+        k = max(1, int(0.05 * fs))
+        edges = [0] + [int(e * fs) for ab in stood for e in ab] + [n]
+        parts = []
+        for s0, s1 in zip(edges[::2], edges[1::2]):
+            s0, s1 = max(0, s0), min(n, s1)
+            if s1 - s0 > k:
+                parts.append(X[[0, -1], s0 + k:s1] - X[[0, -1], s0:s1 - k])
+        if not parts:
+            return lag
+        seg = np.concatenate(parts, axis=1)
+        m = seg.shape[1]
+        if m < 16:
+            return lag
+        lag_lo = int(d / cfg.max_speed_mps * fs)
+        hi = int(min(math.ceil(d / cfg.min_speed_mps * fs), m - 1))
+        L = K.xcorr_fft_len(m, hi)
+        A, Bs = _fft.rfft(seg, L, axis=-1)
+        lg, val = K.xcorr_lag_spectra(A, Bs, L, m, min(lag_lo, hi), hi)
+        logger.debug("fda: stood: lag %.1f from %d moving samples (was %.1f)", lg, m, lag)
+        return lg if lg != 0 else lag
+
+    def _standing_times(self, C, hop_d, B, pc, Lc, X, fs, X_raw, fs_raw, xs, T_cur
+                        ) -> np.ndarray | None:
+        """Axles of a train that stood loaded on the site (1.4.3), or None (nothing to change).
+
+        The positions that carry no load while the train stands (``standing_loads`` below
+        ``STANDING_FREE_LOAD``) see every axle once, before or after the stand, as a pulse on
+        their own curve; when they all show the same count and it differs from ``T_cur``'s,
+        that count stands. Their crossing times come from their curves; a loaded position's
+        time of an axle is its own curve's pulse nearest to the time predicted from the free
+        positions (interpolated in x between the nearest free positions on either side, else
+        from the nearest one at the passage speed, plus the standing time when the stand lies
+        between), within 0.3 of the gap to the neighbouring axles; NaN when there is none or
+        the prediction falls in a stand (an axle that stood there)."""
+        cfg = self.config
+        stands = standing_intervals(X_raw, fs_raw) if X_raw.shape[1] >= 16 else []
+        if not stands:
+            return None
+        load = standing_loads(X_raw, fs_raw, stands)
+        free = np.flatnonzero(load < STANDING_FREE_LOAD)
+        npos = X.shape[0]
+        if free.size == 0 or free.size == npos:
+            return None
+        self._prepare_F(X, Lc, fs)
+        Bf = B if B is not None else K.max_psd_db(pc, X)
+        nB = Bf.shape[1]
+        times = []
+        for j in range(npos):
+            _, starts, stops = K.detect_peaks(C[j], C[j].max() + cfg.threshold_db,
+                                              cfg.peak_prominence_db)
+            if len(starts) == 0:
+                times.append(np.zeros(0))
+                continue
+            lo = _clip(np.floor(starts * hop_d * fs / pc.hop).astype(int), 0, nB - 1)
+            hi = _clip(np.ceil(stops * hop_d * fs / pc.hop).astype(int), 1, nB)
+            hi = np.maximum(hi, lo + 1)
+            pidx = np.array([a + int(np.argmax(Bf[j, a:b])) for a, b in zip(lo, hi)])
+            times.append(np.sort(self._refine(Bf, pc.hop, Lc, X, np.full(len(pidx), j), pidx, fs)))
+        counts = {len(times[j]) for j in free}
+        na = counts.pop() if len(counts) == 1 else 0
+        if na == 0 or na == T_cur.shape[0]:
+            return None
+        T = np.full((na, npos), np.nan)
+        for j in free:
+            T[:, j] = times[j]
+        order = free[np.argsort(xs[free])]
+        v_ref = float(getattr(self, "_v0", 0.0) or 0.0)
+        st = [(a, b) for a, b in stands]
+        for j in range(npos):
+            if j in free or not len(times[j]):
+                continue
+            left = order[xs[order] < xs[j]]
+            right = order[xs[order] > xs[j]]
+            if left.size and right.size:
+                fl, fr = left[-1], right[0]
+                w = (xs[j] - xs[fl]) / (xs[fr] - xs[fl])
+                pred = T[:, fl] + w * (T[:, fr] - T[:, fl])
+            else:
+                f = (left[-1] if left.size else right[0])
+                if not v_ref > 0:
+                    continue
+                # the direction: the free positions' order of the first axle, else the aligned
+                # delays' (the nearest free position and this one, 1 axle time apart)
+                fpos = order
+                dirn = 1.0
+                if fpos.size >= 2:
+                    dirn = 1.0 if T[0, fpos[-1]] >= T[0, fpos[0]] else -1.0
+                elif np.isfinite(T_cur).all() and T_cur.shape[0]:
+                    dirn = 1.0 if float(np.mean(T_cur[:, j] - T_cur[:, f])) * (xs[j] - xs[f]) >= 0 \
+                        else -1.0
+                dt = dirn * (xs[j] - xs[f]) / v_ref
+                pred = T[:, f] + dt
+                for a, b in st:   # the stand lies between the two crossings: add its duration
+                    lo_t, hi_t = np.minimum(T[:, f], pred), np.maximum(T[:, f], pred)
+                    pred = pred + np.sign(dt) * (b - a) * ((lo_t <= a) & (hi_t >= a))
+            tf = T[:, order[0]]
+            gaps = np.diff(tf)
+            gap = np.minimum(np.r_[np.inf, gaps], np.r_[gaps, np.inf])
+            tol = 0.3 * np.where(np.isfinite(gap), gap, np.inf)
+            cand = times[j]
+            for i in range(na):
+                if not np.isfinite(pred[i]) or any(a <= pred[i] <= b for a, b in st):
+                    continue
+                k = int(np.argmin(np.abs(cand - pred[i])))
+                if abs(cand[k] - pred[i]) <= tol[i]:
+                    T[i, j] = cand[k]
+        logger.debug("fda: stood loaded %s: free positions %s count %d (was %d)", st,
+                     free.tolist(), na, T_cur.shape[0])
+        return T
+
     def _kinematics(self, T: np.ndarray, xs: np.ndarray, distinct: bool) -> dict[str, Any]:
         cfg = self.config
         na = T.shape[0]
@@ -1462,6 +1613,8 @@ class FDA(Analyzer):
         stands = []
         if raw is not None and (prof is not None or na <= 2) and raw[0].shape[1] >= 16:
             stands = standing_intervals(raw[0], raw[1])
+        elif getattr(self, "_stood", None):
+            stands = self._stood     # (1.4.3) found in step 3: a stood train is never ok
         if prof is None and not stands:
             # the speed may still vary so much that the detection merged axles and the
             # kinematics see none of it: the outermost positions' delay over the first and the

@@ -1137,6 +1137,25 @@ def standing_intervals(x: np.ndarray, fs: float, *, block_s: float = 0.25, min_s
     return out
 
 
+def standing_loads(x: np.ndarray, fs: float, stands: list[tuple[float, float]]) -> np.ndarray:
+    """Per row of ``x`` (n_positions, n): the largest load it carries while the train stands
+    (the intervals of :func:`standing_intervals`), as a fraction of the row's range: the mean
+    over each interval minus the row's idle level (median of the first and last 5 % of the
+    record). 0 for rows of zero range."""
+    x = np.asarray(x, float)
+    npos, n = x.shape
+    edge = max(1, n // 20)
+    idle = np.median(np.concatenate([x[:, :edge], x[:, -edge:]], axis=1), axis=1)
+    rng = x.max(axis=1) - x.min(axis=1)
+    out = np.zeros(npos)
+    for a, b in stands:
+        i, j = max(0, int(a * fs)), min(n, int(np.ceil(b * fs)))
+        if j > i:
+            dev = np.abs(x[:, i:j].mean(axis=1) - idle)
+            out = np.maximum(out, np.where(rng > 0, dev / np.where(rng > 0, rng, 1.0), 0.0))
+    return out
+
+
 def segment_speed(x_a: np.ndarray, x_b: np.ndarray, fs: float, distance_m: float, a: int, b: int,
                   max_lag: int) -> float:
     """Speed (m/s) from the delay of the segment ``[a, b)`` of ``x_a`` found in ``x_b`` (lags
