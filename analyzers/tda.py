@@ -36,6 +36,7 @@ from railrec.passage import Passage, Signal
 
 from railrec.analyzers.tda_kernels import TDAParams, tda_core
 from railrec.analyzers.tda_kernels import segment_speed, standing_intervals
+from railrec.analyzers.tda_kernels import axle_speeds, theil_sen_slope, standing_loads
 
 try:  # the framework of railrec/analysis.py
     from railrec.analysis import Analyzer, AnalyzerResult
@@ -189,7 +190,7 @@ class TDA(Analyzer):
     """Time-domain approach: speed, direction, axle count from auto/cross-correlations."""
 
     name = "tda"
-    version = "1.2.1"
+    version = "1.2.2"
     requires: tuple[str, ...] = ()
     kinds: tuple[str, ...] = ("load_cell", "strain_gauge", "fbg")
     Config = TDAConfig
@@ -303,6 +304,10 @@ class TDA(Analyzer):
         from railrec.health import few_sensors, worst
 
         quality, verdict = speed_check(inp, res, est, summary)
+        if "speed_halves_mps" in est and verdict == "uncertain" and "stopped" not in quality:
+            self._varying_count(inp, res, est, summary)
+        if "standing_s" in est:
+            self._standing_count(inp, res, est, summary)
         if few_sensors(passage, [inp.kind], inp.positions_m):
             quality.append("few_sensors")
         ms, miss = self.config.marginal_sigma, self.config.miss_sigma
@@ -314,6 +319,103 @@ class TDA(Analyzer):
         return AnalyzerResult(estimates=est, summary=summary, quality=quality, verdict=verdict)
 
 
+    def _varying_count(self, inp: TDAInput, res: Any, est: dict[str, Any],
+                       summary: dict[str, Any]) -> None:
+        """(1.2.2) The speed varies beyond ``SPEED_UNTRUSTED_FRACTION``: the one-delay stack
+        misaligns an axle's pulses by up to ``|delay| · |v/v_axle − 1|`` and its low-pass
+        (from the mean speed) merges the fastest bogies (the chapter-4 train accelerating at
+        +1 m/s² from 5 m/s: 10-11 of 12). The stack is formed again with the delays of one
+        constant acceleration (:func:`tda_kernels.varying_delays`): the robust line
+        (Theil–Sen) through the axles' own speeds (:func:`tda_kernels.axle_speeds`: each
+        pulse's peak at the first and at the last position) over time, and the low-pass of the
+        fastest axle; repeated with the new axles while the count grows (at most 3 passes). A
+        larger count replaces the axle count and times (summary ``count_method``
+        ``varying_delays``, estimate ``varying_delays_line`` = [t_s, v_mps, a_mps2])."""
+        best = res
+        line = None
+        D = float(inp.positions_m[-1] - inp.positions_m[0])
+        for _ in range(3):
+            times = np.sort(np.asarray(best.axle_times_s, float))
+            if len(times) < 4 or not best.speed_mps or D <= 0:
+                break
+            v = axle_speeds(inp.x[0], inp.x[-1], inp.fs, D, times, float(best.speed_mps),
+                            int(best.direction or 1))
+            ok = np.isfinite(v)
+            if ok.sum() < 4:
+                break
+            t_k, v_k = times[ok], v[ok]
+            a = theil_sen_slope(t_k, v_k)
+            t_c = float(np.median(t_k))
+            v_c = float(np.median(v_k - a * (t_k - t_c)))
+            if not v_c > 0:
+                break
+            cand_line = (t_c, v_c, a)
+            # the low-pass of the fastest axle (the cut-off follows the speed)
+            v_hi = max(v_c + a * (float(times[-1]) - t_c), v_c + a * (float(times[0]) - t_c))
+            prm = dataclasses.replace(self._params, cutoff_hz=_cutoff_for(self._params, v_hi)) \
+                if self._params.cutoff_hz is None else self._params
+            cand = tda_core(inp.x, inp.fs, inp.positions_m, prm, speed_line=cand_line)
+            logger.debug("tda: varying delays %s, cut-off %.1f Hz: %d axles (had %d)", cand_line,
+                         prm.cutoff_hz or 0.0, cand.stack_count, best.stack_count)
+            if not cand.present or cand.stack_count <= best.stack_count:
+                break
+            best, line = cand, cand_line
+        if line is None:
+            return
+        est["axle_count"] = summary["axle_count"] = int(best.stack_count)
+        est["axle_times_s"] = np.asarray(best.axle_times_s, float) + inp.t_offset_s
+        est["varying_delays_line"] = np.array(line)
+        summary["count_method"] = "varying_delays"
+
+
+    def _standing_count(self, inp: TDAInput, res: Any, est: dict[str, Any],
+                        summary: dict[str, Any]) -> None:
+        """(1.2.2) The train stood loaded on the site: the correlations and the stack mix the
+        standing load into every lag (0-11 of 2-12 axles counted with an axle standing on a
+        sensor). The positions free of load while it stands
+        (:func:`tda_kernels.standing_loads` below ``STANDING_FREE_LOAD``) see every axle once:
+        each one's own pulses (:func:`tda_kernels.tda_core` on that position alone: the same
+        low-pass, thresholds and prominence test). When they all count the same, non-zero,
+        number of axles and it differs, it replaces the count, and the axle times are those of
+        the free position with the smallest x (``reference`` then names it; summary
+        ``count_method`` ``standing_free_positions``)."""
+        stands = standing_intervals(inp.x, inp.fs)
+        if not stands or inp.x.shape[0] < 2:
+            return
+        load = standing_loads(inp.x, inp.fs, stands)
+        free = np.flatnonzero(load < STANDING_FREE_LOAD)
+        if free.size == 0 or free.size == len(load):
+            return
+        found = []
+        for j in free:
+            r1 = tda_core(inp.x[j:j + 1], inp.fs, inp.positions_m[j:j + 1], self._params)
+            found.append((r1.stack_count if r1.present else 0, r1.axle_times_s))
+        counts = {c for c, _ in found}
+        n = counts.pop() if len(counts) == 1 else 0
+        logger.debug("tda: stood %s: free positions %s count %s (was %d)", stands,
+                     free.tolist(), [c for c, _ in found], int(est["axle_count"]))
+        if n == 0 or n == est["axle_count"]:
+            return
+        est["axle_count"] = summary["axle_count"] = int(n)
+        est["axle_times_s"] = np.asarray(found[0][1], float) + inp.t_offset_s
+        est["reference"] = inp.labels[int(free[0])]
+        summary["count_method"] = "standing_free_positions"
+
+
+#: a position whose load while the train stands is below this fraction of its range sees every
+#: axle once (``standing_intervals`` calls a row loaded from 0.1)
+STANDING_FREE_LOAD = 0.1
+
+
+def _cutoff_for(params: TDAParams, speed: float) -> float:
+    """The final pass's low-pass cut-off (Hz) of :func:`tda_core` at ``speed``."""
+    # lazy: only for a varying speed
+    from railrec.analyzers.tda_kernels import adaptive_cutoff, cutoff_for_speed
+
+    return cutoff_for_speed(speed) if params.cutoff_mode == "tab2.1" else \
+        adaptive_cutoff(speed, params.cutoff_per_mps)
+
+
 #: speed change between the first and the second half of the axles (fraction of their mean)
 #: above which TDA says ``speed_varies`` (verdict ``degraded``) and above which its
 #: constant-speed stack is not trusted with the axle count (verdict ``uncertain``)
@@ -321,8 +423,8 @@ SPEED_VARIES_FRACTION = 0.05
 SPEED_UNTRUSTED_FRACTION = 0.10
 
 
-def speed_check(inp: TDAInput, res: Any, est: dict[str, Any], summary: dict[str, Any]
-                ) -> tuple[list[str], str | None]:
+def speed_check(inp: TDAInput, res: Any, est: dict[str, Any], summary: dict[str, Any],
+                min_spread: float = SPEED_VARIES_FRACTION) -> tuple[list[str], str | None]:
     """Does the constant speed TDA assumes hold? (time-varying speed, issue 15)
 
     * ``stopped``: the train stood loaded on the site (:func:`tda_kernels.standing_intervals`);
@@ -360,7 +462,7 @@ def speed_check(inp: TDAInput, res: Any, est: dict[str, Any], summary: dict[str,
         v1, v2 = halves
         if np.isfinite(v1) and np.isfinite(v2) and v1 + v2 > 0:
             spread = abs(v2 - v1) / (0.5 * (v1 + v2))
-            if spread > SPEED_VARIES_FRACTION:
+            if spread > min_spread:
                 if "speed_varies" not in quality:
                     quality.append("speed_varies")
                 if spread > SPEED_UNTRUSTED_FRACTION:

@@ -826,7 +826,8 @@ def _pairs(n_pos: int, max_span: int) -> list[tuple[int, int]]:
 
 
 def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
-             params: TDAParams | None = None) -> TDAResult:
+             params: TDAParams | None = None,
+             speed_line: tuple[float, float, float] | None = None) -> TDAResult:
     """Time-domain analysis of one passage.
 
     One real FFT per position (length ``nfft >= 2n``) serves both passes, the stack and the
@@ -844,6 +845,10 @@ def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
     fs : float — sampling rate in Hz
     positions : numpy.ndarray — (n_positions,) track positions in m, distinct
     params : TDAParams — numerical parameters
+    speed_line : (t_s, v_mps, a_mps2) or None — (1.2.2, time-varying speed) the stack and the
+        all-positions test align each time of the reference position with the arrival
+        offsets of one constant acceleration ``a`` through speed ``v`` at time ``t`` (s from
+        the first sample) instead of one delay per position; None: one delay (the default)
 
     Returns
     -------
@@ -1010,6 +1015,17 @@ def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
     shift = slowness * (positions - positions[0]) * fs  # arrival offsets in full-rate samples
     phase = np.exp(1j * 2.0 * np.pi * np.outer(shift, np.arange(kb)) / nfft)
     stack = sfft.irfft((X[:, :kb] * phase).mean(axis=0) * w, m)[:n_r] * (m / nfft)
+    Y_tv = None
+    if speed_line is not None and speed and n_pos >= 2:
+        # (1.2.2) time-varying delays: each position's filtered signal read at the arrival
+        # time of the axle that is at positions[0] at t (band-limited signals at >= 8x the
+        # cut-off: linear interpolation)
+        Y0 = sfft.irfft(X[:, :kb] * w, m, axis=-1)[:, :n_r] * (m / nfft)
+        t_r = np.arange(n_r) * r / fs
+        tau = varying_delays(t_r, positions - positions[0], direction, *speed_line,
+                             v_min=p.v_min_mps)
+        Y_tv = np.array([np.interp(t_r + tau[k], t_r, Y0[k]) for k in range(n_pos)])
+        stack = Y_tv.mean(axis=0)
     w2 = w * w
     gain = float((2.0 * w2.sum() - w2[0]) / nfft)  # noise_power_gain on the kept bins
     sig_stack = float(np.sqrt(np.sum(sig**2)) / n_pos * np.sqrt(gain))
@@ -1043,7 +1059,8 @@ def tda_core(x: np.ndarray, fs: float, positions: np.ndarray,
         # of the other positions too (without the position that contributes most to it). A
         # spike or another fault on one sensor sits in one position only (issue #15: spikes
         # the health stage left in a sensor were counted as axles at 80 m/s)
-        Yp = sfft.irfft(X[:, :kb] * phase * w, m, axis=-1)[:, :n_r] * (m / nfft)
+        Yp = sfft.irfft(X[:, :kb] * phase * w, m, axis=-1)[:, :n_r] * (m / nfft) \
+            if Y_tv is None else Y_tv
         Yi = Yp[:, idx]                                         # (n_pos, n_axles)
         top = np.argmax(Yi, axis=0)
         loo = (Yi.sum(axis=0) - Yi[top, np.arange(idx.size)]) / (n_pos - 1)
@@ -1135,6 +1152,69 @@ def standing_intervals(x: np.ndarray, fs: float, *, block_s: float = 0.25, min_s
         else:
             k += 1
     return out
+
+
+def varying_delays(t: np.ndarray, dx: np.ndarray, direction: int, t0: float, v0: float,
+                   a: float, v_min: float = 0.5) -> np.ndarray:
+    """Arrival offsets (s; (n_positions, len(t))) at positions ``dx`` m from the reference
+    position (signed along x) of the axle that is at the reference at time ``t``, for a train
+    whose speed at the reference is ``v0 + a (t - t0)`` (kept at >= ``v_min``) and which
+    accelerates at ``a`` over the layout; ``direction`` +1: towards larger x. For a = 0 the
+    offsets are ``direction · dx / v0`` (the one-delay stack)."""
+    t = np.asarray(t, float)
+    v = np.maximum(v0 + a * (t - t0), v_min)[None, :]
+    s = direction * np.asarray(dx, float)[:, None]        # distance travelled (m) to get there
+    if a == 0.0:
+        return np.broadcast_to(s / v, (len(dx), len(t))).copy()
+    disc = np.maximum(v * v + 2.0 * a * s, (v_min * v_min))
+    return (np.sqrt(disc) - v) / a
+
+
+def axle_speeds(x_a: np.ndarray, x_b: np.ndarray, fs: float, distance_m: float,
+                times: np.ndarray, speed: float, direction: int = 1,
+                smooth_s: float = 0.01) -> np.ndarray:
+    """Each axle's own speed (m/s; NaN where not found) from its pulse peaks: the maximum of
+    ``x_a`` (smoothed over ``smooth_s``) within half the gap to the neighbouring axles of
+    ``times`` (s, sorted), and of ``x_b`` (``distance_m`` further along ``direction``) within
+    the same half gap of the time predicted at ``speed``."""
+    t = np.asarray(times, float)
+    n = len(x_a)
+    k = max(1, int(round(smooth_s * fs)))
+    box = np.ones(k) / k
+    ya = np.convolve(x_a, box, mode="same")
+    yb = np.convolve(x_b, box, mode="same")
+    gaps = np.diff(t)
+    g = 0.5 * np.minimum(np.r_[np.inf, gaps], np.r_[gaps, np.inf])
+    g = np.where(np.isfinite(g), g, 0.5 * distance_m / speed)
+    tau = direction * distance_m / speed
+    out = np.full(len(t), np.nan)
+
+    def peak(y, c, h):
+        a, b = max(0, int((c - h) * fs)), min(n, int(np.ceil((c + h) * fs)) + 1)
+        if b - a < 3:
+            return np.nan
+        i = a + int(np.argmax(y[a:b]))
+        if i in (a, b - 1):          # no maximum inside: not this axle's pulse
+            return np.nan
+        y0, y1, y2 = y[i - 1], y[i], y[i + 1]
+        den = y0 - 2 * y1 + y2
+        return (i + (0.5 * (y0 - y2) / den if den != 0 else 0.0)) / fs
+
+    for m, (tk, h) in enumerate(zip(t, g)):
+        ta = peak(ya, tk, h)
+        tb = peak(yb, tk + tau, h) if np.isfinite(ta) else np.nan
+        if np.isfinite(tb) and tb != ta:
+            out[m] = abs(distance_m / (tb - ta))
+    return out
+
+
+def theil_sen_slope(t: np.ndarray, v: np.ndarray) -> float:
+    """Median of the pairwise slopes of ``v`` over ``t`` (0 for fewer than 2 distinct t)."""
+    t, v = np.asarray(t, float), np.asarray(v, float)
+    i, j = np.triu_indices(len(t), 1)
+    dt = t[j] - t[i]
+    ok = dt != 0
+    return float(np.median((v[j] - v[i])[ok] / dt[ok])) if ok.any() else 0.0
 
 
 def standing_loads(x: np.ndarray, fs: float, stands: list[tuple[float, float]]) -> np.ndarray:

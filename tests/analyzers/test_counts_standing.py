@@ -102,3 +102,19 @@ def test_constant_speed_passage_takes_none_of_the_stood_paths():
     f, r = _fda(p)
     assert f._stood == [] and r.verdict is None and r.quality == []
     assert "standing" not in r.estimates["crossing_time_method"]
+
+
+@pytest.mark.parametrize("layout,vehicle,before", [("L3", "chapter4", 0), ("L7", "chapter4", 10)])
+def test_tda_counts_on_the_positions_free_of_the_standing_load(layout, vehicle, before):
+    """TDA (1.2.2): its one-delay correlations and stack mix the standing load into every lag
+    (``before``: the count of TDA 1.2.1); each free position's own pulses count the axles."""
+    from railrec.analyzers.tda import TDA
+
+    p = _stood(layout, vehicle)
+    r = TDA().run(p)
+    assert r.summary["axle_count"] == p.truth["axle_count"] != before
+    assert r.summary["count_method"] == "standing_free_positions"
+    assert "stopped" in r.quality and r.verdict in ("uncertain", "failed")
+    ref = r.estimates["reference"]
+    est = np.sort(np.asarray(r.estimates["axle_times_s"], float))
+    assert np.max(np.abs(est - np.sort(p.truth["axle_times_s"][ref]))) < 0.06
