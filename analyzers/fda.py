@@ -607,6 +607,42 @@ class FDA(Analyzer):
 
     # ------------------------------------------------------------------ entry point
     def run(self, passage: Any, upstream: dict[str, Any] | None = None) -> AnalyzerResult:
+        """Analyse one passage (see :meth:`_run_once`).
+
+        (1.4.3) When the halves check finds that the speed changed by more than
+        ``HALVES_UNTRUSTED_FRACTION`` unseen by the kinematics, the windows (Tab. 2.4, from the
+        coarse mean speed) may be too long for the fastest axles: a bogie of the 4-axle wagon
+        braking from 10 m/s on L7 merged (3 of 4). The passage is analysed once more with the
+        windows and delays of the faster half's speed; that result is kept when it counts
+        more axles and every position's own curve shows that count
+        (``crossing_time_model["fastest_half_speed_mps"]``; quality ``speed_varies``, verdict
+        at least ``degraded``).
+        """
+        self._v0_override = None
+        r = self._run_once(passage, upstream)
+        v_h = getattr(self, "_halves_v", None)
+        if "speed_halves_change" not in r.estimates or v_h is None:
+            return r
+        self._v0_override = float(max(v_h))
+        try:
+            r2 = self._run_once(passage, upstream)
+        finally:
+            self._v0_override = None
+        n1, n2 = r.summary["axle_count"], r2.summary["axle_count"]
+        pc = r2.estimates.get("position_axle_counts")
+        logger.debug("fda: fastest half's speed %.2f m/s: %d axles (had %d), positions %s",
+                     max(v_h), n2, n1, pc)
+        if not (n2 > n1 and pc is not None and all(c == n2 for c in pc)):
+            return r
+        # lazy: health is only needed once a passage ran
+        from railrec.health import worst
+
+        r2.estimates["crossing_time_model"]["fastest_half_speed_mps"] = round(float(max(v_h)), 6)
+        quality = list(r2.quality) + ([] if "speed_varies" in r2.quality else ["speed_varies"])
+        return AnalyzerResult(estimates=r2.estimates, summary=r2.summary, quality=quality,
+                              verdict=worst([r2.verdict, "degraded"]))
+
+    def _run_once(self, passage: Any, upstream: dict[str, Any] | None = None) -> AnalyzerResult:
         """Analyse one passage.
 
         Parameters
@@ -622,6 +658,7 @@ class FDA(Analyzer):
         self._profile = None
         self._raw = None
         self._stood: list = []
+        self._halves_v: list[float] | None = None
         self._marginal: list[str] = []
         self._aligned_mis: float | None = None
         self._marg_acc: list[tuple[float, str]] = []     # accepted marginal maxima (time, why)
@@ -699,6 +736,8 @@ class FDA(Analyzer):
             if lag == 0:
                 lag = 1.0
             v0 = d * fs / abs(lag)
+            if getattr(self, "_v0_override", None):
+                v0 = float(self._v0_override)     # (1.4.3) see run(): the faster half's speed
             dir0 = 1 if lag > 0 else -1
             delays = dir0 * (xs - xs[0]) / v0
             S = np.abs(A) ** 2 + np.abs(Bs) ** 2
@@ -1683,6 +1722,7 @@ class FDA(Analyzer):
              for seg in (tm[:half], tm[half:])]
         if not (np.isfinite(v).all() and v[0] + v[1] > 0):
             return None
+        self._halves_v = [float(v[0]), float(v[1])]
         return float(abs(v[1] - v[0]) / (0.5 * (v[0] + v[1])))
 
     def _profile_outputs(self, est: dict[str, Any], summary: dict[str, Any]) -> list[str]:
