@@ -897,7 +897,7 @@ class FDA(Analyzer):
         # 6c. (1.4.3) the train stood loaded on the site: a position carrying load while it
         # stands sees the load's arrival and departure as extra pulses on its own curve (and
         # the aligned curve mixes them in); the positions free of load count the axles
-        if aligned and npos > 1 and (prof is not None or T.shape[0] <= 2):
+        if aligned and npos > 1 and (prof is not None or T.shape[0] <= 2 or stood):
             Ts = self._standing_times(C, hop_d, B, pc, Lc, Xd, fsd, X_raw, fs, xs, T - t_dec)
             if Ts is not None:
                 Ts = Ts + t_dec
