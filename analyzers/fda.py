@@ -102,6 +102,10 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    they are other axles. Quality reasons ``speed_varies``/``stopped``; verdict ``degraded``,
    ``uncertain`` when the positions' own counts disagree (``position_axle_counts``) or a train
    stood loaded on the sensors (``standing_s``, :func:`railrec.analyzers.tda_kernels.standing_intervals`).
+   (1.4.3) A train that stood loaded: the coarse speed from the moving stretches
+   (:meth:`FDA._moving_lag`), no model-based resolution, and the axles counted on the positions
+   free of the standing load (:meth:`FDA._standing_times`). A speed change unseen by the
+   kinematics (halves check): a second analysis with the faster half's windows (:meth:`FDA.run`).
 7. **Vehicles.** Axles closer than ``bogie_max_m`` form bogies (or bogie blocks), and bogies are
    paired into vehicles by dynamic programming on the gap pattern
    (:func:`~railrec.analyzers.fda_kernels.group_vehicles`).
