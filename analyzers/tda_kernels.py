@@ -1114,7 +1114,7 @@ def standing_intervals(x: np.ndarray, fs: float, *, block_s: float = 0.25, min_s
     differences (robust); the record is cut into blocks of ``block_s``; a block is *still* when
     no row's block mean moves from the previous block by more than ``still_sigma`` standard
     errors of a block mean plus 1 % of the row's range, and *loaded* when some row's block mean
-    stands more than ``load_fraction`` of its range (and ``still_sigma`` noise levels) away from
+    stands more than ``load_fraction`` of its range (and ``still_sigma`` standard errors) away from
     the row's idle level (median of the first and last 5 % of the record). A run of still, loaded
     blocks of at least ``min_s`` is an interval in which the train stood (a moving axle changes a
     sensor's signal by far more within a block at any speed above a few cm/s).
@@ -1135,7 +1135,9 @@ def standing_intervals(x: np.ndarray, fs: float, *, block_s: float = 0.25, min_s
     still = np.all(step <= still_sigma * se[:, None] * np.sqrt(2.0) + 0.01 * rng[:, None], axis=0)
     still = np.concatenate([[False], still])
     dev = np.abs(blocks - idle[:, None])
-    loaded = np.any((dev > load_fraction * rng[:, None]) & (dev > still_sigma * sigma[:, None]),
+    # (1.2.2) the block mean's standard error, not one sample's noise, against the idle level:
+    # at SNR 8 dB one sample's 6 sigma exceed a standing axle's whole load (no stand was found)
+    loaded = np.any((dev > load_fraction * rng[:, None]) & (dev > still_sigma * se[:, None]),
                     axis=0)
     ok = still & loaded
     out = []

@@ -118,3 +118,24 @@ def test_tda_counts_on_the_positions_free_of_the_standing_load(layout, vehicle, 
     ref = r.estimates["reference"]
     est = np.sort(np.asarray(r.estimates["axle_times_s"], float))
     assert np.max(np.abs(est - np.sort(p.truth["axle_times_s"][ref]))) < 0.06
+
+
+@pytest.mark.parametrize("layout,vehicle", [("L3", "2-axle"), ("L13", "4-axle")])
+def test_a_stand_is_found_at_8_db(layout, vehicle):
+    """``standing_intervals`` compared a block mean's distance from the idle level with 6 noise
+    sigmas of one sample: at SNR 8 dB that exceeds a standing axle's whole load, no stand was
+    found and FDA 1.4.2 counted these passages wrong with verdict ``ok`` (1 of 2, 1 of 4). Now the
+    block mean's standard error: the stand is found, the count is never presented as certain."""
+    from railrec.analyzers.tda import extract
+    from railrec.analyzers.tda_kernels import standing_intervals
+
+    spec = VEHICLES[vehicle]
+    prof = f"stop-and-go:stop={stop_on_sensor(spec, layout):.6f},dwell=20,decel=1,accel=0.8"
+    p = simulate(layout=layout, speed_mps=10.0, snr_db=8.0, seed=1, profile=prof, **spec)
+    inp = extract(p)
+    (a, b), = standing_intervals(inp.x, inp.fs)
+    t0, t1 = p.truth["stop_and_go"]["stop_time_s"]
+    assert a <= t0 + 0.5 and b >= t1 - 0.5 and b - a < (t1 - t0) + 3.0
+    f, r = _fda(p)
+    assert "stopped" in r.quality
+    assert r.summary["axle_count"] == p.truth["axle_count"] or r.verdict == "uncertain"
