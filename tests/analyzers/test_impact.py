@@ -419,10 +419,12 @@ def test_spike_repair_of_the_health_stage_does_not_hide_the_impact():
     assert [(w["axle"], w["rail"]) for w in sec["wheels"] if w["flag"]] == [(2, "left")]
     inc = {(w["axle"], w["rail"]): w["dynamic_increment"] for w in sec["wheels"]}
     assert inc[(2, "left")] > 1.5 * inc[(2, "right")]
-    # the same analyzer on the repaired passage (what 1.1 saw) names the partner wheel
+    # the same analyzer on the repaired passage: health 1.3 repaired the impact away and 1.1
+    # named the partner wheel; health 1.4 leaves an impact that a neighbour also sees as
+    # recorded (``health._impacts``), so even the repaired view names the flat wheel
     up = {k: v for k, v in p.estimates.items() if k in ("fda", "wim")}
     old = Impact().run(h.apply(p), up)
-    assert [(w["axle"], w["rail"]) for w in old.summary["wheels"] if w["flag"]] == [(2, "right")]
+    assert [(w["axle"], w["rail"]) for w in old.summary["wheels"] if w["flag"]] == [(2, "left")]
     assert run_analyzer(Impact(), p, up).summary["wheels"] == sec["wheels"]
 
 
@@ -613,7 +615,15 @@ def test_a_sensor_excluded_as_gain_mismatch_still_reaches_impact():
     from railrec import health as H
     from railrec.analysis import run_analyzer
 
-    p = simulate(speed_mps=20.0, layout="L6", flat=(3, "left", 0.1, 38.695), snr_db=20.0, seed=1)
+    def gain(passage, factor):  # a calibration error of s66l (as after maintenance)
+        sig = [dataclasses.replace(s, samples=np.asarray(s.samples) * factor)
+               if s.sensor.id == "s66l" else s for s in passage.signals]
+        return dataclasses.replace(passage, signals=sig, estimates={})
+
+    # health 1.3 excluded s66l here for the impact itself; health 1.4 keeps a clean s66l, so the
+    # exclusion comes from a real gain error of +30 % on that sensor
+    p = gain(simulate(speed_mps=20.0, layout="L6", flat=(3, "left", 0.1, 38.695), snr_db=20.0,
+                      seed=1), 1.3)
     h = H.passage_health(p)
     assert h.sensors["s66l"].use == "excluded" and "gain_mismatch" in h.sensors["s66l"].reasons
     Pipeline(["impact"], settings={"wim": {"refine_timing": "false"}}).run_passage(p)
@@ -628,8 +638,6 @@ def test_a_sensor_excluded_as_gain_mismatch_still_reaches_impact():
 
     old = [w["dynamic_increment"] for w in run_analyzer(Spikes(), p, up).summary["wheels"]]
     assert inc[4] > inc[5] > old[4]  # with s66l the flat rail reads larger than its partner
-    # a real gain error on that sensor changes nothing: its gain is calibrated on the passage
-    sig = [dataclasses.replace(s, samples=np.asarray(s.samples) * 1.3) if s.sensor.id == "s66l"
-           else s for s in p.signals]
-    scaled = run_analyzer(Impact(), dataclasses.replace(p, signals=sig), up)
+    # a larger gain error on that sensor changes nothing: its gain is calibrated on the passage
+    scaled = run_analyzer(Impact(), gain(p, 1.5 / 1.3), up)
     assert [w["dynamic_increment"] for w in scaled.summary["wheels"]] == pytest.approx(inc, rel=1e-6)
