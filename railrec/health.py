@@ -69,8 +69,8 @@ class HealthConfig:
     #: spikes of 8 dB records, which stand 9-12 sigma above one sensor's noise)
     spike_pair_k: float = 6.0
     #: ... and not seen by another sensor (residual above ``spike_pair_k`` sigmas) within
-    #: this many seconds: else a wheel impact, not a spike (health 1.4.0)
-    impact_window_s: float = 0.005
+    #: this many seconds: else a wheel flat's blow, not a spike (health 1.4.0)
+    shared_window_s: float = 0.005
     #: more flagged samples than this fraction: the sensor is excluded, not repaired
     spike_max_fraction: float = 0.08
     #: hum: a line with at least this share of the signal power ...
@@ -627,13 +627,13 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             rows_c = np.flatnonzero(cand.any(axis=1) & alive).tolist()
             pre = {r: flag(r) for r in rows_c}
             was_alive = alive.copy()
-            seen = _impacts(pre, ares, sigma, alive, cfg, fs) if m > 1 else {}
+            seen = _shared_events(pre, ares, sigma, alive, cfg, fs) if m > 1 else {}
             for r in rows_c:
                 q = partner[r]
                 out_r = pre[r] if q is None or alive[q] == was_alive[q] else flag(r)
                 if r in seen:
                     # (health 1.4.0) what another sensor sees within a few ms is the track's
-                    # response to a wheel impact (a flat), not interference on this channel
+                    # response to a wheel flat's blow, not interference on this channel
                     out_r = out_r & ~seen[r]
                 if not out_r.any():
                     continue
@@ -923,19 +923,19 @@ def _lag_spread(lags, i: int, j: int) -> float:
     return math.sqrt(max(v, 0.0))
 
 
-def _impacts(flags: dict, ares: np.ndarray, sigma: np.ndarray, alive: np.ndarray,
+def _shared_events(flags: dict, ares: np.ndarray, sigma: np.ndarray, alive: np.ndarray,
              cfg: HealthConfig, fs: float) -> dict:
     """Of each row's spike candidates (``flags[r]``: residual samples), those another sensor of
     the group sees too: a residual above ``spike_pair_k`` noise sigmas within
-    ``impact_window_s``. An EMI spike is one channel's (no other sensor sees
-    it); a wheel impact loads the rail, and the partner and the neighbouring sleepers see it
+    ``shared_window_s``. An EMI spike is one channel's (no other sensor sees
+    it); a wheel flat's blow loads the rail, and the partner and the neighbouring sleepers see it
     within a few ms. A sensor with candidates that no other sensor sees (a spiky channel)
-    corroborates nobody (two interfering channels do not make an impact). Returns {row: mask
+    corroborates nobody (two interfering channels do not make a blow). Returns {row: mask
     of its candidates seen elsewhere} for the rows with any."""
     hit = [r for r, f in flags.items() if f.any()]
     if not hit:
         return {}
-    W = max(int(math.ceil(cfg.impact_window_s * fs)), 1)
+    W = max(int(math.ceil(cfg.shared_window_s * fs)), 1)
     strong = ares > (cfg.spike_pair_k * sigma)[:, None]
     strong &= alive[:, None]
 
@@ -981,7 +981,7 @@ def _resolve_skew(skewed, S, pos, rails, alive, H, fs) -> None:
     expectation, the pair's lag is shared along the site (a lag the same on every pair or
     changing linearly with position: the wheelsets' lateral motion, a layout model mismatch);
     if both rails' misfits reach half of it, the arrival times of both rails are disturbed at
-    that sleeper (the track's dynamic response on rough track, a wheel impact): neither is one
+    that sleeper (the track's dynamic response on rough track, a wheel flat's blow): neither is one
     sensor's clock, and the pair is left alone. And the rail named must misfit by what the lag
     explains: beyond three times that (after its noise, ``sig_noise`` per arrival: a mean square of
     ``sig_noise^2 (k - 2) / k``) its arrival line is not to be trusted (at SNR 4 dB, the

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from railrec.health import DEFAULT, _impacts, assess
+from railrec.health import DEFAULT, _shared_events, assess
 from railrec.simulate.faults import apply_faults
 from railrec.simulate.scenario import add_noise, simulate
 
@@ -56,19 +56,19 @@ def test_impacts_kernel_one_channel_is_interference_two_are_an_impact():
     ares[0, 100] = ares[0, 300] = 40.0
     ares[2, 103] = 7.0
     flags = {0: ares[0] > 8.0}
-    seen = _impacts(flags, ares, sigma, alive, DEFAULT, fs)
+    seen = _shared_events(flags, ares, sigma, alive, DEFAULT, fs)
     assert np.flatnonzero(seen[0]).tolist() == [100]
-    # farther than impact_window_s (5 ms): not the same event
+    # farther than shared_window_s (5 ms): not the same event
     ares[2, 103], ares[2, 107] = 0.0, 7.0
-    assert _impacts(flags, ares, sigma, alive, DEFAULT, fs) == {}
+    assert _shared_events(flags, ares, sigma, alive, DEFAULT, fs) == {}
     # below spike_pair_k (6) noise sigmas, or on an excluded sensor: does not count
     ares[2, 107], ares[2, 102] = 0.0, 5.5
-    assert _impacts(flags, ares, sigma, alive, DEFAULT, fs) == {}
+    assert _shared_events(flags, ares, sigma, alive, DEFAULT, fs) == {}
     ares[2, 102] = 7.0
-    assert 0 in _impacts(flags, ares, sigma, alive, DEFAULT, fs)
+    assert 0 in _shared_events(flags, ares, sigma, alive, DEFAULT, fs)
     dead = alive.copy()
     dead[2] = False
-    assert _impacts(flags, ares, sigma, dead, DEFAULT, fs) == {}
+    assert _shared_events(flags, ares, sigma, dead, DEFAULT, fs) == {}
     # a spiky channel (most of its candidates seen by nobody) corroborates nobody: two
     # interfering channels that happen to coincide once are not an impact
     ares[:] = 0.0
@@ -76,7 +76,7 @@ def test_impacts_kernel_one_channel_is_interference_two_are_an_impact():
         ares[1, t] = 30.0
     ares[0, 200] = 30.0
     flags = {0: ares[0] > 8.0, 1: ares[1] > 8.0}
-    assert _impacts(flags, ares, sigma, alive, DEFAULT, fs) == {}
+    assert _shared_events(flags, ares, sigma, alive, DEFAULT, fs) == {}
 
 
 def test_l8_rough_track_rail_to_rail_lag_is_not_a_timing_skew():

@@ -83,8 +83,12 @@ def _header_seconds(tmp_path, station, n):
 def test_duplicate_column_check_is_linear(tmp_path, station):
     """100 000 columns: main does not finish in 120 s. Linear: 4x the columns ~ 4x the
     time; quadratic would be ~16x (ratio within one run, no absolute time)."""
-    small = _header_seconds(tmp_path, station, 25_000)
-    big = _header_seconds(tmp_path, station, 100_000)
+    # the fastest of three interleaved runs each: one run of the small case takes ~0.02 s, and
+    # on a loaded machine a single run can be descheduled for longer than that (18x once)
+    small, big = float("inf"), float("inf")
+    for _ in range(3):
+        small = min(small, _header_seconds(tmp_path, station, 25_000))
+        big = min(big, _header_seconds(tmp_path, station, 100_000))
     assert big / small < 10, (small, big)
 
 

@@ -421,7 +421,7 @@ def test_spike_repair_of_the_health_stage_does_not_hide_the_impact():
     assert inc[(2, "left")] > 1.5 * inc[(2, "right")]
     # the same analyzer on the repaired passage: health 1.3 repaired the impact away and 1.1
     # named the partner wheel; health 1.4 leaves an impact that a neighbour also sees as
-    # recorded (``health._impacts``), so even the repaired view names the flat wheel
+    # recorded (``health._shared_events``), so even the repaired view names the flat wheel
     up = {k: v for k, v in p.estimates.items() if k in ("fda", "wim")}
     old = Impact().run(h.apply(p), up)
     assert [(w["axle"], w["rail"]) for w in old.summary["wheels"] if w["flag"]] == [(2, "left")]
