@@ -9,6 +9,7 @@ import shutil
 import subprocess
 
 import railrec
+from tests.same_estimates import assert_same_estimates
 from tests.conftest import railrec_exe, run_cli
 
 
@@ -121,8 +122,6 @@ def _both(args, cwd, env):
 def test_fast_path_output_codes_and_estimates_equal_typers(tmp_path):
     import re
 
-    import numpy as np
-
     run_cli("simulate", "--speed", "20", "--layout", "L5", "--seed", "6", "-o",
             tmp_path / "a.mcap", check=True)
     shutil.copy(tmp_path / "a.mcap", tmp_path / "b.mcap")
@@ -142,15 +141,8 @@ def test_fast_path_output_codes_and_estimates_equal_typers(tmp_path):
     fast, _ = _both(["b.mcap"], tmp_path, env)
     _, slow = _both(["c.mcap"], tmp_path, env)
     assert fast.returncode == slow.returncode == 0, (fast.stderr, slow.stderr)
-    eb, ec = railrec.read(tmp_path / "b.mcap").estimates, railrec.read(tmp_path / "c.mcap").estimates
-    assert set(eb) == set(ec) and {"tda", "fda", "wim"} <= set(eb)
-    for name in eb:
-        for key, vb in eb[name].items():
-            vc = ec[name][key]
-            if isinstance(vb, np.ndarray):
-                assert vb.dtype == vc.dtype and np.array_equal(vb, vc, equal_nan=True), (name, key)
-            else:
-                assert vb == vc, (name, key)
+    assert_same_estimates(railrec.read(tmp_path / "b.mcap").estimates,
+                          railrec.read(tmp_path / "c.mcap").estimates, {"tda", "fda", "wim"})
 
 
 def test_warm_analyze_imports_no_parser_plotting_or_simulator_kernels(tmp_path):

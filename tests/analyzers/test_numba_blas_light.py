@@ -14,9 +14,8 @@ import shutil
 import subprocess
 import sys
 
-import numpy as np
-
 import railrec
+from tests.same_estimates import assert_same_estimates
 
 MAIN = ("import atexit, sys\n"
         "{pre}"
@@ -45,16 +44,7 @@ def test_warm_analyze_skips_scipy_linalg_with_the_same_estimates(cli, samples, t
     # the same passage with scipy.linalg imported first (numba's own path): the same bits
     mods_b = _analyze(b, pre="import scipy.linalg\n")
     assert "scipy.linalg" in mods_b
-    ea, eb = railrec.read(a).estimates, railrec.read(b).estimates
-    assert set(ea) == set(eb) and {"fda", "wim"} <= set(ea)
-    for name in ea:
-        assert set(ea[name]) == set(eb[name]), name
-        for key, va in ea[name].items():
-            vb = eb[name][key]
-            if isinstance(va, np.ndarray):
-                assert va.dtype == vb.dtype and np.array_equal(va, vb, equal_nan=True), (name, key)
-            else:
-                assert va == vb, (name, key)
+    assert_same_estimates(railrec.read(a).estimates, railrec.read(b).estimates, {"fda", "wim"})
 
 
 def test_scipy_linalg_imports_normally_afterwards():

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import railrec
+from tests.same_estimates import assert_same_estimates
 
 MAIN = ("import atexit, sys\n"
         "{pre}"
@@ -52,16 +53,7 @@ def test_warm_analyze_skips_numbas_lowering_library_with_the_same_estimates(cli,
     assert not mods & REFRESH_ONLY, sorted(mods & REFRESH_ONLY)
     mods_b = _analyze(b, pre=NUMBA_LOADER)  # numba's loader: refresh, the lowering library
     assert REFRESH_ONLY <= mods_b
-    ea, eb = railrec.read(a).estimates, railrec.read(b).estimates
-    assert set(ea) == set(eb) and {"fda", "wim"} <= set(ea)
-    for name in ea:
-        assert set(ea[name]) == set(eb[name]), name
-        for key, va in ea[name].items():
-            vb = eb[name][key]
-            if isinstance(va, np.ndarray):
-                assert va.dtype == vb.dtype and np.array_equal(va, vb, equal_nan=True), (name, key)
-            else:
-                assert va == vb, (name, key)
+    assert_same_estimates(railrec.read(a).estimates, railrec.read(b).estimates, {"fda", "wim"})
 
 
 def test_light_load_in_process_equals_numbas_loader():
