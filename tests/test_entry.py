@@ -9,7 +9,7 @@ import shutil
 import subprocess
 
 import railrec
-from tests.same_estimates import assert_same_estimates
+from tests.startup_checks import assert_same_estimates
 from tests.conftest import railrec_exe, run_cli
 
 

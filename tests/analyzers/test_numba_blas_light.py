@@ -15,21 +15,7 @@ import subprocess
 import sys
 
 import railrec
-from tests.same_estimates import assert_same_estimates
-
-MAIN = ("import atexit, sys\n"
-        "{pre}"
-        "atexit.register(lambda: print('MODULES', *sorted(sys.modules), file=sys.stderr))\n"
-        "from railrec.cli import main\n"
-        "sys.argv[1:] = sys.argv[2:]\n"
-        "main()\n")
-
-
-def _analyze(path, pre: str = "") -> set[str]:
-    r = subprocess.run([sys.executable, "-c", MAIN.format(pre=pre), "-", "analyze", str(path),
-                        "--with", "tda,fda,wim"], capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr[-2000:]
-    return set(r.stderr.split("MODULES", 1)[1].split())
+from tests.startup_checks import analyze_modules as _analyze, assert_same_estimates
 
 
 def test_warm_analyze_skips_scipy_linalg_with_the_same_estimates(cli, samples, tmp_path):

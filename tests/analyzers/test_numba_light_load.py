@@ -18,27 +18,14 @@ import numpy as np
 import pytest
 
 import railrec
-from tests.same_estimates import assert_same_estimates
+from tests.startup_checks import analyze_modules as _analyze, assert_same_estimates
 
-MAIN = ("import atexit, sys\n"
-        "{pre}"
-        "atexit.register(lambda: print('MODULES', *sorted(sys.modules), file=sys.stderr))\n"
-        "from railrec.cli import main\n"
-        "sys.argv[1:] = sys.argv[2:]\n"
-        "main()\n")
 #: numba modules only the target context's refresh imports (its lowering library)
 REFRESH_ONLY = {"numba.np.linalg", "numba.np.arraymath", "numba.np.polynomial.polynomial_core",
                 "numba.np.random.generator_core", "numba.typed.dictobject"}
 #: back to numba's own loader (the class method) before the first call
 NUMBA_LOADER = ("from railrec.analyzers import fda_kernels as K\n"
                 "del K.gn_kernel()._cache.load_overload\n")
-
-
-def _analyze(path, pre: str = "") -> set[str]:
-    r = subprocess.run([sys.executable, "-c", MAIN.format(pre=pre), "-", "analyze", str(path),
-                        "--with", "tda,fda,wim"], capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr[-2000:]
-    return set(r.stderr.split("MODULES", 1)[1].split())
 
 
 def test_warm_analyze_skips_numbas_lowering_library_with_the_same_estimates(cli, samples,
