@@ -5,6 +5,7 @@ analysis in worker processes with the catalog."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -441,8 +442,15 @@ def test_view_streams_each_passage_to_a_rerun_server(tmp_path):
     port = s.getsockname()[1]
     s.close()
     out = tmp_path / "live.rrd"
+    def ctrl_c_reaches_it():  # in the child: SIGINT as at a terminal, whatever this process
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked or ignored
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    # its own process group: `rerun` is a Python wrapper around the binary, and a Ctrl-C reaches
+    # both (in the full suite the wrapper alone once never exited: the binary kept running)
     srv = subprocess.Popen([rerun_bin, "--save", str(out), "--bind", "127.0.0.1", "--port",
-                            str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            str(port)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           start_new_session=True, preexec_fn=ctrl_c_reaches_it)
     try:
         for _ in range(300):
             try:
@@ -454,8 +462,13 @@ def test_view_streams_each_passage_to_a_rerun_server(tmp_path):
                       view=str(port))
         time.sleep(1.0)
     finally:
-        srv.send_signal(signal.SIGINT)
-        srv.communicate(timeout=60)
+        os.killpg(srv.pid, signal.SIGINT)
+        try:
+            srv.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(srv.pid, signal.SIGKILL)
+            srv.communicate()
+            raise
     assert len(summ.passages) == 2
     ents = {c.entity_path for c in RrdReader(out).stream().to_chunks()}
     for f in summ.passages:
