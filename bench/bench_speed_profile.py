@@ -91,21 +91,28 @@ def accel_profile(v0: float, a: float, spec: dict, layout: str, margin: float = 
     return f"0:{v0:g},{t_end:.6f}:{v0 + a * t_end:.6f}"
 
 
-def cases(grid: str, dwell: float) -> list[dict]:
+def cases(grid: str, dwell: float, *, layouts=None, snrs=None, seeds=None, cruise=None,
+          vehicles=None, where=None) -> list[dict]:
+    """The bench's cases; keyword arguments (lists) override the grid's layouts, SNRs, seeds,
+    stop-and-go cruising speeds, vehicles and stand positions (``middle``, ``axle_on_sensor``)."""
     out = []
-    layouts = ("L3", "L7", "L13")
+    layouts = tuple(layouts or ("L3", "L7", "L13"))
     if grid == "small":
-        snrs, seeds, cruise = (20.0,), (1,), (10.0,)
+        g_snrs, g_seeds, g_cruise = (20.0,), (1,), (10.0,)
         speeds = (5.0, 10.0, 20.0, 40.0)
     else:
-        snrs, seeds, cruise = (20.0, 8.0), (1, 2, 3), (6.0, 12.0)
+        g_snrs, g_seeds, g_cruise = (20.0, 8.0), (1, 2, 3), (6.0, 12.0)
         speeds = (5.0, 10.0, 15.0, 20.0, 30.0, 40.0)
+    snrs, seeds, cruise = tuple(snrs or g_snrs), tuple(seeds or g_seeds), tuple(cruise or g_cruise)
+    wheres = tuple(where or ("middle", "axle_on_sensor"))
     for lay in layouts:
         for vname, spec in VEHICLES.items():
+            if vehicles and vname not in vehicles:
+                continue
             for snr in snrs:
                 for seed in seeds:
                     for v in cruise:
-                        for where in ("middle", "axle_on_sensor"):
+                        for where in wheres:
                             stop = 0.0 if where == "middle" else stop_on_sensor(spec, lay)
                             out.append(dict(group="stop-and-go", layout=lay, vehicle=vname,
                                             snr=snr, seed=seed, speed=v, where=where,
@@ -310,6 +317,12 @@ def main() -> None:
     ap.add_argument("--speeds", default="40,80")
     ap.add_argument("--accels", default="-1,0,1")
     ap.add_argument("--snrs", default="8,20")
+    ap.add_argument("--grid-layouts", default=None, help="override the grid's layouts: L3,L13")
+    ap.add_argument("--grid-snrs", default=None, help="override the grid's SNRs (dB): 20,8")
+    ap.add_argument("--grid-seeds", default=None, help="override the grid's seeds: 1,2,3")
+    ap.add_argument("--cruise", default=None, help="override the stop-and-go cruising speeds: 10")
+    ap.add_argument("--vehicles", default=None, help="only these vehicles: " + ",".join(VEHICLES))
+    ap.add_argument("--where", default=None, help="only these stands: middle,axle_on_sensor")
     args = ap.parse_args()
     if args.bound:
         t0 = time.perf_counter()
@@ -337,7 +350,11 @@ def main() -> None:
     pipe = Pipeline(["tda", "fda", "wim"])
     rows = []
     t0 = time.perf_counter()
-    todo = cases(args.grid, args.dwell)
+    lst = lambda s, f=str: None if s is None else [f(x) for x in s.split(",")]  # noqa: E731
+    todo = cases(args.grid, args.dwell, layouts=lst(args.grid_layouts),
+                 snrs=lst(args.grid_snrs, float), seeds=lst(args.grid_seeds, int),
+                 cruise=lst(args.cruise, float), vehicles=lst(args.vehicles),
+                 where=lst(args.where))
     if args.only == "stop":
         todo = [c for c in todo if c["group"] == "stop-and-go"]
     elif args.only == "accel":
@@ -360,7 +377,7 @@ def main() -> None:
                 fh.write(json.dumps({k: v for k, v in r.items() if k != "spec"}, default=str) + "\n")
         if args.verbose:
             print(f"{c['group']:>12} {c['layout']:>4} {c['vehicle']:>8} v={c['speed']:g} "
-                  f"snr={c['snr']:g} {c.get('where', '')}: tda {r['tda_count']} {r['tda_verdict']} "
+                  f"snr={c['snr']:g} seed={c['seed']} {c.get('where', '')}: tda {r['tda_count']} {r['tda_verdict']} "
                   f"{r['tda_quality']} fda {r['fda_count']} {r['fda_verdict']} {r['fda_quality']}"
                   f" /{r['n_axles']} v_err max "
                   f"{100 * max(r['speed_err'] or [np.nan]):.2f} % wim "
