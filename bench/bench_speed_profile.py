@@ -323,6 +323,7 @@ def main() -> None:
     ap.add_argument("--cruise", default=None, help="override the stop-and-go cruising speeds: 10")
     ap.add_argument("--vehicles", default=None, help="only these vehicles: " + ",".join(VEHICLES))
     ap.add_argument("--where", default=None, help="only these stands: middle,axle_on_sensor")
+    ap.add_argument("--analyzers", default="tda,fda,wim", help="the pipeline (e.g. tda, or fda)")
     args = ap.parse_args()
     if args.bound:
         t0 = time.perf_counter()
@@ -347,7 +348,7 @@ def main() -> None:
         return
     from railrec.analysis import Pipeline
 
-    pipe = Pipeline(["tda", "fda", "wim"])
+    pipe = Pipeline(args.analyzers.split(","))
     rows = []
     t0 = time.perf_counter()
     lst = lambda s, f=str: None if s is None else [f(x) for x in s.split(",")]  # noqa: E731
