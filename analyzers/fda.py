@@ -106,6 +106,8 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    (:meth:`FDA._moving_lag`), no model-based resolution, and the axles counted on the positions
    free of the standing load (:meth:`FDA._standing_times`). A speed change unseen by the
    kinematics (halves check): a second analysis with the faster half's windows (:meth:`FDA.run`).
+   (1.4.4) On the free positions only pulses within ``STANDING_FREE_LEVEL_DB`` (-20 dB) of the
+   position's strongest count: weaker ones are the far field of an axle 1-2 m away.
 7. **Vehicles.** Axles closer than ``bogie_max_m`` form bogies (or bogie blocks), and bogies are
    paired into vehicles by dynamic programming on the gap pattern
    (:func:`~railrec.analyzers.fda_kernels.group_vehicles`).
@@ -472,6 +474,12 @@ AXLE_SPREAD_UNTRUSTED = 0.20
 #: a position whose load while the train stands is below this fraction of its range is free of
 #: it: it sees every axle once (1.4.3; ``standing_intervals`` calls a row loaded from 0.1)
 STANDING_FREE_LOAD = 0.1
+#: (1.4.4) a pulse on a free position more than this far (dB, max-PSD power) below that
+#: position's strongest is an axle seen from a distance, not crossing it: the far field that
+#: makes a position free (load < ``STANDING_FREE_LOAD`` of the range, i.e. an amplitude below
+#: 0.1 of a crossing's: -20 dB of power). Measured: an axle's own pulses 0 to -1.4 dB, the far
+#: field of an axle 1.2-1.8 m away (before it arrives, after it left) -22.7 to -23.4 dB
+STANDING_FREE_LEVEL_DB = 20.0 * math.log10(STANDING_FREE_LOAD)
 
 
 @dataclass
@@ -518,7 +526,7 @@ class FDA(Analyzer):
     """
 
     name: ClassVar[str] = "fda"
-    version: ClassVar[str] = "1.4.3"
+    version: ClassVar[str] = "1.4.4"
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
@@ -1455,6 +1463,33 @@ class FDA(Analyzer):
         logger.debug("fda: stood: lag %.1f from %d moving samples (was %.1f)", lg, m, lag)
         return lg if lg != 0 else lag
 
+    def _position_pulses(self, C, hop_d, B, pc, Lc, X, fs
+                         ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Each position's pulses on its own max-PSD curve: crossing times (s, sorted) of the
+        peaks above ``threshold_db`` below that curve's maximum, and each one's level (dB below
+        that maximum, same order)."""
+        cfg = self.config
+        self._prepare_F(X, Lc, fs)
+        Bf = B if B is not None else K.max_psd_db(pc, X)
+        nB = Bf.shape[1]
+        times, levels = [], []
+        for j in range(X.shape[0]):
+            peaks, starts, stops = K.detect_peaks(C[j], C[j].max() + cfg.threshold_db,
+                                                  cfg.peak_prominence_db)
+            if len(starts) == 0:
+                times.append(np.zeros(0))
+                levels.append(np.zeros(0))
+                continue
+            lo = _clip(np.floor(starts * hop_d * fs / pc.hop).astype(int), 0, nB - 1)
+            hi = _clip(np.ceil(stops * hop_d * fs / pc.hop).astype(int), 1, nB)
+            hi = np.maximum(hi, lo + 1)
+            pidx = np.array([a + int(np.argmax(Bf[j, a:b])) for a, b in zip(lo, hi)])
+            t = self._refine(Bf, pc.hop, Lc, X, np.full(len(pidx), j), pidx, fs)
+            o = np.argsort(t, kind="stable")
+            times.append(t[o])
+            levels.append((C[j][peaks] - C[j].max())[o])
+        return times, levels
+
     def _standing_times(self, C, hop_d, B, pc, Lc, X, fs, X_raw, fs_raw, xs, T_cur
                         ) -> np.ndarray | None:
         """Axles of a train that stood loaded on the site (1.4.3), or None (nothing to change).
@@ -1467,7 +1502,9 @@ class FDA(Analyzer):
         positions (interpolated in x between the nearest free positions on either side, else
         from the nearest one at the passage speed, plus the standing time when the stand lies
         between), within 0.3 of the gap to the neighbouring axles; NaN when there is none or
-        the prediction falls in a stand (an axle that stood there)."""
+        the prediction falls in a stand (an axle that stood there). (1.4.4) A free position's
+        pulses more than ``STANDING_FREE_LEVEL_DB`` below its strongest are not counted (the
+        far field of an axle that arrives, stands or leaves 1-2 m away)."""
         cfg = self.config
         stands = standing_intervals(X_raw, fs_raw) if X_raw.shape[1] >= 16 else []
         if not stands:
@@ -1477,21 +1514,11 @@ class FDA(Analyzer):
         npos = X.shape[0]
         if free.size == 0 or free.size == npos:
             return None
-        self._prepare_F(X, Lc, fs)
-        Bf = B if B is not None else K.max_psd_db(pc, X)
-        nB = Bf.shape[1]
-        times = []
-        for j in range(npos):
-            _, starts, stops = K.detect_peaks(C[j], C[j].max() + cfg.threshold_db,
-                                              cfg.peak_prominence_db)
-            if len(starts) == 0:
-                times.append(np.zeros(0))
-                continue
-            lo = _clip(np.floor(starts * hop_d * fs / pc.hop).astype(int), 0, nB - 1)
-            hi = _clip(np.ceil(stops * hop_d * fs / pc.hop).astype(int), 1, nB)
-            hi = np.maximum(hi, lo + 1)
-            pidx = np.array([a + int(np.argmax(Bf[j, a:b])) for a, b in zip(lo, hi)])
-            times.append(np.sort(self._refine(Bf, pc.hop, Lc, X, np.full(len(pidx), j), pidx, fs)))
+        times, levels = self._position_pulses(C, hop_d, B, pc, Lc, X, fs)
+        for j in free:
+            # (1.4.4) the free positions count crossings only: not the far field of an axle
+            # that stands, arrives or leaves 1-2 m away (STANDING_FREE_LEVEL_DB)
+            times[j] = times[j][levels[j] >= STANDING_FREE_LEVEL_DB]
         counts = {len(times[j]) for j in free}
         na = counts.pop() if len(counts) == 1 else 0
         if na == 0 or na == T_cur.shape[0]:
