@@ -874,8 +874,13 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         # (rms(s) / rms(s') in samples; a slow train's pulses are long)
         dS = S[:, 1:] - S[:, :-1]
         ds2 = np.einsum("ij,ij->i", dS, dS) / dS.shape[1] - 2.0 * (sigma / w) ** 2
-        tau = np.sqrt(ms / np.maximum(ds2, 1e-300))
-        w2 = int(min(max(w, 0.5 * _median(tau[alive].tolist())), max(n // 8, 1)))
+        # (Python floats: a quotient beyond the float range is inf, as numpy's, but without
+        # numpy's "overflow encountered in divide" on the user's console — a stop-and-go
+        # passage's derivative energy is all noise, ds2 <= 0; division and square root are
+        # correctly rounded in both, so every finite value is the same)
+        tau = [math.sqrt(a / max(b, 1e-300)) for a, b, ok
+               in zip(ms.tolist(), ds2.tolist(), alive.tolist()) if ok]
+        w2 = int(min(max(w, 0.5 * _median(tau)), max(n // 8, 1)))
         S2 = _smooth(D, w2, csum) if w2 > w else S
     sgl = sigma.tolist()
     lags = []
