@@ -570,6 +570,154 @@ def run_flats(args, mods) -> None:
     print(f"  {_load()}")
 
 
+# ================================================================== a site's history (rough10)
+#: vehicles of a site's passages (cycled): the catalogue's four and the Manchester wagon at 30 t
+SITE_VEHICLES = (dict(vehicle="manchester", carbody_mass_t=30.0), dict(vehicle="manchester"),
+                 dict(vehicle="locomotive_bbb"), dict(vehicle="wagon_2axle"),
+                 dict(vehicle="wagon_4axle"))
+SITE_LAYOUTS = ("L7", "L8", "L13", "L16")
+
+
+def site_irregularity(spectrum: str, site_seed: int):
+    """One fixed rail-top profile of a site (station coordinates -150..250 m): every passage of
+    the site runs over the same irregularity."""
+    from railrec.simulate.irregularity import track_irregularity
+
+    if spectrum == "smooth":
+        return None
+    return track_irregularity(-150.0, 250.0, spectrum, seed=np.random.default_rng([site_seed, 7]))
+
+
+def site_cases(layout: str, spectrum: str, site_seed: int, n: int):
+    """``n`` passages of one site: vehicles cycled through SITE_VEHICLES, speeds uniform
+    10-60 m/s (seeded by the site)."""
+    rng = np.random.default_rng([site_seed, 11])
+    return [dict(layout=layout, speed_mps=float(rng.uniform(10.0, 60.0)),
+                 **SITE_VEHICLES[k % len(SITE_VEHICLES)]) for k in range(n)]
+
+
+def _site_sim(job):
+    """(cache path, case, spectrum, site seed, simulation seed): simulate once, save .npz."""
+    path, c, spectrum, site_seed, seed = job
+    if os.path.exists(path):
+        return path
+    from railrec.npzpassage import save_npz
+    from railrec.simulate.scenario import simulate
+
+    irr = site_irregularity(spectrum, site_seed)
+    p = simulate(seed=seed, irregularity=irr, **c)
+    tmp = path + ".tmp.npz"
+    save_npz(p, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def site_passages(layout: str, spectrum: str, site_seed: int, n: int, cache: str, jobs: int = 1):
+    """The noise-free passages of a site (simulated once, cached)."""
+    from railrec.npzpassage import load_npz
+
+    os.makedirs(cache, exist_ok=True)
+    cases = site_cases(layout, spectrum, site_seed, n)
+    todo = [(os.path.join(cache, f"site_{layout}_{spectrum}_{site_seed}_{k:03d}.npz"), c,
+             spectrum, site_seed, 70_000 + 1000 * (site_seed % 50) + k)
+            for k, c in enumerate(cases)]
+    if jobs > 1 and any(not os.path.exists(t[0]) for t in todo):
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(jobs, initializer=os.nice, initargs=(5,)) as pool:
+            list(pool.imap_unordered(_site_sim, todo))
+    return [(c, load_npz(_site_sim(t))) for c, t in zip(cases, todo)]
+
+
+#: (SNR dB, noise seed offset) of each noise-free passage's noisy copies
+SITE_NOISE = ((8.0, 0), (20.0, 0), (8.0, 1), (20.0, 1))
+
+
+def site_records(layout, spectrum, site_seed, n, cache, jobs=1, faults=(), health=None):
+    """Per noisy passage of a site: its case, SNR and ``{label: (Health, site_evidence)}`` for
+    the healthy passage and each fault of ``faults`` (labels)."""
+    from railrec.simulate.faults import apply_faults
+    from railrec.simulate.scenario import add_noise
+
+    if health is None:
+        from railrec import health
+    out = []
+    for k, (c, p0) in enumerate(site_passages(layout, spectrum, site_seed, n, cache, jobs)):
+        for snr, s_off in SITE_NOISE:
+            p = add_noise(p0, snr, 90_000 + 10 * k + s_off + 1000 * (site_seed % 50))
+            rec = {}
+            for label in ("healthy",) + tuple(faults):
+                q = p if label == "healthy" else apply_faults(
+                    p, [label.format(s=p.signals[1].id)], seed=k)
+                h = health.assess(q, evidence=True)
+                rec[label] = (h, h.site_evidence)
+            out.append(dict(case=c, snr=snr, k=k, rec=rec))
+    return out
+
+
+def _rscale(x) -> float:
+    x = np.asarray(x, float)
+    return float(1.4826 * np.median(np.abs(x - np.median(x)))) if len(x) else float("nan")
+
+
+def run_site_study(args) -> None:
+    """Step 1 of rough10: per sensor of a site, the gain and skew evidence across passages
+    (speed, vehicle, noise) and what a +-5 % gain / 2 ms skew on sensor 2 adds to it."""
+    faults = ("gain:{s}:5", "gain:{s}:-5", "skew:{s}:2")
+    print(f"site study: {args.site} passages per site x {len(SITE_NOISE)} noisy copies; {_load()}")
+    for spectrum in args.site_spectra.split(","):
+        for layout in args.site_layouts.split(","):
+            t0 = time.perf_counter()
+            recs = site_records(layout, spectrum, args.site_seed, args.site, args.cache,
+                                args.jobs, faults)
+            ids = list(recs[0]["rec"]["healthy"][1])
+            fid = ids[1]
+            print(f"\n### {layout} {spectrum} (site seed {args.site_seed}): {len(recs)} passages, "
+                  f"speeds {min(r['case']['speed_mps'] for r in recs):.0f}-"
+                  f"{max(r['case']['speed_mps'] for r in recs):.0f} m/s, "
+                  f"not clean (healthy) {sum(not r['rec']['healthy'][0].clean for r in recs)}; "
+                  f"{time.perf_counter() - t0:.0f} s; {_load()}")
+            print("| sensor | stat | median | scatter (1.48 MAD) | noise 8 / 20 dB | beyond noise "
+                  "| slope per 10 m/s | vehicle medians (range) | +5 % | −5 % | skew 2 ms |")
+            print("|---|---|---|---|---|---|---|---|---|---|---|")
+            for sid in ids:
+                for stat, noise, scale in (("gain_ratio", "gain_noise", 100.0),
+                                           ("pair_ratio", "pair_noise", 100.0),
+                                           ("skew_s", "skew_noise_s", 1e3),
+                                           ("line_resid_s", None, 1e3)):
+                    rows = [(r, r["rec"]["healthy"][1].get(sid, {})) for r in recs]
+                    rows = [(r, e) for r, e in rows if stat in e]
+                    if len(rows) < 4:
+                        continue
+                    x = np.array([e[stat] for _, e in rows]) * scale
+                    if stat.endswith("ratio"):
+                        x = x - 100.0
+                    v = np.array([r["case"]["speed_mps"] for r, _ in rows])
+                    nz = {snr: np.median([e[noise] * scale for r, e in rows if r["snr"] == snr])
+                          if noise else float("nan") for snr in (8.0, 20.0)}
+                    sc = _rscale(x)
+                    # scatter beyond noise: total variance less the mean noise variance
+                    nv = np.mean([e[noise] ** 2 for _, e in rows]) * scale ** 2 if noise else 0
+                    beyond = math.sqrt(max(float(np.var(x)) - nv, 0.0))
+                    slope = float(np.polyfit(v, x, 1)[0]) * 10.0
+                    veh = [np.median(g) for g in
+                           ([xx for (r, _), xx in zip(rows, x)
+                             if r["k"] % len(SITE_VEHICLES) == kv]
+                            for kv in range(len(SITE_VEHICLES))) if g]
+                    offs = []
+                    for f in faults:
+                        d = [r["rec"][f][1].get(sid, {}).get(stat) for r, _ in rows]
+                        d = [(dd * scale - (100.0 if stat.endswith("ratio") else 0.0)) - xx
+                             for dd, xx in zip(d, x) if dd is not None]
+                        offs.append(f"{np.median(d):+.2f} ± {_rscale(d):.2f}" if d else "–")
+                    unit = "%" if stat.endswith("ratio") else "ms"
+                    print(f"| {sid}{' (faulty)' if sid == fid else ''} | {stat} {unit} | "
+                          f"{np.median(x):+.2f} | {sc:.2f} | {nz[8.0]:.2f} / {nz[20.0]:.2f} | "
+                          f"{beyond:.2f} | {slope:+.2f} | {min(veh):+.2f}..{max(veh):+.2f} | "
+                          + " | ".join(offs) + " |")
+            print(f"  {_load()}")
+
+
 def _load_module(path: str, name: str):
     import importlib.util
     import sys
@@ -617,7 +765,15 @@ def main() -> None:
     ap.add_argument("--flats", action="store_true",
                     help="wheel flats: impacts taken for spikes, timing_skew (healthy sensors)")
     ap.add_argument("--flat-seeds", type=int, default=2, help="with --flats: seeds per cell")
+    ap.add_argument("--site", type=int, default=0, metavar="N",
+                    help="a site's history: N passages per site (layouts x irregularities)")
+    ap.add_argument("--site-layouts", default=",".join(SITE_LAYOUTS))
+    ap.add_argument("--site-spectra", default="ore-high", help="ore-high,ore-low,smooth")
+    ap.add_argument("--site-seed", type=int, default=1, help="the site's irregularity seed")
+    ap.add_argument("--jobs", type=int, default=1, help="simulation processes (niced)")
     args = ap.parse_args()
+    if args.site:
+        return run_site_study(args)
     if args.flats:
         from railrec import health
 

@@ -144,6 +144,9 @@ class Health:
     sensors: dict[str, SensorHealth]
     repaired: dict[str, np.ndarray] = field(default_factory=dict)
     version: str = VERSION
+    #: with ``assess(..., evidence=True)``: every sensor's gain and timing statistics, flagged
+    #: or not ({id: {...}}; railrec.site_health learns a site's history from them)
+    site_evidence: dict[str, dict[str, float]] | None = None
 
     @property
     def clean(self) -> bool:
@@ -473,12 +476,17 @@ def _arrival_lag(a: np.ndarray, b: np.ndarray) -> float:
 
 
 # ====================================================================== assess
-def assess(passage: "Passage", config: HealthConfig | None = None) -> Health:
+def assess(passage: "Passage", config: HealthConfig | None = None, *,
+           evidence: bool = False) -> Health:
     """Check every signal of ``passage``; see the module docstring. Pure (the passage is not
-    modified)."""
+    modified). ``evidence``: also fill ``Health.site_evidence`` (every sensor's gain ratio,
+    rail-to-rail quotient and left/right lag with their noise sigmas; the decisions are the
+    same)."""
     cfg = config or DEFAULT
     sensors = {s.sensor.id: SensorHealth(s.sensor.id, s.sensor.kind) for s in passage.signals}
     health = Health(sensors)
+    if evidence:
+        health.site_evidence = {}
     groups: dict[tuple, list["Signal"]] = {}
     for s in passage.signals:
         groups.setdefault((s.sensor.kind, s.fs, len(s.samples)), []).append(s)
@@ -789,6 +797,8 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
 
         live0 = list(live)    # the sensors alive before any gain exclusion
         spread0: dict[int, float] = {}
+        if health.site_evidence is not None:
+            _gain_evidence(health.site_evidence, ids, al, sal, live, rails, pos, mates)
 
         def dynamic_spread(r: int) -> float:
             """The spread of the other sensors' sd ratios (each to its own rail's others, ``r``
@@ -907,11 +917,66 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             sig_lag = math.hypot(sig_lag, _lag_spread(lags, i, j))
             if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs):
                 skewed.append((i, j, lag / fs, sig_lag / fs, sig_noise / fs))
+    if health.site_evidence is not None:
+        _timing_evidence(health.site_evidence, ids, lags, S, pos, rails, alive, fs)
     if skewed:
         _resolve_skew(skewed, S, pos, rails, alive, H, fs)
     for r in np.flatnonzero(changed):
         if H[r].use == "repaired":
             health.repaired[ids[r]] = np.ascontiguousarray(X[r]).copy()
+
+
+def _gain_evidence(out, ids, al, sal, live, rails, pos, mates) -> None:
+    """Every live sensor's gain statistics (as the gain test computes them, before any gain
+    exclusion): ``gain_ratio`` (sd over the median of its rail's others, else of all others)
+    with its noise sigma ``gain_noise``, and ``pair_ratio``: its sd over its partner's (other
+    rail, same sleeper) divided by the median of that quotient at the other sleepers, with
+    ``pair_noise``."""
+    m = len(ids)
+    for r in range(m):
+        if not live[r]:
+            continue
+        ev = out.setdefault(ids[r], {})
+        same = [j for j in range(m) if j != r and live[j] and rails[j] == rails[r]]
+        pool = same if len(same) >= 2 else [j for j in range(m) if j != r and live[j]]
+        if len(pool) >= 2:
+            ref = _median([al[j] for j in pool])
+            if ref > 0:
+                ev["gain_ratio"] = al[r] / ref
+                ev["gain_noise"] = math.hypot(sal[r], _median([sal[j] for j in pool]))
+        partner = [j for j in mates[r] if live[j]]
+        if partner and al[partner[0]] > 0:
+            p = partner[0]
+            pq = [(a, b) for a in range(m) for b in range(m)
+                  if a != r and live[a] and live[b] and rails[a] == rails[r]
+                  and rails[b] == rails[p] and abs(pos[a] - pos[b]) < 1e-3 and al[b] > 0]
+            if pq:
+                ref_q = _median([al[a] / al[b] for a, b in pq])
+                v_ref = _median([sal[a] ** 2 + sal[b] ** 2 for a, b in pq])
+                v_ref *= (1.0 if len(pq) <= 2 else math.pi / 2) / len(pq)
+                ev["pair_ratio"] = al[r] / al[p] / ref_q
+                ev["pair_noise"] = math.sqrt(sal[r] ** 2 + sal[p] ** 2 + v_ref)
+
+
+def _timing_evidence(out, ids, lags, S, pos, rails, alive, fs) -> None:
+    """Every left/right pair's lag (s; ``skew_s`` of a sensor: how late it is against its
+    partner) with its noise sigma ``skew_noise_s`` and correlation ``skew_rho``, and, on rails
+    with three or more sleepers, every sensor's arrival time off the line through its rail's
+    arrivals (``line_resid_s``)."""
+    for i, j, lag, sig, rho in lags:
+        for r, sgn in ((i, 1.0), (j, -1.0)):
+            ev = out.setdefault(ids[r], {})
+            ev.update(skew_s=sgn * lag / fs, skew_noise_s=sig / fs, skew_rho=rho)
+    for rail_id in set(rails):
+        rail = [k for k in range(len(rails)) if rails[k] == rail_id and alive[k]]
+        xs = np.array([pos[k] for k in rail])
+        if len(set(np.round(xs, 3))) < 3:
+            continue
+        ref = rail[int(np.argmin(xs))]
+        t = np.array([_arrival_lag(S[k], S[ref]) / fs for k in rail])
+        res = t - np.polyval(np.polyfit(xs, t, 1), xs)
+        for k, v in zip(rail, res.tolist()):
+            out.setdefault(ids[k], {})["line_resid_s"] = v
 
 
 def _lag_spread(lags, i: int, j: int) -> float:
