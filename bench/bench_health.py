@@ -718,6 +718,93 @@ def run_site_study(args) -> None:
             print(f"  {_load()}")
 
 
+def run_site_history(args) -> None:
+    """Step 3 of rough10: the site history learned on K earlier passages of a site (one noisy
+    copy each, 8 / 20 dB alternating) and tested on 30 other passages x 4 noisy copies:
+    healthy passages not clean, +-5 % gain and 2 ms skew on sensor 2 named, without and with
+    the history; and the history learned with the fault already there (from the first passage)."""
+    from collections import Counter
+
+    from railrec import health
+    from railrec.simulate.faults import apply_faults
+    from railrec.simulate.scenario import add_noise
+    from railrec.site_health import SiteHistory
+
+    faults = ("gain:{s}:5", "gain:{s}:-5", "skew:{s}:2")
+    ks = [int(k) for k in args.site_history.split(",")]
+    n_learn = max(ks)
+    print(f"site history: learn on K = {ks} passages, test on passages {n_learn}.."
+          f"{n_learn + args.site - 1} x {len(SITE_NOISE)} noisy copies; {_load()}")
+    tot: Counter = Counter()
+    for spectrum in args.site_spectra.split(","):
+        for layout in args.site_layouts.split(","):
+            t0 = time.perf_counter()
+            ps = site_passages(layout, spectrum, args.site_seed, n_learn + args.site, args.cache,
+                               args.jobs)
+            sid = ps[0][1].signals[1].id
+
+            def noisy(k, snr, off):
+                return add_noise(ps[k][1], snr, 90_000 + 10 * k + off + 1000 * (args.site_seed % 50))
+
+            learn = [noisy(k, (20.0, 8.0)[k % 2], 5) for k in range(n_learn)]
+            ev_h = [health.assess(p, evidence=True).site_evidence for p in learn]
+            hists = {"none": None}
+            for K in ks:
+                hists[f"K={K}"] = SiteHistory.learn(ev_h[:K])
+                for f in faults:   # the fault there from the first learned passage on
+                    ev_f = [health.assess(apply_faults(p, [f.format(s=sid)], seed=k),
+                                          evidence=True).site_evidence
+                            for k, p in enumerate(learn[:K])]
+                    hists[f"K={K} learned with {f.split(':')[0]} {f.split(':')[2]}"] = \
+                        SiteHistory.learn(ev_f)
+            c = Counter()
+            for k in range(n_learn, n_learn + args.site):
+                for snr, off in SITE_NOISE:
+                    p = noisy(k, snr, off)
+                    fps = {f: apply_faults(p, [f.format(s=sid)], seed=k) for f in faults}
+                    for hn, hist in hists.items():
+                        learned_with = " learned with " in hn
+                        if not learned_with:
+                            h = health.assess(p, history=hist)
+                            c[(hn, "healthy", snr)] += 1
+                            c[(hn, "not clean", snr)] += not h.clean
+                        for f, q in fps.items():
+                            if learned_with and not hn.endswith(f"{f.split(':')[0]} {f.split(':')[2]}"):
+                                continue
+                            h = health.assess(q, history=hist)
+                            x = h.sensors[sid]
+                            reason = "gain_mismatch" if f.startswith("gain") else "timing_skew"
+                            c[(hn, f, snr)] += 1
+                            c[(hn, f + " named", snr)] += x.use == "excluded" and reason in x.reasons
+                            c[(hn, f + " flagged", snr)] += reason in x.reasons
+                            c[(hn, f + " other", snr)] += any(
+                                y.use == "excluded" for i, y in h.sensors.items() if i != sid)
+            print(f"\n#### {layout} {spectrum} (site seed {args.site_seed}; faulty {sid}): "
+                  f"{time.perf_counter() - t0:.0f} s; {_load()}")
+            print("| history | healthy not clean 8 / 20 dB | +5 % named 8 / 20 | −5 % named 8 / 20 "
+                  "| skew 2 ms named (flagged) 8 / 20 | other sensor excluded (faulty passages) |")
+            print("|---|---|---|---|---|---|")
+            for hn in hists:
+                def cell(key):
+                    return " / ".join(f"{c[(hn, key, snr)]}" for snr in (8.0, 20.0))
+                n8 = max(c[(hn, f, 8.0)] for f in faults)
+                row = [cell("not clean") if c[(hn, "healthy", 8.0)] else "–"]
+                for f in faults:
+                    if c[(hn, f, 8.0)]:
+                        v = cell(f + " named")
+                        if f.startswith("skew"):
+                            v += " (" + cell(f + " flagged") + ")"
+                    else:
+                        v = "–"
+                    row.append(v)
+                row.append(str(sum(c[(hn, f + " other", snr)] for f in faults for snr in (8.0, 20.0))))
+                print(f"| {hn} | " + " | ".join(row) + f" |  (of {n8} per SNR)")
+                for key, v in c.items():
+                    if key[0] == hn:
+                        tot[(spectrum, hn.split(' ')[0] if ' learned' not in hn else hn[:4] + ' learned', key[1], key[2])] += v
+    print(f"\n{_load()}")
+
+
 def _load_module(path: str, name: str):
     import importlib.util
     import sys
@@ -771,7 +858,11 @@ def main() -> None:
     ap.add_argument("--site-spectra", default="ore-high", help="ore-high,ore-low,smooth")
     ap.add_argument("--site-seed", type=int, default=1, help="the site's irregularity seed")
     ap.add_argument("--jobs", type=int, default=1, help="simulation processes (niced)")
+    ap.add_argument("--site-history", default=None, metavar="K,K",
+                    help="with --site N: learn the history on K passages, test on N others")
     args = ap.parse_args()
+    if args.site and args.site_history:
+        return run_site_history(args)
     if args.site:
         return run_site_study(args)
     if args.flats:

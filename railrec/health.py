@@ -477,11 +477,14 @@ def _arrival_lag(a: np.ndarray, b: np.ndarray) -> float:
 
 # ====================================================================== assess
 def assess(passage: "Passage", config: HealthConfig | None = None, *,
-           evidence: bool = False) -> Health:
+           evidence: bool = False, history: Any = None) -> Health:
     """Check every signal of ``passage``; see the module docstring. Pure (the passage is not
     modified). ``evidence``: also fill ``Health.site_evidence`` (every sensor's gain ratio,
     rail-to-rail quotient and left/right lag with their noise sigmas; the decisions are the
-    same)."""
+    same). ``history``: a :class:`railrec.site_health.SiteHistory` of the station — a gain or
+    skew candidate within its channel's own history is the site's normal (not flagged), one
+    that steps away from it is named (docs/health.md, "A site's history"); None: the stage
+    as without it (the same decisions, bit for bit)."""
     cfg = config or DEFAULT
     sensors = {s.sensor.id: SensorHealth(s.sensor.id, s.sensor.kind) for s in passage.signals}
     health = Health(sensors)
@@ -493,11 +496,12 @@ def assess(passage: "Passage", config: HealthConfig | None = None, *,
     for (kind, fs, n), sigs in groups.items():
         if n < 16:
             continue
-        _assess_group(sigs, fs, cfg, health)
+        _assess_group(sigs, fs, cfg, health, history)
     return health
 
 
-def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: Health) -> None:
+def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: Health,
+                  history: Any = None) -> None:
     m, n = len(sigs), len(sigs[0].samples)
     ids = [s.sensor.id for s in sigs]
     H = [health.sensors[i] for i in ids]
@@ -868,6 +872,16 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                             x = 0.0
                         else:
                             ev.update(pair_ratio=1.0 + dq, pair_sigma=sig_q)
+                if history is not None and history.stat(ids[r], "gain_ratio") is not None:
+                    # the channel's own history decides (its learned centre and scatter
+                    # replace the neighbours' spread in this passage)
+                    same = [j for j in range(m) if j != r and live[j] and rails[j] == rails[r]]
+                    pool = same if len(same) >= 2 else [j for j in range(m)
+                                                        if j != r and live[j]]
+                    noise_r = math.hypot(sal[r], _median([sal[j] for j in pool]))
+                    ev = dict(gain_ratio=ratio, gain_sigma=sig_r)
+                    pair_h = _pair_quotient(r, al, sal, live, rails, pos, mates)
+                    x = _gain_vs_history(history, ids[r], ratio, noise_r, pair_h, cfg, ev)
                 if x > worst_x:
                     worst_r, worst_x, worst_ev = r, x, ev
             if worst_r is None:
@@ -879,6 +893,7 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     pairs = [(i, j) for i in range(m) for j in range(i + 1, m)
              if live[i] and live[j] and j in mates[i]]
     skewed: list[tuple[int, int, float, float]] = []
+    hist_skewed: list[tuple[int, int, float, float, float]] = []
     if pairs:
         # compare arrivals in the signal's own band: smooth over half its time scale
         # (rms(s) / rms(s') in samples; a slow train's pulses are long)
@@ -906,6 +921,15 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     for i, j, lag, sig_lag, rho in lags:
         # (health 1.4.0: a maximum at the end of the search range is no measured lag: at low
         # SNR the correlation of slow trains' long pulses can run off to the limit)
+        hs = history.stat(ids[i], "skew_s") if history is not None else None
+        if hs is not None:
+            # the channel's own history decides: its usual lag off, its own scatter (in place
+            # of the other pairs' spread in this passage)
+            d = lag / fs - hs["centre"]
+            sh = math.hypot(sig_lag / fs, hs["beyond"])
+            if abs(d) > max(cfg.skew_s, cfg.skew_k * sh) and rho > 0.5 and abs(lag) < L:
+                hist_skewed.append((i, j, d, sh, sig_lag / fs))
+            continue
         if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs) and rho > 0.5 \
                 and abs(lag) < L:
             sig_noise = sig_lag
@@ -921,6 +945,8 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
         _timing_evidence(health.site_evidence, ids, lags, S, pos, rails, alive, fs)
     if skewed:
         _resolve_skew(skewed, S, pos, rails, alive, H, fs)
+    if hist_skewed:
+        _resolve_skew_history(hist_skewed, history, ids, S, pos, rails, alive, H, fs)
     for r in np.flatnonzero(changed):
         if H[r].use == "repaired":
             health.repaired[ids[r]] = np.ascontiguousarray(X[r]).copy()
@@ -944,18 +970,9 @@ def _gain_evidence(out, ids, al, sal, live, rails, pos, mates) -> None:
             if ref > 0:
                 ev["gain_ratio"] = al[r] / ref
                 ev["gain_noise"] = math.hypot(sal[r], _median([sal[j] for j in pool]))
-        partner = [j for j in mates[r] if live[j]]
-        if partner and al[partner[0]] > 0:
-            p = partner[0]
-            pq = [(a, b) for a in range(m) for b in range(m)
-                  if a != r and live[a] and live[b] and rails[a] == rails[r]
-                  and rails[b] == rails[p] and abs(pos[a] - pos[b]) < 1e-3 and al[b] > 0]
-            if pq:
-                ref_q = _median([al[a] / al[b] for a, b in pq])
-                v_ref = _median([sal[a] ** 2 + sal[b] ** 2 for a, b in pq])
-                v_ref *= (1.0 if len(pq) <= 2 else math.pi / 2) / len(pq)
-                ev["pair_ratio"] = al[r] / al[p] / ref_q
-                ev["pair_noise"] = math.sqrt(sal[r] ** 2 + sal[p] ** 2 + v_ref)
+        q = _pair_quotient(r, al, sal, live, rails, pos, mates)
+        if q is not None:
+            ev["pair_ratio"], ev["pair_noise"] = q
 
 
 def _timing_evidence(out, ids, lags, S, pos, rails, alive, fs) -> None:
@@ -968,15 +985,130 @@ def _timing_evidence(out, ids, lags, S, pos, rails, alive, fs) -> None:
             ev = out.setdefault(ids[r], {})
             ev.update(skew_s=sgn * lag / fs, skew_noise_s=sig / fs, skew_rho=rho)
     for rail_id in set(rails):
-        rail = [k for k in range(len(rails)) if rails[k] == rail_id and alive[k]]
-        xs = np.array([pos[k] for k in rail])
-        if len(set(np.round(xs, 3))) < 3:
-            continue
-        ref = rail[int(np.argmin(xs))]
-        t = np.array([_arrival_lag(S[k], S[ref]) / fs for k in rail])
-        res = t - np.polyval(np.polyfit(xs, t, 1), xs)
-        for k, v in zip(rail, res.tolist()):
-            out.setdefault(ids[k], {})["line_resid_s"] = v
+        got = _rail_residuals(S, pos, rails, alive, fs, rail_id)
+        if got is not None:
+            for k, v in zip(got[0], got[1].tolist()):
+                out.setdefault(ids[k], {})["line_resid_s"] = v
+
+
+def _rail_residuals(S, pos, rails, alive, fs, rail_id):
+    """(sensors, arrival residuals off the rail's line (s), hat-complement I - H) of the live
+    sensors of one rail, None with fewer than three sleepers."""
+    rail = [k for k in range(len(rails)) if rails[k] == rail_id and alive[k]]
+    xs = np.array([pos[k] for k in rail])
+    if len(set(np.round(xs, 3))) < 3:
+        return None
+    ref = rail[int(np.argmin(xs))]
+    t = np.array([_arrival_lag(S[k], S[ref]) / fs for k in rail])
+    res = t - np.polyval(np.polyfit(xs, t, 1), xs)
+    A = np.stack([np.ones_like(xs), xs], axis=1)
+    M = np.eye(len(xs)) - A @ np.linalg.solve(A.T @ A, A.T)
+    return rail, res, M
+
+
+def _pair_quotient(r, al, sal, live, rails, pos, mates):
+    """(sd over the partner's sd divided by the median of that quotient at the other
+    sleepers, its noise sigma) of sensor ``r``; None without a partner or other sleepers."""
+    m = len(al)
+    partner = [j for j in mates[r] if live[j]]
+    if not partner or al[partner[0]] <= 0:
+        return None
+    p = partner[0]
+    pq = [(a, b) for a in range(m) for b in range(m)
+          if a != r and live[a] and live[b] and rails[a] == rails[r]
+          and rails[b] == rails[p] and abs(pos[a] - pos[b]) < 1e-3 and al[b] > 0]
+    if not pq:
+        return None
+    ref_q = _median([al[a] / al[b] for a, b in pq])
+    v_ref = _median([sal[a] ** 2 + sal[b] ** 2 for a, b in pq])
+    v_ref *= (1.0 if len(pq) <= 2 else math.pi / 2) / len(pq)
+    return al[r] / al[p] / ref_q, math.sqrt(sal[r] ** 2 + sal[p] ** 2 + v_ref)
+
+
+def _gain_vs_history(history, sid, ratio, noise, pair, cfg, ev) -> float:
+    """How far (in thresholds; > 1: a gain error) a channel's gain steps away from its
+    history: its log gain ratio off the learned centre over max(gain_ratio, gain_k sigma),
+    sigma = this passage's noise and the channel's learned scatter beyond noise in quadrature;
+    0 unless its rail-to-rail quotient (where there is one and a history of it) is off its
+    centre by more than max(gain_ratio, gain_pair_k sigma_q) too."""
+    hg = history.stat(sid, "gain_ratio")
+    if ratio <= 0:
+        return 0.0
+    d = math.log(ratio) - hg["centre"]
+    s = math.hypot(noise, hg["beyond"])
+    lim = math.log1p(cfg.gain_ratio)
+    x = abs(d) / max(lim, cfg.gain_k * s)
+    if x <= 1.0:
+        return 0.0
+    ev.update(history_gain_offset=d, history_gain_sigma=s)
+    hq = history.stat(sid, "pair_ratio")
+    if hq is not None and pair is not None and pair[0] > 0:
+        dq = math.log(pair[0]) - hq["centre"]
+        sq = math.hypot(pair[1], hq["beyond"])
+        ev.update(history_pair_offset=dq, history_pair_sigma=sq)
+        if abs(dq) <= max(lim, cfg.gain_pair_k * sq):
+            return 0.0
+    return x
+
+
+#: chi-square margin by which one sensor of a pair must explain its rails' arrivals better
+#: than the other to be named as the skewed one (with a site history)
+SKEW_HISTORY_CHI2 = 9.0
+
+
+def _resolve_skew_history(cands, history, ids, S, pos, rails, alive, H, fs) -> None:
+    """Name the skewed sensor of each pair whose lag stepped away from its history (``d``: the
+    lag off the learned centre, i late against j if positive): the hypothesis "i's clock is
+    late by d" expects i's rail's arrival residuals to move by d (I - H) e_i off their learned
+    centres and j's rail's not at all; "j's is early by d" the converse. The one whose chi
+    square is smaller by SKEW_HISTORY_CHI2 is named (excluded); else both keep their data with
+    the reason (and on fewer than three sleepers). If neither explains the rails' arrivals
+    better than no skew at all (by the same margin), the lag is not one sensor's clock (as the
+    health 1.4.0 rule without a history: rough track's lag, seen in neither rail's line) and
+    the pair is left alone."""
+    for i, j, d, sig, sig_noise in cands:
+        chi = {}
+        ok = True
+        rails_of = {}
+        for r in (i, j):
+            got = _rail_residuals(S, pos, rails, alive, fs, rails[r])
+            if got is None or r not in got[0]:
+                ok = False
+                break
+            rail, res, M = got
+            cen, sc = [], []
+            for k in rail:
+                hl = history.stat(ids[k], "line_resid_s")
+                if hl is None:
+                    ok = False
+                    break
+                cen.append(hl["centre"])
+                sc.append(math.hypot(hl["beyond"], sig_noise / math.sqrt(2.0)))
+            if not ok:
+                break
+            rails_of[r] = (rail, res - np.array(cen), M, np.array(sc))
+        if ok:
+            for r, shift in ((i, d), (j, -d)):
+                total = 0.0
+                for q, (rail, dev, M, sc) in rails_of.items():
+                    exp = shift * M[:, rail.index(r)] if q == r else 0.0 * dev
+                    total += float(np.sum(((dev - exp) / np.maximum(sc, 1e-12)) ** 2))
+                chi[r] = total
+            if rails[i] == rails[j]:
+                ok = False
+        if ok:
+            null = sum(float(np.sum((dev / np.maximum(sc, 1e-12)) ** 2))
+                       for rail, dev, M, sc in rails_of.values())
+            if min(chi.values()) > null - SKEW_HISTORY_CHI2:
+                continue
+        if ok and abs(chi[i] - chi[j]) > SKEW_HISTORY_CHI2:
+            bad = i if chi[i] < chi[j] else j
+            H[bad].add("timing_skew", "excluded", skew_s=d if bad == i else -d,
+                       skew_sigma_s=sig, history_chi2_margin=abs(chi[i] - chi[j]))
+            alive[bad] = False
+        else:
+            H[i].add("timing_skew", "used", skew_s=d, skew_sigma_s=sig)
+            H[j].add("timing_skew", "used", skew_s=-d, skew_sigma_s=sig)
 
 
 def _lag_spread(lags, i: int, j: int) -> float:
