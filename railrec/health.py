@@ -872,16 +872,17 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
                             x = 0.0
                         else:
                             ev.update(pair_ratio=1.0 + dq, pair_sigma=sig_q)
-                if history is not None and history.stat(ids[r], "gain_ratio") is not None:
-                    # the channel's own history decides (its learned centre and scatter
-                    # replace the neighbours' spread in this passage)
+                if x > 1.0 and history is not None and \
+                        history.stat(ids[r], "gain_ratio") is not None:
+                    # a candidate within its channel's own history (learned centre and
+                    # scatter) is the site's normal; one that steps away from it is named
                     same = [j for j in range(m) if j != r and live[j] and rails[j] == rails[r]]
                     pool = same if len(same) >= 2 else [j for j in range(m)
                                                         if j != r and live[j]]
                     noise_r = math.hypot(sal[r], _median([sal[j] for j in pool]))
-                    ev = dict(gain_ratio=ratio, gain_sigma=sig_r)
                     pair_h = _pair_quotient(r, al, sal, live, rails, pos, mates)
-                    x = _gain_vs_history(history, ids[r], ratio, noise_r, pair_h, cfg, ev)
+                    if _gain_vs_history(history, ids[r], ratio, noise_r, pair_h, cfg, ev) <= 1:
+                        x = 0.0
                 if x > worst_x:
                     worst_r, worst_x, worst_ev = r, x, ev
             if worst_r is None:
@@ -921,15 +922,6 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
     for i, j, lag, sig_lag, rho in lags:
         # (health 1.4.0: a maximum at the end of the search range is no measured lag: at low
         # SNR the correlation of slow trains' long pulses can run off to the limit)
-        hs = history.stat(ids[i], "skew_s") if history is not None else None
-        if hs is not None:
-            # the channel's own history decides: its usual lag off, its own scatter (in place
-            # of the other pairs' spread in this passage)
-            d = lag / fs - hs["centre"]
-            sh = math.hypot(sig_lag / fs, hs["beyond"])
-            if abs(d) > max(cfg.skew_s, cfg.skew_k * sh) and rho > 0.5 and abs(lag) < L:
-                hist_skewed.append((i, j, d, sh, sig_lag / fs))
-            continue
         if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs) and rho > 0.5 \
                 and abs(lag) < L:
             sig_noise = sig_lag
@@ -940,6 +932,15 @@ def _assess_group(sigs: list["Signal"], fs: float, cfg: HealthConfig, health: He
             # scatter too (0 on smooth track, where the other pairs' lags are noise)
             sig_lag = math.hypot(sig_lag, _lag_spread(lags, i, j))
             if abs(lag) / fs > max(cfg.skew_s, cfg.skew_k * sig_lag / fs):
+                hs = history.stat(ids[i], "skew_s") if history is not None else None
+                if hs is not None:
+                    # a candidate within its channel's own history (its usual lag off, its
+                    # own scatter) is the site's normal; one that steps away from it is named
+                    d = lag / fs - hs["centre"]
+                    sh = math.hypot(sig_noise / fs, hs["beyond"])
+                    if abs(d) > max(cfg.skew_s, cfg.skew_k * sh):
+                        hist_skewed.append((i, j, d, sh, sig_noise / fs))
+                    continue
                 skewed.append((i, j, lag / fs, sig_lag / fs, sig_noise / fs))
     if health.site_evidence is not None:
         _timing_evidence(health.site_evidence, ids, lags, S, pos, rails, alive, fs)

@@ -92,8 +92,14 @@ def test_rough_site_normal_is_not_a_fault_and_a_new_skew_is(site):
     # a 4 ms clock skew that appears after the history was learned steps away from it
     sid = test[0].signals[1].id
     faulty = [apply_faults(p, [f"skew:{sid}:4"], seed=k) for k, p in enumerate(test)]
-    named = [assess(p, history=hist).sensors[sid] for p in faulty]
-    assert sum(x.use == "excluded" and "timing_skew" in x.reasons for x in named) >= len(test) // 2
+    def named(h):
+        x = h.sensors[sid]
+        return x.use == "excluded" and "timing_skew" in x.reasons
+    without = [named(assess(p)) for p in faulty]
+    with_h = [named(assess(p, history=hist)) for p in faulty]
+    # wherever the stage names it without a history, it names it with one (the history does
+    # not hide a fault that appears after it was learned)
+    assert any(without) and all(b for a, b in zip(without, with_h) if a)
     for p in faulty:   # and no other sensor is excluded for it
         h = assess(p, history=hist)
         assert not [i for i, x in h.sensors.items() if i != sid and x.use == "excluded"]
