@@ -1225,18 +1225,21 @@ def _resolve_skew(skewed, S, pos, rails, alive, H, fs) -> None:
 
 
 # ================================================================ passage cache
-def passage_health(passage: "Passage", config: HealthConfig | None = None) -> Health:
-    """``assess(passage)`` computed once per passage and set of signals (cached on the
-    passage object; a changed signal list or a replaced Signal recomputes it)."""
+def passage_health(passage: "Passage", config: HealthConfig | None = None,
+                   history: Any = None) -> Health:
+    """``assess(passage, config, history=history)`` computed once per passage and set of
+    signals (cached on the passage object; a changed signal list, a replaced Signal or another
+    ``history`` object recomputes it)."""
     key = tuple(passage.signals)
     hit = passage.__dict__.get("_railrec_health")
     if hit is not None and len(hit[0]) == len(key) and all(a is b for a, b in zip(hit[0], key)) \
             and hit[1] is (config or DEFAULT) and all(
-                a.samples is b for a, b in zip(key, hit[3])):
+                a.samples is b for a, b in zip(key, hit[3])) and \
+            (hit[4] if len(hit) > 4 else None) is history:
         return hit[2]
-    h = assess(passage, config)
+    h = assess(passage, config, history=history)
     passage.__dict__["_railrec_health"] = (key, config or DEFAULT, h,
-                                           tuple(s.samples for s in key))
+                                           tuple(s.samples for s in key), history)
     return h
 
 

@@ -110,3 +110,17 @@ def test_rough_site_normal_is_not_a_fault_and_a_new_skew_is(site):
                                         for k, p in enumerate(learn)])
     assert not any("timing_skew" in assess(p, history=learned_faulty).sensors[sid].reasons
                    for p in faulty)
+
+
+def test_passage_health_caches_per_history(site):
+    from railrec.health import passage_health
+
+    learn, test = site
+    hist = SiteHistory.learn([assess(p, evidence=True).site_evidence for p in learn])
+    p = test[1]
+    a = passage_health(p)
+    assert passage_health(p) is a                       # cached
+    b = passage_health(p, history=hist)
+    assert b is not a and passage_health(p, history=hist) is b
+    assert _decisions(b) == _decisions(assess(p, history=hist))
+    assert _decisions(passage_health(p)) == _decisions(a)
