@@ -99,7 +99,7 @@ class SiteHistory:
         s = self.sensors.get(sid, {}).get(stat)
         return s if s is not None and s["n"] >= MIN_PASSAGES else None
 
-    def off_centre(self, gain: float = 0.05) -> list[str]:
+    def off_centre(self, gain: float = 0.03) -> list[str]:
         """Sensors whose learned gain ratio and rail-to-rail quotient are both more than
         ``gain`` off 1 (log) in the same direction: either the site's normal or a channel that
         was faulty while the history was learned; the history cannot tell (check the channel)."""
