@@ -10,6 +10,9 @@ each simulated fault names the faulty sensor (docs/health.md quotes the output).
     python bench/bench_health.py --cost-vs OLD.py   # cost of OLD's and this assess, alternately
     python bench/bench_health.py --rough --cache DIR   # rough track: gain false alarms, +-5 % named
     python bench/bench_health.py --spikes --cache DIR  # spikes named per SNR (robustness grid)
+    python bench/bench_health.py --site 30 --cache DIR  # a site's history: evidence per sensor
+    python bench/bench_health.py --site 30 --site-history 10,30 --site-spectra ore-high,smooth \
+        --cache DIR --jobs 2          # learned on K passages of a site, tested on 30 others
 
 Healthy grid: layouts L1 L3 L7 L13 x speeds 5 10 20 40 80 m/s x load cell / strain gauge /
 FBG (+ the chapter-4 train on L7 at 2500 Hz), each noise-free and with white noise at 20 and
