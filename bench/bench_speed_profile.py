@@ -271,6 +271,96 @@ def bound_table(cells: list[dict]) -> str:
     return "\n".join(out)
 
 
+def stood_bound_rows(todo: list[dict]) -> list[dict]:
+    """FDA's per-axle speeds of stop-and-go passages against each axle's own bound.
+
+    Per case one noise-free passage (``simulate(..., snr_db=None, seed)``; with
+    :func:`add_noise` at the case's SNR and seed it is the bench's passage exactly), the bound
+    of every axle at its own crossing (:func:`axle_speed_crb` of the clean passage: the ṡ
+    energy of the axle's own window, so a slow crossing counts at its speed), FDA's signed
+    error in % and in bound σ (z), and the probability that an efficient unbiased estimator
+    (Gaussian, σ = the bound) keeps every free axle within 2 %. ``chord`` is the truth's own
+    chord speed (outermost sensors' distance over the axle's time between them) against the
+    true speed over the layout middle: the part of an error no noise explains."""
+    from math import erf, sqrt
+
+    from railrec.analysis import Pipeline
+    from railrec.simulate import simulate
+    from railrec.simulate.scenario import add_noise
+
+    pipe = Pipeline(["fda"])
+    out = []
+    for c in todo:
+        clean = simulate(layout=c["layout"], speed_mps=c["speed"], snr_db=None, seed=c["seed"],
+                         profile=c["profile"], **c["spec"])
+        p = add_noise(clean, c["snr"], c["seed"])
+        tr = clean.truth
+        n = int(tr["axle_count"])
+        vt = np.asarray(tr["axle_speeds_mps"], float)
+        stood = np.asarray(tr["axle_stopped_on_layout"], bool)
+        crb = axle_speed_crb(clean, c["snr"])
+        pos = {s.sensor.id: s.sensor.position_m for s in clean.signals}
+        ids = sorted(tr["axle_times_s"], key=lambda i: pos[i])
+        t_first = np.asarray(tr["axle_times_s"][ids[0]], float)
+        t_last = np.asarray(tr["axle_times_s"][ids[-1]], float)
+        span = abs(pos[ids[-1]] - pos[ids[0]])
+        chord = 100.0 * (span / np.abs(t_last - t_first) - vt) / vt
+        r = pipe.run_passage(p)["fda"]
+        s = r.summary
+        verdict = r.verdict or ("ok" if not r.quality else "degraded")
+        row = dict({k: v for k, v in c.items() if k != "spec"}, n_axles=n, fda_count=s.get("axle_count"),
+                   fda_verdict=verdict, fda_quality=list(r.quality), stood=stood.tolist(),
+                   v_true=vt.tolist(), crb=crb.tolist(), chord=chord.tolist(), err=None,
+                   p_eff=float(np.prod([erf(2.0 / (sd * sqrt(2.0))) for sd in crb[~stood]])))
+        if s.get("axle_count") == n:
+            est = np.array([np.nan if x is None else x for x in s["axle_speeds_mps"]], float)
+            row["err"] = (100.0 * (est - vt) / vt).tolist()
+        out.append(row)
+    return out
+
+
+def stood_bound_table(rows: list[dict]) -> str:
+    """One line per passage, then the pooled z of the free axles (FDA not uncertain)."""
+    from math import erf, sqrt
+
+    out = ["| layout | vehicle | cruise m/s | seed | FDA verdict | free axles | worst axle: v m/s, "
+           "err %, bound σ %, z | max abs z | rms z | chord − middle max % | all free ≤ 2 %: FDA "
+           "/ efficient P |", "|" + "---|" * 10]
+    zs, n_ok, p_sum, n_pass = [], 0, 0.0, 0
+    for r in rows:
+        head = f"| {r['layout']} | {r['vehicle']} | {r['speed']:g} | {r['seed']} | {r['fda_verdict']} | "
+        if r["err"] is None:
+            out.append(head + f"count {r['fda_count']}/{r['n_axles']} | – | – | – | – | – |")
+            continue
+        free = ~np.asarray(r["stood"], bool)
+        e, b = np.asarray(r["err"])[free], np.asarray(r["crb"])[free]
+        v, ch = np.asarray(r["v_true"])[free], np.asarray(r["chord"])[free]
+        z = e / b
+        i = int(np.nanargmax(np.abs(e)))
+        k = int(np.flatnonzero(free)[i]) + 1
+        ok = bool(np.all(np.abs(e) <= 2.0))
+        if r["fda_verdict"] != "uncertain":
+            zs.extend(z.tolist())
+            n_ok += ok
+            p_sum += r["p_eff"]
+            n_pass += 1
+        out.append(head + f"{int(free.sum())} | axle {k}: {v[i]:.2f}, {e[i]:+.2f}, {b[i]:.2f}, "
+                   f"{z[i]:+.2f} | {np.nanmax(np.abs(z)):.2f} | {np.sqrt(np.nanmean(z ** 2)):.2f} | "
+                   f"{np.max(np.abs(ch)):.3f} | {'yes' if ok else 'no'} / {100 * r['p_eff']:.1f} % |")
+    z = np.asarray(zs, float)
+    z = z[np.isfinite(z)]
+    if z.size:
+        # |z| > 3 among N Gaussian draws: expected N·P(|z|>3)
+        p3 = 1.0 - erf(3.0 / sqrt(2.0))
+        out.append("")
+        out.append(f"free axles of {n_pass} passages (FDA not uncertain): {z.size}; z mean "
+                   f"{z.mean():+.3f} ± {z.std(ddof=1) / np.sqrt(z.size):.3f}, sd {z.std(ddof=1):.3f}, "
+                   f"max |z| {np.max(np.abs(z)):.2f}, |z| > 3: {int(np.sum(np.abs(z) > 3))} "
+                   f"(Gaussian expects {z.size * p3:.2f}); passages with every free axle ≤ 2 %: "
+                   f"FDA {n_ok} of {n_pass}, an efficient estimator expects {p_sum:.2f}")
+    return "\n".join(out)
+
+
 def table(rows: list[dict]) -> str:
     out = ["| group | layout | vehicle | passages | TDA wrong (flagged) | FDA wrong (flagged) | "
            "per-axle speed err max / p99 % (FDA not uncertain) | stood axles: err max % | WIM err max % (unflagged) "
@@ -324,7 +414,30 @@ def main() -> None:
     ap.add_argument("--vehicles", default=None, help="only these vehicles: " + ",".join(VEHICLES))
     ap.add_argument("--where", default=None, help="only these stands: middle,axle_on_sensor")
     ap.add_argument("--analyzers", default="tda,fda,wim", help="the pipeline (e.g. tda, or fda)")
+    ap.add_argument("--stood-bound", action="store_true",
+                    help="stop-and-go `middle` cases (8 dB, seeds 1-6, cruise 6,12 unless the "
+                         "--grid-* options say otherwise): FDA's per-axle errors in bound sigmas")
     args = ap.parse_args()
+    if args.stood_bound:
+        t0 = time.perf_counter()
+        lst = lambda s, f=str: None if s is None else [f(x) for x in s.split(",")]  # noqa: E731
+        todo = cases("full", args.dwell, layouts=lst(args.grid_layouts),
+                     snrs=lst(args.grid_snrs, float) or [8.0],
+                     seeds=lst(args.grid_seeds, int) or [1, 2, 3, 4, 5, 6],
+                     cruise=lst(args.cruise, float), vehicles=lst(args.vehicles),
+                     where=lst(args.where) or ["middle"])
+        todo = [c for c in todo if c["group"] == "stop-and-go"]
+        rows = stood_bound_rows(todo)
+        if args.jsonl:
+            import json
+
+            with open(args.jsonl, "a") as fh:
+                for r in rows:
+                    fh.write(json.dumps(r, default=str) + "\n")
+        print(stood_bound_table(rows))
+        print(f"\n{len(rows)} passages in {time.perf_counter() - t0:.0f} s; load average "
+              f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        return
     if args.bound:
         t0 = time.perf_counter()
         fl = lambda s: [float(x) for x in s.split(",")]  # noqa: E731
