@@ -108,6 +108,9 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    kinematics (halves check): a second analysis with the faster half's windows (:meth:`FDA.run`).
    (1.4.4) On the free positions only pulses within ``STANDING_FREE_LEVEL_DB`` (-20 dB) of the
    position's strongest count: weaker ones are the far field of an axle 1-2 m away.
+   (1.4.5) Per-position times: an axle whose own speed is off the coarse speed by more than
+   ``OWN_SPEED_POLISH`` (25 %; e.g. 2 m/s next to a stand, coarse 6 m/s) is refined again with
+   the "signal" windows scaled by ``sqrt(v0 / v)`` (:meth:`FDA._polish_own_speeds`).
 7. **Vehicles.** Axles closer than ``bogie_max_m`` form bogies (or bogie blocks), and bogies are
    paired into vehicles by dynamic programming on the gap pattern
    (:func:`~railrec.analyzers.fda_kernels.group_vehicles`).
@@ -465,6 +468,12 @@ class FDAConfig:
 SPEED_VARIES_FRACTION = 0.05
 #: ... more than this fraction (or a stop): axles found per position, not on the aligned mean
 PER_POSITION_SPREAD = 0.15
+#: (1.4.5) per-position times of a varying speed are refined again at an axle's own speed when
+#: the coarse speed over it is off by more than this fraction (window scale v0 / v)
+OWN_SPEED_POLISH = 0.25
+#: ... with the window scaled by (v0 / v) ** OWN_SPEED_POWER: the square root, between the
+#: noise of a short window and the bias of a long one over a speed that changes within it
+OWN_SPEED_POWER = 0.5
 #: speed change between the first and second half of the axles (outermost positions' delays)
 #: that the kinematics did not see: the count is not trusted (verdict ``uncertain``)
 HALVES_UNTRUSTED_FRACTION = 0.25
@@ -526,7 +535,7 @@ class FDA(Analyzer):
     """
 
     name: ClassVar[str] = "fda"
-    version: ClassVar[str] = "1.4.4"
+    version: ClassVar[str] = "1.4.5"
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
@@ -921,6 +930,17 @@ class FDA(Analyzer):
                                    "fallback": None}
                 per_position = True
                 self._profile = prof = self._speed_profile(T, xs, kin)
+        # 6d. (1.4.5) per-position times of a varying speed: the "signal" refinement at each
+        # axle's own speed (the smoothing and fit width span the same length of track as at the
+        # coarse speed; an axle crossing at 2 m/s after a stand at v0 6 m/s had a third of it)
+        if per_position and prof is not None and cfg.refine == "signal" \
+                and cfg.refine_window_m is not None:
+            Tn = self._polish_own_speeds(X, T, np.asarray(prof["axle_speeds"], float),
+                                         Lc_full, pc.hop * q, fs)
+            if Tn is not None:
+                T = Tn
+                kin = self._kinematics(T, xs, distinct)
+                self._profile = prof = self._speed_profile(T, xs, kin)
         if prof is not None and prof["replace"]:
             kin = dict(kin, axle_speeds=prof["axle_speeds"], speed=prof["speed"])
             if prof["spacing"] is not None:
@@ -1250,6 +1270,35 @@ class FDA(Analyzer):
         i_c = np.rint(T[ok] * fs).astype(int)
         out = T.copy()
         out[ok] = K.local_triangle_peak(X, rows, i_c, m, h, hop_full) / fs
+        return out
+
+    def _polish_own_speeds(self, X: np.ndarray, T: np.ndarray, v_axle: np.ndarray, Lc_full: int,
+                           hop_full: int, fs: float) -> np.ndarray | None:
+        """(1.4.5) :meth:`_polish_full_rate` again for each axle whose own speed ``v`` is off the
+        coarse speed ``v0`` by more than ``OWN_SPEED_POLISH`` (``|v0 / v - 1|``), its smoothing,
+        fit and search widths scaled by ``(v0 / v) ** OWN_SPEED_POWER`` (``v0 / v`` bounded to
+        1/4..8); None when there is no such axle."""
+        cfg = self.config
+        v0 = float(self._v0)
+        Lr0 = max(Lc_full, int(round(cfg.refine_window_m / v0 * fs)))
+        ok_v = np.isfinite(v_axle) & (v_axle > 0)
+        ratio = np.ones(T.shape[0])
+        ratio[ok_v] = v0 / v_axle[ok_v]
+        todo = np.flatnonzero(np.abs(ratio - 1.0) > OWN_SPEED_POLISH)
+        if not todo.size:
+            return None
+        scale = np.clip(ratio, 0.25, 8.0) ** OWN_SPEED_POWER
+        out = T.copy()
+        for i in todo:
+            ok = np.flatnonzero(np.isfinite(T[i]))
+            if not ok.size:
+                continue
+            Lr = max(5, int(round(Lr0 * scale[i])))
+            m = max(1, (Lr + 1) // 2)
+            h = max(1, int(round(cfg.refine_halfwidth * Lr)))
+            search = max(1, int(round(hop_full * scale[i])))
+            i_c = np.rint(T[i, ok] * fs).astype(int)
+            out[i, ok] = K.local_triangle_peak(X, ok, i_c, m, h, search) / fs
         return out
 
     def _condition(self, X: np.ndarray, kinds: list[str]) -> np.ndarray:
