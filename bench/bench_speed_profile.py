@@ -26,11 +26,18 @@ and the share an efficient unbiased estimator would reach (Gaussian, σ = the bo
 it the same passages' one-motion fit (``speed_mps`` + ``acceleration_mps2`` × each axle's mean
 crossing time from the mean: every axle's speed from all axles' crossings, a rigid train).
 
+``--stood-bound``: the stop-and-go ``middle`` passages (8 dB, seeds 1-6, cruise 6 and 12 m/s
+unless ``--grid-*``/``--cruise``/``--vehicles``/``--where`` say otherwise; ``--dwell``), each
+axle's bound at its own crossing (:func:`axle_speed_crb` of the noise-free passage), FDA's
+error in bound σ and the probability that an efficient unbiased estimator keeps every free
+axle within 2 % (:func:`stood_bound_rows`, :func:`stood_bound_table`).
+
 Usage::
 
     nice -n 10 python bench/bench_speed_profile.py --grid small      # ~2 min
     nice -n 10 python bench/bench_speed_profile.py --grid full       # ~15 min
     nice -n 10 python bench/bench_speed_profile.py --bound --seeds 20  # ~3 min
+    nice -n 10 python bench/bench_speed_profile.py --stood-bound --dwell 20  # ~4 min
 """
 
 from __future__ import annotations
