@@ -37,6 +37,7 @@ from railrec.passage import Passage, Signal
 from railrec.analyzers.tda_kernels import TDAParams, tda_core
 from railrec.analyzers.tda_kernels import segment_speed, standing_intervals
 from railrec.analyzers.tda_kernels import axle_speeds, theil_sen_slope, standing_loads
+from railrec.analyzers.tda_kernels import crossings_ordered, outside_intervals
 
 try:  # the framework of railrec/analysis.py
     from railrec.analysis import Analyzer, AnalyzerResult
@@ -190,7 +191,7 @@ class TDA(Analyzer):
     """Time-domain approach: speed, direction, axle count from auto/cross-correlations."""
 
     name = "tda"
-    version = "1.2.2"
+    version = "1.2.3"
     requires: tuple[str, ...] = ()
     kinds: tuple[str, ...] = ("load_cell", "strain_gauge", "fbg")
     Config = TDAConfig
@@ -306,6 +307,7 @@ class TDA(Analyzer):
         quality, verdict = speed_check(inp, res, est, summary)
         if "speed_halves_mps" in est and verdict == "uncertain" and "stopped" not in quality:
             self._varying_count(inp, res, est, summary)
+            self._positions_count(inp, est, summary)
         if "standing_s" in est:
             self._standing_count(inp, res, est, summary)
         if few_sensors(passage, [inp.kind], inp.positions_m):
@@ -368,6 +370,33 @@ class TDA(Analyzer):
         summary["count_method"] = "varying_delays"
 
 
+    def _positions_count(self, inp: TDAInput, est: dict[str, Any],
+                         summary: dict[str, Any]) -> None:
+        """(1.2.3) The speed varies beyond ``SPEED_UNTRUSTED_FRACTION`` and the train did not
+        stand loaded: each position's own pulses (:func:`tda_kernels.tda_core` on that position
+        alone, as for a stood train) need no delay at all. When every position counts the same
+        number of axles, more than the stack (a misaligned stack merges pulses; it does not
+        split them), and the pulses are the same axles in order
+        (:func:`tda_kernels.crossings_ordered`), that count replaces it (summary
+        ``count_method`` ``single_positions``; axle times of the reference position). The
+        chapter-4 train stopping with its middle over L3 (no axle on a sensor, 1-7 m/s): 11 of
+        12 in the stack, 12 at both positions."""
+        if inp.x.shape[0] < 2:
+            return
+        found = []
+        for j in range(inp.x.shape[0]):
+            r1 = tda_core(inp.x[j:j + 1], inp.fs, inp.positions_m[j:j + 1], self._params)
+            found.append(np.asarray(r1.axle_times_s, float) if r1.present else np.zeros(0))
+        counts = {t.size for t in found}
+        n = counts.pop() if len(counts) == 1 else 0
+        logger.debug("tda: single positions count %s (was %d)", [t.size for t in found],
+                     int(est["axle_count"]))
+        if n <= est["axle_count"] or not crossings_ordered(found):
+            return
+        est["axle_count"] = summary["axle_count"] = int(n)
+        est["axle_times_s"] = np.sort(found[0]) + inp.t_offset_s
+        summary["count_method"] = "single_positions"
+
     def _standing_count(self, inp: TDAInput, res: Any, est: dict[str, Any],
                         summary: dict[str, Any]) -> None:
         """(1.2.2) The train stood loaded on the site: the correlations and the stack mix the
@@ -378,7 +407,9 @@ class TDA(Analyzer):
         low-pass, thresholds and prominence test). When they all count the same, non-zero,
         number of axles and it differs, it replaces the count, and the axle times are those of
         the free position with the smallest x (``reference`` then names it; summary
-        ``count_method`` ``standing_free_positions``)."""
+        ``count_method`` ``standing_free_positions``). (1.2.3) Pulses inside a stand do not count
+        there, and the free positions' pulses must be the same axles in order
+        (:func:`tda_kernels.crossings_ordered`)."""
         stands = standing_intervals(inp.x, inp.fs)
         if not stands or inp.x.shape[0] < 2:
             return
@@ -389,12 +420,18 @@ class TDA(Analyzer):
         found = []
         for j in free:
             r1 = tda_core(inp.x[j:j + 1], inp.fs, inp.positions_m[j:j + 1], self._params)
-            found.append((r1.stack_count if r1.present else 0, r1.axle_times_s))
+            t1 = np.asarray(r1.axle_times_s, float) if r1.present else np.zeros(0)
+            # (1.2.3) no axle crosses a free position while the train stands: a pulse there is
+            # the noise on the small standing load (it lifts the noise above the height
+            # threshold; the prominence test then measures it against the stand's deepest
+            # noise valley): 10-15 such pulses each at L13's free positions
+            t1 = t1[outside_intervals(t1, stands)]
+            found.append((t1.size, t1))
         counts = {c for c, _ in found}
         n = counts.pop() if len(counts) == 1 else 0
         logger.debug("tda: stood %s: free positions %s count %s (was %d)", stands,
                      free.tolist(), [c for c, _ in found], int(est["axle_count"]))
-        if n == 0 or n == est["axle_count"]:
+        if n == 0 or n == est["axle_count"] or not crossings_ordered([t for _, t in found]):
             return
         est["axle_count"] = summary["axle_count"] = int(n)
         est["axle_times_s"] = np.asarray(found[0][1], float) + inp.t_offset_s

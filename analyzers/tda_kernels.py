@@ -1269,3 +1269,30 @@ def segment_speed(x_a: np.ndarray, x_b: np.ndarray, fs: float, distance_m: float
 
 #: numpy's clip ufunc without the Python wrapper (shared with FDA)
 clip = _clip
+
+
+def outside_intervals(times: np.ndarray, intervals: list[tuple[float, float]],
+                      margin_s: float = 0.25) -> np.ndarray:
+    """(1.2.3) Mask of the ``times`` (s) that lie outside every interval ``(a, b)`` shrunk by
+    ``margin_s`` at its start (``standing_intervals`` starts an interval one block before its
+    first still block): no axle crosses a position free of load while the train stands."""
+    t = np.asarray(times, float)
+    keep = np.ones(t.shape, bool)
+    for a, b in intervals:
+        keep &= ~((t > a + margin_s) & (t < b))
+    return keep
+
+
+def crossings_ordered(times: list[np.ndarray]) -> bool:
+    """(1.2.3) Are per-position pulse times (one array per position, sorted by position, the
+    same number of pulses each) the crossings of the same axles in order: for every pulse
+    index the time changes with the same sign from each position to the next (every axle
+    passes the positions one after the other, in the train's direction)? True for one
+    position."""
+    if len(times) < 2:
+        return True
+    t = np.array([np.sort(np.asarray(ti, float)) for ti in times])
+    if t.shape[1] == 0:
+        return False
+    d = np.diff(t, axis=0)
+    return bool(np.all(d > 0) or np.all(d < 0))
