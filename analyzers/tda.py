@@ -378,15 +378,28 @@ class TDA(Analyzer):
         number of axles, more than the stack (a misaligned stack merges pulses; it does not
         split them), and the pulses are the same axles in order
         (:func:`tda_kernels.crossings_ordered`), that count replaces it (summary
-        ``count_method`` ``single_positions``; axle times of the reference position). The
-        chapter-4 train stopping with its middle over L3 (no axle on a sensor, 1-7 m/s): 11 of
-        12 in the stack, 12 at both positions."""
-        if inp.x.shape[0] < 2:
+        ``count_method`` ``single_positions``; axle times of the reference position). Pulses
+        inside a still stretch do not count, and the low-pass follows twice the faster half's
+        speed. The chapter-4 train stopping with its middle over L3 or L7 (no axle on a sensor,
+        1-7 m/s): 10-11 of 12 in the stack, 12 at every position."""
+        if inp.x.shape[0] < 2 or inp.x.shape[1] < 16:
             return
+        # the train may still have stood, with too little load on the sensors for a stand
+        # (the chapter-4 train's middle over L7: 0.0x of the range): every run of still blocks
+        # that stands off the idle level; no axle crosses a position while no row moves
+        stills = standing_intervals(inp.x, inp.fs, load_fraction=0.0)
+        # the low-pass of the fastest axle: a train that starts from (or stops to) rest within
+        # a half reaches twice that half's mean speed (uniform acceleration from 0); one
+        # position alone has no speed of its own (tda_core would take 105 Hz: noise bumps on
+        # the flanks of slow pulses count)
+        v_hi = 2.0 * float(np.max(est["speed_halves_mps"]))
+        prm = dataclasses.replace(self._params, cutoff_hz=_cutoff_for(self._params, v_hi)) \
+            if self._params.cutoff_hz is None and v_hi > 0 else self._params
         found = []
         for j in range(inp.x.shape[0]):
-            r1 = tda_core(inp.x[j:j + 1], inp.fs, inp.positions_m[j:j + 1], self._params)
-            found.append(np.asarray(r1.axle_times_s, float) if r1.present else np.zeros(0))
+            r1 = tda_core(inp.x[j:j + 1], inp.fs, inp.positions_m[j:j + 1], prm)
+            t1 = np.asarray(r1.axle_times_s, float) if r1.present else np.zeros(0)
+            found.append(t1[outside_intervals(t1, stills)])
         counts = {t.size for t in found}
         n = counts.pop() if len(counts) == 1 else 0
         logger.debug("tda: single positions count %s (was %d)", [t.size for t in found],

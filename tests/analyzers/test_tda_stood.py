@@ -11,7 +11,11 @@ TDA 1.2.2 (``before``):
   position while the train stands: those pulses do not count;
 * the chapter-4 train stopping with its middle over L3 (no axle on a sensor: no stand is found,
   the speed goes 6 -> 0 -> 6 m/s): the stack, one constant acceleration or not, merges two
-  axles (11 of 12); each position alone counts 12, the same axles in order.
+  axles (11 of 12); each position alone counts 12, the same axles in order;
+* the same train over L7 (8 dB, seed 3, cruise 12 m/s: 10 of 12): its outer position carries a
+  small load while the train stands (too small for a stand), 25 pulses there alone, and at
+  105 Hz (one position has no speed) a noise bump on a slow pulse's flank counts (13): pulses
+  inside a still stretch do not count, the low-pass follows twice the faster half's speed.
 """
 
 from __future__ import annotations
@@ -29,11 +33,12 @@ sys.path.insert(0, str(ROOT / "bench"))
 from bench_speed_profile import VEHICLES, stop_on_sensor  # noqa: E402
 
 
-def _passage(layout: str, vehicle: str, snr: float, seed: int, on_sensor: bool = True):
+def _passage(layout: str, vehicle: str, snr: float, seed: int, on_sensor: bool = True,
+             cruise: float = 10.0):
     spec = VEHICLES[vehicle]
     stop = stop_on_sensor(spec, layout) if on_sensor else 0.0
     prof = f"stop-and-go:stop={stop:.6f},dwell=20,decel=1,accel=0.8"
-    return simulate(layout=layout, speed_mps=10.0, snr_db=snr, seed=seed, profile=prof, **spec)
+    return simulate(layout=layout, speed_mps=cruise, snr_db=snr, seed=seed, profile=prof, **spec)
 
 
 @pytest.mark.parametrize("snr,seed,before", [(20.0, 1, 3), (8.0, 2, 14)])
@@ -63,6 +68,16 @@ def test_tda_single_positions_count_a_train_that_stopped_off_the_sensors():
     ref = r.estimates["reference"]
     est = np.sort(np.asarray(r.estimates["axle_times_s"], float))
     assert np.max(np.abs(est - np.sort(p.truth["axle_times_s"][ref]))) < 0.06
+
+
+def test_tda_single_positions_still_stretches_and_low_pass():
+    from railrec.analyzers.tda import TDA
+
+    p = _passage("L7", "chapter4", 8.0, 3, on_sensor=False, cruise=12.0)
+    r = TDA().run(p)
+    assert "stopped" not in r.quality
+    assert r.summary["axle_count"] == p.truth["axle_count"] == 12   # TDA 1.2.2: 10
+    assert r.summary["count_method"] == "single_positions" and r.verdict == "uncertain"
 
 
 def test_outside_intervals_and_crossings_ordered_kernels():
