@@ -1273,13 +1273,16 @@ clip = _clip
 
 def outside_intervals(times: np.ndarray, intervals: list[tuple[float, float]],
                       margin_s: float = 0.25) -> np.ndarray:
-    """(1.2.3) Mask of the ``times`` (s) that lie outside every interval ``(a, b)`` shrunk by
-    ``margin_s`` at its start (``standing_intervals`` starts an interval one block before its
-    first still block): no axle crosses a position free of load while the train stands."""
+    """(1.2.3) Mask of the ``times`` (s) that lie outside every interval ``(a, b + margin_s)``
+    (``standing_intervals`` starts an interval with the last moving block and ends it with the
+    last still block; ``margin_s`` = one block): no axle crosses a position free of load while
+    the train stands, nor within one block of its stop or its start (from rest it moves
+    ``a t²/2``: < 5 cm in 0.25 s below 1.5 m/s², and a free position's nearest axle stands
+    farther off), so a pulse there is the standing load's noise or its arrival/departure."""
     t = np.asarray(times, float)
     keep = np.ones(t.shape, bool)
     for a, b in intervals:
-        keep &= ~((t > a + margin_s) & (t < b))
+        keep &= ~((t > a) & (t < b + margin_s))
     return keep
 
 

@@ -83,8 +83,9 @@ def test_tda_single_positions_still_stretches_and_low_pass():
 def test_outside_intervals_and_crossings_ordered_kernels():
     from railrec.analyzers.tda_kernels import crossings_ordered, outside_intervals
 
-    t = np.array([1.0, 4.6, 4.9, 10.0, 25.0, 26.0])
-    assert outside_intervals(t, [(4.5, 25.0)]).tolist() == [True, True, False, False, True, True]
+    t = np.array([1.0, 4.4, 4.6, 10.0, 25.2, 25.3, 26.0])
+    assert outside_intervals(t, [(4.5, 25.0)]).tolist() == [True, True, False, False, False,
+                                                             True, True]
     assert outside_intervals(t, []).all()
     assert crossings_ordered([np.array([3.2, 29.1]), np.array([26.4, 29.8])])
     assert crossings_ordered([np.array([2.0, 5.0]), np.array([1.0, 4.0])])   # direction -1
