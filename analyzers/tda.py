@@ -375,8 +375,9 @@ class TDA(Analyzer):
         """(1.2.3) The speed varies beyond ``SPEED_UNTRUSTED_FRACTION`` and the train did not
         stand loaded: each position's own pulses (:func:`tda_kernels.tda_core` on that position
         alone, as for a stood train) need no delay at all. When every position counts the same
-        number of axles, more than the stack (a misaligned stack merges pulses; it does not
-        split them), and the pulses are the same axles in order
+        number of axles, other than the stack (a misaligned stack merges pulses, or splits one:
+        the 2-axle wagon stopping 30 s with its middle over L13, 3 of 2, ``marginal_peak``), and
+        the pulses are the same axles in order
         (:func:`tda_kernels.crossings_ordered`), that count replaces it (summary
         ``count_method`` ``single_positions``; axle times of the reference position). Pulses
         inside a still stretch do not count, and the low-pass follows twice the faster half's
@@ -404,7 +405,7 @@ class TDA(Analyzer):
         n = counts.pop() if len(counts) == 1 else 0
         logger.debug("tda: single positions count %s (was %d)", [t.size for t in found],
                      int(est["axle_count"]))
-        if n <= est["axle_count"] or not crossings_ordered(found):
+        if n == 0 or n == est["axle_count"] or not crossings_ordered(found):
             return
         est["axle_count"] = summary["axle_count"] = int(n)
         est["axle_times_s"] = np.sort(found[0]) + inp.t_offset_s
