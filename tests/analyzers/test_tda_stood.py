@@ -15,7 +15,9 @@ TDA 1.2.2 (``before``):
 * the same train over L7 (8 dB, seed 3, cruise 12 m/s: 10 of 12): its outer position carries a
   small load while the train stands (too small for a stand), 25 pulses there alone, and at
   105 Hz (one position has no speed) a noise bump on a slow pulse's flank counts (13): pulses
-  inside a still stretch do not count, the low-pass follows twice the faster half's speed.
+  inside a still stretch do not count, the low-pass follows twice the faster half's speed;
+* the 2-axle wagon stopping 30 s with its middle over L13 (20 dB seed 1, cruise 6 m/s): the
+  stack splits a pulse (3 of 2, ``marginal_peak``), every position alone counts 2.
 """
 
 from __future__ import annotations
@@ -34,10 +36,10 @@ from bench_speed_profile import VEHICLES, stop_on_sensor  # noqa: E402
 
 
 def _passage(layout: str, vehicle: str, snr: float, seed: int, on_sensor: bool = True,
-             cruise: float = 10.0):
+             cruise: float = 10.0, dwell: float = 20.0):
     spec = VEHICLES[vehicle]
     stop = stop_on_sensor(spec, layout) if on_sensor else 0.0
-    prof = f"stop-and-go:stop={stop:.6f},dwell=20,decel=1,accel=0.8"
+    prof = f"stop-and-go:stop={stop:.6f},dwell={dwell:g},decel=1,accel=0.8"
     return simulate(layout=layout, speed_mps=cruise, snr_db=snr, seed=seed, profile=prof, **spec)
 
 
@@ -77,6 +79,16 @@ def test_tda_single_positions_still_stretches_and_low_pass():
     r = TDA().run(p)
     assert "stopped" not in r.quality
     assert r.summary["axle_count"] == p.truth["axle_count"] == 12   # TDA 1.2.2: 10
+    assert r.summary["count_method"] == "single_positions" and r.verdict == "uncertain"
+
+
+def test_tda_single_positions_when_the_stack_splits_a_pulse():
+    from railrec.analyzers.tda import TDA
+
+    p = _passage("L13", "2-axle", 20.0, 1, on_sensor=False, cruise=6.0, dwell=30.0)
+    r = TDA().run(p)
+    assert "stopped" not in r.quality
+    assert r.summary["axle_count"] == p.truth["axle_count"] == 2   # TDA 1.2.2: 3
     assert r.summary["count_method"] == "single_positions" and r.verdict == "uncertain"
 
 
