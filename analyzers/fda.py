@@ -535,7 +535,7 @@ class FDA(Analyzer):
     """
 
     name: ClassVar[str] = "fda"
-    version: ClassVar[str] = "1.4.5"
+    version: ClassVar[str] = "1.4.6"
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
@@ -645,6 +645,7 @@ class FDA(Analyzer):
         if "speed_halves_change" not in r.estimates or v_h is None:
             return r
         self._v0_override = float(max(v_h))
+        self._pos_clear = None
         try:
             r2 = self._run_once(passage, upstream)
         finally:
@@ -653,7 +654,12 @@ class FDA(Analyzer):
         pc = r2.estimates.get("position_axle_counts")
         logger.debug("fda: fastest half's speed %.2f m/s: %d axles (had %d), positions %s",
                      max(v_h), n2, n1, pc)
-        if not (n2 > n1 and pc is not None and all(c == n2 for c in pc)):
+        # (1.4.6) at 8 dB a position's curve also has noise maxima just above the threshold
+        # (-22.9 dB at -24 dB; the axles' within -1.5 dB of the top): the check counts the
+        # maxima clear of the threshold by the prominence (``_position_clear_counts``)
+        pcc = getattr(self, "_pos_clear", None)
+        if not (n2 > n1 and pc is not None and (all(c == n2 for c in pc)
+                                                or (pcc is not None and all(c == n2 for c in pcc)))):
             return r
         # lazy: health is only needed once a passage ran
         from railrec.health import worst
@@ -1775,6 +1781,11 @@ class FDA(Analyzer):
                                          self.config.peak_prominence_db)[1])
                       for j in range(C.shape[0])]
             est["position_axle_counts"] = counts
+            # (1.4.6) the maxima clear of the threshold by the prominence (see run())
+            self._pos_clear = [len(K.detect_peaks(C[j], C[j].max() + self.config.threshold_db
+                                                  + (self.config.peak_prominence_db or 0.0),
+                                                  self.config.peak_prominence_db)[1])
+                               for j in range(C.shape[0])]
             if any(c != na for c in counts):
                 verdict = "uncertain"
                 summary["position_axle_counts"] = counts
