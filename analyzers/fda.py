@@ -643,7 +643,7 @@ class FDA(Analyzer):
         r = self._run_once(passage, upstream)
         v_h = getattr(self, "_halves_v", None)
         if "speed_halves_change" not in r.estimates or v_h is None:
-            return r
+            return self._fastest_axle_rerun(passage, upstream, r)
         self._v0_override = float(max(v_h))
         self._pos_clear = None
         try:
@@ -665,6 +665,47 @@ class FDA(Analyzer):
         from railrec.health import worst
 
         r2.estimates["crossing_time_model"]["fastest_half_speed_mps"] = round(float(max(v_h)), 6)
+        quality = list(r2.quality) + ([] if "speed_varies" in r2.quality else ["speed_varies"])
+        return AnalyzerResult(estimates=r2.estimates, summary=r2.summary, quality=quality,
+                              verdict=worst([r2.verdict, "degraded"]))
+
+    def _fastest_axle_rerun(self, passage: Any, upstream: dict[str, Any] | None,
+                            r: AnalyzerResult) -> AnalyzerResult:
+        """(1.4.6) A varying speed whose count rests on a marginal peak while the station model
+        does not fit the signals: the windows from the coarse speed may merge the fastest
+        axles where noise fills the dip between them (chapter-4 train, +1 m/s² from 15 m/s on
+        L7 at 8 dB: coarse 16.8 m/s, the last two bogie pairs at 17.6 and 18.6 m/s merged, 10
+        of 12). The passage is analysed once more with the windows and delays of the fastest
+        axle's own speed; that result is kept when it counts more axles and the station model
+        fits the signals with them (``crossing_time_model["fastest_axle_speed_mps"]``).
+        """
+        model = r.estimates.get("crossing_time_model") or {}
+        if not ("speed_varies" in r.quality and "marginal_peak" in r.quality
+                and model.get("fallback")):
+            return r
+        v = np.array([np.nan if x is None else x for x in r.summary.get("axle_speeds_mps") or []],
+                     float)
+        v0 = float(getattr(self, "_v0", 0.0) or 0.0)
+        if not (v0 > 0 and np.isfinite(v).any()):
+            return r
+        v_fast = float(np.nanmax(v))
+        if not v_fast > (1.0 + SPEED_VARIES_FRACTION) * v0:
+            return r
+        self._v0_override = v_fast
+        try:
+            r2 = self._run_once(passage, upstream)
+        finally:
+            self._v0_override = None
+        m2 = r2.estimates.get("crossing_time_model") or {}
+        logger.debug("fda: fastest axle's speed %.2f m/s: %d axles (had %d), model %s",
+                     v_fast, r2.summary["axle_count"], r.summary["axle_count"], m2.get("method"))
+        if not (r2.summary["axle_count"] > r.summary["axle_count"] and not m2.get("fallback")
+                and str(m2.get("method", "")).startswith("model")):
+            return r
+        # lazy: health is only needed once a passage ran
+        from railrec.health import worst
+
+        m2["fastest_axle_speed_mps"] = round(v_fast, 6)
         quality = list(r2.quality) + ([] if "speed_varies" in r2.quality else ["speed_varies"])
         return AnalyzerResult(estimates=r2.estimates, summary=r2.summary, quality=quality,
                               verdict=worst([r2.verdict, "degraded"]))
