@@ -111,6 +111,11 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    (1.4.5) Per-position times: an axle whose own speed is off the coarse speed by more than
    ``OWN_SPEED_POLISH`` (25 %; e.g. 2 m/s next to a stand, coarse 6 m/s) is refined again with
    the "signal" windows scaled by ``sqrt(v0 / v)`` (:meth:`FDA._polish_own_speeds`).
+   (1.4.6) The faster half's count is kept when every position shows it among the maxima clear
+   of the threshold by the prominence (8 dB: noise maxima just above it); a varying-speed count
+   resting on a marginal peak while the station model does not fit is analysed again with the
+   fastest axle's speed and kept when it counts more and the model fits
+   (:meth:`FDA._fastest_axle_rerun`).
 7. **Vehicles.** Axles closer than ``bogie_max_m`` form bogies (or bogie blocks), and bogies are
    paired into vehicles by dynamic programming on the gap pattern
    (:func:`~railrec.analyzers.fda_kernels.group_vehicles`).
