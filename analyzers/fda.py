@@ -111,6 +111,11 @@ Pipeline (kernels in :mod:`railrec.analyzers.fda_kernels`)
    (1.4.5) Per-position times: an axle whose own speed is off the coarse speed by more than
    ``OWN_SPEED_POLISH`` (25 %; e.g. 2 m/s next to a stand, coarse 6 m/s) is refined again with
    the "signal" windows scaled by ``sqrt(v0 / v)`` (:meth:`FDA._polish_own_speeds`).
+   (1.4.6) The faster half's count is kept when every position shows it among the maxima clear
+   of the threshold by the prominence (8 dB: noise maxima just above it); a varying-speed count
+   resting on a marginal peak while the station model does not fit is analysed again with the
+   fastest axle's speed and kept when it counts more and the model fits
+   (:meth:`FDA._fastest_axle_rerun`).
 7. **Vehicles.** Axles closer than ``bogie_max_m`` form bogies (or bogie blocks), and bogies are
    paired into vehicles by dynamic programming on the gap pattern
    (:func:`~railrec.analyzers.fda_kernels.group_vehicles`).
@@ -535,7 +540,7 @@ class FDA(Analyzer):
     """
 
     name: ClassVar[str] = "fda"
-    version: ClassVar[str] = "1.4.5"
+    version: ClassVar[str] = "1.4.6"
     requires: ClassVar[tuple[str, ...]] = ()
     kinds: ClassVar[tuple[str, ...]] = ("load_cell", "strain_gauge", "fbg")
     Config: ClassVar[type] = FDAConfig
@@ -643,8 +648,9 @@ class FDA(Analyzer):
         r = self._run_once(passage, upstream)
         v_h = getattr(self, "_halves_v", None)
         if "speed_halves_change" not in r.estimates or v_h is None:
-            return r
+            return self._fastest_axle_rerun(passage, upstream, r)
         self._v0_override = float(max(v_h))
+        self._pos_clear = None
         try:
             r2 = self._run_once(passage, upstream)
         finally:
@@ -653,12 +659,58 @@ class FDA(Analyzer):
         pc = r2.estimates.get("position_axle_counts")
         logger.debug("fda: fastest half's speed %.2f m/s: %d axles (had %d), positions %s",
                      max(v_h), n2, n1, pc)
-        if not (n2 > n1 and pc is not None and all(c == n2 for c in pc)):
+        # (1.4.6) at 8 dB a position's curve also has noise maxima just above the threshold
+        # (-22.9 dB at -24 dB; the axles' within -1.5 dB of the top): the check counts the
+        # maxima clear of the threshold by the prominence (``_position_clear_counts``)
+        pcc = getattr(self, "_pos_clear", None)
+        if not (n2 > n1 and pc is not None and (all(c == n2 for c in pc)
+                                                or (pcc is not None and all(c == n2 for c in pcc)))):
             return r
         # lazy: health is only needed once a passage ran
         from railrec.health import worst
 
         r2.estimates["crossing_time_model"]["fastest_half_speed_mps"] = round(float(max(v_h)), 6)
+        quality = list(r2.quality) + ([] if "speed_varies" in r2.quality else ["speed_varies"])
+        return AnalyzerResult(estimates=r2.estimates, summary=r2.summary, quality=quality,
+                              verdict=worst([r2.verdict, "degraded"]))
+
+    def _fastest_axle_rerun(self, passage: Any, upstream: dict[str, Any] | None,
+                            r: AnalyzerResult) -> AnalyzerResult:
+        """(1.4.6) A varying speed whose count rests on a marginal peak while the station model
+        does not fit the signals: the windows from the coarse speed may merge the fastest
+        axles where noise fills the dip between them (chapter-4 train, +1 m/s² from 15 m/s on
+        L7 at 8 dB: coarse 16.8 m/s, the last two bogie pairs at 17.6 and 18.6 m/s merged, 10
+        of 12). The passage is analysed once more with the windows and delays of the fastest
+        axle's own speed; that result is kept when it counts more axles and the station model
+        fits the signals with them (``crossing_time_model["fastest_axle_speed_mps"]``).
+        """
+        model = r.estimates.get("crossing_time_model") or {}
+        if not ("speed_varies" in r.quality and "marginal_peak" in r.quality
+                and model.get("fallback")):
+            return r
+        v = np.array([np.nan if x is None else x for x in r.summary.get("axle_speeds_mps") or []],
+                     float)
+        v0 = float(getattr(self, "_v0", 0.0) or 0.0)
+        if not (v0 > 0 and np.isfinite(v).any()):
+            return r
+        v_fast = float(np.nanmax(v))
+        if not v_fast > (1.0 + SPEED_VARIES_FRACTION) * v0:
+            return r
+        self._v0_override = v_fast
+        try:
+            r2 = self._run_once(passage, upstream)
+        finally:
+            self._v0_override = None
+        m2 = r2.estimates.get("crossing_time_model") or {}
+        logger.debug("fda: fastest axle's speed %.2f m/s: %d axles (had %d), model %s",
+                     v_fast, r2.summary["axle_count"], r.summary["axle_count"], m2.get("method"))
+        if not (r2.summary["axle_count"] > r.summary["axle_count"] and not m2.get("fallback")
+                and str(m2.get("method", "")).startswith("model")):
+            return r
+        # lazy: health is only needed once a passage ran
+        from railrec.health import worst
+
+        m2["fastest_axle_speed_mps"] = round(v_fast, 6)
         quality = list(r2.quality) + ([] if "speed_varies" in r2.quality else ["speed_varies"])
         return AnalyzerResult(estimates=r2.estimates, summary=r2.summary, quality=quality,
                               verdict=worst([r2.verdict, "degraded"]))
@@ -1775,6 +1827,11 @@ class FDA(Analyzer):
                                          self.config.peak_prominence_db)[1])
                       for j in range(C.shape[0])]
             est["position_axle_counts"] = counts
+            # (1.4.6) the maxima clear of the threshold by the prominence (see run())
+            self._pos_clear = [len(K.detect_peaks(C[j], C[j].max() + self.config.threshold_db
+                                                  + (self.config.peak_prominence_db or 0.0),
+                                                  self.config.peak_prominence_db)[1])
+                               for j in range(C.shape[0])]
             if any(c != na for c in counts):
                 verdict = "uncertain"
                 summary["position_axle_counts"] = counts
