@@ -159,7 +159,8 @@ def run_case(c: dict, pipeline) -> dict:
     row["speed_err_stood"] = []
     if f is not None and f.summary.get("axle_count") == n:
         est = np.array([np.nan if v is None else v for v in f.summary["axle_speeds_mps"]], float)
-        rel = np.abs(est - true_v) / true_v
+        with np.errstate(divide="ignore", invalid="ignore"):   # a stood axle's true speed is 0
+            rel = np.abs(est - true_v) / true_v
         row["speed_err"] = rel[~stood].tolist()
         row["speed_err_stood"] = rel[stood].tolist()
     w = res.get("wim")

@@ -27,6 +27,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from railrec.errors import RailrecError
+from railrec.files import atomic_output
 
 FORMAT = "railrec.site_health"
 FORMAT_VERSION = 1
@@ -146,8 +147,6 @@ class SiteHistory:
         return cls(sensors, int(d.get("passages", 0)), d.get("station"))
 
     def save(self, path: str | Path) -> None:
-        from railrec.files import atomic_output
-
         with atomic_output(path) as f:
             f.write(self.to_json().encode())
 

@@ -32,7 +32,8 @@ PACKAGES = {"railrec": ROOT / "railrec", "railrec.analyzers": ROOT / "analyzers"
 CORE = ("railrec", "railrec._version", "railrec.errors", "railrec.log", "railrec.files",
         "railrec.digest", "railrec.options", "railrec.jsonutil", "railrec.schema",
         "railrec.safety", "railrec.station", "railrec.passage", "railrec.mcapio",
-        "railrec.npzpassage", "railrec.repair", "railrec.analysis", "railrec.health")
+        "railrec.npzpassage", "railrec.repair", "railrec.analysis", "railrec.health",
+        "railrec.site_health")
 PLUGINS = ("railrec.analyzers", "railrec.simulate")
 APPLICATIONS = ("railrec.cli", "railrec.commands", "railrec.batch", "railrec.catalog",
                 "railrec.campaign", "railrec.campaign_reference", "railrec.viewer",
